@@ -1,0 +1,178 @@
+"""The `fsd` command: `fsd run SERVICE`, `fsd up`, and the subcommands each service package adds.
+
+A service package may provide `services/<pkg>/cli.py` with `register(subparsers)`; it is found
+here by name, so adding a command never means editing this file. Exit status: 0 ok, 1 a refused or
+failed operation, 2 a bad config or bad arguments, 130 interrupted.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib
+import logging
+import os
+import pkgutil
+import signal
+import sys
+import threading
+from collections.abc import Callable
+from dataclasses import dataclass
+from typing import Any
+
+from fsd_common import __version__
+from fsd_common.config import DEFAULT_SESSION_FILE, SessionConfig, load_config
+from fsd_common.errors import ConfigError, FsdError
+from fsd_common.keys import Keys
+
+log = logging.getLogger("fsd")
+
+# `fsd run NAME` -> package under services/ whose `run(cfg, name, stop)` runs it
+SERVICES = {
+    "router": "services.router",
+    "simulator": "services.simulator",
+    "netft-bridge": "services.netft_bridge",
+    "robot-bridge": "services.robot_bridge",
+    "compensator": "services.compensator",
+    "recorder": "services.recorder",
+}
+
+
+def setup_logging(level: str = "INFO") -> None:
+    logging.basicConfig(
+        level=getattr(logging, level.upper(), logging.INFO),
+        format="%(asctime)s.%(msecs)03d %(levelname)-7s %(name)s: %(message)s",
+        datefmt="%H:%M:%S",
+        stream=sys.stderr,
+    )
+
+
+# --- options shared by every command that talks to a running session -----------------------------
+
+
+def add_session_args(p: argparse.ArgumentParser) -> None:
+    """--config SESSION.yaml, or --connect ENDPOINT --session NAME (e.g. from another machine)."""
+    g = p.add_argument_group("session")
+    g.add_argument("--config", "-c", default=None, help=f"session YAML (default: {DEFAULT_SESSION_FILE})")
+    g.add_argument("--connect", default=None, help="router endpoint, e.g. tcp/lab-pc:7447 (with --session)")
+    g.add_argument("--session", default=None, help="session name (with --connect)")
+    g.add_argument("--credentials", default=None, help="YAML file with user and password for the router")
+
+
+@dataclass
+class Target:
+    """Where a CLI tool connects: the config (if any), the session's keys and the router endpoint."""
+
+    cfg: SessionConfig | None
+    keys: Keys
+    connect: str | None
+    credentials: str | None
+
+    def open(self, timeout_s: float = 3.0) -> Any:
+        from fsd_common.zsession import open_session
+
+        return open_session(self.cfg, connect=self.connect, timeout_s=timeout_s, credentials=self.credentials)
+
+
+def resolve_target(args: argparse.Namespace) -> Target:
+    if args.connect and not args.config:
+        if not args.session:
+            raise ConfigError("<command line>", "--session", "required with --connect")
+        try:
+            keys = Keys(args.session)
+        except ValueError as exc:
+            raise ConfigError("<command line>", "--session", str(exc)) from None
+        return Target(None, keys, args.connect, args.credentials)
+    cfg = load_config(args.config or DEFAULT_SESSION_FILE)
+    session = args.session or cfg.session
+    return Target(cfg, Keys(session), args.connect, args.credentials)
+
+
+# --- fsd run --------------------------------------------------------------------------------------
+
+
+def install_stop_handlers(stop: threading.Event) -> None:
+    """SIGINT/SIGTERM set `stop`; services leave their loops and close their sessions."""
+
+    def handler(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, handler)
+    signal.signal(signal.SIGTERM, handler)
+
+
+def cmd_run(args: argparse.Namespace) -> int:
+    cfg = load_config(args.config or DEFAULT_SESSION_FILE)
+    module = importlib.import_module(SERVICES[args.service])
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    name = args.name or ("router" if args.service == "router" else args.service)
+    module.run(cfg, name, stop)
+    return 0
+
+
+def cmd_schemas(args: argparse.Namespace) -> int:
+    from fsd_common.schemagen import write_schemas
+
+    for path in write_schemas(args.out):
+        print(path)
+    return 0
+
+
+def build_parser() -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog="fsd", description="Force-sensing drill data acquisition and logging.")
+    p.add_argument("--version", action="version", version=f"fsd {__version__}")
+    p.add_argument("--log-level", default=os.environ.get("FSD_LOG_LEVEL", "INFO"))
+    sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
+
+    r = sub.add_parser("run", help="run one service in the foreground (what `fsd up` and systemd use)")
+    r.add_argument("service", choices=sorted(SERVICES))
+    r.add_argument("--config", "-c", default=None, help=f"session YAML (default: {DEFAULT_SESSION_FILE})")
+    r.add_argument("--name", default=None, help="instance name (netft-bridge: the sensor, e.g. drill)")
+    r.set_defaults(func=cmd_run)
+
+    s = sub.add_parser("schemas", help="write the JSON Schemas of every wire message")
+    s.add_argument("--out", default="schemas")
+    s.set_defaults(func=cmd_schemas)
+
+    for register in _registrars():
+        register(sub)
+    return p
+
+
+def _registrars() -> list[Callable[[Any], None]]:
+    import services
+
+    out = []
+    for mod in sorted(pkgutil.iter_modules(services.__path__), key=lambda m: m.name):
+        if not mod.ispkg:
+            continue
+        try:
+            cli = importlib.import_module(f"services.{mod.name}.cli")
+        except ModuleNotFoundError as exc:
+            if exc.name == f"services.{mod.name}.cli":
+                continue
+            raise
+        register = getattr(cli, "register", None)
+        if register is not None:
+            out.append(register)
+    return out
+
+
+def main(argv: list[str] | None = None) -> int:
+    parser = build_parser()
+    args = parser.parse_args(argv)
+    setup_logging(args.log_level)
+    try:
+        return int(args.func(args) or 0)
+    except ConfigError as exc:
+        print(f"fsd: config error: {exc}", file=sys.stderr)
+        return 2
+    except FsdError as exc:
+        print(f"fsd: error: {exc}", file=sys.stderr)
+        return 1
+    except KeyboardInterrupt:
+        return 130
+
+
+if __name__ == "__main__":
+    sys.exit(main())

@@ -1,0 +1,344 @@
+"""Session config: one YAML file per experiment session, checked at load.
+
+A bad file never half-starts a session: unknown keys, wrong types and bad values raise
+`ConfigError(file, key, reason)` and the CLI exits with status 2.
+
+The backbone sections (session, data_dir, zenoh, sensors, robot) are specified here. A later
+service validates its own section with a spec it declares as `SECTION` in
+`services/<name>/config.py`; the section key is the service name with '-' (e.g. `recorder`).
+"""
+
+from __future__ import annotations
+
+import hashlib
+import importlib
+import os
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import yaml
+
+from fsd_common.errors import ConfigError
+from fsd_common.keys import check_name
+
+DEFAULT_SESSION_FILE = "deploy/sessions/sim.yaml"
+
+# --- a small declarative spec --------------------------------------------------------------------
+
+_TYPE_NAMES = {str: "a string", int: "an integer", float: "a number", bool: "true or false",
+               dict: "a mapping", list: "a list"}
+
+
+@dataclass(frozen=True)
+class Field:
+    """One config value: its type, whether it is required, its default and an extra check."""
+
+    type: type
+    required: bool = False
+    default: Any = None
+    check: Callable[[Any], str | None] | None = None  # returns a reason when the value is bad
+    doc: str = ""
+
+
+@dataclass(frozen=True)
+class Section:
+    """A mapping with known keys; `each` makes it a mapping of names to sub-sections."""
+
+    fields: Mapping[str, Field | Section] = field(default_factory=dict)
+    required: bool = False
+    each: Section | None = None
+    open: bool = False  # accept keys not listed (free-form settings passed through)
+    doc: str = ""
+
+
+def validate(spec: Section, value: Any, file: str, path: str) -> dict[str, Any]:
+    """Check `value` against `spec` and return it with defaults filled in."""
+    if value is None:
+        value = {}
+    if not isinstance(value, dict):
+        raise ConfigError(file, path, f"expected a mapping, got {_describe(value)}")
+    if spec.each is not None:
+        out = {}
+        for name, sub in value.items():
+            key = f"{path}.{name}" if path else str(name)
+            try:
+                check_name("section", str(name))
+            except ValueError as exc:
+                raise ConfigError(file, key, str(exc)) from None
+            out[str(name)] = validate(spec.each, sub, file, key)
+        return out
+    out: dict[str, Any] = {}
+    for name, sub in spec.fields.items():
+        key = f"{path}.{name}" if path else name
+        if name not in value:
+            if sub.required:
+                raise ConfigError(file, key, "required key is missing")
+            if isinstance(sub, Section):
+                if sub.each is None:
+                    out[name] = validate(sub, {}, file, key)
+                continue
+            if sub.default is not None:
+                out[name] = sub.default
+            continue
+        v = value[name]
+        if isinstance(sub, Section):
+            out[name] = validate(sub, v, file, key)
+            continue
+        out[name] = _check_field(sub, v, file, key)
+    unknown = [k for k in value if k not in spec.fields]
+    if unknown and not spec.open:
+        key = f"{path}.{unknown[0]}" if path else str(unknown[0])
+        known = ", ".join(spec.fields) or "none"
+        raise ConfigError(file, key, f"unknown key (known here: {known})")
+    for k in unknown:
+        out[k] = value[k]
+    return out
+
+
+def _check_field(f: Field, v: Any, file: str, key: str) -> Any:
+    ok = isinstance(v, f.type) and not (f.type in (int, float) and isinstance(v, bool))
+    if f.type is float and isinstance(v, int) and not isinstance(v, bool):
+        v, ok = float(v), True
+    if not ok:
+        raise ConfigError(file, key, f"expected {_TYPE_NAMES.get(f.type, f.type.__name__)}, got {_describe(v)}")
+    if f.check is not None:
+        reason = f.check(v)
+        if reason:
+            raise ConfigError(file, key, reason)
+    return v
+
+
+def _describe(v: Any) -> str:
+    return f"{type(v).__name__} {v!r}" if not isinstance(v, (dict, list)) else type(v).__name__
+
+
+# --- reusable checks ------------------------------------------------------------------------------
+
+
+def positive(v: float) -> str | None:
+    return None if v > 0 else "must be > 0"
+
+
+def non_negative(v: float) -> str | None:
+    return None if v >= 0 else "must be >= 0"
+
+
+def in_range(lo: float, hi: float) -> Callable[[float], str | None]:
+    return lambda v: None if lo <= v <= hi else f"must be between {lo} and {hi}"
+
+
+def one_of(*choices: str) -> Callable[[str], str | None]:
+    return lambda v: None if v in choices else f"must be one of {', '.join(choices)}"
+
+
+def host_port(v: str) -> str | None:
+    try:
+        parse_host_port(v)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+def parse_host_port(v: str) -> tuple[str, int]:
+    host, sep, port = v.rpartition(":")
+    if not sep or not host or not port.isdigit() or not 0 < int(port) < 65536:
+        raise ValueError(f"expected host:port, got {v!r}")
+    return host, int(port)
+
+
+def zenoh_endpoint(v: str) -> str | None:
+    proto, sep, rest = v.partition("/")
+    if not sep or proto not in ("tcp", "udp", "tls", "quic", "ws", "unixsock-stream"):
+        return f"expected a zenoh endpoint like tcp/127.0.0.1:7447, got {v!r}"
+    if proto != "unixsock-stream":
+        return host_port(rest.split("#")[0])
+    return None
+
+
+def session_name(v: str) -> str | None:
+    try:
+        check_name("session", v)
+    except ValueError as exc:
+        return str(exc)
+    return None
+
+
+# --- the backbone spec ----------------------------------------------------------------------------
+
+SENSOR = Section(
+    {
+        "address": Field(str, required=True, check=host_port, doc="host:port of the box's RDT UDP port"),
+        "http_port": Field(int, default=80, check=in_range(1, 65535), doc="port of netftapi2.xml"),
+        "counts_per_force": Field(float, check=positive, doc="counts per N; with counts_per_torque, no HTTP"),
+        "counts_per_torque": Field(float, check=positive, doc="counts per N·m"),
+        "rate_hz": Field(float, default=100.0, check=positive, doc="expected rate, for health"),
+        "frame": Field(str, doc="sensor frame name (default: the sensor name)"),
+        "stall_timeout_s": Field(float, default=0.25, check=positive,
+                                 doc="silence after which the bridge re-sends the start request"),
+    }
+)
+
+ROBOT = Section(
+    {
+        "adapter": Field(str, default="udp", check=one_of("udp", "rosbridge")),
+        "address": Field(str, check=host_port, doc="udp: host:port of the robot controller"),
+        "rate_hz": Field(float, default=100.0, check=positive, doc="expected rate, for health"),
+        "host": Field(str, default="127.0.0.1", doc="rosbridge: host"),
+        "port": Field(int, default=9090, check=in_range(1, 65535), doc="rosbridge: port"),
+        "namespace": Field(str, default="/REMS/Research", doc="rosbridge: CRTK namespace"),
+        "measured_cp": Field(str, default="measured_cp", doc="rosbridge: pose topic (relative)"),
+        "measured_js": Field(str, default="measured_js", doc="rosbridge: joint topic (relative), '' = none"),
+        "operating_state": Field(str, default="operating_state", doc="rosbridge: state topic (relative)"),
+        "position_scale": Field(float, default=0.001, check=positive, doc="rosbridge: m per pose unit (mm)"),
+        "send_tip": Field(bool, default=False, doc="compensator sends the tip wrench to the robot"),
+        "stale_after_s": Field(float, default=0.5, check=positive, doc="no state for this long = degraded"),
+    }
+)
+
+ZENOH = Section(
+    {
+        "router": Field(str, required=True, check=zenoh_endpoint, doc="endpoint of the session's router"),
+        "config": Field(dict, default={}, doc="further zenoh settings, inserted as JSON5 paths"),
+        "credentials": Field(str, doc="file with `user:` and `password:` (never the session file itself)"),
+        "listen": Field(list, doc="router: extra endpoints to listen on (e.g. the lab network)"),
+        "lease_ms": Field(int, default=3000, check=positive, doc="transport lease (link-loss detection)"),
+        "router_config": Field(str, doc="router: a zenoh JSON5 config file (ACL, auth, TLS)"),
+    },
+    required=True,
+)
+
+BACKBONE = {
+    "session": Field(str, required=True, check=session_name),
+    "data_dir": Field(str, default="./fsd-data"),
+    "zenoh": ZENOH,
+    "sensors": Section(each=SENSOR),
+    "robot": ROBOT,
+}
+
+# service sections whose spec lives with the service (services/<module>/config.py: SECTION)
+SERVICE_SECTIONS = {"simulator": "simulator", "recorder": "recorder", "compensator": "compensator",
+                    "monitor": "monitor", "dashboard": "dashboard"}
+
+
+def _section_spec(name: str) -> Section:
+    module = SERVICE_SECTIONS[name]
+    try:
+        mod = importlib.import_module(f"services.{module}.config")
+    except ModuleNotFoundError:
+        return Section(open=True)
+    return getattr(mod, "SECTION", Section(open=True))
+
+
+# --- the loaded config ----------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SensorConfig:
+    name: str
+    host: str
+    port: int
+    http_port: int
+    counts_per_force: float | None
+    counts_per_torque: float | None
+    rate_hz: float
+    frame: str
+    stall_timeout_s: float
+
+
+@dataclass(frozen=True)
+class SessionConfig:
+    """A checked session config. `raw` holds every section with defaults filled in."""
+
+    path: str
+    text: str
+    session: str
+    router: str
+    data_dir: Path
+    sensors: dict[str, SensorConfig]
+    raw: dict[str, Any]
+
+    @property
+    def zenoh(self) -> dict[str, Any]:
+        return self.raw["zenoh"]
+
+    @property
+    def robot(self) -> dict[str, Any] | None:
+        return self.raw.get("robot") if "robot" in self.present else None
+
+    @property
+    def present(self) -> frozenset[str]:
+        return frozenset(self.raw.get("_present", ()))
+
+    def section(self, name: str) -> dict[str, Any] | None:
+        """A service's section with defaults, or None when the session has none."""
+        return self.raw.get(name) if name in self.present else None
+
+    @property
+    def config_hash(self) -> str:
+        return hashlib.sha256(self.text.encode()).hexdigest()[:16]
+
+    def session_dir(self) -> Path:
+        return self.data_dir / self.session
+
+
+def load_config(path: str | os.PathLike[str]) -> SessionConfig:
+    """Load and check a session YAML; raises ConfigError naming file, key and problem."""
+    file = str(path)
+    try:
+        text = Path(path).read_text()
+    except OSError as exc:
+        raise ConfigError(file, "", f"cannot read: {exc.strerror or exc}") from None
+    return parse_config(text, file)
+
+
+def parse_config(text: str, file: str = "<string>") -> SessionConfig:
+    try:
+        doc = yaml.safe_load(text)
+    except yaml.YAMLError as exc:
+        mark = getattr(exc, "problem_mark", None)
+        where = f"line {mark.line + 1}" if mark else ""
+        raise ConfigError(file, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    if not isinstance(doc, dict):
+        raise ConfigError(file, "", "expected a mapping at the top level")
+    fields: dict[str, Field | Section] = dict(BACKBONE)
+    for name in SERVICE_SECTIONS:
+        fields[name] = _section_spec(name)
+    raw = validate(Section(fields), doc, file, "")
+    raw["_present"] = sorted(k for k in doc if k in fields)
+    sensors = {}
+    for name, s in raw.get("sensors", {}).items():
+        host, port = parse_host_port(s["address"])
+        if ("counts_per_force" in s) != ("counts_per_torque" in s):
+            raise ConfigError(file, f"sensors.{name}", "give both counts_per_force and counts_per_torque, or neither")
+        sensors[name] = SensorConfig(
+            name=name, host=host, port=port, http_port=s["http_port"],
+            counts_per_force=s.get("counts_per_force"), counts_per_torque=s.get("counts_per_torque"),
+            rate_hz=s["rate_hz"], frame=s.get("frame", name), stall_timeout_s=s["stall_timeout_s"],
+        )
+    if "robot" in doc and raw["robot"]["adapter"] == "udp" and "address" not in raw["robot"]:
+        raise ConfigError(file, "robot.address", "required for adapter udp")
+    return SessionConfig(
+        path=file, text=text, session=raw["session"], router=raw["zenoh"]["router"],
+        data_dir=Path(raw["data_dir"]).expanduser(), sensors=sensors, raw=raw,
+    )
+
+
+def redacted_text(cfg: SessionConfig) -> str:
+    """The session file with anything that looks like a credential blanked (for recorded files)."""
+    doc = yaml.safe_load(cfg.text)
+
+    def scrub(v: Any) -> Any:
+        if isinstance(v, dict):
+            return {k: ("<redacted>" if _secretish(k) else scrub(x)) for k, x in v.items()}
+        if isinstance(v, list):
+            return [scrub(x) for x in v]
+        return v
+
+    return yaml.safe_dump(scrub(doc), sort_keys=False)
+
+
+def _secretish(key: Any) -> bool:
+    k = str(key).lower()
+    return any(w in k for w in ("password", "secret", "token", "private_key", "credential"))

@@ -1,0 +1,405 @@
+"""Wire messages: typed frozen dataclasses with one codec (msgpack) and a JSON Schema each.
+
+Every message crossing Zenoh is a msgpack map whose keys are the dataclass fields. Units are SI,
+times are integer ns since the Unix epoch (CLOCK_REALTIME). A payload that does not decode or does
+not match the declared field types raises `CodecError`; receivers count it and drop it.
+
+The field annotations are the contract: `schema_for(cls)` turns them into the JSON Schema found in
+`schemas/`, and the recorder writes the same schema into every trial file, so Foxglove shows named
+fields. Supported field types: int, float, str, bool, bytes, tuple[float, float, float] (fixed
+length), list[float|int|str], dict[str, int|float|str] and dict[str, Any] (free-form, control only).
+
+Services may define their own message types in `services/<name>/messages.py` with `@message`; they
+are found by `all_message_types()`.
+"""
+
+from __future__ import annotations
+
+import base64
+import dataclasses
+import importlib
+import math
+import pkgutil
+import typing
+from collections.abc import Callable
+from typing import Any, ClassVar, TypeVar
+
+import msgpack
+
+from fsd_common.errors import CodecError
+
+M = TypeVar("M", bound="Message")
+
+_REGISTRY: dict[str, type[Message]] = {}
+
+
+class Message:
+    """Base of every wire message; subclasses are frozen slotted dataclasses made with @message."""
+
+    __slots__ = ()
+    SCHEMA_NAME: ClassVar[str]
+    _fields: ClassVar[tuple[tuple[str, Callable[[Any], Any]], ...]]
+
+    def to_dict(self) -> dict[str, Any]:
+        return {name: _plain(getattr(self, name)) for name, _ in self._fields}
+
+    def encode(self) -> bytes:
+        """msgpack bytes for the wire; refuses non-finite floats (JSON and Foxglove reject them)."""
+        d = self.to_dict()
+        _check_finite(d, type(self).__name__)
+        return msgpack.packb(d, use_bin_type=True)
+
+    @classmethod
+    def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
+        try:
+            raw = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise CodecError(f"{cls.__name__}: not msgpack: {exc}") from None
+        return cls.from_dict(raw)
+
+    @classmethod
+    def from_dict(cls: type[M], raw: Any) -> M:
+        if not isinstance(raw, dict):
+            raise CodecError(f"{cls.__name__}: expected a map, got {type(raw).__name__}")
+        values = {}
+        for name, check in cls._fields:
+            if name not in raw:
+                raise CodecError(f"{cls.__name__}: missing field {name!r}")
+            try:
+                values[name] = check(raw[name])
+            except CodecError as exc:
+                raise CodecError(f"{cls.__name__}.{name}: {exc}") from None
+        extra = set(raw) - set(values)
+        if extra:
+            raise CodecError(f"{cls.__name__}: unknown field(s) {sorted(extra)}")
+        return cls(**values)
+
+    def to_json_dict(self) -> dict[str, Any]:
+        """The same fields as JSON-ready values (bytes become base64 text)."""
+        return {name: _jsonable(getattr(self, name)) for name, _ in self._fields}
+
+
+def message(name: str) -> Callable[[type[M]], type[M]]:
+    """Class decorator: make a frozen slotted dataclass, compile its field checks, register it."""
+
+    def wrap(cls: type[M]) -> type[M]:
+        dc = dataclasses.dataclass(frozen=True, slots=True)(cls)
+        hints = typing.get_type_hints(dc)
+        dc._fields = tuple((f.name, _checker(hints[f.name])) for f in dataclasses.fields(dc))
+        dc.SCHEMA_NAME = name
+        if name in _REGISTRY and _REGISTRY[name].__qualname__ != dc.__qualname__:
+            raise TypeError(f"message name {name!r} registered twice")
+        _REGISTRY[name] = dc
+        return dc
+
+    return wrap
+
+
+# --- field checks -------------------------------------------------------------------------------
+
+
+def _check_int(v: Any) -> int:
+    if type(v) is not int:
+        raise CodecError(f"expected integer, got {type(v).__name__}")
+    return v
+
+
+def _check_float(v: Any) -> float:
+    if type(v) is float:
+        if not math.isfinite(v):
+            raise CodecError("non-finite number")
+        return v
+    if type(v) is int:
+        return float(v)
+    raise CodecError(f"expected number, got {type(v).__name__}")
+
+
+def _check_str(v: Any) -> str:
+    if type(v) is not str:
+        raise CodecError(f"expected string, got {type(v).__name__}")
+    return v
+
+
+def _check_bool(v: Any) -> bool:
+    if type(v) is not bool:
+        raise CodecError(f"expected boolean, got {type(v).__name__}")
+    return v
+
+
+def _check_bytes(v: Any) -> bytes:
+    if type(v) is not bytes:
+        raise CodecError(f"expected bytes, got {type(v).__name__}")
+    return v
+
+
+def _check_any_map(v: Any) -> dict[str, Any]:
+    if not isinstance(v, dict) or not all(type(k) is str for k in v):
+        raise CodecError("expected a map with string keys")
+    return v
+
+
+_SCALARS: dict[Any, Callable[[Any], Any]] = {
+    int: _check_int,
+    float: _check_float,
+    str: _check_str,
+    bool: _check_bool,
+    bytes: _check_bytes,
+}
+
+
+def _checker(tp: Any) -> Callable[[Any], Any]:
+    if tp in _SCALARS:
+        return _SCALARS[tp]
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is tuple and args and Ellipsis not in args:
+        item = _SCALARS[args[0]]
+        n = len(args)
+
+        def check_tuple(v: Any) -> tuple[Any, ...]:
+            if not isinstance(v, (list, tuple)) or len(v) != n:
+                raise CodecError(f"expected an array of {n}")
+            return tuple(item(x) for x in v)
+
+        return check_tuple
+    if origin is list:
+        item = _SCALARS[args[0]]
+
+        def check_list(v: Any) -> tuple[Any, ...]:
+            if not isinstance(v, (list, tuple)):
+                raise CodecError("expected an array")
+            return tuple(item(x) for x in v)
+
+        return check_list
+    if origin is dict and args[0] is str:
+        if args[1] is Any:
+            return _check_any_map
+        value = _SCALARS[args[1]]
+
+        def check_map(v: Any) -> dict[str, Any]:
+            if not isinstance(v, dict):
+                raise CodecError("expected a map")
+            return {_check_str(k): value(x) for k, x in v.items()}
+
+        return check_map
+    raise TypeError(f"unsupported message field type {tp!r}")
+
+
+def _plain(v: Any) -> Any:
+    return list(v) if isinstance(v, tuple) else v
+
+
+def _jsonable(v: Any) -> Any:
+    if isinstance(v, bytes):
+        return base64.b64encode(v).decode("ascii")
+    if isinstance(v, tuple):
+        return list(v)
+    return v
+
+
+def _check_finite(v: Any, where: str) -> None:
+    if isinstance(v, float):
+        if not math.isfinite(v):
+            raise CodecError(f"{where}: non-finite number")
+    elif isinstance(v, (list, tuple)):
+        for x in v:
+            _check_finite(x, where)
+    elif isinstance(v, dict):
+        for x in v.values():
+            _check_finite(x, where)
+
+
+# --- JSON Schema ----------------------------------------------------------------------------------
+
+_JSON_TYPES = {int: "integer", float: "number", str: "string", bool: "boolean"}
+
+
+def _field_schema(tp: Any) -> dict[str, Any]:
+    if tp in _JSON_TYPES:
+        return {"type": _JSON_TYPES[tp]}
+    if tp is bytes:
+        return {"type": "string", "contentEncoding": "base64"}
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is tuple:
+        n = len(args)
+        return {"type": "array", "items": _field_schema(args[0]), "minItems": n, "maxItems": n}
+    if origin is list:
+        return {"type": "array", "items": _field_schema(args[0])}
+    if origin is dict:
+        if args[1] is Any:
+            return {"type": "object"}
+        return {"type": "object", "additionalProperties": _field_schema(args[1])}
+    raise TypeError(f"unsupported message field type {tp!r}")
+
+
+def schema_for(cls: type[Message]) -> dict[str, Any]:
+    """The JSON Schema (draft 2020-12) of a message type, as written to schemas/<name>.json."""
+    hints = typing.get_type_hints(cls)
+    props: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):  # type: ignore[arg-type]
+        s = _field_schema(hints[f.name])
+        doc = f.metadata.get("doc")
+        if doc:
+            s = {"description": doc, **s}
+        props[f.name] = s
+    return {
+        "$schema": "https://json-schema.org/draft/2020-12/schema",
+        "$id": f"fsd/{cls.SCHEMA_NAME}",
+        "title": cls.SCHEMA_NAME,
+        "description": (cls.__doc__ or "").strip().splitlines()[0] if cls.__doc__ else "",
+        "type": "object",
+        "properties": props,
+        "required": list(props),
+        "additionalProperties": False,
+    }
+
+
+def all_message_types() -> dict[str, type[Message]]:
+    """Every registered message type, including those in services/<name>/messages.py."""
+    import services
+
+    for mod in pkgutil.iter_modules(services.__path__):
+        if mod.ispkg:
+            try:
+                importlib.import_module(f"services.{mod.name}.messages")
+            except ModuleNotFoundError as exc:
+                if exc.name != f"services.{mod.name}.messages":
+                    raise
+    return dict(sorted(_REGISTRY.items()))
+
+
+def doc(text: str) -> Any:
+    """A dataclass field that carries a description into the JSON Schema."""
+    return dataclasses.field(metadata={"doc": text})
+
+
+# --- the core messages ----------------------------------------------------------------------------
+
+
+@message("fsd.WrenchSample")
+class WrenchSample(Message):
+    """One Net F/T record, raw (no tare applied), in SI units, on <sensor>/measured_cf."""
+
+    stamp: int = doc("host receive time, ns since the Unix epoch (CLOCK_REALTIME)")
+    seq: int = doc("the bridge's own counter, +1 per published record")
+    rdt_seq: int = doc("the box's RDT sequence (restarts at 1 per start request)")
+    ft_seq: int = doc("the box's 7000 Hz internal sample counter since power-up")
+    status: int = doc("the box's status word (0 = healthy)")
+    force: tuple[float, float, float] = doc("[fx, fy, fz] in N, sensor frame")
+    torque: tuple[float, float, float] = doc("[tx, ty, tz] in N·m, sensor frame")
+    frame: str = doc("name of the sensor frame")
+
+
+@message("fsd.JointState")
+class JointState(Message):
+    """Robot joint state on robot/measured_js (CRTK measured_js); names include roll and tilt."""
+
+    stamp: int = doc("acquisition time, ns since the Unix epoch")
+    seq: int = doc("the bridge's own counter")
+    name: list[str] = doc("joint names, e.g. x, y, z, roll, tilt")
+    position: list[float] = doc("joint positions, m or rad")
+    velocity: list[float] = doc("joint velocities, m/s or rad/s (may be empty)")
+    enabled: bool = doc("actuators enabled")
+
+
+@message("fsd.Health")
+class Health(Message):
+    """Service health on health/<service>/<name>, at 1 Hz and on every state change."""
+
+    stamp: int = doc("ns since the Unix epoch")
+    service: str = doc("service kind, e.g. netft-bridge")
+    name: str = doc("instance name, e.g. drill")
+    state: str = doc("ok | degraded | error")
+    rate_hz: float = doc("measured output rate over the last second")
+    counters: dict[str, int] = doc("monotonic counters, e.g. samples, lost, malformed")
+    last_error: str = doc("the most recent problem, or empty")
+
+
+@message("fsd.ClockReply")
+class ClockReply(Message):
+    """A host's realtime clock, for NTP-style offset measurement (clock/<service>/<name>)."""
+
+    recv_ns: int = doc("host realtime when the query arrived")
+    send_ns: int = doc("host realtime when the reply left")
+    host: str = doc("host name")
+    service: str = doc("service kind")
+    name: str = doc("instance name")
+
+
+@message("fsd.ControlRequest")
+class ControlRequest(Message):
+    """A request to a service's .../control queryable."""
+
+    command: str = doc("what to do, e.g. start, stop, push")
+    args: dict[str, Any] = doc("command arguments")
+    data: bytes = doc("binary payload, e.g. a calibration artifact (may be empty)")
+
+
+@message("fsd.ControlReply")
+class ControlReply(Message):
+    """The reply of a .../control queryable."""
+
+    ok: bool = doc("true when the command was carried out")
+    error: str = doc("why it was refused, or empty")
+    result: dict[str, Any] = doc("command results")
+
+
+@message("fsd.TrialEvent")
+class TrialEvent(Message):
+    """A trial event (start, stop, mark, rezero, ...) on trial/event and in the trial file."""
+
+    stamp: int = doc("ns since the Unix epoch")
+    session: str = doc("session name")
+    trial: str = doc("trial id")
+    label: str = doc("trial label, e.g. egg-point")
+    event: str = doc("start | stop | mark | rezero | calibration | scenario")
+    text: str = doc("free text (mark text, outcome, reason)")
+
+
+@message("fsd.SimTruth")
+class SimTruth(Message):
+    """Ground truth of the rig simulator at the drill rate, joined to drill/measured_cf by rdt_seq."""
+
+    stamp: int = doc("simulated acquisition time, ns since the Unix epoch")
+    rdt_seq: int = doc("RDT sequence of the drill record this truth belongs to")
+    ft_seq: int = doc("ft_sequence of the drill record this truth belongs to")
+    tip_force: tuple[float, float, float] = doc("true force at the burr tip, drill sensor frame, N")
+    tool_weight: tuple[float, float, float, float, float, float] = doc(
+        "true tool-weight wrench on the drill sensor [N, N·m]"
+    )
+    leakage: tuple[float, float, float, float, float, float] = doc(
+        "true hand-force leakage wrench on the drill sensor [N, N·m]"
+    )
+    hand_force: tuple[float, float, float, float, float, float] = doc(
+        "true hand wrench on the sleeve, wrist sensor frame [N, N·m]"
+    )
+    contact: bool = doc("the burr touches the specimen")
+    scenario: str = doc("running scenario")
+    step: int = doc("scenario step counter")
+
+
+@message("fsd.TipForce")
+class TipForce(Message):
+    """Compensated tip force on tip/measured_cf, one per drill sample."""
+
+    stamp: int = doc("stamp of the drill sample, ns since the Unix epoch")
+    seq: int = doc("seq of the drill sample")
+    force: tuple[float, float, float] = doc("force at the tip, drill sensor frame, N")
+    magnitude: float = doc("norm of force, N")
+    wrench: tuple[float, float, float, float, float, float] = doc("compensated drill wrench [N, N·m]")
+    tool_weight: tuple[float, float, float, float, float, float] = doc("removed tool weight [N, N·m]")
+    hand_force: tuple[float, float, float, float, float, float] = doc("removed hand-force leakage [N, N·m]")
+    calibration: str = doc("artifact id that produced this sample, empty when none")
+    flags: list[str] = doc("stale, moving, extrapolated, no-calibration, overload")
+    latency_ns: int = doc("publish time minus drill stamp")
+
+
+@message("fsd.TipAlarm")
+class TipAlarm(Message):
+    """Periodic force-limit state on tip/alarm (>= 50 Hz; silence means failure)."""
+
+    stamp: int = doc("ns since the Unix epoch")
+    state: str = doc("ok | warn | limit | stale")
+    magnitude: float = doc("latest tip force magnitude, N")
+    warn_level: float = doc("warning level, N")
+    limit_level: float = doc("limit level, N")
+    flags: list[str] = doc("flags of the latest tip sample")

@@ -1,0 +1,59 @@
+"""`udp` adapter: asks the controller to stream (fsd_common/robot_udp.py) and keeps it alive."""
+
+from __future__ import annotations
+
+import socket
+import threading
+import time
+from typing import Any
+
+from fsd_common import robot_udp
+from fsd_common.config import parse_host_port
+from fsd_common.errors import ProtocolError
+
+
+class Adapter:
+    def __init__(self, robot: dict[str, Any], sink: Any, stop: threading.Event) -> None:
+        self.host, self.port = parse_host_port(robot["address"])
+        self.sink = sink
+        self.stop = stop
+
+    def run(self) -> None:
+        sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        sock.connect((self.host, self.port))
+        sock.settimeout(0.1)
+        c = self.sink.counters
+        last_start = 0.0
+        last_rx = time.monotonic()
+        outage = False
+        try:
+            while not self.stop.is_set():
+                now = time.monotonic()
+                if now - last_start >= robot_udp.KEEPALIVE_S:
+                    try:
+                        sock.send(robot_udp.encode_request(robot_udp.CMD_START))
+                    except OSError as exc:
+                        c.last_error = f"send to {self.host}:{self.port}: {exc.strerror or exc}"
+                    last_start = now
+                try:
+                    data = sock.recv(2048)
+                except (TimeoutError, ConnectionRefusedError):
+                    if now - last_rx > 1.0 and not outage:
+                        outage = True
+                        c.reconnects += 1
+                    continue
+                try:
+                    st = robot_udp.decode_state(data)
+                except ProtocolError as exc:
+                    c.malformed += 1
+                    c.last_error = str(exc)
+                    continue
+                last_rx, outage = time.monotonic(), False
+                names = robot_udp.JOINT_NAMES[: len(st.position)]
+                self.sink(names, st.position, st.velocity, st.enabled)
+        finally:
+            try:
+                sock.send(robot_udp.encode_request(robot_udp.CMD_STOP))
+            except OSError:
+                pass
+            sock.close()

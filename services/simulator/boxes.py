@@ -1,0 +1,368 @@
+"""Simulated hardware that speaks the real protocols: a Net F/T box (RDT over UDP + netftapi2.xml over
+HTTP) and a robot controller (the `udp` robot protocol). Bridges under test cannot tell them from
+the real thing, so tests exercise the production code path.
+
+Both read the world from a `Scene` (services/simulator/scene.py), which owns the clock.
+"""
+
+from __future__ import annotations
+
+import logging
+import random
+import socket
+import threading
+import time
+from dataclasses import dataclass, field
+from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
+from typing import Any, Protocol
+
+from fsd_common import netft, robot_udp
+from fsd_common.errors import ProtocolError
+
+log = logging.getLogger(__name__)
+
+
+class Scene(Protocol):
+    """What the simulated hardware asks the world."""
+
+    def now_ns(self) -> int: ...
+
+    def wrench(self, sensor: str, t_ns: int) -> tuple[float, float, float, float, float, float]:
+        """True wrench on `sensor` at t (N, N·m, sensor frame), before the box's noise and counts."""
+        ...
+
+    def robot_state(self, t_ns: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
+        """(enabled, positions, velocities) in robot_udp.JOINT_NAMES order."""
+        ...
+
+    def on_record(self, sensor: str, rdt_seq: int, ft_seq: int, t_ns: int) -> None:
+        """Called for every record a box emits (the simulator publishes ground truth from it)."""
+        ...
+
+
+@dataclass
+class BoxFaults:
+    """Injected faults; all off by default. Changing them while running is safe."""
+
+    loss: float = 0.0          # probability a record is generated but never sent (a lost datagram)
+    junk_hz: float = 0.0       # junk datagrams per second, sent between records
+    status_error: float = 0.0  # probability a record carries a nonzero status word
+    status_word: int = netft.STATUS_ERROR_SUMMARY | netft.STATUS_SATURATION
+
+
+@dataclass
+class BoxCounters:
+    generated: int = 0  # records the box produced (rdt_seq values), sent or dropped by `loss`
+    sent: int = 0
+    dropped: int = 0
+    junk: int = 0
+    status_errors: int = 0
+    commands: list[tuple[int, int]] = field(default_factory=list)  # (command, sample_count) received
+
+
+class SimNetFTBox:
+    """One Net F/T box: RDT UDP server at (host, port), HTTP calibration page at http_port.
+
+    Ports may be 0 (tests): the bound ports are `self.port` and `self.http_port` after start().
+    """
+
+    def __init__(
+        self,
+        sensor: str,
+        scene: Scene,
+        *,
+        host: str = "127.0.0.1",
+        port: int = 0,
+        http_port: int | None = 0,
+        rate_hz: float = 100.0,
+        calibration: netft.Calibration | None = None,
+        product: str = "Nano43",
+        noise_counts: float = 0.0,
+        seed: int = 0,
+        faults: BoxFaults | None = None,
+    ) -> None:
+        if not 1 <= rate_hz <= 7000:
+            raise ValueError(f"Net F/T output rate must be 1..7000 Hz, got {rate_hz}")
+        self.sensor = sensor
+        self.scene = scene
+        self.host = host
+        self.port = port
+        self.http_port = http_port
+        self.rate_hz = rate_hz
+        self.calibration = calibration or netft.Calibration(1_000_000, 1_000, "N", "Nmm", product=product)
+        self.product = product
+        self.noise_counts = noise_counts
+        self.faults = faults or BoxFaults()
+        self.counters = BoxCounters()
+        self._rng = random.Random(f"{seed}:{sensor}")
+        self._stop = threading.Event()
+        self._lock = threading.Lock()
+        self._client: tuple[str, int] | None = None
+        self._remaining = 0  # records left for a finite sample_count; -1 = until stopped
+        self._rdt_seq = 0
+        self._power_on_ns = scene.now_ns()
+        self._down_until = 0.0
+        self._silent_until = 0.0
+        self._threads: list[threading.Thread] = []
+        self._http: ThreadingHTTPServer | None = None
+        self._cmd_event = threading.Condition()
+
+    # --- lifecycle --------------------------------------------------------------------------------
+
+    def start(self) -> SimNetFTBox:
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_SNDBUF, 4 << 20)
+        self._sock.bind((self.host, self.port))
+        self._sock.setblocking(False)
+        self.port = self._sock.getsockname()[1]
+        if self.http_port is not None:
+            self._http = ThreadingHTTPServer((self.host, self.http_port), _handler_for(self))
+            self._http.daemon_threads = True
+            self.http_port = self._http.server_address[1]
+            self._threads.append(threading.Thread(target=self._http.serve_forever, kwargs={"poll_interval": 0.1},
+                                                  name=f"box-http-{self.sensor}", daemon=True))
+        self._threads.append(threading.Thread(target=self._loop, name=f"box-{self.sensor}", daemon=True))
+        for t in self._threads:
+            t.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        if self._http is not None:
+            self._http.shutdown()
+            self._http.server_close()
+        for t in self._threads:
+            t.join(timeout=2)
+        self._sock.close()
+
+    def __enter__(self) -> SimNetFTBox:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    # --- fault injection --------------------------------------------------------------------------
+
+    def silence(self, seconds: float) -> None:
+        """Stop sending (but keep the client) for `seconds`: a cable pulled and plugged back."""
+        self._silent_until = time.monotonic() + seconds
+
+    def reboot(self, downtime_s: float = 0.3) -> None:
+        """Power-cycle: forget the client, restart ft_sequence, ignore requests while down."""
+        with self._lock:
+            self._client = None
+            self._down_until = time.monotonic() + downtime_s
+            self._power_on_ns = self.scene.now_ns() + int(downtime_s * 1e9)
+
+    def send_junk(self, data: bytes) -> None:
+        """Send one arbitrary datagram to the current client (tests)."""
+        with self._lock:
+            client = self._client
+        if client is not None:
+            self._sock.sendto(data, client)
+            self.counters.junk += 1
+
+    @property
+    def streaming(self) -> bool:
+        return self._client is not None
+
+    def wait_for_command(self, command: int, timeout: float = 2.0) -> bool:
+        deadline = time.monotonic() + timeout
+        with self._cmd_event:
+            while not any(c == command for c, _ in self.counters.commands):
+                left = deadline - time.monotonic()
+                if left <= 0:
+                    return False
+                self._cmd_event.wait(left)
+        return True
+
+    def wait_for_client(self, timeout: float = 2.0) -> bool:
+        deadline = time.monotonic() + timeout
+        while time.monotonic() < deadline:
+            if self._client is not None:
+                return True
+            time.sleep(0.005)
+        return False
+
+    # --- the box ----------------------------------------------------------------------------------
+
+    def _handle_requests(self) -> None:
+        while True:
+            try:
+                data, addr = self._sock.recvfrom(64)
+            except (BlockingIOError, InterruptedError):
+                return
+            except OSError:
+                return
+            if time.monotonic() < self._down_until:
+                continue
+            try:
+                command, count = netft.decode_request(data)
+            except ProtocolError:
+                continue  # a real box ignores what it does not understand
+            with self._cmd_event:
+                self.counters.commands.append((command, count))
+                self._cmd_event.notify_all()
+            with self._lock:
+                if command in (netft.CMD_START_REALTIME, netft.CMD_START_BUFFERED, netft.CMD_START_MULTI):
+                    self._client = addr
+                    self._rdt_seq = 0  # restarts at 1 on every start request
+                    self._remaining = count if count > 0 else -1
+                    self._next_due = time.monotonic()
+                elif command == netft.CMD_STOP:
+                    self._client = None
+                elif command == netft.CMD_SET_BIAS:
+                    # a real box re-tares and restarts the sequence; fsd must never send this
+                    self._rdt_seq = 0
+
+    def _loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        self._next_due = time.monotonic()
+        next_junk = time.monotonic()
+        while not self._stop.is_set():
+            self._handle_requests()
+            now = time.monotonic()
+            if self._client is None or now < self._silent_until:
+                self._next_due = now
+                time.sleep(min(0.002, period))
+                continue
+            owed = int((now - self._next_due) / period) + 1
+            if owed > max(10, int(0.2 * self.rate_hz)):  # fell far behind (a stall): skip ahead, like wall time
+                self._next_due = now - period * 0.5
+                owed = 1
+            for _ in range(owed):
+                self._emit(self._next_due)
+                self._next_due += period
+            if self.faults.junk_hz > 0 and now >= next_junk:
+                self.send_junk(bytes(self._rng.randrange(256) for _ in range(self._rng.choice((7, 20, 35, 37)))))
+                next_junk = now + 1.0 / self.faults.junk_hz
+            sleep = self._next_due - time.monotonic()
+            if sleep > 0:
+                time.sleep(min(sleep, 0.002))
+
+    def _emit(self, due_monotonic: float) -> None:
+        with self._lock:
+            client = self._client
+            if client is None or self._remaining == 0:
+                return
+            if self._remaining > 0:
+                self._remaining -= 1
+            self._rdt_seq = (self._rdt_seq + 1) & 0xFFFFFFFF or 1
+            rdt_seq = self._rdt_seq
+            power_on = self._power_on_ns
+        t_ns = self.scene.now_ns()
+        ft_seq = max(0, (t_ns - power_on) * netft.FT_RATE_HZ // 1_000_000_000)
+        w = self.scene.wrench(self.sensor, t_ns)
+        counts = list(netft.si_to_counts(self.calibration, w[:3], w[3:]))
+        if self.noise_counts > 0:
+            counts = [c + round(self._rng.gauss(0.0, self.noise_counts)) for c in counts]
+        status = 0
+        f = self.faults
+        if f.status_error > 0 and self._rng.random() < f.status_error:
+            status = f.status_word
+            self.counters.status_errors += 1
+        self.counters.generated += 1
+        self.scene.on_record(self.sensor, rdt_seq, ft_seq & 0xFFFFFFFF, t_ns)
+        if f.loss > 0 and self._rng.random() < f.loss:
+            self.counters.dropped += 1
+            return
+        try:
+            self._sock.sendto(netft.encode_record(rdt_seq, ft_seq, status, tuple(counts)), client)
+            self.counters.sent += 1
+        except OSError:
+            self.counters.dropped += 1
+
+    def xml(self) -> str:
+        return netft.netftapi2_xml(self.product, self.calibration, int(self.rate_hz), serial=f"SIM-{self.sensor}")
+
+
+def _handler_for(box: SimNetFTBox) -> type[BaseHTTPRequestHandler]:
+    class Handler(BaseHTTPRequestHandler):
+        def do_GET(self) -> None:  # noqa: N802 (http.server API)
+            if self.path.split("?")[0] != "/netftapi2.xml":
+                self.send_error(404)
+                return
+            body = box.xml().encode()
+            self.send_response(200)
+            self.send_header("Content-Type", "text/xml")
+            self.send_header("Content-Length", str(len(body)))
+            self.end_headers()
+            self.wfile.write(body)
+
+        def log_message(self, fmt: str, *args: Any) -> None:
+            log.debug("box %s http: " + fmt, box.sensor, *args)
+
+    return Handler
+
+
+class SimRobotController:
+    """A robot controller speaking the `udp` robot protocol at (host, port)."""
+
+    def __init__(self, scene: Scene, *, host: str = "127.0.0.1", port: int = 0, rate_hz: float = 200.0) -> None:
+        self.scene = scene
+        self.host, self.port = host, port
+        self.rate_hz = rate_hz
+        self.sent = 0
+        self._client: tuple[str, int] | None = None
+        self._last_keepalive = 0.0
+        self._stop = threading.Event()
+        self._seq = 0
+
+    def start(self) -> SimRobotController:
+        self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
+        self._sock.bind((self.host, self.port))
+        self._sock.setblocking(False)
+        self.port = self._sock.getsockname()[1]
+        self._thread = threading.Thread(target=self._loop, name="robot-ctl", daemon=True)
+        self._thread.start()
+        return self
+
+    def close(self) -> None:
+        self._stop.set()
+        self._thread.join(timeout=2)
+        self._sock.close()
+
+    def __enter__(self) -> SimRobotController:
+        return self.start()
+
+    def __exit__(self, *exc: Any) -> None:
+        self.close()
+
+    def _loop(self) -> None:
+        period = 1.0 / self.rate_hz
+        next_due = time.monotonic()
+        while not self._stop.is_set():
+            while True:
+                try:
+                    data, addr = self._sock.recvfrom(64)
+                except (BlockingIOError, InterruptedError, OSError):
+                    break
+                try:
+                    cmd = robot_udp.decode_request(data)
+                except ProtocolError:
+                    continue
+                if cmd == robot_udp.CMD_START:
+                    self._client, self._last_keepalive = addr, time.monotonic()
+                elif addr == self._client:
+                    self._client = None
+            now = time.monotonic()
+            if self._client is not None and now - self._last_keepalive > robot_udp.KEEPALIVE_TIMEOUT_S:
+                self._client = None
+            if self._client is None:
+                next_due = now
+                time.sleep(0.005)
+                continue
+            if now >= next_due:
+                t = self.scene.now_ns()
+                enabled, pos, vel = self.scene.robot_state(t)
+                self._seq += 1
+                msg = robot_udp.encode_state(robot_udp.RobotState(self._seq, t, enabled, tuple(pos), tuple(vel)))
+                try:
+                    self._sock.sendto(msg, self._client)
+                    self.sent += 1
+                except OSError:
+                    pass
+                next_due += period
+                if now - next_due > 0.2:
+                    next_due = now
+            time.sleep(max(0.0, min(next_due - time.monotonic(), 0.002)))

@@ -1,0 +1,31 @@
+"""The `simulator` section of a session config."""
+
+from __future__ import annotations
+
+from fsd_common.config import Field, Section, in_range, non_negative, one_of, positive
+
+BOX = Section(
+    {
+        "rate_hz": Field(float, check=in_range(1, 7000), doc="RDT output rate (default: sensors.<name>.rate_hz)"),
+        "product": Field(str, doc="prodname in netftapi2.xml (default: Nano43 drill, Gamma phantom, Mini45 wrist)"),
+        "force_unit": Field(str, default="N", check=one_of("N", "lbf", "kN", "kgf")),
+        "torque_unit": Field(str, default="Nmm", check=one_of("Nm", "Nmm", "lbf-in", "lbf-ft", "kgf-cm")),
+        "counts_per_force": Field(float, default=1_000_000.0, check=positive, doc="counts per force unit"),
+        "counts_per_torque": Field(float, default=1_000.0, check=positive, doc="counts per torque unit"),
+        "noise_counts": Field(float, default=0.0, check=non_negative, doc="count noise std (backbone scene)"),
+        "wrench": Field(list, doc="backbone scene: constant [fx, fy, fz, tx, ty, tz] in N, N·m"),
+        "loss": Field(float, default=0.0, check=in_range(0, 1), doc="fault: probability a record is lost"),
+        "junk_hz": Field(float, default=0.0, check=non_negative, doc="fault: junk datagrams per second"),
+        "status_error": Field(float, default=0.0, check=in_range(0, 1), doc="fault: probability of a bad status"),
+    }
+)
+
+SECTION = Section(
+    {
+        "seed": Field(int, default=1, doc="random seed: a seed reproduces the run"),
+        "scenario": Field(str, default="idle", doc="scenario at start"),
+        "boxes": Section(each=BOX, doc="per sensor name: the simulated box"),
+        "robot_rate_hz": Field(float, default=200.0, check=in_range(1, 2000), doc="robot controller rate"),
+        "physics": Section(open=True, doc="rig physics parameters (docs/simulator.md)"),
+    }
+)
