@@ -1,0 +1,325 @@
+"""Session launcher (`fsd up`): every service of a session as its own OS process, supervised.
+
+Each service is started by exec (`python -m fsd_common.cli run SERVICE --config ... --name ...`), never
+forked from a process that holds a Zenoh session. The launcher merges their logs with a
+`[service/name]` prefix, restarts a crashed service with exponential backoff, shows a compact status
+from the services' health messages, and on stop sends SIGTERM to every process group and SIGKILL to
+whatever is left after 2 s, so nothing is left behind.
+
+    with Launcher("deploy/sessions/sim.yaml") as up:
+        up.wait_alive()
+        ...
+"""
+
+from __future__ import annotations
+
+import logging
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+from fsd_common.config import SessionConfig, load_config
+from fsd_common.errors import FsdError
+from fsd_common.keys import Keys
+from fsd_common.messages import Health
+
+log = logging.getLogger(__name__)
+
+STOP_BUDGET_S = 2.0
+BACKOFF_START_S = 0.5
+BACKOFF_MAX_S = 15.0
+STABLE_AFTER_S = 30.0  # a service that ran this long gets its backoff reset
+
+
+@dataclass
+class ProcSpec:
+    service: str
+    name: str
+
+    @property
+    def label(self) -> str:
+        return self.service if self.name == self.service else f"{self.service}/{self.name}"
+
+
+@dataclass
+class Child:
+    spec: ProcSpec
+    proc: subprocess.Popen[bytes] | None = None
+    started: float = 0.0
+    restarts: int = 0
+    backoff: float = BACKOFF_START_S
+    next_start: float = 0.0
+    reader: threading.Thread | None = None
+    exit_codes: list[int] = field(default_factory=list)
+
+
+def plan(cfg: SessionConfig, *, router: bool = True) -> list[ProcSpec]:
+    """Which processes a session needs, in start order."""
+    out = [ProcSpec("router", "router")] if router else []
+    if cfg.section("simulator") is not None:
+        out.append(ProcSpec("simulator", "simulator"))
+    out += [ProcSpec("netft-bridge", name) for name in cfg.sensors]
+    if cfg.robot is not None:
+        out.append(ProcSpec("robot-bridge", "robot-bridge"))
+    for svc in ("compensator", "recorder"):
+        if cfg.section(svc) is not None:
+            out.append(ProcSpec(svc, svc))
+    return out
+
+
+class Launcher:
+    def __init__(self, config_path: str | os.PathLike[str], *, router: bool = True, quiet: bool = False,
+                 out: IO[str] | None = None, restart: bool = True, status_every_s: float = 0.0) -> None:
+        self.config_path = str(config_path)
+        self.cfg = load_config(self.config_path)
+        self.specs = plan(self.cfg, router=router)
+        self.children = [Child(s) for s in self.specs]
+        self.quiet = quiet
+        self.out = out or sys.stdout
+        self.restart = restart
+        self.status_every_s = status_every_s
+        self.keys = Keys(self.cfg.session)
+        self.health: dict[str, Health] = {}
+        self.alive: set[str] = set()
+        self._stopping = threading.Event()
+        self._out_lock = threading.Lock()
+        self._supervisor: threading.Thread | None = None
+        self._session: Any = None
+
+    # --- lifecycle --------------------------------------------------------------------------------
+
+    def __enter__(self) -> Launcher:
+        self.start()
+        return self
+
+    def __exit__(self, *exc: Any) -> None:
+        self.stop()
+
+    def start(self) -> None:
+        for child in self.children:
+            self._spawn(child)
+            if child.spec.service == "router":
+                self._wait_router()
+        self._open_status_session()
+        self._supervisor = threading.Thread(target=self._supervise, name="launcher", daemon=True)
+        self._supervisor.start()
+
+    def stop(self) -> None:
+        """SIGTERM everything (router last), SIGKILL what is left after the 2 s budget."""
+        if self._stopping.is_set():
+            return
+        self._stopping.set()
+        if self._supervisor is not None:
+            self._supervisor.join(timeout=0.5)
+        if self._session is not None:
+            try:
+                self._session.close()
+            except Exception as exc:
+                log.debug("status session close: %s", exc)
+            self._session = None
+        deadline = time.monotonic() + STOP_BUDGET_S
+        services = [c for c in self.children if c.spec.service != "router"]
+        routers = [c for c in self.children if c.spec.service == "router"]
+        self._terminate(services, deadline - 0.8)
+        self._terminate(routers, deadline - 0.2)
+        for c in self.children:
+            if c.proc is not None and c.proc.poll() is None:
+                self._signal(c, signal.SIGKILL)
+                c.proc.wait(timeout=1.0)
+        for c in self.children:
+            if c.reader is not None:
+                c.reader.join(timeout=0.5)
+
+    def _terminate(self, children: list[Child], until: float) -> None:
+        for c in children:
+            if c.proc is not None and c.proc.poll() is None:
+                self._signal(c, signal.SIGTERM)
+        for c in children:
+            if c.proc is None:
+                continue
+            try:
+                c.proc.wait(timeout=max(0.0, until - time.monotonic()))
+            except subprocess.TimeoutExpired:
+                self._emit(f"[launcher] {c.spec.label} did not stop in time; killing it")
+
+    @staticmethod
+    def _signal(c: Child, sig: int) -> None:
+        assert c.proc is not None
+        try:
+            os.killpg(c.proc.pid, sig)
+        except ProcessLookupError:
+            pass
+
+    # --- processes --------------------------------------------------------------------------------
+
+    def command(self, spec: ProcSpec) -> list[str]:
+        return [sys.executable, "-m", "fsd_common.cli", "run", spec.service, "--config", self.config_path,
+                "--name", spec.name]
+
+    def _spawn(self, child: Child) -> None:
+        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        child.proc = subprocess.Popen(
+            self.command(child.spec), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+            env=env, start_new_session=True,  # own process group: Ctrl-C reaches the launcher only
+        )
+        child.started = time.monotonic()
+        child.reader = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True)
+        child.reader.start()
+
+    def _pump(self, child: Child, stream: IO[bytes] | None) -> None:
+        if stream is None:
+            return
+        prefix = f"[{child.spec.label}] "
+        for raw in iter(stream.readline, b""):
+            if not self.quiet:
+                self._emit(prefix + raw.decode("utf-8", "replace").rstrip())
+        stream.close()
+
+    def _emit(self, line: str) -> None:
+        with self._out_lock:
+            print(line, file=self.out, flush=True)
+
+    def _wait_router(self, timeout: float = 10.0) -> None:
+        import socket
+
+        host_port = self.cfg.router.split("/", 1)[1]
+        host, port = host_port.rsplit(":", 1)
+        deadline = time.monotonic() + timeout
+        router = self.children[0]
+        while time.monotonic() < deadline:
+            if router.proc is not None and router.proc.poll() is not None:
+                raise FsdError(f"the router exited with status {router.proc.returncode} (is {self.cfg.router} in use?)")
+            try:
+                with socket.create_connection((host.strip("[]"), int(port)), timeout=0.2):
+                    return
+            except OSError:
+                time.sleep(0.05)
+        raise FsdError(f"the router did not listen on {self.cfg.router} within {timeout:g} s")
+
+    def _supervise(self) -> None:
+        last_status = time.monotonic()
+        while not self._stopping.wait(0.1):
+            now = time.monotonic()
+            for c in self.children:
+                if c.proc is None:
+                    if now >= c.next_start:
+                        self._spawn(c)
+                    continue
+                rc = c.proc.poll()
+                if rc is None:
+                    continue
+                c.exit_codes.append(rc)
+                c.proc = None
+                if not self.restart:
+                    self._emit(f"[launcher] {c.spec.label} exited with status {rc}")
+                    c.next_start = float("inf")
+                    continue
+                if now - c.started > STABLE_AFTER_S:
+                    c.backoff = BACKOFF_START_S
+                c.restarts += 1
+                c.next_start = now + c.backoff
+                self._emit(f"[launcher] {c.spec.label} exited with status {rc}; restart {c.restarts} in {c.backoff:.1f} s")
+                c.backoff = min(c.backoff * 2, BACKOFF_MAX_S)
+            if self.status_every_s and now - last_status >= self.status_every_s:
+                last_status = now
+                self._emit("[status] " + self.status_line())
+
+    # --- status -----------------------------------------------------------------------------------
+
+    def _open_status_session(self) -> None:
+        from fsd_common.zsession import open_session
+
+        try:
+            self._session = open_session(self.cfg, timeout_s=5.0)
+        except FsdError as exc:
+            self._emit(f"[launcher] no live status: {exc}")
+            return
+        s = self._session
+        s.declare_subscriber(self.keys.health(), self._on_health)
+        s.liveliness().declare_subscriber(self.keys.alive(), self._on_alive, history=True)
+
+    def _on_health(self, sample: Any) -> None:
+        try:
+            h = Health.decode(sample.payload.to_bytes())
+        except Exception:
+            return
+        self.health[f"{h.service}/{h.name}"] = h
+
+    def _on_alive(self, sample: Any) -> None:
+        parts = str(sample.key_expr).split("/")
+        label = "/".join(parts[-2:])
+        import zenoh
+
+        if sample.kind == zenoh.SampleKind.PUT:
+            self.alive.add(label)
+        else:
+            self.alive.discard(label)
+
+    def wait_alive(self, timeout: float = 20.0) -> None:
+        """Block until every planned service holds its liveliness token."""
+        want = {f"{s.service}/{s.name}" for s in self.specs}
+        deadline = time.monotonic() + timeout
+        while not want <= self.alive:
+            if time.monotonic() > deadline:
+                missing = ", ".join(sorted(want - self.alive))
+                raise FsdError(f"services not alive after {timeout:g} s: {missing}")
+            time.sleep(0.05)
+
+    def status_line(self) -> str:
+        parts = []
+        for s in self.specs:
+            key = f"{s.service}/{s.name}"
+            alive = key in self.alive
+            h = self.health.get(key)
+            text = s.label + (" up" if alive else " DOWN")
+            if h is not None:
+                text += f" {h.state}"
+                if h.rate_hz:
+                    text += f" {h.rate_hz:.0f}Hz"
+                lost = h.counters.get("lost", 0) + h.counters.get("overflow", 0)
+                if lost:
+                    text += f" lost={lost}"
+            parts.append(text)
+        return " | ".join(parts)
+
+    def restarts(self) -> dict[str, int]:
+        return {c.spec.label: c.restarts for c in self.children}
+
+    def pids(self) -> list[int]:
+        return [c.proc.pid for c in self.children if c.proc is not None]
+
+
+def up(config_path: str, *, duration_s: float | None = None, status_every_s: float = 5.0,
+       router: bool = True) -> int:
+    """`fsd up`: run a session until Ctrl-C / SIGTERM (or `duration_s`)."""
+    stop = threading.Event()
+
+    def on_signal(signum: int, frame: Any) -> None:
+        stop.set()
+
+    signal.signal(signal.SIGINT, on_signal)
+    signal.signal(signal.SIGTERM, on_signal)
+    launcher = Launcher(config_path, router=router, status_every_s=status_every_s)
+    where = Path(launcher.cfg.data_dir).resolve()
+    print(f"fsd up: session {launcher.cfg.session!r} from {config_path} (data under {where})", flush=True)
+    print("fsd up: starting " + ", ".join(s.label for s in launcher.specs), flush=True)
+    t0 = time.monotonic()
+    try:
+        launcher.start()
+        try:
+            launcher.wait_alive(timeout=30.0 if duration_s is None else max(1.0, min(30.0, duration_s)))
+            print("fsd up: all services alive; Ctrl-C stops the session", flush=True)
+        except FsdError as exc:
+            print(f"fsd up: {exc}", flush=True)
+        stop.wait(None if duration_s is None else max(0.0, duration_s - (time.monotonic() - t0)))
+    finally:
+        print("fsd up: stopping", flush=True)
+        launcher.stop()
+        print("fsd up: stopped; restarts: " + ", ".join(f"{k}={v}" for k, v in launcher.restarts().items()), flush=True)
+    return 0
