@@ -1,0 +1,585 @@
+"""Trial files: crash-safe MCAP writing and a small reader that gives messages back as dataclasses.
+
+Writing (the recorder, `fsd sim record`, tests):
+
+    w = TrialWriter(path, session="sim")           # writes <path>.part until finish()
+    w.add_metadata("trial", {"label": "egg-point", ...})
+    w.write("/drill/measured_cf", sample, log_time_ns=time.time_ns())
+    final_path = w.finish()                         # renamed from <path>.part
+
+Messages are stored as `json` with the `jsonschema` schema of their class (`schema_for(cls)`, named
+`cls.SCHEMA_NAME`), so Foxglove shows named fields; chunks are zstd-compressed and ended about once a
+second (`flush_interval_s`), so a crash loses at most that much. `recover_part(path)` turns a
+leftover `.part` file into a valid MCAP file holding every complete chunk.
+
+Reading (calibration, analysis, export, replay):
+
+    t = read_trial(path)
+    t.metadata["trial"]["label"]; t.attachments["session.yaml"]
+    t.messages("/drill/measured_cf")      # -> list[WrenchSample]
+    a = t.arrays("/drill/measured_cf")    # {"stamp": int64 (N,), "force": (N, 3), ...,
+                                          #  "log_time": int64 (N,), "publish_time": int64 (N,)}
+"""
+
+from __future__ import annotations
+
+import json
+import os
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+from mcap.records import Attachment as McapAttachment
+from mcap.records import Channel, Metadata, Schema
+from mcap.records import Message as McapMessage
+from mcap.stream_reader import StreamReader
+from mcap.writer import CompressionType, Writer
+
+from fsd_common import __version__
+from fsd_common.errors import FsdError
+from fsd_common.messages import Message, all_message_types, schema_for
+
+PART_SUFFIX = ".part"
+PROFILE = "fsd"
+LIBRARY = f"fsd {__version__}"
+MESSAGE_ENCODING = "json"
+SCHEMA_ENCODING = "jsonschema"
+
+
+class TrialFileError(FsdError):
+    """A trial file that cannot be read (or a writer used after finish)."""
+
+
+def part_path(path: Path | str) -> Path:
+    """`x.mcap` -> `x.mcap.part` (the name a trial has while it is being written)."""
+    p = Path(path)
+    return p if p.name.endswith(PART_SUFFIX) else p.with_name(p.name + PART_SUFFIX)
+
+
+def final_path(path: Path | str) -> Path:
+    """`x.mcap.part` -> `x.mcap`."""
+    p = Path(path)
+    return p.with_name(p.name[: -len(PART_SUFFIX)]) if p.name.endswith(PART_SUFFIX) else p
+
+
+def encode_json(msg: Message) -> bytes:
+    """The MCAP json payload of a message (NaN refused: Foxglove's JSON.parse rejects it)."""
+    return json.dumps(msg.to_json_dict(), separators=(",", ":"), allow_nan=False).encode()
+
+
+def _compression(name: str) -> CompressionType:
+    try:
+        return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[name]
+    except KeyError:
+        raise ValueError(f"compression must be zstd, lz4 or none, got {name!r}") from None
+
+
+class TrialWriter:
+    """A crash-safe MCAP trial writer: `<path>.part` while open, renamed to `<path>` by `finish()`.
+
+    `write()` registers a topic's channel (and its class's schema) on first use. A chunk is ended
+    and the file flushed every `flush_interval_s` of wall time (checked on each write and by
+    `maybe_flush()`), so `kill -9` loses at most about that much; `fsync=True` also syncs the disk.
+    """
+
+    def __init__(self, path: Path | str, *, session: str, chunk_size: int = 4 * 1024 * 1024,
+                 compression: str = "zstd", flush_interval_s: float = 1.0, fsync: bool = False,
+                 exist_ok: bool = False) -> None:
+        self.path = final_path(path)
+        self.part = part_path(self.path)
+        self.session = session
+        self.flush_interval_s = flush_interval_s
+        self.fsync = fsync
+        if not exist_ok and (self.path.exists() or self.part.exists()):
+            raise FileExistsError(f"{self.path} (or its .part) exists: trial files are never overwritten")
+        self.path.parent.mkdir(parents=True, exist_ok=True)
+        self._f = open(self.part, "wb")  # noqa: SIM115 - closed by finish()/abort()
+        self._w = Writer(self._f, chunk_size=chunk_size, compression=_compression(compression))
+        self._w.start(profile=PROFILE, library=LIBRARY)
+        self._schemas: dict[str, int] = {}
+        self._channels: dict[str, int] = {}
+        self._channel_schema: dict[str, str] = {}
+        self._next_flush = time.monotonic() + flush_interval_s
+        self.counts: dict[str, int] = {}
+        self.bytes_written = 0
+        self.closed = False
+
+    # --- registration ---------------------------------------------------------------------------
+
+    def schema_id(self, cls: type[Message]) -> int:
+        sid = self._schemas.get(cls.SCHEMA_NAME)
+        if sid is None:
+            data = json.dumps(schema_for(cls), separators=(",", ":")).encode()
+            sid = self._w.register_schema(cls.SCHEMA_NAME, SCHEMA_ENCODING, data)
+            self._schemas[cls.SCHEMA_NAME] = sid
+        return sid
+
+    def channel_id(self, topic: str, cls: type[Message], metadata: dict[str, str] | None = None) -> int:
+        """The channel of `topic` (registered on first use; one message class per topic)."""
+        cid = self._channels.get(topic)
+        if cid is None:
+            cid = self._w.register_channel(topic, MESSAGE_ENCODING, self.schema_id(cls), metadata or {})
+            self._channels[topic] = cid
+            self._channel_schema[topic] = cls.SCHEMA_NAME
+            self.counts[topic] = 0
+        elif self._channel_schema[topic] != cls.SCHEMA_NAME:
+            raise TypeError(f"{topic} carries {self._channel_schema[topic]}, not {cls.SCHEMA_NAME}")
+        return cid
+
+    # --- records --------------------------------------------------------------------------------
+
+    def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
+        """Add one message (json) on `topic`; publish_time defaults to log_time."""
+        self.write_json(topic, type(msg), encode_json(msg), log_time_ns, publish_time_ns)
+
+    def write_json(self, topic: str, cls: type[Message], data: bytes, log_time_ns: int,
+                   publish_time_ns: int | None = None, sequence: int = 0) -> None:
+        """Add an already encoded json payload of class `cls` (the recorder's fast path)."""
+        if self.closed:
+            raise TrialFileError(f"{self.path}: write after finish")
+        cid = self._channels.get(topic)
+        if cid is None or self._channel_schema[topic] != cls.SCHEMA_NAME:
+            cid = self.channel_id(topic, cls)
+        self._w.add_message(cid, int(log_time_ns), data,
+                            int(publish_time_ns if publish_time_ns is not None else log_time_ns), sequence)
+        self.counts[topic] += 1
+        self.bytes_written += len(data)
+        if self.flush_interval_s > 0 and self.counts[topic] % 64 == 0:
+            self.maybe_flush()
+
+    def add_metadata(self, name: str, data: dict[str, str]) -> None:
+        if self.closed:
+            raise TrialFileError(f"{self.path}: metadata after finish")
+        self._w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+
+    def add_attachment(self, name: str, media_type: str, data: bytes, log_time_ns: int | None = None,
+                       create_time_ns: int | None = None) -> None:
+        if self.closed:
+            raise TrialFileError(f"{self.path}: attachment after finish")
+        now = time.time_ns()
+        self._w.add_attachment(create_time=int(create_time_ns if create_time_ns is not None else now),
+                               log_time=int(log_time_ns if log_time_ns is not None else now),
+                               name=name, media_type=media_type, data=bytes(data))
+
+    # --- durability -----------------------------------------------------------------------------
+
+    def maybe_flush(self) -> bool:
+        """Flush if `flush_interval_s` has passed since the last flush; True when it flushed."""
+        now = time.monotonic()
+        if now < self._next_flush or self.closed:
+            return False
+        self.flush()
+        return True
+
+    def flush(self) -> None:
+        """End the current chunk and push everything to the OS (and the disk with fsync=True)."""
+        if self.closed:
+            return
+        self._w.flush()
+        if self.fsync:
+            os.fsync(self._f.fileno())
+        self._next_flush = time.monotonic() + self.flush_interval_s
+
+    def size(self) -> int:
+        return self._f.tell()
+
+    def finish(self) -> Path:
+        """Write the summary, close and rename `.part` to the final name; returns the final path."""
+        if self.closed:
+            return self.path
+        self._w.finish()
+        self._f.flush()
+        os.fsync(self._f.fileno())
+        self._f.close()
+        self.closed = True
+        os.replace(self.part, self.path)
+        _fsync_dir(self.path.parent)
+        return self.path
+
+    def abort(self) -> Path:
+        """Close without a summary (the `.part` file stays for recovery); returns the .part path."""
+        if not self.closed:
+            try:
+                self._w.flush()
+            finally:
+                self._f.close()
+                self.closed = True
+        return self.part
+
+    def __enter__(self) -> TrialWriter:
+        return self
+
+    def __exit__(self, et: Any, ev: Any, tb: Any) -> None:
+        if et is None:
+            self.finish()
+        else:
+            self.abort()
+
+
+def _fsync_dir(d: Path) -> None:
+    try:
+        fd = os.open(d, os.O_RDONLY)
+    except OSError:
+        return
+    try:
+        os.fsync(fd)
+    except OSError:
+        pass
+    finally:
+        os.close(fd)
+
+
+# --- recovery -------------------------------------------------------------------------------------
+
+
+@dataclass
+class Recovery:
+    """What `recover_part` salvaged from a `.part` file."""
+
+    path: Path
+    messages: int
+    chunks_ok: bool  # False when the tail was cut (the usual case after a crash)
+    error: str
+    metadata: dict[str, dict[str, str]]
+    counts: dict[str, int]
+    first_log: dict[str, int]
+    last_log: dict[str, int]
+
+
+def iter_records(path: Path | str) -> Iterator[Any]:
+    """Every complete record of an MCAP file, in file order, stopping silently at a cut tail."""
+    yield from _iter_with_error(path, [])
+
+
+def _iter_with_error(path: Path | str, errors: list[str]) -> Iterator[Any]:
+    with open(path, "rb") as f:
+        reader = StreamReader(f, skip_magic=False, record_size_limit=1 << 31)
+        it = reader.records
+        while True:
+            try:
+                rec = next(it)
+            except StopIteration:
+                return
+            except Exception as exc:  # a cut tail shows up as several different errors
+                errors.append(f"{type(exc).__name__}: {exc}" if str(exc) else type(exc).__name__)
+                return
+            yield rec
+
+
+def recover_part(part: Path | str, out: Path | str | None = None, *,
+                 extra_metadata: dict[str, dict[str, str]] | None = None) -> Recovery:
+    """Copy every complete record of a crashed `.part` file into a valid MCAP file.
+
+    The output (default: the final name) gets the schemas, channels, messages, metadata and
+    attachments that were complete on disk, then the `extra_metadata` records (e.g. `recovery`).
+    The `.part` file is removed once the new file is safely written.
+    """
+    part = Path(part)
+    dest = Path(out) if out is not None else final_path(part)
+    if dest.exists():
+        raise FileExistsError(f"{dest} exists; not overwriting it with a recovery of {part}")
+    tmp = dest.with_name(dest.name + ".recovering")
+    errors: list[str] = []
+    counts: dict[str, int] = {}
+    first: dict[str, int] = {}
+    last: dict[str, int] = {}
+    meta: dict[str, dict[str, str]] = {}
+    n = 0
+    with open(tmp, "wb") as f:
+        w = Writer(f, compression=CompressionType.ZSTD)
+        w.start(profile=PROFILE, library=LIBRARY)
+        schema_map: dict[int, int] = {}
+        chan_map: dict[int, int] = {}
+        chan_topic: dict[int, str] = {}
+        for rec in _iter_with_error(part, errors):
+            if isinstance(rec, Schema):
+                if rec.id not in schema_map:
+                    schema_map[rec.id] = w.register_schema(rec.name, rec.encoding, rec.data)
+            elif isinstance(rec, Channel):
+                if rec.id not in chan_map:
+                    chan_map[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                          schema_map.get(rec.schema_id, 0), dict(rec.metadata))
+                    chan_topic[rec.id] = rec.topic
+            elif isinstance(rec, McapMessage):
+                cid = chan_map.get(rec.channel_id)
+                if cid is None:
+                    continue
+                w.add_message(cid, rec.log_time, rec.data, rec.publish_time, rec.sequence)
+                topic = chan_topic[rec.channel_id]
+                counts[topic] = counts.get(topic, 0) + 1
+                first.setdefault(topic, rec.log_time)
+                last[topic] = rec.log_time
+                n += 1
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+                meta[rec.name] = dict(rec.metadata)
+            elif isinstance(rec, McapAttachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+        for name, data in (extra_metadata or {}).items():
+            w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
+            meta[name] = dict(data)
+        w.finish()
+        f.flush()
+        os.fsync(f.fileno())
+    os.replace(tmp, dest)
+    _fsync_dir(dest.parent)
+    part.unlink()
+    return Recovery(dest, n, not errors, errors[0] if errors else "", meta, counts, first, last)
+
+
+# --- reading --------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class RawMessage:
+    """One stored message: topic, times and the json payload (decode with `Trial.decode`)."""
+
+    topic: str
+    log_time: int
+    publish_time: int
+    data: bytes
+
+
+class Trial:
+    """A trial file read back. Messages are read once, on first use, and kept per topic."""
+
+    def __init__(self, path: Path) -> None:
+        self.path = path
+        self.metadata: dict[str, dict[str, str]] = {}
+        self.attachments: dict[str, bytes] = {}
+        self.attachment_types: dict[str, str] = {}
+        self.schema_names: dict[str, str] = {}  # topic -> schema name
+        self.schemas: dict[str, dict[str, Any]] = {}  # schema name -> JSON schema
+        self.channel_metadata: dict[str, dict[str, str]] = {}
+        self.complete = True  # False for a .part file read up to its cut tail
+        self.error = ""
+        self._raw: dict[str, list[RawMessage]] = {}
+        self._load()
+
+    def _load(self) -> None:
+        errors: list[str] = []
+        schema_by_id: dict[int, Schema] = {}
+        topic_by_channel: dict[int, str] = {}
+        for rec in _iter_with_error(self.path, errors):
+            if isinstance(rec, McapMessage):
+                topic = topic_by_channel.get(rec.channel_id)
+                if topic is not None:
+                    self._raw[topic].append(RawMessage(topic, rec.log_time, rec.publish_time, rec.data))
+            elif isinstance(rec, Schema):
+                schema_by_id[rec.id] = rec
+            elif isinstance(rec, Channel):
+                if rec.id in topic_by_channel:
+                    continue
+                topic_by_channel[rec.id] = rec.topic
+                self._raw.setdefault(rec.topic, [])
+                s = schema_by_id.get(rec.schema_id)
+                if s is not None:
+                    self.schema_names[rec.topic] = s.name
+                    try:
+                        self.schemas[s.name] = json.loads(s.data)
+                    except ValueError:
+                        self.schemas[s.name] = {}
+                self.channel_metadata[rec.topic] = dict(rec.metadata)
+            elif isinstance(rec, Metadata):
+                self.metadata[rec.name] = dict(rec.metadata)
+            elif isinstance(rec, McapAttachment):
+                self.attachments[rec.name] = bytes(rec.data)
+                self.attachment_types[rec.name] = rec.media_type
+        if errors:
+            self.complete = False
+            self.error = errors[0]
+        for msgs in self._raw.values():
+            msgs.sort(key=lambda m: m.log_time)
+
+    # --- what is inside -------------------------------------------------------------------------
+
+    @property
+    def topics(self) -> list[str]:
+        return sorted(self._raw)
+
+    @property
+    def counts(self) -> dict[str, int]:
+        return {t: len(m) for t, m in sorted(self._raw.items())}
+
+    @property
+    def label(self) -> str:
+        return self.metadata.get("trial", {}).get("label", "")
+
+    @property
+    def trial_id(self) -> str:
+        return self.metadata.get("trial", {}).get("trial", "")
+
+    def message_class(self, topic: str) -> type[Message]:
+        name = self.schema_names.get(topic)
+        if name is None:
+            raise KeyError(f"{self.path}: no topic {topic!r} (topics: {', '.join(self.topics)})")
+        cls = all_message_types().get(name)
+        if cls is None:
+            raise TrialFileError(f"{self.path}: {topic} holds {name}, which this fsd does not know")
+        return cls
+
+    def raw(self, topic: str | None = None) -> list[RawMessage]:
+        """Stored messages of one topic (or all, merged by log_time)."""
+        if topic is None:
+            out = [m for msgs in self._raw.values() for m in msgs]
+            out.sort(key=lambda m: m.log_time)
+            return out
+        if topic not in self._raw:
+            raise KeyError(f"{self.path}: no topic {topic!r} (topics: {', '.join(self.topics)})")
+        return self._raw[topic]
+
+    def decode(self, m: RawMessage) -> Message:
+        cls = self.message_class(m.topic)
+        return cls.from_dict(_from_json(cls, json.loads(m.data)))
+
+    def messages(self, topic: str) -> list[Message]:
+        """The messages of `topic` as their dataclasses, in log_time order."""
+        cls = self.message_class(topic)
+        conv = _bytes_fields(cls)
+        out = []
+        for m in self.raw(topic):
+            d = json.loads(m.data)
+            if conv:
+                d = _from_json(cls, d)
+            out.append(cls.from_dict(d))
+        return out
+
+    def log_times(self, topic: str) -> np.ndarray:
+        return np.fromiter((m.log_time for m in self.raw(topic)), dtype=np.int64)
+
+    def arrays(self, topic: str) -> dict[str, np.ndarray]:
+        """Column arrays of `topic`: one per field (int -> int64, float -> float64, bool -> bool,
+        fixed tuples -> (N, k) float64, equal-length lists -> (N, k), str -> object), plus
+        `log_time` and `publish_time` (int64)."""
+        cls = self.message_class(topic)
+        msgs = self.raw(topic)
+        rows = [json.loads(m.data) for m in msgs]
+        out: dict[str, np.ndarray] = {}
+        hints = _field_kinds(cls)
+        for name, kind in hints.items():
+            col = [r.get(name) for r in rows]
+            out[name] = _column(col, kind)
+        out["log_time"] = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
+        out["publish_time"] = np.fromiter((m.publish_time for m in msgs), dtype=np.int64, count=len(msgs))
+        return out
+
+    def events(self) -> list[Message]:
+        """The trial events (/trial/event) of the file."""
+        return self.messages("/trial/event") if "/trial/event" in self._raw else []
+
+    def __repr__(self) -> str:
+        return f"Trial({str(self.path)!r}, label={self.label!r}, topics={self.topics})"
+
+
+def read_trial(path: Path | str) -> Trial:
+    """Read a trial file (a `.part` file too: up to its last complete chunk, `complete=False`)."""
+    p = Path(path)
+    if not p.exists():
+        raise TrialFileError(f"{p}: no such trial file")
+    return Trial(p)
+
+
+def resolve_trial(ref: str | Path, cfg_or_data_dir: Any = None) -> Path:
+    """A trial file path from a path or a catalog id (`<session>-<YYYYMMDD>-<label>-<NNN>`, a
+    catalog row number, or a unique suffix such as `egg-point-001`).
+
+    `cfg_or_data_dir` is a SessionConfig, a data_dir path, or None (then only paths work).
+    """
+    p = Path(ref)
+    if p.exists():
+        return p
+    if cfg_or_data_dir is None:
+        raise TrialFileError(f"{ref}: no such file (and no catalog given to look it up)")
+    data_dir = Path(getattr(cfg_or_data_dir, "data_dir", cfg_or_data_dir))
+    from fsd_common.catalog import Catalog
+
+    with Catalog(data_dir) as cat:
+        row = cat.find(str(ref))
+    if row is None:
+        raise TrialFileError(f"{ref}: neither a file nor a trial in the catalog at {data_dir}")
+    path = Path(row["path"])
+    if not path.is_absolute():
+        path = data_dir / path
+    if not path.exists():
+        raise TrialFileError(f"trial {row['id']}: its file {path} is missing (fsd trials reindex?)")
+    return path
+
+
+# --- column helpers -------------------------------------------------------------------------------
+
+
+def _field_kinds(cls: type[Message]) -> dict[str, str]:
+    props = schema_for(cls)["properties"]
+    kinds: dict[str, str] = {}
+    for name, s in props.items():
+        t = s.get("type")
+        if t == "array":
+            it = s.get("items", {}).get("type")
+            fixed = s.get("minItems") is not None and s.get("minItems") == s.get("maxItems")
+            kinds[name] = f"{'tuple' if fixed else 'list'}:{it}"
+        elif t == "string" and s.get("contentEncoding") == "base64":
+            kinds[name] = "bytes"
+        else:
+            kinds[name] = str(t)
+    return kinds
+
+
+def _bytes_fields(cls: type[Message]) -> list[str]:
+    return [n for n, k in _field_kinds(cls).items() if k == "bytes"]
+
+
+def _from_json(cls: type[Message], d: dict[str, Any]) -> dict[str, Any]:
+    import base64
+
+    for name in _bytes_fields(cls):
+        if isinstance(d.get(name), str):
+            d[name] = base64.b64decode(d[name])
+    return d
+
+
+_DTYPES = {"integer": np.int64, "number": np.float64, "boolean": np.bool_}
+
+
+def _column(values: list[Any], kind: str) -> np.ndarray:
+    if kind in _DTYPES:
+        return np.asarray(values, dtype=_DTYPES[kind]) if values else np.zeros(0, dtype=_DTYPES[kind])
+    if kind.startswith(("tuple:", "list:")):
+        item = kind.split(":", 1)[1]
+        dt = _DTYPES.get(item, object)
+        if not values:
+            return np.zeros((0, 0), dtype=dt)
+        lengths = {len(v) for v in values}
+        if len(lengths) == 1:
+            return np.asarray(values, dtype=dt).reshape(len(values), lengths.pop())
+        arr = np.empty(len(values), dtype=object)
+        for i, v in enumerate(values):
+            arr[i] = np.asarray(v, dtype=dt)
+        return arr
+    arr = np.empty(len(values), dtype=object)
+    for i, v in enumerate(values):
+        arr[i] = v
+    return arr
+
+
+def trial_summary(path: Path | str) -> tuple[dict[str, dict[str, str]], dict[str, int]]:
+    """Metadata records and per-topic message counts of a finished file, without reading messages."""
+    from mcap.reader import make_reader
+
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        try:
+            summary = reader.get_summary()
+            meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        except Exception:
+            summary = None
+    if summary is None or summary.statistics is None:
+        t = read_trial(path)
+        return t.metadata, t.counts
+    topics = {cid: ch.topic for cid, ch in summary.channels.items()}
+    counts = {topics[cid]: n for cid, n in summary.statistics.channel_message_counts.items() if cid in topics}
+    for topic in topics.values():
+        counts.setdefault(topic, 0)
+    return meta, dict(sorted(counts.items()))
