@@ -1,0 +1,36 @@
+"""Registration recovers a known rotation (and the action-reaction sign)."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+from scipy.spatial.transform import Rotation
+
+from services.analysis.registration import apply_registration, fit_registration
+
+
+@pytest.mark.parametrize("sign", [1, -1])
+def test_registration_recovers_known_rotation(sign: int) -> None:
+    rng = np.random.default_rng(7)
+    r_true = Rotation.from_euler("xyz", [12.0, -30.0, 95.0], degrees=True).as_matrix()
+    phantom = rng.normal(0, 1.0, (400, 3)) + np.array([0, 0, 1.5])  # varied directions, mostly axial
+    tip = sign * phantom @ r_true.T + rng.normal(0, 0.004, (400, 3))
+    reg = fit_registration(phantom, tip)
+    assert reg.sign == sign
+    assert np.allclose(reg.matrix, sign * r_true, atol=5e-3)
+    assert np.linalg.det(reg.matrix) == pytest.approx(sign)
+    assert reg.rms_residual_n < 0.01
+    assert reg.condition > 0.3
+    assert np.allclose(apply_registration(reg.matrix, phantom), tip, atol=0.03)
+
+
+def test_registration_reports_poor_conditioning_for_one_direction() -> None:
+    rng = np.random.default_rng(3)
+    phantom = np.column_stack([np.zeros(100), np.zeros(100), rng.uniform(0.2, 1.5, 100)])
+    reg = fit_registration(phantom, phantom)
+    assert reg.condition < 1e-6
+
+
+def test_registration_needs_samples() -> None:
+    with pytest.raises(ValueError):
+        fit_registration(np.zeros((2, 3)), np.zeros((2, 3)))

@@ -1,0 +1,50 @@
+"""Clock offsets and residual lag estimation."""
+
+from __future__ import annotations
+
+import numpy as np
+import pytest
+
+from services.analysis.timeline import ClockSample, best_offset, estimate_lag, to_local
+
+
+def _pulses(t: np.ndarray, centers: list[float], width: float = 0.4) -> np.ndarray:
+    return sum(np.exp(-0.5 * ((t - c) / (width / 4)) ** 2) for c in centers)
+
+
+@pytest.mark.parametrize("lag", [0.0, 0.030, -0.0437, 0.1234])
+def test_lag_estimation_recovers_injected_lag(lag: float) -> None:
+    rng = np.random.default_rng(1)
+    t_ref = np.arange(0, 20, 0.01)  # 100 Hz, like the paper's sensors
+    centers = [2.0, 4.5, 7.0, 9.2, 12.0, 15.3, 17.5]
+    ref = _pulses(t_ref, centers) + rng.normal(0, 0.003, t_ref.size)
+    t_sig = np.arange(0.003, 20, 0.01)  # a different phase: another bridge
+    sig = _pulses(t_sig - lag, centers) * 1.05 + rng.normal(0, 0.003, t_sig.size)
+    est = estimate_lag(t_ref, ref, t_sig, sig, max_lag_s=0.5)
+    assert est.lag_s == pytest.approx(lag, abs=0.002)  # well under one sample period
+    assert est.correlation > 0.95
+
+
+def test_lag_of_constant_signal_is_reported_unknown() -> None:
+    t = np.arange(0, 5, 0.01)
+    est = estimate_lag(t, np.ones_like(t), t, np.ones_like(t))
+    assert est.lag_s == 0.0 and np.isnan(est.correlation)
+
+
+def test_best_offset_uses_minimum_delay_sample() -> None:
+    true_offset = 5_000_000  # remote clock 5 ms ahead
+    samples = []
+    for t0, out_ns, back_ns in ((0, 2_000_000, 9_000_000), (100_000_000, 300_000, 300_000),
+                                (200_000_000, 4_000_000, 100_000)):
+        t1 = t0 + out_ns + true_offset
+        t2 = t1 + 50_000
+        t3 = t2 - true_offset + back_ns
+        samples.append(ClockSample(t0, t1, t2, t3))
+    off = best_offset(samples)
+    assert off is not None
+    assert off.offset_ns == pytest.approx(true_offset)  # symmetric sample: exact
+    assert off.delay_ns == 600_000
+    assert off.samples == 3
+    local = to_local(np.array([1_000_000_000 + true_offset]), off)
+    assert local[0] == 1_000_000_000
+    assert best_offset([]) is None

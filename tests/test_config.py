@@ -1,0 +1,85 @@
+"""Session config: bad files name file, key and problem, and the CLI exits 2."""
+
+from __future__ import annotations
+
+import subprocess
+import sys
+from pathlib import Path
+
+import pytest
+
+from fsd_common.config import load_config, parse_config, redacted_text
+from fsd_common.errors import ConfigError
+
+ROOT = Path(__file__).resolve().parent.parent
+MINIMAL = "session: s1\nzenoh:\n  router: tcp/127.0.0.1:7447\n"
+
+
+def test_minimal_config_gets_defaults():
+    cfg = parse_config(MINIMAL + "sensors:\n  drill:\n    address: 10.0.0.5:49152\n")
+    d = cfg.sensors["drill"]
+    assert (d.host, d.port, d.http_port, d.rate_hz, d.frame) == ("10.0.0.5", 49152, 80, 100.0, "drill")
+    assert cfg.robot is None and cfg.section("recorder") is None
+    assert str(cfg.data_dir) == "fsd-data"
+
+
+@pytest.mark.parametrize("path", sorted((ROOT / "deploy" / "sessions").glob("*.yaml")), ids=lambda p: p.name)
+def test_shipped_sessions_load(path):
+    cfg = load_config(path)
+    assert cfg.session and cfg.router
+
+
+@pytest.mark.parametrize(
+    ("text", "key", "reason"),
+    [
+        ("zenoh:\n  router: tcp/127.0.0.1:7447\n", "session", "required"),
+        ("session: s\n", "zenoh", "required"),
+        ("session: s\nzenoh: {}\n", "zenoh.router", "required"),
+        ("session: 's/x'\nzenoh:\n  router: tcp/127.0.0.1:7447\n", "session", "must match"),
+        (MINIMAL + "zenoh_typo: 1\n", "zenoh_typo", "unknown key"),
+        ("session: s\nzenoh:\n  router: 127.0.0.1:7447\n", "zenoh.router", "endpoint"),
+        (MINIMAL + "sensors:\n  drill: {}\n", "sensors.drill.address", "required"),
+        (MINIMAL + "sensors:\n  drill:\n    address: nohost\n", "sensors.drill.address", "host:port"),
+        (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: fast\n", "sensors.drill.rate_hz", "expected a number"),
+        (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: -3\n", "sensors.drill.rate_hz", "> 0"),
+        (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    counts_per_force: 5\n", "sensors.drill", "both"),
+        (MINIMAL + "robot:\n  adapter: can\n", "robot.adapter", "one of"),
+        (MINIMAL + "robot:\n  adapter: udp\n", "robot.address", "required"),
+        ("session: [\n", "line", "YAML"),
+    ],
+)
+def test_bad_configs_name_key_and_reason(text, key, reason):
+    with pytest.raises(ConfigError) as err:
+        parse_config(text, "x.yaml")
+    assert err.value.file == "x.yaml"
+    assert key in err.value.key
+    assert reason in err.value.reason
+
+
+def test_cli_exits_2_with_file_key_and_reason(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: fast\n")
+    r = subprocess.run([sys.executable, "-m", "fsd_common.cli", "run", "netft-bridge", "--config", str(bad),
+                        "--name", "drill"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2
+    assert f"{bad}: sensors.drill.rate_hz: expected a number" in r.stderr
+
+
+def test_missing_file_exits_2(tmp_path):
+    r = subprocess.run([sys.executable, "-m", "fsd_common.cli", "run", "router", "--config",
+                        str(tmp_path / "nope.yaml")], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "cannot read" in r.stderr
+
+
+def test_unknown_sensor_name_exits_2(tmp_path):
+    f = tmp_path / "s.yaml"
+    f.write_text(MINIMAL + "sensors:\n  drill:\n    address: 127.0.0.1:1\n")
+    r = subprocess.run([sys.executable, "-m", "fsd_common.cli", "run", "netft-bridge", "--config", str(f),
+                        "--name", "wrist"], capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "sensors.wrist" in r.stderr
+
+
+def test_redaction_blanks_credentials():
+    cfg = parse_config(MINIMAL.replace("zenoh:\n", "zenoh:\n  config:\n    transport/auth/usrpwd/password: hunter2\n"))
+    text = redacted_text(cfg)
+    assert "hunter2" not in text and "<redacted>" in text

@@ -1,0 +1,95 @@
+"""`fsd up`: every service its own process, crash restart, clean stop with no orphans."""
+
+from __future__ import annotations
+
+import os
+import signal
+import subprocess
+import sys
+import time
+
+from fsd_common.messages import WrenchSample
+from fsd_common.zsession import open_session
+from services.launcher import Launcher, plan
+from tests.helpers import wait_until
+
+EXTRA = "simulator:\n  boxes:\n    drill: {wrench: [0, 0, 1, 0, 0, 0]}\n"
+
+
+def alive(pid: int) -> bool:
+    try:
+        os.kill(pid, 0)
+    except ProcessLookupError:
+        return False
+    # a zombie is dead for our purposes
+    try:
+        with open(f"/proc/{pid}/stat") as f:
+            return f.read().split()[2] != "Z"
+    except FileNotFoundError:
+        return False
+
+
+def test_plan_follows_the_sections(make_session):
+    cfg = make_session(sensors=("drill", "wrist"), robot=True, extra=EXTRA)
+    assert [s.label for s in plan(cfg)] == ["router", "simulator", "netft-bridge/drill", "netft-bridge/wrist",
+                                             "robot-bridge"]
+
+
+def test_up_streams_restarts_a_crash_and_stops_everything(make_session, tmp_path):
+    cfg = make_session(sensors=("drill",), robot=True, extra=EXTRA)
+    lines: list[str] = []
+
+    class Out:
+        def write(self, s: str) -> None:
+            lines.append(s)
+
+        def flush(self) -> None:
+            pass
+
+    launcher = Launcher(cfg.path, out=Out())  # type: ignore[arg-type]
+    launcher.start()
+    try:
+        launcher.wait_alive(timeout=30)
+        got: list[WrenchSample] = []
+        with open_session(cfg) as s:
+            s.declare_subscriber("fsd/t/drill/measured_cf", lambda m: got.append(WrenchSample.decode(m.payload.to_bytes())))
+            wait_until(lambda: len(got) >= 10, timeout=10, what="drill samples through the launched session")
+        assert any(line.startswith("[netft-bridge/drill] ") for line in lines), "logs merged with a prefix"
+
+        bridge = next(c for c in launcher.children if c.spec.label == "netft-bridge/drill")
+        old_pid = bridge.proc.pid
+        os.killpg(old_pid, signal.SIGKILL)
+        wait_until(lambda: bridge.proc is not None and bridge.proc.pid != old_pid, timeout=10, what="restart")
+        assert launcher.restarts()["netft-bridge/drill"] == 1
+        got.clear()
+        with open_session(cfg) as s:
+            s.declare_subscriber("fsd/t/drill/measured_cf", lambda m: got.append(1))
+            wait_until(lambda: len(got) >= 10, timeout=15, what="samples after the restart")
+        pids = launcher.pids()
+    finally:
+        t0 = time.monotonic()
+        launcher.stop()
+        took = time.monotonic() - t0
+    assert took < 2.5, f"stop took {took:.2f} s"
+    assert not [p for p in pids if alive(p)], "no process left behind"
+
+
+def test_sigterm_to_fsd_up_leaves_no_process(make_session):
+    cfg = make_session(sensors=("drill",), extra=EXTRA)
+    proc = subprocess.Popen([sys.executable, "-m", "fsd_common.cli", "up", cfg.path, "--status-every", "0"],
+                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
+    out = []
+    deadline = time.monotonic() + 30
+    for line in proc.stdout:  # type: ignore[union-attr]
+        out.append(line)
+        if "all services alive" in line or time.monotonic() > deadline:
+            break
+    assert any("all services alive" in x for x in out), "".join(out)
+    children = subprocess.run(["pgrep", "-f", "--", f"--config {cfg.path}"], capture_output=True, text=True).stdout.split()
+    assert len(children) == 3  # router, simulator, bridge
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    proc.wait(timeout=10)
+    assert time.monotonic() - t0 < 3.0
+    proc.stdout.close()  # type: ignore[union-attr]
+    wait_until(lambda: not [p for p in children if alive(int(p))], timeout=2, what="children gone")
