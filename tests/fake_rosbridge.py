@@ -263,8 +263,8 @@ class FakeRosbridge:
 
     @staticmethod
     def _pose_msg(typ: str, header: dict[str, Any], pos: tuple[float, ...], quat: tuple[float, ...]) -> dict[str, Any]:
-        p = dict(zip("xyz", (_json_float(v) for v in pos)))
-        q = dict(zip("xyzw", (_json_float(v) for v in quat)))
+        p = dict(zip("xyz", (_json_float(v) for v in pos), strict=True))
+        q = dict(zip("xyzw", (_json_float(v) for v in quat), strict=True))
         if typ == TRANSFORM_STAMPED:
             return {"header": header, "child_frame_id": "tool", "transform": {"translation": p, "rotation": q}}
         return {"header": header, "pose": {"position": p, "orientation": q}}
