@@ -1,0 +1,84 @@
+"""Registration: the rotation from the phantom sensor's frame to the drill sensor's frame.
+
+Without it, analysis compares force magnitudes (frame-free). With it, analysis compares components:
+the phantom force, zeroed, carried into the drill frame as `M @ f_phantom`, against the tip force.
+
+Fit from contact samples (pairs of zeroed phantom force p_i and tip force q_i, both N) by the
+Kabsch/SVD solution of  min_R Σ |q_i - s R p_i|²  over proper rotations R (det +1), for both signs
+s = ±1, keeping the better: the phantom sensor measures the force the burr exerts on the specimen
+and the drill's tip force may be its reaction (Newton's third law), a sign no rotation can absorb.
+The stored matrix is M = s R, orthogonal, with det M = s.
+
+A rotation is only determined when the force directions vary: with forces along one axis the
+rotation about that axis is free. `Registration.condition` reports the ratio of the second to the
+first singular value of the cross-covariance (near 0 = poorly determined).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+
+import numpy as np
+
+
+@dataclass(frozen=True)
+class Registration:
+    matrix: np.ndarray  # (3, 3) orthogonal, det = sign; truth_in_drill = matrix @ phantom_force
+    sign: int
+    rms_residual_n: float
+    samples: int
+    singular_values: tuple[float, float, float]
+
+    @property
+    def condition(self) -> float:
+        s = self.singular_values
+        return s[1] / s[0] if s[0] > 0 else 0.0
+
+    @property
+    def angle_deg(self) -> float:
+        """Rotation angle of the proper part s·M."""
+        r = self.sign * self.matrix
+        c = (np.trace(r) - 1.0) / 2.0
+        return float(np.degrees(np.arccos(np.clip(c, -1.0, 1.0))))
+
+    def to_dict(self) -> dict[str, object]:
+        return {"matrix": self.matrix.tolist(), "sign": self.sign, "rms_residual": self.rms_residual_n,
+                "samples": self.samples, "singular_values": list(self.singular_values),
+                "condition": self.condition, "angle_deg": self.angle_deg}
+
+
+def kabsch(p: np.ndarray, q: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+    """Proper rotation R minimising Σ |q_i - R p_i|² (no centring: forces share the origin).
+
+    Returns (R, singular values of the cross-covariance Σ q_i p_iᵀ).
+    """
+    p, q = np.asarray(p, float), np.asarray(q, float)
+    if p.shape != q.shape or p.ndim != 2 or p.shape[1] != 3:
+        raise ValueError("p and q must both be (n, 3)")
+    h = q.T @ p
+    u, s, vt = np.linalg.svd(h)
+    d = np.sign(np.linalg.det(u @ vt)) or 1.0
+    r = u @ np.diag([1.0, 1.0, d]) @ vt
+    return r, s
+
+
+def fit_registration(phantom: np.ndarray, tip: np.ndarray) -> Registration:
+    """Fit M (see the module docstring) from paired contact samples, (n, 3) each, N."""
+    p, q = np.asarray(phantom, float), np.asarray(tip, float)
+    if p.shape[0] < 3:
+        raise ValueError(f"need at least 3 contact samples to fit a rotation, got {p.shape[0]}")
+    best: Registration | None = None
+    for sign in (1, -1):
+        r, s = kabsch(p, sign * q)
+        m = sign * r
+        res = float(np.sqrt(np.mean(np.sum((q - p @ m.T) ** 2, axis=1))))
+        cand = Registration(m, sign, res, int(p.shape[0]), (float(s[0]), float(s[1]), float(s[2])))
+        if best is None or cand.rms_residual_n < best.rms_residual_n:
+            best = cand
+    assert best is not None
+    return best
+
+
+def apply_registration(matrix: np.ndarray, phantom: np.ndarray) -> np.ndarray:
+    """Phantom forces (n, 3) into the drill frame with M."""
+    return np.asarray(phantom, float) @ np.asarray(matrix, float).T
