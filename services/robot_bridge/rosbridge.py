@@ -313,9 +313,7 @@ class Adapter:
             else:
                 hint = f": {cp.problem}" if cp.problem else (" (subscribed)" if cp.topic is not None else "")
                 what = f"no {cp.name} [{cp.type or '?'}] for {age:.1f} s{hint}"
-            if c.last_error in ("", self._own_error):
-                c.last_error = what
-                self._own_error = what
+            c.last_error = self._own_error = what  # the current problem outranks an older one
         elif self._own_error and c.last_error == self._own_error:
             c.last_error = ""
             self._own_error = ""

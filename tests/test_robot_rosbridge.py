@@ -1,0 +1,246 @@
+"""The `rosbridge` robot adapter against a fake ROS 1 rosbridge server (tests/fake_rosbridge.py).
+
+roslibpy's Twisted reactor cannot be restarted in a process, so the bridge runs as a real service
+subprocess (`python -m fsd_common.cli run robot-bridge`), the way `fsd up` runs it; the router and
+the fake rosbridge run in the test process, and the test reads measured_js and health over Zenoh.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import math
+import os
+import signal
+import subprocess
+import sys
+import threading
+import time
+from collections.abc import Iterator
+from pathlib import Path
+
+import pytest
+
+from fsd_common.config import SessionConfig
+from fsd_common.keys import Keys
+from fsd_common.messages import Health, JointState
+from fsd_common.zsession import open_session
+from tests.fake_rosbridge import OPERATING_STATE_OLD, TRANSFORM_STAMPED, FakeRosbridge
+from tests.helpers import free_port, wait_until
+
+REPO = Path(__file__).resolve().parents[1]
+NAMES = ["x", "y", "z", "roll", "tilt"]
+
+
+def quat_roll_tilt(roll: float, tilt: float) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of Rx(roll) @ Ry(tilt), as the Hamilton product qx ⊗ qy (independent of kinematics.py)."""
+    sr, cr, st, ct = math.sin(roll / 2), math.cos(roll / 2), math.sin(tilt / 2), math.cos(tilt / 2)
+    return (sr * ct, cr * st, sr * st, cr * ct)
+
+
+class Watch:
+    """Collects measured_js and the robot bridge's health from Zenoh."""
+
+    def __init__(self, session: object, keys: Keys) -> None:
+        self.js: list[JointState] = []
+        self.health: list[Health] = []
+        self.lock = threading.Lock()
+        session.declare_subscriber(keys.measured_js, self._on_js)  # type: ignore[attr-defined]
+        session.declare_subscriber(keys.health("robot-bridge", "robot-bridge"), self._on_health)  # type: ignore[attr-defined]
+
+    def _on_js(self, sample: object) -> None:
+        with self.lock:
+            self.js.append(JointState.decode(sample.payload.to_bytes()))  # type: ignore[attr-defined]
+
+    def _on_health(self, sample: object) -> None:
+        with self.lock:
+            self.health.append(Health.decode(sample.payload.to_bytes()))  # type: ignore[attr-defined]
+
+    def last_js(self) -> JointState | None:
+        with self.lock:
+            return self.js[-1] if self.js else None
+
+    def count(self) -> int:
+        with self.lock:
+            return len(self.js)
+
+    def last_health(self) -> Health | None:
+        with self.lock:
+            return self.health[-1] if self.health else None
+
+    def health_where(self, pred: object) -> Health | None:
+        h = self.last_health()
+        return h if h is not None and pred(h) else None  # type: ignore[operator]
+
+
+@contextlib.contextmanager
+def robot_bridge(cfg: SessionConfig, tmp_path: Path) -> Iterator[subprocess.Popen[bytes]]:
+    """`fsd run robot-bridge` in a subprocess; on exit SIGTERM and require a clean exit (status 0)."""
+    log_path = tmp_path / "robot-bridge.log"
+    with open(log_path, "wb") as logf:
+        proc = subprocess.Popen([sys.executable, "-m", "fsd_common.cli", "run", "robot-bridge", "--config", cfg.path],
+                                cwd=REPO, stdout=logf, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
+                                env={**os.environ, "PYTHONUNBUFFERED": "1"})
+        try:
+            yield proc
+            assert proc.poll() is None, f"robot-bridge died:\n{log_path.read_text()}"
+        finally:
+            if proc.poll() is None:
+                proc.send_signal(signal.SIGTERM)
+            try:
+                rc = proc.wait(timeout=8)
+            except subprocess.TimeoutExpired:
+                proc.kill()
+                proc.wait()
+                pytest.fail(f"robot-bridge did not stop within 8 s after SIGTERM:\n{log_path.read_text()}")
+    assert rc == 0, f"robot-bridge exited with {rc}:\n{log_path.read_text()}"
+
+
+def rosbridge_session(make_session: object, port: int, extra: str = "") -> SessionConfig:
+    return make_session(extra=(f"robot:\n  adapter: rosbridge\n  host: 127.0.0.1\n  port: {port}\n"  # type: ignore[operator]
+                               f"  rate_hz: 100\n  stale_after_s: 0.5\n{extra}"))
+
+
+def near(js: JointState | None, expected: list[float], tol: float = 1e-9) -> bool:
+    return js is not None and len(js.position) == 5 and all(abs(a - b) <= tol for a, b in zip(js.position, expected, strict=True))
+
+
+def test_roll_tilt_from_measured_cp_quaternion_and_mm_to_m(make_session, router, tmp_path):
+    fake = FakeRosbridge(port=free_port(), rate_hz=100).start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port)
+        router(cfg)
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            w = Watch(s, Keys(cfg.session))
+            pos_mm = (12.5, -3.0, 250.0)
+            for roll, tilt in [(0.0, 0.0), (0.3, -0.2), (-1.1, 0.7), (2.5, -1.3), (0.0, 0.5), (-0.4, 0.0)]:
+                fake.set_pose(pos_mm, quat_roll_tilt(roll, tilt))
+                expected = [0.0125, -0.003, 0.25, roll, tilt]
+                js = wait_until(lambda e=expected: (j := w.last_js()) is not None and near(j, e, 1e-9) and j,
+                                timeout=8, what=f"measured_js with roll={roll} tilt={tilt}")
+                assert list(js.name) == NAMES and js.enabled is True and list(js.velocity) == []
+            # a non-unit quaternion is normalised; the stamp is the host receive time
+            fake.set_pose(pos_mm, tuple(2.0 * q for q in quat_roll_tilt(0.2, 0.1)))
+            js = wait_until(lambda: (j := w.last_js()) is not None and near(j, [0.0125, -0.003, 0.25, 0.2, 0.1], 1e-9)
+                            and j, what="normalised quaternion")
+            assert abs(js.stamp - time.time_ns()) < 2e9
+            seqs = [j.seq for j in w.js[-20:]]
+            assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))
+            # enabled follows operating_state
+            fake.set_state("DISABLED")
+            wait_until(lambda: (j := w.last_js()) is not None and j.enabled is False, what="enabled False")
+            fake.set_state("ENABLED")
+            wait_until(lambda: (j := w.last_js()) is not None and j.enabled is True, what="enabled True again")
+            h = wait_until(lambda: w.health_where(lambda h: h.state == "ok"), what="health ok")
+            assert h.counters["malformed"] == 0
+        # the types were asked of rosapi and used for the subscriptions
+        assert ("/rosapi/topic_type", {"topic": "/REMS/Research/measured_cp"}) in fake.service_calls
+        assert ("/REMS/Research/measured_cp", "geometry_msgs/PoseStamped") in fake.subscribe_log
+        assert ("/REMS/Research/operating_state", "crtk_msgs/OperatingState") in fake.subscribe_log
+    finally:
+        fake.stop()
+
+
+def test_transform_stamped_old_crtk_state_and_joint_state_roll_tilt(make_session, router, tmp_path):
+    fake = FakeRosbridge(port=free_port(), rate_hz=100, pose_type=TRANSFORM_STAMPED, state_type=OPERATING_STATE_OLD,
+                         joint_names=("yaw", "roll", "tilt")).start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port)
+        router(cfg)
+        fake.set_pose((1.0, 2.0, 3.0), quat_roll_tilt(0.05, 0.05))
+        fake.set_joints((0.9, 0.4, -0.1))
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            w = Watch(s, Keys(cfg.session))
+            # roll and tilt come from measured_js (by joint name) when it is published, x y z from the pose
+            wait_until(lambda: near(w.last_js(), [0.001, 0.002, 0.003, 0.4, -0.1], 1e-12), timeout=8,
+                       what="roll/tilt from measured_js")
+            assert w.last_js().enabled is True
+            h = wait_until(lambda: w.health_where(lambda h: h.counters.get("js_samples", 0) > 0), what="js counted")
+            assert h.counters["wrong_type"] == 0
+        assert ("/REMS/Research/measured_cp", TRANSFORM_STAMPED) in fake.subscribe_log
+        assert ("/REMS/Research/operating_state", OPERATING_STATE_OLD) in fake.subscribe_log
+        assert ("/REMS/Research/measured_js", "sensor_msgs/JointState") in fake.subscribe_log
+    finally:
+        fake.stop()
+
+
+def test_reconnects_after_rosbridge_restart_and_staleness_shows_in_health(make_session, router, tmp_path):
+    fake = FakeRosbridge(port=free_port(), rate_hz=100).start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port)
+        router(cfg)
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            w = Watch(s, Keys(cfg.session))
+            wait_until(lambda: w.count() >= 20, timeout=8, what="first states")
+            wait_until(lambda: w.health_where(lambda h: h.state == "ok"), what="health ok")
+            # the robot stops publishing but the connection stays: only the watchdog can tell
+            fake.set_streaming(False)
+            h = wait_until(lambda: w.health_where(lambda h: h.state == "error" and "measured_cp" in h.last_error),
+                           timeout=4, what="stale health while connected")
+            assert h.counters["stale_events"] >= 1
+            fake.set_streaming(True)
+            wait_until(lambda: w.health_where(lambda h: h.state != "error" and h.last_error == ""), timeout=4,
+                       what="health recovers, last_error cleared")
+            # rosbridge goes away: error with the reason, then data resumes after a restart on the same port
+            fake.stop()
+            h = wait_until(lambda: w.health_where(lambda h: h.state == "error" and "lost" in h.last_error),
+                           timeout=4, what="connection-lost health")
+            assert h.counters["disconnects"] >= 1
+            n = w.count()
+            fake.start()
+            wait_until(lambda: w.count() >= n + 20, timeout=6, what="data after the restart")
+            h = wait_until(lambda: w.health_where(lambda h: h.counters["reconnects"] >= 1 and h.state != "error"),
+                           timeout=4, what="reconnect counted")
+            assert fake.connections >= 2
+    finally:
+        fake.stop()
+
+
+def test_malformed_messages_are_counted_not_fatal_and_no_rosapi_falls_back(make_session, router, tmp_path):
+    fake = FakeRosbridge(port=free_port(), rate_hz=50, rosapi=False).start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port)
+        router(cfg)
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            w = Watch(s, Keys(cfg.session))
+            # without rosapi the default types are used: data still flows
+            wait_until(lambda: w.count() >= 10, timeout=8, what="states without rosapi")
+            bad = [
+                {"header": {}, "pose": {"position": {"x": None, "y": 0, "z": 0},  # NaN travels as null
+                                        "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}},
+                {"header": {}, "pose": {"position": {"x": 0, "y": 0, "z": 0}}},  # no orientation
+                {"header": {}, "pose": {"position": {"x": 0, "y": 0, "z": 0},
+                                        "orientation": {"x": 0, "y": 0, "z": 0, "w": 0}}},  # zero quaternion
+                {"header": {}, "pose": {"position": {"x": "1", "y": 0, "z": 0},
+                                        "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}},  # a string
+                "junk",
+                [1, 2, 3],
+            ]
+            for msg in bad:
+                fake.inject_msg("measured_cp", msg)
+            fake.inject_msg("operating_state", {"header": {}, "state": 3})
+            fake.inject("this is not json {")  # roslibpy itself drops it (logged); must not hurt the bridge
+            fake.inject({"op": "no_such_op"})
+            h = wait_until(lambda: w.health_where(lambda h: h.counters["malformed"] >= len(bad) + 1), timeout=5,
+                           what="malformed counted")
+            assert "malformed /REMS/Research/" in h.last_error
+            assert h.counters["type_lookup_failures"] >= 1
+            n = w.count()
+            wait_until(lambda: w.count() >= n + 10, what="states keep coming")
+            assert all(math.isfinite(v) for j in w.js for v in j.position)
+    finally:
+        fake.stop()
+
+
+def test_wrong_topic_type_is_reported(make_session, router, tmp_path):
+    fake = FakeRosbridge(port=free_port(), rate_hz=50, pose_type="geometry_msgs/PointStamped").start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port)
+        router(cfg)
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            w = Watch(s, Keys(cfg.session))
+            h = wait_until(lambda: w.health_where(lambda h: "PointStamped" in h.last_error), timeout=8,
+                           what="wrong type in last_error")
+            assert h.state == "error" and h.counters["wrong_type"] >= 1
+            assert w.count() == 0
+    finally:
+        fake.stop()
