@@ -39,14 +39,22 @@ class Message:
     __slots__ = ()
     SCHEMA_NAME: ClassVar[str]
     _fields: ClassVar[tuple[tuple[str, Callable[[Any], Any]], ...]]
+    _float_fields: ClassVar[tuple[str, ...]]  # float or tuple/list-of-float fields, checked on encode
+    _check_nested: ClassVar[bool]             # has maps: fall back to the recursive check
 
     def to_dict(self) -> dict[str, Any]:
         return {name: _plain(getattr(self, name)) for name, _ in self._fields}
 
     def encode(self) -> bytes:
         """msgpack bytes for the wire; refuses non-finite floats (JSON and Foxglove reject them)."""
-        d = self.to_dict()
-        _check_finite(d, type(self).__name__)
+        d = {name: getattr(self, name) for name, _ in self._fields}  # msgpack packs tuples as arrays
+        for name in self._float_fields:
+            v = d[name]
+            # NaN and ±inf survive a sum, so one isfinite per field covers a whole vector
+            if not math.isfinite(sum(v) if type(v) is tuple else v):
+                raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
+        if self._check_nested:
+            _check_finite(d, type(self).__name__)
         return msgpack.packb(d, use_bin_type=True)
 
     @classmethod
@@ -59,20 +67,24 @@ class Message:
 
     @classmethod
     def from_dict(cls: type[M], raw: Any) -> M:
-        if not isinstance(raw, dict):
+        if type(raw) is not dict:
             raise CodecError(f"{cls.__name__}: expected a map, got {type(raw).__name__}")
-        values = {}
-        for name, check in cls._fields:
+        fields = cls._fields
+        if len(raw) == len(fields):
+            try:  # the hot path: every field present (unique keys, so none extra), each checked once
+                return cls(*[check(raw[name]) for name, check in fields])
+            except (KeyError, CodecError):
+                pass
+        # something is wrong: find the first problem and say which field
+        for name, check in fields:
             if name not in raw:
                 raise CodecError(f"{cls.__name__}: missing field {name!r}")
             try:
-                values[name] = check(raw[name])
+                check(raw[name])
             except CodecError as exc:
                 raise CodecError(f"{cls.__name__}.{name}: {exc}") from None
-        extra = set(raw) - set(values)
-        if extra:
-            raise CodecError(f"{cls.__name__}: unknown field(s) {sorted(extra)}")
-        return cls(**values)
+        extra = sorted(set(raw) - {name for name, _ in fields})
+        raise CodecError(f"{cls.__name__}: unknown field(s) {extra}")
 
     def to_json_dict(self) -> dict[str, Any]:
         """The same fields as JSON-ready values (bytes become base64 text)."""
@@ -86,6 +98,8 @@ def message(name: str) -> Callable[[type[M]], type[M]]:
         dc = dataclasses.dataclass(frozen=True, slots=True)(cls)
         hints = typing.get_type_hints(dc)
         dc._fields = tuple((f.name, _checker(hints[f.name])) for f in dataclasses.fields(dc))
+        dc._float_fields = tuple(f.name for f in dataclasses.fields(dc) if _is_floaty(hints[f.name]))
+        dc._check_nested = any(typing.get_origin(hints[f.name]) is dict for f in dataclasses.fields(dc))
         dc.SCHEMA_NAME = name
         if name in _REGISTRY and _REGISTRY[name].__qualname__ != dc.__qualname__:
             raise TypeError(f"message name {name!r} registered twice")
@@ -154,19 +168,25 @@ def _checker(tp: Any) -> Callable[[Any], Any]:
     if origin is tuple and args and Ellipsis not in args:
         item = _SCALARS[args[0]]
         n = len(args)
+        floats = args[0] is float
 
         def check_tuple(v: Any) -> tuple[Any, ...]:
             if not isinstance(v, (list, tuple)) or len(v) != n:
                 raise CodecError(f"expected an array of {n}")
+            if floats and all(type(x) is float for x in v) and math.isfinite(sum(v)):
+                return tuple(v)  # the common case, without a call per element
             return tuple(item(x) for x in v)
 
         return check_tuple
     if origin is list:
         item = _SCALARS[args[0]]
+        floats = args[0] is float
 
         def check_list(v: Any) -> tuple[Any, ...]:
             if not isinstance(v, (list, tuple)):
                 raise CodecError("expected an array")
+            if floats and all(type(x) is float for x in v) and math.isfinite(sum(v)):
+                return tuple(v)
             return tuple(item(x) for x in v)
 
         return check_list
@@ -182,6 +202,13 @@ def _checker(tp: Any) -> Callable[[Any], Any]:
 
         return check_map
     raise TypeError(f"unsupported message field type {tp!r}")
+
+
+def _is_floaty(tp: Any) -> bool:
+    if tp is float:
+        return True
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    return origin in (tuple, list) and bool(args) and args[0] is float
 
 
 def _plain(v: Any) -> Any:

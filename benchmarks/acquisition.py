@@ -1,0 +1,158 @@
+"""Acquisition benchmark: a simulated Net F/T box at 7000 Hz -> netft-bridge -> router -> subscriber.
+
+Measures, in one run on this machine:
+  - records the box sent vs records published, lost (goal: 0 lost)
+  - bridge CPU time per record (from /proc of the bridge process)
+  - latency from the bridge's UDP receive stamp to a Zenoh subscriber: p50 / p99 / max
+  - the same latency for a bare zenoh-python put/subscribe loop over the same router hop, at the
+    same rate (baseline), and the ratio
+
+    python benchmarks/acquisition.py [--rate 7000] [--seconds 10]
+"""
+
+from __future__ import annotations
+
+import argparse
+import os
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from fsd_common.config import load_config  # noqa: E402
+from fsd_common.messages import WrenchSample  # noqa: E402
+from fsd_common.zsession import open_session  # noqa: E402
+from services.simulator.boxes import SimNetFTBox  # noqa: E402
+from services.simulator.scene import ConstantScene  # noqa: E402
+
+BARE = r"""
+import sys, time, zenoh, msgpack
+from fsd_common.config import load_config
+from fsd_common.zsession import open_session
+cfg = load_config(sys.argv[1]); rate = float(sys.argv[2]); seconds = float(sys.argv[3])
+with open_session(cfg) as s:
+    pub = s.declare_publisher("bench/bare", congestion_control=zenoh.CongestionControl.BLOCK)
+    time.sleep(0.5)
+    t0 = time.monotonic(); n = 0; pad = b"x" * 80
+    while True:
+        now = time.monotonic()
+        if now - t0 >= seconds: break
+        owed = int((now - t0) * rate) + 1 - n
+        for _ in range(owed):
+            n += 1
+            pub.put(msgpack.packb([time.time_ns(), n, pad]))
+        time.sleep(max(0.0, t0 + n / rate - time.monotonic()))
+    pub.put(msgpack.packb([0, -1, b""]))
+    time.sleep(0.3)
+"""
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def pct(a: np.ndarray) -> str:
+    if a.size == 0:
+        return "n/a"
+    return f"p50 {np.percentile(a, 50) / 1e3:7.1f} µs  p99 {np.percentile(a, 99) / 1e3:7.1f} µs  max {a.max() / 1e3:8.1f} µs"
+
+
+def main(rate: float, seconds: float) -> int:
+    tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-"))
+    udp, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    cfg_path = tmp / "bench.yaml"
+    cfg_path.write_text(
+        f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\n"
+        f"sensors:\n  drill:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
+    )
+    cfg = load_config(cfg_path)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    run = [sys.executable, "-m", "fsd_common.cli", "--log-level", "WARNING", "run"]
+    procs = [subprocess.Popen([*run, "router", "--config", str(cfg_path)], env=env)]
+    time.sleep(0.8)
+    box = SimNetFTBox("drill", ConstantScene({"drill": (0.1, 0.2, 0.3, 0.001, 0.002, 0.003)}),
+                      port=udp, http_port=http, rate_hz=rate).start()
+    lat: list[int] = []
+    got = [0]
+    done = threading.Event()
+    try:
+        with open_session(cfg, timeout_s=5) as s:
+            def on_sample(sample) -> None:  # cheap: decode + one subtraction
+                m = WrenchSample.decode(sample.payload.to_bytes())
+                lat.append(time.time_ns() - m.stamp)
+                got[0] += 1
+
+            s.declare_subscriber("fsd/bench/drill/measured_cf", on_sample)
+            bridge = subprocess.Popen([*run, "netft-bridge", "--config", str(cfg_path), "--name", "drill"], env=env)
+            procs.append(bridge)
+            deadline = time.monotonic() + 10
+            while got[0] == 0 and time.monotonic() < deadline:
+                time.sleep(0.01)
+            print(f"bridge streaming; measuring {seconds:g} s at {rate:g} Hz ...", flush=True)
+            lat.clear()
+            got0, cpu0 = got[0], cpu_seconds(bridge.pid)
+            time.sleep(seconds)
+            box.silence(3600)
+            time.sleep(0.5)
+            cpu = cpu_seconds(bridge.pid) - cpu0
+            window = got[0] - got0
+            fsd_lat = np.array(lat[:window], dtype=np.int64)
+            # every record the box ever sent went to this bridge, and this subscriber saw all it published
+            sent, received = box.counters.sent, got[0]
+
+            # baseline: bare zenoh put/subscribe over the same router, same rate, separate process
+            import msgpack
+
+            bare_lat: list[int] = []
+
+            def on_bare(sample) -> None:
+                stamp, n, _ = msgpack.unpackb(sample.payload.to_bytes())
+                if n < 0:
+                    done.set()
+                else:
+                    bare_lat.append(time.time_ns() - stamp)
+
+            s.declare_subscriber("bench/bare", on_bare)
+            bare = subprocess.run([sys.executable, "-c", BARE, str(cfg_path), str(rate), str(seconds)], env=env,
+                                  timeout=seconds + 30)
+            done.wait(5)
+            bare_arr = np.array(bare_lat, dtype=np.int64)
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            p.wait(timeout=5)
+        box.close()
+    assert bare.returncode == 0
+    print()
+    print(f"records sent by the box      {sent}")
+    print(f"records at the subscriber    {received}   lost {sent - received}")
+    print(f"bridge CPU per record        {cpu / max(window, 1) * 1e6:.1f} µs  ({cpu / seconds * 100:.0f} % of one core)")
+    print(f"latency UDP rx -> subscriber {pct(fsd_lat)}")
+    print(f"bare zenoh put -> subscriber {pct(bare_arr)}  ({bare_arr.size} messages)")
+    if fsd_lat.size and bare_arr.size:
+        print(f"ratio fsd / bare             p50 {np.percentile(fsd_lat, 50) / np.percentile(bare_arr, 50):.2f}  "
+              f"p99 {np.percentile(fsd_lat, 99) / np.percentile(bare_arr, 99):.2f}")
+    return 0 if sent == received else 1
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rate", type=float, default=7000.0)
+    ap.add_argument("--seconds", type=float, default=10.0)
+    a = ap.parse_args()
+    sys.exit(main(a.rate, a.seconds))

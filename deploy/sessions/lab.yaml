@@ -1,0 +1,37 @@
+# The lab rig: three Net F/T boxes at their static IPs, the REMS robot through rosbridge, and the
+# session's router on the lab PC. Copy and edit per experiment session (the session name goes into
+# every key expression and every trial path).
+session: lab
+data_dir: /var/lib/fsd
+
+zenoh:
+  # the router (`fsd run router`, started by `fsd up`) binds this; every service connects to it
+  router: tcp/127.0.0.1:7447
+  # the way in for other machines (monitor laptop, PI's office): the router also listens here
+  listen: [tcp/192.168.1.10:7447]
+  lease_ms: 3000
+  # auth + access control for remote users (deploy/router/, docs/remote.md)
+  # router_config: ../router/router-acl.json5
+  # credentials: /etc/fsd/service.credentials.yaml
+
+sensors:
+  drill:                          # ATI Nano43 (drill sensor)
+    address: 192.168.1.21:49152
+    http_port: 80                 # netftapi2.xml gives counts per unit and units
+    rate_hz: 100
+  wrist:                          # the REMS wrist sensor (surgeon's hand force)
+    address: 192.168.1.22:49152
+    rate_hz: 200
+  phantom:                        # ATI Gamma under the specimen (ground truth)
+    address: 192.168.1.23:49152
+    rate_hz: 100
+
+robot:
+  adapter: rosbridge              # REMS publishes CRTK topics on ROS 1 (docs/robot.md)
+  host: 192.168.1.30
+  port: 9090
+  namespace: /REMS/Research
+  measured_cp: measured_cp
+  measured_js: measured_js        # roll/tilt are derived from measured_cp when this is absent
+  position_scale: 0.001           # REMS poses are in mm
+  rate_hz: 100
