@@ -14,8 +14,10 @@ from __future__ import annotations
 
 import json
 import logging
+import os
 import threading
 import time
+from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
@@ -28,6 +30,9 @@ from fsd_common.errors import ConfigError, FsdError
 log = logging.getLogger(__name__)
 
 MSGPACK = zenoh.Encoding("application/msgpack")
+
+# a credentials file for remote tools when neither --credentials nor zenoh.credentials gives one
+CREDENTIALS_ENV = "FSD_CREDENTIALS"
 
 
 def zenoh_config(
@@ -43,11 +48,7 @@ def zenoh_config(
     zc = zenoh.Config()
     router_conf = (cfg.zenoh.get("router_config") if cfg is not None else None) if mode == "router" else None
     if router_conf:
-        path = _resolve(cfg, router_conf)  # type: ignore[arg-type]
-        try:
-            zc = zenoh.Config.from_file(str(path))
-        except Exception as exc:
-            raise ConfigError(cfg.path, "zenoh.router_config", f"cannot load {path}: {exc}") from None  # type: ignore[union-attr]
+        zc = load_router_config(cfg, router_conf)  # type: ignore[arg-type]
     endpoint = connect or (cfg.router if cfg is not None else None)
     _put(zc, "mode", mode)
     _put(zc, "scouting/multicast/enabled", False)
@@ -72,12 +73,82 @@ def zenoh_config(
                 _put(zc, key, value)
             except Exception as exc:
                 raise ConfigError(cfg.path, f"zenoh.config.{key}", f"zenoh rejects it: {exc}") from None
-    cred = credentials or (cfg.zenoh.get("credentials") if cfg is not None else None)
+    cred = credentials or os.environ.get(CREDENTIALS_ENV) or (cfg.zenoh.get("credentials") if cfg is not None else None)
     if cred and mode != "router":
-        user, password = load_credentials(cred, cfg)
-        _put(zc, "transport/auth/usrpwd/user", user)
-        _put(zc, "transport/auth/usrpwd/password", password)
+        sec = load_client_security(cred, cfg)
+        _put(zc, "transport/auth/usrpwd/user", sec.user)
+        _put(zc, "transport/auth/usrpwd/password", sec.password)
+        for key, value in sec.tls.items():
+            _put(zc, f"transport/link/tls/{key}", value)
     return zc
+
+
+# --- router: security config from a JSON5 file ----------------------------------------------------
+
+# zenoh config paths whose value is a file: resolved against the directory of the file naming them
+_ROUTER_FILE_KEYS = (
+    "transport/auth/usrpwd/dictionary_file",
+    "transport/link/tls/root_ca_certificate",
+    "transport/link/tls/listen_private_key",
+    "transport/link/tls/listen_certificate",
+    "transport/link/tls/connect_private_key",
+    "transport/link/tls/connect_certificate",
+)
+
+
+def load_router_config(cfg: SessionConfig, router_conf: str) -> zenoh.Config:
+    """The router's zenoh.Config from `zenoh.router_config` (auth, ACL, TLS).
+
+    Relative file paths inside it (users file, certificates) are taken relative to the JSON5 file,
+    not to the working directory, so `fsd run router` works from anywhere. Missing files are a
+    ConfigError naming the key, not a zenoh error at startup.
+    """
+    path = _resolve(cfg, router_conf)
+    try:
+        zc = zenoh.Config.from_file(str(path))
+    except Exception as exc:
+        raise ConfigError(cfg.path, "zenoh.router_config", f"cannot load {path}: {_short(exc)}") from None
+    for key in _ROUTER_FILE_KEYS:
+        value = json.loads(zc.get_json(key))
+        if not value:
+            continue
+        file = Path(value).expanduser()
+        if not file.is_absolute():
+            file = path.parent / file
+        if not file.is_file():
+            raise ConfigError(str(path), key, f"file {file} does not exist")
+        _put(zc, key, str(file))
+    return zc
+
+
+def router_security(zc: zenoh.Config) -> dict[str, Any]:
+    """What a router config enforces, for its startup log line (never the secrets themselves)."""
+    acl = json.loads(zc.get_json("access_control"))
+    return {
+        "auth": bool(json.loads(zc.get_json("transport/auth/usrpwd/dictionary_file"))),
+        "tls": bool(json.loads(zc.get_json("transport/link/tls/listen_certificate"))),
+        "mtls": bool(json.loads(zc.get_json("transport/link/tls/enable_mtls"))),
+        "acl": bool(acl.get("enabled")),
+        "acl_default": acl.get("default_permission"),
+        "acl_subjects": [s.get("id") for s in acl.get("subjects") or []],
+    }
+
+
+# --- clients: credentials and TLS from their own file ----------------------------------------------
+
+
+@dataclass(frozen=True)
+class ClientSecurity:
+    """A remote tool's identity: user/password, plus TLS client settings (paths already resolved)."""
+
+    user: str
+    password: str = field(repr=False)
+    tls: dict[str, Any] = field(default_factory=dict)
+
+
+_TLS_KEYS = {"root_ca_certificate": str, "connect_certificate": str, "connect_private_key": str,
+             "enable_mtls": bool, "verify_name_on_connect": bool}
+_TLS_FILES = ("root_ca_certificate", "connect_certificate", "connect_private_key")
 
 
 def _put(zc: zenoh.Config, key: str, value: Any) -> None:
@@ -95,14 +166,53 @@ def _resolve(cfg: SessionConfig | None, p: str) -> Path:
 
 def load_credentials(path: str, cfg: SessionConfig | None = None) -> tuple[str, str]:
     """`user` and `password` from a credentials YAML file (kept out of session files and logs)."""
+    sec = load_client_security(path, cfg)
+    return sec.user, sec.password
+
+
+def load_client_security(path: str, cfg: SessionConfig | None = None) -> ClientSecurity:
+    """A credentials YAML file: `user`, `password` and optionally a `tls:` mapping.
+
+        user: fsd-monitor
+        password: ...
+        tls:                                  # only for a tls/HOST:PORT router endpoint
+          root_ca_certificate: ca.pem         # relative to this file
+          enable_mtls: true                   # mTLS: also present a client certificate
+          connect_certificate: monitor.pem
+          connect_private_key: monitor.key
+
+    The password never appears in an error message or a repr.
+    """
     file = _resolve(cfg, path)
     try:
         doc = yaml.safe_load(file.read_text())
-    except (OSError, yaml.YAMLError) as exc:
-        raise ConfigError(str(file), "", f"cannot read credentials: {exc}") from None
+    except OSError as exc:
+        raise ConfigError(str(file), "", f"cannot read credentials: {exc.strerror or exc}") from None
+    except yaml.YAMLError:
+        raise ConfigError(str(file), "", "credentials file is not valid YAML") from None
     if not isinstance(doc, dict) or not isinstance(doc.get("user"), str) or not isinstance(doc.get("password"), str):
         raise ConfigError(str(file), "user/password", "credentials file needs string keys user and password")
-    return doc["user"], doc["password"]
+    unknown = sorted(set(doc) - {"user", "password", "tls"})
+    if unknown:
+        raise ConfigError(str(file), unknown[0], "unknown key (known here: user, password, tls)")
+    tls_doc = doc.get("tls") or {}
+    if not isinstance(tls_doc, dict):
+        raise ConfigError(str(file), "tls", "expected a mapping")
+    tls: dict[str, Any] = {}
+    for key, value in tls_doc.items():
+        want = _TLS_KEYS.get(key)
+        if want is None:
+            raise ConfigError(str(file), f"tls.{key}", f"unknown key (known here: {', '.join(_TLS_KEYS)})")
+        if not isinstance(value, want):
+            raise ConfigError(str(file), f"tls.{key}", f"expected {'a string' if want is str else 'true or false'}")
+        if key in _TLS_FILES:
+            f = Path(value).expanduser()
+            f = f if f.is_absolute() else file.parent / f
+            if not f.is_file():
+                raise ConfigError(str(file), f"tls.{key}", f"file {f} does not exist")
+            value = str(f)
+        tls[key] = value
+    return ClientSecurity(doc["user"], doc["password"], tls)
 
 
 def open_session(
