@@ -1,0 +1,32 @@
+"""`compensator` service: drill + wrist + robot state -> tip force, force-limit state and status.
+
+Subscribes `drill/measured_cf`, `wrist/measured_cf` and `robot/measured_js`; publishes
+`tip/measured_cf` (fsd.TipForce, one per drill sample), `tip/alarm` (fsd.TipAlarm, periodic),
+`compensator/status` (fsd.CompensatorStatus) and re-zero/calibration events on `trial/event`;
+serves `compensator/control` (push, rezero, reload, status). docs/compensator.md explains it.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+
+from fsd_common.config import SessionConfig
+from fsd_common.service import ServiceRuntime
+from services.compensator.config import Settings
+from services.compensator.service import SERVICE, Compensator, Loader
+
+log = logging.getLogger(__name__)
+
+
+def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | None = None, *,
+        loader: Loader | None = None) -> None:
+    """Run until `stop` is set. `loader` turns artifact bytes into an artifact (default: load_artifact)."""
+    stop = stop or threading.Event()
+    settings = Settings.from_config(cfg)
+    with ServiceRuntime(cfg, SERVICE, name, stop) as rt:
+        comp = Compensator(rt, settings, loader)
+        comp.start()
+        log.info("compensator: %s + %s + robot -> %s (artifact %s)", rt.keys.measured_cf(settings.drill_sensor),
+                 rt.keys.measured_cf(settings.wrist_sensor), rt.keys.tip, settings.artifact)
+        comp.run_until_stopped()

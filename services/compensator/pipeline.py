@@ -1,0 +1,232 @@
+"""The tip-force pipeline of one drill sample, as a pure function (`compensate`).
+
+The live compensator calls it for every drill sample; analysis calls the same function to re-score
+recorded trials, so a recorded tip force and a re-scored one can only differ by their inputs.
+
+Steps (issue 6; docs/compensator.md):
+
+1. the robot orientation (roll, tilt) at the drill stamp is an input (`PoseTrack` in tracks.py
+   interpolates robot/measured_js and says whether it is `stale` or `moving`);
+2. the tool weight the artifact predicts at that pose (biases included) is removed; outside the
+   calibrated range the output is flagged `extrapolated`;
+3. the hand-force leakage the artifact predicts from the wrist sample at the same instant is
+   removed (outside the model's training domain: `extrapolated`, the artifact's linear fallback);
+4. the re-zero offset is removed, then the tip force follows from the compensated wrench and the tip
+   offset d along the drill sensor's z axis: τ = r × F with r = (0, 0, d) gives
+   F_x = τ_y / d, F_y = -τ_x / d, F_z = f_z.
+   The paper writes f_tip = [τ_x/d, τ_y/d, f_z]: that swaps the lateral axes (and one sign) but has
+   the same magnitude, so its RMSE figures stand; fsd uses the cross product.
+5. `overload` when any raw drill axis is near the sensor's range (the reading is then clipped and
+   no compensation can be trusted).
+
+Arithmetic is on plain floats: for 6-vectors, each small numpy operation costs about a microsecond,
+more than the arithmetic itself. The artifact's models may use numpy; their outputs are converted
+once with `tolist()`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass
+from typing import Any, NamedTuple, Protocol
+
+from fsd_common.errors import CalibrationError
+
+Vec6 = tuple[float, float, float, float, float, float]
+ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+
+# every flag a TipForce can carry, in the order they are listed
+STALE = "stale"
+MOVING = "moving"
+EXTRAPOLATED = "extrapolated"
+NO_CALIBRATION = "no-calibration"
+OVERLOAD = "overload"
+FLAGS = (STALE, MOVING, EXTRAPOLATED, NO_CALIBRATION, OVERLOAD)
+
+
+class ArtifactLike(Protocol):
+    """What the pipeline needs from a calibration artifact (fsd_common.calibration.artifact.Artifact,
+    or the oracle built from the simulator's true parameters)."""
+
+    id: str
+    tip_offset_m: float
+    has_hand_force: bool
+
+    def tool_weight(self, sensor: str, roll: float, tilt: float) -> tuple[Any, bool]: ...
+
+    def has_tool_weight(self, sensor: str) -> bool: ...
+
+    def hand_force(self, wrist_raw6: Any, drill_minus_tool6: Any, roll: float, tilt: float) -> tuple[Any, bool]: ...
+
+
+@dataclass(frozen=True, slots=True)
+class Limits:
+    """Overload detection on the raw drill reading: per axis, `fraction` of the sensor's range."""
+
+    force_n: float = 18.0
+    torque_nm: float = 0.25
+    fraction: float = 0.95
+
+    @property
+    def force_max(self) -> float:
+        return self.force_n * self.fraction
+
+    @property
+    def torque_max(self) -> float:
+        return self.torque_nm * self.fraction
+
+
+NANO43 = Limits()
+
+
+class TipResult(NamedTuple):
+    """The pipeline's output for one drill sample (the TipForce fields that do not come from the stream)."""
+
+    force: tuple[float, float, float]  # N at the tip, drill sensor frame
+    magnitude: float  # N
+    wrench: Vec6  # compensated drill wrench [N, N·m]
+    tool_weight: Vec6  # removed tool weight (biases included) [N, N·m]
+    hand_force: Vec6  # removed hand-force leakage [N, N·m]
+    calibration: str  # artifact id, "" when none
+    flags: tuple[str, ...]  # subset of FLAGS, in FLAGS order
+
+
+def _floats(v: Any) -> list[float]:
+    return v.tolist() if hasattr(v, "tolist") else [float(x) for x in v]
+
+
+def tip_force(wrench: Sequence[float], d: float) -> tuple[float, float, float]:
+    """Force at a tip at r = (0, 0, d) from the wrench it causes at the sensor (τ = r × F)."""
+    return (wrench[4] / d, -wrench[3] / d, wrench[2])
+
+
+def is_overload(drill: Sequence[float], limits: Limits = NANO43) -> bool:
+    fm, tm = limits.force_max, limits.torque_max
+    return (abs(drill[0]) > fm or abs(drill[1]) > fm or abs(drill[2]) > fm
+            or abs(drill[3]) > tm or abs(drill[4]) > tm or abs(drill[5]) > tm)
+
+
+def compensate(
+    drill: Sequence[float],
+    roll: float,
+    tilt: float,
+    wrist: Sequence[float] | None,
+    artifact: ArtifactLike | None,
+    offset: Sequence[float] = ZERO6,
+    *,
+    stale: bool = False,
+    moving: bool = False,
+    drill_sensor: str = "drill",
+    limits: Limits = NANO43,
+    fallback_tip_offset_m: float = 0.15,
+) -> TipResult:
+    """Tip force of one drill sample.
+
+    drill: raw drill wrench [fx, fy, fz, tx, ty, tz] (N, N·m, drill sensor frame).
+    roll, tilt: robot orientation at the drill stamp (rad, fsd_common.kinematics convention).
+    wrist: raw wrist wrench at the same instant, or None when no wrist sample is within the skew
+        (then no leakage is removed and the output is flagged `stale`).
+    artifact: the loaded calibration, or None (raw wrench minus offset, flagged `no-calibration`,
+        tip offset `fallback_tip_offset_m`).
+    offset: the re-zero offset, subtracted after tool weight and hand force.
+    stale, moving: the pose flags of the sample (from PoseTrack.at).
+    """
+    d0, d1, d2, d3, d4, d5 = drill
+    o0, o1, o2, o3, o4, o5 = offset
+    extrapolated = False
+    if artifact is None:
+        tw = ZERO6
+        hf = ZERO6
+        calibration = ""
+        d = fallback_tip_offset_m
+        w = (d0 - o0, d1 - o1, d2 - o2, d3 - o3, d4 - o4, d5 - o5)
+    else:
+        calibration = artifact.id
+        d = artifact.tip_offset_m
+        tw_raw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
+        t0, t1, t2, t3, t4, t5 = tw = tuple(_floats(tw_raw))
+        extrapolated = bool(ex)
+        d0 -= t0 + o0
+        d1 -= t1 + o1
+        d2 -= t2 + o2
+        d3 -= t3 + o3
+        d4 -= t4 + o4
+        d5 -= t5 + o5
+        if artifact.has_hand_force:
+            if wrist is None:
+                stale = True
+                hf = ZERO6
+            else:
+                hf_raw, ex = artifact.hand_force(wrist, (d0, d1, d2, d3, d4, d5), roll, tilt)
+                h0, h1, h2, h3, h4, h5 = hf = tuple(_floats(hf_raw))
+                extrapolated = extrapolated or bool(ex)
+                d0 -= h0
+                d1 -= h1
+                d2 -= h2
+                d3 -= h3
+                d4 -= h4
+                d5 -= h5
+        else:
+            hf = ZERO6
+        w = (d0, d1, d2, d3, d4, d5)
+    fx, fy, fz = w[4] / d, -w[3] / d, w[2]
+    flags = []
+    if stale:
+        flags.append(STALE)
+    if moving:
+        flags.append(MOVING)
+    if extrapolated:
+        flags.append(EXTRAPOLATED)
+    if artifact is None:
+        flags.append(NO_CALIBRATION)
+    fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
+    r0, r1, r2, r3, r4, r5 = drill
+    if (r0 > fm or -r0 > fm or r1 > fm or -r1 > fm or r2 > fm or -r2 > fm
+            or r3 > tm or -r3 > tm or r4 > tm or -r4 > tm or r5 > tm or -r5 > tm):
+        flags.append(OVERLOAD)
+    return TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), w, tw, hf, calibration, tuple(flags))
+
+
+def check_artifact(artifact: ArtifactLike, drill_sensor: str = "drill") -> None:
+    """Everything the live pipeline will ask of an artifact, asked once before it is swapped in.
+
+    Raises CalibrationError naming what is wrong, so a push is refused before a sample sees it.
+    """
+    aid = getattr(artifact, "id", None)
+    if not isinstance(aid, str) or not aid:
+        raise CalibrationError("artifact has no id")
+    d = getattr(artifact, "tip_offset_m", None)
+    if not isinstance(d, (int, float)) or not math.isfinite(d) or not 0.0 < d < 1.0:
+        raise CalibrationError(f"tip offset {d!r} m is not a plausible distance (0 < d < 1 m)")
+    if not artifact.has_tool_weight(drill_sensor):
+        raise CalibrationError(f"artifact has no tool-weight model for the {drill_sensor!r} sensor")
+    try:
+        _probe(artifact, drill_sensor)
+    except CalibrationError:
+        raise
+    except Exception as exc:  # whatever the model raises, the artifact is refused with it
+        raise CalibrationError(f"artifact fails a probe evaluation: {type(exc).__name__}: {exc}") from None
+
+
+def _probe(artifact: ArtifactLike, drill_sensor: str) -> None:
+    wrist = (0.1, -0.2, 0.3, 0.001, -0.002, 0.003)
+    for roll, tilt in ((0.0, 0.0), (0.3, -0.3), (-0.3, 0.3)):
+        tw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
+        _check6(tw, "tool weight")
+        bool(ex)
+        if artifact.has_hand_force:
+            hf, _ = artifact.hand_force(wrist, ZERO6, roll, tilt)
+            _check6(hf, "hand force")
+    res = compensate((0.0,) * 6, 0.0, 0.0, wrist, artifact, drill_sensor=drill_sensor)
+    if not all(math.isfinite(x) for x in res.wrench):
+        raise CalibrationError("artifact gives a non-finite tip force at the home pose")
+
+
+def _check6(v: Any, what: str) -> None:
+    try:
+        xs = _floats(v)
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"{what} is not a wrench: {exc}") from None
+    if len(xs) != 6 or not all(math.isfinite(x) for x in xs):
+        raise CalibrationError(f"{what} must be 6 finite numbers, got {xs!r}")

@@ -1,0 +1,562 @@
+"""The running compensator: three input streams in, tip force, alarm state and status out.
+
+Threads (zenoh callbacks only enqueue; every zenoh call and every slow step runs on a thread):
+
+- worker: the only thread that touches the pose/wrist histories, the active calibration and the
+  alarm state. It takes drill, wrist and robot payloads, artifact swaps and re-zero requests from
+  ONE queue, in arrival order, so a swap always lands between two drill samples and none is dropped.
+- control: serves compensator/control (push, rezero, reload, status); loading and validating a
+  pushed artifact happens here, never on the worker, so the stream keeps flowing meanwhile.
+- watcher: polls the artifact file (atomic replace = new inode/mtime), loads and validates it here.
+- ticker: tip/alarm at `alarm_rate_hz` (stale when no tip sample came for `alarm_stale_s`) and
+  compensator/status at 1 Hz.
+"""
+
+from __future__ import annotations
+
+import json
+import logging
+import os
+import queue
+import threading
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+import zenoh
+
+from fsd_common.errors import CalibrationError, CodecError
+from fsd_common.messages import (
+    ControlReply,
+    ControlRequest,
+    JointState,
+    TipAlarm,
+    TipForce,
+    TrialEvent,
+    WrenchSample,
+)
+from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
+from fsd_common.zsession import MSGPACK
+from services.compensator.alarm import STALE, ForceAlarm
+from services.compensator.config import Settings
+from services.compensator.messages import CompensatorStatus
+from services.compensator.pipeline import ZERO6, ArtifactLike, Limits, Vec6, check_artifact, compensate
+from services.compensator.tracks import PoseTrack, WristTrack
+
+log = logging.getLogger(__name__)
+
+SERVICE = "compensator"
+
+Loader = Callable[[bytes], ArtifactLike]
+
+# queue item kinds
+_DRILL, _WRIST, _ROBOT, _SWAP, _REZERO = range(5)
+
+
+def default_loader(data: bytes) -> ArtifactLike:
+    """fsd_common.calibration.artifact.load_artifact (validates fully; raises CalibrationError)."""
+    try:
+        from fsd_common.calibration.artifact import load_artifact
+    except ImportError as exc:
+        raise CalibrationError(f"calibration artifacts cannot be read here: {exc}") from None
+    return load_artifact(data)
+
+
+@dataclass(frozen=True)
+class Active:
+    """What the worker computes with; replaced as a whole (never mutated), so a sample sees one."""
+
+    artifact: ArtifactLike | None
+    source: str = ""
+    loaded_at: int = 0
+    offset: Vec6 = ZERO6
+    rezero_stamp: int = 0
+    rezero_pose: tuple[float, float] = (0.0, 0.0)
+
+    @property
+    def id(self) -> str:
+        return self.artifact.id if self.artifact is not None else ""
+
+
+@dataclass
+class _Swap:
+    artifact: ArtifactLike
+    source: str
+    done: threading.Event = field(default_factory=threading.Event)
+
+
+@dataclass
+class _Rezero:
+    samples: int
+    calibration: str
+    done: threading.Event = field(default_factory=threading.Event)
+    cancelled: bool = False
+    sums: list[float] = field(default_factory=lambda: [0.0] * 8)
+    n: int = 0
+    error: str = ""
+    result: dict[str, Any] = field(default_factory=dict)
+
+
+@dataclass
+class Counters:
+    drill: int = 0
+    wrist: int = 0
+    robot: int = 0
+    published: int = 0
+    malformed: int = 0
+    overflow: int = 0
+    errors: int = 0
+    reloads: int = 0
+    refused: int = 0
+    rezeros: int = 0
+    no_calibration: int = 0
+
+    def as_dict(self) -> dict[str, int]:
+        return dict(self.__dict__)
+
+
+class Compensator:
+    def __init__(self, rt: ServiceRuntime, settings: Settings, loader: Loader | None = None) -> None:
+        self.rt = rt
+        self.s = settings
+        self.loader = loader or default_loader
+        self.keys = rt.keys
+        self.counters = Counters()
+        self.active = Active(None)
+        self.limits = Limits(settings.overload_force_n, settings.overload_torque_nm, settings.overload_fraction)
+        self.poses = PoseTrack(settings.stale_after_ns, settings.moving_rad_s, settings.moving_m_s,
+                               settings.roll_joint, settings.tilt_joint)
+        self.wrists = WristTrack(settings.wrist_skew_ns)
+        self.alarm = ForceAlarm(settings.warn_n, settings.limit_n, settings.hysteresis_n)
+        self._q: queue.SimpleQueue[tuple[int, Any]] = queue.SimpleQueue()
+        self._controlq: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
+        self._rezero: _Rezero | None = None
+        self._last_tip_ns = 0
+        self._last_error = ""
+        self.last_refusal = ""
+        self.refused_at = 0
+        self._pub_lock = threading.Lock()
+        self._load_lock = threading.Lock()
+        self._file_sig: tuple[int, int, int] | None = None
+        self.rate = RateMeter()
+        drill_rate = settings_rate(rt, settings.drill_sensor)
+        self.tip_pub = rt.publisher(self.keys.tip, rate_hz=drill_rate)
+        self.alarm_pub = rt.publisher(self.keys.tip_alarm)
+        self.status_pub = rt.publisher(self.keys.status(SERVICE), rate_hz=1.0)
+        self.event_pub = rt.publisher(self.keys.trial_event, rate_hz=1.0)
+        self.sender: Any = None
+        self._threads: list[threading.Thread] = []
+        self._closers: list[Callable[[], None]] = []
+        self._last_error_ns = 0
+
+    # --- lifecycle -------------------------------------------------------------------------------
+
+    def start(self) -> None:
+        self._initial_load()
+        s = self.rt.session
+        q = self._q
+        qmax = self.s.queue_max
+        counters = self.counters
+
+        def enqueue(kind: int) -> Callable[[zenoh.Sample], None]:
+            def cb(sample: zenoh.Sample) -> None:  # quick: copy the bytes and hand them over
+                if q.qsize() > qmax:
+                    counters.overflow += 1
+                    return
+                q.put((kind, sample.payload.to_bytes()))
+
+            return cb
+
+        for key, kind in ((self.keys.measured_cf(self.s.drill_sensor), _DRILL),
+                          (self.keys.measured_cf(self.s.wrist_sensor), _WRIST),
+                          (self.keys.measured_js, _ROBOT)):
+            self._closers.append(s.declare_subscriber(key, enqueue(kind)).undeclare)
+        self._closers.append(s.declare_queryable(self.keys.control(SERVICE), self._controlq.put).undeclare)
+        if self.s.send_tip:
+            from services.compensator.tipsender import TipSender
+
+            self.sender = TipSender(self.s, self.rt.stop)
+            self.sender.start()
+        for target, name in ((self._work, "worker"), (self._serve_control, "control"),
+                             (self._watch, "watcher"), (self._tick, "ticker")):
+            t = threading.Thread(target=target, name=f"compensator-{name}", daemon=True)
+            t.start()
+            self._threads.append(t)
+        self.rt.start_health(self.health)
+
+    def _initial_load(self) -> None:
+        path = self.s.artifact
+        try:
+            st = os.stat(path)
+            data = path.read_bytes()
+        except OSError:
+            log.warning("compensator: no artifact at %s yet: tip force flagged no-calibration", path)
+            return
+        self._file_sig = (st.st_ino, st.st_mtime_ns, st.st_size)
+        try:
+            art = self.load(data)
+        except CalibrationError as exc:
+            self._refused(f"file:{path}", exc)
+            return
+        self.active = Active(art, source=f"file:{path}", loaded_at=time.time_ns())
+        self.counters.reloads += 1
+        log.info("compensator: calibration %s from %s", art.id, path)
+
+    def run_until_stopped(self) -> None:
+        try:
+            self.rt.stop.wait()
+        finally:
+            self.close()
+
+    def close(self) -> None:
+        self.rt.stop.set()
+        for close in reversed(self._closers):
+            try:
+                close()
+            except Exception as exc:  # closing goes on whatever one part says
+                log.debug("close: %s", exc)
+        self._closers.clear()
+        for t in self._threads:
+            t.join(timeout=1.0)
+        if self.sender is not None:
+            self.sender.close()
+
+    # --- the worker ------------------------------------------------------------------------------
+
+    def _work(self) -> None:
+        q = self._q
+        stop = self.rt.stop
+        handlers = {_DRILL: self._on_drill, _WRIST: self._on_wrist, _ROBOT: self._on_robot,
+                    _SWAP: self._on_swap, _REZERO: self._on_rezero}
+        while not stop.is_set():
+            try:
+                kind, item = q.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                handlers[kind](item)
+            except (CodecError, ValueError) as exc:  # malformed input: count it and drop it
+                self.counters.malformed += 1
+                self._error(str(exc))
+            except Exception as exc:  # a service never dies on input
+                self.counters.errors += 1
+                self._error(f"{type(exc).__name__}: {exc}")
+                if self.counters.errors <= 3:
+                    log.exception("compensator: input dropped")
+
+    def _error(self, text: str) -> None:
+        self._last_error = text
+        self._last_error_ns = time.time_ns()
+
+    def _recent_error(self) -> str:
+        return self._last_error if time.time_ns() - self._last_error_ns < 5e9 else ""
+
+    def _on_robot(self, payload: bytes) -> None:
+        js = JointState.decode(payload)
+        self.counters.robot += 1
+        self.poses.add(js.stamp, js.name, js.position, js.velocity)
+
+    def _on_wrist(self, payload: bytes) -> None:
+        w = WrenchSample.decode(payload)
+        self.counters.wrist += 1
+        self.wrists.add(w.stamp, w.force + w.torque)
+
+    def _on_drill(self, payload: bytes) -> None:
+        w = WrenchSample.decode(payload)
+        self.counters.drill += 1
+        stamp = w.stamp
+        pose = self.poses.at(stamp)
+        act = self.active
+        res = compensate(w.force + w.torque, pose.roll, pose.tilt, self.wrists.at(stamp), act.artifact,
+                         act.offset, stale=pose.stale, moving=pose.moving, drill_sensor=self.s.drill_sensor,
+                         limits=self.limits, fallback_tip_offset_m=self.s.fallback_tip_offset_m)
+        now = time.time_ns()
+        msg = TipForce(stamp=stamp, seq=w.seq, force=res.force, magnitude=res.magnitude, wrench=res.wrench,
+                       tool_weight=res.tool_weight, hand_force=res.hand_force, calibration=res.calibration,
+                       flags=res.flags, latency_ns=now - stamp)
+        self.tip_pub.put(msg)
+        self.counters.published += 1
+        if act.artifact is None:
+            self.counters.no_calibration += 1
+        self._last_tip_ns = now
+        before = self.alarm.state
+        if self.alarm.update(res.magnitude, res.flags) != before:
+            self._publish_alarm(now)
+        if self.sender is not None:
+            self.sender.latest = (stamp, res.force)
+        rz = self._rezero
+        if rz is not None:
+            self._accumulate(rz, res.wrench, pose.roll, pose.tilt, res.flags)
+
+    def _on_swap(self, sw: _Swap) -> None:
+        old = self.active
+        self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns())
+        self.counters.reloads += 1
+        rz = self._rezero
+        if rz is not None:
+            rz.error = "the calibration changed during the re-zero"
+            self._finish_rezero(rz)
+        log.info("compensator: calibration %s -> %s (%s)", old.id or "none", sw.artifact.id, sw.source)
+        cleared = "; re-zero offset cleared" if old.rezero_stamp else ""
+        self._event("calibration", f"loaded {sw.artifact.id} from {sw.source} (was {old.id or 'none'}){cleared}")
+        sw.done.set()
+        self.publish_status()
+
+    def _on_rezero(self, rz: _Rezero) -> None:
+        if self._rezero is not None:
+            rz.error = "a re-zero is already running"
+            rz.done.set()
+            return
+        rz.calibration = self.active.id
+        self._rezero = rz
+
+    def _accumulate(self, rz: _Rezero, w: Vec6, roll: float, tilt: float, flags: tuple[str, ...]) -> None:
+        if rz.cancelled:
+            self._rezero = None
+            return
+        bad = [f for f in flags if f in ("stale", "moving", "overload")]
+        if bad:
+            rz.error = f"a sample was flagged {', '.join(bad)}: re-zero needs a still robot and fresh data"
+            self._finish_rezero(rz)
+            return
+        s = rz.sums
+        for i in range(6):
+            s[i] += w[i]
+        s[6] += roll
+        s[7] += tilt
+        rz.n += 1
+        if rz.n < rz.samples:
+            return
+        mean = [x / rz.n for x in s]
+        act = self.active
+        d = act.artifact.tip_offset_m if act.artifact is not None else self.s.fallback_tip_offset_m
+        f = (mean[4] / d, -mean[3] / d, mean[2])
+        mag = (f[0] ** 2 + f[1] ** 2 + f[2] ** 2) ** 0.5
+        if mag > self.s.rezero_max_n:
+            rz.error = (f"tip force {mag:.3f} N before re-zero exceeds rezero_max_n {self.s.rezero_max_n:g} N: "
+                        "is the burr touching something?")
+            self._finish_rezero(rz)
+            return
+        offset = tuple(act.offset[i] + mean[i] for i in range(6))
+        now = time.time_ns()
+        self.active = Active(act.artifact, act.source, act.loaded_at, offset,  # type: ignore[arg-type]
+                             rezero_stamp=now, rezero_pose=(mean[6], mean[7]))
+        self.counters.rezeros += 1
+        rz.result = {"calibration": act.id, "samples": rz.n, "offset": list(offset),
+                     "delta": mean[:6], "roll": mean[6], "tilt": mean[7], "tip_force_before": mag}
+        self._event("rezero", json.dumps(rz.result, separators=(",", ":")))
+        self._finish_rezero(rz)
+        self.publish_status()
+
+    def _finish_rezero(self, rz: _Rezero) -> None:
+        self._rezero = None
+        rz.done.set()
+
+    # --- artifacts -------------------------------------------------------------------------------
+
+    def load(self, data: bytes) -> ArtifactLike:
+        """Load and fully check an artifact (raises CalibrationError); runs off the worker thread."""
+        try:
+            art = self.loader(data)
+        except CalibrationError:
+            raise
+        except Exception as exc:  # a loader bug must refuse the artifact, not kill the caller
+            raise CalibrationError(f"{type(exc).__name__}: {exc}") from None
+        check_artifact(art, self.s.drill_sensor)
+        return art
+
+    def install(self, data: bytes, source: str, timeout_s: float = 5.0) -> ArtifactLike:
+        """Validate, then swap in between two samples; refuse with CalibrationError (old one stays)."""
+        with self._load_lock:
+            try:
+                art = self.load(data)
+            except CalibrationError as exc:
+                self._refused(source, exc)
+                self.publish_status()
+                raise
+            if art.id == self.active.id:
+                return art
+            sw = _Swap(art, source)
+            self._q.put((_SWAP, sw))
+            if not sw.done.wait(timeout_s):
+                raise CalibrationError("the worker did not take the new artifact in time")
+            return art
+
+    def _refused(self, source: str, exc: Exception) -> None:
+        self.counters.refused += 1
+        self.last_refusal = f"{source}: {exc}"
+        self.refused_at = time.time_ns()
+        log.warning("compensator: refused artifact from %s: %s", source, exc)
+
+    def _watch(self) -> None:
+        stop = self.rt.stop
+        while not stop.is_set():
+            try:
+                self.check_file()
+            except Exception as exc:  # the watcher keeps watching
+                log.warning("compensator: artifact watch: %s", exc)
+            stop.wait(self.s.watch_period_s)
+
+    def check_file(self) -> bool:
+        """Load the artifact file if it changed since the last look; True when something was swapped in."""
+        path = self.s.artifact
+        try:
+            st = os.stat(path)
+        except FileNotFoundError:
+            self._file_sig = None
+            return False
+        sig = (st.st_ino, st.st_mtime_ns, st.st_size)
+        if sig == self._file_sig:
+            return False
+        try:
+            data = path.read_bytes()
+        except OSError as exc:
+            log.warning("compensator: cannot read %s: %s", path, exc)
+            return False
+        self._file_sig = sig
+        before = self.active.id
+        try:
+            art = self.install(data, f"file:{path}")
+        except CalibrationError:
+            return False
+        return art.id != before
+
+    # --- control ---------------------------------------------------------------------------------
+
+    def _serve_control(self) -> None:
+        stop = self.rt.stop
+        key = self.keys.control(SERVICE)
+        while not stop.is_set():
+            try:
+                query = self._controlq.get(timeout=0.1)
+            except queue.Empty:
+                continue
+            try:
+                payload = query.payload.to_bytes() if query.payload is not None else b""
+                try:
+                    req = ControlRequest.decode(payload)
+                except CodecError as exc:
+                    reply = ControlReply(ok=False, error=f"bad request: {exc}", result={})
+                else:
+                    reply = self.handle(req)
+                query.reply(key, reply.encode(), encoding=MSGPACK)
+            except Exception as exc:  # never let one request stop the control thread
+                log.warning("compensator: control reply failed: %s", exc)
+            finally:
+                query.drop()
+
+    def handle(self, req: ControlRequest) -> ControlReply:
+        try:
+            if req.command == "push":
+                if not req.data:
+                    return ControlReply(ok=False, error="push needs the artifact bytes in data", result={})
+                art = self.install(req.data, "push")
+                return ControlReply(ok=True, error="", result={"calibration": art.id, **self._info(art)})
+            if req.command == "rezero":
+                return self._rezero_request(req.args)
+            if req.command == "reload":
+                self._file_sig = None
+                self.check_file()
+                return ControlReply(ok=True, error="", result={"calibration": self.active.id})
+            if req.command == "status":
+                return ControlReply(ok=True, error="", result=self.status().to_dict())
+        except CalibrationError as exc:
+            return ControlReply(ok=False, error=f"artifact refused: {exc}", result={})
+        return ControlReply(ok=False, error=f"unknown command {req.command!r} (push, rezero, reload, status)",
+                            result={})
+
+    def _rezero_request(self, args: dict[str, Any]) -> ControlReply:
+        n = args.get("samples", self.s.rezero_samples)
+        if type(n) is not int or n < 1:
+            return ControlReply(ok=False, error="samples must be a positive integer", result={})
+        rz = _Rezero(samples=n, calibration="")
+        self._q.put((_REZERO, rz))
+        timeout = float(args.get("timeout_s", self.s.rezero_timeout_s))
+        if not rz.done.wait(timeout):
+            rz.cancelled = True
+            return ControlReply(ok=False, error=f"only {rz.n} of {n} drill samples arrived in {timeout:g} s",
+                                result={})
+        if rz.error:
+            return ControlReply(ok=False, error=rz.error, result={})
+        return ControlReply(ok=True, error="", result=rz.result)
+
+    # --- periodic output -------------------------------------------------------------------------
+
+    def _tick(self) -> None:
+        stop = self.rt.stop
+        period = 1.0 / self.s.alarm_rate_hz
+        next_alarm = time.monotonic()
+        next_status = next_alarm
+        while not stop.is_set():
+            now = time.monotonic()
+            if now >= next_alarm:
+                self._publish_alarm(time.time_ns())
+                next_alarm += period
+                if next_alarm < now:  # fell behind (a stall): do not burst to catch up
+                    next_alarm = now + period
+            if now >= next_status:
+                self.publish_status()
+                next_status = now + 1.0
+            stop.wait(max(0.0, next_alarm - time.monotonic()))
+
+    def alarm_state(self, now_ns: int) -> str:
+        if self._last_tip_ns == 0 or now_ns - self._last_tip_ns > self.s.alarm_stale_ns:
+            return STALE
+        return self.alarm.state
+
+    def _publish_alarm(self, now_ns: int) -> None:
+        a = self.alarm
+        msg = TipAlarm(stamp=now_ns, state=self.alarm_state(now_ns), magnitude=a.magnitude,
+                       warn_level=a.warn_n, limit_level=a.limit_n, flags=a.flags)
+        with self._pub_lock:
+            self.alarm_pub.put(msg)
+
+    def _event(self, event: str, text: str) -> None:
+        with self._pub_lock:
+            self.event_pub.put(TrialEvent(stamp=time.time_ns(), session=self.keys.session, trial="", label="",
+                                          event=event, text=text))
+
+    def _info(self, art: ArtifactLike | None) -> dict[str, str]:
+        if art is None:
+            return {}
+        try:
+            info = art.info()  # type: ignore[attr-defined]
+        except Exception:
+            return {}
+        return {str(k): v if isinstance(v, str) else json.dumps(v, default=str) for k, v in dict(info).items()}
+
+    def status(self) -> CompensatorStatus:
+        act = self.active
+        state = "no-calibration" if act.artifact is None else ("degraded" if self._recent_error() else "ok")
+        return CompensatorStatus(
+            stamp=time.time_ns(), name=self.rt.name, state=state, calibration=act.id, source=act.source,
+            loaded_at=act.loaded_at, artifact_path=str(self.s.artifact), info=self._info(act.artifact),
+            offset=act.offset, rezero_stamp=act.rezero_stamp, rezero_pose=act.rezero_pose,
+            last_refusal=self.last_refusal, refused_at=self.refused_at, send_tip=self.s.send_tip,
+            counters=self.counters.as_dict(),
+        )
+
+    def publish_status(self) -> None:
+        msg = self.status()
+        with self._pub_lock:
+            self.status_pub.put(msg)
+
+    def health(self) -> HealthSnapshot:
+        c = self.counters
+        rate = self.rate.update(c.published)
+        silent = self._last_tip_ns == 0 or time.time_ns() - self._last_tip_ns > 1e9
+        state = "degraded" if self.active.artifact is None or silent else "ok"
+        err = self._recent_error() or ("no calibration loaded" if self.active.artifact is None else "")
+        if silent and not err:
+            err = "no drill samples"
+        counters = c.as_dict() | {"pose_out_of_order": self.poses.out_of_order,
+                                  "wrist_out_of_order": self.wrists.out_of_order}
+        if self.sender is not None:
+            counters |= self.sender.counters()
+        return HealthSnapshot(state=state, rate_hz=rate, counters=counters, last_error=err)
+
+
+def settings_rate(rt: ServiceRuntime, sensor: str) -> float:
+    sc = rt.cfg.sensors.get(sensor)
+    return sc.rate_hz if sc is not None else 1000.0

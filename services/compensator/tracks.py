@@ -1,0 +1,154 @@
+"""Short histories of the robot pose and the wrist wrench, looked up at a drill sample's stamp.
+
+Both are appended in stamp order by the compensator's worker thread (one writer, no locks) and
+trimmed to a few seconds. Lookups are a bisect plus a little float arithmetic.
+"""
+
+from __future__ import annotations
+
+from bisect import bisect_right
+from collections.abc import Sequence
+from typing import NamedTuple
+
+LINEAR_JOINTS = ("x", "y", "z")
+
+
+class Pose(NamedTuple):
+    roll: float
+    tilt: float
+    stale: bool
+    moving: bool
+
+
+NO_POSE = Pose(0.0, 0.0, True, False)
+
+
+class PoseTrack:
+    """Roll/tilt from robot/measured_js, interpolated at a stamp.
+
+    `stale`: no state yet, the newest state is older than `stale_after_ns` at the stamp, or the two
+    states around the stamp are farther apart than that (a hole: interpolating would be a guess).
+    `moving`: a joint velocity of either state around the stamp exceeds its threshold (measured
+    velocities when the message has them, else finite differences of positions).
+    """
+
+    def __init__(self, stale_after_ns: int, moving_rad_s: float, moving_m_s: float,
+                 roll_joint: str = "roll", tilt_joint: str = "tilt", keep: int = 4000) -> None:
+        self.stale_after_ns = stale_after_ns
+        self.moving_rad_s = moving_rad_s
+        self.moving_m_s = moving_m_s
+        self.roll_joint = roll_joint
+        self.tilt_joint = tilt_joint
+        self.keep = keep
+        self._stamps: list[int] = []
+        self._roll: list[float] = []
+        self._tilt: list[float] = []
+        self._moving: list[bool] = []
+        self._index: dict[tuple[str, ...], tuple[int, int, tuple[int, ...]]] = {}
+        self._last_pos: tuple[float, ...] = ()
+        self.out_of_order = 0
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    @property
+    def newest_ns(self) -> int:
+        return self._stamps[-1] if self._stamps else 0
+
+    def add(self, stamp: int, names: Sequence[str], position: Sequence[float], velocity: Sequence[float]) -> None:
+        """Append one joint state; raises ValueError when it lacks roll or tilt (caller counts it)."""
+        key = tuple(names)
+        idx = self._index.get(key)
+        if idx is None:
+            if self.roll_joint not in key or self.tilt_joint not in key:
+                raise ValueError(f"joint state without {self.roll_joint!r}/{self.tilt_joint!r}: {list(key)}")
+            lin = tuple(key.index(n) for n in LINEAR_JOINTS if n in key)
+            idx = (key.index(self.roll_joint), key.index(self.tilt_joint), lin)
+            self._index[key] = idx
+        ir, it, lin = idx
+        if len(position) != len(key):
+            raise ValueError("joint state: name and position lengths differ")
+        if self._stamps and stamp <= self._stamps[-1]:
+            self.out_of_order += 1
+            return
+        roll, tilt = float(position[ir]), float(position[it])
+        if len(velocity) == len(key):
+            vr, vt = abs(velocity[ir]), abs(velocity[it])
+            vl = max((abs(velocity[i]) for i in lin), default=0.0)
+        elif self._stamps and len(self._last_pos) == len(key):
+            dt = (stamp - self._stamps[-1]) * 1e-9
+            p = self._last_pos
+            vr, vt = abs(roll - self._roll[-1]) / dt, abs(tilt - self._tilt[-1]) / dt
+            vl = max((abs(position[i] - p[i]) / dt for i in lin), default=0.0)
+        else:
+            vr = vt = vl = 0.0
+        self._last_pos = tuple(float(x) for x in position)
+        self._stamps.append(stamp)
+        self._roll.append(roll)
+        self._tilt.append(tilt)
+        self._moving.append(max(vr, vt) > self.moving_rad_s or vl > self.moving_m_s)
+        if len(self._stamps) > 2 * self.keep:
+            for lst in (self._stamps, self._roll, self._tilt, self._moving):
+                del lst[: self.keep]
+
+    def at(self, stamp: int) -> Pose:
+        s = self._stamps
+        n = len(s)
+        if n == 0:
+            return NO_POSE
+        i = bisect_right(s, stamp)
+        if i >= n:  # newer than every state: hold the newest, stale once it is too old
+            return Pose(self._roll[-1], self._tilt[-1], stamp - s[-1] > self.stale_after_ns, self._moving[-1])
+        if i == 0:  # older than every state kept
+            return Pose(self._roll[0], self._tilt[0], s[0] - stamp > self.stale_after_ns, self._moving[0])
+        t0, t1 = s[i - 1], s[i]
+        a = (stamp - t0) / (t1 - t0)
+        r0, r1 = self._roll[i - 1], self._roll[i]
+        k0, k1 = self._tilt[i - 1], self._tilt[i]
+        return Pose(r0 + a * (r1 - r0), k0 + a * (k1 - k0), t1 - t0 > self.stale_after_ns,
+                    self._moving[i - 1] or self._moving[i])
+
+
+class WristTrack:
+    """Wrist wrenches by stamp: the value at a drill stamp from the nearest samples within `skew_ns`
+    (linear interpolation when samples on both sides are within it, else the nearest one, else None)."""
+
+    def __init__(self, skew_ns: int, keep: int = 8000) -> None:
+        self.skew_ns = skew_ns
+        self.keep = keep
+        self._stamps: list[int] = []
+        self._w: list[tuple[float, ...]] = []
+        self.out_of_order = 0
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    def add(self, stamp: int, wrench: tuple[float, ...]) -> None:
+        if self._stamps and stamp <= self._stamps[-1]:
+            self.out_of_order += 1
+            return
+        self._stamps.append(stamp)
+        self._w.append(wrench)
+        if len(self._stamps) > 2 * self.keep:
+            del self._stamps[: self.keep]
+            del self._w[: self.keep]
+
+    def at(self, stamp: int) -> tuple[float, ...] | None:
+        s = self._stamps
+        n = len(s)
+        if n == 0:
+            return None
+        i = bisect_right(s, stamp)
+        skew = self.skew_ns
+        before = i > 0 and stamp - s[i - 1] <= skew
+        after = i < n and s[i] - stamp <= skew
+        if before and after:
+            t0, t1 = s[i - 1], s[i]
+            a = (stamp - t0) / (t1 - t0)
+            w0, w1 = self._w[i - 1], self._w[i]
+            return tuple(x0 + a * (x1 - x0) for x0, x1 in zip(w0, w1, strict=True))
+        if before:
+            return self._w[i - 1]
+        if after:
+            return self._w[i]
+        return None
