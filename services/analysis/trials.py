@@ -1,0 +1,313 @@
+"""One trial file in, one `TrialResult` out: the streams on one timeline, contact events, metrics.
+
+Steps for a trial with a drill (egg-point, egg-path, phantom):
+
+1. Tip force: the recorded `/tip/measured_cf` stream, or, with an artifact, recomputed from the raw
+   drill, wrist and robot streams through the compensator's own per-sample function
+   (`services.compensator.pipeline.compensate`), so an old trial can be re-scored with a new
+   calibration. Recomputation uses the whole robot track around each sample (not only the past, as
+   live) and no re-zero offset.
+2. Clock offsets: the trial's `/recorder/clock` samples give each service's clock offset to the
+   recorder (minimum-RTT exchange); the tip stamps (the drill sample's stamp, drill bridge clock)
+   and the phantom stamps (phantom bridge clock) are moved onto the recorder's clock.
+3. Contact events and zeroing in the phantom stream (`segment.py`).
+4. Residual lag by cross-correlation of the tip magnitude with the zeroed phantom magnitude
+   (`timeline.estimate_lag`); the tip is shifted by it before comparing (reported as `lag_s`).
+5. Over the tip samples inside contact events: RMSE and max error of the magnitudes, or of the
+   components when the artifact carries a phantom->drill registration; mean force, top-100 mean and
+   the distribution of the zeroed phantom force (the same sensor as in freehand trials, which is
+   what the robot-vs-freehand comparison needs).
+
+Freehand trials (bare drill, phantom sensor only) give steps 2, 3 and 5's phantom statistics.
+Simulated trials also carry `/sim/truth`; the tip force is then also scored against the
+simulator's true tip force (`rmse_truth`).
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fsd_common.trialfile import Trial, read_trial
+from services.analysis.metrics import distribution, max_error, mean_force, rmse, top_n_mean
+from services.analysis.registration import apply_registration
+from services.analysis.report import ToolWeightResidual
+from services.analysis.results import TrialResult, TrialSeries
+from services.analysis.segment import Segmentation, SegmentParams, segment_contacts
+from services.analysis.timeline import (
+    ClockOffset,
+    ClockSample,
+    best_offset,
+    estimate_lag,
+    in_intervals,
+    interp_rows,
+    median_period,
+)
+
+DRILL = "/drill/measured_cf"
+WRIST = "/wrist/measured_cf"
+PHANTOM = "/phantom/measured_cf"
+ROBOT = "/robot/measured_js"
+TIP = "/tip/measured_cf"
+TRUTH = "/sim/truth"
+CLOCK = "/recorder/clock"
+
+
+class AnalysisError(Exception):
+    """A trial that cannot be analysed (says why)."""
+
+
+@dataclass(frozen=True)
+class AnalysisOptions:
+    segment: SegmentParams = field(default_factory=SegmentParams)
+    max_lag_s: float = 0.25
+    correct_lag: bool = True
+    top_n: int = 100
+
+
+@dataclass
+class TipStream:
+    stamp: np.ndarray       # int64 ns, drill clock
+    force: np.ndarray       # (n, 3) N
+    wrench: np.ndarray      # (n, 6) compensated drill wrench
+    seq: np.ndarray         # drill seq
+    source: str             # recorded | recomputed
+    calibration: str
+
+
+def registration_of(artifact: Any) -> tuple[np.ndarray | None, int]:
+    """(M, sign) of an artifact's registration: truth_in_drill = sign * R @ phantom (see registration.py)."""
+    if artifact is None or getattr(artifact, "registration", None) is None:
+        return None, 1
+    sign = int((getattr(artifact, "reports", {}) or {}).get("registration", {}).get("sign", 1))
+    return sign * np.asarray(artifact.registration, float), sign
+
+
+def trial_label(trial: Trial) -> str:
+    return trial.label or trial.path.name.split(".")[0].rsplit("-", 1)[0]
+
+
+def trial_name(trial: Trial) -> str:
+    return trial.trial_id or trial.path.name.split(".")[0]
+
+
+# --- streams ------------------------------------------------------------------------------------
+
+
+def clock_offsets(trial: Trial) -> dict[str, ClockOffset]:
+    """Per `service/name`, the minimum-RTT offset (remote minus recorder) over the trial's samples."""
+    if CLOCK not in trial.topics:
+        return {}
+    a = trial.arrays(CLOCK)
+    groups: dict[str, list[ClockSample]] = {}
+    for i in range(a["t0"].size):
+        key = f"{a['service'][i]}/{a['name'][i]}"
+        groups.setdefault(key, []).append(ClockSample(int(a["t0"][i]), int(a["t1"][i]), int(a["t2"][i]),
+                                                      int(a["t3"][i])))
+    out = {}
+    for key, ss in groups.items():
+        off = best_offset(ss)
+        if off is not None:
+            out[key] = off
+    return out
+
+
+def _offset_ns(offsets: dict[str, ClockOffset], key: str) -> int:
+    off = offsets.get(key)
+    return 0 if off is None else int(round(off.offset_ns))
+
+
+def _wrenches(a: dict[str, np.ndarray]) -> np.ndarray:
+    return np.column_stack([a["force"], a["torque"]]) if a["force"].size else np.zeros((0, 6))
+
+
+def recorded_tip(trial: Trial) -> TipStream | None:
+    if TIP not in trial.topics or not trial.counts.get(TIP):
+        return None
+    a = trial.arrays(TIP)
+    cal = sorted({str(c) for c in a["calibration"]})
+    order = np.argsort(a["stamp"], kind="stable")
+    return TipStream(a["stamp"][order], a["force"][order], a["wrench"][order], a["seq"][order], "recorded",
+                     ",".join(c for c in cal if c))
+
+
+def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
+    """The tip stream recomputed from the raw drill, wrist and robot streams with `artifact`."""
+    from fsd_common.config import validate
+    from services.compensator.config import SECTION
+    from services.compensator.pipeline import Limits, compensate
+    from services.compensator.tracks import PoseTrack, WristTrack
+
+    for topic in (DRILL, ROBOT):
+        if not trial.counts.get(topic):
+            raise AnalysisError(f"{trial.path.name}: no {topic} messages to recompute the tip force from")
+    s = validate(SECTION, {}, "<defaults>", "compensator")
+    d = trial.arrays(DRILL)
+    r = trial.arrays(ROBOT)
+    poses = PoseTrack(int(s["stale_after_s"] * 1e9), s["moving_rad_s"], s["moving_m_s"],
+                      keep=int(r["stamp"].size) + 1)
+    order = np.argsort(r["stamp"], kind="stable")
+    for i in order:
+        poses.add(int(r["stamp"][i]), list(r["name"][i]), list(r["position"][i]), list(r["velocity"][i]))
+    wrists = WristTrack(int(s["wrist_skew_s"] * 1e9), keep=int(trial.counts.get(WRIST, 0)) + 1)
+    if trial.counts.get(WRIST):
+        w = trial.arrays(WRIST)
+        ww = _wrenches(w)
+        for i in np.argsort(w["stamp"], kind="stable"):
+            wrists.add(int(w["stamp"][i]), tuple(float(x) for x in ww[i]))
+    limits = Limits(s["overload_force_n"], s["overload_torque_nm"], s["overload_fraction"])
+    dw = _wrenches(d)
+    order = np.argsort(d["stamp"], kind="stable")
+    n = order.size
+    force = np.zeros((n, 3))
+    wrench = np.zeros((n, 6))
+    for j, i in enumerate(order):
+        stamp = int(d["stamp"][i])
+        pose = poses.at(stamp)
+        res = compensate(dw[i], pose.roll, pose.tilt, wrists.at(stamp), artifact, stale=pose.stale,
+                         moving=pose.moving, limits=limits)
+        force[j] = res.force
+        wrench[j] = res.wrench
+    return TipStream(d["stamp"][order], force, wrench, d["seq"][order], "recomputed", getattr(artifact, "id", ""))
+
+
+def _truth_at_tip(trial: Trial, tip: TipStream) -> np.ndarray | None:
+    """The simulator's true tip force (drill frame) for each tip sample, joined by drill seq -> rdt_seq."""
+    if TRUTH not in trial.topics or not trial.counts.get(TRUTH) or not trial.counts.get(DRILL):
+        return None
+    d = trial.arrays(DRILL)
+    tr = trial.arrays(TRUTH)
+    rdt_of_seq = dict(zip(d["seq"].tolist(), d["rdt_seq"].tolist(), strict=True))
+    truth_of_rdt = {int(k): i for i, k in enumerate(tr["rdt_seq"].tolist())}
+    out = np.full((tip.seq.size, 3), np.nan)
+    for j, s in enumerate(tip.seq.tolist()):
+        i = truth_of_rdt.get(rdt_of_seq.get(int(s), -1))
+        if i is not None:
+            out[j] = tr["tip_force"][i]
+    return out if np.isfinite(out).any() else None
+
+
+# --- one trial ------------------------------------------------------------------------------------
+
+
+def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOptions | None = None,
+                  trial: Trial | None = None) -> TrialResult:
+    """Analyse one contact trial (egg-point, egg-path, phantom, freehand, or any label with a phantom)."""
+    opt = options or AnalysisOptions()
+    trial = trial or read_trial(path)
+    name, label = trial_name(trial), trial_label(trial)
+    notes: list[str] = []
+    if not trial.complete:
+        notes.append(f"incomplete file (read up to its last complete chunk: {trial.error})")
+    if not trial.counts.get(PHANTOM):
+        raise AnalysisError(f"{trial.path.name}: no {PHANTOM} messages (the ground truth)")
+    offsets = clock_offsets(trial)
+    pa = trial.arrays(PHANTOM)
+    order = np.argsort(pa["stamp"], kind="stable")
+    p_stamp = pa["stamp"][order] - _offset_ns(offsets, "netft-bridge/phantom")
+    phantom = _wrenches(pa)[order]
+    t0 = int(trial.metadata.get("trial", {}).get("start_ns", 0) or 0) or int(p_stamp[0])
+    t_p = (p_stamp - t0) * 1e-9
+    seg = segment_contacts(t_p, phantom, opt.segment)
+    rate = 1.0 / median_period(t_p) if t_p.size > 1 else 100.0
+    contact_mag = np.linalg.norm(seg.zeroed[seg.contact, :3], axis=1)
+    top, k = top_n_mean(contact_mag, opt.top_n, rate)
+    res = TrialResult(
+        trial=name, label=label, path=str(trial.path), rmse=None, max_error=None,
+        mean_force=mean_force(contact_mag) if contact_mag.size else None,
+        top100_mean=top if k else None, top100_samples=k, top100_rate_hz=round(rate, 3),
+        lag_s=None, events=len(seg.events), comparison="none", source="none", calibration="",
+        contact_samples=int(contact_mag.size), event_list=[e.to_dict() for e in seg.events],
+        distribution=distribution(contact_mag), notes=notes,
+        clock_offsets={k2: v.offset_ns for k2, v in offsets.items()},
+    )
+    truth_mag_p = np.linalg.norm(seg.zeroed[:, :3], axis=1)
+    tip = recompute_tip(trial, artifact) if artifact is not None else recorded_tip(trial)
+    if tip is None:
+        if trial.counts.get(DRILL):
+            notes.append("no tip stream recorded and no --calibration to recompute it: phantom statistics only")
+        res.series = TrialSeries(t_p, truth_mag_p, None, seg.intervals, contact_mag)
+        return res
+    _score(res, trial, tip, seg, t_p, t0, offsets, artifact, opt)
+    return res
+
+
+def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_p: np.ndarray, t0: int,
+           offsets: dict[str, ClockOffset], artifact: Any, opt: AnalysisOptions) -> None:
+    res.source, res.calibration = tip.source, tip.calibration
+    if not tip.calibration:
+        res.notes.append("tip stream computed without a calibration (no-calibration)")
+    t_tip = (tip.stamp - _offset_ns(offsets, "netft-bridge/drill") - t0) * 1e-9
+    tip_mag = np.linalg.norm(tip.force, axis=1)
+    truth_mag_p = np.linalg.norm(seg.zeroed[:, :3], axis=1)
+    lag = estimate_lag(t_p, truth_mag_p, t_tip, tip_mag, max_lag_s=opt.max_lag_s)
+    res.lag_s, res.lag_correlation = lag.lag_s, lag.correlation
+    shift = lag.lag_s if (opt.correct_lag and math.isfinite(lag.correlation)) else 0.0
+    t_al = t_tip - shift
+    inside = (t_al >= t_p[0]) & (t_al <= t_p[-1])
+    mask = in_intervals(t_al, seg.intervals) & inside
+    truth_xyz = interp_rows(t_al, t_p, seg.zeroed[:, :3])
+    m, _sign = registration_of(artifact)
+    if m is not None:
+        res.comparison = "components"
+        truth_cmp = apply_registration(m, truth_xyz)
+        res.rmse = rmse(tip.force[mask], truth_cmp[mask]) if mask.any() else None
+        res.max_error = max_error(tip.force[mask], truth_cmp[mask]) if mask.any() else None
+    else:
+        res.comparison = "magnitude"
+        truth_m = np.linalg.norm(truth_xyz, axis=1)
+        res.rmse = rmse(tip_mag[mask], truth_m[mask]) if mask.any() else None
+        res.max_error = max_error(tip_mag[mask], truth_m[mask]) if mask.any() else None
+    if not mask.any():
+        res.notes.append("no tip samples inside the contact events")
+    truth_sim = _truth_at_tip(trial, tip)
+    if truth_sim is not None:
+        ok = mask & np.all(np.isfinite(truth_sim), axis=1)
+        if ok.any():
+            res.rmse_truth = rmse(tip.force[ok], truth_sim[ok])
+    res.pairs = (truth_xyz[mask], tip.force[mask])
+    res.series = TrialSeries(t_al, np.linalg.norm(truth_xyz, axis=1), tip_mag, seg.intervals,
+                             np.linalg.norm(seg.zeroed[seg.contact, :3], axis=1))
+
+
+# --- calibration trials ---------------------------------------------------------------------------
+
+
+def tool_weight_residual(path: Path | str, *, artifact: Any = None, trial: Trial | None = None) -> ToolWeightResidual:
+    """The compensated drill wrench of a no-contact tool-weight sweep vs orientation (should be 0)."""
+    trial = trial or read_trial(path)
+    tip = recompute_tip(trial, artifact) if artifact is not None else recorded_tip(trial)
+    if tip is None:
+        raise AnalysisError(f"{trial.path.name}: no tip stream and no --calibration: no tool-weight residual")
+    if not trial.counts.get(ROBOT):
+        raise AnalysisError(f"{trial.path.name}: no {ROBOT} messages: orientation unknown")
+    r = trial.arrays(ROBOT)
+    names = list(r["name"][0])
+    order = np.argsort(r["stamp"], kind="stable")
+    rs = r["stamp"][order].astype(float)
+    pos = np.asarray([list(p) for p in r["position"][order]], float)
+    roll = np.interp(tip.stamp.astype(float), rs, pos[:, names.index("roll")])
+    tilt = np.interp(tip.stamp.astype(float), rs, pos[:, names.index("tilt")])
+    return ToolWeightResidual(trial_name(trial), roll, tilt, np.linalg.norm(tip.wrench[:, :3], axis=1),
+                              np.linalg.norm(tip.wrench[:, 3:], axis=1))
+
+
+def contact_pairs(paths: Sequence[Path | str], *, artifact: Any = None,
+                  options: AnalysisOptions | None = None) -> tuple[np.ndarray, np.ndarray, list[str]]:
+    """Paired (zeroed phantom force, tip force), N, over the contact samples of trials (registration)."""
+    ps, qs, used = [], [], []
+    for path in paths:
+        res = analyze_trial(path, artifact=artifact, options=options)
+        if res.pairs is None or not res.pairs[0].shape[0]:
+            continue
+        ps.append(res.pairs[0])
+        qs.append(res.pairs[1])
+        used.append(res.trial)
+    if not ps:
+        return np.zeros((0, 3)), np.zeros((0, 3)), used
+    return np.concatenate(ps), np.concatenate(qs), used
