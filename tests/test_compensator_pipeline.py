@@ -1,0 +1,263 @@
+"""The per-sample pipeline, the pose/wrist histories and the alarm, against closed forms.
+
+Artifacts here are real `.fsdcal` artifacts built from given rigid-body parameters
+(services/compensator/oracle.py: physics_artifact), so the expected values are plain mechanics.
+"""
+
+from __future__ import annotations
+
+import math
+
+import numpy as np
+import pytest
+
+from fsd_common.errors import CalibrationError
+from fsd_common.kinematics import gravity_in_frame
+from services.compensator.alarm import LIMIT, OK, STALE, WARN, ForceAlarm
+from services.compensator.oracle import LinearHand, Ranges, RigidTool, physics_artifact
+from services.compensator.pipeline import NANO43, ZERO6, Limits, check_artifact, compensate, tip_force
+from services.compensator.tracks import PoseTrack, WristTrack
+
+D = 0.12  # tip offset, m
+MASS, COM = 0.3, (0.002, -0.001, 0.05)
+BIAS = (0.05, -0.02, 0.1, 0.001, -0.002, 0.0005)
+WRIST_MASS, WRIST_COM, WRIST_BIAS = 0.6, (0.0, 0.0, 0.03), (0.5, 0.3, -0.2, 0.01, 0.02, 0.0)
+W_LEAK = np.diag([0.02, 0.03, 0.05, 0.01, 0.01, 0.0]) + 0.002
+
+
+def expected_tool(mass: float, com: tuple[float, ...], bias: tuple[float, ...], roll: float,
+                  tilt: float) -> np.ndarray:
+    """Rigid body in closed form: F = m g_sensor, τ = c × F, plus the biases."""
+    f = mass * gravity_in_frame(roll, tilt)
+    return np.concatenate([f, np.cross(com, f)]) + np.asarray(bias)
+
+
+def tip_wrench(f: tuple[float, float, float], d: float = D) -> np.ndarray:
+    """What a force f at the tip r = (0, 0, d) makes the drill sensor read: [f, r × f]."""
+    return np.concatenate([f, np.cross((0.0, 0.0, d), f)])
+
+
+@pytest.fixture(scope="module")
+def art():
+    return physics_artifact(RigidTool.of(MASS, COM, BIAS), tip_offset_m=D,
+                            wrist=RigidTool.of(WRIST_MASS, WRIST_COM, WRIST_BIAS),
+                            hand=LinearHand(W=W_LEAK, lo=(-20,) * 3 + (-2,) * 3, hi=(20,) * 3 + (2,) * 3,
+                                            fallback_W=W_LEAK * 0.5),
+                            ranges=Ranges((-0.5, -0.5), (0.5, 0.5), (-0.5, -0.5), (0.5, 0.5)))
+
+
+@pytest.fixture(scope="module")
+def tool_only():
+    return physics_artifact(RigidTool.of(MASS, COM, BIAS), tip_offset_m=D)
+
+
+def test_tip_force_follows_the_cross_product_not_the_papers_axis_order():
+    f = (0.2, -0.1, 0.5)
+    w = tip_wrench(f)
+    assert w[3] == pytest.approx(-D * f[1]) and w[4] == pytest.approx(D * f[0])
+    assert tip_force(w, D) == pytest.approx(f)
+    # the paper's [τx/d, τy/d, fz] gives (-Fy, Fx, Fz): other axes, same magnitude
+    paper = (w[3] / D, w[4] / D, w[2])
+    assert paper == pytest.approx((-f[1], f[0], f[2]))
+    assert math.dist(paper, (0, 0, 0)) == pytest.approx(math.dist(f, (0, 0, 0)))
+
+
+def test_tool_weight_removed_at_every_pose(tool_only):
+    f = (0.05, 0.12, -0.3)
+    for roll, tilt in ((0.0, 0.0), (0.3, -0.2), (-0.45, 0.4)):
+        tw = expected_tool(MASS, COM, BIAS, roll, tilt)
+        res = compensate(tuple(tw + tip_wrench(f)), roll, tilt, None, tool_only)
+        assert res.tool_weight == pytest.approx(tuple(tw), abs=1e-12)
+        assert res.force == pytest.approx(f, abs=1e-9)
+        assert res.magnitude == pytest.approx(math.dist(f, (0, 0, 0)))
+        assert res.wrench == pytest.approx(tuple(tip_wrench(f)), abs=1e-12)
+        assert res.hand_force == ZERO6
+        assert res.calibration == tool_only.id
+        assert res.flags == ()
+
+
+def test_hand_leakage_removed_from_the_wrist_change(art):
+    roll, tilt = 0.2, -0.1
+    hand = np.array([3.0, -2.0, 5.0, 0.2, -0.1, 0.05])  # the surgeon's wrench on the sleeve
+    wrist = expected_tool(WRIST_MASS, WRIST_COM, WRIST_BIAS, roll, tilt) + hand
+    leak = W_LEAK @ hand
+    f = (-0.08, 0.03, 0.25)
+    drill = expected_tool(MASS, COM, BIAS, roll, tilt) + leak + tip_wrench(f)
+    res = compensate(tuple(drill), roll, tilt, tuple(wrist), art)
+    assert res.hand_force == pytest.approx(tuple(leak), abs=1e-12)
+    assert res.force == pytest.approx(f, abs=1e-9)
+    assert res.flags == ()
+
+
+def test_extrapolated_pose_and_hand_domain(art):
+    # pose outside the calibrated range: the physics model still holds, the sample is flagged
+    roll, tilt = 0.7, 0.0
+    drill = expected_tool(MASS, COM, BIAS, roll, tilt)
+    wrist = expected_tool(WRIST_MASS, WRIST_COM, WRIST_BIAS, roll, tilt)
+    res = compensate(tuple(drill), roll, tilt, tuple(wrist), art)
+    assert "extrapolated" in res.flags
+    assert res.force == pytest.approx((0, 0, 0), abs=1e-9)
+    # a hand force beyond the training domain: the linear fallback (here half the map) is used
+    roll, tilt = 0.1, 0.1
+    hand = np.array([30.0, 0, 0, 0, 0, 0])
+    wrist = expected_tool(WRIST_MASS, WRIST_COM, WRIST_BIAS, roll, tilt) + hand
+    drill = expected_tool(MASS, COM, BIAS, roll, tilt)
+    res = compensate(tuple(drill), roll, tilt, tuple(wrist), art)
+    assert res.flags == ("extrapolated",)
+    assert res.hand_force == pytest.approx(tuple(0.5 * W_LEAK @ hand), abs=1e-12)
+
+
+def test_overload_near_the_sensor_range(tool_only):
+    limits = Limits(18.0, 0.25, 0.95)
+    base = [0.0] * 6
+    for axis, value, expect in ((2, 17.0, False), (2, 17.2, True), (0, -17.2, True), (4, 0.23, False),
+                                (4, 0.24, True), (5, -0.24, True)):
+        w = list(base)
+        w[axis] = value
+        res = compensate(tuple(w), 0.0, 0.0, None, tool_only, limits=limits)
+        assert ("overload" in res.flags) is expect, (axis, value)
+    assert NANO43.force_n == 18.0 and NANO43.torque_nm == 0.25
+
+
+def test_no_calibration_passes_the_raw_wrench_minus_offset():
+    drill = (0.1, 0.2, 0.3, 0.012, -0.024, 0.0)
+    off = (0.1, 0.0, 0.0, 0.0, 0.0, 0.0)
+    res = compensate(drill, 0.0, 0.0, None, None, off, fallback_tip_offset_m=0.12)
+    assert res.flags == ("no-calibration",)
+    assert res.calibration == ""
+    assert res.wrench == pytest.approx((0.0, 0.2, 0.3, 0.012, -0.024, 0.0))
+    assert res.force == pytest.approx((-0.2, -0.1, 0.3))
+
+
+def test_missing_wrist_sample_flags_stale_and_pose_flags_pass_through(art):
+    drill = tuple(expected_tool(MASS, COM, BIAS, 0.0, 0.0))
+    res = compensate(drill, 0.0, 0.0, None, art)
+    assert res.flags == ("stale",) and res.hand_force == ZERO6
+    res = compensate(drill, 0.0, 0.0, None, art, moving=True, stale=False)
+    assert res.flags == ("stale", "moving")
+
+
+def test_offset_is_removed_after_the_models(tool_only):
+    roll, tilt = -0.2, 0.3
+    drift = np.array([0.04, -0.03, 0.02, 0.002, 0.001, -0.001])
+    tw = expected_tool(MASS, COM, BIAS, roll, tilt)
+    res = compensate(tuple(tw + drift), roll, tilt, None, tool_only, tuple(drift))
+    assert res.wrench == pytest.approx(ZERO6, abs=1e-12)
+
+
+def test_pose_aware_rezero_stays_zero_at_other_poses_where_a_plain_tare_does_not(tool_only):
+    """A thermal drift shifts the biases. Re-zero = mean compensated wrench at one pose; it stays
+    right at every pose. A plain tare of the raw reading at that pose is wrong elsewhere."""
+    drift = np.array([0.06, 0.04, -0.05, 0.003, -0.002, 0.001])
+    a, b = (0.0, 0.0), (0.4, -0.35)
+    raw_a = expected_tool(MASS, COM, BIAS, *a) + drift
+    offset = compensate(tuple(raw_a), *a, None, tool_only).wrench  # with no contact, only the drift is left
+    assert offset == pytest.approx(tuple(drift), abs=1e-12)
+    raw_b = expected_tool(MASS, COM, BIAS, *b) + drift
+    assert compensate(tuple(raw_b), *b, None, tool_only, offset).magnitude == pytest.approx(0.0, abs=1e-9)
+    tare = raw_a  # a plain tare: subtract the raw reading at pose a, no model
+    plain = compensate(tuple(raw_b), *b, None, None, tuple(tare), fallback_tip_offset_m=D)
+    assert plain.magnitude > 0.3  # the tool weight changed with the pose: hundreds of mN of error
+
+
+def test_check_artifact_refuses_what_the_pipeline_cannot_use(art):
+    check_artifact(art)
+
+    class NaNModel:
+        id, tip_offset_m, has_hand_force = "x", 0.1, False
+
+        def has_tool_weight(self, sensor):
+            return True
+
+        def tool_weight(self, sensor, roll, tilt):
+            return np.full(6, np.nan), False
+
+    with pytest.raises(CalibrationError, match="finite"):
+        check_artifact(NaNModel())
+
+    class NoDrill(NaNModel):
+        def has_tool_weight(self, sensor):
+            return False
+
+    with pytest.raises(CalibrationError, match="no tool-weight model"):
+        check_artifact(NoDrill())
+
+    class FarTip(NaNModel):
+        tip_offset_m = 5.0
+
+    with pytest.raises(CalibrationError, match="tip offset"):
+        check_artifact(FarTip())
+
+    class Raises(NaNModel):
+        def tool_weight(self, sensor, roll, tilt):
+            raise IndexError("boom")
+
+    with pytest.raises(CalibrationError, match="boom"):
+        check_artifact(Raises())
+
+
+# --- histories --------------------------------------------------------------------------------------
+
+NAMES = ("x", "y", "z", "roll", "tilt")
+MS = 1_000_000
+
+
+def test_pose_interpolates_at_the_stamp_and_flags_stale():
+    p = PoseTrack(stale_after_ns=50 * MS, moving_rad_s=0.05, moving_m_s=0.005)
+    assert p.at(0).stale
+    p.add(1000 * MS, NAMES, (0, 0, 0, 0.1, -0.2), (0, 0, 0, 0, 0))
+    p.add(1010 * MS, NAMES, (0, 0, 0, 0.2, -0.1), (0, 0, 0, 0, 0))
+    pose = p.at(1002 * MS)
+    assert (pose.roll, pose.tilt) == pytest.approx((0.12, -0.18))
+    assert not pose.stale and not pose.moving
+    assert p.at(1050 * MS).stale is False  # 40 ms after the newest: still fresh
+    late = p.at(1061 * MS)
+    assert late.stale and (late.roll, late.tilt) == pytest.approx((0.2, -0.1))  # held, not extrapolated
+    p.add(1200 * MS, NAMES, (0, 0, 0, 0.2, -0.1), (0, 0, 0, 0, 0))
+    assert p.at(1100 * MS).stale  # a 190 ms hole in the robot data: no guessing across it
+
+
+def test_pose_moving_from_velocity_or_position_change():
+    p = PoseTrack(stale_after_ns=50 * MS, moving_rad_s=0.05, moving_m_s=0.005)
+    p.add(0, NAMES, (0, 0, 0, 0, 0), (0, 0, 0, 0.1, 0))
+    assert p.at(0).moving
+    p.add(5 * MS, NAMES, (0, 0, 0, 0, 0), (0.01, 0, 0, 0, 0))  # 10 mm/s linear
+    assert p.at(5 * MS).moving
+    q = PoseTrack(stale_after_ns=50 * MS, moving_rad_s=0.05, moving_m_s=0.005)
+    q.add(0, NAMES, (0, 0, 0, 0, 0), ())
+    q.add(10 * MS, NAMES, (0, 0, 0, 0.0002, 0), ())  # 0.02 rad/s: still
+    q.add(20 * MS, NAMES, (0, 0, 0, 0.0022, 0), ())  # 0.2 rad/s: moving
+    assert not q.at(5 * MS).moving
+    assert q.at(15 * MS).moving
+    with pytest.raises(ValueError, match="roll"):
+        q.add(30 * MS, ("x", "y"), (0, 0), ())
+    q.add(1 * MS, NAMES, (0, 0, 0, 0, 0), ())
+    assert q.out_of_order == 1
+
+
+def test_wrist_nearest_within_skew():
+    w = WristTrack(skew_ns=10 * MS)
+    assert w.at(0) is None
+    w.add(100 * MS, (1.0,) * 6)
+    w.add(105 * MS, (2.0,) * 6)
+    assert w.at(101 * MS) == pytest.approx((1.2,) * 6)
+    assert w.at(112 * MS) == (2.0,) * 6
+    assert w.at(120 * MS) is None
+    assert w.at(91 * MS) == (1.0,) * 6
+    assert w.at(80 * MS) is None
+
+
+# --- alarm ------------------------------------------------------------------------------------------
+
+
+def test_alarm_hysteresis():
+    a = ForceAlarm(warn_n=1.0, limit_n=2.0, hysteresis_n=0.1)
+    assert a.state == STALE
+    seq = [(0.5, OK), (0.99, OK), (1.0, WARN), (0.95, WARN), (0.91, WARN), (0.89, OK), (1.5, WARN),
+           (2.0, LIMIT), (1.95, LIMIT), (1.91, LIMIT), (1.89, WARN), (2.5, LIMIT), (0.5, OK)]
+    for mag, want in seq:
+        assert a.update(mag) == want, mag
+    assert a.update(0.1, ("overload",)) == LIMIT
+    assert a.update(0.1, ("no-calibration",)) == STALE
+    assert a.update(0.1, ("stale",)) == STALE
+    assert a.update(0.1, ("moving", "extrapolated")) == OK
