@@ -115,9 +115,10 @@ def test_roll_tilt_from_measured_cp_quaternion_and_mm_to_m(make_session, router,
             for roll, tilt in [(0.0, 0.0), (0.3, -0.2), (-1.1, 0.7), (2.5, -1.3), (0.0, 0.5), (-0.4, 0.0)]:
                 fake.set_pose(pos_mm, quat_roll_tilt(roll, tilt))
                 expected = [0.0125, -0.003, 0.25, roll, tilt]
-                js = wait_until(lambda e=expected: (j := w.last_js()) is not None and near(j, e, 1e-9) and j,
-                                timeout=8, what=f"measured_js with roll={roll} tilt={tilt}")
-                assert list(js.name) == NAMES and js.enabled is True and list(js.velocity) == []
+                # (enabled is False until the first operating_state message: not known to be enabled)
+                js = wait_until(lambda e=expected: (j := w.last_js()) is not None and near(j, e, 1e-9) and j.enabled
+                                and j, timeout=8, what=f"measured_js with roll={roll} tilt={tilt}")
+                assert list(js.name) == NAMES and list(js.velocity) == []
             # a non-unit quaternion is normalised; the stamp is the host receive time
             fake.set_pose(pos_mm, tuple(2.0 * q for q in quat_roll_tilt(0.2, 0.1)))
             js = wait_until(lambda: (j := w.last_js()) is not None and near(j, [0.0125, -0.003, 0.25, 0.2, 0.1], 1e-9)
@@ -151,9 +152,8 @@ def test_transform_stamped_old_crtk_state_and_joint_state_roll_tilt(make_session
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
             w = Watch(s, Keys(cfg.session))
             # roll and tilt come from measured_js (by joint name) when it is published, x y z from the pose
-            wait_until(lambda: near(w.last_js(), [0.001, 0.002, 0.003, 0.4, -0.1], 1e-12), timeout=8,
-                       what="roll/tilt from measured_js")
-            assert w.last_js().enabled is True
+            wait_until(lambda: near(j := w.last_js(), [0.001, 0.002, 0.003, 0.4, -0.1], 1e-12) and j.enabled,
+                       timeout=8, what="roll/tilt from measured_js, enabled from crtk_msgs/operating_state")
             h = wait_until(lambda: w.health_where(lambda h: h.counters.get("js_samples", 0) > 0), what="js counted")
             assert h.counters["wrong_type"] == 0
         assert ("/REMS/Research/measured_cp", TRANSFORM_STAMPED) in fake.subscribe_log
