@@ -7,7 +7,7 @@ event starts and begin after the previous event ended.
 
 Detection is hysteresis on the zeroed force magnitude: an event is a run of samples above
 `off_n` that contains at least one sample above `on_n`; events closer than `merge_gap_s` are merged
-and those shorter than `min_duration_s` dropped. Detection runs twice: first against the baseline
+and those shorter than `min_duration_s` dropped. Detection is repeated until it settles: first against the baseline
 of the trial's first `baseline_s` (the recorder's pre-trigger buffer has no contact), then against
 the per-event baselines found in the first pass, so slow drift does not bias the edges.
 """
@@ -21,9 +21,9 @@ import numpy as np
 
 @dataclass(frozen=True)
 class SegmentParams:
-    on_n: float = 0.15
-    off_n: float = 0.06
-    min_duration_s: float = 0.15
+    on_n: float = 0.04         # N: above the Gamma's noise (~5 mN/axis + 6 mN steps), below the
+    off_n: float = 0.02        # lightest egg-point contact (0.05 N)
+    min_duration_s: float = 0.2
     merge_gap_s: float = 0.25
     baseline_s: float = 1.0
     guard_s: float = 0.1
@@ -76,7 +76,7 @@ def segment_contacts(t_s: np.ndarray, phantom: np.ndarray, params: SegmentParams
     first = t <= t[0] + p.baseline_s
     base0 = np.median(x[first], axis=0)
     runs = _detect(t, x - base0, p)
-    for _ in range(2):
+    for _ in range(10):  # converges in 1-2 passes unless the drift is strong
         baselines = _baselines(t, x, runs, base0, p)
         zeroed = _zero(x, runs, baselines, base0)
         new = _detect(t, zeroed, p)
