@@ -16,6 +16,8 @@ from pathlib import Path
 from types import TracebackType
 from typing import Any
 
+from fsd_common.errors import FsdError
+
 CATALOG_NAME = "catalog.sqlite"
 
 STATUSES = ("recording", "complete", "incomplete", "stopped-disk")
@@ -48,7 +50,7 @@ _COLUMNS = {
 _JSON_COLUMNS = ("counts", "metrics")
 
 
-class CatalogError(Exception):
+class CatalogError(FsdError):
     pass
 
 

@@ -26,7 +26,7 @@ from __future__ import annotations
 import json
 import os
 import time
-from collections.abc import Iterator
+from collections.abc import Callable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -270,11 +270,13 @@ def _iter_with_error(path: Path | str, errors: list[str]) -> Iterator[Any]:
 
 
 def recover_part(part: Path | str, out: Path | str | None = None, *,
-                 extra_metadata: dict[str, dict[str, str]] | None = None) -> Recovery:
+                 extra_metadata: dict[str, dict[str, str]] | Callable[[Recovery], dict[str, dict[str, str]]]
+                 | None = None) -> Recovery:
     """Copy every complete record of a crashed `.part` file into a valid MCAP file.
 
     The output (default: the final name) gets the schemas, channels, messages, metadata and
-    attachments that were complete on disk, then the `extra_metadata` records (e.g. `recovery`).
+    attachments that were complete on disk, then the `extra_metadata` records (e.g. `recovery`;
+    a callable gets the `Recovery` so far and returns them).
     The `.part` file is removed once the new file is safely written.
     """
     part = Path(part)
@@ -318,9 +320,11 @@ def recover_part(part: Path | str, out: Path | str | None = None, *,
                 meta[rec.name] = dict(rec.metadata)
             elif isinstance(rec, McapAttachment):
                 w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
-        for name, data in (extra_metadata or {}).items():
+        so_far = Recovery(dest, n, not errors, errors[0] if errors else "", meta, counts, first, last)
+        extra = extra_metadata(so_far) if callable(extra_metadata) else (extra_metadata or {})
+        for name, data in extra.items():
             w.add_metadata(name, {str(k): str(v) for k, v in data.items()})
-            meta[name] = dict(data)
+            meta[name] = {str(k): str(v) for k, v in data.items()}
         w.finish()
         f.flush()
         os.fsync(f.fileno())

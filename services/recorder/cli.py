@@ -1,0 +1,310 @@
+"""`fsd trial ...`, `fsd trials ...`, `fsd export`, `fsd replay` (the recorder's commands)."""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+import time
+from pathlib import Path
+from typing import Any
+
+from fsd_common.cli import add_session_args, resolve_target
+from fsd_common.config import DEFAULT_SESSION_FILE, load_config
+from fsd_common.errors import ControlError, FsdError
+
+
+def register(sub: Any) -> None:
+    t = sub.add_parser("trial", help="start, stop, mark or query a trial on the running recorder")
+    ts = t.add_subparsers(dest="trial_command", required=True, metavar="ACTION")
+    p = ts.add_parser("start", help="start a trial: fsd trial start LABEL")
+    p.add_argument("label", help="trial kind, e.g. egg-point, freehand, calib-tool-weight")
+    p.add_argument("--operator", default="")
+    p.add_argument("--specimen", default="")
+    p.add_argument("--notes", default="")
+    p.add_argument("--force", action="store_true", help="start even if the pre-flight check fails")
+    p.add_argument("--include-replay", action="store_true", help="record messages `fsd replay` publishes")
+    add_session_args(p)
+    p.set_defaults(func=cmd_trial_start)
+    p = ts.add_parser("stop", help="stop the running trial (after the post-roll)")
+    p.add_argument("--outcome", default="")
+    p.add_argument("--no-wait", action="store_true", help="do not wait for the file to be finished")
+    add_session_args(p)
+    p.set_defaults(func=cmd_trial_stop)
+    p = ts.add_parser("mark", help="put an event into the running trial")
+    p.add_argument("text")
+    add_session_args(p)
+    p.set_defaults(func=cmd_trial_mark)
+    p = ts.add_parser("status", help="what the recorder is doing")
+    p.add_argument("--json", action="store_true")
+    add_session_args(p)
+    p.set_defaults(func=cmd_trial_status)
+
+    c = sub.add_parser("trials", help="the trial catalog (SQLite in data_dir)")
+    cs = c.add_subparsers(dest="trials_command", required=True, metavar="ACTION")
+    p = cs.add_parser("list", help="list trials")
+    p.add_argument("--label", default=None)
+    p.add_argument("--since", default=None, help="a date (2026-12-13) or ISO time")
+    p.add_argument("--status", default=None, help="complete | incomplete | stopped-disk | recording")
+    p.add_argument("--no-excluded", action="store_true", help="hide excluded trials")
+    p.add_argument("--json", action="store_true")
+    _add_data_args(p)
+    p.set_defaults(func=cmd_trials_list)
+    p = cs.add_parser("show", help="one trial's catalog row and file metadata")
+    p.add_argument("trial", help="trial id, row number or path")
+    p.add_argument("--json", action="store_true")
+    _add_data_args(p)
+    p.set_defaults(func=cmd_trials_show)
+    p = cs.add_parser("exclude", help="exclude a trial from analysis (with a reason)")
+    p.add_argument("trial")
+    p.add_argument("--reason", required=True)
+    p.add_argument("--undo", action="store_true", help="include it again")
+    _add_data_args(p)
+    p.set_defaults(func=cmd_trials_exclude)
+    p = cs.add_parser("reindex", help="rebuild the catalog from the trial files")
+    _add_data_args(p)
+    p.set_defaults(func=cmd_trials_reindex)
+
+    e = sub.add_parser("export", help="a trial as tables: one per stream plus one on the drill timeline")
+    e.add_argument("trial", help="trial id or path")
+    e.add_argument("--format", choices=("csv", "parquet", "mat"), default="csv")
+    e.add_argument("--out", default=None, help="output directory (default: next to the trial file)")
+    _add_data_args(e)
+    e.set_defaults(func=cmd_export)
+
+    r = sub.add_parser("replay", help="publish a recorded trial back onto Zenoh with its original timing")
+    r.add_argument("trial", help="trial id or path")
+    r.add_argument("--rate", type=float, default=1.0, help="speed factor (2 = twice as fast)")
+    r.add_argument("--loop", action="store_true", help="repeat until Ctrl-C")
+    r.add_argument("--topics", nargs="+", default=None, help="topics to replay, e.g. /drill/measured_cf")
+    r.add_argument("--config", "-c", default=None, help=f"session YAML (default: {DEFAULT_SESSION_FILE})")
+    r.add_argument("--session", default=None, help="publish into this session (default: the config's)")
+    r.add_argument("--data-dir", default=None, help="catalog location (default: the config's data_dir)")
+    r.set_defaults(func=cmd_replay)
+
+
+def _add_data_args(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", "-c", default=None, help=f"session YAML (default: {DEFAULT_SESSION_FILE})")
+    p.add_argument("--data-dir", default=None, help="data directory (default: the config's data_dir)")
+
+
+def _data_dir(args: argparse.Namespace) -> Path:
+    if args.data_dir:
+        return Path(args.data_dir).expanduser()
+    return load_config(args.config or DEFAULT_SESSION_FILE).data_dir
+
+
+# --- trial control ---------------------------------------------------------------------------------
+
+
+def _call(args: argparse.Namespace, command: str, cargs: dict[str, Any] | None = None) -> dict[str, Any]:
+    from fsd_common.control import call
+
+    target = resolve_target(args)
+    with target.open() as s:
+        return call(s, target.keys, "recorder", command, cargs or {}, timeout_s=8.0)
+
+
+def cmd_trial_start(args: argparse.Namespace) -> int:
+    from services.recorder import check_label
+
+    try:
+        check_label(args.label)
+    except ValueError as exc:
+        raise FsdError(str(exc)) from None
+    r = _call(args, "start", {"label": args.label, "operator": args.operator, "specimen": args.specimen,
+                              "notes": args.notes, "force": bool(args.force),
+                              "include_replay": bool(args.include_replay)})
+    for w in r.get("warnings") or []:
+        print(f"fsd: warning (forced): {w}", file=sys.stderr)
+    print(f"started {r['trial']} -> {r['path']}")
+    return 0
+
+
+def cmd_trial_stop(args: argparse.Namespace) -> int:
+    from fsd_common.control import call
+
+    target = resolve_target(args)
+    with target.open() as s:
+        r = call(s, target.keys, "recorder", "stop", {"outcome": args.outcome}, timeout_s=8.0)
+        if args.no_wait:
+            print(f"stopping {r['trial']} -> {r['path']}")
+            return 0
+        deadline = time.monotonic() + float(r.get("postroll_s", 0.5)) + 10.0
+        last: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            st = call(s, target.keys, "recorder", "status", timeout_s=8.0)
+            last = st.get("last") or {}
+            if st.get("trial") != r["trial"] or st.get("state") == "idle":
+                break
+            time.sleep(0.1)
+        else:
+            raise FsdError(f"{r['trial']}: the recorder did not finish the file in time")
+    status = last.get("status", "?")
+    print(f"stopped {r['trial']} ({status}) -> {last.get('path', r['path'])}")
+    return 0 if status in ("complete", "?") else 1
+
+
+def cmd_trial_mark(args: argparse.Namespace) -> int:
+    r = _call(args, "mark", {"text": args.text})
+    print(f"marked {r['trial']} at +{r['elapsed_s']:.3f} s: {args.text}")
+    return 0
+
+
+def cmd_trial_status(args: argparse.Namespace) -> int:
+    try:
+        r = _call(args, "status")
+    except ControlError as exc:
+        raise FsdError(str(exc)) from None
+    if args.json:
+        print(json.dumps(r, indent=2, sort_keys=True))
+        return 0
+    if r["state"] == "idle":
+        last = r.get("last") or {}
+        print(f"idle; last trial: {last.get('trial') or 'none'}"
+              + (f" ({last.get('status')}) {last.get('path')}" if last else ""))
+    else:
+        print(f"{r['state']}: {r['trial']} ({r['label']}) {r['elapsed_s']:.1f} s, {r['messages']} messages "
+              f"-> {r['path']}")
+    print(f"queue {r['queue']}, overflow {r['overflow']}, malformed {r['malformed']}, "
+          f"free {r['free_mb']:.0f} MB (reserve {r['reserve_mb']:.0f} MB)")
+    for topic, s in sorted(r.get("streams", {}).items()):
+        print(f"  {topic:28s} {s['rate_hz']:8.1f} Hz  last {s['age_s']:.2f} s ago")
+    for rec in r.get("recovered") or []:
+        print(f"recovered after a crash: {rec['path']} ({rec['messages']} messages, incomplete)")
+    return 0
+
+
+# --- catalog ---------------------------------------------------------------------------------------
+
+
+def _fmt_time(ns: int) -> str:
+    if not ns:
+        return "-"
+    return time.strftime("%Y-%m-%d %H:%M:%S", time.localtime(ns / 1e9))
+
+
+def cmd_trials_list(args: argparse.Namespace) -> int:
+    from fsd_common.catalog import Catalog, CatalogError, parse_since
+
+    try:
+        since = parse_since(args.since) if args.since else None
+    except CatalogError as exc:
+        raise FsdError(str(exc)) from None
+    with Catalog(_data_dir(args)) as cat:
+        rows = cat.list(label=args.label, since_ns=since, status=args.status,
+                        include_excluded=not args.no_excluded)
+    if args.json:
+        print(json.dumps(rows, indent=2, sort_keys=True))
+        return 0
+    if not rows:
+        print("no trials")
+        return 0
+    print(f"{'#':>4} {'id':40s} {'start':19s} {'dur s':>7s} {'status':12s} {'msgs':>8s}  outcome")
+    for r in rows:
+        flag = f"  [excluded: {r['exclude_reason']}]" if r["excluded"] else ""
+        print(f"{r['rowid']:>4} {r['id']:40s} {_fmt_time(r['start_ns']):19s} {r['duration_s']:7.1f} "
+              f"{r['status']:12s} {r['messages']:8d}  {r['outcome']}{flag}")
+    return 0
+
+
+def cmd_trials_show(args: argparse.Namespace) -> int:
+    from fsd_common.catalog import Catalog, CatalogError
+
+    data_dir = _data_dir(args)
+    with Catalog(data_dir) as cat:
+        try:
+            row = cat.find(args.trial)
+        except CatalogError as exc:
+            raise FsdError(str(exc)) from None
+        if row is None and Path(args.trial).exists():
+            from fsd_common.catalog import row_from_file
+
+            row = row_from_file(args.trial)
+        if row is None:
+            raise FsdError(f"no trial {args.trial!r} in the catalog at {data_dir}")
+        path = cat.abspath(row)
+    meta: dict[str, Any] = {}
+    if path.exists():
+        from fsd_common.trialfile import trial_summary
+
+        meta, _ = trial_summary(path)
+    if args.json:
+        print(json.dumps({"catalog": row, "metadata": meta}, indent=2, sort_keys=True, default=str))
+        return 0
+    for k in ("id", "label", "status", "outcome", "reason", "path", "operator", "specimen", "notes",
+              "calibration", "messages", "lost", "size_bytes"):
+        print(f"{k:12s} {row.get(k, '')}")
+    print(f"{'start':12s} {_fmt_time(row['start_ns'])}   duration {row['duration_s']:.2f} s")
+    if row["excluded"]:
+        print(f"{'excluded':12s} {row['exclude_reason']}")
+    for topic, n in sorted(row.get("counts", {}).items()):
+        print(f"  {topic:28s} {n:8d}")
+    if row.get("metrics"):
+        print("metrics " + json.dumps(row["metrics"], sort_keys=True))
+    return 0
+
+
+def cmd_trials_exclude(args: argparse.Namespace) -> int:
+    from fsd_common.catalog import Catalog, CatalogError
+
+    with Catalog(_data_dir(args)) as cat:
+        try:
+            row = cat.exclude(args.trial, args.reason, excluded=not args.undo)
+        except CatalogError as exc:
+            raise FsdError(str(exc)) from None
+    print(f"{row['id']}: {'excluded (' + row['exclude_reason'] + ')' if row['excluded'] else 'included'}")
+    return 0
+
+
+def cmd_trials_reindex(args: argparse.Namespace) -> int:
+    from fsd_common.catalog import Catalog
+
+    with Catalog(_data_dir(args)) as cat:
+        r = cat.reindex()
+    print(f"indexed {r['indexed']} trial files ({r['unreadable']} unreadable, {r['removed']} rows of missing files removed)")
+    return 0
+
+
+# --- export and replay -----------------------------------------------------------------------------
+
+
+def _resolve(args: argparse.Namespace) -> Path:
+    from fsd_common.catalog import CatalogError
+    from fsd_common.trialfile import resolve_trial
+
+    if Path(args.trial).exists():
+        return Path(args.trial)
+    try:
+        return resolve_trial(args.trial, _data_dir(args))
+    except CatalogError as exc:
+        raise FsdError(str(exc)) from None
+
+
+def cmd_export(args: argparse.Namespace) -> int:
+    from fsd_common.trialfile import read_trial
+    from services.recorder.export import export_trial
+
+    path = _resolve(args)
+    out = Path(args.out) if args.out else path.parent / (path.name.removesuffix(".mcap") + "-export")
+    for p in export_trial(read_trial(path), args.format, out):
+        print(p)
+    return 0
+
+
+def cmd_replay(args: argparse.Namespace) -> int:
+    import threading
+
+    from fsd_common.cli import install_stop_handlers
+    from fsd_common.trialfile import read_trial
+    from services.recorder.replay import replay
+
+    cfg = load_config(args.config or DEFAULT_SESSION_FILE)
+    path = _resolve(args)
+    stop = threading.Event()
+    install_stop_handlers(stop)
+    st = replay(read_trial(path), cfg, session=args.session, rate=args.rate, loop=args.loop,
+                topics=args.topics, stop=stop)
+    print(f"replayed {st.published} messages in {st.duration_s:.2f} s ({st.loops} pass(es)); "
+          f"latest {st.late_max_s * 1e3:.1f} ms behind schedule")
+    return 0

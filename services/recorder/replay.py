@@ -1,0 +1,109 @@
+"""`fsd replay`: publish a recorded trial back onto Zenoh with its original timing (scaled by a rate).
+
+Each message goes out on `fsd/<session><topic>` as the same msgpack payload a live service sends,
+at `t0 + (log_time - first_log_time) / rate`, through advanced publishers like the live bridges'
+(so a recovering recorder loses nothing), with the attachment `fsd-replay` so the recorder skips
+it (or records it when asked: `fsd trial start --include-replay`, `recorder.record_replayed`).
+The recorder's own topics (/trial/event, /recorder/...) are not replayed unless named in --topics.
+"""
+
+from __future__ import annotations
+
+import logging
+import threading
+import time
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import Any
+
+from fsd_common.config import SessionConfig
+from fsd_common.errors import FsdError
+from fsd_common.keys import Keys
+from fsd_common.service import ServiceRuntime
+from fsd_common.trialfile import Trial
+
+log = logging.getLogger(__name__)
+
+REPLAY_MARK = b"fsd-replay"
+SKIP_BY_DEFAULT = ("/trial/event", "/recorder/")
+
+
+@dataclass
+class ReplayStats:
+    published: int
+    loops: int
+    duration_s: float
+    late_max_s: float
+
+
+def default_topics(trial: Trial) -> list[str]:
+    return [t for t in trial.topics if not any(t == s or t.startswith(s) for s in SKIP_BY_DEFAULT)
+            and not t.startswith("/health/")]
+
+
+def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate: float = 1.0,
+           loop: bool = False, topics: Iterable[str] | None = None, stop: threading.Event | None = None,
+           runtime: ServiceRuntime | None = None, linger_s: float = 0.5) -> ReplayStats:
+    """Publish `trial` into `session` (default: the config's); blocks until done (or stop is set)."""
+    if rate <= 0:
+        raise FsdError("--rate must be > 0")
+    stop = stop or threading.Event()
+    chosen = list(topics) if topics else default_topics(trial)
+    missing = [t for t in chosen if t not in trial.topics]
+    if missing:
+        raise FsdError(f"not in the trial: {', '.join(missing)} (it has {', '.join(trial.topics)})")
+    msgs = []
+    for topic in chosen:
+        cls = trial.message_class(topic)
+        for m in trial.raw(topic):
+            msgs.append((m.log_time, topic, cls, m))
+    msgs.sort(key=lambda x: x[0])
+    if not msgs:
+        raise FsdError(f"{trial.path}: nothing to replay")
+    keys = Keys(session or cfg.session)
+    payloads: list[tuple[int, str, bytes]] = []
+    for log_time, topic, _cls, m in msgs:
+        payloads.append((log_time, topic, trial.decode(m).encode()))
+    first, last = payloads[0][0], payloads[-1][0]
+    span = max(1, last - first)
+    rates: dict[str, float] = {}
+    for topic in chosen:
+        n = len(trial.raw(topic))
+        rates[topic] = max(1.0, n / (span / 1e9) * rate)
+
+    def go(rt: ServiceRuntime) -> ReplayStats:
+        pubs: dict[str, Any] = {t: rt.publisher(f"{keys.prefix}{t}", rate_hz=rates[t]) for t in chosen}
+        published = 0
+        loops = 0
+        late_max = 0.0
+        t_start = time.monotonic()
+        while not stop.is_set():
+            t0 = time.monotonic()
+            for log_time, topic, payload in payloads:
+                due = t0 + (log_time - first) / 1e9 / rate
+                delay = due - time.monotonic()
+                if delay > 0.0005:
+                    if stop.wait(delay):
+                        break
+                else:
+                    late_max = max(late_max, -delay)
+                pubs[topic].put(payload, attachment=REPLAY_MARK)
+                published += 1
+            loops += 1
+            if not loop:
+                break
+        duration = time.monotonic() - t_start
+        stop.wait(linger_s)  # let subscribers recover the tail from the publishers' caches
+        return ReplayStats(published, loops, duration, late_max)
+
+    if runtime is not None:
+        return go(runtime)
+    rcfg = cfg if session is None else _with_session(cfg, session)
+    with ServiceRuntime(rcfg, "replay", "replay", stop) as rt:
+        return go(rt)
+
+
+def _with_session(cfg: SessionConfig, session: str) -> SessionConfig:
+    from dataclasses import replace
+
+    return replace(cfg, session=session)
