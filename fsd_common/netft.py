@@ -3,9 +3,10 @@
 Pure encode/decode functions (used by the bridge and by the simulated box alike) and `RdtClient`,
 the socket loop that owns one box's stream. Facts and sources: docs/netft.md.
 
-Why not pynetft: its recovery after a box restart took 2-4 s (measured against a box emulator,
-see docs/netft.md), the brief requires 1 s; its default one-slot queue drops records silently;
-and the simulator needs the codec anyway. `RdtClient` keeps pynetft's accounting semantics.
+Why not pynetft (measured in benchmarks/netft_clients.py, docs/netft.md): against the same box,
+pynetft 2.1 went into backoff under junk datagrams and status errors (the stream ran a fraction of
+the time) and at 7 kHz let records vanish without counting them lost; fsd must account for every
+record. The simulator needs the codec anyway. `RdtClient` keeps pynetft's accounting semantics.
 """
 
 from __future__ import annotations
