@@ -1,0 +1,526 @@
+"""The `.fsdcal` calibration artifact: one file with every model the compensator needs.
+
+Layout (all integers little-endian)::
+
+    magic    7 bytes   b"FSDCAL\\n"
+    version  u16       FORMAT_VERSION
+    length   u64       length of the body in bytes
+    digest   32 bytes  sha256(version bytes + body)
+    body     u32 manifest length, manifest (UTF-8 JSON), then the array blob
+
+The manifest (JSON, sorted keys) describes the calibration and names every array it uses; each array
+entry gives dtype (one of <f8, <f4, <i4, <i8), shape, offset and nbytes inside the blob. Loading
+never executes code (no pickle, no joblib): it parses bytes, checks the digest, the JSON structure,
+every array's bounds and finiteness, builds the numpy evaluators (which check shapes and tree
+structure) and evaluates every model once. A malformed, truncated, wrong-version or tampered file
+raises `CalibrationError` naming the reason. The id is the first 16 hex digits of the digest, so
+any change of content gives a new id. (The digest detects corruption and edits that did not also
+recompute it; it is not a signature.)
+
+Manifest keys::
+
+    format "fsdcal", version, created (ISO 8601 UTC), created_ns, sensors {name: {serial, product}},
+    source_trials [ids], tip_offset_m, tool_weight {sensor: model}, hand_force (null | {...}),
+    registration (null | array name of a 3x3 phantom->drill rotation), reports {...}, derived_from
+
+Model entries (values that are strings are array names)::
+
+    tool weight, bernstein: {kind, degree, coef ((n+1)^2, 6), lo [r, t], hi [r, t],
+                             axis_degrees [6], physics {A, c, bias}}
+    tool weight, physics:   {kind, lo, hi, physics {A, c, bias}}
+    hand force: {variant, orientation_features, features [names], drill_to_wrist (6x6 array),
+                 model {kind linear|mlp|forest, ...}, fallback {kind linear, W, b},
+                 domain {lo, hi, mean, precision, threshold}}
+"""
+
+from __future__ import annotations
+
+import hashlib
+import json
+import math
+import os
+import struct
+import tempfile
+import time
+from collections.abc import Mapping
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fsd_common.calibration.runtime import (
+    BernsteinEval,
+    Domain,
+    ForestEval,
+    LinearEval,
+    MLPEval,
+    PhysicsEval,
+    ToolWeightEval,
+)
+from fsd_common.errors import CalibrationError
+
+MAGIC = b"FSDCAL\n"
+FORMAT_VERSION = 1
+SUFFIX = ".fsdcal"
+HAND_VARIANTS = ("wrist-change", "wrist-minus-drill")
+_HEAD = struct.Struct("<7sHQ32s")
+_DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i4": np.int32, "<i8": np.int64}
+_MAX_BYTES = 512 * 1024 * 1024
+
+
+# --- encoding ---------------------------------------------------------------------------------------
+
+
+def encode(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> bytes:
+    """Bytes of an artifact from a manifest (without the `arrays` table) and named arrays.
+
+    Does not validate the content; `load_artifact(encode(...))` does (and `build_artifact` calls it).
+    """
+    blob = bytearray()
+    table: dict[str, dict[str, Any]] = {}
+    for name in sorted(arrays):
+        a = np.asarray(arrays[name])
+        if a.dtype.kind == "f":
+            a = a.astype("<f4" if a.dtype == np.float32 else "<f8")
+        elif a.dtype.kind in "iu":
+            a = a.astype("<i4" if a.dtype.itemsize <= 4 else "<i8")
+        else:
+            raise CalibrationError(f"array {name!r}: unsupported dtype {a.dtype}")
+        data = np.ascontiguousarray(a).tobytes()
+        blob += b"\0" * (-len(blob) % 8)
+        table[name] = {"dtype": a.dtype.str, "shape": list(a.shape), "offset": len(blob), "nbytes": len(data)}
+        blob += data
+    manifest = dict(meta)
+    manifest["arrays"] = table
+    try:
+        text = json.dumps(manifest, sort_keys=True, separators=(",", ":"), allow_nan=False).encode()
+    except (TypeError, ValueError) as exc:
+        raise CalibrationError(f"manifest not JSON-serialisable: {exc}") from None
+    body = struct.pack("<I", len(text)) + text + bytes(blob)
+    version = struct.pack("<H", FORMAT_VERSION)
+    digest = hashlib.sha256(version + body).digest()
+    return _HEAD.pack(MAGIC, FORMAT_VERSION, len(body), digest) + body
+
+
+def _decode(raw: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray], str]:
+    if len(raw) < _HEAD.size:
+        raise CalibrationError(f"truncated: {len(raw)} bytes, shorter than the {_HEAD.size}-byte header")
+    magic, version, length, digest = _HEAD.unpack_from(raw)
+    if magic != MAGIC:
+        raise CalibrationError("not an fsd calibration artifact (bad magic)")
+    if version != FORMAT_VERSION:
+        raise CalibrationError(f"unsupported format version {version} (this fsd reads version {FORMAT_VERSION})")
+    body = raw[_HEAD.size:]
+    if len(body) < length:
+        raise CalibrationError(f"truncated: body has {len(body)} of {length} bytes")
+    if len(body) > length:
+        raise CalibrationError(f"malformed: {len(body) - length} trailing bytes after the body")
+    actual = hashlib.sha256(struct.pack("<H", version) + body).digest()
+    if actual != digest:
+        raise CalibrationError("tampered or corrupted: content hash does not match")
+    if len(body) < 4:
+        raise CalibrationError("malformed: no manifest")
+    (mlen,) = struct.unpack_from("<I", body)
+    if 4 + mlen > len(body):
+        raise CalibrationError("malformed: manifest length beyond the body")
+    try:
+        manifest = json.loads(body[4:4 + mlen].decode("utf-8"), parse_constant=_no_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as exc:
+        raise CalibrationError(f"malformed manifest: {exc}") from None
+    if not isinstance(manifest, dict):
+        raise CalibrationError("malformed manifest: not a JSON object")
+    blob = body[4 + mlen:]
+    table = manifest.pop("arrays", None)
+    if not isinstance(table, dict):
+        raise CalibrationError("malformed manifest: no arrays table")
+    arrays = {}
+    for name, spec in table.items():
+        arrays[name] = _array(name, spec, blob)
+    return manifest, arrays, digest.hex()[:16]
+
+
+def _no_constant(name: str) -> Any:
+    raise ValueError(f"non-finite number {name} in manifest")
+
+
+def _array(name: str, spec: Any, blob: bytes) -> np.ndarray:
+    if not isinstance(spec, dict):
+        raise CalibrationError(f"array {name!r}: entry is not an object")
+    dtype, shape, offset, nbytes = (spec.get(k) for k in ("dtype", "shape", "offset", "nbytes"))
+    if dtype not in _DTYPES:
+        raise CalibrationError(f"array {name!r}: dtype {dtype!r} not allowed")
+    if not (isinstance(shape, list) and all(type(s) is int and s >= 0 for s in shape) and len(shape) <= 4):
+        raise CalibrationError(f"array {name!r}: bad shape {shape!r}")
+    if type(offset) is not int or type(nbytes) is not int or offset < 0 or nbytes < 0:
+        raise CalibrationError(f"array {name!r}: bad offset/nbytes")
+    itemsize = np.dtype(dtype).itemsize
+    if math.prod(shape) * itemsize != nbytes:
+        raise CalibrationError(f"array {name!r}: {nbytes} bytes do not match shape {shape} of {dtype}")
+    if offset + nbytes > len(blob):
+        raise CalibrationError(f"array {name!r}: extends beyond the end of the data")
+    a = np.frombuffer(blob, dtype=dtype, count=math.prod(shape), offset=offset).reshape(shape)
+    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+        raise CalibrationError(f"array {name!r}: non-finite values")
+    return a.astype(_DTYPES[dtype])  # native-endian copy, detached from the file bytes
+
+
+# --- manifest checks --------------------------------------------------------------------------------
+
+
+def _get(d: Any, key: str, types: type | tuple[type, ...], where: str) -> Any:
+    if not isinstance(d, dict) or key not in d:
+        raise CalibrationError(f"malformed manifest: {where}.{key} missing")
+    v = d[key]
+    if isinstance(v, bool) and bool not in (types if isinstance(types, tuple) else (types,)):
+        raise CalibrationError(f"malformed manifest: {where}.{key} has the wrong type")
+    if not isinstance(v, types):
+        raise CalibrationError(f"malformed manifest: {where}.{key} has the wrong type")
+    return v
+
+
+def _num(d: Any, key: str, where: str) -> float:
+    v = _get(d, key, (int, float), where)
+    if not math.isfinite(v):
+        raise CalibrationError(f"malformed manifest: {where}.{key} not finite")
+    return float(v)
+
+
+def _pair(d: Any, key: str, where: str) -> list[float]:
+    v = _get(d, key, list, where)
+    if len(v) != 2 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x)
+                              for x in v):
+        raise CalibrationError(f"malformed manifest: {where}.{key} must be two finite numbers")
+    return [float(x) for x in v]
+
+
+def _arr(arrays: Mapping[str, np.ndarray], d: Any, key: str, where: str) -> np.ndarray:
+    name = _get(d, key, str, where)
+    if name not in arrays:
+        raise CalibrationError(f"malformed manifest: {where}.{key} names array {name!r} that is not in the file")
+    return arrays[name]
+
+
+def _physics(arrays: Mapping[str, np.ndarray], spec: Any, where: str) -> PhysicsEval:
+    return PhysicsEval(_arr(arrays, spec, "A", where), _arr(arrays, spec, "c", where),
+                       _arr(arrays, spec, "bias", where))
+
+
+def _tool_weight(arrays: Mapping[str, np.ndarray], spec: Any, where: str) -> ToolWeightEval:
+    kind = _get(spec, "kind", str, where)
+    lo, hi = _pair(spec, "lo", where), _pair(spec, "hi", where)
+    phys = _physics(arrays, _get(spec, "physics", dict, where), where + ".physics")
+    if kind == "physics":
+        return ToolWeightEval(phys, lo, hi)
+    if kind == "bernstein":
+        degree = _get(spec, "degree", int, where)
+        return ToolWeightEval(BernsteinEval(_arr(arrays, spec, "coef", where), degree, lo, hi, phys), lo, hi)
+    raise CalibrationError(f"malformed manifest: {where}.kind {kind!r} unknown")
+
+
+def _regressor(arrays: Mapping[str, np.ndarray], spec: Any, where: str,
+               n_features: int) -> LinearEval | MLPEval | ForestEval:
+    kind = _get(spec, "kind", str, where)
+    if kind == "linear":
+        m: LinearEval | MLPEval | ForestEval = LinearEval(_arr(arrays, spec, "W", where), _arr(arrays, spec, "b", where))
+    elif kind == "mlp":
+        names_w = _get(spec, "weights", list, where)
+        names_b = _get(spec, "biases", list, where)
+        lookup = {"w": names_w, "b": names_b}
+        layers = {}
+        for key, names in lookup.items():
+            for n in names:
+                if not isinstance(n, str) or n not in arrays:
+                    raise CalibrationError(f"malformed manifest: {where}.{key} names a missing array")
+            layers[key] = [arrays[n] for n in names]
+        m = MLPEval(layers["w"], layers["b"], _get(spec, "activation", str, where),
+                    _arr(arrays, spec, "x_mean", where), _arr(arrays, spec, "x_scale", where),
+                    _arr(arrays, spec, "y_mean", where), _arr(arrays, spec, "y_scale", where))
+    elif kind == "forest":
+        m = ForestEval(*(_arr(arrays, spec, k, where) for k in
+                         ("feature", "threshold", "left", "right", "value", "roots", "y_mean", "y_scale")),
+                       n_features=n_features)
+    else:
+        raise CalibrationError(f"malformed manifest: {where}.kind {kind!r} unknown")
+    if m.n_features != n_features:
+        raise CalibrationError(f"malformed manifest: {where} takes {m.n_features} features, expected {n_features}")
+    return m
+
+
+# --- the artifact -----------------------------------------------------------------------------------
+
+
+class HandForceEval:
+    """Features from the wrist (and drill) wrench, selected model inside its domain, linear outside."""
+
+    def __init__(self, variant: str, orientation: bool, features: list[str], adjoint: np.ndarray,
+                 model: LinearEval | MLPEval | ForestEval, fallback: LinearEval, domain: Domain,
+                 wrist: ToolWeightEval) -> None:
+        self.variant = variant
+        self.orientation = orientation
+        self.features = features
+        self.adjoint = adjoint
+        self.model = model
+        self.fallback = fallback
+        self.domain = domain
+        self.wrist = wrist
+        self._minus = variant == "wrist-minus-drill"
+
+    def features_of(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: float,
+                    tilt: float) -> tuple[np.ndarray, bool]:
+        base, outside = self.wrist(roll, tilt)
+        x = np.asarray(wrist, dtype=np.float64) - base
+        if self._minus:
+            x = x - self.adjoint @ np.asarray(drill_minus_tool, dtype=np.float64)
+        if self.orientation:
+            x = np.concatenate([x, (roll, tilt)])
+        return x, outside
+
+    def __call__(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: float,
+                 tilt: float) -> tuple[np.ndarray, bool]:
+        x, outside = self.features_of(wrist, drill_minus_tool, roll, tilt)
+        if not outside and self.domain.contains(x):
+            return self.model(x), False
+        return self.fallback(x), True
+
+    def features_many(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: np.ndarray,
+                      tilt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        base, outside = self.wrist.predict(roll, tilt)
+        X = np.asarray(wrist, dtype=np.float64) - base
+        if self._minus:
+            X = X - np.asarray(drill_minus_tool, dtype=np.float64) @ self.adjoint.T
+        if self.orientation:
+            X = np.column_stack([X, np.ravel(roll), np.ravel(tilt)])
+        return X, outside
+
+    def predict(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: np.ndarray,
+                tilt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Batch form: (N, 6) leakage and (N,) extrapolated flags."""
+        X, outside = self.features_many(wrist, drill_minus_tool, roll, tilt)
+        inside = self.domain.contains_many(X) & ~outside
+        y = self.fallback.predict(X)
+        if inside.any():
+            y[inside] = self.model.predict(X[inside])
+        return y, ~inside
+
+
+class Artifact:
+    """A loaded, fully validated calibration. Build one with `load_artifact` or `build_artifact`."""
+
+    def __init__(self, raw: bytes, meta: dict[str, Any], arrays: dict[str, np.ndarray], art_id: str) -> None:
+        self.raw = raw
+        self.id = art_id
+        self._meta = meta
+        self._arrays = arrays
+        where = "manifest"
+        if _get(meta, "format", str, where) != "fsdcal":
+            raise CalibrationError("malformed manifest: format is not 'fsdcal'")
+        if _get(meta, "version", int, where) != FORMAT_VERSION:
+            raise CalibrationError("malformed manifest: version differs from the header's")
+        self.created: str = _get(meta, "created", str, where)
+        self.created_ns: int = _get(meta, "created_ns", int, where)
+        self.sensors: dict[str, Any] = _get(meta, "sensors", dict, where)
+        self.source_trials: list[Any] = _get(meta, "source_trials", list, where)
+        self.tip_offset_m: float = _num(meta, "tip_offset_m", where)
+        if not 0.0 < self.tip_offset_m < 2.0:
+            raise CalibrationError(f"malformed manifest: tip_offset_m {self.tip_offset_m} not in (0, 2) m")
+        self.reports: dict[str, Any] = _get(meta, "reports", dict, where)
+        tw = _get(meta, "tool_weight", dict, where)
+        self._tool: dict[str, ToolWeightEval] = {}
+        try:
+            for sensor, spec in tw.items():
+                self._tool[sensor] = _tool_weight(arrays, spec, f"tool_weight.{sensor}")
+            self._hand = self._hand_force(meta.get("hand_force"))
+            reg = meta.get("registration")
+            self.registration: np.ndarray | None = None
+            if reg is not None:
+                R = _arr(arrays, meta, "registration", where).astype(np.float64)
+                if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
+                    raise CalibrationError("malformed manifest: registration is not a 3x3 rotation")
+                self.registration = R
+            self._self_test()
+        except ValueError as exc:
+            raise CalibrationError(f"malformed model: {exc}") from None
+
+    def _hand_force(self, spec: Any) -> HandForceEval | None:
+        if spec is None:
+            return None
+        where = "hand_force"
+        variant = _get(spec, "variant", str, where)
+        if variant not in HAND_VARIANTS:
+            raise CalibrationError(f"malformed manifest: hand_force.variant {variant!r} not one of {HAND_VARIANTS}")
+        if "wrist" not in self._tool:
+            raise CalibrationError("malformed manifest: hand_force needs the wrist tool-weight baseline")
+        orientation = _get(spec, "orientation_features", bool, where)
+        features = _get(spec, "features", list, where)
+        n = 8 if orientation else 6
+        if len(features) != n or not all(isinstance(f, str) for f in features):
+            raise CalibrationError(f"malformed manifest: hand_force.features must name {n} features")
+        adjoint = _arr(self._arrays, spec, "drill_to_wrist", where).astype(np.float64)
+        if adjoint.shape != (6, 6):
+            raise CalibrationError("malformed manifest: hand_force.drill_to_wrist must be 6x6")
+        model = _regressor(self._arrays, _get(spec, "model", dict, where), where + ".model", n)
+        fallback = _regressor(self._arrays, _get(spec, "fallback", dict, where), where + ".fallback", n)
+        if not isinstance(fallback, LinearEval):
+            raise CalibrationError("malformed manifest: hand_force.fallback must be linear")
+        dspec = _get(spec, "domain", dict, where)
+        domain = Domain(*(_arr(self._arrays, dspec, k, where + ".domain") for k in ("lo", "hi", "mean", "precision")),
+                        threshold=_num(dspec, "threshold", where + ".domain"))
+        if domain.n_features != n:
+            raise CalibrationError("malformed manifest: hand_force.domain has the wrong number of features")
+        return HandForceEval(variant, orientation, features, adjoint, model, fallback, domain, self._tool["wrist"])
+
+    def _self_test(self) -> None:
+        for sensor, m in self._tool.items():
+            mid = (m.lo + m.hi) / 2
+            y, _ = m(float(mid[0]), float(mid[1]))
+            if y.shape != (6,) or not np.all(np.isfinite(y)):
+                raise CalibrationError(f"malformed model: tool_weight.{sensor} does not evaluate")
+        if self._hand is not None:
+            mid = (self._tool["wrist"].lo + self._tool["wrist"].hi) / 2
+            y, _ = self._hand(np.zeros(6), np.zeros(6), float(mid[0]), float(mid[1]))
+            if y.shape != (6,) or not np.all(np.isfinite(y)):
+                raise CalibrationError("malformed model: hand_force does not evaluate")
+
+    # --- the compensator's API -------------------------------------------------------------------
+
+    def has_tool_weight(self, sensor: str) -> bool:
+        return sensor in self._tool
+
+    def tool_weight(self, sensor: str, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
+        """(6,) wrench [N, N·m] the sensor reads at (roll, tilt) with no hand and no contact, and
+        whether the pose is outside the calibrated range (then the value is extrapolated)."""
+        try:
+            model = self._tool[sensor]
+        except KeyError:
+            raise CalibrationError(f"artifact {self.id} has no tool-weight model for sensor {sensor!r}") from None
+        return model(float(roll), float(tilt))
+
+    def tool_weight_many(self, sensor: str, roll: np.ndarray, tilt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """Batch form of `tool_weight`: (N, 6) and (N,) flags."""
+        if sensor not in self._tool:
+            raise CalibrationError(f"artifact {self.id} has no tool-weight model for sensor {sensor!r}")
+        return self._tool[sensor].predict(roll, tilt)
+
+    @property
+    def has_hand_force(self) -> bool:
+        return self._hand is not None
+
+    @property
+    def hand_variant(self) -> str:
+        return self._hand.variant if self._hand is not None else ""
+
+    def hand_force(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: float,
+                   tilt: float) -> tuple[np.ndarray, bool]:
+        """Predicted hand-force leakage (6,) on the drill sensor, and True when the input is outside
+        the model's training domain (or the wrist baseline is extrapolated): then the stored linear
+        fallback produced it."""
+        if self._hand is None:
+            raise CalibrationError(f"artifact {self.id} has no hand-force model")
+        return self._hand(wrist, drill_minus_tool, float(roll), float(tilt))
+
+    def hand_force_many(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: np.ndarray,
+                        tilt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        if self._hand is None:
+            raise CalibrationError(f"artifact {self.id} has no hand-force model")
+        return self._hand.predict(wrist, drill_minus_tool, roll, tilt)
+
+    @property
+    def hand(self) -> HandForceEval | None:
+        return self._hand
+
+    def tool_range(self, sensor: str) -> tuple[np.ndarray, np.ndarray]:
+        m = self._tool[sensor]
+        return m.lo.copy(), m.hi.copy()
+
+    @property
+    def meta(self) -> dict[str, Any]:
+        """A copy of the manifest (without the arrays table)."""
+        return json.loads(json.dumps(self._meta))
+
+    @property
+    def arrays(self) -> dict[str, np.ndarray]:
+        return {k: v.copy() for k, v in self._arrays.items()}
+
+    def info(self) -> dict[str, Any]:
+        """Summary for `fsd calibrate show` and status replies."""
+        tw = {s: {"kind": spec.get("kind"), "degree": spec.get("degree"), "lo": spec.get("lo"), "hi": spec.get("hi")}
+              for s, spec in self._meta["tool_weight"].items()}
+        hf = None
+        if self._hand is not None:
+            spec = self._meta["hand_force"]
+            hf = {"variant": self._hand.variant, "model": spec["model"]["kind"],
+                  "orientation_features": self._hand.orientation, "fallback": "linear"}
+        return {
+            "id": self.id, "format_version": FORMAT_VERSION, "created": self.created,
+            "sensors": self.sensors, "source_trials": self.source_trials, "tip_offset_m": self.tip_offset_m,
+            "models": {"tool_weight": tw, "hand_force": hf},
+            "registration": None if self.registration is None else self.registration.tolist(),
+            "derived_from": self._meta.get("derived_from"), "bytes": len(self.raw), "reports": self.reports,
+        }
+
+    def replace(self, *, registration: np.ndarray | None = None, reports: Mapping[str, Any] | None = None,
+                **meta: Any) -> Artifact:
+        """A new artifact (new id) with a registration and/or merged reports or manifest fields;
+        records this artifact's id in `derived_from`."""
+        m = self.meta
+        arrays = dict(self._arrays)
+        if registration is not None:
+            arrays["registration"] = np.asarray(registration, dtype=np.float64)
+            m["registration"] = "registration"
+        if reports:
+            m["reports"] = {**m["reports"], **json.loads(json.dumps(dict(reports)))}
+        m.update(meta)
+        m["derived_from"] = self.id
+        return build_artifact(m, arrays)
+
+
+def build_artifact(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> Artifact:
+    """Encode and fully validate; fills format, version, created/created_ns when missing."""
+    m = dict(meta)
+    m.setdefault("format", "fsdcal")
+    m.setdefault("version", FORMAT_VERSION)
+    if "created_ns" not in m:
+        m["created_ns"] = time.time_ns()
+    m.setdefault("created", datetime.fromtimestamp(m["created_ns"] / 1e9, UTC).isoformat(timespec="seconds"))
+    m.setdefault("sensors", {})
+    m.setdefault("source_trials", [])
+    m.setdefault("reports", {})
+    m.setdefault("hand_force", None)
+    m.setdefault("registration", None)
+    m.setdefault("derived_from", None)
+    return load_artifact(encode(m, arrays))
+
+
+def load_artifact(source: bytes | bytearray | memoryview | str | os.PathLike[str]) -> Artifact:
+    """Load and fully validate an artifact from its bytes or a path; raises CalibrationError."""
+    if isinstance(source, (bytes, bytearray, memoryview)):
+        raw = bytes(source)
+    else:
+        path = Path(source)
+        try:
+            size = path.stat().st_size
+            if size > _MAX_BYTES:
+                raise CalibrationError(f"{path}: {size} bytes is too large for a calibration artifact")
+            raw = path.read_bytes()
+        except OSError as exc:
+            raise CalibrationError(f"{path}: cannot read: {exc.strerror or exc}") from None
+    meta, arrays, art_id = _decode(raw)
+    return Artifact(raw, meta, arrays, art_id)
+
+
+def save_artifact(art: Artifact, path: str | os.PathLike[str]) -> Path:
+    """Write atomically (temporary file in the same directory, fsync, rename). Returns the path."""
+    path = Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
+    try:
+        with os.fdopen(fd, "wb") as f:
+            f.write(art.raw)
+            f.flush()
+            os.fsync(f.fileno())
+        os.replace(tmp, path)
+    except BaseException:
+        Path(tmp).unlink(missing_ok=True)
+        raise
+    return path

@@ -1,0 +1,296 @@
+"""Hand-force leakage estimators and their features.
+
+Target: the drill-sensor wrench left after tool-weight removal (no contact), i.e. what leaks from the
+surgeon's hand through the printed sleeve. Features (paper, Hand Force Calibration): the wrist
+wrench change from its orientation-dependent no-hand baseline, ΔW = W - W_tw(roll, tilt), in one of
+two variants:
+
+- ``wrist-change``:       x = ΔW
+- ``wrist-minus-drill``:  x = ΔW - Ad · D, with D the drill wrench after tool-weight removal carried
+                          to the wrist frame by the 6×6 adjoint Ad. The wrist carries the drill-side
+                          load in series, so a tip force shows up in ΔW; subtracting it keeps the
+                          model from removing real drilling force as "hand force".
+
+optionally followed by (roll, tilt). Every estimator standardises the target per axis (the six
+axes have different units and scales) and exports its fitted state as plain arrays for the
+numpy evaluators in `runtime.py`.
+"""
+
+from __future__ import annotations
+
+import warnings
+from typing import Any
+
+import numpy as np
+from sklearn.base import BaseEstimator, MultiOutputMixin, RegressorMixin
+from sklearn.ensemble import RandomForestRegressor
+from sklearn.exceptions import ConvergenceWarning
+from sklearn.linear_model import Ridge
+from sklearn.neural_network import MLPRegressor
+from sklearn.utils.validation import check_is_fitted, validate_data
+
+from fsd_common.calibration.runtime import Domain, ForestEval, LinearEval, MLPEval
+
+WRENCH_FEATURES = ("dFx", "dFy", "dFz", "dTx", "dTy", "dTz")
+AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+
+
+def adjoint(R: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """6×6 map of a wrench [F; τ] from frame d to frame w, with R = R_wd and p the origin of d in w."""
+    R = np.asarray(R, dtype=np.float64)
+    px = np.array([[0.0, -p[2], p[1]], [p[2], 0.0, -p[0]], [-p[1], p[0], 0.0]])
+    out = np.zeros((6, 6))
+    out[:3, :3] = R
+    out[3:, 3:] = R
+    out[3:, :3] = px @ R
+    return out
+
+
+def hand_features(wrist_change: np.ndarray, drill_minus_tool: np.ndarray, roll: np.ndarray, tilt: np.ndarray,
+                  *, variant: str, orientation: bool, drill_to_wrist: np.ndarray) -> np.ndarray:
+    """Feature matrix (N, 6 or 8) as the artifact's runtime computes it."""
+    X = np.asarray(wrist_change, dtype=np.float64)
+    if variant == "wrist-minus-drill":
+        X = X - np.asarray(drill_minus_tool, dtype=np.float64) @ np.asarray(drill_to_wrist).T
+    elif variant != "wrist-change":
+        raise ValueError(f"unknown variant {variant!r}")
+    if orientation:
+        X = np.column_stack([X, np.ravel(roll), np.ravel(tilt)])
+    return X
+
+
+def feature_names(orientation: bool) -> list[str]:
+    return list(WRENCH_FEATURES) + (["roll", "tilt"] if orientation else [])
+
+
+class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
+    """Shared fit/predict: standardise y per output, fit an inner scikit-learn model."""
+
+    _scale_x = False
+
+    def _inner(self) -> Any:  # pragma: no cover - abstract
+        raise NotImplementedError
+
+    def fit(self, X: Any, y: Any) -> _StandardisedRegressor:
+        X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
+        self._y_1d = y.ndim == 1
+        Y = y.reshape(len(y), -1)
+        self.y_mean_ = Y.mean(axis=0)
+        sd = Y.std(axis=0)
+        self.y_scale_ = np.where(sd > 1e-12, sd, 1.0)
+        self.x_mean_ = X.mean(axis=0) if self._scale_x else np.zeros(X.shape[1])
+        xs = X.std(axis=0) if self._scale_x else np.ones(X.shape[1])
+        self.x_scale_ = np.where(xs > 1e-12, xs, 1.0)
+        Z = (Y - self.y_mean_) / self.y_scale_
+        est = self._inner()
+        with warnings.catch_warnings():
+            warnings.simplefilter("ignore", ConvergenceWarning)
+            est.fit((X - self.x_mean_) / self.x_scale_, Z if Z.shape[1] > 1 else Z.ravel())
+        self.estimator_ = est
+        return self
+
+    def predict(self, X: Any) -> np.ndarray:
+        """Leakage (N, 6) [N, N·m] (or (N,) when fitted on 1-D y)."""
+        check_is_fitted(self)
+        X = validate_data(self, X, reset=False, dtype=np.float64)
+        Z = np.asarray(self.estimator_.predict((X - self.x_mean_) / self.x_scale_)).reshape(len(X), -1)
+        y = Z * self.y_scale_ + self.y_mean_
+        return y.ravel() if self._y_1d else y
+
+
+class LinearLeakageRegressor(_StandardisedRegressor):
+    """Linear leakage map y = W x + b (the paper's M as a matrix), ridge-regularised.
+
+    Parameters
+    ----------
+    alpha : float, default=1e-6
+        Ridge penalty on the standardised target.
+
+    Attributes
+    ----------
+    estimator_ : Ridge
+    coef_ : ndarray of shape (n_outputs, n_features)
+    intercept_ : ndarray of shape (n_outputs,)
+    """
+
+    def __init__(self, *, alpha: float = 1e-6) -> None:
+        self.alpha = alpha
+
+    def _inner(self) -> Ridge:
+        return Ridge(alpha=self.alpha)
+
+    def fit(self, X: Any, y: Any) -> LinearLeakageRegressor:
+        super().fit(X, y)
+        coef = np.asarray(self.estimator_.coef_).reshape(len(self.y_scale_), -1)
+        self.coef_ = coef * self.y_scale_[:, None]
+        self.intercept_ = np.asarray(self.estimator_.intercept_).reshape(-1) * self.y_scale_ + self.y_mean_
+        return self
+
+    def to_eval(self) -> LinearEval:
+        check_is_fitted(self)
+        return LinearEval(self.coef_, self.intercept_)
+
+    def to_spec(self, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        check_is_fitted(self)
+        return {"kind": "linear", "W": prefix + "W", "b": prefix + "b"}, {prefix + "W": self.coef_, prefix + "b": self.intercept_}
+
+
+class ForestLeakageRegressor(_StandardisedRegressor):
+    """Random forest on the raw features, standardised multi-output target.
+
+    Parameters
+    ----------
+    n_estimators : int, default=100
+    max_depth : int or None, default=12
+    min_samples_leaf : int, default=5
+    max_features : float, int or str, default=1.0
+    random_state : int or None, default=0
+    n_jobs : int or None, default=1
+
+    Attributes
+    ----------
+    estimator_ : RandomForestRegressor
+    """
+
+    def __init__(self, *, n_estimators: int = 100, max_depth: int | None = 12, min_samples_leaf: int = 5,
+                 max_features: Any = 1.0, random_state: int | None = 0, n_jobs: int | None = 1) -> None:
+        self.n_estimators = n_estimators
+        self.max_depth = max_depth
+        self.min_samples_leaf = min_samples_leaf
+        self.max_features = max_features
+        self.random_state = random_state
+        self.n_jobs = n_jobs
+
+    def _inner(self) -> RandomForestRegressor:
+        return RandomForestRegressor(n_estimators=self.n_estimators, max_depth=self.max_depth,
+                                     min_samples_leaf=self.min_samples_leaf, max_features=self.max_features,
+                                     random_state=self.random_state, n_jobs=self.n_jobs)
+
+    def _arrays(self) -> dict[str, np.ndarray]:
+        feats, thrs, lefts, rights, values, roots = [], [], [], [], [], []
+        offset = 0
+        n_out = len(self.y_scale_)
+        for tree in self.estimator_.estimators_:
+            t = tree.tree_
+            n = t.node_count
+            leaf = t.children_left == -1
+            roots.append(offset)
+            feats.append(np.where(leaf, -1, t.feature).astype(np.int32))
+            thrs.append(np.where(leaf, 0.0, t.threshold))
+            lefts.append(np.where(leaf, -1, t.children_left + offset).astype(np.int32))
+            rights.append(np.where(leaf, -1, t.children_right + offset).astype(np.int32))
+            values.append(t.value.reshape(n, n_out))
+            offset += n
+        value = np.concatenate(values)
+        if n_out == 1:  # evaluator expects 6 outputs; only 6-output forests are stored
+            value = np.repeat(value, 6, axis=1)
+        return {"feature": np.concatenate(feats), "threshold": np.concatenate(thrs), "left": np.concatenate(lefts),
+                "right": np.concatenate(rights), "value": value, "roots": np.array(roots, dtype=np.int32)}
+
+    def to_eval(self) -> ForestEval:
+        check_is_fitted(self)
+        a = self._arrays()
+        return ForestEval(a["feature"], a["threshold"], a["left"], a["right"], a["value"], a["roots"],
+                          self.y_mean_, self.y_scale_, n_features=self.n_features_in_)
+
+    def to_spec(self, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        check_is_fitted(self)
+        arrays = {prefix + k: v for k, v in self._arrays().items()}
+        arrays[prefix + "y_mean"] = self.y_mean_
+        arrays[prefix + "y_scale"] = self.y_scale_
+        keys = ("feature", "threshold", "left", "right", "value", "roots", "y_mean", "y_scale")
+        return {"kind": "forest", **{k: prefix + k for k in keys}}, arrays
+
+
+class MLPLeakageRegressor(_StandardisedRegressor):
+    """Multi-layer perceptron on standardised features and target (L-BFGS by default).
+
+    Parameters
+    ----------
+    hidden_layer_sizes : tuple of int, default=(32, 32)
+    activation : {'relu', 'tanh', 'logistic', 'identity'}, default='tanh'
+    alpha : float, default=1e-4
+        L2 penalty.
+    solver : str, default='lbfgs'
+    max_iter : int, default=400
+    random_state : int or None, default=0
+
+    Attributes
+    ----------
+    estimator_ : MLPRegressor
+    """
+
+    _scale_x = True
+
+    def __init__(self, *, hidden_layer_sizes: tuple[int, ...] = (32, 32), activation: str = "tanh",
+                 alpha: float = 1e-4, solver: str = "lbfgs", max_iter: int = 400,
+                 random_state: int | None = 0) -> None:
+        self.hidden_layer_sizes = hidden_layer_sizes
+        self.activation = activation
+        self.alpha = alpha
+        self.solver = solver
+        self.max_iter = max_iter
+        self.random_state = random_state
+
+    def _inner(self) -> MLPRegressor:
+        return MLPRegressor(hidden_layer_sizes=self.hidden_layer_sizes, activation=self.activation,
+                            alpha=self.alpha, solver=self.solver, max_iter=self.max_iter,
+                            random_state=self.random_state)
+
+    def _layers(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
+        ws = [np.asarray(w, dtype=np.float64) for w in self.estimator_.coefs_]
+        bs = [np.asarray(b, dtype=np.float64) for b in self.estimator_.intercepts_]
+        if ws[-1].shape[1] == 1:  # single-output fit: replicate to the 6-output layout
+            ws[-1] = np.repeat(ws[-1], 6, axis=1)
+            bs[-1] = np.repeat(bs[-1], 6)
+        return ws, bs
+
+    def _y6(self) -> tuple[np.ndarray, np.ndarray]:
+        if len(self.y_mean_) == 1:
+            return np.repeat(self.y_mean_, 6), np.repeat(self.y_scale_, 6)
+        return self.y_mean_, self.y_scale_
+
+    def to_eval(self) -> MLPEval:
+        check_is_fitted(self)
+        ws, bs = self._layers()
+        ym, ys = self._y6()
+        return MLPEval(ws, bs, self.activation, self.x_mean_, self.x_scale_, ym, ys)
+
+    def to_spec(self, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        check_is_fitted(self)
+        ws, bs = self._layers()
+        ym, ys = self._y6()
+        arrays = {f"{prefix}W{i}": w for i, w in enumerate(ws)} | {f"{prefix}b{i}": b for i, b in enumerate(bs)}
+        arrays |= {prefix + "x_mean": self.x_mean_, prefix + "x_scale": self.x_scale_,
+                   prefix + "y_mean": ym, prefix + "y_scale": ys}
+        spec = {"kind": "mlp", "activation": self.activation,
+                "weights": [f"{prefix}W{i}" for i in range(len(ws))], "biases": [f"{prefix}b{i}" for i in range(len(bs))],
+                "x_mean": prefix + "x_mean", "x_scale": prefix + "x_scale",
+                "y_mean": prefix + "y_mean", "y_scale": prefix + "y_scale"}
+        return spec, arrays
+
+
+ESTIMATORS: dict[str, type[_StandardisedRegressor]] = {
+    "linear": LinearLeakageRegressor, "forest": ForestLeakageRegressor, "mlp": MLPLeakageRegressor,
+}
+
+
+def fit_domain(X: np.ndarray, *, quantile: float = 0.999, margin: float = 1.05) -> Domain:
+    """Training domain of features X: min/max per feature and a Mahalanobis threshold at the given
+    quantile of the training distances times `margin`."""
+    X = np.asarray(X, dtype=np.float64)
+    mean = X.mean(axis=0)
+    cov = np.cov(X, rowvar=False) if len(X) > 1 else np.eye(X.shape[1])
+    cov = np.atleast_2d(cov)
+    cov = cov + np.eye(len(cov)) * max(float(np.trace(cov)) / len(cov), 1e-12) * 1e-9
+    precision = np.linalg.pinv(cov)
+    d = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", X - mean, precision, X - mean), 0.0))
+    thr = float(np.quantile(d, quantile)) * margin if len(d) else 1.0
+    return Domain(X.min(axis=0), X.max(axis=0), mean, precision, max(thr, 1e-9))
+
+
+def domain_spec(domain: Domain, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+    arrays = {prefix + "lo": domain.lo, prefix + "hi": domain.hi, prefix + "mean": domain.mean,
+              prefix + "precision": domain.precision}
+    return {"lo": prefix + "lo", "hi": prefix + "hi", "mean": prefix + "mean", "precision": prefix + "precision",
+            "threshold": domain.threshold}, arrays
