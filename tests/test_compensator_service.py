@@ -1,0 +1,350 @@
+"""The compensator service on real Zenoh: a test session publishes drill, wrist and robot streams,
+a router and the compensator run in-process, a subscriber checks tip force, alarm, status, events.
+
+The expected tip force of every output sample is computed with the artifact the sample names,
+so a sample from a half-loaded artifact (offset of one, tool model of the other) matches neither.
+"""
+
+from __future__ import annotations
+
+import threading
+import time
+from collections.abc import Callable, Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+import pytest
+
+from fsd_common.calibration.artifact import save_artifact
+from fsd_common.control import call
+from fsd_common.errors import ControlError
+from fsd_common.messages import JointState, TipAlarm, TipForce, TrialEvent, WrenchSample
+from fsd_common.service import ServiceRuntime
+from fsd_common.zsession import open_session
+from services import compensator
+from services.compensator.messages import CompensatorStatus
+from services.compensator.oracle import LinearHand, RigidTool, physics_artifact
+from services.compensator.pipeline import compensate
+from tests.helpers import ServiceThread, wait_until
+
+POSE = (0.1, -0.15)
+NAMES = ("x", "y", "z", "roll", "tilt")
+
+
+def make_art(mass: float, d: float, bias_z: float = 0.0, hand: bool = False):
+    wrist = RigidTool.of(0.5, (0.0, 0.0, 0.03)) if hand else None
+    return physics_artifact(RigidTool.of(mass, (0.001, 0.0, 0.04), (0.0, 0.0, bias_z, 0.0, 0.0, 0.0)),
+                            tip_offset_m=d, wrist=wrist,
+                            hand=LinearHand(W=np.eye(6) * 0.02) if hand else None, note=f"m={mass} d={d}")
+
+
+def reading(art, f: tuple[float, float, float], pose=POSE, drift=(0.0,) * 6) -> tuple[float, ...]:
+    """The raw drill reading for tip force f under artifact art's model (no hand)."""
+    tw, _ = art.tool_weight("drill", *pose)
+    d = art.tip_offset_m
+    tip = np.concatenate([f, np.cross((0.0, 0.0, d), f)])
+    return tuple((tw + tip + np.asarray(drift)).tolist())
+
+
+class Feeder:
+    """Drill (and wrist) at `rate_hz`, robot at `robot_hz`, from a thread, paced by elapsed time."""
+
+    def __init__(self, rt: ServiceRuntime, rate_hz: float = 1000.0, robot_hz: float = 200.0) -> None:
+        k = rt.keys
+        self.drill_pub = rt.publisher(k.measured_cf("drill"))
+        self.wrist_pub = rt.publisher(k.measured_cf("wrist"))
+        self.robot_pub = rt.publisher(k.measured_js)
+        self.rate_hz, self.robot_hz = rate_hz, robot_hz
+        self.drill: tuple[float, ...] = (0.0,) * 6
+        self.wrist: tuple[float, ...] | None = (0.0,) * 6
+        self.pose = POSE
+        self.velocity = 0.0
+        self.robot_on = threading.Event()
+        self.robot_on.set()
+        self.drill_on = threading.Event()
+        self.drill_on.set()
+        self.seq = 0
+        self._stop = threading.Event()
+        self._t = threading.Thread(target=self._run, daemon=True)
+
+    def start(self) -> Feeder:
+        self._t.start()
+        return self
+
+    def stop(self) -> None:
+        self._stop.set()
+        self._t.join(2.0)
+
+    def _run(self) -> None:
+        t0 = time.monotonic()
+        sent_d = sent_r = 0
+        rseq = 0
+        while not self._stop.is_set():
+            el = time.monotonic() - t0
+            while sent_r < int(el * self.robot_hz):
+                sent_r += 1
+                if self.robot_on.is_set():
+                    rseq += 1
+                    v = self.velocity
+                    self.robot_pub.put(JointState(stamp=time.time_ns(), seq=rseq, name=NAMES,
+                                                  position=(0.0, 0.0, 0.0, *self.pose),
+                                                  velocity=(0.0, 0.0, 0.0, v, 0.0), enabled=True))
+            while sent_d < int(el * self.rate_hz):
+                sent_d += 1
+                if not self.drill_on.is_set():
+                    continue
+                now = time.time_ns()
+                if self.wrist is not None:
+                    w = self.wrist
+                    self.wrist_pub.put(WrenchSample(stamp=now, seq=sent_d, rdt_seq=sent_d, ft_seq=sent_d, status=0,
+                                                    force=w[:3], torque=w[3:], frame="wrist"))
+                self.seq += 1
+                d = self.drill
+                self.drill_pub.put(WrenchSample(stamp=now, seq=self.seq, rdt_seq=self.seq, ft_seq=self.seq, status=0,
+                                                force=d[:3], torque=d[3:], frame="drill"))
+            self._stop.wait(0.0005)
+
+
+@dataclass
+class Rig:
+    cfg: Any
+    path: Path
+    feeder: Feeder
+    session: Any
+    raw: dict[str, list[bytes]] = field(default_factory=dict)
+    lock: threading.Lock = field(default_factory=threading.Lock)
+
+    def tips(self) -> list[TipForce]:
+        with self.lock:
+            data = list(self.raw["tip"])
+        return [TipForce.decode(b) for b in data]
+
+    def alarms(self) -> list[TipAlarm]:
+        with self.lock:
+            data = list(self.raw["alarm"])
+        return [TipAlarm.decode(b) for b in data]
+
+    def events(self) -> list[TrialEvent]:
+        with self.lock:
+            data = list(self.raw["event"])
+        return [TrialEvent.decode(b) for b in data]
+
+    def count(self, what: str = "tip") -> int:
+        with self.lock:
+            return len(self.raw[what])
+
+    def control(self, command: str, args: dict | None = None, data: bytes = b"") -> dict:
+        return call(self.session, self.cfg and _keys(self.cfg), "compensator", command, args, data=data,
+                    timeout_s=8.0)
+
+    def status(self) -> CompensatorStatus:
+        return CompensatorStatus.from_dict(self.control("status"))
+
+    def wait_tips(self, n: int, timeout: float = 5.0) -> None:
+        target = self.count() + n
+        wait_until(lambda: self.count() >= target, timeout=timeout, what=f"{n} more tip samples")
+
+    def drain(self) -> None:
+        """Stop the drill stream and wait until every drill sample sent has come back as a tip."""
+        self.feeder.drill_on.clear()
+        wait_until(lambda: self.tips() and self.tips()[-1].seq >= self.feeder.seq, timeout=5.0,
+                   what="the compensator to catch up")
+
+
+def _keys(cfg):
+    from fsd_common.keys import Keys
+
+    return Keys(cfg.session)
+
+
+@pytest.fixture
+def rig(make_session, router, tmp_path) -> Iterator[Callable[..., Rig]]:
+    started: list[Any] = []
+
+    def start(extra: str = "", *, artifact=None, rate_hz: float = 1000.0) -> Rig:
+        path = tmp_path / "cal" / "current.fsdcal"
+        if artifact is not None:
+            save_artifact(artifact, path)
+        cfg = make_session(f"""
+compensator:
+  artifact: {path}
+  watch_period_s: 0.05
+  alarm_rate_hz: 100
+  alarm_stale_s: 0.1
+  rezero_samples: 50
+{extra}""")
+        router(cfg)
+        svc = ServiceThread(compensator.run, cfg, "compensator").start()
+        rt = ServiceRuntime(cfg, "test-feeder", "feeder").__enter__()
+        started.append(lambda: rt.__exit__(None, None, None))
+        feeder = Feeder(rt, rate_hz=rate_hz).start()
+        started.append(svc.stop)
+        started.append(feeder.stop)
+        s = open_session(cfg)
+        started.append(s.close)
+        r = Rig(cfg, path, feeder, s, raw={"tip": [], "alarm": [], "event": []})
+        k = _keys(cfg)
+        for name, key in (("tip", k.tip), ("alarm", k.tip_alarm), ("event", k.trial_event)):
+            def on(sample, name=name):
+                b = sample.payload.to_bytes()
+                with r.lock:
+                    r.raw[name].append(b)
+            s.declare_subscriber(key, on)
+        wait_until(lambda: r.count() > 20, timeout=10.0, what="tip samples from the compensator")
+        return r
+
+    yield start
+    for close in reversed(started):
+        close()
+
+
+def test_tip_force_end_to_end_names_the_artifact(rig):
+    art = make_art(0.3, 0.12, hand=True)
+    r = rig(artifact=art)
+    f = (0.1, -0.2, 0.4)
+    hand = np.array([2.0, -1.0, 3.0, 0.1, 0.0, -0.05])
+    wrist_base, _ = art.tool_weight("wrist", *POSE)
+    r.feeder.wrist = tuple((wrist_base + hand).tolist())
+    r.feeder.drill = tuple((np.asarray(reading(art, f)) + 0.02 * hand).tolist())
+    r.wait_tips(50)
+    t = r.tips()[-1]
+    assert t.calibration == art.id
+    assert t.force == pytest.approx(f, abs=1e-6)
+    assert t.hand_force == pytest.approx(tuple(0.02 * hand), abs=1e-9)
+    assert t.flags == ()
+    assert 0 < t.latency_ns < 1_000_000_000
+    st = r.status()
+    assert st.calibration == art.id and st.state == "ok" and st.source.startswith("file:")
+
+
+def test_stale_and_moving_flags_and_alarm_stale(rig):
+    art = make_art(0.3, 0.12)
+    r = rig(artifact=art)
+    r.feeder.drill = reading(art, (0.0, 0.0, 0.2))
+    r.feeder.velocity = 0.2
+    wait_until(lambda: "moving" in r.tips()[-1].flags, what="moving flag")
+    r.feeder.velocity = 0.0
+    wait_until(lambda: r.tips()[-1].flags == (), what="flags cleared")
+    r.feeder.robot_on.clear()
+    wait_until(lambda: "stale" in r.tips()[-1].flags, what="stale flag")
+    wait_until(lambda: r.alarms()[-1].state == "stale", what="alarm stale while the robot is silent")
+    r.feeder.robot_on.set()
+    wait_until(lambda: r.tips()[-1].flags == () and r.alarms()[-1].state == "ok", what="recovery")
+
+
+def test_hot_reload_under_1khz_drops_nothing_and_never_mixes_artifacts(rig):
+    a, b, c = make_art(0.3, 0.12), make_art(0.35, 0.10, bias_z=0.05), make_art(0.25, 0.14, bias_z=-0.03)
+    r = rig(artifact=a)
+    drill = reading(a, (0.1, 0.05, 0.3))
+    r.feeder.drill = drill
+    s0 = r.feeder.seq  # every later drill sample carries `drill`
+    expected = {x.id: compensate(drill, *POSE, (0.0,) * 6, x).force for x in (a, b, c)}
+    r.wait_tips(200)
+    save_artifact(b, r.path)  # atomic replace: the watcher picks it up
+    wait_until(lambda: r.tips()[-1].calibration == b.id, what="file reload")
+    r.wait_tips(200)
+    with pytest.raises(ControlError, match="refused"):
+        r.control("push", data=b"FSDCAL\n" + b"\0" * 60)  # a broken artifact: refused with a reason
+    with pytest.raises(ControlError, match="tampered|truncated|malformed"):
+        r.control("push", data=c.raw[:-1] + bytes([c.raw[-1] ^ 1]))
+    r.wait_tips(100)
+    assert r.tips()[-1].calibration == b.id  # the old one kept working
+    res = r.control("push", data=c.raw)
+    assert res["calibration"] == c.id
+    r.wait_tips(200)
+    r.drain()
+    tips = r.tips()
+    seqs = [t.seq for t in tips]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs))), "a gap in seq"
+    ids = [t.calibration for t in tips]
+    order = [x for i, x in enumerate(ids) if i == 0 or ids[i - 1] != x]
+    assert order == [a.id, b.id, c.id]
+    for t in tips:
+        if t.seq > s0:
+            assert t.force == pytest.approx(expected[t.calibration], abs=1e-9), t.seq
+    st = r.status()
+    assert st.calibration == c.id and st.source == "push"
+    assert st.counters["refused"] == 2 and "content hash" in st.last_refusal
+    events = [e for e in r.events() if e.event == "calibration"]
+    assert [e.text.split()[1] for e in events] == [b.id, c.id]
+
+
+def test_bad_file_is_refused_and_output_continues(rig):
+    a = make_art(0.3, 0.12)
+    r = rig(artifact=a)
+    r.feeder.drill = reading(a, (0.0, 0.0, 0.1))
+    tmp = r.path.with_suffix(".tmp")
+    tmp.write_bytes(a.raw[: len(a.raw) // 2])
+    tmp.replace(r.path)
+    wait_until(lambda: r.status().last_refusal, what="the refusal")
+    st = r.status()
+    assert "truncated" in st.last_refusal and st.calibration == a.id
+    r.wait_tips(100)
+    assert {t.calibration for t in r.tips()[-100:]} == {a.id}
+
+
+def test_rezero_zeroes_the_compensated_wrench_and_is_recorded(rig):
+    a = make_art(0.3, 0.12)
+    r = rig(artifact=a)
+    drift = (0.05, -0.04, 0.03, 0.002, -0.001, 0.0005)
+    r.feeder.drill = reading(a, (0.0, 0.0, 0.0), drift=drift)
+    r.wait_tips(20)
+    assert r.tips()[-1].magnitude > 0.02
+    res = r.control("rezero")
+    assert res["samples"] == 50 and res["offset"] == pytest.approx(drift, abs=1e-9)
+    r.wait_tips(20)
+    assert r.tips()[-1].wrench == pytest.approx((0.0,) * 6, abs=1e-9)
+    wait_until(lambda: any(e.event == "rezero" for e in r.events()), what="the rezero event")
+    st = r.status()
+    assert st.offset == pytest.approx(drift, abs=1e-9) and st.rezero_pose == pytest.approx(POSE)
+    # with contact the re-zero is refused and the offset kept
+    r.feeder.drill = reading(a, (0.0, 0.0, 1.5), drift=drift)
+    with pytest.raises(ControlError, match="touching"):
+        r.control("rezero")
+    assert r.status().offset == pytest.approx(drift, abs=1e-9)
+
+
+def test_alarm_is_periodic_with_hysteresis_and_goes_stale_when_the_drill_stops(rig):
+    a = make_art(0.3, 0.12)
+    r = rig("  warn_n: 1.0\n  limit_n: 2.0\n  hysteresis_n: 0.2\n", artifact=a)
+    for fz, want in ((0.5, "ok"), (1.2, "warn"), (0.9, "warn"), (2.2, "limit"), (1.85, "limit"), (1.7, "warn"),
+                     (0.7, "ok")):
+        r.feeder.drill = reading(a, (0.0, 0.0, fz))
+        wait_until(lambda fz=fz: abs(r.tips()[-1].magnitude - fz) < 1e-6, what=f"magnitude {fz}")
+        wait_until(lambda fz=fz: r.alarms()[-1].magnitude == pytest.approx(fz, abs=1e-6), what="alarm update")
+        assert r.alarms()[-1].state == want, fz
+    n0, t0 = r.count("alarm"), time.monotonic()
+    wait_until(lambda: time.monotonic() - t0 > 0.5, what="half a second")
+    rate = (r.count("alarm") - n0) / (time.monotonic() - t0)
+    assert rate >= 50, f"alarm at {rate:.0f} Hz"
+    r.feeder.drill_on.clear()
+    wait_until(lambda: r.alarms()[-1].state == "stale", timeout=2.0, what="alarm stale when drill stops")
+    n1 = r.count("alarm")
+    wait_until(lambda: r.count("alarm") > n1 + 5, what="still periodic while stale")
+
+
+def test_malformed_input_is_counted_and_dropped(rig):
+    a = make_art(0.3, 0.12)
+    r = rig(artifact=a)
+    k = _keys(r.cfg)
+    for key in (k.measured_cf("drill"), k.measured_js, k.measured_cf("wrist")):
+        r.session.put(key, b"\x93junk")
+    r.session.put(k.measured_js, JointState(stamp=time.time_ns(), seq=1, name=("a",), position=(0.0,),
+                                            velocity=(), enabled=True).encode())
+    wait_until(lambda: r.status().counters["malformed"] >= 4, what="malformed counted")
+    r.wait_tips(50)
+
+
+def test_no_artifact_means_no_calibration_until_one_arrives(rig):
+    r = rig()
+    r.feeder.drill = (0.0, 0.0, 0.3, 0.0, 0.0, 0.0)
+    r.wait_tips(10)
+    t = r.tips()[-1]
+    assert t.flags == ("no-calibration",) and t.calibration == ""
+    assert r.alarms()[-1].state == "stale"
+    assert r.status().state == "no-calibration"
+    a = make_art(0.3, 0.12)
+    save_artifact(a, r.path)
+    wait_until(lambda: r.tips()[-1].calibration == a.id, what="first artifact")
