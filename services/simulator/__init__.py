@@ -1,34 +1,82 @@
 """`simulator` service: the simulated rig. One Net F/T box per `sensors.<name>` (at its address and
 http_port) and, if the robot adapter is `udp`, a robot controller at `robot.address`; one scene
 owns the clock for all of them.
+
+The scene is the rig (services/simulator/scene.py: RigScene, docs/simulator.md) unless a box has a
+constant `wrench` (the backbone's ConstantScene, kept for protocol tests). The rig service also
+publishes ground truth on `sim/truth` (one SimTruth per drill record, joined by rdt_seq), its state
+on `sim/status`, and serves `sim/control`:
+
+    scenario {name, options?, wait?=true}  start a scenario; with wait the reply comes when it ends
+    status                                  the current run
+    stop                                    end the current run now (the idle loop takes over)
+    list                                    the scenario names
 """
 
 from __future__ import annotations
 
+import contextlib
 import logging
+import queue
 import threading
+import time
+from dataclasses import dataclass
+from typing import Any
+
+import zenoh
 
 from fsd_common import netft
 from fsd_common.config import SessionConfig, parse_host_port
-from fsd_common.service import HealthSnapshot, ServiceRuntime
+from fsd_common.errors import CodecError, ConfigError
+from fsd_common.messages import ControlReply, ControlRequest, SimTruth
+from fsd_common.service import HealthSnapshot, Publisher, ServiceRuntime
+from fsd_common.zsession import MSGPACK
 from services.simulator.boxes import BoxFaults, SimNetFTBox, SimRobotController
-from services.simulator.scene import ConstantScene
+from services.simulator.messages import SimStatus
+from services.simulator.physics import RigModel, RigParams
+from services.simulator.scenarios import SCENARIOS
+from services.simulator.scene import ConstantScene, RigScene, Run
 
 log = logging.getLogger(__name__)
 
 DEFAULT_PRODUCTS = {"drill": "Nano43", "wrist": "Mini45", "phantom": "Gamma"}
+CONTROL = "sim"  # fsd/<session>/sim/control and sim/status
 
 
-def build_scene(cfg: SessionConfig) -> ConstantScene:
+def rig_mode(cfg: SessionConfig) -> bool:
     sim = cfg.section("simulator") or {}
-    wrenches = {}
-    for name, box in (sim.get("boxes") or {}).items():
-        if "wrench" in box:
-            wrenches[name] = tuple(float(x) for x in box["wrench"])
-    return ConstantScene(wrenches)
+    mode = sim.get("scene", "auto")
+    if mode == "auto":
+        return not any("wrench" in b for b in (sim.get("boxes") or {}).values())
+    return mode == "rig"
 
 
-def build_boxes(cfg: SessionConfig, scene: ConstantScene) -> list[SimNetFTBox]:
+def build_model(cfg: SessionConfig) -> RigModel:
+    sim = cfg.section("simulator") or {}
+    try:
+        params = RigParams.from_config(sim.get("physics"))
+    except (ValueError, TypeError) as exc:
+        raise ConfigError(cfg.path, "simulator.physics", str(exc)) from None
+    return RigModel(params, seed=int(sim.get("seed", 1)))
+
+
+def build_scene(cfg: SessionConfig, *, clock: Any = None, truth_sink: Any = None) -> ConstantScene | RigScene:
+    sim = cfg.section("simulator") or {}
+    if not rig_mode(cfg):
+        wrenches = {}
+        for name, box in (sim.get("boxes") or {}).items():
+            if "wrench" in box:
+                wrenches[name] = tuple(float(x) for x in box["wrench"])
+        return ConstantScene(wrenches)
+    scenario = sim.get("scenario", "idle")
+    if scenario not in SCENARIOS:
+        raise ConfigError(cfg.path, "simulator.scenario", f"unknown scenario (known: {', '.join(SCENARIOS)})")
+    kw = {"clock": clock} if clock is not None else {}
+    return RigScene(build_model(cfg), scenario=scenario, options=sim.get("scenarios") or {},
+                    truth_sink=truth_sink, **kw)
+
+
+def build_boxes(cfg: SessionConfig, scene: ConstantScene | RigScene) -> list[SimNetFTBox]:
     sim = cfg.section("simulator") or {}
     boxes_cfg = sim.get("boxes") or {}
     boxes = []
@@ -39,27 +87,184 @@ def build_boxes(cfg: SessionConfig, scene: ConstantScene) -> list[SimNetFTBox]:
             b.get("force_unit", "N"), b.get("torque_unit", "Nmm"),
             product=b.get("product", DEFAULT_PRODUCTS.get(name, "Nano43")),
         )
+        spec = scene.model.params.spec(name) if isinstance(scene, RigScene) and name in DEFAULT_PRODUCTS else None
         boxes.append(SimNetFTBox(
             name, scene, host=sensor.host, port=sensor.port, http_port=sensor.http_port,
             rate_hz=b.get("rate_hz", sensor.rate_hz), calibration=cal, product=cal.product,
             noise_counts=b.get("noise_counts", 0.0), seed=sim.get("seed", 1),
             faults=BoxFaults(loss=b.get("loss", 0.0), junk_hz=b.get("junk_hz", 0.0),
                              status_error=b.get("status_error", 0.0)),
+            spec=spec,
         ))
     return boxes
 
 
+@dataclass
+class _Waiter:
+    query: zenoh.Query
+    run: Run
+
+
+class RigService:
+    """Truth and status publishing and the scenario control of a running RigScene."""
+
+    def __init__(self, rt: ServiceRuntime, scene: RigScene, truth_q: queue.SimpleQueue[SimTruth | None],
+                 drill_rate_hz: float) -> None:
+        self.rt = rt
+        self.scene = scene
+        self.truth_q = truth_q
+        self.truth_pub: Publisher = rt.publisher(rt.keys.sim_truth, rate_hz=drill_rate_hz)
+        self.status_pub: Publisher = rt.publisher(rt.keys.status(CONTROL))
+        self.key = rt.keys.control(CONTROL)
+        self.requests: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
+        self.waiters: list[_Waiter] = []
+        self.bad_requests = 0
+        self.runs_done = 0
+        self._wake = threading.Event()
+        self._threads = [threading.Thread(target=f, name=f"sim-{f.__name__}", daemon=True)
+                         for f in (self._truth_loop, self._control_loop)]
+
+    def start(self) -> None:
+        self._queryable = self.rt.session.declare_queryable(self.key, self._on_query)
+        for t in self._threads:
+            t.start()
+
+    def close(self) -> None:
+        with contextlib.suppress(zenoh.ZError):
+            self._queryable.undeclare()
+        self.truth_q.put(None)
+        self.requests.put(None)
+        self._wake.set()
+        for t in self._threads:
+            t.join(timeout=1.5)
+        for w in self.waiters:  # answer every waiting script rather than leave it to time out
+            self._reply(w.query, ControlReply(ok=False, error="simulator stopped", result=self._run_result(w.run)))
+        self.waiters.clear()
+
+    # --- zenoh callback: hand off, never block ---------------------------------------------------------
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        self.requests.put(query)
+        self._wake.set()
+
+    # --- workers -----------------------------------------------------------------------------------------
+
+    def _truth_loop(self) -> None:
+        while True:
+            msg = self.truth_q.get()
+            if msg is None:
+                return
+            try:
+                self.truth_pub.put(msg)
+            except zenoh.ZError as exc:
+                log.debug("truth put: %s", exc)
+
+    def _control_loop(self) -> None:
+        last: tuple[int, int] | None = None
+        next_status = 0.0
+        while not self.rt.stop.is_set():
+            while True:
+                try:
+                    query = self.requests.get_nowait()
+                except queue.Empty:
+                    break
+                if query is None:
+                    return
+                self._handle(query)
+            now = self.scene.now_ns()
+            for w in list(self.waiters):
+                if w.run.aborted or now >= w.run.end_ns:
+                    self.waiters.remove(w)
+                    self.runs_done += 1
+                    self._reply(w.query, ControlReply(ok=True, error="", result=self._run_result(w.run)))
+            st = self.scene.status(now)
+            mono = time.monotonic()
+            if (st["run"], st["step"]) != last or mono >= next_status:
+                last, next_status = (st["run"], st["step"]), mono + 1.0
+                self._publish_status(st, now)
+            self._wake.wait(0.02)
+            self._wake.clear()
+
+    def _publish_status(self, st: dict[str, Any], now: int) -> None:
+        try:
+            self.status_pub.put(SimStatus(stamp=now, scenario=st["scenario"], run=st["run"], step=st["step"],
+                                          started_ns=st["started_ns"], ends_ns=st["ends_ns"],
+                                          requested=st["requested"], contact=st["contact"],
+                                          enabled=st["enabled"], seed=st["seed"]))
+        except zenoh.ZError as exc:
+            log.debug("status put: %s", exc)
+
+    def _handle(self, query: zenoh.Query) -> None:
+        try:
+            payload = query.payload.to_bytes() if query.payload is not None else b""
+            req = ControlRequest.decode(payload)
+        except CodecError as exc:
+            self.bad_requests += 1
+            self._reply(query, ControlReply(ok=False, error=f"bad request: {exc}", result={}))
+            return
+        try:
+            reply = self._command(query, req)
+        except Exception as exc:  # a service never dies on a request
+            log.exception("sim control %s failed", req.command)
+            reply = ControlReply(ok=False, error=f"{type(exc).__name__}: {exc}", result={})
+        if reply is not None:
+            self._reply(query, reply)
+
+    def _command(self, query: zenoh.Query, req: ControlRequest) -> ControlReply | None:
+        a = req.args
+        if req.command == "status":
+            return ControlReply(ok=True, error="", result=self.scene.status())
+        if req.command == "list":
+            return ControlReply(ok=True, error="", result={"scenarios": list(SCENARIOS)})
+        if req.command == "stop":
+            self.scene.stop()
+            return ControlReply(ok=True, error="", result=self.scene.status())
+        if req.command != "scenario":
+            return ControlReply(ok=False, error=f"unknown command {req.command!r} (scenario, status, stop, list)",
+                                result={})
+        name = a.get("name")
+        if name not in SCENARIOS:
+            return ControlReply(ok=False, error=f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})", result={})
+        options = a.get("options") or {}
+        if not isinstance(options, dict):
+            return ControlReply(ok=False, error="options must be a map", result={})
+        try:
+            run = self.scene.start(name, options)
+        except (ValueError, TypeError) as exc:
+            return ControlReply(ok=False, error=str(exc), result={})
+        log.info("scenario %s (run %d, %.1f s) started", name, run.run, run.plan.duration)
+        if a.get("wait", True):
+            self.waiters.append(_Waiter(query, run))
+            return None
+        return ControlReply(ok=True, error="", result=self._run_result(run))
+
+    def _run_result(self, run: Run) -> dict[str, Any]:
+        return {"scenario": run.name, "run": run.run, "started_ns": run.start_ns, "ended_ns": run.end_ns,
+                "duration_s": (run.end_ns - run.start_ns) / 1e9, "aborted": run.aborted,
+                "completed": not run.aborted and self.scene.now_ns() >= run.end_ns, "seed": self.scene.model.seed}
+
+    def _reply(self, query: zenoh.Query, reply: ControlReply) -> None:
+        try:
+            query.reply(self.key, reply.encode(), encoding=MSGPACK)
+        except zenoh.ZError as exc:
+            log.debug("reply: %s", exc)
+        finally:
+            query.drop()  # sends the final response (Python does not drop it for us)
+
+
 def run(cfg: SessionConfig, name: str = "simulator", stop: threading.Event | None = None) -> None:
     stop = stop or threading.Event()
-    scene = build_scene(cfg)
+    sim = cfg.section("simulator") or {}
+    truth_q: queue.SimpleQueue[SimTruth | None] = queue.SimpleQueue()
+    scene = build_scene(cfg, truth_sink=truth_q.put if sim.get("truth", True) else None)
     boxes = build_boxes(cfg, scene)
     robot_ctl = None
     robot = cfg.robot
     if robot is not None and robot["adapter"] == "udp":
         host, port = parse_host_port(robot["address"])
-        robot_ctl = SimRobotController(scene, host=host, port=port,
-                                       rate_hz=(cfg.section("simulator") or {}).get("robot_rate_hz", 200.0))
+        robot_ctl = SimRobotController(scene, host=host, port=port, rate_hz=sim.get("robot_rate_hz", 200.0))
     started: list = []
+    rig: RigService | None = None
     try:
         for box in boxes:
             started.append(box.start())
@@ -68,6 +273,12 @@ def run(cfg: SessionConfig, name: str = "simulator", stop: threading.Event | Non
             started.append(robot_ctl.start())
             log.info("robot controller: udp %s:%d at %.0f Hz", robot_ctl.host, robot_ctl.port, robot_ctl.rate_hz)
         with ServiceRuntime(cfg, "simulator", name, stop) as rt:
+            if isinstance(scene, RigScene):
+                drill_rate = cfg.sensors["drill"].rate_hz if "drill" in cfg.sensors else 100.0
+                rig = RigService(rt, scene, truth_q, drill_rate)
+                rig.start()
+                log.info("rig scene: scenario %s, seed %d", sim.get("scenario", "idle"), scene.model.seed)
+
             def health() -> HealthSnapshot:
                 counters = {}
                 for b in boxes:
@@ -76,10 +287,17 @@ def run(cfg: SessionConfig, name: str = "simulator", stop: threading.Event | Non
                                  f"{b.sensor}_junk": c.junk}
                 if robot_ctl is not None:
                     counters["robot_sent"] = robot_ctl.sent
+                if rig is not None:
+                    counters |= {"truth": rig.truth_pub.count, "runs_done": rig.runs_done,
+                                 "bad_requests": rig.bad_requests}
                 return HealthSnapshot(state="ok", counters=counters)
 
             rt.start_health(health)
-            stop.wait()
+            try:
+                stop.wait()
+            finally:
+                if rig is not None:
+                    rig.close()
     finally:
         for part in reversed(started):
             part.close()

@@ -18,6 +18,7 @@ from typing import Any, Protocol
 
 from fsd_common import netft, robot_udp
 from fsd_common.errors import ProtocolError
+from services.simulator.physics import SensorSpec
 
 log = logging.getLogger(__name__)
 
@@ -80,7 +81,11 @@ class SimNetFTBox:
         noise_counts: float = 0.0,
         seed: int = 0,
         faults: BoxFaults | None = None,
+        spec: SensorSpec | None = None,
     ) -> None:
+        """`spec` (optional): the transducer behind the box (rig simulator): Gaussian noise in N/N·m,
+        quantisation to its resolution and saturation at its range (status word flags it), before the
+        conversion to counts; `noise_counts` adds count noise on top."""
         if not 1 <= rate_hz <= 7000:
             raise ValueError(f"Net F/T output rate must be 1..7000 Hz, got {rate_hz}")
         self.sensor = sensor
@@ -93,6 +98,7 @@ class SimNetFTBox:
         self.product = product
         self.noise_counts = noise_counts
         self.faults = faults or BoxFaults()
+        self.spec = spec
         self.counters = BoxCounters()
         self._rng = random.Random(f"{seed}:{sensor}")
         self._stop = threading.Event()
@@ -247,16 +253,34 @@ class SimNetFTBox:
                 return
             if self._remaining > 0:
                 self._remaining -= 1
+        rec = self.next_record(self.scene.now_ns())
+        if rec is None:
+            return
+        try:
+            self._sock.sendto(netft.encode_record(*rec), client)
+            self.counters.sent += 1
+        except OSError:
+            self.counters.dropped += 1
+
+    def next_record(self, t_ns: int) -> tuple[int, int, int, tuple[int, ...]] | None:
+        """Make the box's next record at scene time t_ns: (rdt_seq, ft_seq, status, counts), or None
+        when the `loss` fault eats it. Advances rdt_seq and tells the scene (on_record) either way.
+
+        The live box calls this per datagram; `fsd sim record` calls it on a virtual clock."""
+        with self._lock:
             self._rdt_seq = (self._rdt_seq + 1) & 0xFFFFFFFF or 1
             rdt_seq = self._rdt_seq
             power_on = self._power_on_ns
-        t_ns = self.scene.now_ns()
         ft_seq = max(0, (t_ns - power_on) * netft.FT_RATE_HZ // 1_000_000_000)
         w = self.scene.wrench(self.sensor, t_ns)
+        status = 0
+        if self.spec is not None:
+            w, saturated = _transduce(self.spec, w, self._rng)
+            if saturated:
+                status = netft.STATUS_ERROR_SUMMARY | netft.STATUS_SATURATION
         counts = list(netft.si_to_counts(self.calibration, w[:3], w[3:]))
         if self.noise_counts > 0:
             counts = [c + round(self._rng.gauss(0.0, self.noise_counts)) for c in counts]
-        status = 0
         f = self.faults
         if f.status_error > 0 and self._rng.random() < f.status_error:
             status = f.status_word
@@ -265,15 +289,28 @@ class SimNetFTBox:
         self.scene.on_record(self.sensor, rdt_seq, ft_seq & 0xFFFFFFFF, t_ns)
         if f.loss > 0 and self._rng.random() < f.loss:
             self.counters.dropped += 1
-            return
-        try:
-            self._sock.sendto(netft.encode_record(rdt_seq, ft_seq, status, tuple(counts)), client)
-            self.counters.sent += 1
-        except OSError:
-            self.counters.dropped += 1
+            return None
+        return rdt_seq, ft_seq & 0xFFFFFFFF, status, tuple(counts)
 
     def xml(self) -> str:
         return netft.netftapi2_xml(self.product, self.calibration, int(self.rate_hz), serial=f"SIM-{self.sensor}")
+
+
+def _transduce(spec: SensorSpec, w: tuple[float, ...], rng: random.Random) -> tuple[tuple[float, ...], bool]:
+    """SensorSpec.transduce for one record, in plain Python (this runs up to 7000 times a second)."""
+    out = []
+    saturated = False
+    for i, x in enumerate(w):
+        if i < 3:
+            std, res, lim = spec.noise_force, spec.resolution_force, spec.range_force
+        else:
+            std, res, lim = spec.noise_torque, spec.resolution_torque, spec.range_torque
+        v = round((x + rng.gauss(0.0, std)) / res) * res if std > 0 else round(x / res) * res
+        if abs(v) > lim:
+            saturated = True
+            v = lim if v > 0 else -lim
+        out.append(v)
+    return tuple(out), saturated
 
 
 def _handler_for(box: SimNetFTBox) -> type[BaseHTTPRequestHandler]:

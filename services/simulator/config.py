@@ -26,6 +26,10 @@ SECTION = Section(
         "scenario": Field(str, default="idle", doc="scenario at start"),
         "boxes": Section(each=BOX, doc="per sensor name: the simulated box"),
         "robot_rate_hz": Field(float, default=200.0, check=in_range(1, 2000), doc="robot controller rate"),
-        "physics": Section(open=True, doc="rig physics parameters (docs/simulator.md)"),
+        "scene": Field(str, default="auto", check=one_of("auto", "rig", "constant"),
+                       doc="rig physics, or the backbone's constant wrenches (auto: constant when a box has `wrench`)"),
+        "physics": Section(open=True, doc="rig physics parameters (RigParams fields, docs/simulator.md)"),
+        "scenarios": Section(open=True, doc="per scenario name: options, e.g. {speed: 2, points: 9}"),
+        "truth": Field(bool, default=True, doc="publish sim/truth for every drill record"),
     }
 )

@@ -1,16 +1,25 @@
 """The simulated world: one clock for every simulated box and the robot controller.
 
 `ConstantScene` is the backbone's stand-in: a constant wrench per sensor and a fixed pose; the
-simulated boxes add count noise and quantisation. The rig physics (issue 3) replaces it with a
-scene that models the drill, the hand, the cables and the phantom.
+simulated boxes add count noise and quantisation. `RigScene` is the rig: the physics of
+services/simulator/physics.py driven by the scenario plans of services/simulator/scenarios.py, on one
+clock (wall time live, a virtual clock in `fsd sim record`).
 """
 
 from __future__ import annotations
 
+import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from typing import Any
 
+import numpy as np
+
+from fsd_common.messages import SimTruth
 from fsd_common.robot_udp import JOINT_NAMES
+from services.simulator.physics import RigModel
+from services.simulator.scenarios import HOME, Plan, build_plan
 
 Wrench = tuple[float, float, float, float, float, float]
 
@@ -35,3 +44,242 @@ class ConstantScene:
 
     def on_record(self, sensor: str, rdt_seq: int, ft_seq: int, t_ns: int) -> None:
         self.records[sensor] = self.records.get(sensor, 0) + 1
+
+
+# --- the rig scene ------------------------------------------------------------------------------------
+
+TICK_HZ = 7000   # physics is evaluated on the boxes' internal 7 kHz sample clock
+BLOCK = 1024     # ticks evaluated at once (vectorised) and cached (146 ms)
+
+
+@dataclass
+class Run:
+    """One scenario run on the scene's timeline; `end_ns` shrinks when another run supersedes it."""
+
+    run: int
+    name: str
+    plan: Plan
+    start_ns: int
+    end_ns: int
+    requested: bool           # started by a request (config or control), not the idle loop
+    aborted: bool = False
+
+    @property
+    def planned_end_ns(self) -> int:
+        return self.start_ns + int(round(self.plan.duration * 1e9))
+
+
+@dataclass
+class Sample:
+    """The scene at N instants: sensor loads include the bias (the boxes add noise and counts)."""
+
+    t_ns: np.ndarray
+    pose: np.ndarray          # (N, 5) x, y, z, roll, tilt
+    vel: np.ndarray           # (N, 5)
+    enabled: np.ndarray       # (N,)
+    drill: np.ndarray         # (N, 6) true load + bias
+    wrist: np.ndarray
+    phantom: np.ndarray
+    tool_weight: np.ndarray   # (N, 6) on the drill sensor
+    leakage: np.ndarray       # (N, 6) on the drill sensor
+    tip_force: np.ndarray     # (N, 3) drill sensor axes
+    hand: np.ndarray          # (N, 6) W axes
+    contact: np.ndarray       # (N,)
+    step: np.ndarray          # (N,)
+    run: np.ndarray           # (N,) run number
+    names: dict[int, str]     # run number -> scenario
+
+    def scenario(self, i: int) -> str:
+        return self.names[int(self.run[i])]
+
+    def sensor(self, name: str) -> np.ndarray:
+        return {"drill": self.drill, "wrist": self.wrist, "phantom": self.phantom}[name]
+
+
+class RigScene:
+    """The rig: one model, one clock, a timeline of scenario runs; implements the boxes' Scene protocol.
+
+    Thread-safe (boxes and the robot controller call it from their threads). `truth_sink`, when
+    given, receives a SimTruth for every drill record (keep it quick: a queue put).
+    """
+
+    def __init__(self, model: RigModel, *, clock: Callable[[], int] = time.time_ns, scenario: str = "idle",
+                 options: Mapping[str, Mapping[str, Any]] | None = None, start_pose: tuple[float, ...] = HOME,
+                 truth_sink: Callable[[SimTruth], None] | None = None, epoch_ns: int | None = None) -> None:
+        self.model = model
+        self.options = {k: dict(v) for k, v in (options or {}).items()}
+        self.truth_sink = truth_sink
+        self._clock = clock
+        self.epoch_ns = clock() if epoch_ns is None else epoch_ns
+        self._lock = threading.RLock()
+        self._runs: list[Run] = []
+        self._next_run = 1
+        self._cache: dict[int, Sample] = {}
+        self._changed = threading.Condition(self._lock)
+        self.truth_count = 0
+        self._start_pose = np.asarray(start_pose, float)
+        self.start(scenario, t_ns=self.epoch_ns)
+
+    # --- the timeline -------------------------------------------------------------------------------
+
+    def now_ns(self) -> int:
+        return self._clock()
+
+    def start(self, name: str, options: Mapping[str, Any] | None = None, *, t_ns: int | None = None,
+              requested: bool = True) -> Run:
+        """Start scenario `name` at t_ns (default now), superseding whatever runs then."""
+        t = self.now_ns() if t_ns is None else int(t_ns)
+        opts = self.options.get(name, {}) | dict(options or {})
+        with self._lock:
+            pose = self._start_pose
+            keep: list[Run] = []
+            if self._runs:
+                self._extend(t)
+                covered = False
+                for r in self._runs:
+                    if r.start_ns >= t:  # not begun yet: superseded
+                        r.aborted = r.aborted or r.requested
+                        r.end_ns = r.start_ns
+                        continue
+                    if r.end_ns > t:
+                        pose, covered = self._plan_pose(r, t), True
+                        r.aborted = r.aborted or (r.requested and t < r.planned_end_ns)
+                        r.end_ns = t
+                    keep.append(r)
+                if not covered and keep:
+                    pose = self._plan_pose(keep[-1], keep[-1].end_ns)
+            plan = build_plan(name, self.model, pose, options=opts, run=self._next_run)
+            run = Run(self._next_run, name, plan, t, t + int(round(plan.duration * 1e9)), requested)
+            self._next_run += 1
+            self._runs = keep[-8:] + [run]
+            self._cache.clear()
+            self._changed.notify_all()
+            return run
+
+    def stop(self, t_ns: int | None = None) -> Run:
+        """End the current run now; the idle loop takes over."""
+        return self.start("idle", t_ns=t_ns, requested=False)
+
+    def _plan_pose(self, r: Run, t_ns: int) -> np.ndarray:
+        return r.plan.robot_pose(np.array([(t_ns - r.start_ns) / 1e9]))[0]
+
+    def _extend(self, t_ns: int) -> None:
+        """Make the timeline cover t_ns: when a run ends, the idle loop follows (lock held)."""
+        while self._runs[-1].end_ns <= t_ns:
+            last = self._runs[-1]
+            pose = self._plan_pose(last, last.end_ns)
+            plan = build_plan("idle", self.model, pose, options=self.options.get("idle", {}), run=self._next_run)
+            self._runs.append(Run(self._next_run, "idle", plan, last.end_ns,
+                                  last.end_ns + int(round(plan.duration * 1e9)), False))
+            self._next_run += 1
+            self._runs = self._runs[-8:]
+
+    def run_info(self, run: int) -> Run | None:
+        with self._lock:
+            return next((r for r in self._runs if r.run == run), None)
+
+    def current(self, t_ns: int | None = None) -> Run:
+        t = self.now_ns() if t_ns is None else t_ns
+        with self._lock:
+            self._extend(t)
+            for r in reversed(self._runs):
+                if r.start_ns <= t < r.end_ns:
+                    return r
+            return self._runs[-1]
+
+    def status(self, t_ns: int | None = None) -> dict[str, Any]:
+        t = self.now_ns() if t_ns is None else t_ns
+        r = self.current(t)
+        s, i = self._row(t)
+        return {"scenario": r.name, "run": r.run, "step": int(s.step[i]), "started_ns": r.start_ns,
+                "ends_ns": r.end_ns, "elapsed_s": (t - r.start_ns) / 1e9, "duration_s": r.plan.duration,
+                "requested": r.requested, "contact": bool(s.contact[i]), "enabled": bool(s.enabled[i]),
+                "seed": self.model.seed}
+
+    # --- evaluation ---------------------------------------------------------------------------------
+
+    def sample(self, t_ns: np.ndarray) -> Sample:
+        """The scene at arbitrary times (vectorised, no cache); extends the idle loop as needed."""
+        t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
+        n = t_ns.size
+        m = self.model
+        with self._lock:
+            self._extend(int(t_ns.max()))
+            runs = list(self._runs)
+        out = {k: np.zeros((n, w)) for k, w in (("pose", 5), ("vel", 5), ("drill", 6), ("wrist", 6), ("phantom", 6),
+                                                 ("tool_weight", 6), ("leakage", 6), ("tip_force", 3), ("hand", 6))}
+        enabled = np.ones(n, bool)
+        contact = np.zeros(n, bool)
+        step = np.zeros(n, np.int64)
+        run_no = np.zeros(n, np.int64)
+        names: dict[int, str] = {}
+        todo = np.ones(n, bool)
+        for r in reversed(runs):
+            sel = todo & (t_ns >= r.start_ns) & (t_ns < r.end_ns)
+            if r is runs[0]:
+                sel = todo.copy()  # anything older than the kept timeline: the oldest run, clamped
+            if not sel.any():
+                continue
+            todo &= ~sel
+            tt = t_ns[sel]
+            x = r.plan.inputs((tt - r.start_ns) / 1e9, (tt - self.epoch_ns) / 1e9)
+            loads = m.loads(x.pose[:, 3], x.pose[:, 4], x.hand_w, x.f_tip_world, x.tip_world, x.mounted)
+            ts = (tt - self.epoch_ns) / 1e9
+            out["pose"][sel] = x.pose
+            out["vel"][sel] = x.vel
+            out["drill"][sel] = loads.drill + m.bias("drill", ts)
+            out["wrist"][sel] = loads.wrist + m.bias("wrist", ts)
+            out["phantom"][sel] = loads.phantom + m.bias("phantom", ts)
+            out["tool_weight"][sel] = loads.tool_weight
+            out["leakage"][sel] = loads.leakage
+            Rd = m.drill_to_world(x.drill_rt[:, 0], x.drill_rt[:, 1])
+            out["tip_force"][sel] = np.einsum("nji,nj->ni", Rd, x.f_tip_world)
+            out["hand"][sel] = x.hand_w
+            enabled[sel] = x.enabled
+            contact[sel] = x.contact
+            step[sel] = x.step
+            run_no[sel] = r.run
+            names[r.run] = r.name
+            if not todo.any():
+                break
+        return Sample(t_ns=t_ns, enabled=enabled, contact=contact, step=step, run=run_no, names=names, **out)
+
+    def _row(self, t_ns: int) -> tuple[Sample, int]:
+        tick = t_ns * TICK_HZ // 1_000_000_000
+        block = tick // BLOCK
+        with self._lock:
+            s = self._cache.get(block)
+            if s is None:
+                ticks = np.arange(block * BLOCK, (block + 1) * BLOCK, dtype=np.int64)
+                s = self.sample(ticks * 1_000_000_000 // TICK_HZ)
+                if len(self._cache) > 16:
+                    for k in sorted(self._cache)[:-8]:
+                        del self._cache[k]
+                self._cache[block] = s
+        return s, int(tick - block * BLOCK)
+
+    # --- the Scene protocol ---------------------------------------------------------------------------
+
+    def wrench(self, sensor: str, t_ns: int) -> Wrench:
+        if sensor not in ("drill", "wrist", "phantom"):
+            return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+        s, i = self._row(t_ns)
+        return tuple(float(v) for v in s.sensor(sensor)[i])  # type: ignore[return-value]
+
+    def robot_state(self, t_ns: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
+        s, i = self._row(t_ns)
+        return bool(s.enabled[i]), tuple(float(v) for v in s.pose[i]), tuple(float(v) for v in s.vel[i])
+
+    def truth(self, rdt_seq: int, ft_seq: int, t_ns: int) -> SimTruth:
+        s, i = self._row(t_ns)
+        return SimTruth(stamp=int(t_ns), rdt_seq=int(rdt_seq), ft_seq=int(ft_seq),
+                        tip_force=tuple(float(v) for v in s.tip_force[i]),  # type: ignore[arg-type]
+                        tool_weight=tuple(float(v) for v in s.tool_weight[i]),  # type: ignore[arg-type]
+                        leakage=tuple(float(v) for v in s.leakage[i]),  # type: ignore[arg-type]
+                        hand_force=tuple(float(v) for v in s.hand[i]),  # type: ignore[arg-type]
+                        contact=bool(s.contact[i]), scenario=s.scenario(i), step=int(s.step[i]))
+
+    def on_record(self, sensor: str, rdt_seq: int, ft_seq: int, t_ns: int) -> None:
+        if sensor == "drill" and self.truth_sink is not None:
+            self.truth_sink(self.truth(rdt_seq, ft_seq, t_ns))
+            self.truth_count += 1

@@ -1,0 +1,482 @@
+"""Rig physics: the force-sensing drill of the paper on a roll/tilt robot, as pure vectorised functions.
+
+Frames (docs/simulator.md has the picture):
+
+- world: z up, gravity (0, 0, -g); the robot end-effector E sits at (x, y, z) with orientation
+  R(roll, tilt) = Rx(roll) @ Ry(tilt) (fsd_common/kinematics.py).
+- wrist sensor W: on E at its origin, mounting rotation `wrist_mount` (identity by default).
+- drill sensor D (ATI Nano43): at `drill_position` in E, mounting rotation `drill_mount` (the dovetail
+  angle); +z of D is the tool axis, pointing from the sensor to the burr.
+- burr tip: at `tip_position` in D (default (0, 0, tip_offset)).
+- phantom sensor P (ATI Gamma under the egg / bone phantom): fixed in the world at `phantom_position`
+  with rotation `phantom_mount`.
+
+Sign convention of every sensor: it reads the sum of the external loads on the body it carries (the
+paper's F_TW = R·m·g, tau_TW = C × F_TW), torque about its own origin, in its own axes, SI units.
+
+Load path: burr tip -> drill -> clamp -> drill sensor -> sleeve -> dovetail -> E -> wrist sensor.
+
+    drill   = bias + tool_weight(roll, tilt) + leakage(hand) + [f_tip, r_tip × f_tip]
+    wrist   = bias + hand + Ad(D->W)·(tool_weight + tip wrench) + sleeve weight (+ holder cable)
+    phantom = bias + specimen weight + reaction of the tip force, about the phantom origin
+
+The leakage is an internal load path (part of the hand wrench routed through the drill sensor by the
+compliance of the printed parts), so the wrist sees the hand wrench once, not hand + leakage.
+
+Everything here is deterministic and takes numpy arrays of shape (N,) / (N, 3) / (N, 6); noise
+and quantisation live in `SensorSpec.transduce` (used by the simulated boxes and by `RigModel.measure`).
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import math
+from collections.abc import Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from fsd_common.kinematics import G
+
+Vec3 = tuple[float, float, float]
+Vec6 = tuple[float, float, float, float, float, float]
+
+SENSORS = ("drill", "wrist", "phantom")
+
+
+# --- small vectorised helpers -----------------------------------------------------------------------
+
+
+def rotation_batch(roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    """R(roll, tilt) = Rx(roll) @ Ry(tilt) for arrays of angles: shape (N, 3, 3)."""
+    roll = np.asarray(roll, dtype=float)
+    tilt = np.asarray(tilt, dtype=float)
+    cr, sr, ct, st = np.cos(roll), np.sin(roll), np.cos(tilt), np.sin(tilt)
+    z = np.zeros_like(cr)
+    return np.stack([
+        np.stack([ct, z, st], -1),
+        np.stack([sr * st, cr, -sr * ct], -1),
+        np.stack([-cr * st, sr, cr * ct], -1),
+    ], -2)
+
+
+def rpy_matrix(rpy_deg: Vec3) -> np.ndarray:
+    """Rz(yaw) @ Ry(pitch) @ Rx(roll) from (roll, pitch, yaw) in degrees."""
+    a, b, c = (math.radians(v) for v in rpy_deg)
+    ca, sa, cb, sb, cc, sc = math.cos(a), math.sin(a), math.cos(b), math.sin(b), math.cos(c), math.sin(c)
+    rx = np.array([[1, 0, 0], [0, ca, -sa], [0, sa, ca]])
+    ry = np.array([[cb, 0, sb], [0, 1, 0], [-sb, 0, cb]])
+    rz = np.array([[cc, -sc, 0], [sc, cc, 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
+def wrench_transform(R_ab: np.ndarray, p_ab: np.ndarray) -> np.ndarray:
+    """6x6 map of a wrench (about the origin of frame b, in b axes) to frame a: F_a = R F_b,
+    tau_a = R tau_b + p × (R F_b), with p the origin of b in a (a axes)."""
+    px = np.array([[0.0, -p_ab[2], p_ab[1]], [p_ab[2], 0.0, -p_ab[0]], [-p_ab[1], p_ab[0], 0.0]])
+    out = np.zeros((6, 6))
+    out[:3, :3] = R_ab
+    out[3:, 3:] = R_ab
+    out[3:, :3] = px @ R_ab
+    return out
+
+
+def _rotate(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """R (3,3) or (N,3,3) applied to v (N,3)."""
+    if R.ndim == 2:
+        return v @ R.T
+    return np.einsum("nij,nj->ni", R, v)
+
+
+def _rotate_t(R: np.ndarray, v: np.ndarray) -> np.ndarray:
+    """Rᵀ v for R (3,3) or (N,3,3) and v (N,3)."""
+    if R.ndim == 2:
+        return v @ R
+    return np.einsum("nji,nj->ni", R, v)
+
+
+def _wrench(f: np.ndarray, p: np.ndarray) -> np.ndarray:
+    """[f, p × f] for f (N,3) and p (3,) or (N,3)."""
+    return np.concatenate([f, np.cross(np.broadcast_to(p, f.shape), f)], axis=-1)
+
+
+# --- parameters -------------------------------------------------------------------------------------
+
+
+@dataclass(frozen=True)
+class SensorSpec:
+    """One F/T transducer: resolution (quantisation step), range (saturation), noise, bias, drift.
+
+    Forces in N, torques in N·m. `drift` is the thermal drift reached after a long time
+    (bias(t) = bias + drift · (1 - exp(-t / drift_tau_s))), applied only when RigParams.thermal_drift.
+    """
+
+    product: str
+    resolution_force: float
+    resolution_torque: float
+    range_force: float
+    range_torque: float
+    noise_force: float
+    noise_torque: float
+    bias: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    drift: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
+    drift_tau_s: float = 900.0
+
+    def bias_at(self, t_s: np.ndarray, drift_on: bool) -> np.ndarray:
+        """The bias wrench at times t_s (s since the scene epoch): shape (N, 6)."""
+        t_s = np.atleast_1d(np.asarray(t_s, dtype=float))
+        b = np.broadcast_to(np.asarray(self.bias), (t_s.size, 6)).copy()
+        if drift_on:
+            b += np.outer(1.0 - np.exp(-np.maximum(t_s, 0.0) / self.drift_tau_s), np.asarray(self.drift))
+        return b
+
+    def transduce(self, w: np.ndarray, gauss: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """What the transducer reports for the load w (N,6): + noise (gauss: standard normals (N,6)),
+        quantised to the resolution, clamped to the range. Returns (reading, saturated (N,) bool)."""
+        w = np.atleast_2d(np.asarray(w, dtype=float))
+        std = np.array([self.noise_force] * 3 + [self.noise_torque] * 3)
+        res = np.array([self.resolution_force] * 3 + [self.resolution_torque] * 3)
+        rng_ = np.array([self.range_force] * 3 + [self.range_torque] * 3)
+        x = w + (gauss * std if gauss is not None else 0.0)
+        x = np.round(x / res) * res
+        sat = np.any(np.abs(x) > rng_, axis=-1)
+        return np.clip(x, -rng_, rng_), sat
+
+
+def _nano43() -> SensorSpec:
+    # range 18 N / 250 N·mm and resolution 0.004 N / 0.05 N·mm: from the paper (ATI Nano43)
+    return SensorSpec("Nano43", 0.004, 0.05e-3, 18.0, 0.25, 0.003, 0.04e-3,
+                      bias=(0.35, -0.22, 0.61, 4.1e-3, -2.7e-3, 1.3e-3),
+                      drift=(0.04, -0.03, 0.08, 0.6e-3, -0.4e-3, 0.2e-3))
+
+
+def _wrist() -> SensorSpec:
+    # assumed (ATI Mini45-class on the REMS wrist); not in the paper
+    return SensorSpec("Mini45", 1 / 16, 1 / 752, 145.0, 5.0, 0.03, 0.7e-3,
+                      bias=(-1.2, 0.8, 2.4, 0.031, -0.018, 0.006),
+                      drift=(0.3, -0.2, 0.5, 0.004, 0.003, -0.002))
+
+
+def _gamma() -> SensorSpec:
+    # assumed (ATI Gamma SI-32-2.5 class); the paper names the Gamma but gives no numbers
+    return SensorSpec("Gamma", 1 / 160, 1 / 2000, 32.0, 2.5, 0.005, 0.4e-3,
+                      bias=(0.12, 0.31, -0.45, 0.004, 0.002, -0.003),
+                      drift=(0.05, 0.05, 0.1, 0.001, 0.001, 0.0005))
+
+
+def _default_leak_linear() -> tuple[Vec6, ...]:
+    # drill-frame fraction of the hand wrench that leaks through the drill sensor (6x6, D axes):
+    # dominant diagonal plus small cross terms; little axial (fz) leakage, as the paper's table
+    # suggests (linear regression barely helped fz)
+    return (
+        (0.045, 0.006, 0.000, 0.00, 0.10, 0.00),
+        (-0.004, 0.060, 0.002, -0.12, 0.00, 0.00),
+        (0.002, 0.003, 0.006, 0.00, 0.00, 0.00),
+        (0.000, -0.0025, 0.000, 0.030, 0.004, 0.00),
+        (0.0022, 0.000, 0.000, -0.003, 0.026, 0.00),
+        (0.000, 0.000, 0.000, 0.00, 0.00, 0.040),
+    )
+
+
+def _default_leak_quadratic() -> Vec6:
+    # smaller nonlinear term: q_i · h_i · |h_i| on the hand wrench in D axes (stiffening of printed parts)
+    return (0.0025, 0.0030, 0.0040, 0.08, 0.08, 0.05)
+
+
+@dataclass(frozen=True)
+class RigParams:
+    """The TRUE rig. Lengths m, masses kg, angles deg (mounts) / rad (ranges), forces N, torques N·m.
+
+    `RigParams.from_config(mapping)` overrides any field from the session's `simulator.physics`.
+    """
+
+    # drill assembly distal to the drill sensor (drill + clamp + burr): mass 0.2-0.4 kg (issue 3)
+    drill_mass: float = 0.30
+    drill_com: Vec3 = (0.0032, -0.0024, 0.031)         # in D: centre of mass off the sensor origin
+    drill_mount_rpy_deg: Vec3 = (145.0, 0.0, 20.0)     # D in E: the dovetail angle (tool points down)
+    drill_position: Vec3 = (0.0, 0.035, -0.06)         # D origin in E
+    wrist_mount_rpy_deg: Vec3 = (0.0, 0.0, 0.0)        # W in E
+    tip_offset: float = 0.125                          # burr tip along the tool axis (+z of D), m
+    tip_position: Vec3 | None = None                   # overrides (0, 0, tip_offset) when given
+    # sleeve (held by the surgeon, carries the dovetail and the cable holder), weighs on the wrist only
+    sleeve_mass: float = 0.18
+    sleeve_com: Vec3 = (0.004, 0.022, -0.035)          # in E
+    grip_position: Vec3 = (0.0, 0.03, -0.05)           # where the hand holds the sleeve, in E
+    # cables (drill motor + sensor): slack shifts the effective CoM and adds a force that varies
+    # nonlinearly with roll/tilt (largest when the cables bend with tilt, as the paper reports)
+    cable: bool = True
+    cable_mass: float = 0.035                          # cable mass carried by the drill side
+    cable_com: Vec3 = (0.0, -0.01, 0.012)              # in D, at the neutral pose
+    cable_com_shift: Vec3 = (0.014, 0.010, 0.006)      # CoM excursion amplitudes (m)
+    cable_tension: float = 0.07                        # N, nonlinear tension at the cable exit
+    cable_exit: Vec3 = (0.0, -0.014, -0.02)            # in D
+    cable_direction: Vec3 = (0.2, -0.9, -0.4)          # tension direction in D (normalised)
+    holder_cable_mass: float = 0.04                    # cable part hanging from the sleeve's holder
+    holder_position: Vec3 = (0.0, 0.05, -0.02)         # in E
+    # hand-force leakage into the drill sensor (D axes, acting on the hand wrench moved to D)
+    leak_linear: tuple[Vec6, ...] = field(default_factory=_default_leak_linear)
+    leak_quadratic: Vec6 = field(default_factory=_default_leak_quadratic)
+    # tip contact
+    vibration: float = 0.06                            # burr vibration amplitude, fraction of |f_tip|
+    burr_rpm: float = 61700.0                          # rotation frequency of the vibration
+    # phantom (ground truth) sensor, fixed in the world
+    phantom_mount_rpy_deg: Vec3 = (1.5, -2.0, 30.0)
+    phantom_position: Vec3 = (0.021, -0.037, -0.245)
+    specimen_mass: float = 0.12                        # egg / phantom + holder on the Gamma
+    specimen_com: Vec3 = (0.002, -0.001, 0.03)         # in P
+    egg_center: Vec3 = (0.0, 0.0, 0.045)               # egg centre in P
+    egg_axes: Vec3 = (0.021, 0.021, 0.028)             # egg semi-axes (upright ellipsoid)
+    bone_surface: float = 0.035                        # bone phantom top surface height in P
+    # admittance of the cooperative controller (what the hand must push to move the robot)
+    admittance: float = 0.02                           # (m/s) per N
+    admittance_rot: float = 0.5                        # (rad/s) per N·m
+    tremor: float = 0.06                               # hand tremor amplitude, N
+    # joint ranges (rad / m) covered by sweeps and random poses
+    roll_range: tuple[float, float] = (-0.6, 0.6)
+    tilt_range: tuple[float, float] = (-0.5, 0.5)
+    # sensors
+    thermal_drift: bool = False
+    drill: SensorSpec = field(default_factory=_nano43)
+    wrist: SensorSpec = field(default_factory=_wrist)
+    phantom: SensorSpec = field(default_factory=_gamma)
+
+    @classmethod
+    def from_config(cls, physics: Mapping[str, Any] | None) -> RigParams:
+        """Defaults overridden by a `simulator.physics` mapping; sensor specs by nested mappings."""
+        physics = dict(physics or {})
+        known = {f.name: f for f in dataclasses.fields(cls)}
+        kw: dict[str, Any] = {}
+        base = cls()
+        for k, v in physics.items():
+            if k not in known:
+                raise ValueError(f"unknown physics parameter {k!r}")
+            cur = getattr(base, k)
+            if isinstance(cur, SensorSpec):
+                if not isinstance(v, Mapping):
+                    raise ValueError(f"physics.{k} must be a mapping of SensorSpec fields")
+                kw[k] = dataclasses.replace(cur, **{n: _coerce(getattr(cur, n), x) for n, x in v.items()})
+            else:
+                kw[k] = _coerce(cur, v)
+        return cls(**kw)
+
+    def spec(self, sensor: str) -> SensorSpec:
+        return {"drill": self.drill, "wrist": self.wrist, "phantom": self.phantom}[sensor]
+
+
+def _coerce(cur: Any, v: Any) -> Any:
+    if isinstance(cur, tuple) or (cur is None and isinstance(v, list)):
+        return tuple(tuple(x) if isinstance(x, list) else x for x in v)
+    if isinstance(cur, bool):
+        return bool(v)
+    if isinstance(cur, float):
+        return float(v)
+    return v
+
+
+# --- the model --------------------------------------------------------------------------------------
+
+
+@dataclass
+class Loads:
+    """True loads at N instants (no bias, no noise). Wrenches (N, 6) in N, N·m; see module doc."""
+
+    drill: np.ndarray
+    wrist: np.ndarray
+    phantom: np.ndarray
+    tool_weight: np.ndarray   # on the drill sensor (incl. cables)
+    leakage: np.ndarray       # on the drill sensor
+    tip_wrench: np.ndarray    # on the drill sensor: [f_tip, r_tip × f_tip]
+    hand: np.ndarray          # hand wrench in W about the W origin
+
+
+class RigModel:
+    """The rig's physics for one parameter set. Pure, vectorised; `seed` only drives `measure` noise
+    and the scenario generators that use `model.rng(tag)`.
+
+    Oracle API (exact, no noise): `true_tool_weight(sensor, roll, tilt)`, `leakage(hand_w)`,
+    `tip_wrench(f_tip)`, `tip_force_from_wrench(w)`, `phantom_reaction(...)`, plus the matrices
+    `R_drill`, `R_wrist`, `R_phantom`, `r_tip`, `leakage_matrix()`.
+    """
+
+    def __init__(self, params: RigParams | None = None, seed: int = 1) -> None:
+        self.params = p = params or RigParams()
+        self.seed = seed
+        self.R_drill = rpy_matrix(p.drill_mount_rpy_deg)       # D axes in E
+        self.R_wrist = rpy_matrix(p.wrist_mount_rpy_deg)       # W axes in E
+        self.R_phantom = rpy_matrix(p.phantom_mount_rpy_deg)   # P axes in the world
+        self.p_drill = np.asarray(p.drill_position, float)     # D origin in E
+        self.r_tip = np.asarray(p.tip_position if p.tip_position is not None else (0.0, 0.0, p.tip_offset), float)
+        self.p_phantom = np.asarray(p.phantom_position, float)
+        # drill-sensor wrench -> wrist wrench (both about their origins, own axes)
+        self.Ad_wd = wrench_transform(self.R_wrist.T @ self.R_drill, self.R_wrist.T @ self.p_drill)
+        self.Ad_dw = np.linalg.inv(self.Ad_wd)
+        self.K_leak = np.asarray(p.leak_linear, float)
+        self.Q_leak = np.asarray(p.leak_quadratic, float)
+        d = np.asarray(p.cable_direction, float)
+        self._cable_dir = d / np.linalg.norm(d)
+
+    def rng(self, tag: str) -> np.random.Generator:
+        """A generator determined by (seed, tag): the same seed reproduces every random draw."""
+        return np.random.default_rng([self.seed & 0xFFFFFFFF, *tag.encode()])
+
+    # --- gravity ----------------------------------------------------------------------------------
+
+    def gravity(self, sensor: str, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """Gravity acceleration (m/s², (N,3)) in the axes of sensor drill|wrist."""
+        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+        g_e = G * np.stack([R[:, 2, 0], R[:, 2, 1], R[:, 2, 2]], -1) * -1.0  # Rᵀ (0,0,-g)
+        mount = self.R_drill if sensor == "drill" else self.R_wrist
+        return g_e @ mount
+
+    def rigid_tool_weight(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """The paper's physics model on the drill sensor: [m g_D, C × m g_D] (no cables)."""
+        p = self.params
+        return _wrench(p.drill_mass * self.gravity("drill", roll, tilt), np.asarray(p.drill_com))
+
+    def cable_wrench(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """The drill-side cable load on the drill sensor (zeros with cable: false)."""
+        p = self.params
+        roll = np.atleast_1d(np.asarray(roll, float))
+        tilt = np.atleast_1d(np.asarray(tilt, float))
+        if not p.cable:
+            return np.zeros((roll.size, 6))
+        g_d = self.gravity("drill", roll, tilt)
+        # the carried share of the cable changes as the slack bends (mostly with tilt)
+        share = 1.0 + 0.45 * np.sin(1.7 * tilt + 0.3) + 0.25 * np.sin(roll) * np.cos(2.0 * tilt) + 0.3 * tilt**2
+        sh = np.asarray(p.cable_com_shift)
+        com = np.asarray(p.cable_com) + np.stack([
+            sh[0] * np.sin(2.1 * tilt + 0.4), sh[1] * np.sin(1.6 * roll) * np.cos(tilt),
+            sh[2] * np.cos(1.3 * roll - 0.8 * tilt)], -1)
+        f_g = (p.cable_mass * share)[:, None] * g_d
+        w = _wrench(f_g, com)
+        tension = p.cable_tension * (0.6 + np.tanh(2.2 * tilt) + 0.5 * np.sin(roll + 0.5 * tilt) ** 2)
+        w += _wrench(tension[:, None] * self._cable_dir, np.asarray(p.cable_exit))
+        return w
+
+    def holder_cable_wrench(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """The cable share hanging from the sleeve's holder, on the wrist sensor."""
+        p = self.params
+        roll = np.atleast_1d(np.asarray(roll, float))
+        tilt = np.atleast_1d(np.asarray(tilt, float))
+        if not p.cable:
+            return np.zeros((roll.size, 6))
+        share = 1.0 - 0.35 * np.sin(1.7 * tilt + 0.3)
+        f = (p.holder_cable_mass * share)[:, None] * self.gravity("wrist", roll, tilt)
+        return _wrench(f, self.R_wrist.T @ np.asarray(p.holder_position))
+
+    def true_tool_weight(self, sensor: str, roll: np.ndarray, tilt: np.ndarray,
+                         mounted: np.ndarray | bool = True) -> np.ndarray:
+        """The true orientation-dependent load of sensor drill|wrist|phantom, (N,6), no bias.
+
+        drill: drill weight + drill-side cables; wrist: that, moved to W, + sleeve + holder cable;
+        phantom: the specimen's weight (constant). `mounted` False = drill taken off (freehand).
+        """
+        roll = np.atleast_1d(np.asarray(roll, float))
+        tilt = np.atleast_1d(np.asarray(tilt, float))
+        m = np.broadcast_to(np.asarray(mounted, float), roll.shape)[:, None]
+        if sensor == "phantom":
+            p = self.params
+            f = np.broadcast_to(self.R_phantom.T @ np.array([0.0, 0.0, -G * p.specimen_mass]), (roll.size, 3))
+            return _wrench(np.array(f), np.asarray(p.specimen_com))
+        drill = (self.rigid_tool_weight(roll, tilt) + self.cable_wrench(roll, tilt)) * m
+        if sensor == "drill":
+            return drill
+        if sensor != "wrist":
+            raise ValueError(f"unknown sensor {sensor!r}")
+        p = self.params
+        sleeve = _wrench(p.sleeve_mass * self.gravity("wrist", roll, tilt), self.R_wrist.T @ np.asarray(p.sleeve_com))
+        return drill @ self.Ad_wd.T + sleeve + self.holder_cable_wrench(roll, tilt)
+
+    # --- hand, leakage, tip -----------------------------------------------------------------------
+
+    def hand_at_grip(self, roll: np.ndarray, tilt: np.ndarray, f_world: np.ndarray,
+                     tau_world: np.ndarray) -> np.ndarray:
+        """Hand wrench in W (about the W origin) from a world force applied at the grip + a world torque."""
+        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+        f_w = _rotate_t(self.R_wrist, _rotate_t(R, np.atleast_2d(f_world)))
+        t_w = _rotate_t(self.R_wrist, _rotate_t(R, np.atleast_2d(tau_world)))
+        grip = self.R_wrist.T @ np.asarray(self.params.grip_position)
+        return np.concatenate([f_w, t_w + np.cross(np.broadcast_to(grip, f_w.shape), f_w)], -1)
+
+    def leakage(self, hand_w: np.ndarray) -> np.ndarray:
+        """Leakage wrench on the drill sensor for a hand wrench in W: K h_D + q ⊙ h_D ⊙ |h_D|,
+        h_D = Ad(W->D) h_w (the hand wrench moved to the drill sensor)."""
+        h_d = np.atleast_2d(hand_w) @ self.Ad_dw.T
+        return h_d @ self.K_leak.T + self.Q_leak * h_d * np.abs(h_d)
+
+    def leakage_matrix(self) -> np.ndarray:
+        """The linear part of `leakage` as a 6x6 map from the hand wrench in W: K · Ad(W->D)."""
+        return self.K_leak @ self.Ad_dw
+
+    def tip_wrench(self, f_tip: np.ndarray) -> np.ndarray:
+        """[f, r_tip × f] on the drill sensor for a force f (N,3) at the burr tip (D axes)."""
+        return _wrench(np.atleast_2d(f_tip), self.r_tip)
+
+    def tip_force_from_wrench(self, w: np.ndarray) -> np.ndarray:
+        """Invert `tip_wrench` for a point force at the tip: least squares over the six components."""
+        w = np.atleast_2d(w)
+        A = np.vstack([np.eye(3), _skew(self.r_tip)])  # [f; r × f] = [I; skew(r)] f
+        return np.linalg.lstsq(A, w.T, rcond=None)[0].T
+
+    def drill_to_world(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """Rotation of D axes in the world, (N,3,3)."""
+        return rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt)) @ self.R_drill
+
+    def tip_world(self, pos: np.ndarray, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """Burr tip position in the world for end-effector positions pos (N,3)."""
+        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+        return np.atleast_2d(pos) + _rotate(R, np.broadcast_to(self.p_drill + self.R_drill @ self.r_tip,
+                                                               (R.shape[0], 3)))
+
+    def ee_for_tip(self, tip: np.ndarray, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+        """End-effector position that puts the burr tip at `tip` (N,3)."""
+        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+        return np.atleast_2d(tip) - _rotate(R, np.broadcast_to(self.p_drill + self.R_drill @ self.r_tip,
+                                                               (R.shape[0], 3)))
+
+    def phantom_reaction(self, f_tip_world: np.ndarray, tip_world: np.ndarray) -> np.ndarray:
+        """What the phantom sensor sees of a tip force: the reaction -f, in P axes, about the P origin."""
+        f_p = _rotate_t(self.R_phantom, -np.atleast_2d(f_tip_world))
+        r_p = _rotate_t(self.R_phantom, np.atleast_2d(tip_world) - self.p_phantom)
+        return np.concatenate([f_p, np.cross(r_p, f_p)], -1)
+
+    def specimen_to_world(self, p_local: np.ndarray) -> np.ndarray:
+        """A point given in P coordinates, in the world."""
+        return np.atleast_2d(p_local) @ self.R_phantom.T + self.p_phantom
+
+    # --- everything at once -----------------------------------------------------------------------
+
+    def loads(self, roll: np.ndarray, tilt: np.ndarray, hand_w: np.ndarray, f_tip_world: np.ndarray,
+              tip_world: np.ndarray, mounted: np.ndarray) -> Loads:
+        """True loads for N instants. f_tip_world: force ON the burr (N,3), world axes."""
+        roll = np.atleast_1d(np.asarray(roll, float))
+        tilt = np.atleast_1d(np.asarray(tilt, float))
+        mounted = np.broadcast_to(np.asarray(mounted, bool), roll.shape)
+        m = mounted.astype(float)[:, None]
+        Rd = self.drill_to_world(roll, tilt)
+        f_tip_d = _rotate_t(Rd, np.atleast_2d(f_tip_world))
+        tip_w = self.tip_wrench(f_tip_d) * m
+        tw = self.true_tool_weight("drill", roll, tilt, mounted)
+        leak = self.leakage(hand_w) * m
+        drill = tw + leak + tip_w
+        wrist = hand_w + self.true_tool_weight("wrist", roll, tilt, mounted) + tip_w @ self.Ad_wd.T
+        phantom = self.true_tool_weight("phantom", roll, tilt) + self.phantom_reaction(f_tip_world, tip_world)
+        return Loads(drill=drill, wrist=wrist, phantom=phantom, tool_weight=tw, leakage=leak,
+                     tip_wrench=tip_w, hand=np.atleast_2d(hand_w))
+
+    def bias(self, sensor: str, t_s: np.ndarray) -> np.ndarray:
+        return self.params.spec(sensor).bias_at(t_s, self.params.thermal_drift)
+
+    def measure(self, sensor: str, load: np.ndarray, t_s: np.ndarray,
+                rng: np.random.Generator | None = None) -> np.ndarray:
+        """A sensor reading without the boxes: load + bias(t) + noise, quantised, clamped (N,6)."""
+        load = np.atleast_2d(load)
+        spec = self.params.spec(sensor)
+        gauss = (rng or self.rng(f"measure:{sensor}")).standard_normal(load.shape)
+        out, _ = spec.transduce(load + self.bias(sensor, t_s), gauss)
+        return out
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0.0, -v[2], v[1]], [v[2], 0.0, -v[0]], [-v[1], v[0], 0.0]])

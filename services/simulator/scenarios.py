@@ -1,0 +1,477 @@
+"""The paper's experiments as deterministic, vectorised plans: what the robot, the hand and the burr do.
+
+A plan is built once when its scenario starts (from the current robot pose, the model and a seeded
+generator) and then evaluated at any array of times: `plan.inputs(t_rel, t_abs) -> Inputs`. Plans are
+pure: the same (scenario, seed, start pose, options) gives the same inputs at the same times.
+
+| scenario | robot | hand | contact |
+|---|---|---|---|
+| tool-weight-sweep | moves itself over a roll × tilt grid, dwelling at each pose | none | none |
+| hand-force | moves to a random pose, then actuators disabled | pushes/twists in varied directions | none |
+| egg-point | hand guided | admittance + tremor | nine point contacts, 0.05-0.35 N |
+| egg-path | hand guided | admittance + tremor | one circular path of fine contact |
+| phantom | hand guided | admittance + tremor | coarse strokes on a bone phantom, 1-2.3 N |
+| freehand | holds still, drill taken off | none on the robot | egg points with a hand-held drill |
+| idle | hand guided wander | admittance + tremor | none |
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+
+from services.simulator.physics import RigModel, rotation_batch
+
+SCENARIOS = ("tool-weight-sweep", "hand-force", "egg-point", "egg-path", "phantom", "freehand", "idle")
+HOME = (0.0, 0.0, 0.0, 0.0, 0.0)
+
+PoseFn = Callable[[np.ndarray], np.ndarray]  # s in [0, 1] (N,) -> (N, 5)
+
+
+@dataclass
+class Inputs:
+    """What happens at N instants. Poses are (x, y, z, roll, tilt); forces in N, world axes."""
+
+    t: np.ndarray            # s since the plan started
+    pose: np.ndarray         # (N, 5) robot joints
+    vel: np.ndarray          # (N, 5)
+    enabled: np.ndarray      # (N,) actuators enabled
+    hand_w: np.ndarray       # (N, 6) hand wrench on the sleeve, W axes, about the W origin
+    f_tip_world: np.ndarray  # (N, 3) force ON the burr, world axes
+    tip_world: np.ndarray    # (N, 3) burr tip position
+    drill_rt: np.ndarray     # (N, 2) roll, tilt of the drill (the robot's unless freehand)
+    contact: np.ndarray      # (N,) bool
+    mounted: np.ndarray      # (N,) bool: drill on the robot
+    step: np.ndarray         # (N,) int
+
+
+def _mj(s: np.ndarray) -> np.ndarray:
+    """Minimum-jerk blend 0 -> 1."""
+    s = np.clip(s, 0.0, 1.0)
+    return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
+
+
+def _window(t: np.ndarray, t0: float, t1: float, ramp: float) -> np.ndarray:
+    """0 outside [t0, t1], raised-cosine ramps of `ramp` s, 1 in between."""
+    up = np.clip((t - t0) / ramp, 0.0, 1.0)
+    down = np.clip((t1 - t) / ramp, 0.0, 1.0)
+    return 0.5 - 0.5 * np.cos(np.pi * np.minimum(up, down))
+
+
+@dataclass
+class Path:
+    """Piecewise pose path: segments (t0, t1, fn(s)); before/after it holds the ends."""
+
+    start: np.ndarray
+    segments: list[tuple[float, float, PoseFn]] = field(default_factory=list)
+
+    @property
+    def end_time(self) -> float:
+        return self.segments[-1][1] if self.segments else 0.0
+
+    def last(self) -> np.ndarray:
+        return self.segments[-1][2](np.ones(1))[0] if self.segments else self.start
+
+    def move(self, to: np.ndarray, duration: float) -> Path:
+        a = self.last().copy()
+        b = np.asarray(to, float)
+        t0 = self.end_time
+        self.segments.append((t0, t0 + duration, lambda s, a=a, b=b: a + (b - a) * _mj(s)[:, None]))
+        return self
+
+    def hold(self, duration: float) -> Path:
+        return self.move(self.last(), duration)
+
+    def add(self, fn: PoseFn, duration: float) -> Path:
+        t0 = self.end_time
+        self.segments.append((t0, t0 + duration, fn))
+        return self
+
+    def __call__(self, t: np.ndarray) -> np.ndarray:
+        out = np.broadcast_to(self.start, (t.size, 5)).copy()
+        if not self.segments:
+            return out
+        starts = np.array([s[0] for s in self.segments])
+        idx = np.searchsorted(starts, t, side="right") - 1
+        for i in np.unique(idx[idx >= 0]):
+            t0, t1, fn = self.segments[i]
+            m = idx == i
+            out[m] = fn(np.clip((t[m] - t0) / max(t1 - t0, 1e-9), 0.0, 1.0))
+        return out
+
+
+@dataclass
+class Contact:
+    t0: float
+    t1: float
+    level: float          # N, normal force plateau
+    ramp: float
+    mu: float             # tangential / normal
+    lateral: np.ndarray   # fallback friction direction (world) when the tip does not slide
+    phases: np.ndarray    # fluctuation phases (4,)
+    fluct: float = 0.15   # relative fluctuation amplitude
+    step: int = 0
+
+
+@dataclass
+class Push:
+    t0: float
+    t1: float
+    force: np.ndarray     # world, N, at the grip
+    torque: np.ndarray    # world, N·m
+    ramp: float
+
+
+@dataclass
+class Plan:
+    """One scenario run. `inputs(t_rel, t_abs)`: vectorised; `duration` in s."""
+
+    name: str
+    model: RigModel
+    duration: float
+    path: Path
+    space: str = "joint"          # "joint": path gives robot joints; "tip": tip xyz + roll, tilt
+    guided: bool = False          # hand = admittance wrench - tip load + tremor
+    contacts: list[Contact] = field(default_factory=list)
+    pushes: list[Push] = field(default_factory=list)
+    hold_force: np.ndarray = field(default_factory=lambda: np.zeros(3))
+    disabled: list[tuple[float, float]] = field(default_factory=list)
+    steps: list[tuple[float, int]] = field(default_factory=list)
+    specimen: str = "egg"
+    freehand: Path | None = None  # tip-space path of the hand-held drill (robot path is `path`)
+    tremor: float = 0.0
+    tremor_phases: np.ndarray = field(default_factory=lambda: np.zeros((3, 3)))
+    info: dict[str, Any] = field(default_factory=dict)
+
+    def end_pose(self) -> np.ndarray:
+        return self.robot_pose(np.array([self.duration]))[0]
+
+    def robot_pose(self, t: np.ndarray) -> np.ndarray:
+        q = self.path(t)
+        if self.space == "tip":
+            q = q.copy()
+            q[:, :3] = self.model.ee_for_tip(q[:, :3], q[:, 3], q[:, 4])
+        return q
+
+    def inputs(self, t: np.ndarray, t_abs: np.ndarray | None = None) -> Inputs:
+        m = self.model
+        p = m.params
+        t = np.atleast_1d(np.asarray(t, float))
+        t_abs = t if t_abs is None else np.atleast_1d(np.asarray(t_abs, float))
+        n = t.size
+        h = 1e-3
+        pose = self.robot_pose(t)
+        vel = (self.robot_pose(t + h) - self.robot_pose(t - h)) / (2 * h)
+        enabled = np.ones(n, bool)
+        for a, b in self.disabled:
+            enabled &= ~((t >= a) & (t < b))
+        vel[~enabled] = 0.0
+        mounted = np.full(n, self.freehand is None)
+        if self.freehand is None:
+            tipq = self.path(t) if self.space == "tip" else None
+            tip = tipq[:, :3] if tipq is not None else m.tip_world(pose[:, :3], pose[:, 3], pose[:, 4])
+            tip_vel = (self.path(t + h)[:, :3] - self.path(t - h)[:, :3]) / (2 * h) if tipq is not None else vel[:, :3]
+            drill_rt = pose[:, 3:5]
+        else:
+            fq = self.freehand(t)
+            tip = fq[:, :3]
+            tip_vel = (self.freehand(t + h)[:, :3] - self.freehand(t - h)[:, :3]) / (2 * h)
+            drill_rt = fq[:, 3:5]
+        # tip force: normal reaction of the specimen + friction against sliding + burr vibration
+        normal_mag = np.zeros(n)
+        f_tip = np.zeros((n, 3))
+        step = np.zeros(n, int)
+        if self.steps:
+            st = np.array([s[0] for s in self.steps])
+            idx = np.searchsorted(st, t, side="right") - 1
+            step = np.where(idx >= 0, np.array([s[1] for s in self.steps])[np.maximum(idx, 0)], 0)
+        if self.contacts:
+            nrm = self._normal(tip)
+            v_t = tip_vel - np.sum(tip_vel * nrm, -1, keepdims=True) * nrm
+            speed = np.linalg.norm(v_t, axis=-1, keepdims=True)
+            for c in self.contacts:
+                if t[-1] < c.t0 or t[0] > c.t1:
+                    continue
+                w = _window(t, c.t0, c.t1, c.ramp)
+                if not w.any():
+                    continue
+                tt = t - c.t0
+                fl = (np.sin(2 * np.pi * 0.7 * tt + c.phases[0]) * 0.45 + np.sin(2 * np.pi * 1.9 * tt + c.phases[1]) * 0.3
+                      + np.sin(2 * np.pi * 4.3 * tt + c.phases[2]) * 0.17 + np.sin(2 * np.pi * 9.1 * tt + c.phases[3]) * 0.08)
+                mag = c.level * w * (1.0 + c.fluct * fl)
+                lat = np.where(speed > 5e-4, -v_t / np.maximum(speed, 1e-12), c.lateral)
+                f_tip += mag[:, None] * (nrm + c.mu * lat)
+                normal_mag += mag
+        contact = normal_mag > 1e-4
+        if contact.any() and p.vibration > 0:
+            Rd = m.drill_to_world(drill_rt[:, 0], drill_rt[:, 1])
+            ph = 2 * np.pi * p.burr_rpm / 60.0 * t_abs + 1.5 * np.sin(2 * np.pi * 0.31 * t_abs)
+            amp = p.vibration * np.linalg.norm(f_tip, axis=-1)
+            vib_d = np.stack([np.cos(ph), np.sin(ph), 0.3 * np.sin(2 * ph + 0.4)], -1) * amp[:, None]
+            f_tip += np.einsum("nij,nj->ni", Rd, vib_d)
+        f_tip[~contact] = 0.0
+        # the hand on the sleeve
+        hand = np.zeros((n, 6))
+        tremor = self._tremor(t_abs)
+        if self.guided:
+            R = rotation_batch(pose[:, 3], pose[:, 4])
+            f_adm = vel[:, :3] / p.admittance
+            cr, sr = np.cos(pose[:, 3]), np.sin(pose[:, 3])
+            omega = np.stack([vel[:, 3], vel[:, 4] * cr, vel[:, 4] * sr], -1) / p.admittance_rot
+            # the admittance law moves the robot with the external wrench at the wrist: hand + tip load
+            adm_w = np.concatenate([np.einsum("nji,nj->ni", R, f_adm), np.einsum("nji,nj->ni", R, omega)], -1)
+            adm_w[:, :3] = adm_w[:, :3] @ m.R_wrist
+            adm_w[:, 3:] = adm_w[:, 3:] @ m.R_wrist
+            Rd = m.drill_to_world(pose[:, 3], pose[:, 4])
+            tip_load_w = m.tip_wrench(np.einsum("nji,nj->ni", Rd, f_tip)) @ m.Ad_wd.T
+            hand = adm_w - tip_load_w * mounted[:, None] + m.hand_at_grip(pose[:, 3], pose[:, 4], tremor, np.zeros((n, 3)))
+        elif self.pushes or self.hold_force.any():
+            fw = np.broadcast_to(self.hold_force, (n, 3)).copy() + tremor
+            tw = np.zeros((n, 3))
+            for ps in self.pushes:
+                if t[-1] < ps.t0 or t[0] > ps.t1:
+                    continue
+                w = _window(t, ps.t0, ps.t1, ps.ramp)
+                fw += w[:, None] * ps.force
+                tw += w[:, None] * ps.torque
+            hand = m.hand_at_grip(pose[:, 3], pose[:, 4], fw, tw)
+        if self.freehand is not None:
+            f_tip = f_tip * (1.0 + 0.04 * tremor[:, :1] / max(p.tremor, 1e-9))  # the free hand shakes more
+            f_tip[~contact] = 0.0
+        return Inputs(t=t, pose=pose, vel=vel, enabled=enabled, hand_w=hand, f_tip_world=f_tip, tip_world=tip,
+                      drill_rt=drill_rt, contact=contact, mounted=mounted, step=step)
+
+    def _normal(self, tip: np.ndarray) -> np.ndarray:
+        """Outward unit normal of the specimen (world axes) at (near) the tip."""
+        m = self.model
+        if self.specimen == "bone":
+            return np.broadcast_to(m.R_phantom[:, 2], tip.shape)
+        p = m.params
+        local = (tip - m.p_phantom) @ m.R_phantom - np.asarray(p.egg_center)
+        g = local / np.asarray(p.egg_axes) ** 2
+        g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
+        return g @ m.R_phantom.T
+
+    def _tremor(self, t: np.ndarray) -> np.ndarray:
+        if self.tremor <= 0:
+            return np.zeros((t.size, 3))
+        f = np.array([8.3, 9.7, 11.1])
+        ph = self.tremor_phases
+        return self.tremor / np.sqrt(3) * np.stack(
+            [np.sum(np.sin(2 * np.pi * f[None, :] * t[:, None] + ph[k][None, :]), -1) / np.sqrt(1.5) for k in range(3)], -1)
+
+
+# --- builders -----------------------------------------------------------------------------------------
+
+
+def build_plan(name: str, model: RigModel, start_pose: np.ndarray | tuple[float, ...] = HOME, *,
+               options: Mapping[str, Any] | None = None, run: int = 0) -> Plan:
+    """The plan of scenario `name` starting at `start_pose`; `run` numbers repeated runs of one seed.
+
+    Options (all optional): speed (time scale, 2 = twice as fast), and per scenario: grid, dwell, move
+    (tool-weight-sweep); trials, pushes (hand-force); points (egg-point, freehand); path_s
+    (egg-path); strokes (phantom); duration (idle).
+    """
+    if name not in _BUILDERS:
+        raise ValueError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
+    opts = dict(options or {})
+    speed = float(opts.pop("speed", 1.0))
+    if not speed > 0:
+        raise ValueError("speed must be > 0")
+    rng = model.rng(f"plan:{name}:{run}")
+    plan = _BUILDERS[name](model, np.asarray(start_pose, float), rng, opts, 1.0 / speed)
+    plan.tremor_phases = rng.uniform(0, 2 * np.pi, (3, 3))
+    return plan
+
+
+def _sweep(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
+    p = model.params
+    n = int(o.get("grid", 6))
+    dwell, move = float(o.get("dwell", 0.5)) * k, float(o.get("move", 0.3)) * k
+    rolls = np.linspace(*p.roll_range, n)
+    tilts = np.linspace(*p.tilt_range, n)
+    path = Path(q0)
+    steps: list[tuple[float, int]] = []
+    first = True
+    for i, tilt in enumerate(tilts):
+        for roll in (rolls if i % 2 == 0 else rolls[::-1]):
+            path.move(np.array([q0[0], q0[1], q0[2], roll, tilt]), 1.0 * k if first else move)
+            first = False
+            steps.append((path.end_time, len(steps)))
+            path.hold(dwell)
+    return Plan("tool-weight-sweep", model, path.end_time, path, steps=steps,
+                info={"poses": [(float(r), float(t)) for t in tilts for r in rolls]})
+
+
+def _hand_force(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
+    p = model.params
+    trials, pushes = int(o.get("trials", 3)), int(o.get("pushes", 8))
+    path = Path(q0)
+    plan_pushes: list[Push] = []
+    disabled: list[tuple[float, float]] = []
+    steps: list[tuple[float, int]] = []
+    for _ in range(trials):
+        roll = rng.uniform(*p.roll_range) * 0.8
+        tilt = rng.uniform(*p.tilt_range) * 0.8
+        path.move(np.array([q0[0], q0[1], q0[2], roll, tilt]), 1.2 * k).hold(0.3 * k)
+        t_dis = path.end_time
+        for _ in range(pushes):
+            t0 = path.end_time
+            d = rng.normal(size=3)
+            d /= np.linalg.norm(d)
+            e = rng.normal(size=3)
+            e /= np.linalg.norm(e)
+            plan_pushes.append(Push(t0, t0 + 1.4 * k, d * rng.uniform(1.5, 7.0), e * rng.uniform(0.0, 0.25), 0.45 * k))
+            steps.append((t0, len(steps)))
+            path.hold(1.6 * k)
+        disabled.append((t_dis, path.end_time))
+    hold = rng.normal(size=3)
+    hold *= 0.3 / np.linalg.norm(hold)
+    return Plan("hand-force", model, path.end_time, path, pushes=plan_pushes, disabled=disabled, steps=steps,
+                hold_force=hold, tremor=p.tremor)
+
+
+def _egg_points(model: RigModel, n_points: int, rng: np.random.Generator) -> np.ndarray:
+    """Points on the top of the egg (world), a 3x3-style grid 6 mm apart around the apex."""
+    p = model.params
+    a, _, c = p.egg_axes
+    side = int(np.ceil(np.sqrt(n_points)))
+    g = (np.arange(side) - (side - 1) / 2) * 0.006
+    xy = np.array([(x, y) for y in g for x in g])[:n_points] + rng.normal(scale=0.0007, size=(n_points, 2))
+    z = c * np.sqrt(np.clip(1.0 - (xy[:, 0] ** 2 + xy[:, 1] ** 2) / a**2, 0.0, 1.0))
+    local = np.column_stack([xy, z]) + np.asarray(p.egg_center)
+    return model.specimen_to_world(local)
+
+
+def _tool_axis(model: RigModel, roll: float, tilt: float) -> np.ndarray:
+    return model.drill_to_world(np.array([roll]), np.array([tilt]))[0][:, 2]
+
+
+def _points(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float,
+            name: str, freehand: bool) -> Plan:
+    p = model.params
+    n = int(o.get("points", 9 if not freehand else 6))
+    roll = 0.12 + rng.uniform(-0.05, 0.05) if not freehand else 0.2
+    tilt = -0.08 + rng.uniform(-0.05, 0.05) if not freehand else 0.0
+    axis = _tool_axis(model, roll, tilt)
+    pts = _egg_points(model, n, rng)
+    tip0 = model.tip_world(q0[None, :3], q0[3:4], q0[4:5])[0]
+    tp = Path(np.array([*tip0, q0[3], q0[4]]))
+    contacts: list[Contact] = []
+    steps: list[tuple[float, int]] = []
+    for i, pt in enumerate(pts):
+        hover = pt - 0.004 * axis
+        tp.move(np.array([*hover, roll, tilt]), (1.2 if i == 0 else 0.6) * k)
+        tp.move(np.array([*pt, roll, tilt]), 0.35 * k)
+        t0 = tp.end_time
+        tp.hold(1.7 * k)
+        lat = rng.normal(size=3)
+        contacts.append(Contact(t0 - 0.02 * k, t0 + 1.7 * k, float(rng.uniform(0.05, 0.35)), 0.35 * k,
+                                0.25, lat / np.linalg.norm(lat), rng.uniform(0, 2 * np.pi, 4),
+                                fluct=0.2 if not freehand else 0.3, step=i))
+        steps.append((t0 - 0.4 * k, i))
+        tp.move(np.array([*hover, roll, tilt]), 0.35 * k)
+    if freehand:
+        still = Path(q0)
+        still.hold(tp.end_time)
+        return Plan(name, model, tp.end_time, still, contacts=contacts, steps=steps, freehand=tp,
+                    tremor=p.tremor * 2.0, info={"points": pts.tolist()})
+    return Plan(name, model, tp.end_time, tp, space="tip", guided=True, contacts=contacts, steps=steps,
+                tremor=p.tremor, info={"points": pts.tolist()})
+
+
+def _egg_point(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
+    return _points(model, q0, rng, o, k, "egg-point", freehand=False)
+
+
+def _freehand(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
+    return _points(model, q0, rng, o, k, "freehand", freehand=True)
+
+
+def _egg_path(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
+    p = model.params
+    a, _, c = p.egg_axes
+    roll, tilt = 0.1 + rng.uniform(-0.05, 0.05), -0.05 + rng.uniform(-0.05, 0.05)
+    axis = _tool_axis(model, roll, tilt)
+    radius = float(o.get("radius", 0.007))
+    z = c * np.sqrt(1.0 - (radius / a) ** 2)
+    ctr = np.asarray(p.egg_center)
+    phi0 = rng.uniform(0, 2 * np.pi)
+
+    def circle(s: np.ndarray) -> np.ndarray:
+        phi = phi0 + 2 * np.pi * _mj(s)
+        local = np.stack([radius * np.cos(phi), radius * np.sin(phi), np.full_like(phi, z)], -1) + ctr
+        w = model.specimen_to_world(local)
+        return np.column_stack([w, np.full(s.size, roll), np.full(s.size, tilt)])
+
+    start = circle(np.zeros(1))[0, :3]
+    tip0 = model.tip_world(q0[None, :3], q0[3:4], q0[4:5])[0]
+    tp = Path(np.array([*tip0, q0[3], q0[4]]))
+    tp.move(np.array([*(start - 0.004 * axis), roll, tilt]), 1.2 * k)
+    tp.move(np.array([*start, roll, tilt]), 0.4 * k)
+    t0 = tp.end_time
+    path_s = float(o.get("path_s", 14.0)) * k
+    tp.add(circle, path_s)
+    tp.move(np.array([*(start - 0.004 * axis), roll, tilt]), 0.4 * k)
+    lat = rng.normal(size=3)
+    contacts = [Contact(t0 - 0.02 * k, t0 + path_s, float(rng.uniform(0.15, 0.25)), 0.6 * k, 0.35,
+                        lat / np.linalg.norm(lat), rng.uniform(0, 2 * np.pi, 4), fluct=0.25)]
+    return Plan("egg-path", model, tp.end_time, tp, space="tip", guided=True, contacts=contacts,
+                steps=[(0.0, 0), (t0, 1), (t0 + path_s, 2)], tremor=p.tremor,
+                info={"radius": radius, "path_s": path_s})
+
+
+def _phantom(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
+    p = model.params
+    n = int(o.get("strokes", 8))
+    roll, tilt = 0.05, 0.2
+    axis = _tool_axis(model, roll, tilt)
+    tip0 = model.tip_world(q0[None, :3], q0[3:4], q0[4:5])[0]
+    tp = Path(np.array([*tip0, q0[3], q0[4]]))
+    contacts: list[Contact] = []
+    steps: list[tuple[float, int]] = []
+    levels = rng.uniform(1.0, 2.0, n)
+    levels[rng.integers(n)] = 2.0  # the deepest stroke
+    for i in range(n):
+        a_loc = np.array([*rng.uniform(-0.006, 0.006, 2), p.bone_surface])
+        d = rng.normal(size=2)
+        d /= np.linalg.norm(d)
+        b_loc = a_loc + np.array([*(0.012 * d), 0.0])
+        a, b = model.specimen_to_world(a_loc)[0], model.specimen_to_world(b_loc)[0]
+        tp.move(np.array([*(a - 0.002 * axis), roll, tilt]), (1.2 if i == 0 else 0.4) * k)
+        tp.move(np.array([*a, roll, tilt]), 0.3 * k)
+        t0 = tp.end_time
+        tp.move(np.array([*b, roll, tilt]), 1.4 * k)
+        lat = rng.normal(size=3)
+        contacts.append(Contact(t0 - 0.05 * k, t0 + 1.4 * k, float(levels[i]), 0.25 * k, 0.45,
+                                lat / np.linalg.norm(lat), rng.uniform(0, 2 * np.pi, 4), fluct=0.15, step=i))
+        steps.append((t0 - 0.3 * k, i))
+        tp.move(np.array([*(b - 0.002 * axis), roll, tilt]), 0.3 * k)
+    return Plan("phantom", model, tp.end_time, tp, space="tip", guided=True, contacts=contacts, steps=steps,
+                specimen="bone", tremor=p.tremor)
+
+
+def _idle(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
+    p = model.params
+    duration = float(o.get("duration", 15.0)) * k
+    path = Path(q0)
+    n = 5
+    home = np.array(HOME)
+    for _ in range(n):
+        q = home + np.array([*rng.uniform(-0.02, 0.02, 3), rng.uniform(-0.15, 0.15), rng.uniform(-0.15, 0.15)])
+        path.move(q, duration / n)
+    return Plan("idle", model, duration, path, guided=True, tremor=p.tremor)
+
+
+_BUILDERS: dict[str, Callable[[RigModel, np.ndarray, np.random.Generator, dict[str, Any], float], Plan]] = {
+    "tool-weight-sweep": _sweep,
+    "hand-force": _hand_force,
+    "egg-point": _egg_point,
+    "egg-path": _egg_path,
+    "phantom": _phantom,
+    "freehand": _freehand,
+    "idle": _idle,
+}
