@@ -1,0 +1,207 @@
+"""Recorder over Zenoh: start/stop/mark from a second session, the file read back with the mcap reader."""
+
+from __future__ import annotations
+
+import json
+
+import pytest
+import yaml
+from mcap.reader import make_reader
+
+from fsd_common.catalog import Catalog
+from fsd_common.cli import main as fsd_main
+from fsd_common.control import call
+from fsd_common.errors import ControlError
+from fsd_common.keys import Keys
+from fsd_common.messages import TrialEvent, WrenchSample, schema_for
+from fsd_common.trialfile import read_trial
+from fsd_common.zsession import open_session
+from services import recorder
+from services.recorder.testing import Feeder
+from tests.helpers import ServiceThread, wait_until
+
+RECORDER = """
+recorder:
+  pretrigger_s: 1.0
+  postroll_s: 0.3
+  reserve_mb: 1
+  clock_period_s: 0.5
+  clock_exchanges: 2
+simulator:
+  physics: {api_token: s3cret-value}
+"""
+
+
+def _status(s, keys):
+    try:
+        return call(s, keys, "recorder", "status", timeout_s=1.0)
+    except ControlError:
+        return None
+
+
+def _wait_rate(s, keys, topic, hz):
+    def ok():
+        st = _status(s, keys)
+        s_ = st and st["streams"].get(topic, {})
+        # at rate, and for longer than the pre-trigger buffer (1 s)
+        return s_ and s_["rate_hz"] > 0.9 * hz and s_["received"] > 1.3 * hz
+    wait_until(ok, timeout=10, interval=0.05, what=f"{topic} at {hz} Hz in the recorder")
+
+
+def test_trial_over_zenoh_file_contents(make_session, router):
+    cfg = make_session(RECORDER, sensors=("drill", "phantom"), robot=True,
+                       rates={"drill": 500, "phantom": 250, "robot": 200})
+    router(cfg)
+    rec = ServiceThread(recorder.run, cfg, "recorder").start()
+    feeder = Feeder(cfg, {"drill": 500, "phantom": 250}, robot_hz=200).start()
+    keys = Keys(cfg.session)
+    events: list[TrialEvent] = []
+    try:
+        with open_session(cfg) as s:
+            s.declare_subscriber(keys.trial_event, lambda smp: events.append(TrialEvent.decode(smp.payload.to_bytes())))
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            _wait_rate(s, keys, "/drill/measured_cf", 500)
+            _wait_rate(s, keys, "/robot/measured_js", 200)
+            # bad label, stop and mark with no trial: clear errors, nothing changes
+            with pytest.raises(ControlError, match="bad label"):
+                call(s, keys, "recorder", "start", {"label": "Egg_Point"})
+            with pytest.raises(ControlError, match="no trial is running"):
+                call(s, keys, "recorder", "stop", {})
+            with pytest.raises(ControlError, match="no trial is running"):
+                call(s, keys, "recorder", "mark", {"text": "x"})
+            r = call(s, keys, "recorder", "start", {"label": "egg-point", "operator": "ana", "specimen": "egg-7",
+                                                     "notes": "first"})
+            assert r["state"] == "recording" and r["label"] == "egg-point"
+            assert r["path"].endswith("/egg-point-001.mcap") and r["trial"].endswith("egg-point-001")
+            with pytest.raises(ControlError, match="is running"):
+                call(s, keys, "recorder", "start", {"label": "egg-point"})
+            wait_until(lambda: _status(s, keys)["elapsed_s"] > 0.6, timeout=5, what="0.6 s of trial")
+            m = call(s, keys, "recorder", "mark", {"text": "contact"})
+            assert m["trial"] == r["trial"]
+            wait_until(lambda: _status(s, keys)["elapsed_s"] > 1.5, timeout=5, what="1.5 s of trial")
+            stop = call(s, keys, "recorder", "stop", {"outcome": "good"})
+            assert stop["state"] == "stopping"
+            st = wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle" and x, timeout=5,
+                            what="trial finished")
+            assert st["last"]["status"] == "complete"
+            wait_until(lambda: len(events) >= 3, timeout=3, what="3 trial events")
+    finally:
+        feeder.close()
+        rec.stop()
+    assert [e.event for e in events] == ["start", "mark", "stop"]
+    assert events[1].text == "contact" and events[2].text == "good"
+    path = r["path"]
+    assert not list(cfg.session_dir().rglob("*.part"))
+
+    # --- read back with the plain mcap reader ---
+    with open(path, "rb") as f:
+        reader = make_reader(f)
+        summary = reader.get_summary()
+        assert summary is not None
+        chans = {c.topic: c for c in summary.channels.values()}
+        for topic in ("/drill/measured_cf", "/phantom/measured_cf", "/robot/measured_js", "/trial/event",
+                      "/recorder/clock"):
+            assert topic in chans, topic
+            assert chans[topic].message_encoding == "json"
+        sch = summary.schemas[chans["/drill/measured_cf"].schema_id]
+        assert sch.name == "fsd.WrenchSample" and sch.encoding == "jsonschema"
+        assert json.loads(sch.data) == schema_for(WrenchSample)
+        counts = {chans_t: summary.statistics.channel_message_counts[c.id] for chans_t, c in chans.items()}
+        meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+        atts = {a.name: a for a in reader.iter_attachments()}
+        _, _, first_msg = next(reader.iter_messages(topics=["/drill/measured_cf"]))
+        assert json.loads(first_msg.data)["frame"] == "drill"
+        assert first_msg.publish_time > 0
+    trial, end = meta["trial"], meta["trial_end"]
+    assert {"trial", "streams", "trial_end"} <= set(meta)
+    assert trial["label"] == "egg-point" and trial["operator"] == "ana" and trial["specimen"] == "egg-7"
+    assert trial["session"] == cfg.session and trial["config_hash"] == cfg.config_hash
+    for k in ("start_ns", "host", "fsd_version", "calibration", "notes", "trial"):
+        assert k in trial
+    assert end["outcome"] == "good" and end["status"] == "complete"
+    start_ns, stop_ns = int(trial["start_ns"]), int(end["stop_ns"])
+    window = (stop_ns - start_ns) / 1e9 + 1.0 + 0.3  # pre-trigger + trial + post-roll
+    for topic, hz in (("/drill/measured_cf", 500), ("/phantom/measured_cf", 250), ("/robot/measured_js", 200)):
+        assert abs(counts[topic] - hz * window) <= 0.02 * hz * window, (topic, counts[topic], hz * window)
+    streams = json.loads(end["streams"])
+    d = streams["/drill/measured_cf"]
+    assert d["count"] == counts["/drill/measured_cf"] and d["lost"] == 0 and d["malformed"] == 0
+    assert abs(d["rate_hz"] - 500) < 10
+    assert json.loads(meta["streams"]["/robot/measured_js"])["schema"] == "fsd.JointState"
+    assert atts["session.yaml"].media_type == "application/yaml"
+    conf = atts["session.yaml"].data.decode()
+    assert "s3cret-value" not in conf and "<redacted>" in conf
+    assert yaml.safe_load(conf)["session"] == cfg.session
+
+    # --- the fsd reader gives dataclasses and arrays; the pre-trigger lead-in is there ---
+    t = read_trial(path)
+    drill = t.arrays("/drill/measured_cf")
+    assert drill["force"].shape == (counts["/drill/measured_cf"], 3)
+    assert (drill["log_time"] < start_ns - 0.9e9).any()  # pre-trigger buffer
+    assert (drill["log_time"] > stop_ns + 0.2e9).any()  # post-roll
+    seq = drill["seq"]
+    assert (seq[1:] - seq[:-1] == 1).all()
+    assert [e.event for e in t.events()] == ["start", "mark", "stop"]
+    clock = t.messages("/recorder/clock")
+    assert any(c.best and c.service == "feeder" for c in clock)
+    assert all(abs(c.offset_ns) < 50e6 for c in clock if c.best)
+
+    with Catalog(cfg.data_dir) as cat:
+        row = cat.get(r["trial"])
+    assert row is not None and row["status"] == "complete" and row["outcome"] == "good"
+    assert row["counts"]["/drill/measured_cf"] == counts["/drill/measured_cf"]
+
+
+def test_preflight_labels_and_cli(make_session, router, capsys):
+    extra = RECORDER.split("simulator:")[0] + "  required:\n    phantom-only: [phantom]\n"
+    cfg = make_session(extra, sensors=("drill", "wrist", "phantom"),
+                       rates={"drill": 200, "wrist": 200, "phantom": 200})
+    router(cfg)
+    rec = ServiceThread(recorder.run, cfg, "recorder").start()
+    feeder = Feeder(cfg, {"drill": 200, "phantom": 200}).start()  # no wrist
+    keys = Keys(cfg.session)
+    cli = ["--config", cfg.path]
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            _wait_rate(s, keys, "/phantom/measured_cf", 200)
+            _wait_rate(s, keys, "/drill/measured_cf", 200)
+            with pytest.raises(ControlError, match=r"wrist \(/wrist/measured_cf\) missing"):
+                call(s, keys, "recorder", "start", {"label": "egg-point"})
+            assert _status(s, keys)["state"] == "idle"
+        # the CLI: refusals exit nonzero and say why
+        assert fsd_main(["trial", "start", "Bad Label", *cli]) == 1
+        assert "bad label" in capsys.readouterr().err
+        assert fsd_main(["trial", "start", "egg-point", *cli]) == 1
+        assert "wrist" in capsys.readouterr().err
+        assert fsd_main(["trial", "stop", *cli]) == 1
+        assert "no trial is running" in capsys.readouterr().err
+        # freehand needs only the phantom; a configured label its own list
+        assert fsd_main(["trial", "start", "freehand", *cli]) == 0
+        assert "freehand-001" in capsys.readouterr().out
+        assert fsd_main(["trial", "start", "freehand", *cli]) == 1
+        assert "is running" in capsys.readouterr().err
+        assert fsd_main(["trial", "mark", "burr in", *cli]) == 0
+        assert fsd_main(["trial", "status", *cli]) == 0
+        assert "recording" in capsys.readouterr().out
+        assert fsd_main(["trial", "stop", "--outcome", "fine", *cli]) == 0
+        out = capsys.readouterr().out
+        assert "(complete)" in out and "freehand-001.mcap" in out
+        assert fsd_main(["trial", "start", "phantom-only", *cli]) == 0
+        assert fsd_main(["trial", "stop", *cli]) == 0
+        # --force starts despite the missing stream and records why
+        assert fsd_main(["trial", "start", "egg-point", "--force", *cli]) == 0
+        assert "wrist" in capsys.readouterr().err
+        assert fsd_main(["trial", "stop", *cli]) == 0
+        assert fsd_main(["trials", "list", "--label", "egg-point", "--json", *cli]) == 0
+        capsys.readouterr()
+    finally:
+        feeder.close()
+        rec.stop()
+    files = sorted(p.name for p in cfg.session_dir().rglob("*.mcap"))
+    assert files == ["egg-point-001.mcap", "freehand-001.mcap", "phantom-only-001.mcap"]
+    forced = read_trial(next(cfg.session_dir().rglob("egg-point-001.mcap")))
+    assert forced.metadata["trial"]["forced"] == "true" and "wrist" in forced.metadata["trial"]["preflight"]
+    fh = read_trial(next(cfg.session_dir().rglob("freehand-001.mcap")))
+    assert [e.event for e in fh.events()] == ["start", "mark", "stop"]
+    assert fh.metadata["trial_end"]["outcome"] == "fine"
