@@ -1,0 +1,403 @@
+"""`fsd demo`: the paper's experiments end to end on the simulated rig, in one command.
+
+1. write a demo session (`<data_dir>/demo-session.yaml`: simulator, bridges, robot bridge,
+   compensator and recorder, every port a free one, so it never collides with `fsd up`);
+2. bring it up (`services.launcher.Launcher`: every service its own process);
+3. record tool-weight sweeps, fit (`fsd calibrate tool-weight`); record hand-force trials, fit
+   (`fsd calibrate hand-force`); push the artifact to the running compensator (hot reload);
+4. record egg-point, egg-path, phantom and freehand trials;
+5. analyse the files just recorded and print the accuracy table next to the paper's numbers.
+
+Every step goes through the same commands a user types (`fsd trial start`, `fsd sim scenario`,
+`fsd trial stop`, `fsd calibrate ...`), run in-process. A command that this installation does not
+have yet is skipped with a message saying what is missing, and the rest goes on where it can.
+
+Ctrl-C: the running trial is stopped, every service process is stopped (the launcher sends SIGTERM,
+then SIGKILL after 2 s), and half-written files (`*.part`, `*.tmp`) under the data dir are removed.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import io
+import socket
+import sys
+import time
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import IO, Any
+
+SESSION = "demo"
+
+
+@dataclass(frozen=True)
+class Step:
+    """Record `count` trials of `label` running simulator scenario `scenario` with `options`."""
+
+    label: str
+    scenario: str
+    count: int
+    options: dict[str, Any] = field(default_factory=dict)
+
+
+def plan_steps(quick: bool) -> dict[str, list[Step]]:
+    """The trials of the demo, grouped by phase. Quick: enough for every figure, in CI time."""
+    if quick:
+        return {
+            "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 4, "speed": 3})],
+            "hand-force": [Step("calib-hand-force", "hand-force", 2, {"trials": 1, "pushes": 4, "speed": 2})],
+            "drilling": [Step("egg-point", "egg-point", 1, {"points": 9, "speed": 2}),
+                         Step("egg-path", "egg-path", 1, {"path_s": 6, "speed": 1.5}),
+                         Step("phantom", "phantom", 1, {"strokes": 4, "speed": 1.5}),
+                         Step("freehand", "freehand", 1, {"points": 4, "speed": 2})],
+        }
+    return {
+        "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 6, "speed": 2})],
+        "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 8, "speed": 1.5})],
+        "drilling": [Step("egg-point", "egg-point", 3, {"speed": 1.5}),
+                     Step("egg-path", "egg-path", 3, {"path_s": 10}),
+                     Step("phantom", "phantom", 2, {"strokes": 6}),
+                     Step("freehand", "freehand", 2, {"points": 6, "speed": 1.5})],
+    }
+
+
+# --- the session ------------------------------------------------------------------------------------
+
+
+def _free_port(kind: int = socket.SOCK_STREAM) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return int(s.getsockname()[1])
+
+
+def session_yaml(data_dir: Path, seed: int) -> str:
+    """The demo session: the simulated rig on loopback, every port free, recorder and compensator on."""
+    udp = socket.SOCK_DGRAM
+    art = data_dir / SESSION / "calibration" / "current.fsdcal"
+    return f"""\
+# written by `fsd demo`: the simulated rig on free loopback ports (never the defaults of sim.yaml)
+session: {SESSION}
+data_dir: {data_dir}
+
+zenoh:
+  router: tcp/127.0.0.1:{_free_port()}
+  lease_ms: 3000
+
+sensors:
+  drill:
+    address: 127.0.0.1:{_free_port(udp)}
+    http_port: {_free_port()}
+    rate_hz: 100
+  wrist:
+    address: 127.0.0.1:{_free_port(udp)}
+    http_port: {_free_port()}
+    rate_hz: 200
+  phantom:
+    address: 127.0.0.1:{_free_port(udp)}
+    http_port: {_free_port()}
+    rate_hz: 100
+
+robot:
+  adapter: udp
+  address: 127.0.0.1:{_free_port(udp)}
+  rate_hz: 200
+
+simulator:
+  seed: {seed}
+  scenario: idle
+  robot_rate_hz: 200
+
+compensator:
+  artifact: {art}
+
+recorder:
+  pretrigger_s: 1.0
+  postroll_s: 0.3
+  reserve_mb: 50
+"""
+
+
+# --- running commands ----------------------------------------------------------------------------
+
+
+class StepFailed(Exception):
+    """A demo command failed; the message says which and why."""
+
+
+def available_commands() -> set[str]:
+    """Every `fsd` command and `group sub` pair this installation has."""
+    import argparse
+
+    from fsd_common.cli import build_parser
+
+    out: set[str] = set()
+    for a in build_parser()._actions:
+        if isinstance(a, argparse._SubParsersAction):
+            for name, p in a.choices.items():
+                out.add(name)
+                for b in p._actions:
+                    if isinstance(b, argparse._SubParsersAction):
+                        out.update(f"{name} {sub}" for sub in b.choices)
+    return out
+
+
+class Demo:
+    def __init__(self, data_dir: Path, *, quick: bool, seed: int, out: IO[str]) -> None:
+        self.data_dir = data_dir.resolve()
+        self.quick = quick
+        self.seed = seed
+        self.out = out
+        self.t0 = time.monotonic()
+        self.config = self.data_dir / "demo-session.yaml"
+        self.have = available_commands()
+        self.recording: str | None = None
+        self.missing: list[str] = []
+        self.trials: dict[str, list[Path]] = {}
+
+    # output
+    def say(self, text: str) -> None:
+        print(f"[{time.monotonic() - self.t0:6.1f} s] {text}", file=self.out, flush=True)
+
+    def fsd(self, *argv: str, what: str = "") -> str:
+        """Run one `fsd` command in-process; returns its stdout; raises StepFailed on failure."""
+        from fsd_common.cli import main
+
+        buf, err = io.StringIO(), io.StringIO()
+        with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(err):
+            try:
+                rc = main(["--log-level", "WARNING", *argv])
+            except SystemExit as exc:  # argparse: a flag this installation does not know
+                rc = int(exc.code or 2)
+        if rc == 130:
+            raise KeyboardInterrupt
+        if rc != 0:
+            detail = (err.getvalue().strip() or buf.getvalue().strip()).splitlines()
+            raise StepFailed(f"`fsd {' '.join(argv)}` failed ({rc}): {detail[-1] if detail else 'no output'}")
+        return buf.getvalue()
+
+    def need(self, command: str, why: str) -> bool:
+        if command in self.have:
+            return True
+        msg = f"`fsd {command}` is not available in this installation: {why}"
+        self.missing.append(msg)
+        self.say("SKIPPED: " + msg)
+        return False
+
+    # trials
+    def record(self, step: Step, i: int) -> Path | None:
+        cfg = str(self.config)
+        self.say(f"recording {step.label} {i + 1}/{step.count} (scenario {step.scenario})")
+        before = self._files(step.label)
+        self.fsd("trial", "start", step.label, "--config", cfg, "--operator", "fsd-demo")
+        self.recording = step.label
+        try:
+            self.scenario(step)
+        finally:
+            self.recording = None
+            self.fsd("trial", "stop", "--config", cfg)
+        new = sorted(set(self._files(step.label)) - set(before))
+        if not new:
+            raise StepFailed(f"the recorder wrote no {step.label} file")
+        self.say(f"  -> {new[-1].relative_to(self.data_dir)}")
+        self.trials.setdefault(step.label, []).append(new[-1])
+        return new[-1]
+
+    def scenario(self, step: Step) -> None:
+        args = ["sim", "scenario", step.scenario, "--config", str(self.config)]
+        for k, v in step.options.items():
+            args += ["--option", f"{k}={v}"]
+        try:
+            self.fsd(*args)
+        except StepFailed as exc:
+            if "--option" in " ".join(args) and "unrecognized arguments" in str(exc):
+                self.fsd("sim", "scenario", step.scenario, "--config", str(self.config))
+            else:
+                raise
+
+    def _files(self, label: str) -> list[Path]:
+        return sorted((self.data_dir / SESSION).glob(f"*/{label}-*.mcap"))
+
+    def stop_recording(self) -> None:
+        if self.recording is None:
+            return
+        with contextlib.suppress(Exception):
+            self.fsd("trial", "stop", "--config", str(self.config), "--outcome", "interrupted")
+        self.recording = None
+
+    def cleanup_partial(self) -> list[Path]:
+        removed = []
+        for pat in ("**/*.part", "**/*.tmp", "**/*.recovering"):
+            for p in self.data_dir.glob(pat):
+                with contextlib.suppress(OSError):
+                    p.unlink()
+                    removed.append(p)
+        return removed
+
+
+# --- the demo ---------------------------------------------------------------------------------------
+
+
+def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str] | None = None) -> int:
+    from fsd_common.cli import setup_logging
+
+    setup_logging("WARNING")
+    out = out or sys.stdout
+    demo = Demo(data_dir, quick=quick, seed=seed, out=out)
+    demo.data_dir.mkdir(parents=True, exist_ok=True)
+    demo.config.write_text(session_yaml(demo.data_dir, seed))
+    demo.say(f"fsd demo{' --quick' if quick else ''}: simulated rig, data under {demo.data_dir}")
+    demo.say(f"session {demo.config} (free ports; router {_router_of(demo.config)})")
+    try:
+        return _run(demo)
+    except StepFailed as exc:
+        demo.say(f"FAILED: {exc}")
+        return 1
+    except KeyboardInterrupt:
+        demo.say("interrupted: stopping the trial and every service")
+        return 130
+    finally:
+        removed = demo.cleanup_partial()
+        if removed:
+            demo.say("removed half-written file(s): " + ", ".join(str(p.relative_to(demo.data_dir)) for p in removed))
+
+
+def _router_of(config: Path) -> str:
+    for line in config.read_text().splitlines():
+        if line.strip().startswith("router:"):
+            return line.split(":", 1)[1].strip()
+    return "?"
+
+
+def _run(demo: Demo) -> int:
+    from services.launcher import Launcher
+
+    steps = plan_steps(demo.quick)
+    if not demo.need("sim scenario", "the simulator cannot run the paper's scenarios, so nothing can be recorded"):
+        return _finish(demo)
+    if not demo.need("trial start", "no recorder CLI"):
+        return _finish(demo)
+    demo.say("starting the session: router, simulator, 3 Net F/T bridges, robot bridge, compensator, recorder")
+    with Launcher(str(demo.config), quiet=True) as up:
+        try:
+            up.wait_alive(timeout=45.0)
+        except Exception as exc:
+            raise StepFailed(f"the session did not come up: {exc}") from None
+        demo.say("all services alive: " + up.status_line())
+        try:
+            _calibrate(demo, steps)
+            demo.say("recording the drilling validation trials")
+            for step in steps["drilling"]:
+                for i in range(step.count):
+                    demo.record(step, i)
+        except KeyboardInterrupt:
+            demo.stop_recording()
+            raise
+        except StepFailed as exc:
+            demo.stop_recording()
+            demo.say(f"FAILED: {exc}")
+            demo.missing.append(str(exc))
+        demo.say("stopping the session")
+    return _finish(demo)
+
+
+def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
+    cal_dir = demo.data_dir / SESSION / "calibration"
+    cal_dir.mkdir(parents=True, exist_ok=True)
+    demo.say("tool-weight calibration: the robot sweeps roll and tilt, no contact, no hand")
+    for step in steps["tool-weight"]:
+        for i in range(step.count):
+            demo.record(step, i)
+    tw = cal_dir / "demo-tool-weight.fsdcal"
+    hf = cal_dir / "demo-hand-force.fsdcal"
+    artifact: Path | None = None
+    if demo.need("calibrate tool-weight", "no tool-weight fit; the drilling trials run uncalibrated"):
+        demo.say("fitting the tool-weight models (physics and Bernstein, both sensors)")
+        if _fit(demo, "calibrate", "tool-weight", *map(str, demo.trials["calib-tool-weight"]), "-o", str(tw)):
+            demo.say(f"  -> {tw.relative_to(demo.data_dir)}")
+            artifact = tw
+    demo.say("hand-force calibration: actuators disabled, the hand pushes in varied directions")
+    for step in steps["hand-force"]:
+        for i in range(step.count):
+            demo.record(step, i)
+    if artifact is not None and demo.need("calibrate hand-force", "no hand-force fit; tool weight only"):
+        demo.say("fitting the hand-force models (linear, forest, MLP; grouped CV)")
+        if _fit(demo, "calibrate", "hand-force", *map(str, demo.trials["calib-hand-force"]), "--tool-weight",
+                str(tw), "-o", str(hf)):
+            demo.say(f"  -> {hf.relative_to(demo.data_dir)}")
+            artifact = hf
+    if artifact is not None and demo.need("calibrate push", "the compensator keeps running uncalibrated"):
+        out = demo.fsd("calibrate", "push", str(artifact), "--config", str(demo.config))
+        demo.say("pushed to the running compensator (hot reload): " + (out.strip().splitlines() or ["ok"])[-1])
+
+
+def _fit(demo: Demo, *argv: str) -> bool:
+    """A calibration fit; a failure is reported and the demo goes on with what it has."""
+    try:
+        out = demo.fsd(*argv)
+    except StepFailed as exc:
+        demo.say(f"FAILED: {exc}")
+        demo.missing.append(str(exc))
+        return False
+    for line in out.strip().splitlines()[-4:]:
+        demo.say("  " + line)
+    return True
+
+
+def _finish(demo: Demo) -> int:
+    from services.analysis.cli import analyze_paths, write_catalog
+    from services.analysis.report import plain_table
+    from services.analysis.results import summarize_labels
+
+    paths: list[Path] = []
+    for label in ("calib-tool-weight", "egg-point", "egg-path", "phantom", "freehand"):
+        paths += demo.trials.get(label, [])
+    if not any(label in demo.trials for label in ("egg-point", "egg-path", "phantom", "freehand")):
+        demo.say("no drilling trials were recorded: nothing to analyse")
+        _missing(demo)
+        return 1
+    demo.say(f"analysing {len(paths)} trial file(s) just recorded")
+    out_dir = demo.data_dir / "report"
+    results, residuals, files, skipped = analyze_paths(paths, out_dir=out_dir)
+    for s in skipped:
+        demo.say("skipped " + s)
+    write_catalog(results, demo.data_dir)
+    print("", file=demo.out)
+    print("Tip-force accuracy against the phantom sensor, next to the paper (mN; top-100 in N):", file=demo.out)
+    print(plain_table(summarize_labels(results)), file=demo.out)
+    sims = [r for r in results if r.rmse_truth is not None]
+    if sims:
+        by: dict[str, list[float]] = {}
+        for r in sims:
+            by.setdefault(r.label, []).append(r.rmse_truth * 1e3)  # type: ignore[operator]
+        print("vs the simulator's true tip force: " + ", ".join(
+            f"{k} {sum(v) / len(v):.1f} mN" for k, v in by.items()), file=demo.out)
+    for tw in residuals:
+        fr, tr = tw.rms()
+        print(f"tool-weight residual {tw.trial}: {fr * 1e3:.1f} mN, {tr * 1e3:.2f} N·mm RMS", file=demo.out)
+    print("", file=demo.out)
+    demo.say(f"report: {files['report']}")
+    _missing(demo)
+    return 0 if not demo.missing else 1
+
+
+def _missing(demo: Demo) -> None:
+    if demo.missing:
+        print("Not done in this run:", file=demo.out)
+        for m in demo.missing:
+            print(f"  - {m}", file=demo.out)
+
+
+def main(argv: Sequence[str] | None = None) -> int:  # python -m services.analysis.demo
+    import argparse
+
+    p = argparse.ArgumentParser(prog="fsd demo")
+    p.add_argument("--data-dir", default="fsd-demo")
+    p.add_argument("--quick", action="store_true")
+    p.add_argument("--seed", type=int, default=1)
+    a = p.parse_args(argv)
+    return run_demo(Path(a.data_dir), quick=a.quick, seed=a.seed)
+
+
+if __name__ == "__main__":
+    sys.exit(main())
