@@ -164,12 +164,16 @@ def test_transform_stamped_old_crtk_state_and_joint_state_roll_tilt(make_session
 
 
 def test_reconnects_after_rosbridge_restart_and_staleness_shows_in_health(make_session, router, tmp_path):
-    fake = FakeRosbridge(port=free_port(), rate_hz=100).start()
+    fake = FakeRosbridge(port=free_port(), rate_hz=100)
     try:
         cfg = rosbridge_session(make_session, fake.port)
         router(cfg)
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
             w = Watch(s, Keys(cfg.session))
+            # the bridge starts before rosbridge (robot PC still booting): error with the reason, then data
+            wait_until(lambda: w.health_where(lambda h: h.state == "error" and "cannot connect" in h.last_error),
+                       timeout=8, what="cannot-connect health")
+            fake.start()
             wait_until(lambda: w.count() >= 20, timeout=8, what="first states")
             wait_until(lambda: w.health_where(lambda h: h.state == "ok"), what="health ok")
             # the robot stops publishing but the connection stays: only the watchdog can tell
