@@ -56,11 +56,13 @@ class TipSender:
 
     def _run(self) -> None:
         import roslibpy
-        from roslibpy.comm.comm_autobahn import AutobahnRosBridgeClientFactory
+        from roslibpy.comm import select_factory
 
-        AutobahnRosBridgeClientFactory.set_initial_delay(0.5)
-        AutobahnRosBridgeClientFactory.set_max_delay(2.0)
-        ros = roslibpy.Ros(host=self.host, port=self.port)
+        factory_cls = select_factory("twisted")
+        factory_cls.set_initial_delay(0.5)
+        factory_cls.set_max_delay(2.0)
+        ros = roslibpy.Ros(self.host, self.port, transport="twisted")
+        ros.factory.noisy = False
         self._ros = ros
         try:
             ros.run(timeout=2.0)
