@@ -13,6 +13,7 @@ service stops within its 2 s budget on SIGTERM.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import socket
 import threading
@@ -76,10 +77,8 @@ class Publisher:
         self.count += 1
 
     def undeclare(self) -> None:
-        try:
+        with contextlib.suppress(zenoh.ZError):
             self._pub.undeclare()
-        except zenoh.ZError:
-            pass
 
 
 class ServiceRuntime:

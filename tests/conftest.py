@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import socket
 import textwrap
 from collections.abc import Callable, Iterator
 from pathlib import Path
@@ -10,8 +11,6 @@ import pytest
 
 from fsd_common.config import SessionConfig, load_config
 from tests.helpers import ServiceThread, free_port
-
-import socket
 
 
 @pytest.fixture

@@ -13,6 +13,7 @@ whatever is left after 2 s, so nothing is left behind.
 
 from __future__ import annotations
 
+import contextlib
 import logging
 import os
 import signal
@@ -151,10 +152,8 @@ class Launcher:
     @staticmethod
     def _signal(c: Child, sig: int) -> None:
         assert c.proc is not None
-        try:
+        with contextlib.suppress(ProcessLookupError):
             os.killpg(c.proc.pid, sig)
-        except ProcessLookupError:
-            pass
 
     # --- processes --------------------------------------------------------------------------------
 

@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
 import threading
 import time
@@ -52,8 +53,6 @@ class Adapter:
                 names = robot_udp.JOINT_NAMES[: len(st.position)]
                 self.sink(names, st.position, st.velocity, st.enabled)
         finally:
-            try:
+            with contextlib.suppress(OSError):
                 sock.send(robot_udp.encode_request(robot_udp.CMD_STOP))
-            except OSError:
-                pass
             sock.close()
