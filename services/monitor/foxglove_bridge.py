@@ -1,0 +1,151 @@
+"""`fsd foxglove`: the live session in the Foxglove app, exactly as trial files show it afterwards.
+
+Topics are the Zenoh keys without `fsd/<session>` (`/drill/measured_cf`, `/tip/measured_cf`, ...),
+messages are `msg.to_json_dict()` as json, schemas are `schema_for(cls)` as jsonschema named
+`cls.SCHEMA_NAME`: the encoding, schemas and names the recorder writes, so a Foxglove layout made
+for trial files works live and back.
+
+The bridge is a Zenoh client that only subscribes (router role `monitor`). Samples go into a zenoh
+RingChannel; one worker thread decodes and logs them, so a slow Foxglove client or a 7 kHz stream
+never blocks Zenoh (under overload the *live view* drops the oldest samples; recording is not
+affected). A message type is found from its msgpack field names, so service-specific messages
+(compensator/status, recorder/status, ...) appear without this file knowing them. A channel is
+encoded only while a Foxglove client subscribes to it.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import logging
+import threading
+import time
+from typing import Any
+
+import msgpack
+import zenoh
+
+from fsd_common.errors import CodecError
+from fsd_common.messages import Message, all_message_types, schema_for
+
+log = logging.getLogger(__name__)
+
+
+class TypeIndex:
+    """Message classes by their field names (the msgpack map keys of a payload)."""
+
+    def __init__(self) -> None:
+        self._by_fields: dict[frozenset[str], type[Message]] = {}
+        for cls in all_message_types().values():
+            self._by_fields.setdefault(frozenset(name for name, _ in cls._fields), cls)
+
+    def find(self, raw: dict[str, Any]) -> type[Message] | None:
+        return self._by_fields.get(frozenset(raw))
+
+
+class FoxgloveBridge:
+    """Zenoh session -> Foxglove WebSocket server (see the module docstring)."""
+
+    def __init__(self, session: zenoh.Session, keys: Any, *, host: str, port: int, max_rate: float = 0.0,
+                 ring: int = 16384) -> None:
+        import foxglove
+
+        self._fg = foxglove
+        self.keys = keys
+        self.ctx = foxglove.Context()
+        self.server = foxglove.start_server(name=f"fsd {keys.session}", host=host, port=port, context=self.ctx)
+        self.port = self.server.port
+        self.types = TypeIndex()
+        self.channels: dict[str, Any] = {}
+        self._key_type: dict[str, type[Message] | None] = {}
+        self.min_gap_ns = int(1e9 / max_rate) if max_rate > 0 else 0
+        self._last_ns: dict[str, int] = {}
+        self.counts = {"received": 0, "logged": 0, "undecodable": 0, "unknown_type": 0, "throttled": 0}
+        self._sub = session.declare_subscriber(keys.all, zenoh.handlers.RingChannel(ring))
+
+    def _channel(self, topic: str, cls: type[Message]) -> Any:
+        ch = self.channels.get(topic)
+        if ch is None:
+            schema = self._fg.Schema(name=cls.SCHEMA_NAME, encoding="jsonschema",
+                                     data=json.dumps(schema_for(cls)).encode())
+            ch = self.channels[topic] = self._fg.Channel(topic, schema=schema, message_encoding="json",
+                                                         context=self.ctx)
+            log.info("foxglove: advertising %s (%s)", topic, cls.SCHEMA_NAME)
+        return ch
+
+    def handle(self, sample: zenoh.Sample) -> None:
+        self.counts["received"] += 1
+        key = str(sample.key_expr)
+        try:
+            raw = msgpack.unpackb(sample.payload.to_bytes(), raw=False)
+        except Exception:
+            self.counts["undecodable"] += 1
+            return
+        if not isinstance(raw, dict):
+            self.counts["undecodable"] += 1
+            return
+        cls = self._key_type.get(key)
+        if cls is None:
+            cls = self.types.find(raw)
+            if cls is None:
+                self.counts["unknown_type"] += 1
+                return
+            self._key_type[key] = cls
+        topic = self.keys.topic(key)
+        ch = self._channel(topic, cls)
+        if not ch.has_sinks():
+            return
+        stamp = raw.get("stamp")
+        log_time = stamp if isinstance(stamp, int) and stamp > 0 else time.time_ns()
+        if self.min_gap_ns:
+            last = self._last_ns.get(topic, 0)
+            if log_time - last < self.min_gap_ns:
+                self.counts["throttled"] += 1
+                return
+            self._last_ns[topic] = log_time
+        try:
+            msg = cls.from_dict(raw)
+        except CodecError:
+            self.counts["undecodable"] += 1
+            return
+        ch.log(json.dumps(msg.to_json_dict(), allow_nan=False, separators=(",", ":")).encode(), log_time=log_time)
+        self.counts["logged"] += 1
+
+    def run(self, stop: threading.Event) -> None:
+        """Drain the ring until `stop`; never blocks Zenoh."""
+        while not stop.is_set():
+            got = False
+            while True:
+                try:
+                    s = self._sub.try_recv()
+                except Exception:
+                    return
+                if s is None:
+                    break
+                got = True
+                try:
+                    self.handle(s)
+                except Exception as exc:  # a bad sample never stops the bridge
+                    self.counts["undecodable"] += 1
+                    log.debug("foxglove: %s", exc)
+            if not got:
+                stop.wait(0.005)
+
+    def close(self) -> None:
+        with contextlib.suppress(Exception):
+            self._sub.undeclare()
+        self.server.stop()
+
+
+def serve_foxglove(target: Any, *, host: str, port: int, max_rate: float, stop: threading.Event,
+                   ready: threading.Event | None = None) -> None:
+    with target.open() as session:
+        bridge = FoxgloveBridge(session, target.keys, host=host, port=port, max_rate=max_rate)
+        try:
+            log.info("foxglove bridge of session %r on ws://%s:%d (open it in Foxglove: "
+                     "Open connection -> Foxglove WebSocket)", target.keys.session, host, bridge.port)
+            if ready is not None:
+                ready.set()
+            bridge.run(stop)
+        finally:
+            bridge.close()
