@@ -90,10 +90,28 @@ class Stream:
     fields: frozenset[str] = frozenset()
     slow: bool = False  # class has bytes fields: encode through the dataclass
     received: int = 0
+    first_recv_ns: int = 0
     last_recv_ns: int = 0
-    rate: RateMeter = field(default_factory=RateMeter)
+    snaps: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=6))  # (ns, received)
     replay_skipped: int = 0
     malformed: int = 0
+
+    def snapshot(self, now_ns: int) -> None:
+        self.snaps.append((now_ns, self.received))
+
+    def rate_hz(self, now_ns: int) -> float:
+        """Receive rate over the last ~1-2 s (from snapshots taken every 0.5 s, or since the first sample)."""
+        if self.received == 0 or now_ns - self.last_recv_ns > 1_000_000_000:
+            return 0.0
+        base = None
+        for t, n in self.snaps:
+            if now_ns - t <= 2_500_000_000 and now_ns - t >= 400_000_000:
+                base = (t, n)
+                break
+        if base is None:
+            span = (self.last_recv_ns - self.first_recv_ns) / 1e9
+            return (self.received - 1) / span if span > 0.05 else 0.0
+        return (self.received - base[1]) / ((now_ns - base[0]) / 1e9)
 
     def set_class(self, cls: type[Message]) -> None:
         self.cls = cls
@@ -292,8 +310,9 @@ class Recorder:
                 self.stop.wait(0.005)
 
     def _tick(self) -> None:
+        now_ns = time.time_ns()
         for st in self._streams.values():
-            st.rate.update(st.received)
+            st.snapshot(now_ns)
         self._rx_rate.update(self.received)
         self.free_bytes = _free_bytes(self.session_dir)
         t = self.trial
@@ -357,6 +376,8 @@ class Recorder:
         key = str(sample.key_expr)
         st = self._streams.get(key) or self._stream(key)
         st.received += 1
+        if st.first_recv_ns == 0:
+            st.first_recv_ns = recv_ns
         st.last_recv_ns = recv_ns
         if st.ignored:
             return
@@ -658,7 +679,7 @@ class Recorder:
             if age > 1.0:
                 problems.append(f"{name} ({topic}) missing: silent for {age:.1f} s")
                 continue
-            measured = st.rate.update(st.received)
+            measured = st.rate_hz(now)
             if rate is not None and measured < tol * rate:
                 problems.append(f"{name} ({topic}) below rate: {measured:.0f} Hz < {tol:g} x {rate:g} Hz")
         return problems
@@ -813,13 +834,14 @@ class Recorder:
 
     def status_dict(self) -> dict[str, Any]:
         d = self._trial_dict()
+        now = time.time_ns()
         d.update({
             "session": self.cfg.session, "data_dir": str(self.cfg.data_dir), "queue": len(self._q),
             "overflow": self.overflow, "malformed": self.malformed, "received": self.received,
             "written": self.written, "zenoh_missed": self.missed, "free_mb": round(self.free_bytes / 1e6, 1),
             "reserve_mb": self.reserve_bytes / 1e6, "last": dict(self.last_trial), "recovered": list(self.recovered),
-            "streams": {st.topic: {"rate_hz": round(st.rate.rate_hz, 1), "received": st.received,
-                                   "age_s": round((time.time_ns() - st.last_recv_ns) / 1e9, 2)}
+            "streams": {st.topic: {"rate_hz": round(st.rate_hz(now), 1), "received": st.received,
+                                   "age_s": round((now - st.last_recv_ns) / 1e9, 2)}
                         for st in self._streams.values() if not st.ignored},
             "last_error": self.last_error,
         })
