@@ -149,6 +149,8 @@ class Compensator:
         self._threads: list[threading.Thread] = []
         self._closers: list[Callable[[], None]] = []
         self._last_error_ns = 0
+        self._tool_key: tuple[Any, float, float] | None = None
+        self._tool_val: tuple[Any, bool] = ((0.0,) * 6, False)
 
     # --- lifecycle -------------------------------------------------------------------------------
 
@@ -268,9 +270,18 @@ class Compensator:
         stamp = w.stamp
         pose = self.poses.at(stamp)
         act = self.active
-        res = compensate(w.force + w.torque, pose.roll, pose.tilt, self.wrists.at(stamp), act.artifact,
+        art = act.artifact
+        tool = None
+        if art is not None:  # the tool weight depends on the pose only: reuse it while the robot is still
+            key = (art, pose.roll, pose.tilt)
+            if key == self._tool_key:
+                tool = self._tool_val
+            else:
+                tool = self._tool_val = art.tool_weight(self.s.drill_sensor, pose.roll, pose.tilt)
+                self._tool_key = key
+        res = compensate(w.force + w.torque, pose.roll, pose.tilt, self.wrists.at(stamp), art,
                          act.offset, stale=pose.stale, moving=pose.moving, drill_sensor=self.s.drill_sensor,
-                         limits=self.limits, fallback_tip_offset_m=self.s.fallback_tip_offset_m)
+                         limits=self.limits, fallback_tip_offset_m=self.s.fallback_tip_offset_m, tool=tool)
         now = time.time_ns()
         msg = TipForce(stamp=stamp, seq=w.seq, force=res.force, magnitude=res.magnitude, wrench=res.wrench,
                        tool_weight=res.tool_weight, hand_force=res.hand_force, calibration=res.calibration,

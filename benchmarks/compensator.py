@@ -1,0 +1,319 @@
+"""Compensator benchmark: per-sample cost, latency and throughput at 1 kHz and 7 kHz, with hot reloads,
+next to a bare relay over the same hops in the same run.
+
+Per rate, one setup of separate processes on this machine:
+
+    SimNetFTBox (in this process, UDP) -> netft-bridge -> router -+-> compensator -> router -> subscriber
+                                                                  +-> relay       -> router -> subscriber
+    aux process: wrist (200 Hz) and robot state (200 Hz) -> router -> compensator
+
+The relay is the baseline: a zenoh subscriber whose callback hands the payload to a queue and a
+thread that republishes the same bytes with the same kind of publisher (the threading every fsd
+service must use: no zenoh call inside a callback). Latency is the subscriber's receive time minus
+the drill bridge's UDP receive stamp, for both. During the run, calibration artifacts (Bernstein
+degree-4 tool weight for both sensors + an MLP 6-32-32-6 hand-force model) are pushed every
+`--reload-every` s through compensator/control, and once by atomic file replace; the latency of the
+samples within 100 ms after each reload is reported separately.
+
+    python benchmarks/compensator.py [--rates 1000 7000] [--seconds 5] [--reload-every 0.5]
+"""
+
+from __future__ import annotations
+
+import argparse
+import contextlib
+import os
+import queue
+import socket
+import subprocess
+import sys
+import tempfile
+import threading
+import time
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+
+from fsd_common.calibration.artifact import Artifact, build_artifact, save_artifact  # noqa: E402
+from fsd_common.config import load_config  # noqa: E402
+from fsd_common.control import call  # noqa: E402
+from fsd_common.keys import Keys  # noqa: E402
+from fsd_common.messages import TipForce, WrenchSample  # noqa: E402
+from fsd_common.zsession import open_session  # noqa: E402
+
+RELAY_KEY = "bench/relay"
+NAMES = ("x", "y", "z", "roll", "tilt")
+
+
+# --- a realistic artifact ----------------------------------------------------------------------------
+
+
+def bench_artifact(seed: int) -> Artifact:
+    """Bernstein degree 4 (drill and wrist) and an MLP hand-force model, small random coefficients."""
+    rng = np.random.default_rng(seed)
+    n = 4
+    arrays: dict[str, np.ndarray] = {}
+    tw: dict[str, Any] = {}
+    for s, mass in (("drill", 0.3), ("wrist", 0.6)):
+        arrays[f"{s}_A"] = np.eye(3) * mass
+        arrays[f"{s}_c"] = np.array([0.001, 0.0, 0.04])
+        arrays[f"{s}_bias"] = rng.normal(0, 0.01, 6)
+        arrays[f"{s}_coef"] = rng.normal(0, 0.5, ((n + 1) ** 2, 6))
+        tw[s] = {"kind": "bernstein", "degree": n, "coef": f"{s}_coef", "lo": [-0.6, -0.6], "hi": [0.6, 0.6],
+                 "axis_degrees": [n] * 6, "physics": {"A": f"{s}_A", "c": f"{s}_c", "bias": f"{s}_bias"}}
+    sizes = (6, 32, 32, 6)
+    for i in range(3):
+        arrays[f"W{i}"] = rng.normal(0, 0.3, (sizes[i], sizes[i + 1]))
+        arrays[f"b{i}"] = rng.normal(0, 0.1, sizes[i + 1])
+    arrays |= {"xm": np.zeros(6), "xs": np.ones(6), "ym": np.zeros(6), "ys": np.full(6, 0.01),
+               "fW": rng.normal(0, 0.01, (6, 6)), "fb": np.zeros(6), "adj": np.eye(6),
+               "lo": np.full(6, -50.0), "hi": np.full(6, 50.0), "mean": np.zeros(6), "prec": np.eye(6) * 1e-4}
+    hand = {"variant": "wrist-change", "orientation_features": False, "features": [f"f{i}" for i in range(6)],
+            "drill_to_wrist": "adj",
+            "model": {"kind": "mlp", "weights": ["W0", "W1", "W2"], "biases": ["b0", "b1", "b2"],
+                      "activation": "tanh", "x_mean": "xm", "x_scale": "xs", "y_mean": "ym", "y_scale": "ys"},
+            "fallback": {"kind": "linear", "W": "fW", "b": "fb"},
+            "domain": {"lo": "lo", "hi": "hi", "mean": "mean", "precision": "prec", "threshold": 100.0}}
+    return build_artifact({"tip_offset_m": 0.12, "tool_weight": tw, "hand_force": hand,
+                           "reports": {"source": f"benchmark seed {seed}"}}, arrays)
+
+
+# --- per-sample cost ---------------------------------------------------------------------------------
+
+
+def per_sample_cost(art: Artifact, n: int = 20000) -> dict[str, np.ndarray]:
+    from services.compensator.pipeline import compensate
+    from services.compensator.tracks import PoseTrack, WristTrack
+
+    poses = PoseTrack(50_000_000, 0.05, 0.005)
+    wrists = WristTrack(20_000_000)
+    t0 = time.time_ns()
+    for i in range(400):
+        poses.add(t0 + i * 5_000_000, NAMES, (0.0, 0.0, 0.0, 0.1, -0.1), (0.0,) * 5)
+        wrists.add(t0 + i * 5_000_000, (1.0, 2.0, 3.0, 0.1, 0.1, 0.1))
+    drill = WrenchSample(stamp=t0 + 1_000_000_000, seq=1, rdt_seq=1, ft_seq=1, status=0,
+                         force=(0.5, -1.0, -2.5), torque=(0.01, 0.02, 0.0), frame="drill").encode()
+    wrist = (1.0, 2.0, 3.0, 0.1, 0.1, 0.1)
+    out: dict[str, list[float]] = {"tool_weight (artifact)": [], "hand_force (artifact)": [],
+                                   "compensate()": [], "decode + lookups + compensate + encode": []}
+    pc = time.perf_counter_ns
+    for _ in range(n):
+        a = pc()
+        art.tool_weight("drill", 0.1, -0.1)
+        b = pc()
+        art.hand_force(wrist, (0.0,) * 6, 0.1, -0.1)
+        c = pc()
+        compensate((0.5, -1.0, -2.5, 0.01, 0.02, 0.0), 0.1, -0.1, wrist, art)
+        d = pc()
+        w = WrenchSample.decode(drill)
+        pose = poses.at(w.stamp)
+        res = compensate(w.force + w.torque, pose.roll, pose.tilt, wrists.at(w.stamp), art, stale=pose.stale,
+                         moving=pose.moving)
+        TipForce(stamp=w.stamp, seq=w.seq, force=res.force, magnitude=res.magnitude, wrench=res.wrench,
+                 tool_weight=res.tool_weight, hand_force=res.hand_force, calibration=res.calibration,
+                 flags=res.flags, latency_ns=0).encode()
+        e = pc()
+        for k, v in zip(out, (b - a, c - b, d - c, e - d), strict=True):
+            out[k].append(v / 1e3)
+    return {k: np.array(v) for k, v in out.items()}
+
+
+# --- helper processes --------------------------------------------------------------------------------
+
+
+def role_relay(cfg_path: str) -> None:
+    """Baseline: subscribe drill, republish the same bytes through a queue and a thread."""
+    from fsd_common.service import ServiceRuntime
+
+    cfg = load_config(cfg_path)
+    stop = threading.Event()
+    import signal
+
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    with ServiceRuntime(cfg, "bench-relay", "relay", stop) as rt:
+        rate = cfg.sensors["drill"].rate_hz
+        pub = rt.publisher(f"fsd/{cfg.session}/{RELAY_KEY}", rate_hz=rate)
+        q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
+        sub = rt.session.declare_subscriber(rt.keys.measured_cf("drill"), lambda s: q.put(s.payload.to_bytes()))
+        try:
+            while not stop.is_set():
+                with contextlib.suppress(queue.Empty):
+                    pub.put(q.get(timeout=0.1))
+        finally:
+            sub.undeclare()
+
+
+def role_aux(cfg_path: str) -> None:
+    """Wrist wrench and robot state at 200 Hz (what the compensator needs besides the drill)."""
+    import signal
+
+    from fsd_common.messages import JointState
+    from fsd_common.service import ServiceRuntime
+
+    cfg = load_config(cfg_path)
+    stop = threading.Event()
+    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    with ServiceRuntime(cfg, "bench-aux", "aux", stop) as rt:
+        wp = rt.publisher(rt.keys.measured_cf("wrist"))
+        rp = rt.publisher(rt.keys.measured_js)
+        t0, n = time.monotonic(), 0
+        while not stop.is_set():
+            n += 1
+            now = time.time_ns()
+            wp.put(WrenchSample(stamp=now, seq=n, rdt_seq=n, ft_seq=n, status=0, force=(1.0, 2.0, 3.0),
+                                torque=(0.1, 0.1, 0.1), frame="wrist"))
+            rp.put(JointState(stamp=now, seq=n, name=NAMES, position=(0.0, 0.0, 0.0, 0.1, -0.1),
+                              velocity=(0.0,) * 5, enabled=True))
+            stop.wait(max(0.0, t0 + n / 200.0 - time.monotonic()))
+
+
+# --- measurement -------------------------------------------------------------------------------------
+
+
+def free_port(kind: int) -> int:
+    with socket.socket(socket.AF_INET, kind) as s:
+        s.bind(("127.0.0.1", 0))
+        return s.getsockname()[1]
+
+
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def stats(a: np.ndarray, unit: float = 1e3, name: str = "µs") -> str:
+    if a.size == 0:
+        return "n/a"
+    return (f"p50 {np.percentile(a, 50) / unit:7.1f} {name}  p99 {np.percentile(a, 99) / unit:7.1f} {name}  "
+            f"max {a.max() / unit:8.1f} {name}  (n={a.size})")
+
+
+def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifact], tmp: Path) -> dict[str, Any]:
+    from services.simulator.boxes import SimNetFTBox
+    from services.simulator.scene import ConstantScene
+
+    udp, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    art_path = tmp / f"current-{int(rate)}.fsdcal"
+    save_artifact(arts[0], art_path)
+    cfg_path = tmp / f"bench-{int(rate)}.yaml"
+    cfg_path.write_text(
+        f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\n"
+        f"sensors:\n  drill:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
+        f"    counts_per_force: 1000000\n    counts_per_torque: 1000\n"
+        f"compensator:\n  artifact: {art_path}\n  watch_period_s: 0.1\n")
+    cfg = load_config(cfg_path)
+    keys = Keys(cfg.session)
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    run = [sys.executable, "-m", "fsd_common.cli", "--log-level", "WARNING", "run"]
+    me = [sys.executable, str(Path(__file__).resolve())]
+    procs: list[subprocess.Popen[bytes]] = [subprocess.Popen([*run, "router", "--config", str(cfg_path)], env=env)]
+    time.sleep(0.8)
+    box = SimNetFTBox("drill", ConstantScene({"drill": (0.5, -1.0, -2.5, 0.01, 0.02, 0.0)}), port=udp,
+                      http_port=http, rate_hz=rate).start()
+    tips: list[tuple[int, bytes]] = []
+    relays: list[tuple[int, bytes]] = []
+    reloads: list[int] = []
+    try:
+        with open_session(cfg, timeout_s=5) as s:
+            s.declare_subscriber(keys.tip, lambda x: tips.append((time.time_ns(), x.payload.to_bytes())))
+            s.declare_subscriber(f"fsd/bench/{RELAY_KEY}",
+                                 lambda x: relays.append((time.time_ns(), x.payload.to_bytes())))
+            comp = subprocess.Popen([*run, "compensator", "--config", str(cfg_path)], env=env)
+            relay = subprocess.Popen([*me, "--role", "relay", "--config", str(cfg_path)], env=env)
+            aux = subprocess.Popen([*me, "--role", "aux", "--config", str(cfg_path)], env=env)
+            bridge = subprocess.Popen([*run, "netft-bridge", "--config", str(cfg_path), "--name", "drill"], env=env)
+            procs += [comp, relay, aux, bridge]
+            deadline = time.monotonic() + 20
+            while (not tips or not relays) and time.monotonic() < deadline:
+                time.sleep(0.05)
+            if not tips or not relays:
+                raise RuntimeError("no output from the compensator or the relay")
+            time.sleep(1.0)  # warm-up
+            tips.clear()
+            relays.clear()
+            cpu0 = {p.pid: cpu_seconds(p.pid) for p in (comp, relay)}
+            t_start = time.monotonic()
+            k, filed = 1, False
+            while time.monotonic() - t_start < seconds:
+                time.sleep(reload_every)
+                art = arts[k % len(arts)]
+                reloads.append(time.time_ns())
+                if not filed and time.monotonic() - t_start > seconds / 2:
+                    save_artifact(art, art_path)  # one reload by atomic file replace
+                    filed = True
+                else:
+                    call(s, keys, "compensator", "push", data=art.raw, timeout_s=5)
+                k += 1
+            elapsed = time.monotonic() - t_start
+            cpu = {p.pid: cpu_seconds(p.pid) - cpu0[p.pid] for p in (comp, relay)}
+            box.silence(3600)
+            time.sleep(0.5)
+            n_tip, n_relay = len(tips), len(relays)
+            tip_lat, tip_stamp, seqs, ids = [], [], [], []
+            for recv, b in tips[:n_tip]:
+                m = TipForce.decode(b)
+                tip_lat.append(recv - m.stamp)
+                tip_stamp.append(m.stamp)
+                seqs.append(m.seq)
+                ids.append(m.calibration)
+            relay_lat = [recv - WrenchSample.decode(b).stamp for recv, b in relays[:n_relay]]
+    finally:
+        for p in reversed(procs):
+            p.terminate()
+        for p in procs:
+            try:
+                p.wait(timeout=5)
+            except subprocess.TimeoutExpired:
+                p.kill()
+        box.close()
+    tl, rl, ts = np.array(tip_lat), np.array(relay_lat), np.array(tip_stamp)
+    near = np.zeros(len(ts), dtype=bool)
+    for r in reloads:
+        near |= (ts >= r) & (ts < r + 100_000_000)
+    gaps = int(np.sum(np.diff(seqs) != 1)) if len(seqs) > 1 else 0
+    return {"rate": rate, "elapsed": elapsed, "tip": tl, "relay": rl, "tip_reload": tl[near], "n_tip": n_tip,
+            "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
+            "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6}
+
+
+def main(rates: list[float], seconds: float, reload_every: float) -> int:
+    arts = [bench_artifact(seed) for seed in (1, 2, 3)]
+    print("per-sample cost, in process (Bernstein deg 4 + MLP 6-32-32-6 artifact):")
+    for name, v in per_sample_cost(arts[0]).items():
+        print(f"  {name:40s} mean {v.mean():6.1f} µs  p50 {np.percentile(v, 50):6.1f} µs  p99 {np.percentile(v, 99):6.1f} µs")
+    tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-comp-"))
+    ok = True
+    for rate in rates:
+        r = run_rate(rate, seconds, reload_every, arts, tmp)
+        print(f"\n{rate:g} Hz drill stream, {r['elapsed']:.1f} s, {r['reloads']} hot reloads ({r['ids']} artifacts seen):")
+        print(f"  throughput  tip {r['n_tip'] / r['elapsed']:8.0f} /s   relay {r['n_relay'] / r['elapsed']:8.0f} /s   "
+              f"seq gaps in tip {r['gaps']}")
+        print(f"  CPU per sample  compensator {r['cpu_comp_us']:.1f} µs   relay {r['cpu_relay_us']:.1f} µs")
+        print(f"  latency bridge rx -> tip at subscriber    {stats(r['tip'])}")
+        print(f"  latency bridge rx -> relay at subscriber  {stats(r['relay'])}")
+        print(f"  tip latency within 100 ms after a reload  {stats(r['tip_reload'])}")
+        if r["tip"].size and r["relay"].size:
+            p50 = np.percentile(r["tip"], 50) / np.percentile(r["relay"], 50)
+            p99 = np.percentile(r["tip"], 99) / np.percentile(r["relay"], 99)
+            print(f"  ratio tip / relay   p50 {p50:.2f}   p99 {p99:.2f}   (goal <= 1.3)")
+            ok = ok and r["gaps"] == 0
+    return 0 if ok else 1
+
+
+if __name__ == "__main__":
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 7000.0])
+    ap.add_argument("--seconds", type=float, default=5.0)
+    ap.add_argument("--reload-every", type=float, default=0.5)
+    ap.add_argument("--role", choices=["relay", "aux"], help=argparse.SUPPRESS)
+    ap.add_argument("--config", help=argparse.SUPPRESS)
+    a = ap.parse_args()
+    if a.role == "relay":
+        role_relay(a.config)
+    elif a.role == "aux":
+        role_aux(a.config)
+    else:
+        sys.exit(main(a.rates, a.seconds, a.reload_every))
