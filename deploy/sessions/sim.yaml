@@ -28,9 +28,11 @@ robot:
 
 simulator:
   seed: 1
-  scenario: idle
+  scenario: idle                 # at start: tool-weight-sweep | hand-force | egg-point | egg-path | phantom | freehand | idle
   robot_rate_hz: 200
-  boxes:
-    drill: {torque_unit: Nmm, noise_counts: 2000}
-    wrist: {torque_unit: Nmm, noise_counts: 5000}
-    phantom: {torque_unit: Nm, counts_per_torque: 1000000, noise_counts: 3000}
+  boxes:                         # noise, resolution and range of each transducer come from the rig model
+    drill: {torque_unit: Nmm}
+    wrist: {torque_unit: Nmm}
+    phantom: {torque_unit: Nm, counts_per_torque: 1000000}
+  physics: {}                    # RigParams overrides (docs/simulator.md), e.g. {cable: false, thermal_drift: true}
+  scenarios: {}                  # per-scenario options, e.g. {hand-force: {trials: 2}, egg-point: {speed: 2}}

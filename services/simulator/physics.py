@@ -146,7 +146,7 @@ class SensorSpec:
 
 def _nano43() -> SensorSpec:
     # range 18 N / 250 N·mm and resolution 0.004 N / 0.05 N·mm: from the paper (ATI Nano43)
-    return SensorSpec("Nano43", 0.004, 0.05e-3, 18.0, 0.25, 0.003, 0.04e-3,
+    return SensorSpec("Nano43", 0.004, 0.05e-3, 18.0, 0.25, 0.005, 0.08e-3,
                       bias=(0.35, -0.22, 0.61, 4.1e-3, -2.7e-3, 1.3e-3),
                       drift=(0.04, -0.03, 0.08, 0.6e-3, -0.4e-3, 0.2e-3))
 
@@ -206,10 +206,10 @@ class RigParams:
     # cables (drill motor + sensor): slack shifts the effective CoM and adds a force that varies
     # nonlinearly with roll/tilt (largest when the cables bend with tilt, as the paper reports)
     cable: bool = True
-    cable_mass: float = 0.035                          # cable mass carried by the drill side
+    cable_mass: float = 0.06                           # cable mass carried by the drill side
     cable_com: Vec3 = (0.0, -0.01, 0.012)              # in D, at the neutral pose
     cable_com_shift: Vec3 = (0.014, 0.010, 0.006)      # CoM excursion amplitudes (m)
-    cable_tension: float = 0.07                        # N, nonlinear tension at the cable exit
+    cable_tension: float = 0.10                        # N, nonlinear tension at the cable exit
     cable_exit: Vec3 = (0.0, -0.014, -0.02)            # in D
     cable_direction: Vec3 = (0.2, -0.9, -0.4)          # tension direction in D (normalised)
     holder_cable_mass: float = 0.04                    # cable part hanging from the sleeve's holder
