@@ -120,7 +120,8 @@ def _terminal(stop: threading.Event, period: float, watch: Any, endpoint: str, *
             try:
                 width = os.get_terminal_size(out.fileno()).columns
             except OSError:
-                width = 100
+                width = 0
+            width = width if width >= 40 else 100  # a pty nobody sized says 0
             lines = render(watch.snapshot(), endpoint=endpoint, color=color, width=width)
             out.write("\x1b[H" + "".join(line + "\x1b[K\n" for line in lines) + "\x1b[J")
             out.flush()
