@@ -36,3 +36,14 @@ simulator:
     phantom: {torque_unit: Nm, counts_per_torque: 1000000}
   physics: {}                    # RigParams overrides (docs/simulator.md), e.g. {cable: false, thermal_drift: true}
   scenarios: {}                  # per-scenario options, e.g. {hand-force: {trials: 2}, egg-point: {speed: 2}}
+
+compensator:                     # tip force from drill + wrist + robot (docs/compensator.md)
+  artifact: ""                   # '' = <data_dir>/<session>/calibration/current.fsdcal, watched for atomic replace
+  stale_after_s: 0.05            # robot state older than this at a drill stamp -> flag stale
+  wrist_skew_s: 0.02             # nearest wrist samples within this of the drill stamp
+  moving_rad_s: 0.05             # roll/tilt speed above this -> flag moving
+  warn_n: 1.0                    # force-limit state: warn / limit levels and hysteresis, N
+  limit_n: 2.0
+  hysteresis_n: 0.1
+  alarm_rate_hz: 100             # tip/alarm is periodic: silence means failure
+  rezero_samples: 100            # fsd rezero averages this many drill samples
