@@ -1,0 +1,292 @@
+"""Rig physics against closed forms (no sockets): gravity, tip moment, wrist sum, phantom reaction,
+leakage map, cable effects vs calibration fits, seeds, and the scenarios' force ranges."""
+
+from __future__ import annotations
+
+import dataclasses
+from math import comb
+
+import numpy as np
+import pytest
+
+from fsd_common.kinematics import G, gravity_in_frame, rotation
+from services.simulator.physics import RigModel, RigParams, SensorSpec, rpy_matrix
+from services.simulator.scenarios import SCENARIOS, build_plan
+from services.simulator.scene import RigScene
+
+RNG = np.random.default_rng(0)
+POSES = [(float(r), float(t)) for r, t in RNG.uniform(-0.6, 0.6, (12, 2))]
+
+
+def _skew(v: np.ndarray) -> np.ndarray:
+    return np.array([[0, -v[2], v[1]], [v[2], 0, -v[0]], [-v[1], v[0], 0]])
+
+
+@pytest.fixture
+def rigid() -> RigModel:
+    return RigModel(RigParams(cable=False), seed=1)
+
+
+@pytest.mark.parametrize("roll,tilt", POSES)
+def test_gravity_wrench_matches_the_papers_physics_model(rigid: RigModel, roll: float, tilt: float) -> None:
+    p = rigid.params
+    R_mount = rpy_matrix(p.drill_mount_rpy_deg)
+    g = gravity_in_frame(roll, tilt, R_mount)  # kinematics' closed form: R_mountᵀ R(roll, tilt)ᵀ g_world
+    F = p.drill_mass * g
+    tau = _skew(np.array(p.drill_com)) @ F  # paper eq. 2: skew(C) R m g
+    w = rigid.true_tool_weight("drill", roll, tilt)[0]
+    np.testing.assert_allclose(w[:3], F, atol=1e-12)
+    np.testing.assert_allclose(w[3:], tau, atol=1e-12)
+    assert np.linalg.norm(w[:3]) == pytest.approx(p.drill_mass * G)
+
+
+def test_gravity_at_home_and_upside_down_flip_sign(rigid: RigModel) -> None:
+    w0 = rigid.true_tool_weight("drill", 0.0, 0.0)[0]
+    w1 = rigid.true_tool_weight("drill", np.pi, 0.0)[0]
+    # rolled by pi about x: the world z axis reverses in the end-effector frame, so does gravity's load
+    R = rotation(np.pi, 0.0)
+    assert R[2, 2] == pytest.approx(-1.0)
+    np.testing.assert_allclose(w1[:3] @ rigid.R_drill.T @ np.array([0, 0, 1.0]),
+                               -(w0[:3] @ rigid.R_drill.T @ np.array([0, 0, 1.0])), atol=1e-12)
+
+
+@pytest.mark.parametrize("offset", [0.10, 0.125, 0.15])
+def test_tip_moment_is_r_cross_f(offset: float) -> None:
+    m = RigModel(RigParams(tip_offset=offset))
+    f = RNG.normal(size=(20, 3))
+    w = m.tip_wrench(f)
+    r = np.array([0.0, 0.0, offset])
+    np.testing.assert_allclose(w[:, :3], f)
+    np.testing.assert_allclose(w[:, 3:], np.cross(r, f), atol=1e-15)
+    # the paper's tip formula (|tau_x| = d |f_y|, |tau_y| = d |f_x|) and the inverse
+    np.testing.assert_allclose(w[:, 3], -offset * f[:, 1])
+    np.testing.assert_allclose(w[:, 4], offset * f[:, 0])
+    np.testing.assert_allclose(m.tip_force_from_wrench(w), f, atol=1e-12)
+
+
+def _random_inputs(m: RigModel, n: int = 16) -> tuple[np.ndarray, ...]:
+    roll, tilt = RNG.uniform(-0.6, 0.6, (2, n))
+    hand = np.column_stack([RNG.normal(scale=4.0, size=(n, 3)), RNG.normal(scale=0.2, size=(n, 3))])
+    f_tip = RNG.normal(scale=1.0, size=(n, 3))
+    tip = m.specimen_to_world(np.tile([0.0, 0.0, 0.07], (n, 1)) + RNG.normal(scale=0.005, size=(n, 3)))
+    return roll, tilt, hand, f_tip, tip
+
+
+def test_wrist_is_hand_plus_drill_side_load_plus_sleeve() -> None:
+    m = RigModel(RigParams(cable=False, wrist_mount_rpy_deg=(0.0, 0.0, 90.0)))
+    p = m.params
+    roll, tilt, hand, f_tip, tip = _random_inputs(m)
+    L = m.loads(roll, tilt, hand, f_tip, tip, np.ones(roll.size, bool))
+    Rw = rpy_matrix(p.wrist_mount_rpy_deg)
+    Rd = rpy_matrix(p.drill_mount_rpy_deg)
+    pd = np.array(p.drill_position)
+    for i in range(roll.size):
+        g_e = rotation(roll[i], tilt[i]).T @ np.array([0.0, 0.0, -G])
+        # drill side, about the drill sensor origin in D axes: tool weight + tip load (not the leakage)
+        side = L.tool_weight[i] + L.tip_wrench[i]
+        F_e = Rd @ side[:3]
+        tau_e = Rd @ side[3:] + np.cross(pd, F_e)
+        sleeve_F = p.sleeve_mass * g_e
+        sleeve_tau = np.cross(np.array(p.sleeve_com), sleeve_F)
+        expect = hand[i] + np.concatenate([Rw.T @ (F_e + sleeve_F), Rw.T @ (tau_e + sleeve_tau)])
+        np.testing.assert_allclose(L.wrist[i], expect, atol=1e-12)
+    # and the drill sensor carries tool weight + leakage + tip wrench
+    np.testing.assert_allclose(L.drill, L.tool_weight + L.leakage + L.tip_wrench, atol=1e-12)
+    np.testing.assert_allclose(L.tip_wrench, m.tip_wrench(np.einsum("nji,nj->ni", m.drill_to_world(roll, tilt), f_tip)))
+
+
+def test_phantom_sees_the_reaction_in_its_own_frame() -> None:
+    m = RigModel(RigParams(phantom_mount_rpy_deg=(3.0, -4.0, 40.0), phantom_position=(0.01, -0.02, -0.3)))
+    roll, tilt, hand, f_tip, tip = _random_inputs(m)
+    L = m.loads(roll, tilt, hand, f_tip, tip, np.ones(roll.size, bool))
+    Rp = rpy_matrix((3.0, -4.0, 40.0))
+    weight = m.true_tool_weight("phantom", roll, tilt)
+    np.testing.assert_allclose(weight[:, :3] @ Rp.T, np.tile([0, 0, -G * m.params.specimen_mass], (roll.size, 1)),
+                               atol=1e-12)
+    react = L.phantom - weight
+    np.testing.assert_allclose(react[:, :3] @ Rp.T, -f_tip, atol=1e-12)  # in world axes: -f
+    r = (tip - np.array([0.01, -0.02, -0.3])) @ Rp
+    np.testing.assert_allclose(react[:, 3:], np.cross(r, react[:, :3]), atol=1e-12)
+    # the drill sensor sees the same force (its own axes): equal magnitude, opposite direction in the world
+    f_d_world = np.einsum("nij,nj->ni", m.drill_to_world(roll, tilt), L.tip_wrench[:, :3])
+    np.testing.assert_allclose(f_d_world, -(react[:, :3] @ Rp.T), atol=1e-12)
+
+
+def test_leakage_follows_the_configured_map() -> None:
+    K = RNG.normal(scale=0.03, size=(6, 6))
+    q = (0.01, 0.0, 0.02, 0.0, 0.5, 0.0)
+    m = RigModel(RigParams(leak_linear=tuple(map(tuple, K)), leak_quadratic=q))
+    p = m.params
+    Rd = rpy_matrix(p.drill_mount_rpy_deg)
+    pd = np.array(p.drill_position)
+    h = np.column_stack([RNG.normal(scale=4.0, size=(30, 3)), RNG.normal(scale=0.2, size=(30, 3))])
+    # the hand wrench moved to the drill sensor (W = E here): F_D = Rdᵀ F, tau_D = Rdᵀ (tau - pd × F)
+    h_d = np.column_stack([h[:, :3] @ Rd, (h[:, 3:] - np.cross(pd, h[:, :3])) @ Rd])
+    expect = h_d @ K.T + np.array(q) * h_d * np.abs(h_d)
+    np.testing.assert_allclose(m.leakage(h), expect, atol=1e-12)
+    lin = RigModel(RigParams(leak_linear=tuple(map(tuple, K)), leak_quadratic=(0.0,) * 6))
+    np.testing.assert_allclose(lin.leakage(h), h @ lin.leakage_matrix().T, atol=1e-12)
+    # freehand (drill off the robot): no leakage, no tool weight on the drill sensor
+    roll, tilt = np.zeros(30), np.zeros(30)
+    L = m.loads(roll, tilt, h, np.zeros((30, 3)), np.zeros((30, 3)), np.zeros(30, bool))
+    np.testing.assert_allclose(L.drill, 0.0)
+
+
+def _bern(x: np.ndarray, n: int) -> np.ndarray:
+    return np.stack([comb(n, j) * x**j * (1 - x) ** (n - j) for j in range(n + 1)], -1)
+
+
+def _fit_residuals(params: RigParams) -> tuple[float, float, float, float]:
+    m = RigModel(params, seed=5)
+    scene = RigScene(m, clock=lambda: 0, epoch_ns=0, scenario="tool-weight-sweep")
+    t = np.arange(int(1e9), int(scene.current(0).plan.duration * 1e9), 10_000_000)
+    s = scene.sample(t)
+    y = m.measure("drill", s.drill - m.bias("drill", t / 1e9), t / 1e9)
+    roll, tilt = s.pose[:, 3], s.pose[:, 4]
+    g_e = np.stack([rotation(r, k).T @ np.array([0, 0, -G]) for r, k in zip(roll, tilt, strict=True)])
+    X = np.column_stack([g_e, np.ones(t.size)])  # rigid body with any mass, CoM, mount and bias
+    rp = y - X @ np.linalg.lstsq(X, y, rcond=None)[0]
+    (r0, r1), (t0, t1) = params.roll_range, params.tilt_range
+    A, B = _bern((roll - r0) / (r1 - r0), 4), _bern((tilt - t0) / (t1 - t0), 4)
+    Xb = np.einsum("ni,nj->nij", A, B).reshape(t.size, -1)
+    rb = y - Xb @ np.linalg.lstsq(Xb, y, rcond=None)[0]
+    rms = lambda r: float(np.sqrt((r**2).mean()))  # noqa: E731
+    return rms(rp[:, :3]), rms(rb[:, :3]), rms(rp[:, 3:]), rms(rb[:, 3:])
+
+
+def test_cables_make_the_rigid_fit_several_times_worse_than_bernstein() -> None:
+    pf, bf, pt, bt = _fit_residuals(RigParams())
+    assert pf > 3 * bf and pt > 3 * bt, (pf, bf, pt, bt)
+    assert bf < 0.01 and bt < 0.2e-3  # the paper's Bernstein residual: ~0.01 N, ~0.2 N·mm
+    pf, bf, pt, bt = _fit_residuals(RigParams(cable=False))
+    assert pf < 1.2 * bf and pt < 1.2 * bt  # a rigid body: both fits reach the noise
+
+
+def test_transducer_quantises_and_saturates() -> None:
+    spec = RigParams().drill
+    assert (spec.range_force, spec.range_torque, spec.resolution_force, spec.resolution_torque) == (
+        18.0, 0.25, 0.004, 0.05e-3)  # Nano43, from the paper
+    w = np.array([[0.0101, -0.0059, 20.0, 0.30, 1.01e-4, -0.0]])
+    out, sat = SensorSpec(**{**dataclasses.asdict(spec), "noise_force": 0.0, "noise_torque": 0.0}).transduce(w)
+    np.testing.assert_allclose(out[0], [0.012, -0.004, 18.0, 0.25, 1.0e-4, 0.0], atol=1e-12)
+    assert sat[0]
+
+
+def test_drift_is_off_by_default_and_slow_when_on() -> None:
+    m = RigModel()
+    np.testing.assert_allclose(m.bias("drill", np.array([0.0, 3600.0])), np.tile(m.params.drill.bias, (2, 1)))
+    d = RigModel(RigParams(thermal_drift=True)).bias("drill", np.array([0.0, 1.0, 3600.0]))
+    assert np.abs(d[1] - d[0]).max() < 1e-3 < np.abs(d[2] - d[0]).max()
+
+
+def test_a_seed_reproduces_the_scene_and_another_differs() -> None:
+    t = np.arange(0, 10_000_000_000, 7_000_000)
+    a = RigScene(RigModel(seed=7), clock=lambda: 0, epoch_ns=0, scenario="egg-point").sample(t)
+    b = RigScene(RigModel(seed=7), clock=lambda: 0, epoch_ns=0, scenario="egg-point").sample(t)
+    c = RigScene(RigModel(seed=8), clock=lambda: 0, epoch_ns=0, scenario="egg-point").sample(t)
+    np.testing.assert_array_equal(a.drill, b.drill)
+    np.testing.assert_array_equal(a.phantom, b.phantom)
+    assert not np.array_equal(a.drill, c.drill)
+    m = RigModel(seed=7)
+    np.testing.assert_array_equal(m.measure("drill", a.drill, t / 1e9), RigModel(seed=7).measure("drill", a.drill, t / 1e9))
+
+
+def test_physics_config_overrides_and_refuses_unknown_keys() -> None:
+    p = RigParams.from_config({"drill_mass": 0.25, "cable": False, "tip_offset": 0.14, "drill": {"noise_force": 0.0},
+                               "drill_com": [0.0, 0.0, 0.05]})
+    assert (p.drill_mass, p.cable, p.tip_offset, p.drill.noise_force, p.drill_com) == (0.25, False, 0.14, 0.0,
+                                                                                        (0.0, 0.0, 0.05))
+    with pytest.raises(ValueError, match="unknown physics parameter"):
+        RigParams.from_config({"drill_mas": 0.3})
+
+
+def _run(name: str, **opts: object) -> tuple[RigModel, object, np.ndarray]:
+    m = RigModel(seed=3)
+    plan = build_plan(name, m, options=opts)
+    t = np.arange(0.0, plan.duration, 0.01)
+    return m, plan, t
+
+
+def test_scenarios_have_short_default_durations() -> None:
+    m = RigModel(seed=3)
+    durations = {s: build_plan(s, m).duration for s in SCENARIOS}
+    assert 20 <= durations["tool-weight-sweep"] <= 32
+    assert all(10 <= d <= 46 for d in durations.values()), durations
+    assert sum(durations.values()) < 240
+    assert build_plan("egg-point", m, options={"speed": 2}).duration == pytest.approx(durations["egg-point"] / 2)
+
+
+def test_tool_weight_sweep_covers_the_range_without_hand_or_contact() -> None:
+    m, plan, t = _run("tool-weight-sweep")
+    x = plan.inputs(t)
+    assert np.ptp(x.pose[:, 3]) == pytest.approx(np.ptp(m.params.roll_range), abs=1e-6)
+    assert np.ptp(x.pose[:, 4]) == pytest.approx(np.ptp(m.params.tilt_range), abs=1e-6)
+    assert not x.contact.any() and not x.hand_w.any() and x.enabled.all()
+
+
+def test_hand_force_pushes_with_actuators_disabled() -> None:
+    m, plan, t = _run("hand-force", trials=2, pushes=4)
+    x = plan.inputs(t)
+    assert not x.contact.any()
+    assert (~x.enabled).mean() > 0.6
+    assert np.all(x.vel[~x.enabled] == 0)
+    assert np.linalg.norm(x.hand_w[:, :3], axis=1).max() > 1.5
+    assert len({int(s) for s in x.step}) == 8
+
+
+def test_egg_point_nine_contacts_of_tens_to_hundreds_of_millinewtons() -> None:
+    m, plan, t = _run("egg-point")
+    x = plan.inputs(t)
+    mag = np.linalg.norm(x.f_tip_world, axis=1)
+    edges = np.flatnonzero(np.diff(x.contact.astype(int)) == 1)
+    assert len(edges) == 9
+    peaks = [mag[a:a + 200].max() for a in edges]
+    assert min(peaks) > 0.03 and max(peaks) < 0.6
+    # the tip stays on the egg while in contact, and the robot puts it there
+    np.testing.assert_allclose(m.tip_world(x.pose[:, :3], x.pose[:, 3], x.pose[:, 4]), x.tip_world, atol=1e-9)
+
+
+def test_egg_path_is_one_sustained_contact() -> None:
+    m, plan, t = _run("egg-path")
+    x = plan.inputs(t)
+    assert np.count_nonzero(np.diff(x.contact.astype(int)) == 1) == 1
+    assert x.contact.mean() > 0.7
+    xy = x.tip_world[x.contact][:, :2]
+    assert np.ptp(xy[:, 0]) > 0.01 and np.ptp(xy[:, 1]) > 0.01  # a circle of ~7 mm radius
+
+
+def test_phantom_drilling_top_100_mean_near_two_newtons() -> None:
+    m = RigModel(seed=3)
+    scene = RigScene(m, clock=lambda: 0, epoch_ns=0, scenario="phantom")
+    t = np.arange(0, int(scene.current(0).plan.duration * 1e9), 10_000_000)  # phantom sensor at 100 Hz
+    s = scene.sample(t)
+    f = np.linalg.norm((s.phantom - m.bias("phantom", t / 1e9) - m.true_tool_weight("phantom", 0, 0))[:, :3], axis=1)
+    top = np.sort(f)[-100:].mean()
+    assert 1.6 < top < 2.6, top
+    assert f.max() < 3.2 and f[s.contact].mean() > 0.8
+
+
+def test_freehand_only_the_phantom_sees_drilling() -> None:
+    m = RigModel(seed=3)
+    scene = RigScene(m, clock=lambda: 0, epoch_ns=0, scenario="freehand")
+    t = np.arange(0, int(scene.current(0).plan.duration * 1e9), 10_000_000)
+    s = scene.sample(t)
+    assert s.contact.mean() > 0.3
+    np.testing.assert_allclose(s.drill - m.bias("drill", t / 1e9), 0.0, atol=1e-12)
+    ph = s.phantom - m.bias("phantom", t / 1e9) - m.true_tool_weight("phantom", 0, 0)
+    assert np.linalg.norm(ph[:, :3], axis=1).max() > 0.05
+    assert np.ptp(s.pose, axis=0).max() == 0.0  # the robot stands still
+
+
+def test_truth_matches_the_loads() -> None:
+    m = RigModel(seed=4)
+    scene = RigScene(m, clock=lambda: 0, epoch_ns=0, scenario="egg-point")
+    t = np.arange(0, 20_000_000_000, 10_000_000)
+    s = scene.sample(t)
+    np.testing.assert_allclose(s.drill - m.bias("drill", t / 1e9),
+                               s.tool_weight + s.leakage + m.tip_wrench(s.tip_force), atol=1e-12)
+    np.testing.assert_allclose(s.tool_weight, m.true_tool_weight("drill", s.pose[:, 3], s.pose[:, 4]), atol=1e-12)
+    np.testing.assert_allclose(s.leakage, m.leakage(s.hand), atol=1e-12)
+    tr = scene.truth(5, 6, int(t[700]))
+    assert tr.contact == bool(s.contact[700]) and tr.scenario == "egg-point"
+    np.testing.assert_allclose(tr.tip_force, s.tip_force[700])
