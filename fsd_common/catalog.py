@@ -142,7 +142,7 @@ class Catalog:
         return self._row(self._db.execute("SELECT rowid, * FROM trials WHERE id=?", (trial_id,)).fetchone())
 
     def find(self, ref: str) -> dict[str, Any] | None:
-        """A trial by id, row number, path, or unique id suffix (e.g. `egg-point-001`)."""
+        """A trial by id, row number, path, or a unique suffix or part of its id (e.g. `egg-point-001`)."""
         row = self.get(ref)
         if row is not None:
             return row
@@ -155,13 +155,14 @@ class Catalog:
         if row is not None:
             return row
         like = ref.replace("\\", "\\\\").replace("%", "\\%").replace("_", "\\_")
-        rows = self._db.execute("SELECT rowid, * FROM trials WHERE id LIKE ? ESCAPE '\\' ORDER BY start_ns DESC",
-                                (f"%{like}",)).fetchall()
-        if len(rows) == 1:
-            return self._row(rows[0])
-        if len(rows) > 1:
-            ids = ", ".join(r["id"] for r in rows[:5])
-            raise CatalogError(f"{ref!r} is ambiguous: {ids}{' ...' if len(rows) > 5 else ''}")
+        for pattern in (f"%{like}", f"%{like}%"):  # a unique suffix (egg-point-001), then a unique part
+            rows = self._db.execute("SELECT rowid, * FROM trials WHERE id LIKE ? ESCAPE '\\' ORDER BY start_ns DESC",
+                                    (pattern,)).fetchall()
+            if len(rows) == 1:
+                return self._row(rows[0])
+            if len(rows) > 1:
+                ids = ", ".join(r["id"] for r in rows[:5])
+                raise CatalogError(f"{ref!r} is ambiguous: {ids}{' ...' if len(rows) > 5 else ''}")
         return None
 
     def list(self, *, label: str | None = None, since_ns: int | None = None, status: str | None = None,

@@ -1,0 +1,216 @@
+"""Trial files without Zenoh: writer/reader round trip, crash recovery, catalog, export."""
+
+from __future__ import annotations
+
+import json
+from pathlib import Path
+
+import numpy as np
+import pytest
+from scipy.io import loadmat
+
+from fsd_common.catalog import Catalog, CatalogError
+from fsd_common.cli import main as fsd_main
+from fsd_common.messages import JointState, TrialEvent, WrenchSample
+from fsd_common.trialfile import (
+    TrialWriter,
+    part_path,
+    read_trial,
+    recover_part,
+    resolve_trial,
+)
+from services.recorder.export import export_trial, read_export
+
+T0 = 1_800_000_000_000_000_000
+
+
+def wrench(i: int, t: int, fz: float = 0.0) -> WrenchSample:
+    return WrenchSample(stamp=t, seq=i, rdt_seq=i, ft_seq=i, status=0, force=(1.0, -2.0, fz), torque=(0.1, 0.2, 0.3),
+                        frame="drill")
+
+
+def make_trial(path: Path, label: str = "egg-point", *, seconds: float = 1.0, start: int = T0,
+               trial_id: str | None = None, finish: bool = True, flush_every: int = 0) -> TrialWriter | Path:
+    w = TrialWriter(path, session="lab", flush_interval_s=0)
+    tid = trial_id or f"lab-20270115-{path.stem}"
+    w.add_metadata("trial", {"label": label, "trial": tid, "session": "lab", "start_ns": str(start),
+                             "operator": "ana", "seq": path.stem.rsplit("-", 1)[-1]})
+    w.add_attachment("session.yaml", "application/yaml", b"session: lab\n")
+    n = int(seconds * 1000)
+    for i in range(n):
+        t = start + i * 1_000_000
+        w.write("/drill/measured_cf", wrench(i + 1, t, fz=i * 0.001), t)
+        if i % 2 == 0:  # wrist at 500 Hz, its fz a ramp in time (exact under linear interpolation)
+            w.write("/wrist/measured_cf", wrench(i // 2 + 1, t + 300_000, fz=(t + 300_000 - start) / 1e9), t)
+        if i % 10 == 0:
+            w.write("/robot/measured_js", JointState(stamp=t, seq=i // 10 + 1, name=("x", "roll", "tilt"),
+                                                     position=(0.1, 0.01 * i, 0.2), velocity=(), enabled=True), t)
+        if flush_every and i % flush_every == flush_every - 1:
+            w.flush()
+    w.write("/trial/event", TrialEvent(stamp=start, session="lab", trial=tid, label=label, event="start", text=""),
+            start)
+    if not finish:
+        return w
+    end = start + n * 1_000_000
+    w.add_metadata("trial_end", {"trial": tid, "stop_ns": str(end), "status": "complete", "outcome": "ok",
+                                 "streams": json.dumps({"/drill/measured_cf": {"lost": 0}})})
+    return w.finish()
+
+
+def test_writer_reader_round_trip(tmp_path):
+    path = make_trial(tmp_path / "egg-point-001.mcap")
+    assert path == tmp_path / "egg-point-001.mcap" and not part_path(path).exists()
+    t = read_trial(path)
+    assert t.topics == ["/drill/measured_cf", "/robot/measured_js", "/trial/event", "/wrist/measured_cf"]
+    assert t.counts["/drill/measured_cf"] == 1000 and t.counts["/wrist/measured_cf"] == 500
+    assert t.metadata["trial"]["label"] == "egg-point" and t.label == "egg-point"
+    assert t.attachments == {"session.yaml": b"session: lab\n"}
+    msgs = t.messages("/drill/measured_cf")
+    assert msgs[5] == wrench(6, T0 + 5_000_000, fz=0.005)
+    a = t.arrays("/drill/measured_cf")
+    assert a["stamp"].dtype == np.int64 and a["force"].shape == (1000, 3) and a["torque"].shape == (1000, 3)
+    np.testing.assert_allclose(a["force"][:, 2], np.arange(1000) * 0.001)
+    js = t.arrays("/robot/measured_js")
+    assert js["position"].shape == (100, 3) and js["enabled"].all()
+    assert t.messages("/robot/measured_js")[0].name == ("x", "roll", "tilt")
+    assert t.events()[0].event == "start"
+    with pytest.raises(FileExistsError):
+        TrialWriter(path, session="lab")
+    with pytest.raises(KeyError):
+        t.arrays("/nope")
+
+
+def test_recover_part_keeps_every_complete_chunk(tmp_path):
+    w = make_trial(tmp_path / "egg-path-001.mcap", finish=False, flush_every=100)
+    assert isinstance(w, TrialWriter)
+    w.flush()
+    part = w.part
+    data = part.read_bytes()
+    w.abort()
+    # a crash cuts the file anywhere: every cut still recovers a valid prefix
+    for cut in (len(data), len(data) - 7, len(data) // 2, len(data) // 3 + 11):
+        p = tmp_path / f"cut{cut}.mcap.part"
+        p.write_bytes(data[:cut])
+        rec = recover_part(p, extra_metadata={"recovery": {"reason": "test"}})
+        assert not p.exists() and rec.path == tmp_path / f"cut{cut}.mcap"
+        t = read_trial(rec.path)
+        assert t.complete and t.metadata["recovery"]["reason"] == "test"
+        assert t.metadata["trial"]["label"] == "egg-point"
+        seq = t.arrays("/drill/measured_cf")["seq"]
+        assert list(seq) == list(range(1, len(seq) + 1))  # an unbroken prefix
+        if cut == len(data):
+            assert len(seq) == 1000
+        else:
+            assert len(seq) >= 100 * ((cut * 9 // 10) // (len(data) // 10)) - 100
+
+
+def _library(root: Path) -> dict[str, Path]:
+    day1, day2 = root / "lab" / "2027-01-15", root / "lab" / "2027-01-16"
+    day2_ns = T0 + 86_400 * 10**9
+    return {
+        "a": make_trial(day1 / "egg-point-001.mcap", seconds=0.2),
+        "b": make_trial(day1 / "egg-point-002.mcap", seconds=0.2, start=T0 + 10**9),
+        "c": make_trial(day2 / "freehand-001.mcap", "freehand", seconds=0.2, start=day2_ns,
+                        trial_id="lab-20270116-freehand-001"),
+    }
+
+
+def test_catalog_queries_exclude_reindex(tmp_path, capsys):
+    data = tmp_path / "data"
+    files = _library(data)
+    with Catalog(data) as cat:
+        assert cat.reindex() == {"indexed": 3, "unreadable": 0, "removed": 0}
+        rows = cat.list()
+        assert [r["label"] for r in rows] == ["egg-point", "egg-point", "freehand"]
+        assert [r["id"] for r in cat.list(label="egg-point")] == ["lab-20270115-egg-point-001",
+                                                                 "lab-20270115-egg-point-002"]
+        assert [r["label"] for r in cat.list(since_ns=T0 + 2 * 10**9)] == ["freehand"]
+        r = cat.get("lab-20270115-egg-point-001")
+        assert r["status"] == "complete" and r["operator"] == "ana" and r["counts"]["/drill/measured_cf"] == 200
+        assert r["path"] == "lab/2027-01-15/egg-point-001.mcap"
+        assert cat.find("freehand-001")["id"] == "lab-20270116-freehand-001"
+        with pytest.raises(CatalogError, match="ambiguous"):
+            cat.find("egg-point")
+        with pytest.raises(CatalogError, match="reason"):
+            cat.exclude("lab-20270115-egg-point-002", " ")
+        cat.exclude("lab-20270115-egg-point-002", "burr slipped")
+        cat.set_metrics("lab-20270115-egg-point-002", {"rmse_n": 0.12})
+        # rebuild from the files: exclusions and metrics survive, a deleted file's row goes
+        files["a"].unlink()
+        assert cat.reindex() == {"indexed": 2, "unreadable": 0, "removed": 1}
+        r = cat.get("lab-20270115-egg-point-002")
+        assert r["excluded"] and r["exclude_reason"] == "burr slipped" and r["metrics"] == {"rmse_n": 0.12}
+        assert [x["id"] for x in cat.list(include_excluded=False)] == ["lab-20270116-freehand-001"]
+        rowid = cat.get("lab-20270116-freehand-001")["rowid"]
+    # a path or a catalog id wherever a TRIAL is taken
+    assert resolve_trial(files["c"], data) == files["c"]
+    assert resolve_trial("lab-20270116-freehand-001", data) == files["c"]
+    assert resolve_trial(str(rowid), data) == files["c"]
+    with pytest.raises(Exception, match="neither a file nor a trial"):
+        resolve_trial("nope-001", data)
+    # the CLI
+    dd = ["--data-dir", str(data)]
+    assert fsd_main(["trials", "list", *dd]) == 0
+    out = capsys.readouterr().out
+    assert "freehand-001" in out and "excluded: burr slipped" in out
+    assert fsd_main(["trials", "list", "--label", "freehand", "--json", *dd]) == 0
+    assert [r["label"] for r in json.loads(capsys.readouterr().out)] == ["freehand"]
+    assert fsd_main(["trials", "list", "--since", "2027-01-16", "--json", *dd]) == 0
+    assert len(json.loads(capsys.readouterr().out)) == 1
+    assert fsd_main(["trials", "show", "freehand-001", *dd]) == 0
+    assert "lab-20270116-freehand-001" in capsys.readouterr().out
+    assert fsd_main(["trials", "exclude", "freehand-001", "--reason", "test run", *dd]) == 0
+    assert fsd_main(["trials", "show", "nope", *dd]) == 1
+    assert fsd_main(["trials", "exclude", "nope", "--reason", "x", *dd]) == 1
+    assert fsd_main(["trials", "reindex", *dd]) == 0
+    assert "indexed 2" in capsys.readouterr().out
+    with Catalog(data) as cat:
+        assert cat.get("lab-20270116-freehand-001")["exclude_reason"] == "test run"
+
+
+@pytest.mark.parametrize("fmt", ["csv", "parquet", "mat"])
+def test_export_round_trip(tmp_path, fmt, capsys):
+    data = tmp_path / "data"
+    path = make_trial(data / "lab" / "2027-01-15" / "egg-point-001.mcap", seconds=0.5)
+    t = read_trial(path)
+    out = tmp_path / "out"
+    if fmt == "csv":  # through the CLI, by catalog id
+        with Catalog(data) as cat:
+            cat.reindex()
+        assert fsd_main(["export", "lab-20270115-egg-point-001", "--format", "csv", "--out", str(out),
+                         "--data-dir", str(data)]) == 0
+        files = [Path(x) for x in capsys.readouterr().out.split()]
+    else:
+        files = export_trial(t, fmt, out)
+    drill = t.arrays("/drill/measured_cf")
+    wrist = t.arrays("/wrist/measured_cf")
+    if fmt == "mat":
+        m = loadmat(files[0], squeeze_me=True, struct_as_record=False)
+        d = m["drill_measured_cf"]
+        np.testing.assert_array_equal(d.stamp.astype(np.int64), drill["stamp"])
+        np.testing.assert_allclose(d.force_z, drill["force"][:, 2])
+        res = m["resampled"]
+        wz = getattr(res, "wrist_measured_cf__force_z")
+        stamp = res.stamp.astype(np.int64)
+        assert m["metadata"].trial.label == "egg-point"
+    else:
+        names = {f.name.split(".")[-2]: f for f in files}
+        assert set(names) == {"drill_measured_cf", "wrist_measured_cf", "robot_measured_js", "trial_event",
+                              "resampled"}
+        d = read_export(names["drill_measured_cf"])
+        np.testing.assert_array_equal(d["stamp"].to_numpy(), drill["stamp"])
+        np.testing.assert_allclose(d[["force_x", "force_y", "force_z"]].to_numpy(), drill["force"])
+        assert list(d["frame"].unique()) == ["drill"]
+        js = read_export(names["robot_measured_js"])
+        assert {"position_x", "position_roll", "position_tilt"} <= set(js.columns)
+        w = read_export(names["wrist_measured_cf"])
+        np.testing.assert_array_equal(w["seq"].to_numpy(), wrist["seq"])
+        res = read_export(names["resampled"])
+        assert len(res) == len(drill["stamp"])
+        wz = res["wrist_measured_cf.force_z"].to_numpy()
+        stamp = res["stamp"].to_numpy()
+    # wrist fz is its own time in s since start: interpolated at the drill stamps it equals them
+    inside = (stamp >= wrist["stamp"][0]) & (stamp <= wrist["stamp"][-1])
+    assert inside.sum() > 0.9 * len(stamp)
+    np.testing.assert_allclose(wz[inside], (stamp[inside] - T0) / 1e9, atol=1e-9)
+    assert np.isnan(wz[~inside]).all()
