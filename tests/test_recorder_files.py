@@ -190,7 +190,7 @@ def test_export_round_trip(tmp_path, fmt, capsys):
         np.testing.assert_array_equal(d.stamp.astype(np.int64), drill["stamp"])
         np.testing.assert_allclose(d.force_z, drill["force"][:, 2])
         res = m["resampled"]
-        wz = getattr(res, "wrist_measured_cf__force_z")
+        wz = res.wrist_measured_cf__force_z
         stamp = res.stamp.astype(np.int64)
         assert m["metadata"].trial.label == "egg-point"
     else:
