@@ -28,6 +28,9 @@ from tests.fake_rosbridge import OPERATING_STATE_OLD, TRANSFORM_STAMPED, FakeRos
 from tests.helpers import free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
+# the first milestone of each test includes the subprocess start (zenoh, numpy, Twisted imports): on a
+# loaded 2-core CI box that alone took > 8 s; later steps are measured from data already flowing
+STARTUP_S = 40.0
 NAMES = ["x", "y", "z", "roll", "tilt"]
 
 
@@ -87,11 +90,11 @@ def robot_bridge(cfg: SessionConfig, tmp_path: Path) -> Iterator[subprocess.Pope
             if proc.poll() is None:
                 proc.send_signal(signal.SIGTERM)
             try:
-                rc = proc.wait(timeout=8)
+                rc = proc.wait(timeout=20)
             except subprocess.TimeoutExpired:
                 proc.kill()
                 proc.wait()
-                pytest.fail(f"robot-bridge did not stop within 8 s after SIGTERM:\n{log_path.read_text()}")
+                pytest.fail(f"robot-bridge did not stop within 20 s after SIGTERM:\n{log_path.read_text()}")
     assert rc == 0, f"robot-bridge exited with {rc}:\n{log_path.read_text()}"
 
 
@@ -117,7 +120,7 @@ def test_roll_tilt_from_measured_cp_quaternion_and_mm_to_m(make_session, router,
                 expected = [0.0125, -0.003, 0.25, roll, tilt]
                 # (enabled is False until the first operating_state message: not known to be enabled)
                 js = wait_until(lambda e=expected: (j := w.last_js()) is not None and near(j, e, 1e-9) and j.enabled
-                                and j, timeout=8, what=f"measured_js with roll={roll} tilt={tilt}")
+                                and j, timeout=STARTUP_S, what=f"measured_js with roll={roll} tilt={tilt}")
                 assert list(js.name) == NAMES and list(js.velocity) == []
             # a non-unit quaternion is normalised; the stamp is the host receive time
             fake.set_pose(pos_mm, tuple(2.0 * q for q in quat_roll_tilt(0.2, 0.1)))
@@ -153,7 +156,7 @@ def test_transform_stamped_old_crtk_state_and_joint_state_roll_tilt(make_session
             w = Watch(s, Keys(cfg.session))
             # roll and tilt come from measured_js (by joint name) when it is published, x y z from the pose
             wait_until(lambda: near(j := w.last_js(), [0.001, 0.002, 0.003, 0.4, -0.1], 1e-12) and j.enabled,
-                       timeout=8, what="roll/tilt from measured_js, enabled from crtk_msgs/operating_state")
+                       timeout=STARTUP_S, what="roll/tilt from measured_js, enabled from crtk_msgs/operating_state")
             h = wait_until(lambda: w.health_where(lambda h: h.counters.get("js_samples", 0) > 0), what="js counted")
             assert h.counters["wrong_type"] == 0
         assert ("/REMS/Research/measured_cp", TRANSFORM_STAMPED) in fake.subscribe_log
@@ -172,28 +175,28 @@ def test_reconnects_after_rosbridge_restart_and_staleness_shows_in_health(make_s
             w = Watch(s, Keys(cfg.session))
             # the bridge starts before rosbridge (robot PC still booting): error with the reason, then data
             wait_until(lambda: w.health_where(lambda h: h.state == "error" and "cannot connect" in h.last_error),
-                       timeout=8, what="cannot-connect health")
+                       timeout=STARTUP_S, what="cannot-connect health")
             fake.start()
-            wait_until(lambda: w.count() >= 20, timeout=8, what="first states")
+            wait_until(lambda: w.count() >= 20, timeout=10, what="first states")
             wait_until(lambda: w.health_where(lambda h: h.state == "ok"), what="health ok")
             # the robot stops publishing but the connection stays: only the watchdog can tell
             fake.set_streaming(False)
             h = wait_until(lambda: w.health_where(lambda h: h.state == "error" and "measured_cp" in h.last_error),
-                           timeout=4, what="stale health while connected")
+                           timeout=8, what="stale health while connected")
             assert h.counters["stale_events"] >= 1
             fake.set_streaming(True)
-            wait_until(lambda: w.health_where(lambda h: h.state != "error" and h.last_error == ""), timeout=4,
+            wait_until(lambda: w.health_where(lambda h: h.state != "error" and h.last_error == ""), timeout=8,
                        what="health recovers, last_error cleared")
             # rosbridge goes away: error with the reason, then data resumes after a restart on the same port
             fake.stop()
             h = wait_until(lambda: w.health_where(lambda h: h.state == "error" and "lost" in h.last_error),
-                           timeout=4, what="connection-lost health")
+                           timeout=8, what="connection-lost health")
             assert h.counters["disconnects"] >= 1
             n = w.count()
             fake.start()
-            wait_until(lambda: w.count() >= n + 20, timeout=6, what="data after the restart")
+            wait_until(lambda: w.count() >= n + 20, timeout=10, what="data after the restart")
             h = wait_until(lambda: w.health_where(lambda h: h.counters["reconnects"] >= 1 and h.state != "error"),
-                           timeout=4, what="reconnect counted")
+                           timeout=8, what="reconnect counted")
             assert fake.connections >= 2
     finally:
         fake.stop()
@@ -207,7 +210,7 @@ def test_malformed_messages_are_counted_not_fatal_and_no_rosapi_falls_back(make_
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
             w = Watch(s, Keys(cfg.session))
             # without rosapi the default types are used: data still flows
-            wait_until(lambda: w.count() >= 10, timeout=8, what="states without rosapi")
+            wait_until(lambda: w.count() >= 10, timeout=STARTUP_S, what="states without rosapi")
             bad = [
                 {"header": {}, "pose": {"position": {"x": None, "y": 0, "z": 0},  # NaN travels as null
                                         "orientation": {"x": 0, "y": 0, "z": 0, "w": 1}}},
@@ -224,7 +227,7 @@ def test_malformed_messages_are_counted_not_fatal_and_no_rosapi_falls_back(make_
             fake.inject_msg("operating_state", {"header": {}, "state": 3})
             fake.inject("this is not json {")  # roslibpy itself drops it (logged); must not hurt the bridge
             fake.inject({"op": "no_such_op"})
-            h = wait_until(lambda: w.health_where(lambda h: h.counters["malformed"] >= len(bad) + 1), timeout=5,
+            h = wait_until(lambda: w.health_where(lambda h: h.counters["malformed"] >= len(bad) + 1), timeout=10,
                            what="malformed counted")
             assert "malformed /REMS/Research/" in h.last_error
             assert h.counters["type_lookup_failures"] >= 1
@@ -242,7 +245,7 @@ def test_wrong_topic_type_is_reported(make_session, router, tmp_path):
         router(cfg)
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
             w = Watch(s, Keys(cfg.session))
-            h = wait_until(lambda: w.health_where(lambda h: "PointStamped" in h.last_error), timeout=8,
+            h = wait_until(lambda: w.health_where(lambda h: "PointStamped" in h.last_error), timeout=STARTUP_S,
                            what="wrong type in last_error")
             assert h.state == "error" and h.counters["wrong_type"] >= 1
             assert w.count() == 0

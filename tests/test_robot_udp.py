@@ -78,7 +78,7 @@ def test_udp_adapter_counts_junk_and_recovers_after_a_controller_restart(make_se
             # a controller that answers the start request with junk and one good state
             with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ctl:
                 ctl.bind((host, port))
-                ctl.settimeout(3.0)
+                ctl.settimeout(10.0)
                 data, client = ctl.recvfrom(64)
                 assert robot_udp.decode_request(data) == robot_udp.CMD_START
                 good = robot_udp.encode_state(robot_udp.RobotState(1, 0, True, (0.0,) * 5, (0.0,) * 5))
@@ -92,11 +92,11 @@ def test_udp_adapter_counts_junk_and_recovers_after_a_controller_restart(make_se
                 # (the empty datagram may or may not be delivered as a zero-length read)
             # the controller is gone for > 1 s (an outage), then a real one comes up on the same port
             wait_until(lambda: (h := w.last_health()) is not None and h.state == "error"
-                       and h.counters["reconnects"] >= 1, timeout=4, what="stale health and an outage counted")
+                       and h.counters["reconnects"] >= 1, timeout=8, what="stale health and an outage counted")
             with SimRobotController(scene, host=host, port=port, rate_hz=100):
                 n = w.count()
-                wait_until(lambda: w.count() >= n + 30, timeout=5, what="states after the controller restart")
-                wait_until(lambda: (h := w.last_health()) is not None and h.state != "error", timeout=4,
+                wait_until(lambda: w.count() >= n + 30, timeout=10, what="states after the controller restart")
+                wait_until(lambda: (h := w.last_health()) is not None and h.state != "error", timeout=8,
                            what="recovered health")
                 assert list(w.js[-1].position) == [POSE[j] for j in robot_udp.JOINT_NAMES]
         finally:
