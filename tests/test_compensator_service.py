@@ -266,6 +266,8 @@ def test_hot_reload_under_1khz_drops_nothing_and_never_mixes_artifacts(rig):
             assert t.force == pytest.approx(expected[t.calibration], abs=1e-9), t.seq
     st = r.status()
     assert st.calibration == c.id and st.source == "push"
+    assert Path(st.artifact_path).read_bytes() == c.raw  # what the recorder attaches to a trial
+    assert st.watch_path == str(r.path)
     assert st.counters["refused"] == 2 and "content hash" in st.last_refusal
     events = [e for e in r.events() if e.event == "calibration"]
     assert [e.text.split()[1] for e in events] == [b.id, c.id]
@@ -281,6 +283,7 @@ def test_bad_file_is_refused_and_output_continues(rig):
     wait_until(lambda: r.status().last_refusal, what="the refusal")
     st = r.status()
     assert "truncated" in st.last_refusal and st.calibration == a.id
+    assert Path(st.artifact_path).read_bytes() == a.raw  # not the refused bytes now in the watched file
     r.wait_tips(100)
     assert {t.calibration for t in r.tips()[-100:]} == {a.id}
 

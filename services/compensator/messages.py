@@ -15,7 +15,9 @@ class CompensatorStatus(Message):
     calibration: str = doc("id of the loaded artifact, empty when none")
     source: str = doc("where it came from: file:<path> or push, empty when none")
     loaded_at: int = doc("when it was swapped in, ns since the Unix epoch (0 = never)")
-    artifact_path: str = doc("the artifact file watched for atomic replacement")
+    artifact_path: str = doc("a file with exactly the bytes of the loaded artifact (<dir>/history/<id>.fsdcal), "
+                             "empty when none")
+    watch_path: str = doc("the artifact file watched for atomic replacement")
     info: dict[str, str] = doc("the artifact's own summary (Artifact.info(), values as text)")
     offset: tuple[float, float, float, float, float, float] = doc("re-zero offset [N, N·m], zero when none")
     rezero_stamp: int = doc("when the offset was set, 0 = never (cleared when a new artifact loads)")

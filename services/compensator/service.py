@@ -70,6 +70,7 @@ class Active:
     artifact: ArtifactLike | None
     source: str = ""
     loaded_at: int = 0
+    path: str = ""  # a file holding exactly these bytes (history/<id>.fsdcal), "" when none could be written
     offset: Vec6 = ZERO6
     rezero_stamp: int = 0
     rezero_pose: tuple[float, float] = (0.0, 0.0)
@@ -83,6 +84,7 @@ class Active:
 class _Swap:
     artifact: ArtifactLike
     source: str
+    path: str
     done: threading.Event = field(default_factory=threading.Event)
 
 
@@ -201,7 +203,7 @@ class Compensator:
         except CalibrationError as exc:
             self._refused(f"file:{path}", exc)
             return
-        self.active = Active(art, source=f"file:{path}", loaded_at=time.time_ns())
+        self.active = Active(art, source=f"file:{path}", loaded_at=time.time_ns(), path=self._keep(art, data))
         self.counters.reloads += 1
         log.info("compensator: calibration %s from %s", art.id, path)
 
@@ -302,7 +304,7 @@ class Compensator:
 
     def _on_swap(self, sw: _Swap) -> None:
         old = self.active
-        self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns())
+        self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns(), path=sw.path)
         self.counters.reloads += 1
         rz = self._rezero
         if rz is not None:
@@ -351,7 +353,7 @@ class Compensator:
             return
         offset = tuple(act.offset[i] + mean[i] for i in range(6))
         now = time.time_ns()
-        self.active = Active(act.artifact, act.source, act.loaded_at, offset,  # type: ignore[arg-type]
+        self.active = Active(act.artifact, act.source, act.loaded_at, act.path, offset,  # type: ignore[arg-type]
                              rezero_stamp=now, rezero_pose=(mean[6], mean[7]))
         self.counters.rezeros += 1
         rz.result = {"calibration": act.id, "samples": rz.n, "offset": list(offset),
@@ -388,11 +390,32 @@ class Compensator:
                 raise
             if art.id == self.active.id:
                 return art
-            sw = _Swap(art, source)
+            sw = _Swap(art, source, self._keep(art, data))
             self._q.put((_SWAP, sw))
             if not sw.done.wait(timeout_s):
                 raise CalibrationError("the worker did not take the new artifact in time")
             return art
+
+    def _keep(self, art: ArtifactLike, data: bytes) -> str:
+        """Keep the bytes of an artifact put in force as history/<id>.fsdcal next to the watched file
+        (content-addressed, written once, atomically), so the status can name a file that holds exactly
+        what produced the tip force (the recorder attaches it to each trial), whatever the watched file
+        holds later. "" when it cannot be written (the compensator works on regardless)."""
+        target = self.s.artifact.parent / "history" / f"{art.id}.fsdcal"
+        try:
+            if target.exists() and target.read_bytes() == data:
+                return str(target)
+            target.parent.mkdir(parents=True, exist_ok=True)
+            tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
+            with open(tmp, "wb") as f:
+                f.write(data)
+                f.flush()
+                os.fsync(f.fileno())
+            os.replace(tmp, target)
+        except OSError as exc:
+            log.warning("compensator: cannot keep a copy of %s at %s: %s", art.id, target, exc)
+            return ""
+        return str(target)
 
     def _refused(self, source: str, exc: Exception) -> None:
         self.counters.refused += 1
@@ -542,7 +565,8 @@ class Compensator:
         state = "no-calibration" if act.artifact is None else ("degraded" if self._recent_error() else "ok")
         return CompensatorStatus(
             stamp=time.time_ns(), name=self.rt.name, state=state, calibration=act.id, source=act.source,
-            loaded_at=act.loaded_at, artifact_path=str(self.s.artifact), info=self._info(act.artifact),
+            loaded_at=act.loaded_at, artifact_path=act.path, watch_path=str(self.s.artifact),
+            info=self._info(act.artifact),
             offset=act.offset, rezero_stamp=act.rezero_stamp, rezero_pose=act.rezero_pose,
             last_refusal=self.last_refusal, refused_at=self.refused_at, send_tip=self.s.send_tip,
             counters=self.counters.as_dict(),
