@@ -290,3 +290,16 @@ def test_truth_matches_the_loads() -> None:
     tr = scene.truth(5, 6, int(t[700]))
     assert tr.contact == bool(s.contact[700]) and tr.scenario == "egg-point"
     np.testing.assert_allclose(tr.tip_force, s.tip_force[700])
+
+
+def test_cached_rows_match_direct_sampling_at_todays_epoch() -> None:
+    t0 = 1_797_000_000_123_456_789  # ticks * 1e9 overflows int64 here: the cache must not
+    clock = [t0]
+    scene = RigScene(RigModel(seed=2), clock=lambda: clock[0], scenario="idle")
+    run = scene.start("egg-point", {"points": 1}, t_ns=t0 + 100_000_000)
+    ts = [t0 + 101_000_000 + k * 9_999_991 for k in range(300)]
+    direct = scene.sample(np.array([t * 7000 // 1_000_000_000 * 1_000_000_000 // 7000 for t in ts]))
+    for i, t in enumerate(ts[::37]):
+        np.testing.assert_allclose(scene.wrench("drill", t), direct.drill[i * 37], atol=1e-9)
+        assert scene.truth(1, 1, t).scenario == "egg-point"
+    assert scene.current(t0 + 100_000_000).run == run.run

@@ -251,7 +251,8 @@ class RigScene:
             s = self._cache.get(block)
             if s is None:
                 ticks = np.arange(block * BLOCK, (block + 1) * BLOCK, dtype=np.int64)
-                s = self.sample(ticks * 1_000_000_000 // TICK_HZ)
+                # (ticks * 1e9 would overflow int64 at today's epoch times)
+                s = self.sample((ticks // TICK_HZ) * 1_000_000_000 + (ticks % TICK_HZ) * 1_000_000_000 // TICK_HZ)
                 if len(self._cache) > 16:
                     for k in sorted(self._cache)[:-8]:
                         del self._cache[k]
