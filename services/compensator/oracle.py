@@ -101,3 +101,51 @@ def physics_artifact(drill: RigidTool, *, tip_offset_m: float, wrist: RigidTool 
     meta = {"tip_offset_m": float(tip_offset_m), "tool_weight": tw, "hand_force": hand_spec,
             "reports": {"source": "given parameters" + (f": {note}" if note else ""), **ranges.extra}}
     return build_artifact(meta, arrays)
+
+
+class SimOracle:
+    """The oracle compensator: an artifact-compatible object that answers with the rig simulator's
+    TRUE parameters (services/simulator/physics.py RigModel), for the comparison "fitted calibration
+    vs the best any calibration could do" on the same simulated trials through the same pipeline.
+
+    tool_weight: the true orientation-dependent load plus the sensor's true bias (thermal drift off).
+    hand_force: the true leakage of the hand wrench recovered from the wrist: the wrist reads
+    hand + its tool weight + the drill-side load carried to it, so
+    hand = wrist − bias − tool_weight_wrist − Ad(D→W)·(drill_minus_tool − leakage(hand)), solved by
+    fixed-point iteration (leakage is a few per cent of the hand wrench). Slow (vectorised code on
+    one sample) and meant for offline scoring, not the live service.
+    """
+
+    hand_variant = "true-parameters"
+    has_hand_force = True
+
+    def __init__(self, model: Any, iterations: int = 6) -> None:
+        self.model = model
+        self.iterations = iterations
+        r = np.asarray(model.r_tip, dtype=float)
+        if abs(r[0]) > 1e-12 or abs(r[1]) > 1e-12:
+            raise ValueError("the oracle assumes the tip on the drill sensor's z axis (as the pipeline does)")
+        self.tip_offset_m = float(r[2])
+        self.id = f"oracle-seed{model.seed}"
+        self._bias = {s: np.asarray(model.bias(s, np.zeros(1)), dtype=float).reshape(-1, 6)[0] for s in ("drill", "wrist")}
+        self.raw = b""
+
+    def has_tool_weight(self, sensor: str) -> bool:
+        return sensor in self._bias
+
+    def tool_weight(self, sensor: str, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
+        w = self.model.true_tool_weight(sensor, np.array([roll]), np.array([tilt]))[0]
+        return w + self._bias[sensor], False
+
+    def hand_force(self, wrist_raw6: Any, drill_minus_tool6: Any, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
+        m = self.model
+        base = np.asarray(wrist_raw6, dtype=float) - self.tool_weight("wrist", roll, tilt)[0]
+        dmt = np.asarray(drill_minus_tool6, dtype=float)
+        leak = np.zeros(6)
+        for _ in range(self.iterations):
+            hand = base - m.Ad_wd @ (dmt - leak)
+            leak = m.leakage(hand[None, :])[0]
+        return leak, False
+
+    def info(self) -> dict[str, Any]:
+        return {"id": self.id, "kind": "oracle (simulator true parameters)", "tip_offset_m": self.tip_offset_m}
