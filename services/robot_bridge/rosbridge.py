@@ -29,6 +29,7 @@ from dataclasses import dataclass, field
 from typing import Any
 
 from fsd_common import kinematics
+from fsd_common.errors import ConfigError
 from fsd_common.robot_udp import JOINT_NAMES
 
 log = logging.getLogger(__name__)
@@ -88,7 +89,7 @@ class Adapter:
                 name = rel if rel.startswith("/") else f"{ns.rstrip('/')}/{rel}"
                 self.streams[role] = _Stream(role, name, ACCEPTED_TYPES[role])
         if "measured_cp" not in self.streams:
-            raise ValueError("robot.measured_cp must name the pose topic")
+            raise ConfigError("session config", "robot.measured_cp", "adapter rosbridge needs the pose topic")
         self._wake = threading.Event()
         self._lookups: deque[tuple[str, str | None, str]] = deque()  # (role, type or None, error)
         # connection bookkeeping: written on the reactor thread, read on ours
