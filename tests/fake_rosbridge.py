@@ -130,6 +130,12 @@ class FakeRosbridge:
         with self._lock:
             return [t for c in self._clients for t in c.subs.get(topic, {}).values()]
 
+    def published_on(self, topic: str) -> list[Any]:
+        """Messages clients published on `topic` (absolute, or relative to the namespace), oldest first."""
+        name = topic if topic.startswith("/") else self.topic(topic)
+        with self._lock:
+            return [m for t, m in self.published if t == name]
+
     @property
     def client_count(self) -> int:
         with self._lock:
@@ -344,7 +350,8 @@ class FakeRosbridge:
         elif op == "advertise":
             self.advertised[topic] = str(m.get("type"))
         elif op == "publish":
-            self.published.append((topic, m.get("msg")))
+            with self._lock:
+                self.published.append((topic, m.get("msg")))
             self._send_topic(topic, m.get("msg"))
         elif op == "call_service":
             self._on_service(c, m)
