@@ -249,5 +249,8 @@ def test_wrong_topic_type_is_reported(make_session, router, tmp_path):
                            what="wrong type in last_error")
             assert h.state == "error" and h.counters["wrong_type"] >= 1
             assert w.count() == 0
+            # and it stops cleanly (exit 0, checked by robot_bridge) while rosbridge is gone
+            fake.stop()
+            wait_until(lambda: w.health_where(lambda h: "lost" in h.last_error), timeout=8, what="connection lost")
     finally:
         fake.stop()
