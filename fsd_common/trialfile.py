@@ -70,6 +70,83 @@ def encode_json(msg: Message) -> bytes:
     return json.dumps(msg.to_json_dict(), separators=(",", ":"), allow_nan=False).encode()
 
 
+_JSON_ENC = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+
+
+def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
+    """A fast dict -> json bytes encoder for the msgpack-decoded fields of `cls` (the recorder's path).
+
+    For classes made of scalars and fixed-length tuples it is generated code (one % format), about
+    twice as fast as json.dumps, checking types and finiteness as it goes (TypeError / ValueError on
+    a bad value); other classes use json.dumps with allow_nan=False. The dict must have exactly the
+    class's fields (the caller checks the key set).
+    """
+    kinds = _field_kinds(cls)
+    fmt: list[str] = []
+    lines: list[str] = []
+    args: list[str] = []
+    for i, (name, kind) in enumerate(kinds.items()):
+        key = json.dumps(name)
+        sep = "{" if i == 0 else ","
+        base, _, item = kind.partition(":")
+        if base == "tuple" and item in ("number", "integer"):
+            n = _tuple_len(cls, name)
+            names = [f"v{i}_{j}" for j in range(n)]
+            lines.append(f"    {', '.join(names)}, = d[{name!r}]")
+            for v in names:
+                lines.append(f"    if type({v}) is float:\n        if {v} - {v} != 0.0: raise ValueError('non-finite')"
+                             if item == "number" else
+                             f"    if type({v}) is not int: raise TypeError('{name}: expected integers')")
+                if item == "number":
+                    lines.append(f"    elif type({v}) is not int: raise TypeError('{name}: expected numbers')")
+            fmt.append(f"{sep}{key}:[" + ",".join("%r" for _ in names) + "]")
+            args += names
+        elif base == "number" and not item:
+            v = f"v{i}"
+            lines.append(f"    {v} = d[{name!r}]")
+            lines.append(f"    if type({v}) is float:\n        if {v} - {v} != 0.0: raise ValueError('non-finite')")
+            lines.append(f"    elif type({v}) is not int: raise TypeError('{name}: expected a number')")
+            fmt.append(f"{sep}{key}:%r")
+            args.append(v)
+        elif base == "integer" and not item:
+            v = f"v{i}"
+            lines.append(f"    {v} = d[{name!r}]")
+            lines.append(f"    if type({v}) is not int: raise TypeError('{name}: expected an integer')")
+            fmt.append(f"{sep}{key}:%r")
+            args.append(v)
+        elif base == "boolean" and not item:
+            v = f"v{i}"
+            lines.append(f"    {v} = d[{name!r}]")
+            lines.append(f"    if type({v}) is not bool: raise TypeError('{name}: expected a boolean')")
+            fmt.append(f"{sep}{key}:%s")
+            args.append(f"('true' if {v} else 'false')")
+        elif base == "string" and not item:
+            v = f"v{i}"
+            lines.append(f"    {v} = d[{name!r}]")
+            lines.append(f"    if type({v}) is not str: raise TypeError('{name}: expected a string')")
+            fmt.append(f"{sep}{key}:%s")
+            args.append(f"_dumps({v})")
+        else:
+            return _json_dict_encoder
+    template = "".join(fmt).replace("{", "{", 1) + "}"
+    src = "def encode(d):\n" + "\n".join(lines) + f"\n    return (_FMT % ({', '.join(args)},)).encode()\n"
+    scope: dict[str, Any] = {"_FMT": template, "_dumps": json.dumps}
+    exec(compile(src, f"<json encoder {cls.SCHEMA_NAME}>", "exec"), scope)  # generated, like dataclasses
+    return scope["encode"]  # type: ignore[no-any-return]
+
+
+_JSON_ENC = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+
+
+def _json_dict_encoder(d: dict[str, Any]) -> bytes:
+    return _JSON_ENC(d).encode()
+
+
+def _tuple_len(cls: type[Message], name: str) -> int:
+    s = schema_for(cls)["properties"][name]
+    return int(s["maxItems"])
+
+
 def _compression(name: str) -> CompressionType:
     try:
         return {"zstd": CompressionType.ZSTD, "lz4": CompressionType.LZ4, "none": CompressionType.NONE}[name]
@@ -103,6 +180,7 @@ class TrialWriter:
         self._channels: dict[str, int] = {}
         self._channel_schema: dict[str, str] = {}
         self._next_flush = time.monotonic() + flush_interval_s
+        self._encoders: dict[type[Message], Callable[[dict[str, Any]], bytes] | None] = {}
         self.counts: dict[str, int] = {}
         self.bytes_written = 0
         self.closed = False
@@ -133,7 +211,12 @@ class TrialWriter:
 
     def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Add one message (json) on `topic`; publish_time defaults to log_time."""
-        self.write_json(topic, type(msg), encode_json(msg), log_time_ns, publish_time_ns)
+        cls = type(msg)
+        enc = self._encoders.get(cls)
+        if enc is None:
+            enc = self._encoders[cls] = json_encoder_for(cls) if not _bytes_fields(cls) else None
+        data = enc(msg.to_dict()) if enc is not None else encode_json(msg)
+        self.write_json(topic, cls, data, log_time_ns, publish_time_ns)
 
     def write_json(self, topic: str, cls: type[Message], data: bytes, log_time_ns: int,
                    publish_time_ns: int | None = None, sequence: int = 0) -> None:

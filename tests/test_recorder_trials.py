@@ -205,3 +205,35 @@ def test_preflight_labels_and_cli(make_session, router, capsys):
     fh = read_trial(next(cfg.session_dir().rglob("freehand-001.mcap")))
     assert [e.event for e in fh.events()] == ["start", "mark", "stop"]
     assert fh.metadata["trial_end"]["outcome"] == "fine"
+
+
+def test_malformed_payloads_counted_and_dropped(make_session, router):
+    import msgpack
+
+    cfg = make_session("recorder:\n  pretrigger_s: 0\n  postroll_s: 0.2\n  reserve_mb: 1\n", sensors=("drill",))
+    router(cfg)
+    rec = ServiceThread(recorder.run, cfg, "recorder").start()
+    keys = Keys(cfg.session)
+    good = WrenchSample(stamp=1, seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2.0, 3.0),
+                        torque=(0.0, 0.0, 0.0), frame="drill")
+    nan = dict(good.to_dict(), force=[1.0, float("nan"), 0.0])
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            r = call(s, keys, "recorder", "start", {"label": "junk-test", "force": True})
+            key = keys.measured_cf("drill")
+            for payload in (b"\xc1 not msgpack", msgpack.packb({"x": 1}), msgpack.packb(nan),
+                            msgpack.packb([1, 2]), good.encode()):
+                s.put(key, payload)
+            s.put(f"{keys.prefix}/odd/stream", msgpack.packb({"what": "unknown"}))
+            wait_until(lambda: _status(s, keys)["messages"] >= 2, timeout=5, what="the good sample")
+            wait_until(lambda: _status(s, keys)["malformed"] >= 5, timeout=5, what="5 malformed counted")
+            call(s, keys, "recorder", "stop", {})
+            st = wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle" and x, timeout=5, what="idle")
+    finally:
+        rec.stop()
+    assert st["last"]["status"] == "complete"
+    t = read_trial(r["path"])
+    assert t.messages("/drill/measured_cf") == [good]
+    end = json.loads(t.metadata["trial_end"]["streams"])
+    assert end["/drill/measured_cf"]["malformed"] == 4

@@ -50,7 +50,7 @@ from fsd_common.messages import (
     all_message_types,
 )
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
-from fsd_common.trialfile import Recovery, TrialWriter, encode_json, recover_part
+from fsd_common.trialfile import Recovery, TrialWriter, encode_json, json_encoder_for, recover_part
 from services.recorder.config import SECTION
 from services.recorder.messages import ClockSample, RecorderStatus
 
@@ -89,6 +89,7 @@ class Stream:
     ignored: bool = False
     fields: frozenset[str] = frozenset()
     slow: bool = False  # class has bytes fields: encode through the dataclass
+    enc: Callable[[dict[str, Any]], bytes] | None = None
     received: int = 0
     first_recv_ns: int = 0
     last_recv_ns: int = 0
@@ -118,6 +119,7 @@ class Stream:
         self.fields = frozenset(n for n, _ in cls._fields)
         self.slow = any(v.get("contentEncoding") == "base64"
                         for v in _schema_props(cls).values())
+        self.enc = json_encoder_for(cls)
 
 
 def _schema_props(cls: type[Message]) -> dict[str, Any]:
@@ -239,7 +241,6 @@ class Recorder:
         self._last_clock: list[ClockSample] = []
         self._rx_rate = RateMeter()
         self._error_at = 0.0
-        self._dumps = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
         self.keys_prefix = f"fsd/{cfg.session}"
         self._status_key = f"{self.keys_prefix}/{SERVICE}/status"
         self._comp_status_key = f"{self.keys_prefix}/compensator/status"
@@ -427,7 +428,7 @@ class Recorder:
         cls = st.cls
         assert cls is not None
         try:
-            data = encode_json(cls.from_dict(d)) if st.slow else self._dumps(d).encode()
+            data = encode_json(cls.from_dict(d)) if st.slow else st.enc(d)  # type: ignore[misc]
         except (ValueError, TypeError, CodecError):
             self._malformed(st, t)
             return
@@ -468,8 +469,10 @@ class Recorder:
         self.malformed += 1
         t.malformed += 1
         ts = t.streams.get(st.topic)
-        if ts is not None:
-            ts.malformed += 1
+        if ts is None:
+            ts = t.streams[st.topic] = TrialStream(st.key, st.cls.SCHEMA_NAME if st.cls else "",
+                                                   overflow0=self.overflow_by_key.get(st.key, 0))
+        ts.malformed += 1
 
     def _note_calibration(self, payload: bytes) -> None:
         try:

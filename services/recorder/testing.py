@@ -20,6 +20,7 @@ class Feeder:
     sensors: dict[str, float]
     robot_hz: float = 0.0
     name: str = "feeder"
+    batch_s: float = 0.0  # publish what is due at most this often (0: as each sample falls due)
     counts: dict[str, int] = field(default_factory=dict)
     stop: threading.Event = field(default_factory=threading.Event)
     ready: threading.Event = field(default_factory=threading.Event)
@@ -68,7 +69,7 @@ class Feeder:
                                                      frame=s))
                             self.counts[s] = n
                         nxt = min(nxt, t0 + (self.counts[s]) / hz)
-                    delay = nxt - time.monotonic()
+                    delay = max(nxt - time.monotonic(), self.batch_s)
                     if delay > 0:
                         self.stop.wait(min(delay, 0.05))
         except BaseException as exc:  # reported by close()
