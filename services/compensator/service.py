@@ -3,8 +3,10 @@
 Threads (zenoh callbacks only enqueue; every zenoh call and every slow step runs on a thread):
 
 - worker: the only thread that touches the pose/wrist histories, the active calibration and the
-  alarm state. It takes drill, wrist and robot payloads, artifact swaps and re-zero requests from
-  ONE queue, in arrival order, so a swap always lands between two drill samples and none is dropped.
+  alarm state. It takes drill, wrist and robot payloads and re-zero requests from ONE queue, in
+  arrival order. A validated artifact waits in a one-slot hand-over that the worker takes before its
+  next queue item: the swap lands between two drill samples, none is dropped, and it is not delayed
+  behind a backlog of samples.
 - control: serves compensator/control (push, rezero, reload, status); loading and validating a
   pushed artifact happens here, never on the worker, so the stream keeps flowing meanwhile.
 - watcher: polls the artifact file (atomic replace = new inode/mtime), loads and validates it here.
@@ -51,7 +53,7 @@ SERVICE = "compensator"
 Loader = Callable[[bytes], ArtifactLike]
 
 # queue item kinds
-_DRILL, _WRIST, _ROBOT, _SWAP, _REZERO = range(5)
+_DRILL, _WRIST, _ROBOT, _WAKE, _REZERO = range(5)
 
 
 def default_loader(data: bytes) -> ArtifactLike:
@@ -134,6 +136,7 @@ class Compensator:
         self._q: queue.SimpleQueue[tuple[int, Any]] = queue.SimpleQueue()
         self._controlq: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
         self._rezero: _Rezero | None = None
+        self._pending_swap: _Swap | None = None  # set by install() (one at a time), taken by the worker
         self._last_tip_ns = 0
         self._last_error = ""
         self.last_refusal = ""
@@ -232,12 +235,16 @@ class Compensator:
         q = self._q
         stop = self.rt.stop
         handlers = {_DRILL: self._on_drill, _WRIST: self._on_wrist, _ROBOT: self._on_robot,
-                    _SWAP: self._on_swap, _REZERO: self._on_rezero}
+                    _WAKE: _ignore, _REZERO: self._on_rezero}
         while not stop.is_set():
             try:
                 kind, item = q.get(timeout=0.1)
             except queue.Empty:
                 continue
+            sw = self._pending_swap
+            if sw is not None:  # between two items: never behind a backlog of samples
+                self._pending_swap = None
+                self._on_swap(sw)
             try:
                 handlers[kind](item)
             except (CodecError, ValueError) as exc:  # malformed input: count it and drop it
@@ -391,7 +398,8 @@ class Compensator:
             if art.id == self.active.id:
                 return art
             sw = _Swap(art, source, self._keep(art, data))
-            self._q.put((_SWAP, sw))
+            self._pending_swap = sw
+            self._q.put((_WAKE, None))
             if not sw.done.wait(timeout_s):
                 raise CalibrationError("the worker did not take the new artifact in time")
             return art
@@ -590,6 +598,10 @@ class Compensator:
         if self.sender is not None:
             counters |= self.sender.counters()
         return HealthSnapshot(state=state, rate_hz=rate, counters=counters, last_error=err)
+
+
+def _ignore(item: Any) -> None:
+    pass
 
 
 def settings_rate(rt: ServiceRuntime, sensor: str) -> float:
