@@ -154,7 +154,12 @@ def analyze_paths(paths: list[Path], *, artifact: Any = None, out_dir: Path, cor
         label = trial_label(trial)
         try:
             if label == "calib-tool-weight":
-                residuals.append(tool_weight_residual(p, artifact=artifact, trial=trial))
+                tw = tool_weight_residual(p, artifact=artifact, trial=trial)
+                if tw is None:
+                    skipped.append(f"{p.name}: tool-weight trial recorded without a calibration "
+                                   "(pass --calibration to see its residual)")
+                else:
+                    residuals.append(tw)
             elif trial.counts.get(PHANTOM):
                 results.append(analyze_trial(p, artifact=artifact, options=opt, trial=trial))
             else:

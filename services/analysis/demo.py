@@ -189,7 +189,7 @@ class Demo:
         cfg = str(self.config)
         self.say(f"recording {step.label} {i + 1}/{step.count} (scenario {step.scenario})")
         before = self._files(step.label)
-        self.fsd("trial", "start", step.label, "--config", cfg, "--operator", "fsd-demo")
+        self.start_trial(step.label)
         self.recording = step.label
         try:
             self.scenario(step)
@@ -203,17 +203,66 @@ class Demo:
         self.trials.setdefault(step.label, []).append(new[-1])
         return new[-1]
 
+    def start_trial(self, label: str, retry_s: float = 8.0) -> None:
+        """`fsd trial start`. Right after the previous trial the recorder's pre-flight can measure a
+        stream "below rate" (its rate window spans the file finish); that refusal is retried for a
+        few seconds, then the trial is started with --force and the reason shown."""
+        cfg = str(self.config)
+        deadline = time.monotonic() + retry_s
+        while True:
+            try:
+                self.fsd("trial", "start", label, "--config", cfg, "--operator", "fsd-demo")
+                return
+            except StepFailed as exc:
+                if "below rate" not in str(exc):
+                    raise
+                if time.monotonic() > deadline:
+                    self.say(f"  pre-flight still refuses after {retry_s:g} s ({str(exc).split('failed: ')[-1]}); "
+                             "starting with --force")
+                    self.fsd("trial", "start", label, "--config", cfg, "--operator", "fsd-demo", "--force",
+                             "--notes", "fsd demo: forced past a below-rate pre-flight")
+                    return
+            time.sleep(0.3)
+
     def scenario(self, step: Step) -> None:
-        args = ["sim", "scenario", step.scenario, "--config", str(self.config)]
-        for k, v in step.options.items():
-            args += ["--option", f"{k}={v}"]
+        """Run a simulator scenario to its end through the simulator's control queryable
+        (`fsd/<session>/sim/control`: scenario {name, options, wait}), which `fsd sim scenario` uses."""
+        from fsd_common.config import load_config
+        from fsd_common.control import call
+        from fsd_common.errors import ControlError
+        from fsd_common.keys import Keys
+        from fsd_common.zsession import open_session
+
+        cfg = load_config(self.config)
         try:
-            self.fsd(*args)
-        except StepFailed as exc:
-            if "--option" in " ".join(args) and "unrecognized arguments" in str(exc):
-                self.fsd("sim", "scenario", step.scenario, "--config", str(self.config))
-            else:
-                raise
+            with open_session(cfg, timeout_s=5.0) as s:
+                r = call(s, Keys(cfg.session), "sim", "scenario",
+                         {"name": step.scenario, "options": dict(step.options), "wait": True}, timeout_s=300.0)
+        except ControlError as exc:
+            raise StepFailed(f"scenario {step.scenario}: {exc}") from None
+        if r.get("aborted"):
+            raise StepFailed(f"scenario {step.scenario} was aborted")
+        self.say(f"  scenario {step.scenario} ran {float(r.get('duration_s', 0.0)):.1f} s")
+
+    def wait_streams(self, timeout_s: float = 30.0) -> None:
+        """Until the recorder sees every sensor and the robot at rate (its pre-flight would refuse)."""
+        import json
+
+        want = {"/drill/measured_cf", "/wrist/measured_cf", "/phantom/measured_cf", "/robot/measured_js"}
+        deadline = time.monotonic() + timeout_s
+        last: dict[str, Any] = {}
+        while time.monotonic() < deadline:
+            try:
+                st = json.loads(self.fsd("trial", "status", "--json", "--config", str(self.config)))
+            except (StepFailed, ValueError):
+                st = {}
+            last = st.get("streams") or {}
+            ok = {t for t, v in last.items() if v.get("age_s", 9.0) < 0.5 and v.get("rate_hz", 0.0) > 20}
+            if want <= ok:
+                self.say("streams: " + ", ".join(f"{t} {last[t]['rate_hz']:.0f} Hz" for t in sorted(want)))
+                return
+            time.sleep(0.3)
+        raise StepFailed(f"streams not flowing after {timeout_s:g} s: have {sorted(last)}")
 
     def _files(self, label: str) -> list[Path]:
         return sorted((self.data_dir / SESSION).glob(f"*/{label}-*.mcap"))
@@ -273,32 +322,50 @@ def _run(demo: Demo) -> int:
     from services.launcher import Launcher
 
     steps = plan_steps(demo.quick)
-    if not demo.need("sim scenario", "the simulator cannot run the paper's scenarios, so nothing can be recorded"):
-        return _finish(demo)
     if not demo.need("trial start", "no recorder CLI"):
         return _finish(demo)
     demo.say("starting the session: router, simulator, 3 Net F/T bridges, robot bridge, compensator, recorder")
-    with Launcher(str(demo.config), quiet=True) as up:
+    up = Launcher(str(demo.config), quiet=True)
+    try:
+        up.start()
         try:
             up.wait_alive(timeout=45.0)
         except Exception as exc:
             raise StepFailed(f"the session did not come up: {exc}") from None
-        demo.say("all services alive: " + up.status_line())
+        demo.say("all services alive; waiting for the sensor and robot streams")
+        demo.wait_streams()
         try:
             _calibrate(demo, steps)
             demo.say("recording the drilling validation trials")
             for step in steps["drilling"]:
                 for i in range(step.count):
                     demo.record(step, i)
-        except KeyboardInterrupt:
-            demo.stop_recording()
-            raise
         except StepFailed as exc:
             demo.stop_recording()
             demo.say(f"FAILED: {exc}")
             demo.missing.append(str(exc))
+    except BaseException:
+        demo.stop_recording()
+        raise
+    finally:
         demo.say("stopping the session")
+        _stop(up)
     return _finish(demo)
+
+
+def _stop(up: Any) -> None:
+    """Stop every service; on a loaded machine a killed process may take more than the launcher's
+    own budget to be reaped, so wait for the stragglers rather than leave them behind."""
+    import subprocess
+
+    with contextlib.suppress(subprocess.TimeoutExpired):
+        up.stop()
+    for c in getattr(up, "children", []):
+        proc = getattr(c, "proc", None)
+        if proc is not None and proc.poll() is None:
+            with contextlib.suppress(Exception):
+                proc.kill()
+                proc.wait(timeout=10.0)
 
 
 def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:

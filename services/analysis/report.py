@@ -128,7 +128,8 @@ def fig_robot_vs_freehand(results: Sequence[TrialResult], path: Path) -> Path | 
             a3.hist(f, bins=40, density=True, alpha=0.5, color=color, label=f"{name} ({len(g)} trials)")
     a3.set_xlabel("phantom force during contact (N)")
     a3.set_title("(c) distribution of drilling force", fontsize=10)
-    a3.legend(fontsize=8)
+    if a3.get_legend_handles_labels()[0]:
+        a3.legend(fontsize=8)
     fig.tight_layout()
     out = _save(fig, path)
     plt.close(fig)

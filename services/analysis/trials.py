@@ -278,12 +278,14 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
 # --- calibration trials ---------------------------------------------------------------------------
 
 
-def tool_weight_residual(path: Path | str, *, artifact: Any = None, trial: Trial | None = None) -> ToolWeightResidual:
-    """The compensated drill wrench of a no-contact tool-weight sweep vs orientation (should be 0)."""
+def tool_weight_residual(path: Path | str, *, artifact: Any = None,
+                         trial: Trial | None = None) -> ToolWeightResidual | None:
+    """The compensated drill wrench of a no-contact tool-weight sweep vs orientation (should be 0);
+    None when the trial's tip stream had no calibration and no artifact is given."""
     trial = trial or read_trial(path)
     tip = recompute_tip(trial, artifact) if artifact is not None else recorded_tip(trial)
-    if tip is None:
-        raise AnalysisError(f"{trial.path.name}: no tip stream and no --calibration: no tool-weight residual")
+    if tip is None or not tip.calibration:
+        return None
     if not trial.counts.get(ROBOT):
         raise AnalysisError(f"{trial.path.name}: no {ROBOT} messages: orientation unknown")
     r = trial.arrays(ROBOT)
