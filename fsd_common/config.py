@@ -188,12 +188,13 @@ ROBOT = Section(
         "host": Field(str, default="127.0.0.1", doc="rosbridge: host"),
         "port": Field(int, default=9090, check=in_range(1, 65535), doc="rosbridge: port"),
         "namespace": Field(str, default="/REMS/Research", doc="rosbridge: CRTK namespace"),
-        "measured_cp": Field(str, default="measured_cp", doc="rosbridge: pose topic (relative)"),
+        "measured_cp": Field(str, default="measured_cp", check=lambda v: None if v else "must not be empty",
+                             doc="rosbridge: pose topic (relative)"),
         "measured_js": Field(str, default="measured_js", doc="rosbridge: joint topic (relative), '' = none"),
         "operating_state": Field(str, default="operating_state", doc="rosbridge: state topic (relative)"),
         "position_scale": Field(float, default=0.001, check=positive, doc="rosbridge: m per pose unit (mm)"),
         "send_tip": Field(bool, default=False, doc="compensator sends the tip wrench to the robot"),
-        "stale_after_s": Field(float, default=0.5, check=positive, doc="no state for this long = degraded"),
+        "stale_after_s": Field(float, default=0.5, check=positive, doc="no state for this long: health error"),
     }
 )
 

@@ -19,6 +19,11 @@ class Adapter:
         self.sink = sink
         self.stop = stop
 
+    def _outage_check(self, now: float, last_rx: float, outage: bool) -> None:
+        """Count one outage (more than 1 s without state) in `reconnects`."""
+        if now - last_rx > 1.0 and not outage:
+            self.sink.counters.reconnects += 1
+
     def run(self) -> None:
         sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         sock.connect((self.host, self.port))
@@ -38,10 +43,15 @@ class Adapter:
                     last_start = now
                 try:
                     data = sock.recv(2048)
-                except (TimeoutError, ConnectionRefusedError):
-                    if now - last_rx > 1.0 and not outage:
-                        outage = True
-                        c.reconnects += 1
+                except TimeoutError:
+                    self._outage_check(now, last_rx, outage)
+                    outage = outage or now - last_rx > 1.0
+                    continue
+                except OSError as exc:  # refused / host unreachable while the controller is down
+                    c.last_error = f"{self.host}:{self.port}: {exc.strerror or exc}"
+                    self._outage_check(now, last_rx, outage)
+                    outage = outage or now - last_rx > 1.0
+                    self.stop.wait(0.05)
                     continue
                 try:
                     st = robot_udp.decode_state(data)
@@ -50,6 +60,7 @@ class Adapter:
                     c.last_error = str(exc)
                     continue
                 last_rx, outage = time.monotonic(), False
+                c.last_error = ""
                 names = robot_udp.JOINT_NAMES[: len(st.position)]
                 self.sink(names, st.position, st.velocity, st.enabled)
         finally:
