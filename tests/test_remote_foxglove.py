@@ -1,0 +1,81 @@
+"""`fsd foxglove`: a WebSocket client subscribes over Foxglove's protocol and decodes a live tip
+message, with the topic names, json encoding and JSON schemas of the trial files."""
+
+from __future__ import annotations
+
+import json
+import struct
+import threading
+import time
+
+from fsd_common.cli import Target
+from fsd_common.keys import Keys
+from fsd_common.messages import TipForce, WrenchSample, schema_for
+from services.monitor.foxglove_bridge import serve_foxglove
+from services.monitor.wsclient import TEXT, WebSocket
+from tests.helpers import free_port
+from tests.test_remote_fakerig import FakeRig
+
+
+def test_foxglove_client_decodes_a_live_tip_message(make_session, router):
+    cfg = make_session()
+    router(cfg)
+    rig = FakeRig(cfg, rate_hz=100).start()
+    port = free_port()
+    stop, ready = threading.Event(), threading.Event()
+    t = threading.Thread(target=serve_foxglove, args=(Target(cfg, Keys(cfg.session), None, None),),
+                         kwargs={"host": "127.0.0.1", "port": port, "max_rate": 0.0, "stop": stop, "ready": ready},
+                         daemon=True)
+    t.start()
+    try:
+        assert ready.wait(10)
+        channels: dict[str, dict] = {}
+        tip_msg = None
+        with WebSocket(f"ws://127.0.0.1:{port}/", subprotocols=("foxglove.sdk.v1",)) as ws:
+            assert ws.subprotocol == "foxglove.sdk.v1"
+            ws.sock.settimeout(1.0)
+            sub_id = 0
+            deadline = time.monotonic() + 15
+            while time.monotonic() < deadline and tip_msg is None:
+                try:
+                    op, data = ws.recv()
+                except TimeoutError:
+                    op, data = None, b""
+                if op == TEXT:
+                    msg = json.loads(data)
+                    if msg.get("op") == "serverInfo":
+                        assert "clientPublish" not in msg.get("capabilities", []), "read-only: no client publish"
+                    for ch in msg.get("channels", []) if msg.get("op") == "advertise" else []:
+                        channels[ch["topic"]] = ch
+                    if msg.get("op") != "status" and sub_id:
+                        continue
+                elif op is not None:
+                    assert data[0] == 0x01, "message data frame"
+                    got_id, log_time = struct.unpack_from("<IQ", data, 1)
+                    if got_id == sub_id:
+                        tip_msg = (log_time, json.loads(data[13:]))
+                    continue
+                # nothing yet, or a status (foxglove-sdk 0.30 race: a subscribe sent right after the
+                # advertise can reach the server before the channel is registered): (re)subscribe
+                if "/tip/measured_cf" in channels:
+                    if sub_id:
+                        ws.send_json({"op": "unsubscribe", "subscriptionIds": [sub_id]})
+                    sub_id += 1
+                    ws.send_json({"op": "subscribe",
+                                  "subscriptions": [{"id": sub_id, "channelId": channels["/tip/measured_cf"]["id"]}]})
+        assert tip_msg is not None, f"no tip message; advertised {sorted(channels)}"
+        tip = channels["/tip/measured_cf"]
+        assert tip["encoding"] == "json" and tip["schemaEncoding"] == "jsonschema"
+        assert tip["schemaName"] == TipForce.SCHEMA_NAME
+        assert json.loads(tip["schema"]) == schema_for(TipForce)
+        drill = channels.get("/drill/measured_cf")
+        assert drill is not None and drill["schemaName"] == WrenchSample.SCHEMA_NAME
+        log_time, body = tip_msg
+        decoded = TipForce.from_dict(body)  # the trial files' json: every field, right types
+        assert decoded.calibration == FakeRig.CALIBRATION and len(decoded.force) == 3
+        assert log_time == decoded.stamp
+    finally:
+        stop.set()
+        t.join(10)
+        rig.stop()
+    assert not t.is_alive()
