@@ -20,6 +20,10 @@ T0 = 1_800_000_000_000_000_000
 R_TRUE = Rotation.from_euler("xyz", [5.0, -8.0, 120.0], degrees=True).as_matrix()
 
 
+def _t(v: np.ndarray) -> tuple[float, ...]:
+    return tuple(float(x) for x in v)
+
+
 def write_trial(path: Path, *, label: str = "egg-point", events: int = 9, lag_s: float = 0.02,
                 phantom_clock_ns: int = 3_000_000, noise: float = 0.01, tip: bool = True, seed: int = 0) -> Path:
     """Phantom at 100 Hz (egg weight -4 N on z, drifting), contacts with lateral components, and a tip
@@ -42,7 +46,7 @@ def write_trial(path: Path, *, label: str = "egg-point", events: int = 9, lag_s:
         for i, ti in enumerate(t):
             stamp = T0 + int(ti * 1e9)
             fp = f[i] + weight[i] + rng.normal(0, 0.003, 3)
-            w.write("/phantom/measured_cf", WrenchSample(stamp + phantom_clock_ns, i, i, i, 0, tuple(fp), (0.0, 0.0, 0.0),
+            w.write("/phantom/measured_cf", WrenchSample(stamp + phantom_clock_ns, i, i, i, 0, _t(fp), (0.0, 0.0, 0.0),
                                                          "phantom"), stamp)
             if not tip:
                 continue
@@ -50,9 +54,9 @@ def write_trial(path: Path, *, label: str = "egg-point", events: int = 9, lag_s:
             ft = truth + rng.normal(0, noise, 3)
             w.write("/drill/measured_cf", WrenchSample(stamp, i, 1000 + i, i, 0, (0.0, 0.0, 0.0), (0.0, 0.0, 0.0),
                                                        "drill"), stamp)
-            w.write("/tip/measured_cf", TipForce(stamp, i, tuple(ft), float(np.linalg.norm(ft)), (0.0,) * 6,
+            w.write("/tip/measured_cf", TipForce(stamp, i, _t(ft), float(np.linalg.norm(ft)), (0.0,) * 6,
                                                  (0.0,) * 6, (0.0,) * 6, "cal1", [], 1000), stamp)
-            w.write("/sim/truth", SimTruth(stamp, 1000 + i, i, tuple(truth), (0.0,) * 6, (0.0,) * 6, (0.0,) * 6,
+            w.write("/sim/truth", SimTruth(stamp, 1000 + i, i, _t(truth), (0.0,) * 6, (0.0,) * 6, (0.0,) * 6,
                                            bool(np.linalg.norm(truth) > 0), label, i), stamp)
             if i % 200 == 0:
                 t0 = stamp

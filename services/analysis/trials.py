@@ -37,7 +37,7 @@ from fsd_common.trialfile import Trial, read_trial
 from services.analysis.metrics import distribution, max_error, mean_force, rmse, top_n_mean
 from services.analysis.registration import apply_registration
 from services.analysis.report import ToolWeightResidual
-from services.analysis.results import TrialResult, TrialSeries
+from services.analysis.results import FREEHAND_LABEL, TrialResult, TrialSeries
 from services.analysis.segment import Segmentation, SegmentParams, segment_contacts
 from services.analysis.timeline import (
     ClockOffset,
@@ -227,6 +227,9 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
         clock_offsets={k2: v.offset_ns for k2, v in offsets.items()},
     )
     truth_mag_p = np.linalg.norm(seg.zeroed[:, :3], axis=1)
+    if label == FREEHAND_LABEL:  # a bare hand-held drill: the drill sensor is not on it
+        res.series = TrialSeries(t_p, truth_mag_p, None, seg.intervals, contact_mag)
+        return res
     tip = recompute_tip(trial, artifact) if artifact is not None else recorded_tip(trial)
     if tip is None:
         if trial.counts.get(DRILL):
