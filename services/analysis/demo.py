@@ -226,7 +226,8 @@ class Demo:
 
     def scenario(self, step: Step) -> None:
         """Run a simulator scenario to its end through the simulator's control queryable
-        (`fsd/<session>/sim/control`: scenario {name, options, wait}), which `fsd sim scenario` uses."""
+        (`fsd/<session>/sim/control`, the one `fsd sim scenario` uses): started without waiting,
+        then followed by polling, so Ctrl-C is never stuck inside a long Zenoh query."""
         from fsd_common.config import load_config
         from fsd_common.control import call
         from fsd_common.errors import ControlError
@@ -234,15 +235,25 @@ class Demo:
         from fsd_common.zsession import open_session
 
         cfg = load_config(self.config)
+        keys = Keys(cfg.session)
         try:
             with open_session(cfg, timeout_s=5.0) as s:
-                r = call(s, Keys(cfg.session), "sim", "scenario",
-                         {"name": step.scenario, "options": dict(step.options), "wait": True}, timeout_s=300.0)
+                r = call(s, keys, "sim", "scenario",
+                         {"name": step.scenario, "options": dict(step.options), "wait": False}, timeout_s=10.0)
+                run, end_ns = int(r["run"]), int(r["ended_ns"])
+                while time.time_ns() < end_ns:
+                    time.sleep(min(0.2, max(0.0, (end_ns - time.time_ns()) / 1e9)))
+                deadline = time.monotonic() + 10.0
+                while True:
+                    st = call(s, keys, "sim", "status", timeout_s=5.0)
+                    if int(st.get("run", -1)) != run or st.get("elapsed_s", 0.0) >= st.get("duration_s", 0.0):
+                        break
+                    if time.monotonic() > deadline:
+                        raise StepFailed(f"scenario {step.scenario} did not end on time")
+                    time.sleep(0.1)
         except ControlError as exc:
             raise StepFailed(f"scenario {step.scenario}: {exc}") from None
-        if r.get("aborted"):
-            raise StepFailed(f"scenario {step.scenario} was aborted")
-        self.say(f"  scenario {step.scenario} ran {float(r.get('duration_s', 0.0)):.1f} s")
+        self.say(f"  scenario {step.scenario} ran {(int(r['ended_ns']) - int(r['started_ns'])) / 1e9:.1f} s")
 
     def wait_streams(self, timeout_s: float = 30.0) -> None:
         """Until the recorder sees every sensor and the robot at rate (its pre-flight would refuse)."""

@@ -1,0 +1,98 @@
+"""`fsd demo --quick` end to end (the README's main command), and Ctrl-C in the middle of it."""
+
+from __future__ import annotations
+
+import json
+import os
+import re
+import signal
+import subprocess
+import sys
+import time
+from pathlib import Path
+
+import pytest
+
+pytestmark = pytest.mark.timeout(280)
+
+
+def _processes_using(path: Path) -> list[str]:
+    """Command lines of live processes that mention `path` (the demo's session file)."""
+    out = []
+    needle = str(path).encode()
+    for d in Path("/proc").iterdir():
+        if not d.name.isdigit() or int(d.name) == os.getpid():
+            continue
+        try:
+            cmd = (d / "cmdline").read_bytes()
+            state = (d / "stat").read_text().split(") ", 1)[1][:1]
+        except OSError:
+            continue
+        if needle in cmd and state != "Z":
+            out.append(cmd.replace(b"\0", b" ").decode(errors="replace"))
+    return out
+
+
+def _leftovers(data: Path) -> list[Path]:
+    return [p for pat in ("**/*.part", "**/*.tmp", "**/*.recovering") for p in data.glob(pat)]
+
+
+def _demo(data: Path, *extra: str) -> subprocess.Popen[str]:
+    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    return subprocess.Popen([sys.executable, "-m", "fsd_common.cli", "demo", "--quick", "--data-dir", str(data),
+                             *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
+
+
+def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) -> None:
+    data = tmp_path / "fsd-demo"
+    t0 = time.monotonic()
+    p = _demo(data)
+    out, _ = p.communicate(timeout=270)
+    elapsed = time.monotonic() - t0
+    print(out)
+    assert p.returncode == 0, out
+    assert elapsed < 300
+    # progress throughout
+    for step in ("starting the session", "recording calib-tool-weight", "fitting the tool-weight",
+                 "recording calib-hand-force", "fitting the hand-force", "hot reload", "recording egg-point",
+                 "recording egg-path", "recording phantom", "recording freehand", "analysing"):
+        assert step in out, step
+    # the table next to the paper's numbers, from the files just recorded
+    results = json.loads((data / "report" / "results.json").read_text())
+    recorded = {p.resolve() for p in (data / "demo").glob("*/*.mcap")}
+    assert {Path(t["path"]).resolve() for t in results["trials"]} <= recorded
+    labels = {s["label"]: s for s in results["labels"]}
+    assert {"egg-point", "egg-path", "phantom", "freehand"} <= set(labels)
+    for label, paper in (("egg-point", "41.7 ± 12.2"), ("egg-path", "48.3 ± 13.7"), ("phantom", "76.6 ± 11.4")):
+        s = labels[label]["rmse"]
+        row = next(line for line in out.splitlines() if line.startswith(label + " "))
+        assert f"{s['mean'] * 1e3:.1f} ± {s['sd'] * 1e3:.1f}" in row and paper in row, row
+    for t in results["trials"]:
+        assert t["events"] >= 1, t
+        if t["label"] != "freehand":
+            assert t["calibration"], t  # the pushed artifact produced the tip stream
+    m = re.search(r"report: (\S+report\.md)", out)
+    assert m and Path(m.group(1)).exists()
+    assert not _leftovers(data)
+    assert not _processes_using(data / "demo-session.yaml")
+
+
+def test_demo_ctrl_c_leaves_no_process_and_no_partial_file(tmp_path: Path) -> None:
+    data = tmp_path / "fsd-demo"
+    p = _demo(data)
+    lines: list[str] = []
+    assert p.stdout is not None
+    deadline = time.monotonic() + 120
+    for line in p.stdout:
+        lines.append(line)
+        if "recording calib-tool-weight 1/" in line:
+            break
+        assert time.monotonic() < deadline, "".join(lines)
+    time.sleep(1.5)  # inside the trial and the scenario
+    p.send_signal(signal.SIGINT)
+    rest, _ = p.communicate(timeout=60)
+    out = "".join(lines) + rest
+    assert p.returncode == 130, out
+    assert "interrupted" in out
+    assert not _processes_using(data / "demo-session.yaml"), out
+    assert not _leftovers(data), out
