@@ -37,12 +37,14 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from fsd_common.calibration.artifact import Artifact, build_artifact, save_artifact  # noqa: E402
+from fsd_common.calibration.artifact import Artifact, save_artifact  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.control import call  # noqa: E402
+from fsd_common.errors import ControlError  # noqa: E402
 from fsd_common.keys import Keys  # noqa: E402
 from fsd_common.messages import TipForce, WrenchSample  # noqa: E402
 from fsd_common.zsession import open_session  # noqa: E402
+from services.compensator.oracle import synthetic_artifact  # noqa: E402
 
 RELAY_KEY = "bench/relay"
 NAMES = ("x", "y", "z", "roll", "tilt")
@@ -52,33 +54,7 @@ NAMES = ("x", "y", "z", "roll", "tilt")
 
 
 def bench_artifact(seed: int) -> Artifact:
-    """Bernstein degree 4 (drill and wrist) and an MLP hand-force model, small random coefficients."""
-    rng = np.random.default_rng(seed)
-    n = 4
-    arrays: dict[str, np.ndarray] = {}
-    tw: dict[str, Any] = {}
-    for s, mass in (("drill", 0.3), ("wrist", 0.6)):
-        arrays[f"{s}_A"] = np.eye(3) * mass
-        arrays[f"{s}_c"] = np.array([0.001, 0.0, 0.04])
-        arrays[f"{s}_bias"] = rng.normal(0, 0.01, 6)
-        arrays[f"{s}_coef"] = rng.normal(0, 0.5, ((n + 1) ** 2, 6))
-        tw[s] = {"kind": "bernstein", "degree": n, "coef": f"{s}_coef", "lo": [-0.6, -0.6], "hi": [0.6, 0.6],
-                 "axis_degrees": [n] * 6, "physics": {"A": f"{s}_A", "c": f"{s}_c", "bias": f"{s}_bias"}}
-    sizes = (6, 32, 32, 6)
-    for i in range(3):
-        arrays[f"W{i}"] = rng.normal(0, 0.3, (sizes[i], sizes[i + 1]))
-        arrays[f"b{i}"] = rng.normal(0, 0.1, sizes[i + 1])
-    arrays |= {"xm": np.zeros(6), "xs": np.ones(6), "ym": np.zeros(6), "ys": np.full(6, 0.01),
-               "fW": rng.normal(0, 0.01, (6, 6)), "fb": np.zeros(6), "adj": np.eye(6),
-               "lo": np.full(6, -50.0), "hi": np.full(6, 50.0), "mean": np.zeros(6), "prec": np.eye(6) * 1e-4}
-    hand = {"variant": "wrist-change", "orientation_features": False, "features": [f"f{i}" for i in range(6)],
-            "drill_to_wrist": "adj",
-            "model": {"kind": "mlp", "weights": ["W0", "W1", "W2"], "biases": ["b0", "b1", "b2"],
-                      "activation": "tanh", "x_mean": "xm", "x_scale": "xs", "y_mean": "ym", "y_scale": "ys"},
-            "fallback": {"kind": "linear", "W": "fW", "b": "fb"},
-            "domain": {"lo": "lo", "hi": "hi", "mean": "mean", "precision": "prec", "threshold": 100.0}}
-    return build_artifact({"tip_offset_m": 0.12, "tool_weight": tw, "hand_force": hand,
-                           "reports": {"source": f"benchmark seed {seed}"}}, arrays)
+    return synthetic_artifact(seed)
 
 
 # --- per-sample cost ---------------------------------------------------------------------------------
@@ -236,7 +212,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
             relays.clear()
             cpu0 = {p.pid: cpu_seconds(p.pid) for p in (comp, relay)}
             t_start = time.monotonic()
-            k, filed = 1, False
+            k, filed, failed = 1, False, 0
             while time.monotonic() - t_start < seconds:
                 time.sleep(reload_every)
                 art = arts[k % len(arts)]
@@ -245,7 +221,11 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
                     save_artifact(art, art_path)  # one reload by atomic file replace
                     filed = True
                 else:
-                    call(s, keys, "compensator", "push", data=art.raw, timeout_s=5)
+                    try:
+                        call(s, keys, "compensator", "push", data=art.raw, timeout_s=5)
+                    except ControlError as exc:
+                        failed += 1
+                        print(f"  push failed: {exc}", flush=True)
                 k += 1
             elapsed = time.monotonic() - t_start
             cpu = {p.pid: cpu_seconds(p.pid) - cpu0[p.pid] for p in (comp, relay)}
@@ -274,7 +254,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
     for r in reloads:
         near |= (ts >= r) & (ts < r + 100_000_000)
     gaps = int(np.sum(np.diff(seqs) != 1)) if len(seqs) > 1 else 0
-    return {"rate": rate, "elapsed": elapsed, "tip": tl, "relay": rl, "tip_reload": tl[near], "n_tip": n_tip,
+    return {"rate": rate, "elapsed": elapsed, "failed": failed, "tip": tl, "relay": rl, "tip_reload": tl[near], "n_tip": n_tip,
             "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
             "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6}
 
@@ -288,7 +268,8 @@ def main(rates: list[float], seconds: float, reload_every: float) -> int:
     ok = True
     for rate in rates:
         r = run_rate(rate, seconds, reload_every, arts, tmp)
-        print(f"\n{rate:g} Hz drill stream, {r['elapsed']:.1f} s, {r['reloads']} hot reloads ({r['ids']} artifacts seen):")
+        print(f"\n{rate:g} Hz drill stream, {r['elapsed']:.1f} s, {r['reloads']} hot reloads, {r['failed']} failed "
+              f"({r['ids']} artifacts seen):")
         print(f"  throughput  tip {r['n_tip'] / r['elapsed']:8.0f} /s   relay {r['n_relay'] / r['elapsed']:8.0f} /s   "
               f"seq gaps in tip {r['gaps']}")
         print(f"  CPU per sample  compensator {r['cpu_comp_us']:.1f} µs   relay {r['cpu_relay_us']:.1f} µs")

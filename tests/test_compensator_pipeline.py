@@ -261,3 +261,42 @@ def test_alarm_hysteresis():
     assert a.update(0.1, ("no-calibration",)) == STALE
     assert a.update(0.1, ("stale",)) == STALE
     assert a.update(0.1, ("moving", "extrapolated")) == OK
+
+
+# --- the batch form used when a backlog builds up ---------------------------------------------------
+
+
+@pytest.mark.parametrize("which", ["physics", "synthetic", "none"])
+def test_compensate_many_equals_compensate_per_sample(which, art):
+    from services.compensator.oracle import synthetic_artifact
+    from services.compensator.pipeline import batch_consistent, compensate_many
+
+    a = {"physics": art, "synthetic": synthetic_artifact(3), "none": None}[which]
+    batch = batch_consistent(a)  # the service's own guard: a backlog uses the batch evaluators only if True
+    if which == "physics":
+        assert batch
+    rng = np.random.default_rng(7)
+    n = 200
+    roll = rng.uniform(-0.8, 0.8, n)  # partly outside the calibrated ranges
+    tilt = rng.uniform(-0.8, 0.8, n)
+    drill = rng.normal(0, 2.0, (n, 6)) * [1, 1, 1, 0.02, 0.02, 0.02]
+    drill[5, 2] = 17.5  # overload
+    wrist: list[tuple[float, ...] | None] = [tuple(x) for x in rng.normal(0, 15.0, (n, 6)) * [1, 1, 1, 0.1, 0.1, 0.1]]
+    wrist[3] = wrist[10] = None
+    stale = rng.random(n) < 0.1
+    moving = rng.random(n) < 0.1
+    off = (0.01, -0.02, 0.03, 0.001, 0.0, -0.001)
+    many = compensate_many(drill, roll, tilt, wrist, a, off, stale=stale, moving=moving, batch=batch)
+    flags = set()
+    for i, got in enumerate(many):
+        one = compensate(tuple(drill[i]), float(roll[i]), float(tilt[i]), wrist[i], a, off, stale=bool(stale[i]),
+                         moving=bool(moving[i]))
+        assert got.flags == one.flags and got.calibration == one.calibration, i
+        for field in ("force", "wrench", "tool_weight", "hand_force"):
+            assert getattr(got, field) == pytest.approx(getattr(one, field), abs=1e-12, rel=1e-12), (i, field)
+        assert got.magnitude == pytest.approx(one.magnitude, abs=1e-12, rel=1e-12)
+        assert all(type(x) is float for x in got.force + got.wrench), [type(x) for x in got.force + got.wrench]
+        flags |= set(got.flags)
+    assert {"stale", "moving", "overload"} <= flags
+    if a is not None:
+        assert "extrapolated" in flags

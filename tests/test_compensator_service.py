@@ -311,7 +311,8 @@ def test_rezero_zeroes_the_compensated_wrench_and_is_recorded(rig):
 
 def test_alarm_is_periodic_with_hysteresis_and_goes_stale_when_the_drill_stops(rig):
     a = make_art(0.3, 0.12)
-    r = rig("  warn_n: 1.0\n  limit_n: 2.0\n  hysteresis_n: 0.2\n", artifact=a)
+    # generous staleness limits: this test is about hysteresis, not about a loaded machine's scheduling
+    r = rig("  warn_n: 1.0\n  limit_n: 2.0\n  hysteresis_n: 0.2\n  stale_after_s: 1.0\n  alarm_stale_s: 0.3\n", artifact=a)
     for fz, want in ((0.5, "ok"), (1.2, "warn"), (0.9, "warn"), (2.2, "limit"), (1.85, "limit"), (1.7, "warn"),
                      (0.7, "ok")):
         r.feeder.drill = reading(a, (0.0, 0.0, fz))

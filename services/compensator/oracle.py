@@ -103,6 +103,39 @@ def physics_artifact(drill: RigidTool, *, tip_offset_m: float, wrist: RigidTool 
     return build_artifact(meta, arrays)
 
 
+def synthetic_artifact(seed: int, degree: int = 4, hidden: tuple[int, ...] = (32, 32)) -> Artifact:
+    """A realistic-shape artifact with small random coefficients: Bernstein tool weight (drill and
+    wrist, degree `degree`, range ±0.6 rad) and an MLP hand-force model (tanh, `hidden` layers) with a
+    linear fallback. For benchmarks and batch-vs-single tests, not for physics."""
+    rng = np.random.default_rng(seed)
+    n = degree
+    arrays: dict[str, np.ndarray] = {}
+    tw: dict[str, Any] = {}
+    for s, mass in (("drill", 0.3), ("wrist", 0.6)):
+        arrays[f"{s}_A"] = np.eye(3) * mass
+        arrays[f"{s}_c"] = np.array([0.001, 0.0, 0.04])
+        arrays[f"{s}_bias"] = rng.normal(0, 0.01, 6)
+        arrays[f"{s}_coef"] = rng.normal(0, 0.5, ((n + 1) ** 2, 6))
+        tw[s] = {"kind": "bernstein", "degree": n, "coef": f"{s}_coef", "lo": [-0.6, -0.6], "hi": [0.6, 0.6],
+                 "axis_degrees": [n] * 6, "physics": {"A": f"{s}_A", "c": f"{s}_c", "bias": f"{s}_bias"}}
+    sizes = (6, *hidden, 6)
+    for i in range(len(sizes) - 1):
+        arrays[f"W{i}"] = rng.normal(0, 0.3, (sizes[i], sizes[i + 1]))
+        arrays[f"b{i}"] = rng.normal(0, 0.1, sizes[i + 1])
+    arrays |= {"xm": np.zeros(6), "xs": np.ones(6), "ym": np.zeros(6), "ys": np.full(6, 0.01),
+               "fW": rng.normal(0, 0.01, (6, 6)), "fb": np.zeros(6), "adj": np.eye(6),
+               "lo": np.full(6, -50.0), "hi": np.full(6, 50.0), "mean": np.zeros(6), "prec": np.eye(6) * 1e-4}
+    hand = {"variant": "wrist-change", "orientation_features": False, "features": [f"f{i}" for i in range(6)],
+            "drill_to_wrist": "adj",
+            "model": {"kind": "mlp", "weights": [f"W{i}" for i in range(len(sizes) - 1)],
+                      "biases": [f"b{i}" for i in range(len(sizes) - 1)],
+                      "activation": "tanh", "x_mean": "xm", "x_scale": "xs", "y_mean": "ym", "y_scale": "ys"},
+            "fallback": {"kind": "linear", "W": "fW", "b": "fb"},
+            "domain": {"lo": "lo", "hi": "hi", "mean": "mean", "precision": "prec", "threshold": 100.0}}
+    return build_artifact({"tip_offset_m": 0.12, "tool_weight": tw, "hand_force": hand,
+                           "reports": {"source": f"synthetic seed {seed}"}}, arrays)
+
+
 class SimOracle:
     """The oracle compensator: an artifact-compatible object that answers with the rig simulator's
     TRUE parameters (services/simulator/physics.py RigModel), for the comparison "fitted calibration

@@ -233,3 +233,109 @@ def _check6(v: Any, what: str) -> None:
         raise CalibrationError(f"{what} is not a wrench: {exc}") from None
     if len(xs) != 6 or not all(math.isfinite(x) for x in xs):
         raise CalibrationError(f"{what} must be 6 finite numbers, got {xs!r}")
+
+
+def compensate_many(
+    drill: Any,
+    roll: Any,
+    tilt: Any,
+    wrist: Sequence[Sequence[float] | None],
+    artifact: ArtifactLike | None,
+    offset: Sequence[float] = ZERO6,
+    *,
+    stale: Sequence[bool] | None = None,
+    moving: Sequence[bool] | None = None,
+    drill_sensor: str = "drill",
+    limits: Limits = NANO43,
+    fallback_tip_offset_m: float = 0.15,
+    batch: bool = True,
+) -> list[TipResult]:
+    """`compensate` for N samples at once, with the same result per sample (tested to 1e-12).
+
+    drill (N, 6), roll and tilt (N,), wrist: N wrenches or None. Uses the artifact's batch
+    evaluators (`tool_weight_many`, `hand_force_many`) when it has them, which is what lets the
+    live service catch up with a backlog at 7 kHz; otherwise (or with batch=False, e.g. when
+    `batch_consistent(artifact)` is False) it calls `compensate` per sample.
+    """
+    n = len(wrist)
+    st = [False] * n if stale is None else [bool(x) for x in stale]
+    mv = [False] * n if moving is None else [bool(x) for x in moving]
+    if n == 0:
+        return []
+    if not batch or artifact is None or not has_batch(artifact):
+        return [compensate(tuple(float(x) for x in drill[i]), float(roll[i]), float(tilt[i]), wrist[i], artifact, offset,
+                           stale=st[i], moving=mv[i], drill_sensor=drill_sensor, limits=limits,
+                           fallback_tip_offset_m=fallback_tip_offset_m) for i in range(n)]
+    import numpy as np
+
+    D = np.asarray(drill, dtype=np.float64).reshape(n, 6)
+    R = np.asarray(roll, dtype=np.float64).reshape(n)
+    T = np.asarray(tilt, dtype=np.float64).reshape(n)
+    TW, ex = artifact.tool_weight_many(drill_sensor, R, T)  # type: ignore[attr-defined]
+    TW = np.asarray(TW, dtype=np.float64).reshape(n, 6)
+    ext = np.asarray(ex, dtype=bool).reshape(n).copy()
+    Wc = D - (TW + np.asarray(offset, dtype=np.float64))
+    HF = np.zeros((n, 6))
+    if artifact.has_hand_force:
+        have = np.array([w is not None for w in wrist], dtype=bool)
+        for i in np.flatnonzero(~have):
+            st[i] = True
+        if have.any():
+            Wr = np.array([w for w in wrist if w is not None], dtype=np.float64).reshape(-1, 6)
+            hf, hex_ = artifact.hand_force_many(Wr, Wc[have], R[have], T[have])  # type: ignore[attr-defined]
+            HF[have] = hf
+            ext[have] |= np.asarray(hex_, dtype=bool).reshape(-1)
+            Wc = Wc - HF
+    d = artifact.tip_offset_m
+    F = np.column_stack([Wc[:, 4] / d, -Wc[:, 3] / d, Wc[:, 2]])
+    fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
+    A = np.abs(D)
+    over = (A[:, :3] > fm).any(axis=1) | (A[:, 3:] > tm).any(axis=1)
+    cal = artifact.id
+    out = []
+    for f, w, tw, hf, e, o, s, m in zip(F.tolist(), Wc.tolist(), TW.tolist(), HF.tolist(), ext.tolist(),
+                                        over.tolist(), st, mv, strict=True):
+        flags = []
+        if s:
+            flags.append(STALE)
+        if m:
+            flags.append(MOVING)
+        if e:
+            flags.append(EXTRAPOLATED)
+        if o:
+            flags.append(OVERLOAD)
+        fx, fy, fz = f
+        out.append(TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw),
+                             tuple(hf), cal, tuple(flags)))
+    return out
+
+
+def has_batch(artifact: ArtifactLike) -> bool:
+    return hasattr(artifact, "tool_weight_many") and (not artifact.has_hand_force or hasattr(artifact, "hand_force_many"))
+
+
+def batch_consistent(artifact: ArtifactLike | None, drill_sensor: str = "drill", tol: float = 1e-9) -> bool:
+    """True when the artifact's batch evaluators give what its per-sample ones give (to `tol`) at
+    probe inputs inside and outside its ranges. The service checks this once per loaded artifact
+    and compensates a backlog per sample when it is False, so live output never depends on which
+    evaluator ran."""
+    if artifact is None or not has_batch(artifact):
+        return False
+    import numpy as np
+
+    rng = np.random.default_rng(12345)
+    n = 16
+    roll = rng.uniform(-0.9, 0.9, n)
+    tilt = rng.uniform(-0.9, 0.9, n)
+    drill = rng.normal(0.0, 1.0, (n, 6)) * [1, 1, 1, 0.02, 0.02, 0.02]
+    wrist = [tuple(x) for x in rng.normal(0.0, 5.0, (n, 6)) * [1, 1, 1, 0.1, 0.1, 0.1]]
+    try:
+        many = compensate_many(drill, roll, tilt, wrist, artifact, drill_sensor=drill_sensor)
+        for i, got in enumerate(many):
+            one = compensate(tuple(drill[i].tolist()), float(roll[i]), float(tilt[i]), wrist[i], artifact,
+                             drill_sensor=drill_sensor)
+            if got.flags != one.flags or max(abs(a - b) for a, b in zip(got.wrench, one.wrench, strict=True)) > tol:
+                return False
+    except Exception:  # a batch evaluator that fails is not used
+        return False
+    return True

@@ -43,8 +43,19 @@ from fsd_common.zsession import MSGPACK
 from services.compensator.alarm import STALE, ForceAlarm
 from services.compensator.config import Settings
 from services.compensator.messages import CompensatorStatus
-from services.compensator.pipeline import ZERO6, ArtifactLike, Limits, Vec6, check_artifact, compensate
-from services.compensator.tracks import PoseTrack, WristTrack
+from services.compensator.pipeline import (
+    ZERO6,
+    ArtifactLike,
+    Limits,
+    TipResult,
+    Vec6,
+    batch_consistent,
+    check_artifact,
+    compensate,
+    compensate_many,
+    has_batch,
+)
+from services.compensator.tracks import Pose, PoseTrack, WristTrack
 
 log = logging.getLogger(__name__)
 
@@ -54,6 +65,7 @@ Loader = Callable[[bytes], ArtifactLike]
 
 # queue item kinds
 _DRILL, _WRIST, _ROBOT, _WAKE, _REZERO = range(5)
+BATCH = 64  # most queue items taken at once: a backlog is compensated as one batch
 
 
 def default_loader(data: bytes) -> ArtifactLike:
@@ -73,6 +85,7 @@ class Active:
     source: str = ""
     loaded_at: int = 0
     path: str = ""  # a file holding exactly these bytes (history/<id>.fsdcal), "" when none could be written
+    batch: bool = False  # its batch evaluators agree with the per-sample ones (pipeline.batch_consistent)
     offset: Vec6 = ZERO6
     rezero_stamp: int = 0
     rezero_pose: tuple[float, float] = (0.0, 0.0)
@@ -87,6 +100,7 @@ class _Swap:
     artifact: ArtifactLike
     source: str
     path: str
+    batch: bool
     done: threading.Event = field(default_factory=threading.Event)
 
 
@@ -115,6 +129,7 @@ class Counters:
     refused: int = 0
     rezeros: int = 0
     no_calibration: int = 0
+    nonfinite: int = 0
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -206,7 +221,8 @@ class Compensator:
         except CalibrationError as exc:
             self._refused(f"file:{path}", exc)
             return
-        self.active = Active(art, source=f"file:{path}", loaded_at=time.time_ns(), path=self._keep(art, data))
+        self.active = Active(art, source=f"file:{path}", loaded_at=time.time_ns(), path=self._keep(art, data),
+                             batch=self._batch_ok(art))
         self.counters.reloads += 1
         log.info("compensator: calibration %s from %s", art.id, path)
 
@@ -232,29 +248,53 @@ class Compensator:
     # --- the worker ------------------------------------------------------------------------------
 
     def _work(self) -> None:
+        """Take what is waiting (up to `BATCH` items), apply wrist/robot updates, compensate the drill
+        samples (one at a time when one is waiting, as a batch when there is a backlog), publish."""
         q = self._q
         stop = self.rt.stop
-        handlers = {_DRILL: self._on_drill, _WRIST: self._on_wrist, _ROBOT: self._on_robot,
-                    _WAKE: _ignore, _REZERO: self._on_rezero}
         while not stop.is_set():
             try:
-                kind, item = q.get(timeout=0.1)
+                items = [q.get(timeout=0.1)]
             except queue.Empty:
                 continue
+            while len(items) < BATCH:
+                try:
+                    items.append(q.get_nowait())
+                except queue.Empty:
+                    break
             sw = self._pending_swap
-            if sw is not None:  # between two items: never behind a backlog of samples
+            if sw is not None:  # between two samples, never behind a backlog of samples
                 self._pending_swap = None
                 self._on_swap(sw)
+            drills: list[WrenchSample] = []
+            for kind, item in items:
+                try:
+                    if kind == _DRILL:
+                        drills.append(WrenchSample.decode(item))
+                    elif kind == _WRIST:
+                        self._on_wrist(item)
+                    elif kind == _ROBOT:
+                        self._on_robot(item)
+                    elif kind == _REZERO:
+                        self._drills(drills)  # the re-zero starts after the samples before it
+                        drills = []
+                        self._on_rezero(item)
+                except Exception as exc:  # a service never dies on input
+                    self._dropped(exc)
             try:
-                handlers[kind](item)
-            except (CodecError, ValueError) as exc:  # malformed input: count it and drop it
-                self.counters.malformed += 1
-                self._error(str(exc))
-            except Exception as exc:  # a service never dies on input
-                self.counters.errors += 1
-                self._error(f"{type(exc).__name__}: {exc}")
-                if self.counters.errors <= 3:
-                    log.exception("compensator: input dropped")
+                self._drills(drills)
+            except Exception as exc:
+                self._dropped(exc)
+
+    def _dropped(self, exc: Exception) -> None:
+        if isinstance(exc, (CodecError, ValueError)):  # malformed input: count it and drop it
+            self.counters.malformed += 1
+            self._error(str(exc))
+            return
+        self.counters.errors += 1
+        self._error(f"{type(exc).__name__}: {exc}")
+        if self.counters.errors <= 3:
+            log.exception("compensator: input dropped")
 
     def _error(self, text: str) -> None:
         self._last_error = text
@@ -273,31 +313,51 @@ class Compensator:
         self.counters.wrist += 1
         self.wrists.add(w.stamp, w.force + w.torque)
 
-    def _on_drill(self, payload: bytes) -> None:
-        w = WrenchSample.decode(payload)
-        self.counters.drill += 1
-        stamp = w.stamp
-        pose = self.poses.at(stamp)
+    def _drills(self, ws: list[WrenchSample]) -> None:
+        if not ws:
+            return
+        self.counters.drill += len(ws)
         act = self.active
         art = act.artifact
-        tool = None
-        if art is not None:  # the tool weight depends on the pose only: reuse it while the robot is still
-            key = (art, pose.roll, pose.tilt)
-            if key == self._tool_key:
-                tool = self._tool_val
-            else:
-                tool = self._tool_val = art.tool_weight(self.s.drill_sensor, pose.roll, pose.tilt)
-                self._tool_key = key
-        res = compensate(w.force + w.torque, pose.roll, pose.tilt, self.wrists.at(stamp), art,
-                         act.offset, stale=pose.stale, moving=pose.moving, drill_sensor=self.s.drill_sensor,
-                         limits=self.limits, fallback_tip_offset_m=self.s.fallback_tip_offset_m, tool=tool)
+        s = self.s
+        poses = [self.poses.at(w.stamp) for w in ws]
+        wrists = [self.wrists.at(w.stamp) for w in ws]
+        if len(ws) == 1:
+            w, pose = ws[0], poses[0]
+            tool = None
+            if art is not None:  # the tool weight depends on the pose only: reuse it while the robot is still
+                key = (art, pose.roll, pose.tilt)
+                if key == self._tool_key:
+                    tool = self._tool_val
+                else:
+                    tool = self._tool_val = art.tool_weight(s.drill_sensor, pose.roll, pose.tilt)
+                    self._tool_key = key
+            results = [compensate(w.force + w.torque, pose.roll, pose.tilt, wrists[0], art, act.offset,
+                                  stale=pose.stale, moving=pose.moving, drill_sensor=s.drill_sensor,
+                                  limits=self.limits, fallback_tip_offset_m=s.fallback_tip_offset_m, tool=tool)]
+        else:
+            results = compensate_many([w.force + w.torque for w in ws], [p.roll for p in poses],
+                                      [p.tilt for p in poses], wrists, art, act.offset,
+                                      stale=[p.stale for p in poses], moving=[p.moving for p in poses],
+                                      drill_sensor=s.drill_sensor, limits=self.limits,
+                                      fallback_tip_offset_m=s.fallback_tip_offset_m, batch=act.batch)
+        for w, pose, res in zip(ws, poses, results, strict=True):
+            self._publish_tip(w, pose, res, art is None)
+
+    def _publish_tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> None:
+        stamp = w.stamp
         now = time.time_ns()
         msg = TipForce(stamp=stamp, seq=w.seq, force=res.force, magnitude=res.magnitude, wrench=res.wrench,
                        tool_weight=res.tool_weight, hand_force=res.hand_force, calibration=res.calibration,
                        flags=res.flags, latency_ns=now - stamp)
-        self.tip_pub.put(msg)
+        try:
+            self.tip_pub.put(msg)
+        except CodecError as exc:  # a non-finite model output: counted, never published
+            self.counters.nonfinite += 1
+            self._error(str(exc))
+            return
         self.counters.published += 1
-        if act.artifact is None:
+        if uncalibrated:
             self.counters.no_calibration += 1
         self._last_tip_ns = now
         before = self.alarm.state
@@ -311,7 +371,7 @@ class Compensator:
 
     def _on_swap(self, sw: _Swap) -> None:
         old = self.active
-        self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns(), path=sw.path)
+        self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns(), path=sw.path, batch=sw.batch)
         self.counters.reloads += 1
         rz = self._rezero
         if rz is not None:
@@ -360,7 +420,8 @@ class Compensator:
             return
         offset = tuple(act.offset[i] + mean[i] for i in range(6))
         now = time.time_ns()
-        self.active = Active(act.artifact, act.source, act.loaded_at, act.path, offset,  # type: ignore[arg-type]
+        self.active = Active(act.artifact, act.source, act.loaded_at, act.path, act.batch,
+                             offset,  # type: ignore[arg-type]
                              rezero_stamp=now, rezero_pose=(mean[6], mean[7]))
         self.counters.rezeros += 1
         rz.result = {"calibration": act.id, "samples": rz.n, "offset": list(offset),
@@ -397,12 +458,19 @@ class Compensator:
                 raise
             if art.id == self.active.id:
                 return art
-            sw = _Swap(art, source, self._keep(art, data))
+            sw = _Swap(art, source, self._keep(art, data), self._batch_ok(art))
             self._pending_swap = sw
             self._q.put((_WAKE, None))
             if not sw.done.wait(timeout_s):
                 raise CalibrationError("the worker did not take the new artifact in time")
             return art
+
+    def _batch_ok(self, art: ArtifactLike) -> bool:
+        ok = batch_consistent(art, self.s.drill_sensor)
+        if not ok and has_batch(art):
+            log.warning("compensator: artifact %s: its batch evaluators disagree with the per-sample ones; "
+                        "a backlog is compensated per sample", art.id)
+        return ok
 
     def _keep(self, art: ArtifactLike, data: bytes) -> str:
         """Keep the bytes of an artifact put in force as history/<id>.fsdcal next to the watched file
@@ -598,10 +666,6 @@ class Compensator:
         if self.sender is not None:
             counters |= self.sender.counters()
         return HealthSnapshot(state=state, rate_hz=rate, counters=counters, last_error=err)
-
-
-def _ignore(item: Any) -> None:
-    pass
 
 
 def settings_rate(rt: ServiceRuntime, sensor: str) -> float:
