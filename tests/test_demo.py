@@ -66,7 +66,8 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
     for label, paper in (("egg-point", "41.7 ± 12.2"), ("egg-path", "48.3 ± 13.7"), ("phantom", "76.6 ± 11.4")):
         s = labels[label]["rmse"]
         row = next(line for line in out.splitlines() if line.startswith(label + " "))
-        assert f"{s['mean'] * 1e3:.1f} ± {s['sd'] * 1e3:.1f}" in row and paper in row, row
+        shown = f"{s['mean'] * 1e3:.1f}" + (f" ± {s['sd'] * 1e3:.1f}" if s["n"] > 1 else "")
+        assert shown in row and paper in row, row
     for t in results["trials"]:
         assert t["events"] >= 1, t
         if t["label"] != "freehand":

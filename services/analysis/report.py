@@ -97,7 +97,7 @@ def fig_errors(results: Sequence[TrialResult], path: Path) -> Path | None:
         if idx:
             a1.hlines(mean, idx[0] - 0.4, idx[-1] + 0.4, colors="k", linestyles="dashed", lw=1)
     for ax, title in ((a1, "(a) RMSE per trial (mN; dashed: paper mean)"), (a2, "(b) max error per trial (mN)")):
-        ax.set_xticks(x, [r.label for r in scored], rotation=60, fontsize=7)
+        ax.set_xticks(x, [Path(r.path).name.split(".")[0] for r in scored], rotation=60, fontsize=7)
         ax.set_title(title, fontsize=10)
     handles = [plt.Rectangle((0, 0), 1, 1, color=COLORS[k]) for k in COLORS if any(r.label == k for r in scored)]
     a1.legend(handles, [k for k in COLORS if any(r.label == k for r in scored)], fontsize=8)
@@ -179,6 +179,8 @@ def fig_tool_weight(residuals: Sequence[ToolWeightResidual], path: Path) -> Path
 def _pm(s: Summary, scale: float = 1.0, digits: int = 1) -> str:
     if s.n == 0 or not math.isfinite(s.mean):
         return "–"
+    if s.n == 1:  # no spread from one trial
+        return f"{s.mean * scale:.{digits}f}"
     return f"{s.mean * scale:.{digits}f} ± {s.sd * scale:.{digits}f}"
 
 
@@ -220,7 +222,7 @@ def _f(v: float | None, scale: float = 1.0, digits: int = 1) -> str:
 def markdown(results: Sequence[TrialResult], figures: dict[str, Path], *,
              tool_weight: Sequence[ToolWeightResidual] = (), title: str = "fsd analysis report") -> str:
     summaries = summarize_labels(results)
-    rate = sorted({r.top100_rate_hz for r in results}) or [PAPER_RATE_HZ]
+    rate = sorted({round(r.top100_rate_hz) for r in results}) or [PAPER_RATE_HZ]
     out = [f"# {title}", "",
            "Tip force of the force-sensing drill against the phantom sensor (ground truth), over the "
            "segmented contact events, the phantom zeroed from its no-contact baseline before each event. "

@@ -220,7 +220,7 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
     res = TrialResult(
         trial=name, label=label, path=str(trial.path), rmse=None, max_error=None,
         mean_force=mean_force(contact_mag) if contact_mag.size else None,
-        top100_mean=top if k else None, top100_samples=k, top100_rate_hz=round(rate, 3),
+        top100_mean=top if k else None, top100_samples=k, top100_rate_hz=round(rate, 1),
         lag_s=None, events=len(seg.events), comparison="none", source="none", calibration="",
         contact_samples=int(contact_mag.size), event_list=[e.to_dict() for e in seg.events],
         distribution=distribution(contact_mag), notes=notes,
