@@ -33,6 +33,7 @@ MSGPACK = zenoh.Encoding("application/msgpack")
 
 # a credentials file for remote tools when neither --credentials nor zenoh.credentials gives one
 CREDENTIALS_ENV = "FSD_CREDENTIALS"
+DEFAULT_LEASE_MS = 3000  # zenoh.lease_ms's default in the session spec
 
 
 def zenoh_config(
@@ -66,14 +67,17 @@ def zenoh_config(
         _put(zc, "connect/exit_on_failure", True)
         # a client never listens: nothing on this host can be reached except through the router
         _put(zc, "listen/endpoints", [])
+    # the lease bounds link-loss detection; a remote tool without a session file uses fsd's default
+    _put(zc, "transport/link/tx/lease", cfg.zenoh["lease_ms"] if cfg is not None else DEFAULT_LEASE_MS)
     if cfg is not None:
-        _put(zc, "transport/link/tx/lease", cfg.zenoh["lease_ms"])
         for key, value in (cfg.zenoh.get("config") or {}).items():
             try:
                 _put(zc, key, value)
             except Exception as exc:
                 raise ConfigError(cfg.path, f"zenoh.config.{key}", f"zenoh rejects it: {exc}") from None
-    cred = credentials or os.environ.get(CREDENTIALS_ENV) or (cfg.zenoh.get("credentials") if cfg is not None else None)
+    # --credentials, then the session file's zenoh.credentials (the services' own account), then
+    # FSD_CREDENTIALS (a remote user's shell)
+    cred = credentials or (cfg.zenoh.get("credentials") if cfg is not None else None) or os.environ.get(CREDENTIALS_ENV)
     if cred and mode != "router":
         sec = load_client_security(cred, cfg)
         _put(zc, "transport/auth/usrpwd/user", sec.user)
