@@ -47,3 +47,12 @@ compensator:                     # tip force from drill + wrist + robot (docs/co
   hysteresis_n: 0.1
   alarm_rate_hz: 100             # tip/alarm is periodic: silence means failure
   rezero_samples: 100            # fsd rezero averages this many drill samples
+
+recorder:                        # synchronized MCAP trials (docs/recorder.md)
+  pretrigger_s: 2.0              # every stream from this long before `fsd trial start`
+  postroll_s: 0.5                # ... to this long after `fsd trial stop`
+  flush_s: 1.0                   # a chunk ends this often: the most a kill -9 loses
+  reserve_mb: 500                # refuse a start below this much free space; stop a trial when reached
+  required:                      # pre-flight: streams that must be alive and at rate, per label
+    freehand: [phantom]          # the hand-held drill has no robot and no drill sensor in the loop
+    default: [drill, wrist, phantom, robot]

@@ -218,8 +218,8 @@ class Recorder:
         self.post_ns = int(self.s["postroll_s"] * 1e9)
         self.reserve_bytes = int(self.s["reserve_mb"] * 1e6)
         self.qmax = int(self.s["queue_max"])
-        self._q: deque[tuple[int, Any]] = deque()
-        self._ring: deque[tuple[int, int, bytes, Stream]] = deque()
+        self._q: deque[tuple[int, str, bytes, bytes | None, Any]] = deque()
+        self._ring: deque[tuple[int, bytes, bytes | None, Any, Stream]] = deque()
         self._cmds: queue.Queue[Pending] = queue.Queue()
         self._clock_out: deque[list[ClockSample]] = deque(maxlen=16)
         self._streams: dict[str, Stream] = {}
@@ -299,8 +299,8 @@ class Recorder:
                     self._disk_failure(exc)
                     t = None
                 if t is not None and t.state == "stopping" and time.time_ns() >= t.stop_deadline_ns and (
-                        n < 2000):
-                    self._finish_trial("complete")
+                        not self._q or self._q[0][0] > t.stop_deadline_ns):
+                    self._finish_trial("complete")  # everything received inside the post-roll is written
             while self._clock_out:
                 self._write_clock(self._clock_out.popleft())
             now = time.monotonic()
@@ -328,9 +328,13 @@ class Recorder:
     # --- receive path (Zenoh threads: quick) ----------------------------------------------------
 
     def _on_sample(self, sample: zenoh.Sample) -> None:
+        # copy out of zenoh's buffers at once: a Sample held for long pins the receive batch it came
+        # in, and zenoh stops reading (the publishers then block) once enough of them are pinned
         q = self._q
         if len(q) < self.qmax:
-            q.append((time.time_ns(), sample))
+            att = sample.attachment
+            q.append((time.time_ns(), str(sample.key_expr), sample.payload.to_bytes(),
+                      att.to_bytes() if att is not None else None, sample.timestamp))
         else:
             self.overflow += 1
             k = str(sample.key_expr)
@@ -346,9 +350,8 @@ class Recorder:
         n = min(len(q), max_n)
         popleft = q.popleft
         for _ in range(n):
-            recv_ns, sample = popleft()
             try:
-                self._ingest(recv_ns, sample)
+                self._ingest(*popleft())
             except OSError as exc:
                 self._disk_failure(exc)
             except Exception as exc:  # never die on input
@@ -372,9 +375,8 @@ class Recorder:
             self._streams[key] = st
         return st
 
-    def _ingest(self, recv_ns: int, sample: zenoh.Sample) -> None:
+    def _ingest(self, recv_ns: int, key: str, payload: bytes, att: bytes | None, ts: Any) -> None:
         self.received += 1
-        key = str(sample.key_expr)
         st = self._streams.get(key) or self._stream(key)
         st.received += 1
         if st.first_recv_ns == 0:
@@ -382,35 +384,34 @@ class Recorder:
         st.last_recv_ns = recv_ns
         if st.ignored:
             return
-        att = sample.attachment
-        if att is not None:
-            a = att.to_bytes()
-            if a == OWN_MARK:
-                return
-            if a.startswith(REPLAY_MARK):
-                t = self.trial
-                if not (self.s["record_replayed"] or (t is not None and t.include_replay)):
-                    st.replay_skipped += 1
-                    return
-        payload = sample.payload.to_bytes()
         if key == self._comp_status_key:
             self._note_calibration(payload)
-        ts = sample.timestamp
-        pub_ns = ts.get_time_as_ntp64().as_nanos() if ts is not None else recv_ns
-        entry = (recv_ns, pub_ns, payload, st)
-        if self.trial is not None:
-            self._write(entry)
-        else:
-            ring = self._ring
-            ring.append(entry)
-            limit = recv_ns - self.pre_ns - 200_000_000
-            while ring and ring[0][0] < limit:
-                ring.popleft()
+        entry = (recv_ns, payload, att, ts, st)
+        t = self.trial
+        if t is not None:
+            if t.state == "stopping" and recv_ns > t.stop_deadline_ns:
+                self._finish_trial("complete")  # the post-roll is over: this sample is after the window
+            else:
+                self._write(entry)
+                return
+        # idle: keep the raw sample for the pre-trigger buffer (decoded only if a trial claims it)
+        ring = self._ring
+        ring.append(entry)
+        limit = recv_ns - self.pre_ns - 200_000_000
+        while ring[0][0] < limit:
+            ring.popleft()
 
-    def _write(self, entry: tuple[int, int, bytes, Stream]) -> None:
+    def _write(self, entry: tuple[int, bytes, bytes | None, Any, Stream]) -> None:
         t = self.trial
         assert t is not None
-        recv_ns, pub_ns, payload, st = entry
+        recv_ns, payload, att, ts, st = entry
+        if att is not None:
+            if att == OWN_MARK:
+                return
+            if att.startswith(REPLAY_MARK) and not (self.s["record_replayed"] or t.include_replay):
+                st.replay_skipped += 1
+                return
+        pub_ns = ts.get_time_as_ntp64().as_nanos() if ts is not None else recv_ns
         try:
             d = msgpack.unpackb(payload)
         except Exception:
