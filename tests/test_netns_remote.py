@@ -224,10 +224,24 @@ recorder:
         assert hosts.rig not in leftover and hosts.remote not in leftover, "namespaces left behind"
 
 
-def _fsd_remote(env: dict[str, Any], role: str | None, *args: str, timeout: float = 40) -> subprocess.CompletedProcess[str]:
+def _remote_cmd(env: dict[str, Any], role: str | None, *args: str) -> list[str]:
     creds = ["--credentials", str(env["dir"] / f"{role}.yaml")] if role else []
-    return env["hosts"].run(env["hosts"].remote, [sys.executable, "-m", "fsd_common.cli", *args,
-                                                  *env["remote_args"], *creds], timeout=timeout)
+    return [sys.executable, "-m", "fsd_common.cli", *args, *env["remote_args"], *creds]
+
+
+def _fsd_remote(env: dict[str, Any], role: str | None, *args: str, timeout: float = 40) -> subprocess.CompletedProcess[str]:
+    return env["hosts"].run(env["hosts"].remote, _remote_cmd(env, role, *args), timeout=timeout)
+
+
+def _parallel(env: dict[str, Any], *cmds: list[str], timeout: float = 40) -> list[tuple[int, str, str]]:
+    """Run commands on the remote host at the same time (each waits out its own connect timeout)."""
+    procs = [subprocess.Popen(["ip", "netns", "exec", env["hosts"].remote, *c], env=sub_env(), text=True,
+                              stdout=subprocess.PIPE, stderr=subprocess.PIPE) for c in cmds]
+    out = []
+    for p in procs:
+        o, e = p.communicate(timeout=timeout)
+        out.append((p.returncode, o, e))
+    return out
 
 
 def test_remote_monitor_sees_live_data(two_hosts):
@@ -242,22 +256,23 @@ def test_remote_monitor_sees_live_data(two_hosts):
 
 
 def test_no_credentials_are_refused_across_the_link(two_hosts):
-    out = _fsd_remote(two_hosts, None, "monitor", "--once", "--json")
-    assert out.returncode == 1 and "cannot reach the session router" in out.stderr
     (two_hosts["dir"] / "bad.yaml").write_text("user: fsd-operator\npassword: guess\n")
-    out = _fsd_remote(two_hosts, "bad", "trial", "start", "egg-point")
-    assert out.returncode == 1 and "cannot reach the session router" in out.stderr
+    (rc1, _, err1), (rc2, _, err2) = _parallel(
+        two_hosts, _remote_cmd(two_hosts, None, "monitor", "--once", "--json"),
+        _remote_cmd(two_hosts, "bad", "trial", "start", "egg-point"))
+    assert rc1 == 1 and "cannot reach the session router" in err1
+    assert rc2 == 1 and "cannot reach the session router" in err2
     for pw in PASSWORDS.values():
-        assert pw not in out.stderr
+        assert pw not in err1 + err2
 
 
 def test_monitor_role_cannot_publish_nor_start_a_trial(two_hosts):
     d = two_hosts["dir"]
-    out = two_hosts["hosts"].run(two_hosts["hosts"].remote, [sys.executable, "-c", FAKE_PUT, two_hosts["endpoint"],
-                                                             str(d / "monitor.yaml")])
-    assert out.returncode == 0 and "sent" in out.stdout, out.stderr
-    out = _fsd_remote(two_hosts, "monitor", "trial", "start", "egg-point")
-    assert out.returncode == 1 and "no reply" in out.stderr, out.stderr
+    (rc1, out1, err1), (rc2, _, err2) = _parallel(
+        two_hosts, [sys.executable, "-c", FAKE_PUT, two_hosts["endpoint"], str(d / "monitor.yaml")],
+        _remote_cmd(two_hosts, "monitor", "trial", "start", "egg-point"))
+    assert rc1 == 0 and "sent" in out1, err1
+    assert rc2 == 1 and "no reply" in err2, err2
     log = (two_hosts["logs"] / "router.log")
     deadline = time.monotonic() + 10
     while "denied put (ingress) by user 'fsd-monitor' on fsd/t/drill/measured_cf" not in log.read_text():
