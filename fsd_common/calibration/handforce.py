@@ -46,6 +46,15 @@ def adjoint(R: np.ndarray, p: np.ndarray) -> np.ndarray:
     return out
 
 
+def rpy_matrix(rpy_deg: Any) -> np.ndarray:
+    """Rz(yaw) Ry(pitch) Rx(roll) from (roll, pitch, yaw) in degrees."""
+    a, b, c = np.radians(np.asarray(rpy_deg, dtype=np.float64))
+    rx = np.array([[1, 0, 0], [0, np.cos(a), -np.sin(a)], [0, np.sin(a), np.cos(a)]])
+    ry = np.array([[np.cos(b), 0, np.sin(b)], [0, 1, 0], [-np.sin(b), 0, np.cos(b)]])
+    rz = np.array([[np.cos(c), -np.sin(c), 0], [np.sin(c), np.cos(c), 0], [0, 0, 1]])
+    return rz @ ry @ rx
+
+
 def hand_features(wrist_change: np.ndarray, drill_minus_tool: np.ndarray, roll: np.ndarray, tilt: np.ndarray,
                   *, variant: str, orientation: bool, drill_to_wrist: np.ndarray) -> np.ndarray:
     """Feature matrix (N, 6 or 8) as the artifact's runtime computes it."""
@@ -71,8 +80,15 @@ class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
     def _inner(self) -> Any:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _used(self, X: np.ndarray) -> np.ndarray:
+        k = int(self.exclude_trailing)
+        return X[:, : X.shape[1] - k] if k else X
+
     def fit(self, X: Any, y: Any) -> _StandardisedRegressor:
         X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
+        if not (isinstance(self.exclude_trailing, (int, np.integer)) and 0 <= self.exclude_trailing < X.shape[1]):
+            raise ValueError(f"exclude_trailing must be an integer in [0, n_features), got {self.exclude_trailing!r}")
+        X = self._used(X)
         self._y_1d = y.ndim == 1
         Y = y.reshape(len(y), -1)
         self.y_mean_ = Y.mean(axis=0)
@@ -92,7 +108,7 @@ class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
     def predict(self, X: Any) -> np.ndarray:
         """Leakage (N, 6) [N, N·m] (or (N,) when fitted on 1-D y)."""
         check_is_fitted(self)
-        X = validate_data(self, X, reset=False, dtype=np.float64)
+        X = self._used(validate_data(self, X, reset=False, dtype=np.float64))
         Z = np.asarray(self.estimator_.predict((X - self.x_mean_) / self.x_scale_)).reshape(len(X), -1)
         y = Z * self.y_scale_ + self.y_mean_
         return y.ravel() if self._y_1d else y
@@ -105,6 +121,8 @@ class LinearLeakageRegressor(_StandardisedRegressor):
     ----------
     alpha : float, default=1e-6
         Ridge penalty on the standardised target.
+    exclude_trailing : int, default=0
+        Ignore the last k feature columns (2 drops the orientation features).
 
     Attributes
     ----------
@@ -113,8 +131,9 @@ class LinearLeakageRegressor(_StandardisedRegressor):
     intercept_ : ndarray of shape (n_outputs,)
     """
 
-    def __init__(self, *, alpha: float = 1e-6) -> None:
+    def __init__(self, *, alpha: float = 1e-6, exclude_trailing: int = 0) -> None:
         self.alpha = alpha
+        self.exclude_trailing = exclude_trailing
 
     def _inner(self) -> Ridge:
         return Ridge(alpha=self.alpha)
@@ -122,7 +141,8 @@ class LinearLeakageRegressor(_StandardisedRegressor):
     def fit(self, X: Any, y: Any) -> LinearLeakageRegressor:
         super().fit(X, y)
         coef = np.asarray(self.estimator_.coef_).reshape(len(self.y_scale_), -1)
-        self.coef_ = coef * self.y_scale_[:, None]
+        pad = np.zeros((coef.shape[0], int(self.exclude_trailing)))
+        self.coef_ = np.hstack([coef * self.y_scale_[:, None], pad])
         self.intercept_ = np.asarray(self.estimator_.intercept_).reshape(-1) * self.y_scale_ + self.y_mean_
         return self
 
@@ -146,6 +166,8 @@ class ForestLeakageRegressor(_StandardisedRegressor):
     max_features : float, int or str, default=1.0
     random_state : int or None, default=0
     n_jobs : int or None, default=1
+    exclude_trailing : int, default=0
+        Ignore the last k feature columns (2 drops the orientation features).
 
     Attributes
     ----------
@@ -153,13 +175,15 @@ class ForestLeakageRegressor(_StandardisedRegressor):
     """
 
     def __init__(self, *, n_estimators: int = 100, max_depth: int | None = 12, min_samples_leaf: int = 5,
-                 max_features: Any = 1.0, random_state: int | None = 0, n_jobs: int | None = 1) -> None:
+                 max_features: Any = 1.0, random_state: int | None = 0, n_jobs: int | None = 1,
+                 exclude_trailing: int = 0) -> None:
         self.n_estimators = n_estimators
         self.max_depth = max_depth
         self.min_samples_leaf = min_samples_leaf
         self.max_features = max_features
         self.random_state = random_state
         self.n_jobs = n_jobs
+        self.exclude_trailing = exclude_trailing
 
     def _inner(self) -> RandomForestRegressor:
         return RandomForestRegressor(n_estimators=self.n_estimators, max_depth=self.max_depth,
@@ -214,6 +238,8 @@ class MLPLeakageRegressor(_StandardisedRegressor):
     solver : str, default='lbfgs'
     max_iter : int, default=400
     random_state : int or None, default=0
+    exclude_trailing : int, default=0
+        Ignore the last k feature columns (2 drops the orientation features).
 
     Attributes
     ----------
@@ -224,13 +250,14 @@ class MLPLeakageRegressor(_StandardisedRegressor):
 
     def __init__(self, *, hidden_layer_sizes: tuple[int, ...] = (32, 32), activation: str = "tanh",
                  alpha: float = 1e-4, solver: str = "lbfgs", max_iter: int = 400,
-                 random_state: int | None = 0) -> None:
+                 random_state: int | None = 0, exclude_trailing: int = 0) -> None:
         self.hidden_layer_sizes = hidden_layer_sizes
         self.activation = activation
         self.alpha = alpha
         self.solver = solver
         self.max_iter = max_iter
         self.random_state = random_state
+        self.exclude_trailing = exclude_trailing
 
     def _inner(self) -> MLPRegressor:
         return MLPRegressor(hidden_layer_sizes=self.hidden_layer_sizes, activation=self.activation,
@@ -240,6 +267,9 @@ class MLPLeakageRegressor(_StandardisedRegressor):
     def _layers(self) -> tuple[list[np.ndarray], list[np.ndarray]]:
         ws = [np.asarray(w, dtype=np.float64) for w in self.estimator_.coefs_]
         bs = [np.asarray(b, dtype=np.float64) for b in self.estimator_.intercepts_]
+        k = int(self.exclude_trailing)
+        if k:  # ignored inputs: zero weights (their standardisation is the identity)
+            ws[0] = np.vstack([ws[0], np.zeros((k, ws[0].shape[1]))])
         if ws[-1].shape[1] == 1:  # single-output fit: replicate to the 6-output layout
             ws[-1] = np.repeat(ws[-1], 6, axis=1)
             bs[-1] = np.repeat(bs[-1], 6)
@@ -250,18 +280,24 @@ class MLPLeakageRegressor(_StandardisedRegressor):
             return np.repeat(self.y_mean_, 6), np.repeat(self.y_scale_, 6)
         return self.y_mean_, self.y_scale_
 
+    def _x_stats(self) -> tuple[np.ndarray, np.ndarray]:
+        k = int(self.exclude_trailing)
+        return np.concatenate([self.x_mean_, np.zeros(k)]), np.concatenate([self.x_scale_, np.ones(k)])
+
     def to_eval(self) -> MLPEval:
         check_is_fitted(self)
         ws, bs = self._layers()
         ym, ys = self._y6()
-        return MLPEval(ws, bs, self.activation, self.x_mean_, self.x_scale_, ym, ys)
+        xm, xs = self._x_stats()
+        return MLPEval(ws, bs, self.activation, xm, xs, ym, ys)
 
     def to_spec(self, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         check_is_fitted(self)
         ws, bs = self._layers()
         ym, ys = self._y6()
         arrays = {f"{prefix}W{i}": w for i, w in enumerate(ws)} | {f"{prefix}b{i}": b for i, b in enumerate(bs)}
-        arrays |= {prefix + "x_mean": self.x_mean_, prefix + "x_scale": self.x_scale_,
+        xm, xs = self._x_stats()
+        arrays |= {prefix + "x_mean": xm, prefix + "x_scale": xs,
                    prefix + "y_mean": ym, prefix + "y_scale": ys}
         spec = {"kind": "mlp", "activation": self.activation,
                 "weights": [f"{prefix}W{i}" for i in range(len(ws))], "biases": [f"{prefix}b{i}" for i in range(len(bs))],

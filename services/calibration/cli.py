@@ -1,0 +1,382 @@
+"""`fsd calibrate tool-weight | hand-force | show` (and `push`, `registration` from their packages).
+
+    fsd calibrate tool-weight TRIAL... -o ARTIFACT
+    fsd calibrate hand-force TRIAL... --tool-weight ARTIFACT -o ARTIFACT
+    fsd calibrate show ARTIFACT
+
+TRIAL is a trial file or a catalog id (with --config or --data-dir). Without -o the artifact goes
+to `<data_dir>/<session>/calibration/<kind>-<UTC time>.fsdcal`. Next to the artifact go a Markdown
+report and PNG figures (`<stem>.md`, `<stem>.tool-weight.png`, `<stem>.hand-force.png`).
+Exit status: 0 ok, 1 a refused input or a bad artifact (with the reason), 2 bad arguments.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import sys
+import time
+from datetime import UTC, datetime
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fsd_common.errors import CalibrationError, ConfigError
+
+
+def register(subparsers: Any) -> None:
+    cal = subparsers.choices.get("calibrate")
+    if cal is None:
+        cal = subparsers.add_parser("calibrate", help="tool-weight and hand-force calibration artifacts",
+                                    description="Fit, inspect and push calibration artifacts (docs/calibration.md).")
+        calsub = cal.add_subparsers(dest="calibrate_command", required=True, metavar="COMMAND")
+    else:
+        calsub = next(a for a in cal._actions if isinstance(a, argparse._SubParsersAction))
+
+    t = calsub.add_parser("tool-weight", help="fit the tool-weight models of the drill and wrist sensors",
+                          description="Physics and Bernstein models of both sensors from calib-tool-weight "
+                                      "trials; the Bernstein model (degree by grouped CV) goes into the artifact.")
+    t.add_argument("trials", nargs="+", metavar="TRIAL")
+    t.add_argument("-o", "--output", default=None, metavar="ARTIFACT")
+    t.add_argument("--tip-offset", type=float, default=None, metavar="M",
+                   help="drill sensor origin to burr tip along the tool axis, m (default: the trials' rig metadata)")
+    t.add_argument("--model", choices=("bernstein", "physics"), default="bernstein",
+                   help="which model the artifact uses (both are fitted and reported)")
+    t.add_argument("--degrees", default="1-8", help="Bernstein degrees to try, e.g. 1-8 or 2,4,6")
+    t.add_argument("--max-samples", type=int, default=6000, help="samples per sensor used for fitting")
+    _common(t)
+    t.set_defaults(func=cmd_tool_weight)
+
+    h = calsub.add_parser("hand-force", help="fit the hand-force leakage model against a tool-weight artifact",
+                          description="Linear, random-forest and MLP leakage models, each tuned by grid search "
+                                      "grouped by trial, scored on held-out trials (Table 1), one selected.")
+    h.add_argument("trials", nargs="+", metavar="TRIAL")
+    h.add_argument("--tool-weight", required=True, metavar="ARTIFACT", help="artifact with both tool-weight models")
+    h.add_argument("-o", "--output", default=None, metavar="ARTIFACT")
+    h.add_argument("--test", nargs="+", default=None, metavar="TRIAL",
+                   help="held-out trials (default: the trials least covered by the others)")
+    h.add_argument("--variant", choices=("auto", "wrist-change", "wrist-minus-drill"), default="auto")
+    h.add_argument("--models", default="linear,forest,mlp", help="comma-separated subset of linear,forest,mlp")
+    h.add_argument("--criterion", default="fz,tx,ty", help="axes the selection maximises (default: the tip-force axes)")
+    h.add_argument("--drill-in-wrist", default=None, metavar="X,Y,Z",
+                   help="drill sensor origin in the wrist frame, m (default: rig metadata, else 0,0,0)")
+    h.add_argument("--drill-in-wrist-rpy", default=None, metavar="R,P,Y",
+                   help="drill sensor axes in the wrist frame, deg, Rz·Ry·Rx (default: rig metadata, else "
+                        "estimated from the two physics fits)")
+    h.add_argument("--quick", action="store_true", help="one candidate per model (tests, smoke runs)")
+    h.add_argument("--jobs", type=int, default=1, help="parallel fits (the lab PC has 2 cores)")
+    h.add_argument("--max-samples", type=int, default=2000, help="samples per trial used for fitting")
+    _common(h)
+    h.set_defaults(func=cmd_hand_force)
+
+    s = calsub.add_parser("show", help="validate an artifact and print its summary and reports")
+    s.add_argument("artifact")
+    s.add_argument("--json", action="store_true")
+    s.set_defaults(func=cmd_show)
+
+    try:
+        from services.compensator.cli import add_push_parser
+
+        if "push" not in calsub.choices:
+            add_push_parser(calsub)
+    except ImportError:
+        pass
+    try:
+        from services.analysis.cli import add_registration_parser
+
+        if "registration" not in calsub.choices:
+            add_registration_parser(calsub)
+    except ImportError:
+        pass
+
+
+def _common(p: argparse.ArgumentParser) -> None:
+    p.add_argument("--config", "-c", default=None, help="session YAML (catalog ids, default output location)")
+    p.add_argument("--data-dir", default=None, help="data directory (catalog ids, default output location)")
+    p.add_argument("--no-figures", action="store_true", help="skip the PNG figures")
+    p.add_argument("--quiet", "-q", action="store_true", help="no progress on stderr")
+    p.add_argument("--json", action="store_true", help="print the report as JSON")
+
+
+# --- helpers ------------------------------------------------------------------------------------
+
+
+def _where(args: argparse.Namespace) -> tuple[Any, Path | None]:
+    """(what resolve_trial takes, the default calibration directory)."""
+    if args.config:
+        from fsd_common.config import load_config
+
+        cfg = load_config(args.config)
+        return cfg, cfg.session_dir() / "calibration"
+    if args.data_dir:
+        return Path(args.data_dir), None
+    return None, None
+
+
+def _output(args: argparse.Namespace, kind: str, default_dir: Path | None) -> Path:
+    if args.output:
+        return Path(args.output)
+    if default_dir is None:
+        raise ConfigError("<command line>", "-o", "give -o ARTIFACT, or --config for the default location")
+    stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%SZ")
+    return default_dir / f"{kind}-{stamp}.fsdcal"
+
+
+def _progress(args: argparse.Namespace) -> Any:
+    from services.calibration.toolweight import quiet, stderr_progress
+
+    return quiet if args.quiet else stderr_progress
+
+
+def _degrees(text: str) -> tuple[int, ...]:
+    out: list[int] = []
+    try:
+        for part in text.split(","):
+            if "-" in part:
+                a, b = part.split("-")
+                out += range(int(a), int(b) + 1)
+            else:
+                out.append(int(part))
+    except ValueError:
+        raise ConfigError("<command line>", "--degrees", f"not a list of degrees: {text!r}") from None
+    if not out or min(out) < 0 or max(out) > 12:
+        raise ConfigError("<command line>", "--degrees", "degrees must be within 0..12")
+    return tuple(sorted(set(out)))
+
+
+def _triple(text: str | None, flag: str) -> np.ndarray | None:
+    if text is None:
+        return None
+    try:
+        v = [float(x) for x in text.split(",")]
+    except ValueError:
+        v = []
+    if len(v) != 3 or not all(math.isfinite(x) for x in v):
+        raise ConfigError("<command line>", flag, f"expected three numbers X,Y,Z, got {text!r}")
+    return np.array(v)
+
+
+def _read(refs: list[str], where: Any, progress: Any, label: str) -> list[Any]:
+    from services.calibration.tooldata import from_trial
+
+    out = []
+    for ref in refs:
+        td = from_trial(ref, ("drill", "wrist"), where)
+        if td.label and td.label != label:
+            progress(f"warning: {td.trial} is labelled {td.label!r}, not {label!r}")
+        progress(f"read {td.trial}: " + ", ".join(f"{s} {len(p)} samples" for s, p in td.sensors.items()))
+        out.append(td)
+    return out
+
+
+def _rig(trials: list[Any], key: str) -> Any:
+    vals = [t.rig[key] for t in trials if key in t.rig]
+    return vals[0] if vals else None
+
+
+def _sensor_info(trials: list[Any]) -> dict[str, Any]:
+    info: dict[str, Any] = {}
+    for t in trials:
+        for s, d in t.sensor_info.items():
+            info.setdefault(s, {}).update(d)
+    return info
+
+
+def _write_report(out: Path, text: str) -> Path:
+    p = out.with_suffix(".md")
+    p.write_text(text + "\n")
+    return p
+
+
+# --- commands -----------------------------------------------------------------------------------
+
+
+def cmd_tool_weight(args: argparse.Namespace) -> int:
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):  # small dense fits: contending BLAS threads only slow them
+        return _tool_weight(args)
+
+
+def _tool_weight(args: argparse.Namespace) -> int:
+    from fsd_common.calibration.artifact import save_artifact
+    from fsd_common.calibration.build import ArtifactBuilder
+    from services.calibration.report import tool_weight_figure, tool_weight_markdown
+    from services.calibration.toolweight import fit_sensor
+
+    progress = _progress(args)
+    where, default_dir = _where(args)
+    out = _output(args, "tool-weight", default_dir)
+    degrees = _degrees(args.degrees)
+    t0 = time.perf_counter()
+    trials = _read(args.trials, where, progress, "calib-tool-weight")
+    tip = args.tip_offset if args.tip_offset is not None else _rig(trials, "tip_offset_m")
+    if tip is None:
+        raise ConfigError("<command line>", "--tip-offset", "no rig metadata in the trials: give --tip-offset M")
+    b = ArtifactBuilder(tip_offset_m=float(tip), sensors=_sensor_info(trials), source_trials=[t.trial for t in trials])
+    fits = []
+    reports: dict[str, Any] = {}
+    for sensor in ("drill", "wrist"):
+        progress(f"tool weight, {sensor}: physics and Bernstein (degrees {degrees[0]}..{degrees[-1]}), grouped CV")
+        f = fit_sensor([t.sensors[sensor] for t in trials], degrees=degrees, max_samples=args.max_samples,
+                       progress=progress)
+        fits.append(f)
+        reports[sensor] = f.report
+        bern = None if args.model == "physics" else (f.coef, f.degree, f.axis_degrees)
+        b.add_tool_weight(sensor, physics=f.physics.to_eval(), lo=f.lo, hi=f.hi, bernstein=bern)
+    reports["model"] = args.model
+    reports["fit_seconds"] = round(time.perf_counter() - t0, 2)
+    b.reports["tool_weight"] = reports
+    art = b.build()
+    save_artifact(art, out)
+    text = f"# Calibration {art.id}\n\n" + tool_weight_markdown(reports)
+    files = [str(out), str(_write_report(out, text))]
+    if not args.no_figures:
+        files.append(str(tool_weight_figure(fits, out.with_suffix(".tool-weight.png"))))
+    if args.json:
+        print(json.dumps({"artifact": str(out), "id": art.id, "files": files, "report": reports}, indent=2))
+    else:
+        print(text)
+        print(f"wrote {', '.join(files)} (artifact {art.id}, {reports['fit_seconds']} s)")
+    return 0
+
+
+def cmd_hand_force(args: argparse.Namespace) -> int:
+    from fsd_common.calibration.artifact import load_artifact, save_artifact
+    from fsd_common.calibration.build import ArtifactBuilder
+    from fsd_common.calibration.handforce import adjoint, rpy_matrix
+    from services.calibration.handfit import GRIDS, QUICK_GRIDS, fit_hand_force, hand_trial, table1_markdown
+    from services.calibration.report import hand_force_figure, tool_weight_markdown
+    from services.calibration.toolweight import drill_to_wrist_rotation
+
+    progress = _progress(args)
+    where, default_dir = _where(args)
+    out = _output(args, "hand-force", default_dir)
+    tool = load_artifact(args.tool_weight)
+    if not (tool.has_tool_weight("drill") and tool.has_tool_weight("wrist")):
+        raise CalibrationError(f"{args.tool_weight}: needs tool-weight models of both the drill and the wrist sensor")
+    models = tuple(m.strip() for m in args.models.split(",") if m.strip())
+    if not models or any(m not in ("linear", "forest", "mlp") for m in models):
+        raise ConfigError("<command line>", "--models", f"a subset of linear,forest,mlp, got {args.models!r}")
+    criterion = tuple(a.strip() for a in args.criterion.split(","))
+    if any(a not in ("fx", "fy", "fz", "tx", "ty", "tz") for a in criterion):
+        raise ConfigError("<command line>", "--criterion", f"axes among fx,fy,fz,tx,ty,tz, got {args.criterion!r}")
+    t0 = time.perf_counter()
+    trials = _read(args.trials + list(args.test or []), where, progress, "calib-hand-force")
+    seen: dict[str, int] = {}
+    for i, t in enumerate(trials):
+        seen.setdefault(t.trial, i)
+    trials = [trials[i] for i in sorted(seen.values())]
+    test = None
+    if args.test:
+        test_ids = {_read_id(r, trials) for r in args.test}
+        test = [i for i, t in enumerate(trials) if t.trial in test_ids]
+    hts = [hand_trial(t.sensors["drill"], t.sensors["wrist"], tool) for t in trials]
+    # drill -> wrist geometry: flags, else rig metadata, else rotation from the physics fits
+    xyz = _triple(args.drill_in_wrist, "--drill-in-wrist")
+    if xyz is None and _rig(trials, "drill_in_wrist_xyz") is not None:
+        xyz = np.asarray(_rig(trials, "drill_in_wrist_xyz"), dtype=float)
+    rpy = _triple(args.drill_in_wrist_rpy, "--drill-in-wrist-rpy")
+    if rpy is None and _rig(trials, "drill_in_wrist_rpy_deg") is not None:
+        rpy = np.asarray(_rig(trials, "drill_in_wrist_rpy_deg"), dtype=float)
+    geometry: dict[str, Any] = {}
+    if rpy is not None:
+        R = rpy_matrix(tuple(rpy))
+        geometry["rotation"] = f"given: rpy {list(map(float, rpy))} deg"
+    else:
+        from fsd_common.calibration.physics import GravityWrenchRegressor
+
+        phys = {}
+        for s in ("drill", "wrist"):
+            spec = tool.meta["tool_weight"][s]["physics"]
+            g = GravityWrenchRegressor()
+            g.A_ = tool.arrays[spec["A"]]
+            phys[s] = g
+        R, spread = drill_to_wrist_rotation(phys["drill"], phys["wrist"])
+        geometry["rotation"] = f"estimated from the physics fits (non-orthogonality {spread:.2f} deg)"
+    if xyz is None:
+        xyz = np.zeros(3)
+        geometry["position"] = "unknown: 0,0,0 assumed (give --drill-in-wrist for the wrist-minus-drill variant)"
+    else:
+        geometry["position"] = f"{list(map(float, xyz))} m"
+    geometry["matrix"] = R.tolist()
+    Ad = adjoint(R, xyz)
+    fit, report = fit_hand_force(hts, drill_to_wrist=Ad, models=models, grids=QUICK_GRIDS if args.quick else GRIDS,
+                                 test=test, criterion=criterion, select_variant=args.variant,
+                                 max_samples=args.max_samples, n_jobs=max(1, min(args.jobs, 2)), progress=progress)
+    report["drill_to_wrist"] = geometry
+    report["fit_seconds"] = round(time.perf_counter() - t0, 2)
+    report["tool_weight_artifact"] = tool.id
+    b = ArtifactBuilder.from_artifact(tool)
+    b.source_trials = list(dict.fromkeys(list(tool.source_trials) + [t.trial for t in trials]))
+    for s, d in _sensor_info(trials).items():
+        b.sensors.setdefault(s, {}).update(d)
+    b.set_hand_force(variant=fit.variant, orientation=True, drill_to_wrist=Ad, model=fit.model,
+                     fallback=fit.fallback, domain=fit.domain)
+    b.reports["hand_force"] = report
+    art = b.build()
+    save_artifact(art, out)
+    sel = report["selected"]
+    text = (f"# Calibration {art.id}\n\n## Hand-force calibration\n\n"
+            f"Selected: **{sel['model']}** on **{sel['variant']}** features ({report['criterion']['rule']}; "
+            f"axes {', '.join(report['criterion']['axes'])}).\n\n"
+            "Table 1: percent improvement in RMSE before/after hand-force calibration, per axis, mean over "
+            "held-out trials (the raw model everywhere; 'deployed' uses the linear fallback outside the domain).\n\n"
+            + table1_markdown(report) + "\n" + tool_weight_markdown(tool.reports.get("tool_weight", {})))
+    files = [str(out), str(_write_report(out, text))]
+    if not args.no_figures:
+        files.append(str(hand_force_figure(report, out.with_suffix(".hand-force.png"))))
+    if args.json:
+        print(json.dumps({"artifact": str(out), "id": art.id, "files": files, "report": report}, indent=2))
+    else:
+        print(text)
+        print(f"wrote {', '.join(files)} (artifact {art.id}, {report['fit_seconds']} s)")
+    return 0
+
+
+def _read_id(ref: str, trials: list[Any]) -> str:
+    for t in trials:
+        if t.path == ref or Path(t.path) == Path(ref) or t.trial == ref or Path(ref).name.split(".")[0] in (t.trial, Path(t.path).name.split(".")[0]):
+            return t.trial
+    return ref
+
+
+def cmd_show(args: argparse.Namespace) -> int:
+    from fsd_common.calibration.artifact import load_artifact
+    from services.calibration.handfit import table1_markdown
+    from services.calibration.report import tool_weight_markdown
+
+    try:
+        art = load_artifact(args.artifact)
+    except CalibrationError as exc:
+        print(f"fsd calibrate show: {args.artifact}: refused: {exc}", file=sys.stderr)
+        return 1
+    info = art.info()
+    if args.json:
+        print(json.dumps(info, indent=2, default=str))
+        return 0
+    print(f"artifact {info['id']} (format v{info['format_version']}, {info['bytes']} bytes), created {info['created']}")
+    if info["derived_from"]:
+        print(f"derived from {info['derived_from']}")
+    print(f"tip offset {art.tip_offset_m * 1e3:.1f} mm; source trials: {', '.join(map(str, info['source_trials'])) or '-'}")
+    for s, d in info["sensors"].items():
+        print(f"sensor {s}: " + ", ".join(f"{k} {v}" for k, v in d.items()))
+    for s, m in info["models"]["tool_weight"].items():
+        rng = f"roll {math.degrees(m['lo'][0]):.1f}..{math.degrees(m['hi'][0]):.1f} deg, tilt " \
+              f"{math.degrees(m['lo'][1]):.1f}..{math.degrees(m['hi'][1]):.1f} deg"
+        deg = f" degree {m['degree']}" if m.get("degree") is not None else ""
+        print(f"tool weight {s}: {m['kind']}{deg}, {rng}")
+    hf = info["models"]["hand_force"]
+    print("hand force: " + (f"{hf['model']} on {hf['variant']} features, linear fallback outside its domain"
+                            if hf else "none"))
+    print("registration: " + ("none" if art.registration is None else str(np.round(art.registration, 4).tolist())))
+    rep = art.reports
+    if isinstance(rep.get("tool_weight"), dict):
+        print()
+        print(tool_weight_markdown(rep["tool_weight"]))
+    if isinstance(rep.get("hand_force"), dict) and "table1" in rep["hand_force"]:
+        print("## Hand-force calibration (Table 1)\n")
+        print(table1_markdown(rep["hand_force"]))
+    return 0

@@ -1,0 +1,299 @@
+"""Hand-force calibration on plain arrays: features, grouped grid search, Table 1, selection, domain.
+
+Per hand-force trial (no contact): the drill residual after tool-weight removal is the target; the
+wrist change from its no-hand baseline (and, in the `wrist-minus-drill` variant, minus the drill
+residual carried to the wrist frame) plus (roll, tilt) are the features (`handforce.hand_features`).
+Each model kind is tuned by `GridSearchCV` with `GroupKFold` over the TRAINING trials (no trial in
+both a fold's train and test part), refitted on all training trials and scored on the disjoint
+held-out trials. Held-out trials are chosen as those least covered by the others (largest fraction
+of samples outside the domain of the remaining trials), so they include poses and force levels the
+training never saw. A model is used inside its training domain only; outside it the linear model
+(whose extrapolation is benign) takes over, and Table 1 reports both the raw models and that
+deployed behaviour.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+from sklearn.model_selection import GridSearchCV, GroupKFold
+
+from fsd_common.calibration.handforce import (
+    AXES,
+    ESTIMATORS,
+    LinearLeakageRegressor,
+    fit_domain,
+    hand_features,
+)
+from fsd_common.calibration.runtime import Domain
+from services.calibration.tooldata import CalibrationInputError
+
+Progress = Callable[[str], None]
+CRITERION_AXES = ("fz", "tx", "ty")
+
+# modest grids: minutes on 2 cores (docs/calibration.md); `exclude_trailing` 2 drops (roll, tilt)
+GRIDS: dict[str, dict[str, list[Any]]] = {
+    "linear": {"alpha": [1e-6, 1e-2], "exclude_trailing": [0, 2]},
+    "forest": {"n_estimators": [60], "max_depth": [8, 14], "min_samples_leaf": [5], "exclude_trailing": [0, 2]},
+    "mlp": {"hidden_layer_sizes": [(32, 32)], "alpha": [1e-4, 1e-2], "max_iter": [300], "exclude_trailing": [0, 2]},
+}
+QUICK_GRIDS: dict[str, dict[str, list[Any]]] = {
+    "linear": {"alpha": [1e-6]},
+    "forest": {"n_estimators": [30], "max_depth": [10]},
+    "mlp": {"hidden_layer_sizes": [(16, 16)], "max_iter": [200]},
+}
+
+
+@dataclass
+class HandTrial:
+    """One hand-force trial on the drill timeline: target y (N,6), wrist change dw (N,6), pose."""
+
+    trial: str
+    y: np.ndarray
+    dw: np.ndarray
+    roll: np.ndarray
+    tilt: np.ndarray
+    truth_leakage: np.ndarray | None = None
+
+    def decimate(self, max_samples: int) -> HandTrial:
+        if len(self.y) <= max_samples:
+            return self
+        i = np.linspace(0, len(self.y) - 1, max_samples).round().astype(int)
+        return HandTrial(self.trial, self.y[i], self.dw[i], self.roll[i], self.tilt[i],
+                         None if self.truth_leakage is None else self.truth_leakage[i])
+
+
+def split_by_coverage(trials: Sequence[HandTrial], n_test: int | None = None) -> tuple[list[int], list[int], list[float]]:
+    """Indices of training and held-out trials: held out are the `n_test` (default ⌈n/3⌉) trials
+    with the largest fraction of samples outside the domain of all the other trials."""
+    n = len(trials)
+    if n < 2:
+        raise CalibrationInputError("hand-force calibration needs at least two trials (train and held-out)")
+    k = max(1, -(-n // 3)) if n_test is None else n_test
+    novelty = []
+    for i in range(n):
+        rest = np.concatenate([_raw_x(t) for j, t in enumerate(trials) if j != i])
+        dom = fit_domain(rest)
+        novelty.append(float(1.0 - dom.contains_many(_raw_x(trials[i])).mean()))
+    order = sorted(range(n), key=lambda i: (-novelty[i], i))
+    test = sorted(order[:k])
+    return [i for i in range(n) if i not in test], test, novelty
+
+
+def _raw_x(t: HandTrial) -> np.ndarray:
+    return np.column_stack([t.dw, t.roll, t.tilt])
+
+
+def _features(t: HandTrial, variant: str, Ad: np.ndarray) -> np.ndarray:
+    return hand_features(t.dw, t.y, t.roll, t.tilt, variant=variant, orientation=True, drill_to_wrist=Ad)
+
+
+def improvement(y: np.ndarray, pred: np.ndarray) -> np.ndarray:
+    """Percent improvement in RMSE per axis: 100 (1 - RMSE(y - pred) / RMSE(y))."""
+    before = np.sqrt(np.mean(y**2, axis=0))
+    after = np.sqrt(np.mean((y - pred) ** 2, axis=0))
+    return 100.0 * (1.0 - after / np.where(before > 0, before, np.inf))
+
+
+def criterion_scorer(axes: Sequence[str]) -> Callable[[Any, np.ndarray, np.ndarray], float]:
+    """CV score: minus the mean over `axes` of RMSE / RMS(target) (scale-free, higher is better)."""
+    idx = [AXES.index(a) for a in axes]
+
+    def score(est: Any, X: np.ndarray, y: np.ndarray) -> float:
+        r = y - est.predict(X)
+        return -float(np.mean(np.sqrt(np.mean(r[:, idx] ** 2, axis=0)) / np.maximum(np.sqrt(np.mean(y[:, idx] ** 2, axis=0)), 1e-15)))
+
+    return score
+
+
+@dataclass
+class HandFit:
+    variant: str
+    kind: str
+    model: Any
+    fallback: LinearLeakageRegressor
+    domain: Domain
+    report: dict[str, Any]
+
+
+def fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, variants: Sequence[str] = ("wrist-change", "wrist-minus-drill"),
+                   models: Sequence[str] = ("linear", "forest", "mlp"), grids: dict[str, dict[str, list[Any]]] | None = None,
+                   test: Sequence[int] | None = None, criterion: Sequence[str] = CRITERION_AXES, select_variant: str = "auto",
+                   max_samples: int = 2000, n_jobs: int = 1, random_state: int = 0,
+                   progress: Progress = lambda s: None) -> tuple[HandFit, dict[str, Any]]:
+    """Tune, score and select; returns the selected fit and the full report (Table 1 and more).
+
+    BLAS is limited to one thread while fitting: small dense problems on a shared 2-core machine
+    run ~10x slower with two contending BLAS threads (parallelism, if any, comes from n_jobs)."""
+    from threadpoolctl import threadpool_limits
+
+    with threadpool_limits(limits=1):
+        return _fit_hand_force(trials, drill_to_wrist=drill_to_wrist, variants=variants, models=models, grids=grids,
+                               test=test, criterion=criterion, select_variant=select_variant,
+                               max_samples=max_samples, n_jobs=n_jobs, random_state=random_state, progress=progress)
+
+
+def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, variants: Sequence[str],
+                    models: Sequence[str], grids: dict[str, dict[str, list[Any]]] | None, test: Sequence[int] | None,
+                    criterion: Sequence[str], select_variant: str, max_samples: int, n_jobs: int, random_state: int,
+                    progress: Progress) -> tuple[HandFit, dict[str, Any]]:
+    grids = grids or GRIDS
+    if "linear" not in models:
+        models = ("linear", *models)  # the fallback is always fitted
+    trials = [t.decimate(max_samples) for t in trials]
+    if test is None:
+        train_idx, test_idx, novelty = split_by_coverage(trials)
+    else:
+        test_idx = sorted(set(test))
+        train_idx = [i for i in range(len(trials)) if i not in test_idx]
+        novelty = [float("nan")] * len(trials)
+    if not train_idx or not test_idx:
+        raise CalibrationInputError("need at least one training and one held-out hand-force trial")
+    train = [trials[i] for i in train_idx]
+    heldout = [trials[i] for i in test_idx]
+    groups = np.concatenate([np.full(len(t.y), i) for i, t in enumerate(train)])
+    n_splits = min(5, len(train))
+    if n_splits < 2:  # one training trial: contiguous segments of it, dealt round-robin
+        groups = (np.minimum(np.arange(len(groups)) * 20 // len(groups), 19)) % 4
+        n_splits = 4
+    Y = np.concatenate([t.y for t in train])
+    scorer = criterion_scorer(criterion)
+    crit_idx = [AXES.index(a) for a in criterion]
+    results: dict[str, dict[str, Any]] = {}
+    fitted: dict[tuple[str, str], Any] = {}
+    domains: dict[str, Domain] = {}
+    total = len(variants) * len(models)
+    step = 0
+    for variant in variants:
+        X = np.concatenate([_features(t, variant, drill_to_wrist) for t in train])
+        domain = fit_domain(X)
+        domains[variant] = domain
+        for kind in models:
+            step += 1
+            grid = {k: list(v) for k, v in grids.get(kind, {}).items()}
+            n_cand = int(np.prod([len(v) for v in grid.values()])) if grid else 1
+            progress(f"[hand-force {step}/{total}] {variant} / {kind}: {n_cand} candidate(s) × {n_splits} grouped folds")
+            base = ESTIMATORS[kind]()
+            if "random_state" in base.get_params():
+                base.set_params(random_state=random_state)
+            gs = GridSearchCV(base, grid, scoring=scorer, cv=GroupKFold(n_splits=n_splits), n_jobs=n_jobs,
+                              refit=True, error_score="raise")
+            gs.fit(X, Y, groups=groups)
+            fitted[(variant, kind)] = gs.best_estimator_
+            results.setdefault(variant, {})[kind] = {
+                "best_params": _jsonable(gs.best_params_), "cv_score": float(gs.best_score_),
+                "cv_folds": int(n_splits), "candidates": n_cand,
+            }
+            progress(f"    best {gs.best_params_} (CV criterion {-gs.best_score_:.3f} of target RMS)")
+    # --- scoring on held-out trials --------------------------------------------------------------
+    table: dict[str, dict[str, Any]] = {}
+    for variant in variants:
+        lin = fitted[(variant, "linear")]
+        for kind in models:
+            est = fitted[(variant, kind)]
+            per_trial, per_trial_dep, inside_err, outside_err, frac_in = [], [], [], [], []
+            for t in heldout:
+                Xt = _features(t, variant, drill_to_wrist)
+                pred = est.predict(Xt)
+                inside = domains[variant].contains_many(Xt)
+                dep = np.where(inside[:, None], pred, lin.predict(Xt))
+                per_trial.append(improvement(t.y, pred))
+                per_trial_dep.append(improvement(t.y, dep))
+                frac_in.append(float(inside.mean()))
+                r = t.y - pred
+                if inside.any():
+                    inside_err.append(np.sqrt(np.mean(r[inside] ** 2, axis=0)))
+                if (~inside).any():
+                    outside_err.append(np.sqrt(np.mean(r[~inside] ** 2, axis=0)))
+            imp = np.mean(per_trial, axis=0)
+            imp_dep = np.mean(per_trial_dep, axis=0)
+            table.setdefault(variant, {})[kind] = {
+                "improvement_pct": [float(v) for v in imp],
+                "deployed_improvement_pct": [float(v) for v in imp_dep],
+                "criterion_pct": float(np.mean(imp[crit_idx])),
+                "deployed_criterion_pct": float(np.mean(imp_dep[crit_idx])),
+                "heldout_inside_fraction": float(np.mean(frac_in)),
+                "rmse_inside_domain": None if not inside_err else [float(v) for v in np.mean(inside_err, axis=0)],
+                "rmse_outside_domain": None if not outside_err else [float(v) for v in np.mean(outside_err, axis=0)],
+                **results[variant][kind],
+            }
+    # --- selection -------------------------------------------------------------------------------
+    cands = [(v, k) for v in variants for k in models]
+    if select_variant != "auto":
+        cands = [(v, k) for v, k in cands if v == select_variant]
+    best_score = max(table[v][k]["deployed_criterion_pct"] for v, k in cands)
+    # ties within 1 percentage point: prefer wrist-minus-drill (it keeps tip force out of the
+    # features), then the simpler model
+    simple = {"linear": 0, "mlp": 1, "forest": 2}
+    near = [(v, k) for v, k in cands if table[v][k]["deployed_criterion_pct"] >= best_score - 1.0]
+    variant, kind = min(near, key=lambda vk: (vk[0] != "wrist-minus-drill", simple.get(vk[1], 9)))
+    before = [float(v) for v in np.mean([np.sqrt(np.mean(t.y**2, axis=0)) for t in heldout], axis=0)]
+    truth = None
+    if all(t.truth_leakage is not None for t in heldout):
+        est = fitted[(variant, kind)]
+        errs = []
+        for t in heldout:
+            Xt = _features(t, variant, drill_to_wrist)
+            inside = domains[variant].contains_many(Xt)
+            dep = np.where(inside[:, None], est.predict(Xt), fitted[(variant, "linear")].predict(Xt))
+            errs.append(np.sqrt(np.mean((dep - t.truth_leakage) ** 2, axis=0)) / np.maximum(
+                np.sqrt(np.mean(t.truth_leakage**2, axis=0)), 1e-15))
+        truth = [float(v) for v in np.mean(errs, axis=0)]
+    report = {
+        "train_trials": [t.trial for t in train], "heldout_trials": [t.trial for t in heldout],
+        "heldout_choice": "given" if test is not None else "least covered by the other trials' domain",
+        "novelty": {t.trial: nv for t, nv in zip(trials, novelty, strict=True)},
+        "criterion": {"axes": list(criterion), "rule": "highest mean percent RMSE improvement over these axes on "
+                      "held-out trials, as deployed (model inside its domain, linear fallback outside); within 1 "
+                      "point prefer wrist-minus-drill, then linear < mlp < forest"},
+        "selected": {"variant": variant, "model": kind},
+        "heldout_rmse_before": before,
+        "table1": table, "axes": list(AXES),
+        "truth_relative_error": truth,
+        "samples": {"train": int(len(Y)), "heldout": int(sum(len(t.y) for t in heldout))},
+    }
+    return HandFit(variant, kind, fitted[(variant, kind)], fitted[(variant, "linear")], domains[variant], report), report
+
+
+def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
+    out = {}
+    for k, v in d.items():
+        out[k] = list(v) if isinstance(v, tuple) else (v.item() if hasattr(v, "item") else v)
+    return out
+
+
+def table1_markdown(report: dict[str, Any]) -> str:
+    """The paper's Table 1 for every variant: percent RMSE improvement per axis, mean over held-out trials."""
+    lines = []
+    sel = report["selected"]
+    for variant, rows in report["table1"].items():
+        lines.append(f"**{variant}** (held-out trials: {', '.join(report['heldout_trials'])})\n")
+        lines.append("| model | fx | fy | fz | τx | τy | τz | criterion | deployed criterion | held-out inside domain |")
+        lines.append("|---|---|---|---|---|---|---|---|---|---|")
+        for kind, r in rows.items():
+            mark = " ✔" if (variant == sel["variant"] and kind == sel["model"]) else ""
+            cells = " | ".join(f"{v:.1f}%" for v in r["improvement_pct"])
+            lines.append(f"| {kind}{mark} | {cells} | {r['criterion_pct']:.1f}% | {r['deployed_criterion_pct']:.1f}% "
+                         f"| {100 * r['heldout_inside_fraction']:.0f}% |")
+        lines.append("")
+    return "\n".join(lines)
+
+
+def hand_trial(drill: Any, wrist: Any, tool: Any, *, max_gap_ns: int = 20_000_000,
+               truth_leakage: np.ndarray | None = None) -> HandTrial:
+    """A hand-force trial on the drill timeline from drill and wrist `PoseWrench` samples and a
+    tool-weight artifact (`tool.tool_weight_many(sensor, roll, tilt)`): the wrist is interpolated
+    at the drill stamps (samples without wrist data within `max_gap_ns` are dropped)."""
+    from services.calibration.tooldata import interp_wrench
+
+    w, ok = interp_wrench(wrist.stamp, wrist.wrench, drill.stamp, max_gap_ns)
+    if not ok.any():
+        raise CalibrationInputError(f"{drill.trial}: no wrist samples alongside the drill samples")
+    roll, tilt = drill.roll[ok], drill.tilt[ok]
+    tw_d, _ = tool.tool_weight_many("drill", roll, tilt)
+    tw_w, _ = tool.tool_weight_many("wrist", roll, tilt)
+    return HandTrial(drill.trial, drill.wrench[ok] - tw_d, w[ok] - tw_w, roll, tilt,
+                     None if truth_leakage is None else truth_leakage[ok])

@@ -1,0 +1,167 @@
+"""Calibration inputs as plain arrays, and how they come out of trial files.
+
+`PoseWrench` is one sensor's samples of one trial with the robot orientation at each stamp. The
+fitting code (`toolweight.py`, `handfit.py`) only sees these arrays, so it is tested without files;
+`from_trial` builds them from a recorder trial (fsd_common.trialfile).
+"""
+
+from __future__ import annotations
+
+import json
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+import numpy as np
+
+from fsd_common.errors import FsdError
+
+
+class CalibrationInputError(FsdError):
+    """A trial that cannot be used for calibration (missing stream, no overlap, wrong label)."""
+
+
+@dataclass
+class PoseWrench:
+    """One sensor's samples of one trial: stamps (N,) ns, roll/tilt (N,) rad, wrench (N, 6) [N, N·m]."""
+
+    trial: str
+    sensor: str
+    stamp: np.ndarray
+    roll: np.ndarray
+    tilt: np.ndarray
+    wrench: np.ndarray
+
+    def __post_init__(self) -> None:
+        n = len(self.stamp)
+        if self.roll.shape != (n,) or self.tilt.shape != (n,) or self.wrench.shape != (n, 6):
+            raise CalibrationInputError(f"{self.trial}/{self.sensor}: inconsistent array shapes")
+        if n == 0:
+            raise CalibrationInputError(f"{self.trial}/{self.sensor}: no samples")
+        if not (np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.tilt)) and np.all(np.isfinite(self.wrench))):
+            raise CalibrationInputError(f"{self.trial}/{self.sensor}: non-finite samples")
+
+    @property
+    def X(self) -> np.ndarray:
+        return np.column_stack([self.roll, self.tilt])
+
+    def __len__(self) -> int:
+        return len(self.stamp)
+
+    def take(self, idx: np.ndarray) -> PoseWrench:
+        return PoseWrench(self.trial, self.sensor, self.stamp[idx], self.roll[idx], self.tilt[idx], self.wrench[idx])
+
+    def decimate(self, max_samples: int) -> PoseWrench:
+        if len(self) <= max_samples:
+            return self
+        return self.take(np.linspace(0, len(self) - 1, max_samples).round().astype(int))
+
+
+@dataclass
+class TrialData:
+    """What a calibration trial gives: per sensor samples, plus metadata and identity."""
+
+    trial: str
+    path: str
+    label: str
+    sensors: dict[str, PoseWrench]
+    sensor_info: dict[str, dict[str, str]]
+    rig: dict[str, Any]
+
+
+def interp_pose(js_stamp: np.ndarray, js_roll: np.ndarray, js_tilt: np.ndarray,
+                stamp: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+    """Roll/tilt interpolated at `stamp`; also a mask of stamps inside the robot track's span."""
+    order = np.argsort(js_stamp, kind="stable")
+    ts = js_stamp[order].astype(np.float64)
+    t = stamp.astype(np.float64)
+    inside = (t >= ts[0]) & (t <= ts[-1])
+    return np.interp(t, ts, js_roll[order]), np.interp(t, ts, js_tilt[order]), inside
+
+
+def interp_wrench(src_stamp: np.ndarray, src: np.ndarray, stamp: np.ndarray,
+                  max_gap_ns: int) -> tuple[np.ndarray, np.ndarray]:
+    """A wrench stream (e.g. the wrist) linearly interpolated at `stamp`, and a mask of stamps whose
+    neighbouring source samples are at most `max_gap_ns` apart (else no honest value exists)."""
+    order = np.argsort(src_stamp, kind="stable")
+    ts = src_stamp[order].astype(np.float64)
+    w = src[order]
+    t = stamp.astype(np.float64)
+    out = np.column_stack([np.interp(t, ts, w[:, k]) for k in range(w.shape[1])])
+    j = np.clip(np.searchsorted(ts, t), 1, len(ts) - 1)
+    gap = ts[j] - ts[j - 1]
+    ok = (t >= ts[0]) & (t <= ts[-1]) & (gap <= max_gap_ns)
+    return out, ok
+
+
+def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
+               cfg_or_data_dir: Any = None) -> TrialData:
+    """Read a recorder trial: each sensor's wrench with roll/tilt interpolated at its stamps."""
+    from fsd_common.trialfile import read_trial, resolve_trial
+
+    try:
+        p = resolve_trial(str(path), cfg_or_data_dir)
+        t = read_trial(p)
+    except FsdError:
+        raise
+    except Exception as exc:  # a file the MCAP reader cannot read
+        raise CalibrationInputError(f"{path}: cannot read trial: {exc}") from None
+    meta = t.metadata
+    trial_id = str(t.trial_id or Path(p).name.split(".")[0])
+    label = str(t.label)
+    topics = set(t.topics)
+    if "/robot/measured_js" not in topics:
+        raise CalibrationInputError(f"{p}: no /robot/measured_js stream (the orientation is needed)")
+    js = t.arrays("/robot/measured_js")
+    names = [str(n) for n in (js["name"][0] if len(js["name"]) else [])]
+    if "roll" not in names or "tilt" not in names:
+        raise CalibrationInputError(f"{p}: joint state has no roll/tilt joints (names {names})")
+    pos = np.asarray(js["position"], dtype=np.float64)
+    js_roll, js_tilt = pos[:, names.index("roll")], pos[:, names.index("tilt")]
+    js_stamp = np.asarray(js["stamp"], dtype=np.int64)
+    out: dict[str, PoseWrench] = {}
+    info: dict[str, dict[str, str]] = {}
+    for s in sensors:
+        topic = f"/{s}/measured_cf"
+        if topic not in topics:
+            raise CalibrationInputError(f"{p}: no {topic} stream")
+        a = t.arrays(topic)
+        stamp = np.asarray(a["stamp"], dtype=np.int64)
+        wrench = np.column_stack([np.asarray(a["force"], dtype=np.float64), np.asarray(a["torque"], dtype=np.float64)])
+        roll, tilt, inside = interp_pose(js_stamp, js_roll, js_tilt, stamp)
+        if "status" in a:
+            inside &= np.asarray(a["status"]) == 0
+        if not inside.any():
+            raise CalibrationInputError(f"{p}: {topic} does not overlap the robot track in time")
+        out[s] = PoseWrench(trial_id, s, stamp[inside], roll[inside], tilt[inside], wrench[inside])
+        info[s] = {"frame": str(a["frame"][0]) if "frame" in a and len(a["frame"]) else s}
+    rig = _rig_metadata(meta)
+    for s, extra in _sensor_metadata(meta).items():
+        info.setdefault(s, {}).update(extra)
+    return TrialData(trial_id, str(p), label, out, info, rig)
+
+
+def _rig_metadata(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
+    """Optional `rig` metadata record: tip_offset_m, drill_in_wrist_xyz, drill_in_wrist_rpy_deg (JSON)."""
+    rec = meta.get("rig", {})
+    out: dict[str, Any] = {}
+    for k, v in rec.items():
+        try:
+            out[k] = json.loads(v)
+        except (TypeError, ValueError):
+            out[k] = v
+    return out
+
+
+def _sensor_metadata(meta: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
+    """Serial numbers / product names if the recorder or bridge wrote a `sensors` record (JSON per sensor)."""
+    rec = meta.get("sensors", {})
+    out: dict[str, dict[str, str]] = {}
+    for s, v in rec.items():
+        try:
+            d = json.loads(v)
+        except (TypeError, ValueError):
+            continue
+        if isinstance(d, dict):
+            out[s] = {k: str(x) for k, x in d.items() if k in ("serial", "product", "frame", "firmware")}
+    return out

@@ -1,0 +1,189 @@
+"""Tool-weight calibration on plain arrays: physics and Bernstein models, grouped CV, held-out errors.
+
+For each sensor (drill and wrist):
+
+1. groups: one per trial; with a single trial, time segments of it dealt round-robin into folds
+   (neighbouring samples are nearly identical, so a random split would leak).
+2. physics model (`GravityWrenchRegressor`): out-of-fold predictions with those folds, then a fit
+   on everything (mass, centre of mass, mounting, conditioning reported).
+3. Bernstein model (`BernsteinRegressor`): for each degree in the grid, out-of-fold predictions
+   with the range fixed to the whole calibrated range; per axis the degree with the lowest
+   out-of-fold RMSE (the smallest degree within 2 % of it) is chosen, the axis refitted on
+   everything and all axes elevated (exactly) to one common degree for storage.
+4. the report: per axis RMSE and max |error| of both models on held-out data (out of fold).
+"""
+
+from __future__ import annotations
+
+import math
+import sys
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, field
+from typing import Any
+
+import numpy as np
+from sklearn.model_selection import GroupKFold
+
+from fsd_common.calibration.bernstein import BernsteinRegressor
+from fsd_common.calibration.physics import GravityWrenchRegressor
+from fsd_common.calibration.runtime import elevate
+from services.calibration.tooldata import CalibrationInputError, PoseWrench
+
+AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
+DEGREES = tuple(range(1, 9))
+
+Progress = Callable[[str], None]
+
+
+def stderr_progress(msg: str) -> None:
+    print(msg, file=sys.stderr, flush=True)
+
+
+def quiet(msg: str) -> None:
+    pass
+
+
+def make_groups(trial_ids: Sequence[str], lengths: Sequence[int], *, segments: int = 40,
+                folds: int = 5) -> tuple[np.ndarray, int]:
+    """Group label per sample and the number of CV splits.
+
+    Several trials: the group is the trial. One trial: `segments` contiguous time segments, dealt
+    round-robin into `folds` groups, so every fold spans the whole sweep but neighbouring samples
+    never straddle train and test.
+    """
+    n_trials = len(set(trial_ids))
+    if n_trials >= 2:
+        index = {t: i for i, t in enumerate(dict.fromkeys(trial_ids))}
+        groups = np.concatenate([np.full(n, index[t]) for t, n in zip(trial_ids, lengths, strict=True)])
+        return groups, min(folds, n_trials)
+    n = int(sum(lengths))
+    seg = np.minimum((np.arange(n) * segments) // max(n, 1), segments - 1)
+    return seg % folds, min(folds, max(2, min(segments, n)))
+
+
+def grouped_splits(groups: np.ndarray, n_splits: int) -> list[tuple[np.ndarray, np.ndarray]]:
+    """GroupKFold splits; every test group is absent from its training part."""
+    X = np.zeros((len(groups), 1))
+    splits = list(GroupKFold(n_splits=n_splits).split(X, groups=groups))
+    for tr, te in splits:
+        if np.intersect1d(groups[tr], groups[te]).size:
+            raise AssertionError("a group in both train and test")  # GroupKFold guarantees it
+    return splits
+
+
+def _errors(resid: np.ndarray) -> dict[str, list[float]]:
+    return {"rmse": [float(v) for v in np.sqrt(np.mean(resid**2, axis=0))],
+            "max": [float(v) for v in np.max(np.abs(resid), axis=0)]}
+
+
+@dataclass
+class SensorFit:
+    """A fitted tool-weight calibration of one sensor."""
+
+    sensor: str
+    physics: GravityWrenchRegressor
+    coef: np.ndarray                      # ((n+1)², 6), common degree
+    degree: int
+    axis_degrees: list[int]
+    lo: np.ndarray
+    hi: np.ndarray
+    report: dict[str, Any]
+    roll: np.ndarray                      # held-out diagnostics for the figure
+    tilt: np.ndarray
+    resid_physics: np.ndarray
+    resid_bernstein: np.ndarray
+    trial: np.ndarray = field(default_factory=lambda: np.zeros(0))
+
+
+def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES, max_samples: int = 6000,
+               progress: Progress = quiet) -> SensorFit:
+    """Fit both models for one sensor from its samples over one or more trials."""
+    if not series:
+        raise CalibrationInputError("no samples")
+    sensor = series[0].sensor
+    per_trial = max(200, max_samples // len(series))
+    parts = [s.decimate(per_trial) for s in series]
+    X = np.concatenate([p.X for p in parts])
+    Y = np.concatenate([p.wrench for p in parts])
+    trials = np.concatenate([np.full(len(p), p.trial, dtype=object) for p in parts])
+    groups, n_splits = make_groups([p.trial for p in parts], [len(p) for p in parts])
+    splits = grouped_splits(groups, n_splits)
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    if np.any(hi - lo < 1e-3):
+        raise CalibrationInputError(f"{sensor}: roll/tilt range too small to calibrate ({lo} .. {hi})")
+    bounds = np.vstack([lo, hi])
+
+    oof_phys = np.zeros_like(Y)
+    for tr, te in splits:
+        oof_phys[te] = GravityWrenchRegressor().fit(X[tr], Y[tr]).predict(X[te])
+    phys = GravityWrenchRegressor().fit(X, Y)
+
+    cv_rmse = np.full((len(degrees), 6), np.inf)
+    oof_by_degree: dict[int, np.ndarray] = {}
+    for i, d in enumerate(degrees):
+        # enough samples per coefficient in every training fold, or the degree is skipped
+        if min(len(tr) for tr, _ in splits) < 3 * (d + 1) ** 2:
+            continue
+        oof = np.zeros_like(Y)
+        for tr, te in splits:
+            oof[te] = BernsteinRegressor(degree=d, bounds=bounds).fit(X[tr], Y[tr]).predict(X[te])
+        oof_by_degree[d] = oof
+        cv_rmse[i] = np.sqrt(np.mean((oof - Y) ** 2, axis=0))
+        progress(f"  {sensor}: degree {d}: held-out RMSE " + " ".join(f"{a}={v:.2e}" for a, v in zip(AXES, cv_rmse[i], strict=True)))
+    if not np.isfinite(cv_rmse).any():
+        raise CalibrationInputError(f"{sensor}: too few samples for any Bernstein degree")
+    axis_degrees: list[int] = []
+    for a in range(6):
+        best = float(np.min(cv_rmse[:, a]))
+        ok = [degrees[i] for i in range(len(degrees)) if cv_rmse[i, a] <= best * 1.02]
+        axis_degrees.append(min(ok))
+    n = max(axis_degrees)
+    coef = np.zeros(((n + 1) ** 2, 6))
+    oof_bern = np.zeros_like(Y)
+    for a, d in enumerate(axis_degrees):
+        m = BernsteinRegressor(degree=d, bounds=bounds).fit(X, Y[:, a])
+        c = elevate(m.coef_.reshape(d + 1, d + 1), d, n)
+        coef[:, a] = c.reshape(-1)
+        oof_bern[:, a] = oof_by_degree[d][:, a]
+
+    rp, rb = Y - oof_phys, Y - oof_bern
+    deg = math.degrees
+    cond = phys.condition_
+    notes = []
+    if cond["force_design"] > 100 or cond["gravity_spread_deg"] < 20:
+        notes.append(f"gravity direction spans only {cond['gravity_spread_deg']:.1f} deg "
+                     f"(force design condition {cond['force_design']:.0f}): mass and bias barely separate")
+    report = {
+        "samples": int(len(Y)), "trials": sorted({str(t) for t in trials}), "folds": int(n_splits),
+        "cv_groups": "trial" if len(set(trials)) >= 2 else "time segments of the single trial",
+        "range": {"roll": [float(lo[0]), float(hi[0])], "tilt": [float(lo[1]), float(hi[1])],
+                  "roll_deg": [deg(lo[0]), deg(hi[0])], "tilt_deg": [deg(lo[1]), deg(hi[1])]},
+        "physics": {
+            "mass_kg": phys.mass_, "com_m": [float(v) for v in phys.c_], "bias": [float(v) for v in phys.bias_],
+            "A": phys.A_.tolist(), "R_mount": phys.R_mount_.tolist(), "conditioning": cond,
+            "heldout": _errors(rp), "notes": notes,
+        },
+        "bernstein": {
+            "degree": int(n), "axis_degrees": axis_degrees, "degrees_tried": [int(d) for d in degrees],
+            "cv_rmse": [[float(v) for v in row] for row in cv_rmse], "heldout": _errors(rb),
+        },
+        "ratio_physics_over_bernstein": [float(p / max(b, 1e-15)) for p, b in
+                                         zip(_errors(rp)["rmse"], _errors(rb)["rmse"], strict=True)],
+        "axes": list(AXES), "units": ["N"] * 3 + ["N·m"] * 3,
+    }
+    return SensorFit(sensor, phys, coef, n, axis_degrees, lo, hi, report, X[:, 0], X[:, 1], rp, rb, trials)
+
+
+def drill_to_wrist_rotation(drill: GravityWrenchRegressor, wrist: GravityWrenchRegressor) -> tuple[np.ndarray, float]:
+    """Rotation of drill-sensor axes in wrist-sensor axes from the two physics fits.
+
+    A_d = m_d R_dᵀ and A_w ≈ M R_wᵀ (both gravity-linear in the end-effector frame), so
+    R_wd = R_wᵀ R_d is the rotation nearest to A_w A_dᵀ. Returns it and the angle (deg) by which
+    A_w A_dᵀ / |..| departs from a rotation (a quality figure).
+    """
+    M = wrist.A_ @ drill.A_.T
+    U, S, Vt = np.linalg.svd(M)
+    D = np.diag([1.0, 1.0, np.sign(np.linalg.det(U @ Vt))])
+    R = U @ D @ Vt
+    spread = float(np.degrees(np.arctan2(S.max() - S.min(), S.mean()))) if S.mean() > 0 else 90.0
+    return R, spread
