@@ -253,7 +253,10 @@ class SimNetFTBox:
                 return
             if self._remaining > 0:
                 self._remaining -= 1
-        rec = self.next_record(self.scene.now_ns())
+        # the record's time is when it was due on the box's own clock, not when a late loop sends it,
+        # so records sent in a catch-up burst still advance ft_sequence one 7 kHz tick at a time
+        lag = time.monotonic() - due_monotonic
+        rec = self.next_record(self.scene.now_ns() - int(max(0.0, lag) * 1e9))
         if rec is None:
             return
         try:
@@ -298,19 +301,16 @@ class SimNetFTBox:
 
 def _transduce(spec: SensorSpec, w: tuple[float, ...], rng: random.Random) -> tuple[tuple[float, ...], bool]:
     """SensorSpec.transduce for one record, in plain Python (this runs up to 7000 times a second)."""
-    out = []
-    saturated = False
-    for i, x in enumerate(w):
-        if i < 3:
-            std, res, lim = spec.noise_force, spec.resolution_force, spec.range_force
-        else:
-            std, res, lim = spec.noise_torque, spec.resolution_torque, spec.range_torque
-        v = round((x + rng.gauss(0.0, std)) / res) * res if std > 0 else round(x / res) * res
-        if abs(v) > lim:
-            saturated = True
-            v = lim if v > 0 else -lim
-        out.append(v)
-    return tuple(out), saturated
+    g = rng.gauss
+    sf, rf, lf = spec.noise_force, spec.resolution_force, spec.range_force
+    st, rt, lt = spec.noise_torque, spec.resolution_torque, spec.range_torque
+    out = (round((w[0] + g(0.0, sf)) / rf) * rf, round((w[1] + g(0.0, sf)) / rf) * rf,
+           round((w[2] + g(0.0, sf)) / rf) * rf, round((w[3] + g(0.0, st)) / rt) * rt,
+           round((w[4] + g(0.0, st)) / rt) * rt, round((w[5] + g(0.0, st)) / rt) * rt)
+    if max(abs(out[0]), abs(out[1]), abs(out[2])) <= lf and max(abs(out[3]), abs(out[4]), abs(out[5])) <= lt:
+        return out, False
+    lims = (lf, lf, lf, lt, lt, lt)
+    return tuple(max(-m, min(m, v)) for v, m in zip(out, lims, strict=True)), True
 
 
 def _handler_for(box: SimNetFTBox) -> type[BaseHTTPRequestHandler]:

@@ -322,26 +322,27 @@ class RigModel:
 
     # --- gravity ----------------------------------------------------------------------------------
 
-    def gravity(self, sensor: str, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
-        """Gravity acceleration (m/s², (N,3)) in the axes of sensor drill|wrist."""
-        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+    def gravity(self, sensor: str, roll: np.ndarray, tilt: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
+        """Gravity acceleration (m/s², (N,3)) in the axes of sensor drill|wrist (R: R(roll, tilt) if known)."""
+        if R is None:
+            R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
         g_e = G * np.stack([R[:, 2, 0], R[:, 2, 1], R[:, 2, 2]], -1) * -1.0  # Rᵀ (0,0,-g)
         mount = self.R_drill if sensor == "drill" else self.R_wrist
         return g_e @ mount
 
-    def rigid_tool_weight(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    def rigid_tool_weight(self, roll: np.ndarray, tilt: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
         """The paper's physics model on the drill sensor: [m g_D, C × m g_D] (no cables)."""
         p = self.params
-        return _wrench(p.drill_mass * self.gravity("drill", roll, tilt), np.asarray(p.drill_com))
+        return _wrench(p.drill_mass * self.gravity("drill", roll, tilt, R), np.asarray(p.drill_com))
 
-    def cable_wrench(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    def cable_wrench(self, roll: np.ndarray, tilt: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
         """The drill-side cable load on the drill sensor (zeros with cable: false)."""
         p = self.params
         roll = np.atleast_1d(np.asarray(roll, float))
         tilt = np.atleast_1d(np.asarray(tilt, float))
         if not p.cable:
             return np.zeros((roll.size, 6))
-        g_d = self.gravity("drill", roll, tilt)
+        g_d = self.gravity("drill", roll, tilt, R)
         # the carried share of the cable changes as the slack bends (mostly with tilt)
         share = 1.0 + 0.45 * np.sin(1.7 * tilt + 0.3) + 0.25 * np.sin(roll) * np.cos(2.0 * tilt) + 0.3 * tilt**2
         sh = np.asarray(p.cable_com_shift)
@@ -354,7 +355,7 @@ class RigModel:
         w += _wrench(tension[:, None] * self._cable_dir, np.asarray(p.cable_exit))
         return w
 
-    def holder_cable_wrench(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    def holder_cable_wrench(self, roll: np.ndarray, tilt: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
         """The cable share hanging from the sleeve's holder, on the wrist sensor."""
         p = self.params
         roll = np.atleast_1d(np.asarray(roll, float))
@@ -362,11 +363,11 @@ class RigModel:
         if not p.cable:
             return np.zeros((roll.size, 6))
         share = 1.0 - 0.35 * np.sin(1.7 * tilt + 0.3)
-        f = (p.holder_cable_mass * share)[:, None] * self.gravity("wrist", roll, tilt)
+        f = (p.holder_cable_mass * share)[:, None] * self.gravity("wrist", roll, tilt, R)
         return _wrench(f, self.R_wrist.T @ np.asarray(p.holder_position))
 
     def true_tool_weight(self, sensor: str, roll: np.ndarray, tilt: np.ndarray,
-                         mounted: np.ndarray | bool = True) -> np.ndarray:
+                         mounted: np.ndarray | bool = True, R: np.ndarray | None = None) -> np.ndarray:
         """The true orientation-dependent load of sensor drill|wrist|phantom, (N,6), no bias.
 
         drill: drill weight + drill-side cables; wrist: that, moved to W, + sleeve + holder cable;
@@ -379,14 +380,16 @@ class RigModel:
             p = self.params
             f = np.broadcast_to(self.R_phantom.T @ np.array([0.0, 0.0, -G * p.specimen_mass]), (roll.size, 3))
             return _wrench(np.array(f), np.asarray(p.specimen_com))
-        drill = (self.rigid_tool_weight(roll, tilt) + self.cable_wrench(roll, tilt)) * m
+        if R is None:
+            R = rotation_batch(roll, tilt)
+        drill = (self.rigid_tool_weight(roll, tilt, R) + self.cable_wrench(roll, tilt, R)) * m
         if sensor == "drill":
             return drill
         if sensor != "wrist":
             raise ValueError(f"unknown sensor {sensor!r}")
         p = self.params
-        sleeve = _wrench(p.sleeve_mass * self.gravity("wrist", roll, tilt), self.R_wrist.T @ np.asarray(p.sleeve_com))
-        return drill @ self.Ad_wd.T + sleeve + self.holder_cable_wrench(roll, tilt)
+        sleeve = _wrench(p.sleeve_mass * self.gravity("wrist", roll, tilt, R), self.R_wrist.T @ np.asarray(p.sleeve_com))
+        return drill @ self.Ad_wd.T + sleeve + self.holder_cable_wrench(roll, tilt, R)
 
     # --- hand, leakage, tip -----------------------------------------------------------------------
 
@@ -419,9 +422,11 @@ class RigModel:
         A = np.vstack([np.eye(3), _skew(self.r_tip)])  # [f; r × f] = [I; skew(r)] f
         return np.linalg.lstsq(A, w.T, rcond=None)[0].T
 
-    def drill_to_world(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    def drill_to_world(self, roll: np.ndarray, tilt: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
         """Rotation of D axes in the world, (N,3,3)."""
-        return rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt)) @ self.R_drill
+        if R is None:
+            R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+        return R @ self.R_drill
 
     def tip_world(self, pos: np.ndarray, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
         """Burr tip position in the world for end-effector positions pos (N,3)."""
@@ -454,13 +459,14 @@ class RigModel:
         tilt = np.atleast_1d(np.asarray(tilt, float))
         mounted = np.broadcast_to(np.asarray(mounted, bool), roll.shape)
         m = mounted.astype(float)[:, None]
-        Rd = self.drill_to_world(roll, tilt)
+        R = rotation_batch(roll, tilt)
+        Rd = self.drill_to_world(roll, tilt, R)
         f_tip_d = _rotate_t(Rd, np.atleast_2d(f_tip_world))
         tip_w = self.tip_wrench(f_tip_d) * m
-        tw = self.true_tool_weight("drill", roll, tilt, mounted)
+        tw = self.true_tool_weight("drill", roll, tilt, mounted, R)
         leak = self.leakage(hand_w) * m
         drill = tw + leak + tip_w
-        wrist = hand_w + self.true_tool_weight("wrist", roll, tilt, mounted) + tip_w @ self.Ad_wd.T
+        wrist = hand_w + self.true_tool_weight("wrist", roll, tilt, mounted, R) + tip_w @ self.Ad_wd.T
         phantom = self.true_tool_weight("phantom", roll, tilt) + self.phantom_reaction(f_tip_world, tip_world)
         return Loads(drill=drill, wrist=wrist, phantom=phantom, tool_weight=tw, leakage=leak,
                      tip_wrench=tip_w, hand=np.atleast_2d(hand_w))

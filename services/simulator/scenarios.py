@@ -163,23 +163,26 @@ class Plan:
         t_abs = t if t_abs is None else np.atleast_1d(np.asarray(t_abs, float))
         n = t.size
         h = 1e-3
-        pose = self.robot_pose(t)
-        vel = (self.robot_pose(t + h) - self.robot_pose(t - h)) / (2 * h)
+        q3 = self.path(np.concatenate([t, t + h, t - h]))  # one evaluation for value and derivative
+        pose3 = q3.copy()
+        if self.space == "tip":
+            pose3[:, :3] = m.ee_for_tip(q3[:, :3], q3[:, 3], q3[:, 4])
+        pose, vel = pose3[:n], (pose3[n:2 * n] - pose3[2 * n:]) / (2 * h)
         enabled = np.ones(n, bool)
         for a, b in self.disabled:
             enabled &= ~((t >= a) & (t < b))
         vel[~enabled] = 0.0
         mounted = np.full(n, self.freehand is None)
         if self.freehand is None:
-            tipq = self.path(t) if self.space == "tip" else None
-            tip = tipq[:, :3] if tipq is not None else m.tip_world(pose[:, :3], pose[:, 3], pose[:, 4])
-            tip_vel = (self.path(t + h)[:, :3] - self.path(t - h)[:, :3]) / (2 * h) if tipq is not None else vel[:, :3]
+            if self.space == "tip":
+                tip, tip_vel = q3[:n, :3], (q3[n:2 * n, :3] - q3[2 * n:, :3]) / (2 * h)
+            else:
+                tip, tip_vel = m.tip_world(pose[:, :3], pose[:, 3], pose[:, 4]), vel[:, :3]
             drill_rt = pose[:, 3:5]
         else:
-            fq = self.freehand(t)
-            tip = fq[:, :3]
-            tip_vel = (self.freehand(t + h)[:, :3] - self.freehand(t - h)[:, :3]) / (2 * h)
-            drill_rt = fq[:, 3:5]
+            f3 = self.freehand(np.concatenate([t, t + h, t - h]))
+            tip, tip_vel = f3[:n, :3], (f3[n:2 * n, :3] - f3[2 * n:, :3]) / (2 * h)
+            drill_rt = f3[:n, 3:5]
         # tip force: normal reaction of the specimen + friction against sliding + burr vibration
         normal_mag = np.zeros(n)
         f_tip = np.zeros((n, 3))

@@ -95,6 +95,14 @@ class Sample:
     def sensor(self, name: str) -> np.ndarray:
         return {"drill": self.drill, "wrist": self.wrist, "phantom": self.phantom}[name]
 
+    def rows(self, name: str) -> list[list[float]]:
+        """`getattr(self, name).tolist()`, converted once (the boxes read one row per record)."""
+        cache = self.__dict__.setdefault("_rows", {})
+        r = cache.get(name)
+        if r is None:
+            r = cache[name] = getattr(self, name).tolist()
+        return r
+
 
 class RigScene:
     """The rig: one model, one clock, a timeline of scenario runs; implements the boxes' Scene protocol.
@@ -265,11 +273,11 @@ class RigScene:
         if sensor not in ("drill", "wrist", "phantom"):
             return (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
         s, i = self._row(t_ns)
-        return tuple(float(v) for v in s.sensor(sensor)[i])  # type: ignore[return-value]
+        return tuple(s.rows(sensor)[i])  # type: ignore[return-value]
 
     def robot_state(self, t_ns: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
         s, i = self._row(t_ns)
-        return bool(s.enabled[i]), tuple(float(v) for v in s.pose[i]), tuple(float(v) for v in s.vel[i])
+        return bool(s.enabled[i]), tuple(s.rows("pose")[i]), tuple(s.rows("vel")[i])
 
     def truth(self, rdt_seq: int, ft_seq: int, t_ns: int) -> SimTruth:
         s, i = self._row(t_ns)
