@@ -276,6 +276,8 @@ class Recorder:
                     self._loop()
                 finally:
                     if self.trial is not None:
+                        if self.trial.state == "recording":
+                            self._event("stop", "recorder stopped")
                         self._finish_trial("complete", reason="recorder stopped")
                     self._refuse_pending("the recorder is stopping")
                     for closer in (miss.undeclare, sub.undeclare):
