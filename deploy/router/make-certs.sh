@@ -18,10 +18,10 @@ case $host in
   *[!0-9.]*) san="DNS:$host" ;;
   *) san="IP:$host" ;;
 esac
-openssl req -x509 -newkey rsa:2048 -nodes -days 825 -subj "/CN=fsd-ca" \
+openssl req -x509 -newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes -days 825 -subj "/CN=fsd-ca" \
   -keyout "$out/ca.key" -out "$out/ca.pem" 2>/dev/null
 sign() {  # name cn san
-  openssl req -newkey rsa:2048 -nodes -subj "/CN=$2" -keyout "$out/$1.key" -out "$out/$1.csr" 2>/dev/null
+  openssl req -newkey ec -pkeyopt ec_paramgen_curve:prime256v1 -nodes -subj "/CN=$2" -keyout "$out/$1.key" -out "$out/$1.csr" 2>/dev/null
   printf 'subjectAltName=%s\nbasicConstraints=CA:FALSE\n' "$3" > "$out/$1.ext"
   openssl x509 -req -in "$out/$1.csr" -CA "$out/ca.pem" -CAkey "$out/ca.key" -CAcreateserial \
     -days 825 -extfile "$out/$1.ext" -out "$out/$1.pem" 2>/dev/null
