@@ -420,7 +420,7 @@ def recover_part(part: Path | str, out: Path | str | None = None, *,
 # --- reading --------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True)
+@dataclass(frozen=True, slots=True)
 class RawMessage:
     """One stored message: topic, times and the json payload (decode with `Trial.decode`)."""
 
@@ -444,52 +444,102 @@ class Trial:
         self.complete = True  # False for a .part file read up to its cut tail
         self.error = ""
         self._raw: dict[str, list[RawMessage]] = {}
+        self._topic_list: dict[str, None] = {}
+        self._counts: dict[str, int] = {}
+        self._loaded = False
+        self._loaded_once = False
         self._load()
 
     def _load(self) -> None:
+        """Schemas, channels, metadata and attachments now (from the summary of a finished file);
+        messages on first use. A file without a summary (a .part) is scanned once, up to its cut."""
+        from mcap.reader import make_reader
+
+        summary = None
+        try:
+            with open(self.path, "rb") as f:
+                reader = make_reader(f)
+                summary = reader.get_summary()
+                if summary is not None and summary.statistics is not None:
+                    meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
+                    atts = [(a.name, a.media_type, bytes(a.data)) for a in reader.iter_attachments()]
+                else:
+                    summary = None
+        except Exception:
+            summary = None
+        if summary is None:
+            self._scan(messages=True)
+            return
+        self.metadata = meta
+        for name, media_type, data in atts:
+            self.attachments[name] = data
+            self.attachment_types[name] = media_type
+        for ch in summary.channels.values():
+            self._channel(ch, summary.schemas.get(ch.schema_id))
+        counts = summary.statistics.channel_message_counts if summary.statistics else {}
+        self._counts = {ch.topic: counts.get(cid, 0) for cid, ch in summary.channels.items()}
+        self._raw = {}
+        self._loaded = False
+
+    def _channel(self, ch: Channel, s: Schema | None) -> None:
+        self._topic_list.setdefault(ch.topic, None)
+        if s is not None:
+            self.schema_names[ch.topic] = s.name
+            try:
+                self.schemas[s.name] = json.loads(s.data)
+            except ValueError:
+                self.schemas[s.name] = {}
+        self.channel_metadata[ch.topic] = dict(ch.metadata)
+
+    def _scan(self, messages: bool) -> None:
         errors: list[str] = []
         schema_by_id: dict[int, Schema] = {}
         topic_by_channel: dict[int, str] = {}
+        raw: dict[str, list[RawMessage]] = {t: [] for t in self._topic_list}
         for rec in _iter_with_error(self.path, errors):
             if isinstance(rec, McapMessage):
                 topic = topic_by_channel.get(rec.channel_id)
                 if topic is not None:
-                    self._raw[topic].append(RawMessage(topic, rec.log_time, rec.publish_time, rec.data))
+                    raw[topic].append(RawMessage(topic, rec.log_time, rec.publish_time, rec.data))
             elif isinstance(rec, Schema):
                 schema_by_id[rec.id] = rec
             elif isinstance(rec, Channel):
                 if rec.id in topic_by_channel:
                     continue
                 topic_by_channel[rec.id] = rec.topic
-                self._raw.setdefault(rec.topic, [])
-                s = schema_by_id.get(rec.schema_id)
-                if s is not None:
-                    self.schema_names[rec.topic] = s.name
-                    try:
-                        self.schemas[s.name] = json.loads(s.data)
-                    except ValueError:
-                        self.schemas[s.name] = {}
-                self.channel_metadata[rec.topic] = dict(rec.metadata)
-            elif isinstance(rec, Metadata):
+                raw.setdefault(rec.topic, [])
+                if not self._loaded_once:
+                    self._channel(rec, schema_by_id.get(rec.schema_id))
+            elif not self._loaded_once and isinstance(rec, Metadata):
                 self.metadata[rec.name] = dict(rec.metadata)
-            elif isinstance(rec, McapAttachment):
+            elif not self._loaded_once and isinstance(rec, McapAttachment):
                 self.attachments[rec.name] = bytes(rec.data)
                 self.attachment_types[rec.name] = rec.media_type
+        self._loaded_once = True
         if errors:
             self.complete = False
             self.error = errors[0]
-        for msgs in self._raw.values():
+        for msgs in raw.values():
             msgs.sort(key=lambda m: m.log_time)
+        self._raw = raw
+        self._counts = {t: len(m) for t, m in raw.items()}
+        self._loaded = True
+
+    def _messages_by_topic(self) -> dict[str, list[RawMessage]]:
+        if not self._loaded:
+            self._scan(messages=True)
+        return self._raw
 
     # --- what is inside -------------------------------------------------------------------------
 
     @property
     def topics(self) -> list[str]:
-        return sorted(self._raw)
+        return sorted(self._topic_list)
 
     @property
     def counts(self) -> dict[str, int]:
-        return {t: len(m) for t, m in sorted(self._raw.items())}
+        """Messages per topic (from the summary: no message is read for this)."""
+        return {t: self._counts.get(t, 0) for t in self.topics}
 
     @property
     def label(self) -> str:
@@ -510,13 +560,14 @@ class Trial:
 
     def raw(self, topic: str | None = None) -> list[RawMessage]:
         """Stored messages of one topic (or all, merged by log_time)."""
+        raw = self._messages_by_topic()
         if topic is None:
-            out = [m for msgs in self._raw.values() for m in msgs]
+            out = [m for msgs in raw.values() for m in msgs]
             out.sort(key=lambda m: m.log_time)
             return out
-        if topic not in self._raw:
+        if topic not in raw:
             raise KeyError(f"{self.path}: no topic {topic!r} (topics: {', '.join(self.topics)})")
-        return self._raw[topic]
+        return raw[topic]
 
     def decode(self, m: RawMessage) -> Message:
         cls = self.message_class(m.topic)
@@ -555,7 +606,7 @@ class Trial:
 
     def events(self) -> list[Message]:
         """The trial events (/trial/event) of the file."""
-        return self.messages("/trial/event") if "/trial/event" in self._raw else []
+        return self.messages("/trial/event") if "/trial/event" in self._topic_list else []
 
     def __repr__(self) -> str:
         return f"Trial({str(self.path)!r}, label={self.label!r}, topics={self.topics})"
