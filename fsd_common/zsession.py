@@ -4,6 +4,11 @@ Every service and CLI tool is a Zenoh *client* of the session's router: traffic 
 go through one process, multicast scouting is off (a lab network must not join sessions by
 accident), and the lease is set explicitly so link loss is detected in a known time.
 
+Security (docs/remote.md): the router loads `zenoh.router_config` (auth, ACL, TLS; file paths in it
+relative to it); clients present the user/password (and TLS settings) of a credentials file given by
+`--credentials`, the session's `zenoh.credentials`, or `FSD_CREDENTIALS`, in that order. Remote
+tools run in client mode so that the router's ACL applies to them.
+
 Traps this module exists for (see docs/zenoh.md): a session with callbacks must be closed or the
 process never exits (use `with open_session(...)`); a client with no router fails at once unless
 a connect timeout is set, so services retry in a loop that still answers Ctrl-C; sessions are never
