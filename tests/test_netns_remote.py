@@ -171,7 +171,7 @@ def two_hosts(tmp_path_factory: pytest.TempPathFactory) -> Iterator[dict[str, An
             hosts.create()
         except subprocess.CalledProcessError as exc:
             hosts.close()
-            _unavailable(f"cannot create network namespaces here ({exc.stderr.strip() or exc}); needs root/CAP_NET_ADMIN")
+            _unavailable(f"cannot create network namespaces here ({exc.stderr.strip() or exc}); needs root (CAP_SYS_ADMIN and CAP_NET_ADMIN)")
         d = tmp_path_factory.mktemp("netns")
         write_security(d)
         port = free_port()

@@ -33,7 +33,7 @@ from fsd_common.keys import Keys
 
 # fields of a WrenchSample / TipForce / JointState worth showing; anything else is left out
 _SHOW = ("force", "torque", "magnitude", "flags", "calibration", "position", "name", "status", "frame")
-LOSS_WORDS = ("lost", "drop", "miss", "overflow", "malformed", "gap", "stale", "error", "refused")
+LOSS_WORDS = ("lost", "drop", "miss", "overflow", "malformed", "gap", "stale", "error", "refused", "denied")
 
 
 def _decode_map(payload: bytes) -> dict[str, Any] | None:
