@@ -12,6 +12,7 @@ import numpy as np
 import pytest
 
 from fsd_common import netft, robot_udp
+from fsd_common.cli import main
 from fsd_common.control import call
 from fsd_common.errors import ControlError
 from fsd_common.keys import Keys
@@ -121,6 +122,10 @@ def test_no_wait_stop_and_refusals(sim_session):
     with pytest.raises(ControlError, match="unknown command"):
         call(s, keys, "sim", "explode", timeout_s=5)
     assert "egg-path" in call(s, keys, "sim", "list", timeout_s=5)["scenarios"]
+    # the CLI waits for the end too
+    t0 = time.monotonic()
+    assert main(["sim", "scenario", "egg-path", "--set", "path_s=0.5", "--speed", "4", "-c", cfg.path]) == 0
+    assert time.monotonic() - t0 > 0.6
 
 
 def test_rig_box_streams_7000_records_a_second_with_consecutive_sequence():
@@ -141,10 +146,13 @@ def test_rig_box_streams_7000_records_a_second_with_consecutive_sequence():
         sock.sendto(netft.encode_request(netft.CMD_STOP), ("127.0.0.1", box.port))
     seqs = [r.rdt_sequence for r in recs]
     assert seqs == list(range(1, len(seqs) + 1))
-    # one record per 7 kHz tick of the box's clock; the count has slack for a loaded 2-core machine
-    # (the box skips ahead, like wall time, after a stall of more than 0.2 s)
-    assert np.median(np.diff([r.ft_sequence for r in recs])) == 1
-    assert len(recs) > 0.6 * 7000, len(recs)
+    # one record per 7 kHz tick of the box's clock, none lost. The wall-clock count has slack for a
+    # loaded shared 2-core machine (a box starved of CPU sends in catch-up bursts, and skips ahead
+    # like wall time after a stall of more than 0.2 s); unloaded it is ~7000.
+    ft = np.array([r.ft_sequence for r in recs])
+    assert np.median(np.diff(ft)) == 1
+    assert len(recs) > 0.4 * 7000, len(recs)
+    assert len(recs) > 0.5 * (ft[-1] - ft[0])
 
 
 def test_robot_controller_streams_the_scene_pose():

@@ -171,17 +171,20 @@ class RigService:
                 if query is None:
                     return
                 self._handle(query)
-            now = self.scene.now_ns()
-            for w in list(self.waiters):
-                if w.run.aborted or now >= w.run.end_ns:
-                    self.waiters.remove(w)
-                    self.runs_done += 1
-                    self._reply(w.query, ControlReply(ok=True, error="", result=self._run_result(w.run)))
-            st = self.scene.status(now)
-            mono = time.monotonic()
-            if (st["run"], st["step"]) != last or mono >= next_status:
-                last, next_status = (st["run"], st["step"]), mono + 1.0
-                self._publish_status(st, now)
+            try:
+                now = self.scene.now_ns()
+                for w in list(self.waiters):
+                    if w.run.aborted or now >= w.run.end_ns:
+                        self.waiters.remove(w)
+                        self.runs_done += 1
+                        self._reply(w.query, ControlReply(ok=True, error="", result=self._run_result(w.run)))
+                st = self.scene.status(now)
+                mono = time.monotonic()
+                if (st["run"], st["step"]) != last or mono >= next_status:
+                    last, next_status = (st["run"], st["step"]), mono + 1.0
+                    self._publish_status(st, now)
+            except Exception:  # the control loop must outlive any one bad turn
+                log.exception("sim control loop")
             self._wake.wait(0.02)
             self._wake.clear()
 

@@ -4,6 +4,9 @@ from __future__ import annotations
 
 from fsd_common.config import Field, Section, in_range, non_negative, one_of, positive
 
+# services/simulator/scenarios.py SCENARIOS (spelled here so loading a config does not import numpy)
+SCENARIO_NAMES = ("tool-weight-sweep", "hand-force", "egg-point", "egg-path", "phantom", "freehand", "idle")
+
 BOX = Section(
     {
         "rate_hz": Field(float, check=in_range(1, 7000), doc="RDT output rate (default: sensors.<name>.rate_hz)"),
@@ -23,7 +26,7 @@ BOX = Section(
 SECTION = Section(
     {
         "seed": Field(int, default=1, doc="random seed: a seed reproduces the run"),
-        "scenario": Field(str, default="idle", doc="scenario at start"),
+        "scenario": Field(str, default="idle", check=one_of(*SCENARIO_NAMES), doc="scenario at start"),
         "boxes": Section(each=BOX, doc="per sensor name: the simulated box"),
         "robot_rate_hz": Field(float, default=200.0, check=in_range(1, 2000), doc="robot controller rate"),
         "scene": Field(str, default="auto", check=one_of("auto", "rig", "constant"),
