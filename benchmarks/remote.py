@@ -94,7 +94,12 @@ def pct(values: list[int]) -> str:
     return f"p50 {q(0.50):6.3f} ms  p99 {q(0.99):6.3f} ms  max {v[-1] / 1e6:7.3f} ms  (n={len(v)})"
 
 
-def main(rate: float, seconds: float) -> int:
+def cpu_seconds(pid: int) -> float:
+    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
+    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
+
+
+def main(rate: float, seconds: float, count_denied: bool = True) -> int:
     if shutil.which("ip") is None or os.geteuid() != 0:
         print("needs root and iproute2 (ip netns)", file=sys.stderr)
         return 2
@@ -107,6 +112,7 @@ def main(rate: float, seconds: float) -> int:
     procs: list[subprocess.Popen[bytes]] = []
     env = dict(os.environ, PYTHONPATH=str(REPO), PYTHONUNBUFFERED="1")
     env.pop("FSD_CREDENTIALS", None)
+    env["FSD_ROUTER_COUNT_DENIED"] = "1" if count_denied else "0"
     try:
         for ns in (rig, remote):
             ip("netns", "add", ns)
@@ -138,7 +144,7 @@ def main(rate: float, seconds: float) -> int:
 
         fsd = [sys.executable, "-m", "fsd_common.cli", "--log-level", "WARNING", "run"]
         log = open(tmp / "rig.log", "wb")  # noqa: SIM115 (closed below)
-        run_in(rig, *fsd, "router", "-c", "rig.yaml", stdout=log, stderr=log)
+        router = run_in(rig, *fsd, "router", "-c", "rig.yaml", stdout=log, stderr=log)
         time.sleep(1.0)
         for svc in (("simulator",), ("netft-bridge", "--name", "drill"), ("compensator",)):
             run_in(rig, *fsd, *svc, "-c", "rig.yaml", stdout=log, stderr=log)
@@ -150,13 +156,18 @@ def main(rate: float, seconds: float) -> int:
             return 1
         run_in(rig, sys.executable, "-c", BARE_PUB, f"tcp/127.0.0.1:{port}", str(tmp / "service.yaml"), str(rate),
                str(seconds + 40))
-        print(f"measuring {seconds:g} s at {rate:g} Hz over veth {rig} <-> {remote} ...", flush=True)
+        print(f"measuring {seconds:g} s at {rate:g} Hz over veth {rig} <-> {remote} "
+              f"(router counts denials: {count_denied}) ...", flush=True)
+        time.sleep(2.0)
+        cpu0, t0 = cpu_seconds(router.pid), time.monotonic()
         line = sub.stdout.readline()
+        router_cpu = (cpu_seconds(router.pid) - cpu0) / (time.monotonic() - t0)
         sub.wait(30)
         res = json.loads(line)
         print(f"tip end to end (drill stamp -> remote): {pct(res['tip'])}")
         print(f"tip router hop (publish -> remote):     {pct(res['hop'])}")
         print(f"bare zenoh put -> remote, same link:    {pct(res['bare'])}")
+        print(f"router CPU: {router_cpu * 100:.0f} % of a core")
         log.close()
         return 0
     finally:
@@ -176,5 +187,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rate", type=float, default=1000.0, help="drill (and bare) rate, Hz")
     ap.add_argument("--seconds", type=float, default=8.0, help="measurement window")
+    ap.add_argument("--no-count-denied", action="store_true", help="router without ACL-denial counting")
     a = ap.parse_args()
-    sys.exit(main(a.rate, a.seconds))
+    sys.exit(main(a.rate, a.seconds, not a.no_count_denied))

@@ -88,6 +88,7 @@ class DenialCounter:
 
     def _read(self) -> None:
         assert self._read_fd is not None
+        target = ACL_TARGET.encode()
         buf = b""
         while True:
             try:
@@ -97,8 +98,15 @@ class DenialCounter:
             if not chunk:
                 return
             buf += chunk
-            *lines, buf = buf.split(b"\n")
-            self.feed_chunk(lines)
+            end = buf.rfind(b"\n") + 1
+            if not end:
+                continue
+            data, buf = buf[:end], buf[end:]
+            # fast path: a run of allowed-message lines (the bulk at high rates) needs no parsing
+            if (b"unauthorized" not in data and b"caching permissions" not in data
+                    and data.count(b"\n") == data.count(target)):
+                continue
+            self.feed_chunk(data[:-1].split(b"\n"))
 
     def feed_chunk(self, lines: list[bytes]) -> None:
         target = ACL_TARGET.encode()
