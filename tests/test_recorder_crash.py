@@ -82,6 +82,8 @@ def test_kill_9_recovers_on_restart(make_session, router):
             assert [x["path"] for x in st["recovered"]] == [r["path"]]
             assert st["state"] == "idle"
             # and a new trial does not overwrite the recovered one
+            wait_until(lambda: _try(s, keys, "status")["streams"].get("/drill/measured_cf", {}).get("rate_hz", 0)
+                       > 400, timeout=10, what="drill at rate in the restarted recorder")
             r2 = call(s, keys, "recorder", "start", {"label": "egg-path"})
             assert r2["path"].endswith("egg-path-002.mcap")
             call(s, keys, "recorder", "stop", {})

@@ -275,6 +275,9 @@ class Recorder:
                              self.s["reserve_mb"])
                     self._loop()
                 finally:
+                    self.stop.set()  # (ServiceRuntime sets it on exit anyway) ends the clock thread
+                    if self.trial is not None:
+                        self._drain(len(self._q))  # what arrived before the stop belongs in the file
                     if self.trial is not None:
                         if self.trial.state == "recording":
                             self._event("stop", "recorder stopped")
@@ -289,6 +292,7 @@ class Recorder:
 
     def _loop(self) -> None:
         next_tick = 0.0
+        next_status = 0.0
         period = self.s["status_period_s"]
         while not self.stop.is_set():
             self._handle_commands()
@@ -307,8 +311,11 @@ class Recorder:
                 self._write_clock(self._clock_out.popleft())
             now = time.monotonic()
             if now >= next_tick:
-                next_tick = now + min(period, 0.5)
+                next_tick = now + 0.5
                 self._tick()
+            if now >= next_status:
+                next_status = now + period
+                self._publish_status()
             if n == 0:
                 self.stop.wait(0.005)
 
@@ -325,7 +332,6 @@ class Recorder:
             log.error("%s: stopping the trial: %s", t.trial_id, reason)
             self._event("stop", f"stopped-disk: {reason}")
             self._finish_trial("stopped-disk", reason=reason)
-        self._publish_status()
 
     # --- receive path (Zenoh threads: quick) ----------------------------------------------------
 
