@@ -48,3 +48,21 @@ def test_best_offset_uses_minimum_delay_sample() -> None:
     local = to_local(np.array([1_000_000_000 + true_offset]), off)
     assert local[0] == 1_000_000_000
     assert best_offset([]) is None
+
+
+def test_dejitter_recovers_acquisition_times_from_the_box_counter() -> None:
+    from services.analysis.timeline import dejitter
+
+    rng = np.random.default_rng(5)
+    n = 3000
+    t_true = 1_800_000_000_000_000_000 + np.cumsum(rng.integers(9_000_000, 11_000_000, n))  # ~100 Hz, uneven
+    ft_seq = 123_456 + ((t_true - t_true[0]) * 7000 * (1 + 50e-6) // 1_000_000_000)  # box crystal 50 ppm fast
+    delay = rng.exponential(2e6, n) + (rng.random(n) < 0.05) * rng.uniform(0, 200e6, n)  # stalls up to 200 ms
+    stamps = (t_true + delay).astype(np.int64)
+    out, info = dejitter(stamps, ft_seq)
+    assert info.applied and info.p95_ms > 5
+    err = (out - t_true) / 1e6
+    assert np.percentile(np.abs(err - np.median(err)), 99) < 0.5   # sub-ms, vs stalls of 200 ms
+    assert abs(np.median(err)) < 1.0
+    same, info = dejitter(stamps, ft_seq[::-1].copy())
+    assert not info.applied and np.array_equal(same, stamps)

@@ -46,7 +46,7 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
     if quick:
         return {
             "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 4, "speed": 3})],
-            "hand-force": [Step("calib-hand-force", "hand-force", 2, {"trials": 1, "pushes": 4, "speed": 2})],
+            "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 5, "speed": 2})],
             "drilling": [Step("egg-point", "egg-point", 1, {"points": 9, "speed": 2}),
                          Step("egg-path", "egg-path", 1, {"path_s": 6, "speed": 1.5}),
                          Step("phantom", "phantom", 1, {"strokes": 4, "speed": 1.5}),
@@ -56,8 +56,8 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
         "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 6, "speed": 2})],
         "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 8, "speed": 1.5})],
         "drilling": [Step("egg-point", "egg-point", 3, {"speed": 1.5}),
-                     Step("egg-path", "egg-path", 3, {"path_s": 10}),
-                     Step("phantom", "phantom", 2, {"strokes": 6}),
+                     Step("egg-path", "egg-path", 3, {"path_s": 8}),
+                     Step("phantom", "phantom", 2, {"strokes": 6, "speed": 1.5}),
                      Step("freehand", "freehand", 2, {"points": 6, "speed": 1.5})],
     }
 
@@ -390,8 +390,11 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
     hf = cal_dir / "demo-hand-force.fsdcal"
     artifact: Path | None = None
     if demo.need("calibrate tool-weight", "no tool-weight fit; the drilling trials run uncalibrated"):
-        demo.say("fitting the tool-weight models (physics and Bernstein, both sensors)")
-        if _fit(demo, "calibrate", "tool-weight", *map(str, demo.trials["calib-tool-weight"]), "-o", str(tw)):
+        d = _tip_offset_m(demo.config)
+        demo.say(f"fitting the tool-weight models (physics and Bernstein, both sensors; tip offset {d * 1e3:.1f} mm)")
+        extra = ["--no-figures"] if demo.quick else []
+        if _fit(demo, "calibrate", "tool-weight", *map(str, demo.trials["calib-tool-weight"]), "-o", str(tw),
+                "--tip-offset", f"{d:.6f}", *extra):
             demo.say(f"  -> {tw.relative_to(demo.data_dir)}")
             artifact = tw
     demo.say("hand-force calibration: actuators disabled, the hand pushes in varied directions")
@@ -399,14 +402,25 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
         for i in range(step.count):
             demo.record(step, i)
     if artifact is not None and demo.need("calibrate hand-force", "no hand-force fit; tool weight only"):
-        demo.say("fitting the hand-force models (linear, forest, MLP; grouped CV)")
+        demo.say("fitting the hand-force models (linear, forest, MLP; one candidate each, grouped CV)")
+        extra = ["--no-figures"] if demo.quick else []
         if _fit(demo, "calibrate", "hand-force", *map(str, demo.trials["calib-hand-force"]), "--tool-weight",
-                str(tw), "-o", str(hf)):
+                str(tw), "-o", str(hf), "--quick", *extra):
             demo.say(f"  -> {hf.relative_to(demo.data_dir)}")
             artifact = hf
     if artifact is not None and demo.need("calibrate push", "the compensator keeps running uncalibrated"):
         out = demo.fsd("calibrate", "push", str(artifact), "--config", str(demo.config))
         demo.say("pushed to the running compensator (hot reload): " + (out.strip().splitlines() or ["ok"])[-1])
+        time.sleep(1.5)  # let the recorder's pre-trigger buffer fill with tip samples of the new artifact
+
+
+def _tip_offset_m(config: Path) -> float:
+    """The burr tip's distance along the drill sensor's z axis: a geometric constant of the drill
+    (CAD on the real rig); here the simulated rig's, which live trials do not carry."""
+    from fsd_common.config import load_config
+    from services.simulator import build_model
+
+    return float(build_model(load_config(config)).r_tip[2])
 
 
 def _fit(demo: Demo, *argv: str) -> bool:

@@ -59,6 +59,7 @@ class TrialResult:
     rmse_truth: float | None = None  # simulated trials: tip vs the simulator's true tip force
     lag_correlation: float | None = None
     clock_offsets: dict[str, float] = field(default_factory=dict)
+    timing: dict[str, object] = field(default_factory=dict)  # per stream: receive jitter removed
     event_list: list[dict[str, object]] = field(default_factory=list)
     distribution: Distribution | None = None
     notes: list[str] = field(default_factory=list)
@@ -74,6 +75,7 @@ class TrialResult:
             "comparison": self.comparison, "source": self.source, "calibration": self.calibration,
             "contact_samples": self.contact_samples, "rmse_truth": _num(self.rmse_truth),
             "lag_correlation": _num(self.lag_correlation), "clock_offsets_ns": self.clock_offsets,
+            "timing": self.timing,
             "event_list": self.event_list, "notes": self.notes,
         }
         if self.distribution is not None:

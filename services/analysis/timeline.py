@@ -164,3 +164,65 @@ def in_intervals(t: np.ndarray, intervals: Sequence[tuple[float, float]]) -> np.
     for a, b in intervals:
         mask |= (t >= a) & (t <= b)
     return mask
+
+
+FT_RATE_HZ = 7000  # the Net F/T box's internal sample counter (ft_sequence) runs at 7000 Hz
+
+
+@dataclass(frozen=True)
+class Dejitter:
+    """How `dejitter` moved a stream's stamps: the receive delay it removed (ms)."""
+
+    applied: bool
+    p50_ms: float
+    p95_ms: float
+    max_ms: float
+    reason: str = ""
+
+
+def dejitter(stamp_ns: np.ndarray, ft_seq: np.ndarray, *, window_s: float = 2.0,
+             tick_hz: float = FT_RATE_HZ) -> tuple[np.ndarray, Dejitter]:
+    """Acquisition times from the box's own sample counter instead of the host receive stamps.
+
+    A Net F/T record's host stamp is its *receive* time: true time plus a delay that is never
+    negative and, on a busy host, sometimes tens of ms. The box's ft_sequence counts its 7000 Hz
+    internal samples, so x = ft_seq / 7000 s is the acquisition time on the box's clock. The
+    least-delayed records (the minimum of stamp - x in each `window_s`) pin the box clock to the
+    host clock; a line through them (offset and rate: the box's crystal against the host's clock)
+    maps every x to a host time. Returns the stamps unchanged when the counter is not strictly
+    increasing (a box restart inside the trial) or there are too few records.
+    """
+    s = np.asarray(stamp_ns, dtype=np.int64)
+    q = np.asarray(ft_seq, dtype=np.int64)
+    if s.size < 10 or q.size != s.size:
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "too few records")
+    if np.any(np.diff(q) <= 0):
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "ft_sequence not increasing (box restart?)")
+    x = (q - q[0]).astype(float) * (1e9 / tick_hz)          # ns since the first record, box clock
+    host_span = float(s[-1] - s[0])
+    if host_span <= 0 or not 0.8 < x[-1] / host_span < 1.25:  # a stall may delay the last record
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter does not run at 7000 Hz of host time")
+    r = (s - s[0]).astype(float) - x                          # receive delay + clock offset/drift
+    span = x[-1]
+    nwin = max(1, int(span / (window_s * 1e9)))
+    edges = np.linspace(0.0, span, nwin + 1)
+    xs, rs = [], []
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        m = (x >= a) & (x <= b)
+        if m.any():
+            i = np.flatnonzero(m)[np.argmin(r[m])]
+            xs.append(x[i])
+            rs.append(r[i])
+    if len(xs) >= 2:
+        slope, icpt = np.polyfit(np.asarray(xs), np.asarray(rs), 1)
+    else:
+        slope, icpt = 0.0, float(rs[0])
+    if abs(slope) > 1e-3:  # a 7000 Hz counter agrees with the host clock to far better than 1000 ppm
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter does not run at 7000 Hz")
+    fitted = icpt + slope * x
+    delay = r - fitted
+    if np.min(delay) < -50e6:  # more than 50 ms "early": the counter does not track the clock
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter and stamps disagree")
+    out = s[0] + np.round(x + fitted).astype(np.int64)
+    d = np.clip(delay, 0.0, None) / 1e6
+    return out, Dejitter(True, float(np.median(d)), float(np.percentile(d, 95)), float(np.max(d)))

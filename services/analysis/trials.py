@@ -42,7 +42,9 @@ from services.analysis.segment import Segmentation, SegmentParams, segment_conta
 from services.analysis.timeline import (
     ClockOffset,
     ClockSample,
+    Dejitter,
     best_offset,
+    dejitter,
     estimate_lag,
     in_intervals,
     interp_rows,
@@ -126,14 +128,24 @@ def _wrenches(a: dict[str, np.ndarray]) -> np.ndarray:
     return np.column_stack([a["force"], a["torque"]]) if a["force"].size else np.zeros((0, 6))
 
 
-def recorded_tip(trial: Trial) -> TipStream | None:
+def recorded_tip(trial: Trial, notes: list[str] | None = None) -> TipStream | None:
+    """The recorded tip stream. When a calibration was pushed during the trial (or in its pre-trigger
+    buffer) the samples of the artifact in force at the end are kept and the others dropped (noted)."""
     if TIP not in trial.topics or not trial.counts.get(TIP):
         return None
     a = trial.arrays(TIP)
-    cal = sorted({str(c) for c in a["calibration"]})
     order = np.argsort(a["stamp"], kind="stable")
-    return TipStream(a["stamp"][order], a["force"][order], a["wrench"][order], a["seq"][order], "recorded",
-                     ",".join(c for c in cal if c))
+    cal = np.asarray([str(c) for c in a["calibration"][order]], dtype=object)
+    keep = np.ones(order.size, dtype=bool)
+    final = str(cal[-1]) if cal.size else ""
+    if cal.size and np.any(cal != final):
+        keep = cal == final
+        if notes is not None:
+            others = sorted({str(c) or "none" for c in cal[~keep]})
+            notes.append(f"{int((~keep).sum())} tip samples from an earlier calibration ({', '.join(others)}) "
+                         f"left out; scored with {final or 'none'}")
+    o = order[keep]
+    return TipStream(a["stamp"][o], a["force"][o], a["wrench"][o], a["seq"][o], "recorded", final)
 
 
 def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
@@ -209,7 +221,8 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
     offsets = clock_offsets(trial)
     pa = trial.arrays(PHANTOM)
     order = np.argsort(pa["stamp"], kind="stable")
-    p_stamp = pa["stamp"][order] - _offset_ns(offsets, "netft-bridge/phantom")
+    p_raw, dj_p = dejitter(pa["stamp"][order], pa["ft_seq"][order])
+    p_stamp = p_raw - _offset_ns(offsets, "netft-bridge/phantom")
     phantom = _wrenches(pa)[order]
     t0 = int(trial.metadata.get("trial", {}).get("start_ns", 0) or 0) or int(p_stamp[0])
     t_p = (p_stamp - t0) * 1e-9
@@ -226,11 +239,12 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
         distribution=distribution(contact_mag), notes=notes,
         clock_offsets={k2: v.offset_ns for k2, v in offsets.items()},
     )
+    _timing(res, "phantom", dj_p)
     truth_mag_p = np.linalg.norm(seg.zeroed[:, :3], axis=1)
     if label == FREEHAND_LABEL:  # a bare hand-held drill: the drill sensor is not on it
         res.series = TrialSeries(t_p, truth_mag_p, None, seg.intervals, contact_mag)
         return res
-    tip = recompute_tip(trial, artifact) if artifact is not None else recorded_tip(trial)
+    tip = recompute_tip(trial, artifact) if artifact is not None else recorded_tip(trial, notes)
     if tip is None:
         if trial.counts.get(DRILL):
             notes.append("no tip stream recorded and no --calibration to recompute it: phantom statistics only")
@@ -245,7 +259,8 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
     res.source, res.calibration = tip.source, tip.calibration
     if not tip.calibration:
         res.notes.append("tip stream computed without a calibration (no-calibration)")
-    t_tip = (tip.stamp - _offset_ns(offsets, "netft-bridge/drill") - t0) * 1e-9
+    stamp = _drill_times(trial, tip, res)
+    t_tip = (stamp - _offset_ns(offsets, "netft-bridge/drill") - t0) * 1e-9
     tip_mag = np.linalg.norm(tip.force, axis=1)
     truth_mag_p = np.linalg.norm(seg.zeroed[:, :3], axis=1)
     lag = estimate_lag(t_p, truth_mag_p, t_tip, tip_mag, max_lag_s=opt.max_lag_s)
@@ -276,6 +291,30 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
     res.pairs = (truth_xyz[mask], tip.force[mask])
     res.series = TrialSeries(t_al, np.linalg.norm(truth_xyz, axis=1), tip_mag, seg.intervals,
                              np.linalg.norm(seg.zeroed[seg.contact, :3], axis=1))
+
+
+def _timing(res: TrialResult, stream: str, dj: Dejitter) -> None:
+    res.timing[stream] = {"dejittered": dj.applied, "delay_p50_ms": dj.p50_ms, "delay_p95_ms": dj.p95_ms,
+                          "delay_max_ms": dj.max_ms, "reason": dj.reason}
+    if dj.applied and dj.p95_ms > 2.0:
+        res.notes.append(f"{stream}: host receive delays up to {dj.max_ms:.0f} ms (p95 {dj.p95_ms:.1f} ms) "
+                         "removed using the box's 7000 Hz sample counter")
+
+
+def _drill_times(trial: Trial, tip: TipStream, res: TrialResult) -> np.ndarray:
+    """Tip stamps (the drill sample's host stamp) replaced by the drill box's counter time (see
+    `timeline.dejitter`), joined by the drill sample's seq; unchanged where no drill sample matches."""
+    if not trial.counts.get(DRILL):
+        return tip.stamp
+    d = trial.arrays(DRILL)
+    order = np.argsort(d["stamp"], kind="stable")
+    fixed, dj = dejitter(d["stamp"][order], d["ft_seq"][order])
+    _timing(res, "drill", dj)
+    if not dj.applied:
+        return tip.stamp
+    by_seq = dict(zip(d["seq"][order].tolist(), fixed.tolist(), strict=True))
+    return np.fromiter((by_seq.get(int(q), int(s)) for q, s in zip(tip.seq.tolist(), tip.stamp.tolist(),
+                                                                   strict=True)), dtype=np.int64, count=tip.seq.size)
 
 
 # --- calibration trials ---------------------------------------------------------------------------
