@@ -299,7 +299,9 @@ def test_link_cuts_lose_nothing_on_the_rig_and_the_monitor_recovers(two_hosts):
         if cut_s > LEASE_MS / 1000:
             lines.wait_for(lambda s: not s["connected"] or s["streams"]["/drill/measured_cf"]["age_s"] > 1.0, 5,
                            "the monitor to notice the long cut", since=t_cut)
-        lines.wait_for(_drill_fresh, 30, f"recovery after a {cut_s:.1f} s cut", since=time.monotonic())
+        lines.wait_for(lambda s: _drill_fresh(s) and s["services"].get("netft-bridge/drill", {}).get("alive")
+                       and s["services"].get("recorder/recorder", {}).get("alive", not recorder_ok), 30,
+                       f"recovery after a {cut_s:.1f} s cut (data and liveliness)", since=time.monotonic())
     if recorder_ok:
         stop = _fsd_remote(two_hosts, "operator", "trial", "stop")
         assert stop.returncode == 0 and "(complete)" in stop.stdout, stop.stdout + stop.stderr
