@@ -53,7 +53,7 @@ class BernsteinRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
     def fit(self, X: Any, y: Any) -> BernsteinRegressor:
         X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
         if X.shape[1] != 2:
-            raise ValueError(f"BernsteinRegressor takes 2 features (roll, tilt), got {X.shape[1]}")
+            raise ValueError(f"BernsteinRegressor takes 2 features (roll, tilt), got n_features = {X.shape[1]}")
         if not (isinstance(self.degree, (int, np.integer)) and 0 <= self.degree <= 20):
             raise ValueError(f"degree must be an integer in 0..20, got {self.degree!r}")
         if self.bounds is None:

@@ -103,6 +103,8 @@ class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
             warnings.simplefilter("ignore", ConvergenceWarning)
             est.fit((X - self.x_mean_) / self.x_scale_, Z if Z.shape[1] > 1 else Z.ravel())
         self.estimator_ = est
+        if hasattr(est, "n_iter_"):
+            self.n_iter_ = est.n_iter_
         return self
 
     def predict(self, X: Any) -> np.ndarray:

@@ -55,7 +55,7 @@ class GravityWrenchRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
     def fit(self, X: Any, y: Any) -> GravityWrenchRegressor:
         X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
         if X.shape[1] != 2:
-            raise ValueError(f"GravityWrenchRegressor takes 2 features (roll, tilt), got {X.shape[1]}")
+            raise ValueError(f"GravityWrenchRegressor takes 2 features (roll, tilt), got n_features = {X.shape[1]}")
         if y.ndim != 2 or y.shape[1] != 6:
             raise ValueError("GravityWrenchRegressor needs y of shape (N, 6): fx fy fz tx ty tz")
         n = len(X)

@@ -317,10 +317,10 @@ class MLPEval:
         return h @ self._wout + self._bout
 
     def predict(self, X: np.ndarray) -> np.ndarray:
-        h = (np.asarray(X, dtype=np.float64) - self.x_mean) / self.x_scale
+        h = np.asarray(X, dtype=np.float64)
         for w, b in self._hidden:
             h = _activate(self.activation, h @ w + b)
-        return (h @ self._wout + self._bout) * self.y_scale + self.y_mean
+        return h @ self._wout + self._bout
 
 
 def _relu1(z: np.ndarray) -> np.ndarray:
