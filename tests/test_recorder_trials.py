@@ -78,7 +78,7 @@ def test_trial_over_zenoh_file_contents(make_session, router):
             wait_until(lambda: _status(s, keys)["elapsed_s"] > 0.6, timeout=5, what="0.6 s of trial")
             m = call(s, keys, "recorder", "mark", {"text": "contact"})
             assert m["trial"] == r["trial"]
-            wait_until(lambda: _status(s, keys)["elapsed_s"] > 1.5, timeout=5, what="1.5 s of trial")
+            wait_until(lambda: _status(s, keys)["elapsed_s"] > 2.0, timeout=5, what="2 s of trial")
             stop = call(s, keys, "recorder", "stop", {"outcome": "good"})
             assert stop["state"] == "stopping"
             st = wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle" and x, timeout=5,
@@ -111,7 +111,7 @@ def test_trial_over_zenoh_file_contents(make_session, router):
         atts = {a.name: a for a in reader.iter_attachments()}
         _, _, first_msg = next(reader.iter_messages(topics=["/drill/measured_cf"]))
         assert json.loads(first_msg.data)["frame"] == "drill"
-        assert first_msg.publish_time > 0
+        assert abs(first_msg.publish_time - first_msg.log_time) < 1e9  # the router's timestamp, ns since 1970
     trial, end = meta["trial"], meta["trial_end"]
     assert {"trial", "streams", "trial_end"} <= set(meta)
     assert trial["label"] == "egg-point" and trial["operator"] == "ana" and trial["specimen"] == "egg-7"
