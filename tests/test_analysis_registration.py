@@ -34,3 +34,33 @@ def test_registration_reports_poor_conditioning_for_one_direction() -> None:
 def test_registration_needs_samples() -> None:
     with pytest.raises(ValueError):
         fit_registration(np.zeros((2, 3)), np.zeros((2, 3)))
+
+
+def test_calibrate_registration_cli_stores_it_and_analysis_compares_components(
+        tmp_path, capsys: pytest.CaptureFixture[str]) -> None:
+    import argparse
+
+    from fsd_common.calibration.artifact import load_artifact, save_artifact
+    from services.analysis.cli import add_registration_parser
+    from services.analysis.trials import analyze_trial
+    from services.calibration.synthetic import toy_artifact
+    from tests.test_analysis_trials import R_TRUE, write_trial
+
+    art, _ = toy_artifact(hand=None)
+    src = save_artifact(art, tmp_path / "cal.fsdcal")
+    trials = [write_trial(tmp_path / f"egg-path-00{i}.mcap", label="egg-path", seed=i, events=5) for i in (1, 2)]
+    parser = argparse.ArgumentParser()
+    add_registration_parser(parser.add_subparsers())
+    out = tmp_path / "cal-reg.fsdcal"
+    args = parser.parse_args(["registration", *map(str, trials), "--calibration", str(src), "-o", str(out)])
+    assert args.func(args) == 0
+    assert "sign -1" in capsys.readouterr().out
+    new = load_artifact(out)
+    assert new.id != art.id and new.meta["derived_from"] == art.id
+    assert np.allclose(new.registration, R_TRUE, atol=0.02)
+    assert new.reports["registration"]["sign"] == -1
+    assert new.reports["registration"]["trials"] == ["egg-path-001", "egg-path-002"]
+    r = analyze_trial(trials[0], registration=new)
+    assert r.comparison == "components"
+    assert r.rmse < 0.03  # 10 mN per axis of tip noise: ~17 mN in the vector norm
+    assert analyze_trial(trials[0]).comparison == "magnitude"

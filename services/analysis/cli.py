@@ -26,6 +26,10 @@ def register(subparsers: Any) -> None:
     a.add_argument("--calibration", default=None, metavar="ARTIFACT",
                    help="recompute the tip force from the raw streams with this artifact "
                         "(default: use the recorded tip stream)")
+    a.add_argument("--registration", default=None, metavar="ARTIFACT",
+                   help="compare components with this artifact's phantom->drill registration, keeping the "
+                        "recorded tip stream (default: the registration of --calibration, else of the "
+                        "artifact attached to each trial)")
     a.add_argument("--json", action="store_true", help="print the per-trial results as JSON on stdout")
     a.add_argument("--config", "-c", default=None, help="session YAML (for catalog ids and the catalog)")
     a.add_argument("--data-dir", default=None, help="data directory holding the catalog (instead of --config)")
@@ -134,7 +138,7 @@ def _load_artifact(path: str | None) -> Any:
 
 
 def analyze_paths(paths: list[Path], *, artifact: Any = None, out_dir: Path, correct_lag: bool = True,
-                  log: Any = None) -> tuple[list[Any], list[Any], dict[str, Path], list[str]]:
+                  log: Any = None, registration: Any = None) -> tuple[list[Any], list[Any], dict[str, Path], list[str]]:
     """Analyse trial files and write the report; returns (results, tool-weight residuals, files, skipped)."""
     from fsd_common.trialfile import read_trial
     from services.analysis.report import write_report
@@ -161,7 +165,8 @@ def analyze_paths(paths: list[Path], *, artifact: Any = None, out_dir: Path, cor
                 else:
                     residuals.append(tw)
             elif trial.counts.get(PHANTOM):
-                results.append(analyze_trial(p, artifact=artifact, options=opt, trial=trial))
+                results.append(analyze_trial(p, artifact=artifact, options=opt, trial=trial,
+                                             registration=registration))
             else:
                 skipped.append(f"{p.name}: label {label!r} has no phantom stream to score against")
         except AnalysisError as exc:
@@ -182,7 +187,8 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     out_dir = Path(args.out or DEFAULT_OUT)
     err = sys.stderr
     results, residuals, files, skipped = analyze_paths(paths, artifact=artifact, out_dir=out_dir,
-                                                       correct_lag=not args.no_lag_correction)
+                                                       correct_lag=not args.no_lag_correction,
+                                                       registration=_load_artifact(args.registration))
     for s in skipped:
         print(f"fsd analyze: skipped {s}", file=err)
     if not args.no_catalog:

@@ -208,8 +208,13 @@ def _truth_at_tip(trial: Trial, tip: TipStream) -> np.ndarray | None:
 
 
 def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOptions | None = None,
-                  trial: Trial | None = None) -> TrialResult:
-    """Analyse one contact trial (egg-point, egg-path, phantom, freehand, or any label with a phantom)."""
+                  trial: Trial | None = None, registration: Any = None) -> TrialResult:
+    """Analyse one contact trial (egg-point, egg-path, phantom, freehand, or any label with a phantom).
+
+    `artifact`: recompute the tip force with it (and use its registration, if any).
+    `registration`: an artifact whose registration to use without recomputing. Otherwise the
+    registration of the artifact attached to the trial (the one that produced its tip stream) is used.
+    """
     opt = options or AnalysisOptions()
     trial = trial or read_trial(path)
     name, label = trial_name(trial), trial_label(trial)
@@ -250,8 +255,27 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
             notes.append("no tip stream recorded and no --calibration to recompute it: phantom statistics only")
         res.series = TrialSeries(t_p, truth_mag_p, None, seg.intervals, contact_mag)
         return res
-    _score(res, trial, tip, seg, t_p, t0, offsets, artifact, opt)
+    reg_source = artifact if artifact is not None else registration
+    if reg_source is None:
+        reg_source = attached_artifact(trial, tip.calibration, notes)
+    _score(res, trial, tip, seg, t_p, t0, offsets, reg_source, opt)
     return res
+
+
+def attached_artifact(trial: Trial, artifact_id: str, notes: list[str] | None = None) -> Any:
+    """The calibration artifact the recorder attached to the trial with this id, or None."""
+    data = trial.attachments.get(f"calibration/{artifact_id}.fsdcal") if artifact_id else None
+    if data is None:
+        return None
+    from fsd_common.calibration.artifact import load_artifact
+    from fsd_common.errors import CalibrationError
+
+    try:
+        return load_artifact(data)
+    except CalibrationError as exc:
+        if notes is not None:
+            notes.append(f"attached artifact {artifact_id} unreadable: {exc}")
+        return None
 
 
 def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_p: np.ndarray, t0: int,
