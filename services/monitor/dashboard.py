@@ -23,6 +23,7 @@ from http.server import BaseHTTPRequestHandler, ThreadingHTTPServer
 from importlib import resources
 from typing import Any
 
+from fsd_common.errors import FsdError
 from services.monitor.core import SessionWatch
 
 log = logging.getLogger(__name__)
@@ -156,7 +157,10 @@ def serve_dashboard(target: Any, *, host: str, port: int, push_hz: float, stop: 
              "/index.html": ("text/html; charset=utf-8", _static("index.html")),
              "/app.js": ("text/javascript; charset=utf-8", _static("app.js"))}
     bc = Broadcaster()
-    server = ThreadingHTTPServer((host, port), make_handler(bc, pages))
+    try:
+        server = ThreadingHTTPServer((host, port), make_handler(bc, pages))
+    except OSError as exc:
+        raise FsdError(f"dashboard: cannot listen on {host}:{port}: {exc.strerror or exc}") from None
     server.daemon_threads = True
     http_thread = threading.Thread(target=server.serve_forever, kwargs={"poll_interval": 0.2},
                                    name="dashboard-http", daemon=True)

@@ -25,7 +25,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-from fsd_common.errors import CodecError
+from fsd_common.errors import CodecError, FsdError
 from fsd_common.messages import Message, all_message_types, schema_for
 
 log = logging.getLogger(__name__)
@@ -53,7 +53,10 @@ class FoxgloveBridge:
         self._fg = foxglove
         self.keys = keys
         self.ctx = foxglove.Context()
-        self.server = foxglove.start_server(name=f"fsd {keys.session}", host=host, port=port, context=self.ctx)
+        try:
+            self.server = foxglove.start_server(name=f"fsd {keys.session}", host=host, port=port, context=self.ctx)
+        except Exception as exc:  # the SDK raises its own error type for a port in use
+            raise FsdError(f"foxglove: cannot listen on {host}:{port}: {exc}") from None
         self.port = self.server.port
         self.types = TypeIndex()
         self.channels: dict[str, Any] = {}
