@@ -152,7 +152,7 @@ class SimOracle:
     hand_variant = "true-parameters"
     has_hand_force = True
 
-    def __init__(self, model: Any, iterations: int = 6) -> None:
+    def __init__(self, model: Any, iterations: int = 50) -> None:
         self.model = model
         self.iterations = iterations
         r = np.asarray(model.r_tip, dtype=float)
@@ -177,7 +177,11 @@ class SimOracle:
         leak = np.zeros(6)
         for _ in range(self.iterations):
             hand = base - m.Ad_wd @ (dmt - leak)
-            leak = m.leakage(hand[None, :])[0]
+            new = m.leakage(hand[None, :])[0]
+            done = float(np.abs(new - leak).max()) < 1e-12
+            leak = new
+            if done:
+                break
         return leak, False
 
     def info(self) -> dict[str, Any]:
