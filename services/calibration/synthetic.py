@@ -32,8 +32,8 @@ def rigid_wrench(roll: np.ndarray, tilt: np.ndarray, mass: float = MASS, com: np
 def cable_wrench(roll: np.ndarray, tilt: np.ndarray, scale: float = 1.0) -> np.ndarray:
     """A smooth, non-rigid-body load: what slack cables add (largest with tilt)."""
     s = scale * np.column_stack([
-        0.04 * np.sin(1.7 * tilt + 0.3) * np.cos(roll), 0.03 * np.cos(2.0 * roll) * tilt, 0.05 * tilt**2,
-        1.5e-3 * np.sin(2.1 * tilt), 1.0e-3 * roll * tilt, 0.5e-3 * np.sin(roll)])
+        0.12 * np.sin(2.7 * tilt + 0.3) * np.cos(2 * roll), 0.08 * np.cos(3.0 * roll) * np.sin(3.0 * tilt), 0.08 * np.sin(3.0 * roll + tilt) * np.cos(2.0 * tilt),
+        1.5e-3 * np.sin(3.1 * tilt), 1.0e-3 * roll**2 * tilt, 0.5e-3 * np.sin(2 * roll) * tilt])
     return s
 
 
