@@ -10,7 +10,7 @@ import numpy as np
 import pytest
 
 from fsd_common.kinematics import G, gravity_in_frame, rotation
-from services.simulator.physics import RigModel, RigParams, SensorSpec, rpy_matrix
+from services.simulator.physics import RigModel, RigParams, SensorSpec, rotation_batch, rpy_matrix
 from services.simulator.scenarios import SCENARIOS, build_plan
 from services.simulator.scene import RigScene
 
@@ -303,3 +303,20 @@ def test_cached_rows_match_direct_sampling_at_todays_epoch() -> None:
         np.testing.assert_allclose(scene.wrench("drill", t), direct.drill[i * 37], atol=1e-9)
         assert scene.truth(1, 1, t).scenario == "egg-point"
     assert scene.current(t0 + 100_000_000).run == run.run
+
+
+def test_inertia_is_off_by_default_and_minus_m_a_when_on() -> None:
+    roll, tilt = np.array([0.2, -0.3]), np.array([0.1, 0.4])
+    acc = np.array([[0.5, -0.2, 1.0], [0.0, 0.3, -0.7]])
+    zero = np.zeros((2, 3))
+    args = (roll, tilt, np.zeros((2, 6)), zero, zero, np.ones(2, bool))
+    off = RigModel().loads(*args, acc_world=acc)
+    assert off.inertia is None
+    m = RigModel(RigParams(inertia=True))
+    on = m.loads(*args, acc_world=acc)
+    f = -m.params.drill_mass * np.einsum("nji,nj->ni", m.drill_to_world(roll, tilt), acc)
+    np.testing.assert_allclose(on.drill - off.drill, np.column_stack([f, np.cross(m.params.drill_com, f)]), atol=1e-12)
+    # the wrist feels -(m_drill + m_sleeve)·a in total
+    f_w = (on.wrist - off.wrist)[:, :3]
+    np.testing.assert_allclose(np.einsum("nij,nj->ni", rotation_batch(roll, tilt), f_w),
+                               -(m.params.drill_mass + m.params.sleeve_mass) * acc, atol=1e-12)

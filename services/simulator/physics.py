@@ -235,6 +235,9 @@ class RigParams:
     # joint ranges (rad / m) covered by sweeps and random poses
     roll_range: tuple[float, float] = (-0.6, 0.6)
     tilt_range: tuple[float, float] = (-0.5, 0.5)
+    # d'Alembert forces of the drill and sleeve under end-effector acceleration (the paper's
+    # quasi-static pipeline cannot remove them); off by default, not part of the ground truth
+    inertia: bool = False
     # sensors
     thermal_drift: bool = False
     drill: SensorSpec = field(default_factory=_nano43)
@@ -288,6 +291,7 @@ class Loads:
     leakage: np.ndarray       # on the drill sensor
     tip_wrench: np.ndarray    # on the drill sensor: [f_tip, r_tip × f_tip]
     hand: np.ndarray          # hand wrench in W about the W origin
+    inertia: np.ndarray | None = None  # on the drill sensor (RigParams.inertia), not part of the truth
 
 
 class RigModel:
@@ -453,8 +457,11 @@ class RigModel:
     # --- everything at once -----------------------------------------------------------------------
 
     def loads(self, roll: np.ndarray, tilt: np.ndarray, hand_w: np.ndarray, f_tip_world: np.ndarray,
-              tip_world: np.ndarray, mounted: np.ndarray) -> Loads:
-        """True loads for N instants. f_tip_world: force ON the burr (N,3), world axes."""
+              tip_world: np.ndarray, mounted: np.ndarray, acc_world: np.ndarray | None = None) -> Loads:
+        """True loads for N instants. f_tip_world: force ON the burr (N,3), world axes.
+
+        acc_world: end-effector linear acceleration (N,3); with `params.inertia` the d'Alembert
+        forces -m·a of the drill and the sleeve are added (rotational inertia is neglected)."""
         roll = np.atleast_1d(np.asarray(roll, float))
         tilt = np.atleast_1d(np.asarray(tilt, float))
         mounted = np.broadcast_to(np.asarray(mounted, bool), roll.shape)
@@ -467,9 +474,18 @@ class RigModel:
         leak = self.leakage(hand_w) * m
         drill = tw + leak + tip_w
         wrist = hand_w + self.true_tool_weight("wrist", roll, tilt, mounted, R) + tip_w @ self.Ad_wd.T
+        inertia = None
+        if self.params.inertia and acc_world is not None:
+            p = self.params
+            a = np.atleast_2d(acc_world)
+            inertia = _wrench(-p.drill_mass * _rotate_t(Rd, a), np.asarray(p.drill_com)) * m
+            a_w = _rotate_t(self.R_wrist, _rotate_t(R, a))
+            drill = drill + inertia
+            wrist = wrist + inertia @ self.Ad_wd.T + _wrench(-p.sleeve_mass * a_w,
+                                                             self.R_wrist.T @ np.asarray(p.sleeve_com))
         phantom = self.true_tool_weight("phantom", roll, tilt) + self.phantom_reaction(f_tip_world, tip_world)
         return Loads(drill=drill, wrist=wrist, phantom=phantom, tool_weight=tw, leakage=leak,
-                     tip_wrench=tip_w, hand=np.atleast_2d(hand_w))
+                     tip_wrench=tip_w, hand=np.atleast_2d(hand_w), inertia=inertia)
 
     def bias(self, sensor: str, t_s: np.ndarray) -> np.ndarray:
         return self.params.spec(sensor).bias_at(t_s, self.params.thermal_drift)

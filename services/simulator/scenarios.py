@@ -46,6 +46,7 @@ class Inputs:
     contact: np.ndarray      # (N,) bool
     mounted: np.ndarray      # (N,) bool: drill on the robot
     step: np.ndarray         # (N,) int
+    acc: np.ndarray | None = None  # (N, 5) robot joint accelerations
 
 
 def _mj(s: np.ndarray) -> np.ndarray:
@@ -168,10 +169,12 @@ class Plan:
         if self.space == "tip":
             pose3[:, :3] = m.ee_for_tip(q3[:, :3], q3[:, 3], q3[:, 4])
         pose, vel = pose3[:n], (pose3[n:2 * n] - pose3[2 * n:]) / (2 * h)
+        acc = (pose3[n:2 * n] - 2.0 * pose + pose3[2 * n:]) / (h * h)
         enabled = np.ones(n, bool)
         for a, b in self.disabled:
             enabled &= ~((t >= a) & (t < b))
         vel[~enabled] = 0.0
+        acc[~enabled] = 0.0
         mounted = np.full(n, self.freehand is None)
         if self.freehand is None:
             if self.space == "tip":
@@ -245,7 +248,7 @@ class Plan:
             f_tip = f_tip * (1.0 + 0.04 * tremor[:, :1] / max(p.tremor, 1e-9))  # the free hand shakes more
             f_tip[~contact] = 0.0
         return Inputs(t=t, pose=pose, vel=vel, enabled=enabled, hand_w=hand, f_tip_world=f_tip, tip_world=tip,
-                      drill_rt=drill_rt, contact=contact, mounted=mounted, step=step)
+                      drill_rt=drill_rt, contact=contact, mounted=mounted, step=step, acc=acc)
 
     def _normal(self, tip: np.ndarray) -> np.ndarray:
         """Outward unit normal of the specimen (world axes) at (near) the tip."""
@@ -291,22 +294,31 @@ def build_plan(name: str, model: RigModel, start_pose: np.ndarray | tuple[float,
 
 
 def _sweep(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
+    """Serpentine over an n × n roll/tilt grid, dwelling at each pose. Interior poses are jittered by up
+    to `jitter` of a grid step (seeded per run), so repeated sweeps visit different poses and a fit
+    over several sweeps is checked between the grid lines of any one of them; the range edges stay."""
     p = model.params
     n = int(o.get("grid", 6))
     dwell, move = float(o.get("dwell", 0.5)) * k, float(o.get("move", 0.3)) * k
+    jitter = float(o.get("jitter", 0.35))
     rolls = np.linspace(*p.roll_range, n)
     tilts = np.linspace(*p.tilt_range, n)
+    step_r = (p.roll_range[1] - p.roll_range[0]) / max(n - 1, 1)
+    step_t = (p.tilt_range[1] - p.tilt_range[0]) / max(n - 1, 1)
     path = Path(q0)
     steps: list[tuple[float, int]] = []
+    poses: list[tuple[float, float]] = []
     first = True
-    for i, tilt in enumerate(tilts):
-        for roll in (rolls if i % 2 == 0 else rolls[::-1]):
+    for i in range(n):
+        for j in (range(n) if i % 2 == 0 else range(n - 1, -1, -1)):
+            roll = rolls[j] + (rng.uniform(-jitter, jitter) * step_r if 0 < j < n - 1 else 0.0)
+            tilt = tilts[i] + (rng.uniform(-jitter, jitter) * step_t if 0 < i < n - 1 else 0.0)
             path.move(np.array([q0[0], q0[1], q0[2], roll, tilt]), 1.0 * k if first else move)
             first = False
             steps.append((path.end_time, len(steps)))
+            poses.append((float(roll), float(tilt)))
             path.hold(dwell)
-    return Plan("tool-weight-sweep", model, path.end_time, path, steps=steps,
-                info={"poses": [(float(r), float(t)) for t in tilts for r in rolls]})
+    return Plan("tool-weight-sweep", model, path.end_time, path, steps=steps, info={"poses": poses})
 
 
 def _hand_force(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:

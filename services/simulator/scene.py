@@ -231,7 +231,8 @@ class RigScene:
             todo &= ~sel
             tt = t_ns[sel]
             x = r.plan.inputs((tt - r.start_ns) / 1e9, (tt - self.epoch_ns) / 1e9)
-            loads = m.loads(x.pose[:, 3], x.pose[:, 4], x.hand_w, x.f_tip_world, x.tip_world, x.mounted)
+            loads = m.loads(x.pose[:, 3], x.pose[:, 4], x.hand_w, x.f_tip_world, x.tip_world, x.mounted,
+                            acc_world=x.acc[:, :3] if x.acc is not None else None)
             ts = (tt - self.epoch_ns) / 1e9
             out["pose"][sel] = x.pose
             out["vel"][sel] = x.vel
