@@ -181,7 +181,7 @@ def _default_leak_linear() -> tuple[Vec6, ...]:
 
 def _default_leak_quadratic() -> Vec6:
     # smaller nonlinear term: q_i · h_i · |h_i| on the hand wrench in D axes (stiffening of printed parts)
-    return (0.0025, 0.0030, 0.0040, 0.08, 0.08, 0.05)
+    return (0.0025, 0.0030, 0.0040, 0.02, 0.02, 0.015)
 
 
 @dataclass(frozen=True)

@@ -442,7 +442,7 @@ def _egg_path(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict
 def _phantom(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
     p = model.params
     n = int(o.get("strokes", 8))
-    roll, tilt = 0.05, 0.2
+    roll, tilt = 0.35, 0.2  # tool ~13° off the surface normal: coarse drilling pushes along the tool
     axis = _tool_axis(model, roll, tilt)
     tip0 = model.tip_world(q0[None, :3], q0[3:4], q0[4:5])[0]
     tp = Path(np.array([*tip0, q0[3], q0[4]]))
