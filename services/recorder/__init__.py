@@ -172,6 +172,7 @@ class ActiveTrial:
     streams: dict[str, TrialStream] = field(default_factory=dict)
     malformed: int = 0
     overflow0: int = 0
+    overflow_by_key0: dict[str, int] = field(default_factory=dict)
     missed0: int = 0
     t0_mono: float = field(default_factory=time.monotonic)
 
@@ -348,6 +349,14 @@ class Recorder:
             k = str(sample.key_expr)
             self.overflow_by_key[k] = self.overflow_by_key.get(k, 0) + 1
 
+    def _overflow_snapshot(self) -> dict[str, int]:
+        for _ in range(10):  # zenoh threads may add a key while we copy
+            try:
+                return dict(self.overflow_by_key)
+            except RuntimeError:
+                continue
+        return {}
+
     def _on_miss(self, miss: Any) -> None:
         self.missed += int(miss.nb)
 
@@ -444,7 +453,7 @@ class Recorder:
         ts = t.streams.get(st.topic)
         if ts is None:
             ts = t.streams[st.topic] = TrialStream(st.key, cls.SCHEMA_NAME,
-                                                   overflow0=self.overflow_by_key.get(st.key, 0))
+                                                   overflow0=t.overflow_by_key0.get(st.key, 0))
         stamp = d.get("stamp")
         if type(stamp) is int:
             if ts.count == 0:
@@ -480,7 +489,7 @@ class Recorder:
         ts = t.streams.get(st.topic)
         if ts is None:
             ts = t.streams[st.topic] = TrialStream(st.key, st.cls.SCHEMA_NAME if st.cls else "",
-                                                   overflow0=self.overflow_by_key.get(st.key, 0))
+                                                   overflow0=t.overflow_by_key0.get(st.key, 0))
         ts.malformed += 1
 
     def _note_calibration(self, payload: bytes) -> None:
@@ -586,7 +595,8 @@ class Recorder:
         if art is not None:
             writer.add_attachment(art[0], "application/octet-stream", art[1], log_time_ns=start_ns)
         self.trial = ActiveTrial(trial_id, label, seq, path, writer, start_ns, meta, include_replay,
-                                 overflow0=self.overflow, missed0=self.missed)
+                                 overflow0=self.overflow, overflow_by_key0=self._overflow_snapshot(),
+                                 missed0=self.missed)
         self.trials += 1
         self._event("start", meta["notes"])
         if self._last_clock:
