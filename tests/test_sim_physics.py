@@ -320,3 +320,14 @@ def test_inertia_is_off_by_default_and_minus_m_a_when_on() -> None:
     f_w = (on.wrist - off.wrist)[:, :3]
     np.testing.assert_allclose(np.einsum("nij,nj->ni", rotation_batch(roll, tilt), f_w),
                                -(m.params.drill_mass + m.params.sleeve_mass) * acc, atol=1e-12)
+
+
+@pytest.mark.parametrize("name", SCENARIOS)
+def test_plans_are_pure_functions_of_time(name: str) -> None:
+    m = RigModel(seed=6)
+    plan = build_plan(name, m)
+    t = np.linspace(0.0, plan.duration, 700)
+    perm = np.random.default_rng(1).permutation(t.size)
+    a, b = plan.inputs(t), plan.inputs(t[perm])
+    for field in ("pose", "hand_w", "f_tip_world", "contact", "step", "enabled"):
+        np.testing.assert_allclose(getattr(b, field), getattr(a, field)[perm], atol=1e-12, err_msg=field)

@@ -198,8 +198,9 @@ class Plan:
             nrm = self._normal(tip)
             v_t = tip_vel - np.sum(tip_vel * nrm, -1, keepdims=True) * nrm
             speed = np.linalg.norm(v_t, axis=-1, keepdims=True)
+            t_lo, t_hi = float(t.min()), float(t.max())
             for c in self.contacts:
-                if t[-1] < c.t0 or t[0] > c.t1:
+                if t_hi < c.t0 or t_lo > c.t1:
                     continue
                 w = _window(t, c.t0, c.t1, c.ramp)
                 if not w.any():
@@ -208,7 +209,9 @@ class Plan:
                 fl = (np.sin(2 * np.pi * 0.7 * tt + c.phases[0]) * 0.45 + np.sin(2 * np.pi * 1.9 * tt + c.phases[1]) * 0.3
                       + np.sin(2 * np.pi * 4.3 * tt + c.phases[2]) * 0.17 + np.sin(2 * np.pi * 9.1 * tt + c.phases[3]) * 0.08)
                 mag = c.level * w * (1.0 + c.fluct * fl)
-                lat = np.where(speed > 5e-4, -v_t / np.maximum(speed, 1e-12), c.lateral)
+                still = c.lateral - (nrm @ c.lateral)[:, None] * nrm  # fallback drag, tangent to the surface
+                still /= np.maximum(np.linalg.norm(still, axis=-1, keepdims=True), 1e-12)
+                lat = np.where(speed > 5e-4, -v_t / np.maximum(speed, 1e-12), still)
                 f_tip += mag[:, None] * (nrm + c.mu * lat)
                 normal_mag += mag
         contact = normal_mag > 1e-4
@@ -237,8 +240,9 @@ class Plan:
         elif self.pushes or self.hold_force.any():
             fw = np.broadcast_to(self.hold_force, (n, 3)).copy() + tremor
             tw = np.zeros((n, 3))
+            t_lo, t_hi = float(t.min()), float(t.max())
             for ps in self.pushes:
-                if t[-1] < ps.t0 or t[0] > ps.t1:
+                if t_hi < ps.t0 or t_lo > ps.t1:
                     continue
                 w = _window(t, ps.t0, ps.t1, ps.ramp)
                 fw += w[:, None] * ps.force
