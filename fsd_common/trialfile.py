@@ -25,6 +25,7 @@ from __future__ import annotations
 
 import json
 import os
+import struct
 import time
 from collections.abc import Callable, Iterator
 from dataclasses import dataclass
@@ -176,6 +177,7 @@ class TrialWriter:
         self._f = open(self.part, "wb")  # noqa: SIM115 - closed by finish()/abort()
         self._w = Writer(self._f, chunk_size=chunk_size, compression=_compression(compression))
         self._w.start(profile=PROFILE, library=LIBRARY)
+        self._add = _fast_adder(self._w, chunk_size) or self._w.add_message
         self._schemas: dict[str, int] = {}
         self._channels: dict[str, int] = {}
         self._channel_schema: dict[str, str] = {}
@@ -226,8 +228,8 @@ class TrialWriter:
         cid = self._channels.get(topic)
         if cid is None or self._channel_schema[topic] != cls.SCHEMA_NAME:
             cid = self.channel_id(topic, cls)
-        self._w.add_message(cid, int(log_time_ns), data,
-                            int(publish_time_ns if publish_time_ns is not None else log_time_ns), sequence)
+        self._add(cid, int(log_time_ns), data,
+                  int(publish_time_ns if publish_time_ns is not None else log_time_ns), sequence)
         self.counts[topic] += 1
         self.bytes_written += len(data)
         if self.flush_interval_s > 0 and self.counts[topic] % 64 == 0:
@@ -300,6 +302,52 @@ class TrialWriter:
             self.finish()
         else:
             self.abort()
+
+
+_MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, sequence, log time, publish time
+
+
+def _fast_adder(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int, int], None] | None:
+    """`Writer.add_message` in one struct.pack: the same bytes, statistics and message index, about
+    five times cheaper. It relies on mcap 1.6's Writer internals and is only used when they are
+    exactly as expected (else None: the caller uses add_message)."""
+    from mcap._chunk_builder import ChunkBuilder
+    from mcap.records import MessageIndex
+
+    cb = getattr(w, "_Writer__chunk_builder", None)
+    stats = getattr(w, "_Writer__statistics", None)
+    finalize = getattr(w, "_Writer__finalize_chunk", None)
+    if (type(cb) is not ChunkBuilder or stats is None or finalize is None
+            or not hasattr(cb, "record_writer") or not hasattr(cb.record_writer, "_buffer")
+            or not hasattr(stats, "channel_message_counts")):
+        return None
+    pack = _MSG_HEAD.pack
+    opcode = 0x05
+
+    def add(channel_id: int, log_time: int, data: bytes, publish_time: int, sequence: int = 0) -> None:
+        if stats.message_count == 0 or log_time < stats.message_start_time:
+            stats.message_start_time = log_time
+        if log_time > stats.message_end_time:
+            stats.message_end_time = log_time
+        stats.channel_message_counts[channel_id] += 1
+        stats.message_count += 1
+        buf = cb.record_writer._buffer
+        if cb.num_messages == 0 or log_time < cb.message_start_time:
+            cb.message_start_time = log_time
+        if log_time > cb.message_end_time:
+            cb.message_end_time = log_time
+        idx = cb.message_indices.get(channel_id)
+        if idx is None:
+            idx = cb.message_indices[channel_id] = MessageIndex(channel_id=channel_id, records=[])
+        pos = buf.tell()
+        idx.records.append((log_time, pos))
+        cb.num_messages += 1
+        buf.write(pack(opcode, 22 + len(data), channel_id, sequence, log_time, publish_time))
+        buf.write(data)
+        if pos + 31 + len(data) > chunk_size:
+            finalize()
+
+    return add
 
 
 def _fsync_dir(d: Path) -> None:
