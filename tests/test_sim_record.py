@@ -83,3 +83,13 @@ def test_cli_records_and_never_overwrites(make_session, tmp_path, capsys):
     roll = np.array([m.position[3] for m in t.messages("/robot/measured_js")])
     assert np.ptp(roll) > 1.0
     assert main(argv) == 1  # the file exists
+
+
+def test_bad_simulator_config_is_a_config_error(make_session, tmp_path, capsys):
+    for extra, key in (("simulator:\n  scenario: eggs\n", "simulator.scenario"),
+                       ("simulator:\n  physics: {drill_mas: 0.3}\n", "simulator.physics")):
+        path = tmp_path / f"bad-{key}.yaml"
+        path.write_text(f"session: t\nzenoh:\n  router: tcp/127.0.0.1:7447\n{extra}"
+                        "sensors:\n  drill: {address: 127.0.0.1:1, http_port: 2}\n")
+        assert main(["sim", "record", "idle", "-o", str(tmp_path / "x.mcap"), "-c", str(path)]) == 2
+        assert key in capsys.readouterr().err
