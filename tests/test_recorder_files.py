@@ -214,3 +214,28 @@ def test_export_round_trip(tmp_path, fmt, capsys):
     assert inside.sum() > 0.9 * len(stamp)
     np.testing.assert_allclose(wz[inside], (stamp[inside] - T0) / 1e9, atol=1e-9)
     assert np.isnan(wz[~inside]).all()
+
+
+def test_fast_message_path_is_byte_identical_to_mcap():
+    import io
+
+    from mcap.writer import CompressionType, Writer
+
+    from fsd_common.trialfile import _fast_adder
+
+    def write(fast: bool) -> bytes:
+        buf = io.BytesIO()
+        w = Writer(buf, compression=CompressionType.ZSTD, chunk_size=3000)
+        w.start("fsd", "test")
+        sid = w.register_schema("s", "jsonschema", b"{}")
+        chans = [w.register_channel(t, "json", sid) for t in ("/a", "/b")]
+        add = _fast_adder(w, 3000) if fast else w.add_message
+        assert add is not None, "mcap's Writer internals changed: the fast path is off"
+        for i in range(5000):
+            add(chans[i % 2], 10_000 + 7 * i - i % 5, b'{"i":%d}' % i, 5 + i, 0)
+            if i % 1500 == 0:
+                w.flush()
+        w.finish()
+        return buf.getvalue()
+
+    assert write(True) == write(False)
