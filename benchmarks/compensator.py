@@ -16,6 +16,14 @@ degree-4 tool weight for both sensors + an MLP 6-32-32-6 hand-force model) are p
 samples within 100 ms after each reload is reported separately.
 
     python benchmarks/compensator.py [--rates 1000 7000] [--seconds 5] [--reload-every 0.5]
+
+`--oracle` instead runs the done-when comparison over trial FILES: `fsd sim record` style trials
+(tool-weight-sweep x2, hand-force x3, egg-point, egg-path) from deploy/sessions/sim.yaml's rig,
+`fsd calibrate tool-weight` and `hand-force` on them, then the egg trials re-scored through the
+compensator's pipeline with the fitted artifact and with the oracle (the simulator's true
+parameters), RMSE of the tip force against /sim/truth (minutes on 2 cores).
+
+    python benchmarks/compensator.py --oracle [--quick]
 """
 
 from __future__ import annotations
@@ -284,11 +292,69 @@ def main(rates: list[float], seconds: float, reload_every: float) -> int:
     return 0 if ok else 1
 
 
+def oracle_report(quick: bool) -> int:
+    """Recorded trials -> `fsd calibrate` -> egg-point/egg-path tip-force RMSE, fitted vs oracle."""
+    import services.calibration.cli as calibration_cli
+    from fsd_common.calibration.artifact import load_artifact
+    from fsd_common.trialfile import read_trial
+    from services.analysis.trials import _truth_at_tip, recompute_tip
+    from services.compensator.oracle import SimOracle
+    from services.simulator import build_model
+    from services.simulator.physics import RigModel
+    from services.simulator.record import record_trial
+
+    tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-oracle-"))
+    text = (Path(__file__).resolve().parent.parent / "deploy/sessions/sim.yaml").read_text()
+    (tmp / "sim.yaml").write_text(text.replace("./fsd-data", str(tmp / "data")))
+    cfg = load_config(tmp / "sim.yaml")
+    files: dict[str, list[str]] = {}
+    t0 = time.monotonic()
+    for scenario, seed in (("tool-weight-sweep", 1), ("tool-weight-sweep", 2), ("hand-force", 1), ("hand-force", 2),
+                           ("hand-force", 3), ("egg-point", 4), ("egg-path", 5)):
+        r = record_trial(cfg, scenario, tmp / f"{scenario}-{seed}.mcap", seed=seed)
+        files.setdefault(scenario, []).append(str(r.path))
+        print(f"recorded {scenario} seed {seed}: {r.sim_s:.0f} s simulated in {r.wall_s:.0f} s", flush=True)
+    model = build_model(cfg)
+    tip = float(model.r_tip[2])
+    p = argparse.ArgumentParser(prog="fsd")
+    calibration_cli.register(p.add_subparsers(dest="command", required=True))
+    tw, hf = tmp / "tool-weight.fsdcal", tmp / "hand-force.fsdcal"
+    for argv in (["calibrate", "tool-weight", *files["tool-weight-sweep"], "-o", str(tw), "--tip-offset", str(tip),
+                  "--no-figures"],
+                 ["calibrate", "hand-force", *files["hand-force"], "--tool-weight", str(tw), "-o", str(hf),
+                  "--no-figures", *(["--quick"] if quick else [])]):
+        a = p.parse_args(argv)
+        with contextlib.redirect_stdout(open(os.devnull, "w")):  # noqa: SIM115 (the reports are on disk)
+            a.func(a)
+        print(f"{' '.join(argv[:2])}: done at {time.monotonic() - t0:.0f} s", flush=True)
+    art = load_artifact(hf)
+    print(f"\ntip-force RMSE against /sim/truth (vector, mN); artifact {art.id} ({art.hand_variant})")
+    print(f"{'trial':14s} {'fitted':>8s} {'oracle':>8s} {'ratio':>6s}")
+    ok = True
+    for scenario in ("egg-point", "egg-path"):
+        trial = read_trial(files[scenario][0])
+        oracle = SimOracle(RigModel(model.params, seed=int(trial.metadata["sim"]["seed"])))
+        rmse = {}
+        for name, a in (("fitted", art), ("oracle", oracle)):
+            t = recompute_tip(trial, a)
+            truth = _truth_at_tip(trial, t)
+            keep = np.isfinite(truth).all(axis=1)
+            e = t.force[keep] - truth[keep]
+            rmse[name] = float(np.sqrt((e * e).sum(axis=1).mean()))
+        ratio = rmse["fitted"] / rmse["oracle"]
+        ok = ok and ratio <= 1.5
+        print(f"{scenario:14s} {rmse['fitted'] * 1e3:8.1f} {rmse['oracle'] * 1e3:8.1f} {ratio:6.2f}")
+    print(f"(goal: fitted within 1.5x of the oracle; {'met' if ok else 'NOT met'}; files in {tmp})")
+    return 0 if ok else 1
+
+
 if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 7000.0])
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--reload-every", type=float, default=0.5)
+    ap.add_argument("--oracle", action="store_true", help="the fitted-vs-oracle RMSE report over trial files")
+    ap.add_argument("--quick", action="store_true", help="--oracle: quick hand-force grid")
     ap.add_argument("--role", choices=["relay", "aux"], help=argparse.SUPPRESS)
     ap.add_argument("--config", help=argparse.SUPPRESS)
     a = ap.parse_args()
@@ -296,5 +362,7 @@ if __name__ == "__main__":
         role_relay(a.config)
     elif a.role == "aux":
         role_aux(a.config)
+    elif a.oracle:
+        sys.exit(oracle_report(a.quick))
     else:
         sys.exit(main(a.rates, a.seconds, a.reload_every))
