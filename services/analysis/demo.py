@@ -185,7 +185,7 @@ class Demo:
         return False
 
     # trials
-    def record(self, step: Step, i: int) -> Path | None:
+    def record(self, step: Step, i: int, key: str | None = None) -> Path | None:
         cfg = str(self.config)
         self.say(f"recording {step.label} {i + 1}/{step.count} (scenario {step.scenario})")
         before = self._files(step.label)
@@ -200,7 +200,7 @@ class Demo:
         if not new:
             raise StepFailed(f"the recorder wrote no {step.label} file")
         self.say(f"  -> {new[-1].relative_to(self.data_dir)}")
-        self.trials.setdefault(step.label, []).append(new[-1])
+        self.trials.setdefault(key or step.label, []).append(new[-1])
         return new[-1]
 
     def start_trial(self, label: str, retry_s: float = 8.0) -> None:
@@ -412,6 +412,9 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
         out = demo.fsd("calibrate", "push", str(artifact), "--config", str(demo.config))
         demo.say("pushed to the running compensator (hot reload): " + (out.strip().splitlines() or ["ok"])[-1])
         time.sleep(1.5)  # let the recorder's pre-trigger buffer fill with tip samples of the new artifact
+        demo.say("validation sweep: tool-weight residual of the live, calibrated tip stream vs orientation")
+        check = steps["tool-weight"][0]
+        demo.record(Step(check.label, check.scenario, 1, check.options), 0, key="validation")
 
 
 def _tip_offset_m(config: Path) -> float:
@@ -431,8 +434,9 @@ def _fit(demo: Demo, *argv: str) -> bool:
         demo.say(f"FAILED: {exc}")
         demo.missing.append(str(exc))
         return False
-    for line in out.strip().splitlines()[-4:]:
-        demo.say("  " + line)
+    lines = [ln for ln in out.strip().splitlines() if ln.strip()]
+    if lines:
+        demo.say("  " + lines[-1])
     return True
 
 
@@ -442,7 +446,7 @@ def _finish(demo: Demo) -> int:
     from services.analysis.results import summarize_labels
 
     paths: list[Path] = []
-    for label in ("calib-tool-weight", "egg-point", "egg-path", "phantom", "freehand"):
+    for label in ("validation", "egg-point", "egg-path", "phantom", "freehand"):
         paths += demo.trials.get(label, [])
     if not any(label in demo.trials for label in ("egg-point", "egg-path", "phantom", "freehand")):
         demo.say("no drilling trials were recorded: nothing to analyse")
