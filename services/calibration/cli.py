@@ -279,12 +279,16 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
     if xyz is None and _rig(trials, "drill_in_wrist_xyz") is not None:
         xyz = np.asarray(_rig(trials, "drill_in_wrist_xyz"), dtype=float)
     rpy = _triple(args.drill_in_wrist_rpy, "--drill-in-wrist-rpy")
-    if rpy is None and _rig(trials, "drill_in_wrist_rpy_deg") is not None:
+    if rpy is None and _rig(trials, "drill_in_wrist_R") is None and _rig(trials, "drill_in_wrist_rpy_deg") is not None:
         rpy = np.asarray(_rig(trials, "drill_in_wrist_rpy_deg"), dtype=float)
     geometry: dict[str, Any] = {}
+    R_meta = _rig(trials, "drill_in_wrist_R")
     if rpy is not None:
         R = rpy_matrix(tuple(rpy))
         geometry["rotation"] = f"given: rpy {list(map(float, rpy))} deg"
+    elif args.drill_in_wrist_rpy is None and R_meta is not None:
+        R = np.asarray(R_meta, dtype=float)
+        geometry["rotation"] = "from the trials' rig metadata"
     else:
         from fsd_common.calibration.physics import GravityWrenchRegressor
 

@@ -38,7 +38,7 @@ CRITERION_AXES = ("fz", "tx", "ty")
 GRIDS: dict[str, dict[str, list[Any]]] = {
     "linear": {"alpha": [1e-6, 1e-2], "exclude_trailing": [0, 2]},
     "forest": {"n_estimators": [60], "max_depth": [8, 14], "min_samples_leaf": [5], "exclude_trailing": [0, 2]},
-    "mlp": {"hidden_layer_sizes": [(32, 32)], "alpha": [1e-4, 1e-2], "max_iter": [300], "exclude_trailing": [0, 2]},
+    "mlp": {"hidden_layer_sizes": [(16,), (32, 32)], "alpha": [1e-2, 1.0], "max_iter": [300], "exclude_trailing": [0, 2]},
 }
 QUICK_GRIDS: dict[str, dict[str, list[Any]]] = {
     "linear": {"alpha": [1e-6]},
@@ -164,13 +164,11 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
     crit_idx = [AXES.index(a) for a in criterion]
     results: dict[str, dict[str, Any]] = {}
     fitted: dict[tuple[str, str], Any] = {}
-    domains: dict[str, Domain] = {}
+    domains: dict[tuple[str, str], Domain] = {}
     total = len(variants) * len(models)
     step = 0
     for variant in variants:
         X = np.concatenate([_features(t, variant, drill_to_wrist) for t in train])
-        domain = fit_domain(X)
-        domains[variant] = domain
         for kind in models:
             step += 1
             grid = {k: list(v) for k, v in grids.get(kind, {}).items()}
@@ -183,6 +181,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
                               refit=True, error_score="raise")
             gs.fit(X, Y, groups=groups)
             fitted[(variant, kind)] = gs.best_estimator_
+            domains[(variant, kind)] = model_domain(X, int(gs.best_estimator_.get_params().get("exclude_trailing", 0)))
             results.setdefault(variant, {})[kind] = {
                 "best_params": _jsonable(gs.best_params_), "cv_score": float(gs.best_score_),
                 "cv_folds": int(n_splits), "candidates": n_cand,
@@ -198,7 +197,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
             for t in heldout:
                 Xt = _features(t, variant, drill_to_wrist)
                 pred = est.predict(Xt)
-                inside = domains[variant].contains_many(Xt)
+                inside = domains[(variant, kind)].contains_many(Xt)
                 dep = np.where(inside[:, None], pred, lin.predict(Xt))
                 per_trial.append(improvement(t.y, pred))
                 per_trial_dep.append(improvement(t.y, dep))
@@ -225,11 +224,14 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
     if select_variant != "auto":
         cands = [(v, k) for v, k in cands if v == select_variant]
     best_score = max(table[v][k]["deployed_criterion_pct"] for v, k in cands)
-    # ties within 1 percentage point: prefer wrist-minus-drill (it keeps tip force out of the
-    # features), then the simpler model
+    # the variants score alike on no-contact trials; within 1 point prefer wrist-minus-drill (it keeps
+    # tip force out of the features), then the best model of that variant (ties of 0.1 point: simpler)
     simple = {"linear": 0, "mlp": 1, "forest": 2}
     near = [(v, k) for v, k in cands if table[v][k]["deployed_criterion_pct"] >= best_score - 1.0]
-    variant, kind = min(near, key=lambda vk: (vk[0] != "wrist-minus-drill", simple.get(vk[1], 9)))
+    variant = "wrist-minus-drill" if any(v == "wrist-minus-drill" for v, _ in near) else near[0][0]
+    top = max(table[variant][k]["deployed_criterion_pct"] for v, k in cands if v == variant)
+    kind = min((k for v, k in cands if v == variant and table[v][k]["deployed_criterion_pct"] >= top - 0.1),
+               key=lambda k: simple.get(k, 9))
     before = [float(v) for v in np.mean([np.sqrt(np.mean(t.y**2, axis=0)) for t in heldout], axis=0)]
     truth = None
     if all(t.truth_leakage is not None for t in heldout):
@@ -237,7 +239,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
         errs = []
         for t in heldout:
             Xt = _features(t, variant, drill_to_wrist)
-            inside = domains[variant].contains_many(Xt)
+            inside = domains[(variant, kind)].contains_many(Xt)
             dep = np.where(inside[:, None], est.predict(Xt), fitted[(variant, "linear")].predict(Xt))
             errs.append(np.sqrt(np.mean((dep - t.truth_leakage) ** 2, axis=0)) / np.maximum(
                 np.sqrt(np.mean(t.truth_leakage**2, axis=0)), 1e-15))
@@ -248,14 +250,31 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
         "novelty": {t.trial: nv for t, nv in zip(trials, novelty, strict=True)},
         "criterion": {"axes": list(criterion), "rule": "highest mean percent RMSE improvement over these axes on "
                       "held-out trials, as deployed (model inside its domain, linear fallback outside); within 1 "
-                      "point prefer wrist-minus-drill, then linear < mlp < forest"},
+                      "point prefer the wrist-minus-drill variant; within 0.1 point the simpler model "
+                      "(linear < mlp < forest)"},
         "selected": {"variant": variant, "model": kind},
         "heldout_rmse_before": before,
         "table1": table, "axes": list(AXES),
         "truth_relative_error": truth,
         "samples": {"train": int(len(Y)), "heldout": int(sum(len(t.y) for t in heldout))},
     }
-    return HandFit(variant, kind, fitted[(variant, kind)], fitted[(variant, "linear")], domains[variant], report), report
+    return HandFit(variant, kind, fitted[(variant, kind)], fitted[(variant, "linear")], domains[(variant, kind)],
+                   report), report
+
+
+def model_domain(X: np.ndarray, exclude_trailing: int = 0) -> Domain:
+    """The training domain over the features a model uses; ignored trailing features (roll, tilt)
+    get wide bounds and no weight in the distance, so they never flag a sample."""
+    k = int(exclude_trailing)
+    if k == 0:
+        return fit_domain(X)
+    d = fit_domain(X[:, : X.shape[1] - k])
+    f = X.shape[1]
+    P = np.zeros((f, f))
+    P[: f - k, : f - k] = d.precision
+    wide = np.full(k, 1e6)
+    return Domain(np.concatenate([d.lo, -wide]), np.concatenate([d.hi, wide]),
+                  np.concatenate([d.mean, X[:, f - k:].mean(axis=0)]), P, d.threshold)
 
 
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:

@@ -7,6 +7,7 @@ fitting code (`toolweight.py`, `handfit.py`) only sees these arrays, so it is te
 
 from __future__ import annotations
 
+import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -121,6 +122,7 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
     js_stamp = np.asarray(js["stamp"], dtype=np.int64)
     out: dict[str, PoseWrench] = {}
     info: dict[str, dict[str, str]] = {}
+    window = _scenario_window(meta)
     for s in sensors:
         topic = f"/{s}/measured_cf"
         if topic not in topics:
@@ -131,6 +133,8 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
         roll, tilt, inside = interp_pose(js_stamp, js_roll, js_tilt, stamp)
         if "status" in a:
             inside &= np.asarray(a["status"]) == 0
+        if window is not None:  # a simulated trial: only the scenario itself (not the idle lead-in/out)
+            inside &= (stamp >= window[0]) & (stamp <= window[1])
         if not inside.any():
             raise CalibrationInputError(f"{p}: {topic} does not overlap the robot track in time")
         out[s] = PoseWrench(trial_id, s, stamp[inside], roll[inside], tilt[inside], wrench[inside])
@@ -141,16 +145,42 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
     return TrialData(trial_id, str(p), label, out, info, rig)
 
 
+def _scenario_window(meta: dict[str, dict[str, str]]) -> tuple[int, int] | None:
+    """[scenario_start_ns, scenario_end_ns] of a `fsd sim record` trial (else None: use it all)."""
+    tr = meta.get("trial", {})
+    try:
+        a, b = int(tr["scenario_start_ns"]), int(tr["scenario_end_ns"])
+    except (KeyError, ValueError):
+        return None
+    return (a, b) if b > a else None
+
+
 def _rig_metadata(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
-    """Optional `rig` metadata record: tip_offset_m, drill_in_wrist_xyz, drill_in_wrist_rpy_deg (JSON)."""
-    rec = meta.get("rig", {})
+    """Rig geometry from the trial: an optional `rig` metadata record (tip_offset_m,
+    drill_in_wrist_xyz, drill_in_wrist_rpy_deg or drill_in_wrist_R, as JSON values), else, for a
+    simulated trial (`fsd sim record`), the simulator's own parameters in its `sim` record."""
     out: dict[str, Any] = {}
-    for k, v in rec.items():
+    sim = meta.get("sim", {})
+    if "params" in sim:
+        with contextlib.suppress(TypeError, ValueError, KeyError, IndexError):
+            out |= _sim_geometry(json.loads(sim["params"]))
+    for k, v in meta.get("rig", {}).items():
         try:
             out[k] = json.loads(v)
         except (TypeError, ValueError):
             out[k] = v
     return out
+
+
+def _sim_geometry(p: dict[str, Any]) -> dict[str, Any]:
+    from fsd_common.calibration.handforce import rpy_matrix
+
+    tip = p.get("tip_position") or [0.0, 0.0, p["tip_offset"]]
+    R_d = rpy_matrix(p["drill_mount_rpy_deg"])
+    R_w = rpy_matrix(p["wrist_mount_rpy_deg"])
+    return {"tip_offset_m": float(np.linalg.norm(tip)), "drill_in_wrist_R": (R_w.T @ R_d).tolist(),
+            "drill_in_wrist_xyz": (R_w.T @ np.asarray(p["drill_position"], dtype=float)).tolist(),
+            "source": "simulator parameters (sim metadata)"}
 
 
 def _sensor_metadata(meta: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
