@@ -9,6 +9,7 @@ serves `compensator/control` (push, rezero, reload, status). docs/compensator.md
 from __future__ import annotations
 
 import logging
+import sys
 import threading
 
 from fsd_common.config import SessionConfig
@@ -18,15 +19,25 @@ from services.compensator.service import SERVICE, Compensator, Loader
 
 log = logging.getLogger(__name__)
 
+SWITCH_INTERVAL_S = 0.0005
+
 
 def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | None = None, *,
         loader: Loader | None = None) -> None:
     """Run until `stop` is set. `loader` turns artifact bytes into an artifact (default: load_artifact)."""
     stop = stop or threading.Event()
     settings = Settings.from_config(cfg)
+    # A CPU-bound thread (loading and validating a pushed artifact) holds the GIL for up to the
+    # switch interval (5 ms by default) before the worker gets it back: keep that short, so a hot
+    # reload does not show up as a latency spike on the tip stream.
+    switch = sys.getswitchinterval()
+    sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
     with ServiceRuntime(cfg, SERVICE, name, stop) as rt:
         comp = Compensator(rt, settings, loader)
         comp.start()
         log.info("compensator: %s + %s + robot -> %s (artifact %s)", rt.keys.measured_cf(settings.drill_sensor),
                  rt.keys.measured_cf(settings.wrist_sensor), rt.keys.tip, settings.artifact)
-        comp.run_until_stopped()
+        try:
+            comp.run_until_stopped()
+        finally:
+            sys.setswitchinterval(switch)
