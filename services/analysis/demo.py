@@ -414,7 +414,7 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
         time.sleep(1.5)  # let the recorder's pre-trigger buffer fill with tip samples of the new artifact
         demo.say("validation sweep: tool-weight residual of the live, calibrated tip stream vs orientation")
         check = steps["tool-weight"][0]
-        demo.record(Step(check.label, check.scenario, 1, check.options), 0, key="validation")
+        demo.record(Step(check.label, check.scenario, 1, {"grid": 4, "speed": 3}), 0, key="validation")
 
 
 def _tip_offset_m(config: Path) -> float:
