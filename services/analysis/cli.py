@@ -164,6 +164,9 @@ def analyze_paths(paths: list[Path], *, artifact: Any = None, out_dir: Path, cor
                                    "(pass --calibration to see its residual)")
                 else:
                     residuals.append(tw)
+            elif label.startswith("calib-"):
+                skipped.append(f"{p.name}: {label} is a calibration trial, not a drilling trial "
+                               "(see its report from fsd calibrate)")
             elif trial.counts.get(PHANTOM):
                 results.append(analyze_trial(p, artifact=artifact, options=opt, trial=trial,
                                              registration=registration))
