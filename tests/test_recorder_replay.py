@@ -73,3 +73,41 @@ def test_replay_timing_and_round_trip(make_session, router, tmp_path):
     live = read_trial(last2["path"])
     assert "/drill/measured_cf" not in live.topics
     assert skipped is not None
+
+
+def test_replay_loop_topics_and_session_via_cli(make_session, router, tmp_path, capsys):
+    from fsd_common.cli import main as fsd_main
+
+    src = make_trial(tmp_path / "src" / "egg-point-001.mcap", seconds=0.5)
+    original = read_trial(src)
+    cfg = make_session()
+    router(cfg)
+    other = Keys("other")
+    got: list[bytes] = []
+    atts: list[bytes] = []
+    stop = threading.Event()
+    n = original.counts["/drill/measured_cf"]
+
+    def on(sample):
+        got.append(sample.payload.to_bytes())
+        atts.append(sample.attachment.to_bytes() if sample.attachment is not None else b"")
+        if len(got) > 1.5 * n:
+            stop.set()  # seen more than one pass: the loop works
+
+    with open_session(cfg) as s:
+        s.declare_subscriber(other.measured_cf("drill"), on)
+        robot: list[bytes] = []
+        s.declare_subscriber(other.measured_js, lambda smp: robot.append(b""))
+        stats = replay(original, cfg, session="other", rate=4.0, loop=True, topics=["/drill/measured_cf"],
+                       stop=stop, linger_s=0.0)
+        assert stats.loops >= 2 and len(got) > 1.5 * n
+        assert not robot  # only the topics asked for
+        assert set(atts) == {b"fsd-replay"}
+        first = [m.encode() for m in original.messages("/drill/measured_cf")]
+        assert got[:n] == first  # the same payloads, in order
+        got.clear()
+        # the CLI: a path, into another session, faster than real time
+        assert fsd_main(["replay", str(src), "--config", cfg.path, "--session", "other", "--rate", "5",
+                         "--topics", "/drill/measured_cf"]) == 0
+        assert f"replayed {n} messages" in capsys.readouterr().out
+        wait_until(lambda: len(got) >= n, timeout=5, what="the CLI replay received")
