@@ -61,7 +61,15 @@ NAMES = ("x", "y", "z", "roll", "tilt")
 # --- a realistic artifact ----------------------------------------------------------------------------
 
 
-def bench_artifact(seed: int) -> Artifact:
+def bench_artifact(seed: int, kind: str = "synthetic") -> Artifact:
+    """synthetic: Bernstein degree 4 + MLP 6-32-32-6 (realistic cost); physics: rigid-body tool
+    weight + linear leakage (cheap models, and batch evaluators that agree with the per-sample ones)."""
+    if kind == "physics":
+        from services.compensator.oracle import LinearHand, RigidTool, physics_artifact
+
+        return physics_artifact(RigidTool.of(0.3 + 0.01 * seed, (0.001, 0.0, 0.04)), tip_offset_m=0.12,
+                                wrist=RigidTool.of(0.6, (0.0, 0.0, 0.03)), hand=LinearHand(W=np.eye(6) * 0.02),
+                                note=f"benchmark seed {seed}")
     return synthetic_artifact(seed)
 
 
@@ -267,9 +275,13 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
             "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6}
 
 
-def main(rates: list[float], seconds: float, reload_every: float) -> int:
-    arts = [bench_artifact(seed) for seed in (1, 2, 3)]
-    print("per-sample cost, in process (Bernstein deg 4 + MLP 6-32-32-6 artifact):")
+def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic") -> int:
+    from services.compensator.pipeline import batch_consistent
+
+    arts = [bench_artifact(seed, kind) for seed in (1, 2, 3)]
+    what = "Bernstein deg 4 + MLP 6-32-32-6" if kind == "synthetic" else "rigid-body tool weight + linear leakage"
+    print(f"per-sample cost, in process ({what} artifact; batch evaluators used for a backlog: "
+          f"{batch_consistent(arts[0])}):")
     for name, v in per_sample_cost(arts[0]).items():
         print(f"  {name:40s} mean {v.mean():6.1f} µs  p50 {np.percentile(v, 50):6.1f} µs  p99 {np.percentile(v, 99):6.1f} µs")
     tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-comp-"))
@@ -353,6 +365,8 @@ if __name__ == "__main__":
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 7000.0])
     ap.add_argument("--seconds", type=float, default=5.0)
     ap.add_argument("--reload-every", type=float, default=0.5)
+    ap.add_argument("--artifact", choices=["synthetic", "physics"], default="synthetic",
+                    help="models of the pushed artifacts (default: Bernstein + MLP, the realistic cost)")
     ap.add_argument("--oracle", action="store_true", help="the fitted-vs-oracle RMSE report over trial files")
     ap.add_argument("--quick", action="store_true", help="--oracle: quick hand-force grid")
     ap.add_argument("--role", choices=["relay", "aux"], help=argparse.SUPPRESS)
@@ -365,4 +379,4 @@ if __name__ == "__main__":
     elif a.oracle:
         sys.exit(oracle_report(a.quick))
     else:
-        sys.exit(main(a.rates, a.seconds, a.reload_every))
+        sys.exit(main(a.rates, a.seconds, a.reload_every, a.artifact))
