@@ -352,3 +352,38 @@ def test_no_artifact_means_no_calibration_until_one_arrives(rig):
     a = make_art(0.3, 0.12)
     save_artifact(a, r.path)
     wait_until(lambda: r.tips()[-1].calibration == a.id, what="first artifact")
+
+
+def test_a_backlog_is_compensated_in_batches_with_the_per_sample_results(rig):
+    """A burst of drill samples (a stall upstream) reaches the worker as a backlog: it is compensated
+    with compensate_many, and every output equals what compensate gives for that sample."""
+    a = make_art(0.3, 0.12, hand=True)
+    r = rig(artifact=a)
+    wrist_base, _ = a.tool_weight("wrist", *POSE)
+    hand = np.array([1.0, -2.0, 0.5, 0.05, 0.0, 0.02])
+    wrist = tuple((wrist_base + hand).tolist())
+    r.feeder.wrist = wrist  # the feeder keeps wrist and robot fresh around the burst
+    r.wait_tips(20)
+    batched0 = r.status().counters["batched"]
+    pub = r.feeder.drill_pub
+    rng = np.random.default_rng(5)
+    now = time.time_ns()
+    sent = {}
+    for i in range(600):
+        f = tuple(rng.normal(0.0, 0.3, 3).tolist())
+        d = tuple((np.asarray(reading(a, f)) + 0.02 * hand).tolist())
+        seq = 10_000_000 + i
+        sent[seq] = (d, f)
+        pub.put(WrenchSample(stamp=now, seq=seq, rdt_seq=seq, ft_seq=seq, status=0, force=d[:3], torque=d[3:],
+                             frame="drill"))
+    wait_until(lambda: sum(1 for t in r.tips() if t.seq >= 10_000_000) >= 600, what="the burst")
+    burst = [t for t in r.tips() if t.seq >= 10_000_000]
+    assert sorted(t.seq for t in burst) == sorted(sent)
+    st = r.status()
+    assert st.counters["malformed"] == 0
+    assert st.counters["batched"] > batched0  # the burst did go through compensate_many
+    for t in burst:
+        d, f = sent[t.seq]
+        one = compensate(d, *POSE, wrist, a)
+        assert t.force == pytest.approx(one.force, abs=1e-9) and t.calibration == a.id
+        assert t.force == pytest.approx(f, abs=1e-6)

@@ -130,6 +130,7 @@ class Counters:
     rezeros: int = 0
     no_calibration: int = 0
     nonfinite: int = 0
+    batched: int = 0  # drill samples compensated as part of a backlog batch
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -336,6 +337,7 @@ class Compensator:
                                   stale=pose.stale, moving=pose.moving, drill_sensor=s.drill_sensor,
                                   limits=self.limits, fallback_tip_offset_m=s.fallback_tip_offset_m, tool=tool)]
         else:
+            self.counters.batched += len(ws)
             results = compensate_many([w.force + w.torque for w in ws], [p.roll for p in poses],
                                       [p.tilt for p in poses], wrists, art, act.offset,
                                       stale=[p.stale for p in poses], moving=[p.moving for p in poses],
