@@ -64,3 +64,26 @@ def test_calibrate_registration_cli_stores_it_and_analysis_compares_components(
     assert r.comparison == "components"
     assert r.rmse < 0.03  # 10 mN per axis of tip noise: ~17 mN in the vector norm
     assert analyze_trial(trials[0]).comparison == "magnitude"
+
+
+def test_pose_aware_registration_recovers_phantom_to_world_across_poses() -> None:
+    from fsd_common.kinematics import rotation
+    from services.analysis.registration import apply_pose_aware, fit_pose_aware
+
+    rng = np.random.default_rng(11)
+    r_mount = Rotation.from_euler("xyz", [145.0, 0.0, 20.0], degrees=True).as_matrix()  # drill axes in E
+    b_true = Rotation.from_euler("xyz", [1.5, -2.0, 30.0], degrees=True).as_matrix()    # phantom -> world
+    n = 600
+    roll = np.repeat([0.12, -0.1, 0.05], n // 3)
+    tilt = np.repeat([-0.08, 0.1, 0.2], n // 3)
+    p = rng.normal(0, 0.5, (n, 3)) + [0, 0, 1.0]
+    world = -(p @ b_true.T)  # the force on the burr is the reaction of the force on the specimen
+    q = np.array([r_mount.T @ rotation(r, t).T @ w for r, t, w in zip(roll, tilt, world, strict=True)])
+    q += rng.normal(0, 0.003, q.shape)
+    reg, r_home = fit_pose_aware(p, q, roll, tilt, r_mount)
+    assert reg.sign == -1 and reg.rms_residual_n < 0.01
+    assert np.allclose(r_home, r_mount.T @ b_true, atol=5e-3)
+    assert np.allclose(apply_pose_aware(r_home, -1, p, roll, tilt, r_mount), q, atol=0.02)
+    # a constant registration cannot follow the poses
+    const = fit_registration(p, q)
+    assert const.rms_residual_n > 10 * reg.rms_residual_n

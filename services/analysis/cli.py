@@ -216,29 +216,40 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 
 
 def cmd_registration(args: argparse.Namespace) -> int:
+    import numpy as np
+
     from fsd_common.calibration.artifact import save_artifact
-    from services.analysis.registration import fit_registration
+    from services.analysis.registration import fit_pose_aware, fit_registration, mount_from_artifact
     from services.analysis.trials import contact_pairs
 
     data_dir = _data_dir(args)
     paths = resolve_paths(args.trials, data_dir)
     artifact = _load_artifact(args.calibration)
-    p, q, used = contact_pairs(paths, artifact=artifact if args.recompute else None)
-    if p.shape[0] < 50:
-        raise FsdError(f"only {p.shape[0]} contact samples in {len(paths)} trial(s): need at least 50 "
+    pairs = contact_pairs(paths, artifact=artifact if args.recompute else None)
+    n = pairs.phantom.shape[0]
+    if n < 50:
+        raise FsdError(f"only {n} contact samples in {len(paths)} trial(s): need at least 50 "
                        "(record egg-point, egg-path or phantom trials with a tip stream)")
-    reg = fit_registration(p, q)
-    import numpy as np
-
-    proper = reg.sign * reg.matrix  # the artifact stores a proper rotation; the sign goes in its report
-    report = {"registration": {**reg.to_dict(), "matrix": proper.tolist(), "trials": used}}
+    r_mount = mount_from_artifact(artifact)
+    pose_aware = r_mount is not None and pairs.has_poses
+    if pose_aware:
+        reg, proper = fit_pose_aware(pairs.phantom, pairs.tip, pairs.roll, pairs.tilt, r_mount)
+        how = "pose-aware: phantom->world fitted with the drill mount of the artifact's physics model"
+    else:
+        reg = fit_registration(pairs.phantom, pairs.tip)
+        proper = reg.sign * reg.matrix  # the artifact stores a proper rotation; the sign goes in its report
+        how = ("constant (no physics tool-weight model or no robot poses): valid at the pose of these "
+               "trials only")
+    report = {"registration": {**reg.to_dict(), "matrix": proper.tolist(), "trials": pairs.trials,
+                               "pose_aware": pose_aware, "frame": "phantom -> drill at the home pose"
+                               if pose_aware else "phantom -> drill"}}
     new = artifact.replace(registration=np.asarray(proper), reports=report)
     out = save_artifact(new, args.output or args.calibration)
     if args.json:
         print(json.dumps({"artifact": str(out), "id": new.id, **report["registration"]}, indent=2))
     else:
-        print(f"registration from {reg.samples} contact samples of {len(used)} trial(s): "
-              f"rotation {reg.angle_deg:.1f}°, sign {reg.sign:+d}, residual {reg.rms_residual_n * 1e3:.1f} mN RMS")
+        print(f"registration from {reg.samples} contact samples of {len(pairs.trials)} trial(s), {how}: "
+              f"sign {reg.sign:+d}, residual {reg.rms_residual_n * 1e3:.1f} mN RMS")
         for row in proper:
             print("  [" + ", ".join(f"{x:+.5f}" for x in row) + "]")
         print(f"wrote {out} (id {new.id}, derived from {artifact.id})")

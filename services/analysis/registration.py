@@ -82,3 +82,66 @@ def fit_registration(phantom: np.ndarray, tip: np.ndarray) -> Registration:
 def apply_registration(matrix: np.ndarray, phantom: np.ndarray) -> np.ndarray:
     """Phantom forces (n, 3) into the drill frame with M."""
     return np.asarray(phantom, float) @ np.asarray(matrix, float).T
+
+
+# --- pose-aware registration -----------------------------------------------------------------------
+#
+# The drill sensor turns with the robot (roll, tilt) while the phantom stays put, so one constant
+# phantom->drill rotation only holds at one pose. When the artifact knows the drill's mounting
+# rotation (its physics tool-weight model identifies A = m R_mountᵀ, fsd_common.kinematics
+# convention: g_drill = R_mountᵀ R(roll, tilt)ᵀ g_world), every tip force can be carried into the
+# world frame, v = R(roll, tilt) R_mount q, and the fixed phantom->world rotation B fitted there
+# (Kabsch again, v ≈ s B p). The artifact's 3x3 slot then holds the phantom->drill rotation at the
+# home pose, R_home = R_mountᵀ B, and at any pose  truth_drill = s R_mountᵀ R(roll, tilt)ᵀ R_mount R_home p.
+
+
+def mount_from_artifact(artifact: object) -> np.ndarray | None:
+    """R_mount (drill sensor axes in end-effector axes) from the artifact's physics tool-weight model
+    of the drill sensor: the rotation nearest A/m (polar decomposition); None when there is none."""
+    try:
+        spec = artifact.meta["tool_weight"]["drill"]["physics"]  # type: ignore[attr-defined]
+        a = np.asarray(artifact.arrays[spec["A"]], float)  # type: ignore[attr-defined]
+    except (AttributeError, KeyError, TypeError):
+        return None
+    if a.shape != (3, 3) or not np.all(np.isfinite(a)):
+        return None
+    u, _, vt = np.linalg.svd(a)
+    r_t = u @ vt
+    if np.linalg.det(r_t) < 0:
+        return None
+    return r_t.T
+
+
+def ee_rotations(roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    """(n, 3, 3) end-effector orientations R = Rx(roll) Ry(tilt) (fsd_common.kinematics), vectorised."""
+    cr, sr, ct, st = np.cos(roll), np.sin(roll), np.cos(tilt), np.sin(tilt)
+    z, o = np.zeros_like(cr), np.ones_like(cr)
+    rx = np.stack([np.stack([o, z, z], -1), np.stack([z, cr, -sr], -1), np.stack([z, sr, cr], -1)], -2)
+    ry = np.stack([np.stack([ct, z, st], -1), np.stack([z, o, z], -1), np.stack([-st, z, ct], -1)], -2)
+    return rx @ ry
+
+
+def drill_to_world(q: np.ndarray, roll: np.ndarray, tilt: np.ndarray, r_mount: np.ndarray) -> np.ndarray:
+    """Drill-frame vectors (n, 3) into the world frame at each sample's pose."""
+    return np.einsum("nij,nj->ni", ee_rotations(roll, tilt), np.asarray(q, float) @ r_mount.T)
+
+
+def world_to_drill(v: np.ndarray, roll: np.ndarray, tilt: np.ndarray, r_mount: np.ndarray) -> np.ndarray:
+    """World-frame vectors (n, 3) into the drill frame at each sample's pose."""
+    return np.einsum("nji,nj->ni", ee_rotations(roll, tilt), np.asarray(v, float)) @ r_mount
+
+
+def fit_pose_aware(phantom: np.ndarray, tip: np.ndarray, roll: np.ndarray, tilt: np.ndarray,
+                   r_mount: np.ndarray) -> tuple[Registration, np.ndarray]:
+    """Fit B (phantom->world) from contact pairs at their poses; returns (fit in the world frame,
+    R_home = R_mountᵀ B, the proper phantom->drill rotation at the home pose to store)."""
+    reg = fit_registration(phantom, drill_to_world(tip, roll, tilt, r_mount))
+    b = reg.sign * reg.matrix
+    return reg, r_mount.T @ b
+
+
+def apply_pose_aware(r_home: np.ndarray, sign: int, phantom: np.ndarray, roll: np.ndarray, tilt: np.ndarray,
+                     r_mount: np.ndarray) -> np.ndarray:
+    """Phantom forces (n, 3) into the drill frame at each sample's pose (see the section comment)."""
+    world = sign * (np.asarray(phantom, float) @ (r_mount @ r_home).T)
+    return world_to_drill(world, roll, tilt, r_mount)

@@ -64,7 +64,7 @@ class TrialResult:
     distribution: Distribution | None = None
     notes: list[str] = field(default_factory=list)
     series: TrialSeries | None = None
-    pairs: tuple[np.ndarray, np.ndarray] | None = None  # (zeroed phantom xyz, tip xyz) over contact
+    pairs: tuple[np.ndarray, ...] | None = None  # (zeroed phantom xyz, tip xyz, roll, tilt) over contact
 
     def to_json(self) -> dict[str, object]:
         d: dict[str, object] = {

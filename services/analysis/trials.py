@@ -90,6 +90,32 @@ def registration_of(artifact: Any) -> tuple[np.ndarray | None, int]:
     return sign * np.asarray(artifact.registration, float), sign
 
 
+def pose_aware_mount(artifact: Any) -> np.ndarray | None:
+    """R_mount when the artifact's registration was fitted pose-aware (registration.py), else None."""
+    rep = (getattr(artifact, "reports", {}) or {}).get("registration", {}) if artifact is not None else {}
+    if not rep.get("pose_aware"):
+        return None
+    from services.analysis.registration import mount_from_artifact
+
+    return mount_from_artifact(artifact)
+
+
+def robot_pose_at(trial: Trial, stamps_ns: np.ndarray, offsets: dict[str, ClockOffset],
+                  stamp_key: str = "netft-bridge/drill") -> tuple[np.ndarray, np.ndarray] | None:
+    """Roll and tilt (rad) at drill stamps, interpolated from the robot track on one timeline."""
+    if not trial.counts.get(ROBOT):
+        return None
+    r = trial.arrays(ROBOT)
+    names = list(r["name"][0])
+    if "roll" not in names or "tilt" not in names:
+        return None
+    order = np.argsort(r["stamp"], kind="stable")
+    rs = (r["stamp"][order] - _offset_ns(offsets, "robot-bridge/robot-bridge")).astype(float)
+    pos = np.asarray([list(p) for p in r["position"][order]], float)
+    t = (np.asarray(stamps_ns) - _offset_ns(offsets, stamp_key)).astype(float)
+    return np.interp(t, rs, pos[:, names.index("roll")]), np.interp(t, rs, pos[:, names.index("tilt")])
+
+
 def trial_label(trial: Trial) -> str:
     return trial.label or trial.path.name.split(".")[0].rsplit("-", 1)[0]
 
@@ -294,10 +320,18 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
     inside = (t_al >= t_p[0]) & (t_al <= t_p[-1])
     mask = in_intervals(t_al, seg.intervals) & inside
     truth_xyz = interp_rows(t_al, t_p, seg.zeroed[:, :3])
-    m, _sign = registration_of(artifact)
+    m, sign = registration_of(artifact)
+    pose = robot_pose_at(trial, tip.stamp, offsets)
     if m is not None:
         res.comparison = "components"
-        truth_cmp = apply_registration(m, truth_xyz)
+        r_mount = pose_aware_mount(artifact)
+        if r_mount is not None and pose is not None:
+            from services.analysis.registration import apply_pose_aware
+
+            truth_cmp = apply_pose_aware(sign * m, sign, truth_xyz, pose[0], pose[1], r_mount)
+            res.comparison = "components (pose-aware)"
+        else:
+            truth_cmp = apply_registration(m, truth_xyz)
         res.rmse = rmse(tip.force[mask], truth_cmp[mask]) if mask.any() else None
         res.max_error = max_error(tip.force[mask], truth_cmp[mask]) if mask.any() else None
     else:
@@ -312,7 +346,8 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
         ok = mask & np.all(np.isfinite(truth_sim), axis=1)
         if ok.any():
             res.rmse_truth = rmse(tip.force[ok], truth_sim[ok])
-    res.pairs = (truth_xyz[mask], tip.force[mask])
+    nan = np.full(int(mask.sum()), np.nan)
+    res.pairs = (truth_xyz[mask], tip.force[mask], pose[0][mask] if pose else nan, pose[1][mask] if pose else nan)
     res.series = TrialSeries(t_al, np.linalg.norm(truth_xyz, axis=1), tip_mag, seg.intervals,
                              np.linalg.norm(seg.zeroed[seg.contact, :3], axis=1))
 
@@ -365,17 +400,38 @@ def tool_weight_residual(path: Path | str, *, artifact: Any = None,
                               np.linalg.norm(tip.wrench[:, 3:], axis=1))
 
 
+@dataclass
+class ContactPairs:
+    """Zeroed phantom force and tip force (n, 3), N, with the robot roll and tilt (rad, NaN when
+    unknown) over the contact samples of trials: what a registration is fitted from."""
+
+    phantom: np.ndarray
+    tip: np.ndarray
+    roll: np.ndarray
+    tilt: np.ndarray
+    trials: list[str]
+
+    def __iter__(self):  # noqa: ANN204 - (phantom, tip, trials), the original tuple form
+        return iter((self.phantom, self.tip, self.trials))
+
+    @property
+    def has_poses(self) -> bool:
+        return bool(self.roll.size) and bool(np.all(np.isfinite(self.roll)) and np.all(np.isfinite(self.tilt)))
+
+
 def contact_pairs(paths: Sequence[Path | str], *, artifact: Any = None,
-                  options: AnalysisOptions | None = None) -> tuple[np.ndarray, np.ndarray, list[str]]:
-    """Paired (zeroed phantom force, tip force), N, over the contact samples of trials (registration)."""
-    ps, qs, used = [], [], []
+                  options: AnalysisOptions | None = None) -> ContactPairs:
+    """Paired samples over the contact events of trials (see ContactPairs)."""
+    cols: list[list[np.ndarray]] = [[], [], [], []]
+    used = []
     for path in paths:
         res = analyze_trial(path, artifact=artifact, options=options)
         if res.pairs is None or not res.pairs[0].shape[0]:
             continue
-        ps.append(res.pairs[0])
-        qs.append(res.pairs[1])
+        for c, a in zip(cols, res.pairs, strict=True):
+            c.append(a)
         used.append(res.trial)
-    if not ps:
-        return np.zeros((0, 3)), np.zeros((0, 3)), used
-    return np.concatenate(ps), np.concatenate(qs), used
+    if not used:
+        z3, z = np.zeros((0, 3)), np.zeros(0)
+        return ContactPairs(z3, z3, z, z, used)
+    return ContactPairs(*(np.concatenate(c) for c in cols), trials=used)
