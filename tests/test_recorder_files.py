@@ -87,6 +87,13 @@ def test_recover_part_keeps_every_complete_chunk(tmp_path):
     part = w.part
     data = part.read_bytes()
     w.abort()
+    # a .part file reads too, up to its cut, marked incomplete
+    live = tmp_path / "live.mcap.part"
+    live.write_bytes(data[: len(data) // 2])
+    tl = read_trial(live)
+    assert not tl.complete and tl.label == "egg-point"
+    assert 0 < tl.counts["/drill/measured_cf"] < 1000
+    assert list(tl.arrays("/drill/measured_cf")["seq"]) == list(range(1, tl.counts["/drill/measured_cf"] + 1))
     # a crash cuts the file anywhere: every cut still recovers a valid prefix
     for cut in (len(data), len(data) - 7, len(data) // 2, len(data) // 3 + 11):
         p = tmp_path / f"cut{cut}.mcap.part"
