@@ -630,13 +630,15 @@ class Compensator:
                                           event=event, text=text))
 
     def _info(self, art: ArtifactLike | None) -> dict[str, str]:
+        """The artifact's summary for status, without its fit reports (kilobytes, and in the file)."""
         if art is None:
             return {}
         try:
-            info = art.info()  # type: ignore[attr-defined]
+            info = dict(art.info())  # type: ignore[attr-defined]
         except Exception:
             return {}
-        return {str(k): v if isinstance(v, str) else json.dumps(v, default=str) for k, v in dict(info).items()}
+        info.pop("reports", None)
+        return {str(k): v if isinstance(v, str) else json.dumps(v, default=str) for k, v in info.items()}
 
     def status(self) -> CompensatorStatus:
         act = self.active
