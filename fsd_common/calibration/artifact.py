@@ -264,6 +264,7 @@ class HandForceEval:
         self.fallback = fallback
         self.domain = domain
         self.wrist = wrist
+        self._wrist_fn = wrist.fn
         self._minus = variant == "wrist-minus-drill"
 
     def features_of(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: float,
@@ -276,9 +277,19 @@ class HandForceEval:
             x = np.concatenate([x, (roll, tilt)])
         return x, outside
 
-    def __call__(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: float,
-                 tilt: float) -> tuple[np.ndarray, bool]:
-        x, outside = self.features_of(wrist, drill_minus_tool, roll, tilt)
+    def __call__(self, wrist: Any, drill_minus_tool: Any, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
+        # the per-sample path (the compensator's): as few numpy calls as possible
+        base, outside = self._wrist_fn(roll, tilt)
+        x6 = np.subtract(wrist, base)
+        if self._minus:
+            x6 -= self.adjoint @ np.asarray(drill_minus_tool, dtype=np.float64)
+        if self.orientation:
+            x = np.empty(8)
+            x[:6] = x6
+            x[6] = roll
+            x[7] = tilt
+        else:
+            x = x6
         if not outside and self.domain.contains(x):
             return self.model(x), False
         return self.fallback(x), True
@@ -338,6 +349,7 @@ class Artifact:
                 if R.shape != (3, 3) or not np.allclose(R @ R.T, np.eye(3), atol=1e-6) or np.linalg.det(R) < 0:
                     raise CalibrationError("malformed manifest: registration is not a 3x3 rotation")
                 self.registration = R
+            self._tool_fn = {s: m.fn for s, m in self._tool.items()}
             self._self_test()
         except ValueError as exc:
             raise CalibrationError(f"malformed model: {exc}") from None
@@ -391,10 +403,10 @@ class Artifact:
         """(6,) wrench [N, N·m] the sensor reads at (roll, tilt) with no hand and no contact, and
         whether the pose is outside the calibrated range (then the value is extrapolated)."""
         try:
-            model = self._tool[sensor]
+            fn = self._tool_fn[sensor]
         except KeyError:
             raise CalibrationError(f"artifact {self.id} has no tool-weight model for sensor {sensor!r}") from None
-        return model(float(roll), float(tilt))
+        return fn(float(roll), float(tilt))
 
     def tool_weight_many(self, sensor: str, roll: np.ndarray, tilt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Batch form of `tool_weight`: (N, 6) and (N,) flags."""

@@ -193,7 +193,8 @@ class BernsteinEval:
         u = (roll - self._lo_r) / self._sr
         v = (tilt - self._lo_t) / self._st
         if -_TOL <= u <= 1.0 + _TOL and -_TOL <= v <= 1.0 + _TOL:
-            return self._poly(u, v), False
+            j = self._j
+            return ((v - 0.5) ** j) @ (((u - 0.5) ** j) @ self._m2).reshape(-1, 6), False
         uc, vc = min(max(u, 0.0), 1.0), min(max(v, 0.0), 1.0)
         y = self._poly(uc, vc)
         if self.physics is not None:
@@ -227,6 +228,8 @@ class ToolWeightEval:
         self.model = model
         self.lo = np.asarray(lo, dtype=np.float64)
         self.hi = np.asarray(hi, dtype=np.float64)
+        # the per-sample callable: the Bernstein model's own (it flags), else this wrapper's
+        self.fn = model.__call__ if isinstance(model, BernsteinEval) else self.__call__
         self._box = (float(self.lo[0]) - _TOL, float(self.hi[0]) + _TOL,
                      float(self.lo[1]) - _TOL, float(self.hi[1]) + _TOL)
 
@@ -464,6 +467,11 @@ class Domain:
         self.threshold = float(threshold)
         self.n_features = f
         self._centre = (self.lo + self.hi) / 2
+        # dᵀ P d = |d W|² with W a symmetric square root of P (P is symmetric positive semi-definite)
+        ev, vec = np.linalg.eigh((self.precision + self.precision.T) / 2)
+        if ev.min() < -1e-9 * max(abs(ev).max(), 1e-300):
+            raise ValueError("domain precision is not positive semi-definite")
+        self._whiten = np.ascontiguousarray(vec @ np.diag(np.sqrt(np.clip(ev, 0.0, None))) @ vec.T)
         self._half = (self.hi - self.lo) / 2
         self._t2 = self.threshold * self.threshold
 
@@ -474,8 +482,8 @@ class Domain:
     def contains(self, x: np.ndarray) -> bool:
         if not (np.abs(x - self._centre) <= self._half).all():
             return False
-        d = x - self.mean
-        return float(d @ self.precision @ d) <= self._t2
+        w = (x - self.mean) @ self._whiten
+        return float(w @ w) <= self._t2
 
     def contains_many(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))
