@@ -15,6 +15,7 @@ import os
 from collections.abc import Sequence
 from dataclasses import dataclass
 from pathlib import Path
+from types import MappingProxyType
 
 import numpy as np
 
@@ -29,7 +30,8 @@ from services.analysis.results import (
     summarize_labels,
 )
 
-COLORS = {"egg-point": "tab:blue", "egg-path": "tab:orange", "phantom": "tab:green", "freehand": "tab:red"}
+COLORS = MappingProxyType({"egg-point": "tab:blue", "egg-path": "tab:orange", "phantom": "tab:green",
+                           "freehand": "tab:red"})
 
 
 def _pyplot():  # noqa: ANN202 (matplotlib.pyplot has no useful static type here)

@@ -3,8 +3,9 @@
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
 from dataclasses import dataclass, field
+from types import MappingProxyType
 
 import numpy as np
 
@@ -12,12 +13,12 @@ from services.analysis.metrics import Distribution, Summary, summarize
 
 # The paper's drilling validation (Experimental Results): RMSE in mN (mean ± sd over trials) and the
 # phantom trials' mean of the top-100 forces in N.
-PAPER_RMSE_MN: dict[str, tuple[float, float, int]] = {
+PAPER_RMSE_MN: Mapping[str, tuple[float, float, int]] = MappingProxyType({
     "egg-point": (41.7, 12.2, 16),
     "egg-path": (48.3, 13.7, 16),
     "phantom": (76.6, 11.4, 5),
-}
-PAPER_TOP100_N: dict[str, tuple[float, float, int]] = {"phantom": (2.15, 0.44, 5)}
+})
+PAPER_TOP100_N: Mapping[str, tuple[float, float, int]] = MappingProxyType({"phantom": (2.15, 0.44, 5)})
 
 # Labels scored against ground truth (drill on the robot + phantom sensor) and the freehand one
 # (bare drill, phantom sensor only); the robot-vs-freehand comparison uses the egg labels.
