@@ -11,7 +11,7 @@ from scipy.io import loadmat
 
 from fsd_common.catalog import Catalog, CatalogError
 from fsd_common.cli import main as fsd_main
-from fsd_common.messages import JointState, TrialEvent, WrenchSample
+from fsd_common.messages import Health, JointState, TrialEvent, WrenchSample
 from fsd_common.trialfile import (
     TrialWriter,
     part_path,
@@ -30,7 +30,8 @@ def wrench(i: int, t: int, fz: float = 0.0) -> WrenchSample:
 
 
 def make_trial(path: Path, label: str = "egg-point", *, seconds: float = 1.0, start: int = T0,
-               trial_id: str | None = None, finish: bool = True, flush_every: int = 0) -> TrialWriter | Path:
+               trial_id: str | None = None, finish: bool = True, flush_every: int = 0,
+               health: bool = False) -> TrialWriter | Path:
     w = TrialWriter(path, session="lab", flush_interval_s=0)
     tid = trial_id or f"lab-20270115-{path.stem}"
     w.add_metadata("trial", {"label": label, "trial": tid, "session": "lab", "start_ns": str(start),
@@ -47,6 +48,10 @@ def make_trial(path: Path, label: str = "egg-point", *, seconds: float = 1.0, st
                                                      position=(0.1, 0.01 * i, 0.2), velocity=(), enabled=True), t)
         if flush_every and i % flush_every == flush_every - 1:
             w.flush()
+    if health:
+        w.write("/health/netft-bridge/drill", Health(stamp=start, service="netft-bridge", name="drill", state="ok",
+                                                     rate_hz=1000.0, counters={"samples": n, "lost": 0},
+                                                     last_error=""), start)
     w.write("/trial/event", TrialEvent(stamp=start, session="lab", trial=tid, label=label, event="start", text=""),
             start)
     if not finish:
@@ -178,7 +183,7 @@ def test_catalog_queries_exclude_reindex(tmp_path, capsys):
 @pytest.mark.parametrize("fmt", ["csv", "parquet", "mat"])
 def test_export_round_trip(tmp_path, fmt, capsys):
     data = tmp_path / "data"
-    path = make_trial(data / "lab" / "2027-01-15" / "egg-point-001.mcap", seconds=0.5)
+    path = make_trial(data / "lab" / "2027-01-15" / "egg-point-001.mcap", seconds=0.5, health=True)
     t = read_trial(path)
     out = tmp_path / "out"
     if fmt == "csv":  # through the CLI, by catalog id
@@ -203,7 +208,9 @@ def test_export_round_trip(tmp_path, fmt, capsys):
     else:
         names = {f.name.split(".")[-2]: f for f in files}
         assert set(names) == {"drill_measured_cf", "wrist_measured_cf", "robot_measured_js", "trial_event",
-                              "resampled"}
+                              "health_netft_bridge_drill", "resampled"}
+        h = read_export(names["health_netft_bridge_drill"])
+        assert json.loads(h["counters"][0]) == {"lost": 0, "samples": 500}
         d = read_export(names["drill_measured_cf"])
         np.testing.assert_array_equal(d["stamp"].to_numpy(), drill["stamp"])
         np.testing.assert_allclose(d[["force_x", "force_y", "force_z"]].to_numpy(), drill["force"])

@@ -10,6 +10,7 @@ stream name, e.g. `wrist.force_x`; NaN outside a stream's span) and the nearest 
 
 from __future__ import annotations
 
+import json
 from pathlib import Path
 from typing import Any
 
@@ -51,10 +52,19 @@ def stream_frame(trial: Trial, topic: str) -> pd.DataFrame:
             for i, lab in enumerate(labels):
                 cols[f"{k}_{lab}"] = v[:, i]
         elif v.dtype == object:
-            cols[k] = [(" ".join(map(str, x)) if isinstance(x, (list, tuple, np.ndarray)) else x) for x in v]
+            cols[k] = [_text(x) for x in v]
         else:
             cols[k] = v
     return pd.DataFrame(cols)
+
+
+def _text(x: Any) -> Any:
+    """Object cells as text: lists joined by spaces, maps as JSON (csv, parquet and mat all take it)."""
+    if isinstance(x, (list, tuple, np.ndarray)):
+        return " ".join(map(str, x))
+    if isinstance(x, dict):
+        return json.dumps(x, sort_keys=True)
+    return x
 
 
 def resampled_frame(frames: dict[str, pd.DataFrame], base: str) -> pd.DataFrame:
@@ -86,6 +96,10 @@ def resampled_frame(frames: dict[str, pd.DataFrame], base: str) -> pd.DataFrame:
     return pd.DataFrame(out)
 
 
+def _is_data_stream(topic: str) -> bool:
+    return not (topic.startswith(("/health/", "/recorder/", "/trial/")) or topic.endswith(("/status", "/alarm")))
+
+
 def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = "/drill/measured_cf") -> list[Path]:
     """Write the trial's tables into `out_dir`; returns the files written."""
     if fmt not in FORMATS:
@@ -102,7 +116,10 @@ def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = "/d
         candidates = [n for n, f in frames.items() if n.endswith("measured_cf") and len(f)]
         base = candidates[0] if candidates else ""
     if base:
-        frames["resampled"] = resampled_frame({k: v for k, v in frames.items()}, base)
+        # the data streams only: health, status, events and clock samples make no sense interpolated
+        data = {table_name(t): frames[table_name(t)] for t in trial.topics if _is_data_stream(t)}
+        data[base] = frames[base]
+        frames["resampled"] = resampled_frame(data, base)
     stem = trial.path.name.removesuffix(".part").removesuffix(".mcap")
     written: list[Path] = []
     if fmt == "csv":
