@@ -48,7 +48,8 @@ def _expected(est: object) -> dict[str, str]:
 
 @parametrize_with_checks(
     [LinearLeakageRegressor(), ForestLeakageRegressor(n_estimators=4, max_depth=4),
-     MLPLeakageRegressor(hidden_layer_sizes=(4,), max_iter=20), BernsteinRegressor(degree=3),
+     MLPLeakageRegressor(hidden_layer_sizes=(4,), max_iter=20),
+     MLPLeakageRegressor(hidden_layer_sizes=(4,), max_iter=20, residual=True), BernsteinRegressor(degree=3),
      GravityWrenchRegressor()],
     expected_failed_checks=_expected,
 )
@@ -68,9 +69,11 @@ def leak_data() -> tuple[np.ndarray, np.ndarray]:
     LinearLeakageRegressor(), LinearLeakageRegressor(exclude_trailing=2),
     MLPLeakageRegressor(hidden_layer_sizes=(16, 16), max_iter=100),
     MLPLeakageRegressor(hidden_layer_sizes=(8,), activation="relu", max_iter=100, exclude_trailing=2),
+    MLPLeakageRegressor(hidden_layer_sizes=(8,), max_iter=100, exclude_trailing=2, residual=True),
     ForestLeakageRegressor(n_estimators=20, max_depth=10),
     ForestLeakageRegressor(n_estimators=10, max_depth=None, min_samples_leaf=1, exclude_trailing=2),
-], ids=["linear", "linear-noorient", "mlp-tanh", "mlp-relu-noorient", "forest", "forest-deep-noorient"])
+], ids=["linear", "linear-noorient", "mlp-tanh", "mlp-relu-noorient", "mlp-residual-noorient", "forest",
+     "forest-deep-noorient"])
 def test_numpy_evaluator_matches_sklearn(est, leak_data) -> None:
     X, y = leak_data
     est.fit(X, y)

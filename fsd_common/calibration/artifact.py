@@ -29,7 +29,9 @@ Model entries (values that are strings are array names)::
                              axis_degrees [6], physics {A, c, bias}}
     tool weight, physics:   {kind, lo, hi, physics {A, c, bias}}
     hand force: {variant, orientation_features, features [names], drill_to_wrist (6x6 array),
-                 model {kind linear|mlp|forest, ...}, fallback {kind linear, W, b},
+                 model {kind linear|mlp|forest, ...; mlp: weights, biases, activation, x_mean,
+                 x_scale, y_mean, y_scale, optional linear_W, linear_b (a linear part added to
+                 the output, in standardised units)}, fallback {kind linear, W, b},
                  domain {lo, hi, mean, precision, threshold}}
 """
 
@@ -233,9 +235,12 @@ def _regressor(arrays: Mapping[str, np.ndarray], spec: Any, where: str,
                 if not isinstance(n, str) or n not in arrays:
                     raise CalibrationError(f"malformed manifest: {where}.{key} names a missing array")
             layers[key] = [arrays[n] for n in names]
+        linear = None
+        if "linear_W" in spec or "linear_b" in spec:
+            linear = (_arr(arrays, spec, "linear_W", where), _arr(arrays, spec, "linear_b", where))
         m = MLPEval(layers["w"], layers["b"], _get(spec, "activation", str, where),
                     _arr(arrays, spec, "x_mean", where), _arr(arrays, spec, "x_scale", where),
-                    _arr(arrays, spec, "y_mean", where), _arr(arrays, spec, "y_scale", where))
+                    _arr(arrays, spec, "y_mean", where), _arr(arrays, spec, "y_scale", where), linear=linear)
     elif kind == "forest":
         m = ForestEval(*(_arr(arrays, spec, k, where) for k in
                          ("feature", "threshold", "left", "right", "value", "roots", "y_mean", "y_scale")),

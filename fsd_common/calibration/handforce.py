@@ -80,6 +80,14 @@ class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
     def _inner(self) -> Any:  # pragma: no cover - abstract
         raise NotImplementedError
 
+    def _before_inner(self, Xs: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        """Hook: the standardised target the inner model is fitted to."""
+        return Z
+
+    def _after_inner(self, Xs: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        """Hook: the standardised prediction from the inner model's."""
+        return Z
+
     def _used(self, X: np.ndarray) -> np.ndarray:
         k = int(self.exclude_trailing)
         return X[:, : X.shape[1] - k] if k else X
@@ -99,9 +107,11 @@ class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
         self.x_scale_ = np.where(xs > 1e-12, xs, 1.0)
         Z = (Y - self.y_mean_) / self.y_scale_
         est = self._inner()
+        Xs = (X - self.x_mean_) / self.x_scale_
+        Z = self._before_inner(Xs, Z)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            est.fit((X - self.x_mean_) / self.x_scale_, Z if Z.shape[1] > 1 else Z.ravel())
+            est.fit(Xs, Z if Z.shape[1] > 1 else Z.ravel())
         self.estimator_ = est
         if hasattr(est, "n_iter_"):
             self.n_iter_ = est.n_iter_
@@ -111,7 +121,8 @@ class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
         """Leakage (N, 6) [N, N·m] (or (N,) when fitted on 1-D y)."""
         check_is_fitted(self)
         X = self._used(validate_data(self, X, reset=False, dtype=np.float64))
-        Z = np.asarray(self.estimator_.predict((X - self.x_mean_) / self.x_scale_)).reshape(len(X), -1)
+        Xs = (X - self.x_mean_) / self.x_scale_
+        Z = self._after_inner(Xs, np.asarray(self.estimator_.predict(Xs)).reshape(len(X), -1))
         y = Z * self.y_scale_ + self.y_mean_
         return y.ravel() if self._y_1d else y
 
@@ -242,17 +253,23 @@ class MLPLeakageRegressor(_StandardisedRegressor):
     random_state : int or None, default=0
     exclude_trailing : int, default=0
         Ignore the last k feature columns (2 drops the orientation features).
+    residual : bool, default=False
+        Fit a linear (ridge) map first and the network to what it leaves: the prediction is
+        linear + MLP, so far from the data it stays close to the linear model, and the network
+        only has to learn the (small) nonlinear part such as the stiffening of printed parts.
 
     Attributes
     ----------
     estimator_ : MLPRegressor
+    linear_ : Ridge or None
+        The linear part (standardised units) when `residual`.
     """
 
     _scale_x = True
 
     def __init__(self, *, hidden_layer_sizes: tuple[int, ...] = (32, 32), activation: str = "tanh",
                  alpha: float = 1e-4, solver: str = "lbfgs", max_iter: int = 400,
-                 random_state: int | None = 0, exclude_trailing: int = 0) -> None:
+                 random_state: int | None = 0, exclude_trailing: int = 0, residual: bool = False) -> None:
         self.hidden_layer_sizes = hidden_layer_sizes
         self.activation = activation
         self.alpha = alpha
@@ -260,6 +277,30 @@ class MLPLeakageRegressor(_StandardisedRegressor):
         self.max_iter = max_iter
         self.random_state = random_state
         self.exclude_trailing = exclude_trailing
+        self.residual = residual
+
+    def _before_inner(self, Xs: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        self.linear_ = None
+        if not self.residual:
+            return Z
+        self.linear_ = Ridge(alpha=1e-6).fit(Xs, Z)
+        return Z - np.asarray(self.linear_.predict(Xs)).reshape(Z.shape)
+
+    def _after_inner(self, Xs: np.ndarray, Z: np.ndarray) -> np.ndarray:
+        if self.linear_ is None:
+            return Z
+        return Z + np.asarray(self.linear_.predict(Xs)).reshape(Z.shape)
+
+    def _linear_part(self) -> tuple[np.ndarray, np.ndarray] | None:
+        """(W (n_features, 6), b (6,)) of the linear part in standardised units, or None."""
+        if self.linear_ is None:
+            return None
+        coef = np.asarray(self.linear_.coef_, dtype=np.float64).reshape(len(self.y_mean_), -1)
+        b = np.asarray(self.linear_.intercept_, dtype=np.float64).reshape(-1)
+        W = np.vstack([coef.T, np.zeros((int(self.exclude_trailing), coef.shape[0]))])
+        if W.shape[1] == 1:
+            W, b = np.repeat(W, 6, axis=1), np.repeat(b, 6)
+        return W, b
 
     def _inner(self) -> MLPRegressor:
         return MLPRegressor(hidden_layer_sizes=self.hidden_layer_sizes, activation=self.activation,
@@ -291,7 +332,7 @@ class MLPLeakageRegressor(_StandardisedRegressor):
         ws, bs = self._layers()
         ym, ys = self._y6()
         xm, xs = self._x_stats()
-        return MLPEval(ws, bs, self.activation, xm, xs, ym, ys)
+        return MLPEval(ws, bs, self.activation, xm, xs, ym, ys, linear=self._linear_part())
 
     def to_spec(self, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         check_is_fitted(self)
@@ -305,6 +346,10 @@ class MLPLeakageRegressor(_StandardisedRegressor):
                 "weights": [f"{prefix}W{i}" for i in range(len(ws))], "biases": [f"{prefix}b{i}" for i in range(len(bs))],
                 "x_mean": prefix + "x_mean", "x_scale": prefix + "x_scale",
                 "y_mean": prefix + "y_mean", "y_scale": prefix + "y_scale"}
+        lin = self._linear_part()
+        if lin is not None:
+            arrays |= {prefix + "linear_W": lin[0], prefix + "linear_b": lin[1]}
+            spec |= {"linear_W": prefix + "linear_W", "linear_b": prefix + "linear_b"}
         return spec, arrays
 
 

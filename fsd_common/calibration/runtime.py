@@ -294,7 +294,8 @@ class MLPEval:
     kind = "mlp"
 
     def __init__(self, weights: Sequence[np.ndarray], biases: Sequence[np.ndarray], activation: str,
-                 x_mean: np.ndarray, x_scale: np.ndarray, y_mean: np.ndarray, y_scale: np.ndarray) -> None:
+                 x_mean: np.ndarray, x_scale: np.ndarray, y_mean: np.ndarray, y_scale: np.ndarray,
+                 linear: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         if activation not in _ACTIVATIONS:
             raise ValueError(f"activation {activation!r} not one of {_ACTIVATIONS}")
         if len(weights) != len(biases) or not weights:
@@ -325,6 +326,13 @@ class MLPEval:
         ws[0] = ws[0] * inv[:, None]
         ws[-1] = ws[-1] * self.y_scale
         bs[-1] = bs[-1] * self.y_scale + self.y_mean
+        # optional linear part (standardised units) added to the output: y += (x_std W_l + b_l) y_scale
+        self._lin: np.ndarray | None = None
+        if linear is not None:
+            Wl = _shape("linear_W", linear[0], (self.n_features, 6))
+            bl = _shape("linear_b", linear[1], (6,))
+            self._lin = np.ascontiguousarray(Wl * inv[:, None] * self.y_scale)
+            bs[-1] = bs[-1] + (bl - (self.x_mean * inv) @ Wl) * self.y_scale
         self._hidden = [(np.ascontiguousarray(w), b) for w, b in zip(ws[:-1], bs[:-1], strict=True)]
         self._wout, self._bout = np.ascontiguousarray(ws[-1]), bs[-1]
         self._act = {"relu": _relu1, "tanh": np.tanh, "logistic": _logistic1, "identity": _ident}[activation]
@@ -334,13 +342,16 @@ class MLPEval:
         act = self._act
         for w, b in self._hidden:
             h = act(h @ w + b)
-        return h @ self._wout + self._bout
+        if self._lin is None:
+            return h @ self._wout + self._bout
+        return h @ self._wout + x @ self._lin + self._bout
 
     def predict(self, X: np.ndarray) -> np.ndarray:
-        h = np.asarray(X, dtype=np.float64)
+        x = h = np.asarray(X, dtype=np.float64)
         for w, b in self._hidden:
             h = _activate(self.activation, h @ w + b)
-        return h @ self._wout + self._bout
+        out = h @ self._wout + self._bout
+        return out if self._lin is None else out + x @ self._lin
 
 
 def _relu1(z: np.ndarray) -> np.ndarray:

@@ -38,12 +38,14 @@ CRITERION_AXES = ("fz", "tx", "ty")
 GRIDS: dict[str, dict[str, list[Any]]] = {
     "linear": {"alpha": [1e-6, 1e-2], "exclude_trailing": [0, 2]},
     "forest": {"n_estimators": [60], "max_depth": [8, 14], "min_samples_leaf": [5], "exclude_trailing": [0, 2]},
-    "mlp": {"hidden_layer_sizes": [(16,), (32, 32)], "alpha": [1e-2, 1.0], "max_iter": [300], "exclude_trailing": [0, 2]},
+    "mlp": {"hidden_layer_sizes": [(16,), (32, 32)], "alpha": [1e-2], "residual": [False, True], "max_iter": [300],
+            "exclude_trailing": [0, 2]},
 }
 QUICK_GRIDS: dict[str, dict[str, list[Any]]] = {
     "linear": {"alpha": [1e-6]},
-    "forest": {"n_estimators": [30], "max_depth": [10]},
-    "mlp": {"hidden_layer_sizes": [(16, 16)], "max_iter": [200]},
+    "forest": {"n_estimators": [30], "max_depth": [10], "exclude_trailing": [2]},
+    "mlp": {"hidden_layer_sizes": [(16,)], "alpha": [1e-2], "residual": [True], "max_iter": [200],
+            "exclude_trailing": [2]},
 }
 
 
