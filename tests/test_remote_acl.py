@@ -177,6 +177,10 @@ def test_the_three_router_configs_share_one_acl():
     for rule in base["rules"]:  # every rule that lists fsd/** also lists its @adv keys
         if "fsd/**" in rule["key_exprs"]:
             assert "fsd/**/@adv/**" in rule["key_exprs"], rule["id"]
+    publish = next(r for r in base["rules"] if r["id"] == "service-publish")
+    for key in publish["key_exprs"]:  # "publishes only its own keys": never a control key
+        for control in ("fsd/t/recorder/control", "fsd/t/compensator/control", "fsd/t/robot/control"):
+            assert not zenoh.KeyExpr(key).intersects(zenoh.KeyExpr(control)), (key, control)
     roles = {p["id"]: set(p["rules"]) for p in base["policies"]}
     assert "control-call" in roles["operator"] and "control-call" not in roles["monitor"]
     assert "control-call" not in roles["service"]
