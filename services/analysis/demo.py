@@ -468,6 +468,18 @@ def _finish(demo: Demo) -> int:
             by.setdefault(r.label, []).append(r.rmse_truth * 1e3)  # type: ignore[operator]
         print("vs the simulator's true tip force: " + ", ".join(
             f"{k} {sum(v) / len(v):.1f} mN" for k, v in by.items()), file=demo.out)
+    robot = [r for r in results if r.label in ("egg-point", "egg-path")]
+    free = [r for r in results if r.label == "freehand"]
+    if robot and free:
+        from services.analysis.metrics import summarize
+
+        def pm(rs: list[Any], attr: str) -> str:
+            s = summarize([getattr(r, attr) for r in rs if getattr(r, attr) is not None])
+            return f"{s.mean:.2f}" + (f" ± {s.sd:.2f}" if s.n > 1 else "")
+
+        print(f"robot-assisted vs freehand egg drilling (phantom sensor in contact): mean force "
+              f"{pm(robot, 'mean_force')} vs {pm(free, 'mean_force')} N, top-100 mean "
+              f"{pm(robot, 'top100_mean')} vs {pm(free, 'top100_mean')} N", file=demo.out)
     for tw in residuals:
         fr, tr = tw.rms()
         print(f"tool-weight residual {tw.trial}: {fr * 1e3:.1f} mN, {tr * 1e3:.2f} N·mm RMS", file=demo.out)
