@@ -78,7 +78,8 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
     assert not _processes_using(data / "demo-session.yaml")
 
 
-def test_demo_ctrl_c_leaves_no_process_and_no_partial_file(tmp_path: Path) -> None:
+@pytest.mark.parametrize("sig", [signal.SIGINT, signal.SIGTERM], ids=["ctrl-c", "sigterm"])
+def test_demo_interrupted_leaves_no_process_and_no_partial_file(tmp_path: Path, sig: int) -> None:
     data = tmp_path / "fsd-demo"
     p = _demo(data)
     lines: list[str] = []
@@ -90,7 +91,7 @@ def test_demo_ctrl_c_leaves_no_process_and_no_partial_file(tmp_path: Path) -> No
             break
         assert time.monotonic() < deadline, "".join(lines)
     time.sleep(1.5)  # inside the trial and the scenario
-    p.send_signal(signal.SIGINT)
+    p.send_signal(sig)
     rest, _ = p.communicate(timeout=60)
     out = "".join(lines) + rest
     assert p.returncode == 130, out

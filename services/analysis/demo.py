@@ -20,8 +20,10 @@ from __future__ import annotations
 
 import contextlib
 import io
+import signal
 import socket
 import sys
+import threading
 import time
 from collections.abc import Sequence
 from dataclasses import dataclass, field
@@ -308,6 +310,7 @@ def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str]
     demo.config.write_text(session_yaml(demo.data_dir, seed))
     demo.say(f"fsd demo{' --quick' if quick else ''}: simulated rig, data under {demo.data_dir}")
     demo.say(f"session {demo.config} (free ports; router {_router_of(demo.config)})")
+    previous = _sigterm_as_interrupt()
     try:
         return _run(demo)
     except StepFailed as exc:
@@ -320,6 +323,20 @@ def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str]
         removed = demo.cleanup_partial()
         if removed:
             demo.say("removed half-written file(s): " + ", ".join(str(p.relative_to(demo.data_dir)) for p in removed))
+        if previous[0]:
+            signal.signal(signal.SIGTERM, previous[1] if previous[1] is not None else signal.SIG_DFL)
+
+
+def _sigterm_as_interrupt() -> tuple[bool, Any]:
+    """SIGTERM (a CI timeout, `kill`) cleans up like Ctrl-C: the services run in their own process
+    groups and would otherwise outlive the demo. Returns (installed, previous handler)."""
+    if threading.current_thread() is not threading.main_thread():
+        return False, None
+
+    def handler(signum: int, frame: Any) -> None:
+        raise KeyboardInterrupt
+
+    return True, signal.signal(signal.SIGTERM, handler)
 
 
 def _router_of(config: Path) -> str:
@@ -409,7 +426,12 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
             demo.say(f"  -> {hf.relative_to(demo.data_dir)}")
             artifact = hf
     if artifact is not None and demo.need("calibrate push", "the compensator keeps running uncalibrated"):
-        out = demo.fsd("calibrate", "push", str(artifact), "--config", str(demo.config))
+        try:
+            out = demo.fsd("calibrate", "push", str(artifact), "--config", str(demo.config))
+        except StepFailed as exc:
+            demo.say(f"FAILED: {exc}; the drilling trials run uncalibrated")
+            demo.missing.append(str(exc))
+            return
         demo.say("pushed to the running compensator (hot reload): " + (out.strip().splitlines() or ["ok"])[-1])
         time.sleep(1.5)  # let the recorder's pre-trigger buffer fill with tip samples of the new artifact
         demo.say("validation sweep: tool-weight residual of the live, calibrated tip stream vs orientation")
