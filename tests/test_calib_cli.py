@@ -54,6 +54,9 @@ def test_tool_weight_then_hand_force_then_show(trials, tmp_path, capsys) -> None
     assert "table1" in art2.reports["hand_force"] and "tool_weight" in art2.reports
     assert art2.reports["hand_force"]["drill_to_wrist"]["rotation"] == "from the trials' rig metadata"
     assert hf.with_suffix(".hand-force.png").exists()
+    # simulated trials carry the true leakage (/sim/truth): the report scores the models against it
+    truth = art2.reports["hand_force"]["truth_relative_error"]
+    assert truth is not None and max(truth[3:5]) < 0.3
     # the tool-weight models it was fitted against travel with it
     np.testing.assert_array_equal(art2.tool_weight("drill", 0.1, 0.1)[0], art.tool_weight("drill", 0.1, 0.1)[0])
 

@@ -273,7 +273,7 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
     if args.test:
         test_ids = {_read_id(r, trials) for r in args.test}
         test = [i for i, t in enumerate(trials) if t.trial in test_ids]
-    hts = [hand_trial(t.sensors["drill"], t.sensors["wrist"], tool) for t in trials]
+    hts = [hand_trial(t.sensors["drill"], t.sensors["wrist"], tool, truth_leakage=t.truth_leakage) for t in trials]
     # drill -> wrist geometry: flags, else rig metadata, else rotation from the physics fits
     xyz = _triple(args.drill_in_wrist, "--drill-in-wrist")
     if xyz is None and _rig(trials, "drill_in_wrist_xyz") is not None:

@@ -196,6 +196,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
         for kind in models:
             est = fitted[(variant, kind)]
             per_trial, per_trial_dep, inside_err, outside_err, frac_in = [], [], [], [], []
+            truth_err: list[np.ndarray] = []
             for t in heldout:
                 Xt = _features(t, variant, drill_to_wrist)
                 pred = est.predict(Xt)
@@ -209,6 +210,9 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
                     inside_err.append(np.sqrt(np.mean(r[inside] ** 2, axis=0)))
                 if (~inside).any():
                     outside_err.append(np.sqrt(np.mean(r[~inside] ** 2, axis=0)))
+                if t.truth_leakage is not None:
+                    truth_err.append(np.sqrt(np.mean((dep - t.truth_leakage) ** 2, axis=0))
+                                     / np.maximum(np.sqrt(np.mean(t.truth_leakage**2, axis=0)), 1e-15))
             imp = np.mean(per_trial, axis=0)
             imp_dep = np.mean(per_trial_dep, axis=0)
             table.setdefault(variant, {})[kind] = {
@@ -219,6 +223,8 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
                 "heldout_inside_fraction": float(np.mean(frac_in)),
                 "rmse_inside_domain": None if not inside_err else [float(v) for v in np.mean(inside_err, axis=0)],
                 "rmse_outside_domain": None if not outside_err else [float(v) for v in np.mean(outside_err, axis=0)],
+                "deployed_truth_relative_error": (None if len(truth_err) != len(heldout)
+                                                  else [float(v) for v in np.mean(truth_err, axis=0)]),
                 **results[variant][kind],
             }
     # --- selection -------------------------------------------------------------------------------
@@ -258,6 +264,8 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
         "heldout_rmse_before": before,
         "table1": table, "axes": list(AXES),
         "truth_relative_error": truth,
+        "truth_note": None if truth is None else "simulated trials: RMSE of the selected model (as deployed) "
+                      "against the simulator's true leakage, over the RMS of that leakage, per axis",
         "samples": {"train": int(len(Y)), "heldout": int(sum(len(t.y) for t in heldout))},
     }
     return HandFit(variant, kind, fitted[(variant, kind)], fitted[(variant, "linear")], domains[(variant, kind)],
@@ -299,6 +307,11 @@ def table1_markdown(report: dict[str, Any]) -> str:
             cells = " | ".join(f"{v:.1f}%" for v in r["improvement_pct"])
             lines.append(f"| {kind}{mark} | {cells} | {r['criterion_pct']:.1f}% | {r['deployed_criterion_pct']:.1f}% "
                          f"| {100 * r['heldout_inside_fraction']:.0f}% |")
+        truths = {k: r.get("deployed_truth_relative_error") for k, r in rows.items()}
+        if all(v is not None for v in truths.values()):
+            lines.append("")
+            lines.append("Simulated trials, deployed error against the true leakage (RMSE / RMS of the leakage): "
+                         + "; ".join(f"{k} " + " ".join(f"{v:.2f}" for v in t) for k, t in truths.items()))
         lines.append("")
     return "\n".join(lines)
 

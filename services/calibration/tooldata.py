@@ -68,6 +68,7 @@ class TrialData:
     sensors: dict[str, PoseWrench]
     sensor_info: dict[str, dict[str, str]]
     rig: dict[str, Any]
+    truth_leakage: np.ndarray | None = None   # simulated trials: true leakage at each drill sample
 
 
 def interp_pose(js_stamp: np.ndarray, js_roll: np.ndarray, js_tilt: np.ndarray,
@@ -123,6 +124,7 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
     out: dict[str, PoseWrench] = {}
     info: dict[str, dict[str, str]] = {}
     window = _scenario_window(meta)
+    truth: np.ndarray | None = None
     for s in sensors:
         topic = f"/{s}/measured_cf"
         if topic not in topics:
@@ -138,11 +140,27 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
         if not inside.any():
             raise CalibrationInputError(f"{p}: {topic} does not overlap the robot track in time")
         out[s] = PoseWrench(trial_id, s, stamp[inside], roll[inside], tilt[inside], wrench[inside])
+        if s == "drill" and "/sim/truth" in topics and "rdt_seq" in a:
+            truth = _truth_leakage(t.arrays("/sim/truth"), np.asarray(a["rdt_seq"])[inside])
         info[s] = {"frame": str(a["frame"][0]) if "frame" in a and len(a["frame"]) else s}
     rig = _rig_metadata(meta)
     for s, extra in _sensor_metadata(meta).items():
         info.setdefault(s, {}).update(extra)
-    return TrialData(trial_id, str(p), label, out, info, rig)
+    return TrialData(trial_id, str(p), label, out, info, rig, truth)
+
+
+def _truth_leakage(truth: dict[str, np.ndarray], rdt_seq: np.ndarray) -> np.ndarray | None:
+    """The simulator's true leakage joined to drill samples by rdt_seq (None if it does not join)."""
+    seq = np.asarray(truth.get("rdt_seq", []))
+    leak = np.asarray(truth.get("leakage", np.zeros((0, 6))), dtype=np.float64)
+    if len(seq) == 0 or leak.shape != (len(seq), 6) or len(np.unique(seq)) != len(seq):
+        return None
+    order = np.argsort(seq)
+    pos = np.searchsorted(seq[order], rdt_seq)
+    pos = np.clip(pos, 0, len(seq) - 1)
+    if not np.array_equal(seq[order][pos], rdt_seq):
+        return None
+    return leak[order][pos]
 
 
 def _scenario_window(meta: dict[str, dict[str, str]]) -> tuple[int, int] | None:
