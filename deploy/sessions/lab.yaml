@@ -11,8 +11,9 @@ zenoh:
   listen: [tcp/192.168.1.10:7447]
   lease_ms: 3000
   # auth + access control for remote users (deploy/router/, docs/remote.md)
-  # router_config: ../router/router-acl.json5
-  # credentials: /etc/fsd/service.credentials.yaml
+  # user/password auth + role ACL (service/operator/monitor) for remote users: docs/remote.md
+  router_config: ../router/router-acl.json5
+  credentials: /etc/fsd/service.credentials.yaml
 
 sensors:
   drill:                          # ATI Nano43 (drill sensor)
