@@ -128,10 +128,10 @@ def test_oracle_is_at_the_noise_floor(comparison):
 
 
 @pytest.mark.xfail(strict=False, reason=(
-    "calibration side, not the pipeline (the oracle goes through the same compensate()): at commit time "
-    "the fitted tool weight matches the oracle's (fitted tool + true leakage = oracle RMSE) but the "
-    "selected hand-force model (linear, wrist-minus-drill) misses the simulator's quadratic leakage "
-    "term: fitted/oracle 3.4x egg-point, 1.7x egg-path"))
+    "calibration side, not the pipeline (the oracle goes through the same compensate()): with the "
+    "calibration at f65c0ec (residual MLP) fitted/oracle is 1.60x egg-point (8.5 vs 5.3 mN), 1.07x "
+    "egg-path; the fitted tool weight equals the oracle's (fitted tool + true leakage = oracle RMSE), "
+    "the rest is the hand-force model inside its domain (2% of egg-point samples extrapolated)"))
 def test_fitted_calibration_within_1_5x_of_the_oracle(comparison):
     for scenario, v in comparison.items():
         assert v["fitted"] <= 1.5 * v["oracle"], (
