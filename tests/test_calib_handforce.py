@@ -70,6 +70,9 @@ def test_heldout_trials_are_disjoint_and_least_covered(fitted) -> None:
     nov = rep["novelty"]
     worst_train = max(nov[t] for t in rep["train_trials"])
     assert all(nov[t] >= worst_train for t in rep["heldout_trials"])
+    # grid search folds are grouped by training trial: one fold per trial
+    for rows in rep["table1"].values():
+        assert all(r["cv_folds"] == len(rep["train_trials"]) for r in rows.values())
     train, test, _ = split_by_coverage(hts, n_test=1)
     assert len(test) == 1 and len(train) == 3
 

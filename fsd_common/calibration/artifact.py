@@ -47,6 +47,7 @@ import time
 from collections.abc import Mapping
 from datetime import UTC, datetime
 from pathlib import Path
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -67,7 +68,7 @@ FORMAT_VERSION = 1
 SUFFIX = ".fsdcal"
 HAND_VARIANTS = ("wrist-change", "wrist-minus-drill")
 _HEAD = struct.Struct("<7sHQ32s")
-_DTYPES = {"<f8": np.float64, "<f4": np.float32, "<i4": np.int32, "<i8": np.int64}
+_DTYPES = MappingProxyType({"<f8": np.float64, "<f4": np.float32, "<i4": np.int32, "<i8": np.int64})
 _MAX_BYTES = 512 * 1024 * 1024
 
 
@@ -473,7 +474,8 @@ class Artifact:
             "sensors": self.sensors, "source_trials": self.source_trials, "tip_offset_m": self.tip_offset_m,
             "models": {"tool_weight": tw, "hand_force": hf},
             "registration": None if self.registration is None else self.registration.tolist(),
-            "derived_from": self._meta.get("derived_from"), "bytes": len(self.raw), "reports": self.reports,
+            "derived_from": self._meta.get("derived_from"), "bytes": len(self.raw),
+            "reports": _report_summary(self.reports),
         }
 
     def replace(self, *, registration: np.ndarray | None = None, reports: Mapping[str, Any] | None = None,
@@ -490,6 +492,31 @@ class Artifact:
         m.update(meta)
         m["derived_from"] = self.id
         return build_artifact(m, arrays)
+
+
+def _report_summary(reports: dict[str, Any]) -> dict[str, Any]:
+    """The headline figures of the fit reports (the full reports: `Artifact.reports`)."""
+    out: dict[str, Any] = {}
+    tw = reports.get("tool_weight")
+    if isinstance(tw, dict):
+        for sensor, r in tw.items():
+            if isinstance(r, dict) and "physics" in r and "bernstein" in r:
+                out[f"tool_weight.{sensor}"] = {
+                    "heldout_rmse_bernstein": r["bernstein"].get("heldout", {}).get("rmse"),
+                    "heldout_rmse_physics": r["physics"].get("heldout", {}).get("rmse"),
+                    "mass_kg": r["physics"].get("mass_kg"), "trials": r.get("trials"),
+                }
+    hf = reports.get("hand_force")
+    if isinstance(hf, dict) and "selected" in hf:
+        sel = hf["selected"]
+        row = hf.get("table1", {}).get(sel.get("variant"), {}).get(sel.get("model"), {})
+        out["hand_force"] = {"selected": sel, "criterion": hf.get("criterion", {}).get("axes"),
+                             "heldout_improvement_pct": row.get("deployed_improvement_pct"),
+                             "heldout_trials": hf.get("heldout_trials")}
+    for k, v in reports.items():
+        if k not in ("tool_weight", "hand_force") and isinstance(v, (str, int, float)):
+            out[k] = v
+    return out
 
 
 def build_artifact(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> Artifact:

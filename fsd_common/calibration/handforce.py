@@ -19,6 +19,8 @@ numpy evaluators in `runtime.py`.
 from __future__ import annotations
 
 import warnings
+from collections.abc import Mapping
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -353,9 +355,9 @@ class MLPLeakageRegressor(_StandardisedRegressor):
         return spec, arrays
 
 
-ESTIMATORS: dict[str, type[_StandardisedRegressor]] = {
+ESTIMATORS: Mapping[str, type[_StandardisedRegressor]] = MappingProxyType({
     "linear": LinearLeakageRegressor, "forest": ForestLeakageRegressor, "mlp": MLPLeakageRegressor,
-}
+})
 
 
 def fit_domain(X: np.ndarray, *, quantile: float = 0.999, margin: float = 1.05) -> Domain:

@@ -14,8 +14,9 @@ deployed behaviour.
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
+from types import MappingProxyType
 from typing import Any
 
 import numpy as np
@@ -34,19 +35,21 @@ from services.calibration.tooldata import CalibrationInputError
 Progress = Callable[[str], None]
 CRITERION_AXES = ("fz", "tx", "ty")
 
-# modest grids: minutes on 2 cores (docs/calibration.md); `exclude_trailing` 2 drops (roll, tilt)
-GRIDS: dict[str, dict[str, list[Any]]] = {
-    "linear": {"alpha": [1e-6, 1e-2], "exclude_trailing": [0, 2]},
-    "forest": {"n_estimators": [60], "max_depth": [8, 14], "min_samples_leaf": [5], "exclude_trailing": [0, 2]},
-    "mlp": {"hidden_layer_sizes": [(16,), (32, 32)], "alpha": [1e-2], "residual": [False, True], "max_iter": [300],
-            "exclude_trailing": [0, 2]},
-}
-QUICK_GRIDS: dict[str, dict[str, list[Any]]] = {
-    "linear": {"alpha": [1e-6]},
-    "forest": {"n_estimators": [30], "max_depth": [10], "exclude_trailing": [2]},
-    "mlp": {"hidden_layer_sizes": [(16,)], "alpha": [1e-2], "residual": [True], "max_iter": [200],
-            "exclude_trailing": [2]},
-}
+# modest grids: a minute on 2 cores (docs/calibration.md); `exclude_trailing` 2 drops (roll, tilt).
+# Read-only (module constants, not state): pass your own mapping to fit_hand_force to change them.
+GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
+    "linear": MappingProxyType({"alpha": (1e-6, 1e-2), "exclude_trailing": (0, 2)}),
+    "forest": MappingProxyType({"n_estimators": (60,), "max_depth": (8, 14), "min_samples_leaf": (5,),
+                                "exclude_trailing": (0, 2)}),
+    "mlp": MappingProxyType({"hidden_layer_sizes": ((16,), (32, 32)), "alpha": (1e-2,), "residual": (False, True),
+                             "max_iter": (300,), "exclude_trailing": (0, 2)}),
+})
+QUICK_GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
+    "linear": MappingProxyType({"alpha": (1e-6,)}),
+    "forest": MappingProxyType({"n_estimators": (30,), "max_depth": (10,), "exclude_trailing": (2,)}),
+    "mlp": MappingProxyType({"hidden_layer_sizes": ((16,),), "alpha": (1e-2,), "residual": (True,),
+                             "max_iter": (200,), "exclude_trailing": (2,)}),
+})
 
 
 @dataclass
@@ -122,7 +125,7 @@ class HandFit:
 
 
 def fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, variants: Sequence[str] = ("wrist-change", "wrist-minus-drill"),
-                   models: Sequence[str] = ("linear", "forest", "mlp"), grids: dict[str, dict[str, list[Any]]] | None = None,
+                   models: Sequence[str] = ("linear", "forest", "mlp"), grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None,
                    test: Sequence[int] | None = None, criterion: Sequence[str] = CRITERION_AXES, select_variant: str = "auto",
                    max_samples: int = 2000, n_jobs: int = 1, random_state: int = 0,
                    progress: Progress = lambda s: None) -> tuple[HandFit, dict[str, Any]]:
@@ -139,7 +142,7 @@ def fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, v
 
 
 def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, variants: Sequence[str],
-                    models: Sequence[str], grids: dict[str, dict[str, list[Any]]] | None, test: Sequence[int] | None,
+                    models: Sequence[str], grids: Mapping[str, Mapping[str, Sequence[Any]]] | None, test: Sequence[int] | None,
                     criterion: Sequence[str], select_variant: str, max_samples: int, n_jobs: int, random_state: int,
                     progress: Progress) -> tuple[HandFit, dict[str, Any]]:
     grids = grids or GRIDS
