@@ -67,6 +67,20 @@ def test_tool_weight_then_hand_force_then_show(trials, tmp_path, capsys) -> None
     assert json.loads(capsys.readouterr().out)["id"] == art2.id
 
 
+def test_hand_force_with_given_heldout_trials(trials, tmp_path, capsys) -> None:
+    tw = tmp_path / "tw.fsdcal"
+    assert main(["calibrate", "tool-weight", str(trials["tw"][0]), "-o", str(tw), "-q", "--degrees", "2-5",
+                 "--no-figures"]) == 0
+    hf = tmp_path / "hf.fsdcal"
+    capsys.readouterr()
+    assert main(["calibrate", "hand-force", *map(str, trials["hf"][:2]), "--test", str(trials["hf"][2]),
+                 "--tool-weight", str(tw), "-o", str(hf), "--quick", "-q", "--json", "--models", "linear",
+                 "--no-figures"]) == 0
+    rep = json.loads(capsys.readouterr().out)["report"]
+    assert rep["heldout_choice"] == "given" and len(rep["heldout_trials"]) == 1 and len(rep["train_trials"]) == 2
+    assert load_artifact(hf).meta["hand_force"]["model"]["kind"] == "linear"
+
+
 def test_show_refuses_a_bad_file_with_the_reason(tmp_path, capsys) -> None:
     p = tmp_path / "bad.fsdcal"
     p.write_bytes(b"FSDCAL\n\x09\x00" + b"\0" * 40)

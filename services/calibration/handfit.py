@@ -258,7 +258,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
     report = {
         "train_trials": [t.trial for t in train], "heldout_trials": [t.trial for t in heldout],
         "heldout_choice": "given" if test is not None else "least covered by the other trials' domain",
-        "novelty": {t.trial: nv for t, nv in zip(trials, novelty, strict=True)},
+        "novelty": {t.trial: (nv if np.isfinite(nv) else None) for t, nv in zip(trials, novelty, strict=True)},
         "criterion": {"axes": list(criterion), "rule": "highest mean percent RMSE improvement over these axes on "
                       "held-out trials, as deployed (model inside its domain, linear fallback outside); within 1 "
                       "point prefer the wrist-minus-drill variant; within 0.1 point the simpler model "

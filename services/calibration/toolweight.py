@@ -165,7 +165,8 @@ def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES
         },
         "bernstein": {
             "degree": int(n), "axis_degrees": axis_degrees, "degrees_tried": [int(d) for d in degrees],
-            "cv_rmse": [[float(v) for v in row] for row in cv_rmse], "heldout": _errors(rb),
+            "cv_rmse": [[float(v) if np.isfinite(v) else None for v in row] for row in cv_rmse],
+            "heldout": _errors(rb),
         },
         "ratio_physics_over_bernstein": [float(p / max(b, 1e-15)) for p, b in
                                          zip(_errors(rp)["rmse"], _errors(rb)["rmse"], strict=True)],
