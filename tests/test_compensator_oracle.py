@@ -95,7 +95,8 @@ def _fitted_artifact(m: Any) -> Any:
         b.add_tool_weight(sensor, physics=f.physics.to_eval(), lo=f.lo, hi=f.hi,
                           bernstein=(f.coef, f.degree, f.axis_degrees))
     tool = b.build()
-    hands = [simulate("hand-force", seed=m.seed, run=r, rig=m) for r in (0, 1, 2)]
+    # six hand-force runs: with three, egg-point sat at 1.6x the oracle (data-limited f_z leakage fit)
+    hands = [simulate("hand-force", seed=m.seed, run=r, rig=m) for r in range(6)]
     hts = [hand_trial(h.drill, h.wrist, tool) for h in hands]
     fit, _report = fit_hand_force(hts, drill_to_wrist=m.Ad_wd, models=("linear", "mlp"), grids=QUICK_GRIDS,
                                   max_samples=2000)
@@ -127,11 +128,6 @@ def test_oracle_is_at_the_noise_floor(comparison):
         assert v["oracle"] < 0.015, f"{scenario}: oracle RMSE {v['oracle'] * 1e3:.1f} mN"
 
 
-@pytest.mark.xfail(strict=False, reason=(
-    "calibration side, not the pipeline (the oracle goes through the same compensate()): with the "
-    "calibration at f65c0ec (residual MLP) fitted/oracle is 1.60x egg-point (8.5 vs 5.3 mN), 1.07x "
-    "egg-path; the fitted tool weight equals the oracle's (fitted tool + true leakage = oracle RMSE), "
-    "the rest is the hand-force model inside its domain (2% of egg-point samples extrapolated)"))
 def test_fitted_calibration_within_1_5x_of_the_oracle(comparison):
     for scenario, v in comparison.items():
         assert v["fitted"] <= 1.5 * v["oracle"], (
