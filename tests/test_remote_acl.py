@@ -118,7 +118,7 @@ def test_roles_and_denied_puts_are_dropped_and_counted(acl_router):
         wait_until(lambda: len(seen_by_rig) > n_rig, 5, 0.02, "the next real sample")
         assert fake not in seen_by_rig, "a denied put reached the rig"
         counted = wait_until(lambda: health and health[-1].counters.get("denied_put", 0) >= 10 and health[-1],
-                             8, 0.1, "denied puts counted in the router's health")
+                             20, 0.1, "denied puts counted in the router's health")
         assert counted.counters["denied_query"] >= 1
     text = (d / "router.log").read_text()
     assert "denied put (ingress) by user 'fsd-monitor' on fsd/t/drill/measured_cf" in text

@@ -132,7 +132,12 @@ class Launcher:
         for c in self.children:
             if c.proc is not None and c.proc.poll() is None:
                 self._signal(c, signal.SIGKILL)
-                c.proc.wait(timeout=1.0)
+        for c in self.children:
+            if c.proc is not None:
+                try:  # SIGKILL cannot be refused, but a loaded machine may take a while to reap
+                    c.proc.wait(timeout=5.0)
+                except subprocess.TimeoutExpired:
+                    self._notice(f"[launcher] {c.spec.label} (pid {c.proc.pid}) survived SIGKILL for 5 s")
         for c in self.children:
             if c.reader is not None:
                 c.reader.join(timeout=0.5)
@@ -147,7 +152,7 @@ class Launcher:
             try:
                 c.proc.wait(timeout=max(0.0, until - time.monotonic()))
             except subprocess.TimeoutExpired:
-                self._emit(f"[launcher] {c.spec.label} did not stop in time; killing it")
+                self._notice(f"[launcher] {c.spec.label} did not stop in time; killing it")
 
     @staticmethod
     def _signal(c: Child, sig: int) -> None:
@@ -179,6 +184,13 @@ class Launcher:
             if not self.quiet:
                 self._emit(prefix + raw.decode("utf-8", "replace").rstrip())
         stream.close()
+
+    def _notice(self, line: str) -> None:
+        """Launcher messages: shown with the service logs, or only logged when quiet."""
+        if self.quiet:
+            log.info("%s", line)
+        else:
+            self._emit(line)
 
     def _emit(self, line: str) -> None:
         with self._out_lock:
@@ -216,14 +228,15 @@ class Launcher:
                 c.exit_codes.append(rc)
                 c.proc = None
                 if not self.restart:
-                    self._emit(f"[launcher] {c.spec.label} exited with status {rc}")
+                    self._notice(f"[launcher] {c.spec.label} exited with status {rc}")
                     c.next_start = float("inf")
                     continue
                 if now - c.started > STABLE_AFTER_S:
                     c.backoff = BACKOFF_START_S
                 c.restarts += 1
                 c.next_start = now + c.backoff
-                self._emit(f"[launcher] {c.spec.label} exited with status {rc}; restart {c.restarts} in {c.backoff:.1f} s")
+                self._notice(f"[launcher] {c.spec.label} exited with status {rc}; "
+                             f"restart {c.restarts} in {c.backoff:.1f} s")
                 c.backoff = min(c.backoff * 2, BACKOFF_MAX_S)
             if self.status_every_s and now - last_status >= self.status_every_s:
                 last_status = now
@@ -237,7 +250,7 @@ class Launcher:
         try:
             self._session = open_session(self.cfg, timeout_s=5.0)
         except FsdError as exc:
-            self._emit(f"[launcher] no live status: {exc}")
+            self._notice(f"[launcher] no live status: {exc}")
             return
         s = self._session
         s.declare_subscriber(self.keys.health(), self._on_health)
