@@ -26,6 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.common import cpu_seconds, free_port  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.messages import WrenchSample  # noqa: E402
 from fsd_common.zsession import open_session  # noqa: E402
@@ -54,15 +55,8 @@ with open_session(cfg) as s:
 """
 
 
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def pct(a: np.ndarray) -> str:

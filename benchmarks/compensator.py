@@ -45,6 +45,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.common import cpu_seconds, free_port  # noqa: E402
 from fsd_common.calibration.artifact import Artifact, save_artifact  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.control import call  # noqa: E402
@@ -165,15 +166,8 @@ def role_aux(cfg_path: str) -> None:
 # --- measurement -------------------------------------------------------------------------------------
 
 
-def free_port(kind: int) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def stats(a: np.ndarray, unit: float = 1e3, name: str = "µs") -> str:

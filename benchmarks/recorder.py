@@ -20,7 +20,6 @@ import io
 import json
 import os
 import signal
-import socket
 import subprocess
 import sys
 import tempfile
@@ -29,6 +28,7 @@ from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
+from benchmarks.common import cpu_seconds, free_port  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.control import call  # noqa: E402
 from fsd_common.errors import ControlError  # noqa: E402
@@ -41,15 +41,8 @@ ROOT = Path(__file__).resolve().parent.parent
 SENSORS = ("drill", "wrist", "phantom")
 
 
-def free_port() -> int:
-    with socket.socket() as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
 
 
-def cpu_seconds(pid: int) -> float:
-    fields = Path(f"/proc/{pid}/stat").read_text().rsplit(")", 1)[1].split()
-    return (int(fields[11]) + int(fields[12])) / os.sysconf("SC_CLK_TCK")
 
 
 def wait_for(pred, timeout: float, what: str):
