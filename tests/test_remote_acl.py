@@ -117,8 +117,14 @@ def test_roles_and_denied_puts_are_dropped_and_counted(acl_router):
         pub.put(real)
         wait_until(lambda: len(seen_by_rig) > n_rig, 5, 0.02, "the next real sample")
         assert fake not in seen_by_rig, "a denied put reached the rig"
-        counted = wait_until(lambda: health and health[-1].counters.get("denied_put", 0) >= 10 and health[-1],
-                             20, 0.1, "denied puts counted in the router's health")
+        def denied_and_counted():
+            # keep being denied while waiting: the count comes from zenoh's log lines, which lag
+            mon.put(keys.measured_cf("drill"), fake, encoding=MSGPACK)
+            op.put(keys.measured_cf("drill"), fake, encoding=MSGPACK)
+            return health and health[-1].counters.get("denied_put", 0) >= 10 and health[-1]
+
+        counted = wait_until(denied_and_counted, 20, 0.1, "denied puts counted in the router's health")
+        assert fake not in seen_by_rig, "a denied put reached the rig"
         assert counted.counters["denied_query"] >= 1
     text = (d / "router.log").read_text()
     assert "denied put (ingress) by user 'fsd-monitor' on fsd/t/drill/measured_cf" in text
