@@ -52,3 +52,41 @@ class ServiceThread:
         assert not self.thread.is_alive(), "service did not stop in time"
         if self.error is not None:
             raise self.error
+
+
+class RobotWatch:
+    """Collects measured_js and the robot bridge's health from Zenoh (robot adapter tests)."""
+
+    def __init__(self, session: Any, keys: Any) -> None:
+        from fsd_common.messages import Health, JointState
+
+        self._js_cls, self._health_cls = JointState, Health
+        self.js: list[Any] = []
+        self.health: list[Any] = []
+        self.lock = threading.Lock()
+        session.declare_subscriber(keys.measured_js, self._on_js)
+        session.declare_subscriber(keys.health("robot-bridge", "robot-bridge"), self._on_health)
+
+    def _on_js(self, sample: Any) -> None:
+        with self.lock:
+            self.js.append(self._js_cls.decode(sample.payload.to_bytes()))
+
+    def _on_health(self, sample: Any) -> None:
+        with self.lock:
+            self.health.append(self._health_cls.decode(sample.payload.to_bytes()))
+
+    def last_js(self) -> Any:
+        with self.lock:
+            return self.js[-1] if self.js else None
+
+    def count(self) -> int:
+        with self.lock:
+            return len(self.js)
+
+    def last_health(self) -> Any:
+        with self.lock:
+            return self.health[-1] if self.health else None
+
+    def health_where(self, pred: Callable[[Any], bool]) -> Any:
+        h = self.last_health()
+        return h if h is not None and pred(h) else None

@@ -13,7 +13,6 @@ import os
 import signal
 import subprocess
 import sys
-import threading
 import time
 from collections.abc import Iterator
 from pathlib import Path
@@ -22,10 +21,10 @@ import pytest
 
 from fsd_common.config import SessionConfig
 from fsd_common.keys import Keys
-from fsd_common.messages import Health, JointState
+from fsd_common.messages import JointState
 from fsd_common.zsession import open_session
 from tests.fake_rosbridge import OPERATING_STATE_OLD, TRANSFORM_STAMPED, FakeRosbridge
-from tests.helpers import free_port, wait_until
+from tests.helpers import RobotWatch, free_port, wait_until
 
 REPO = Path(__file__).resolve().parents[1]
 # the first milestone of each test includes the subprocess start (zenoh, numpy, Twisted imports): on a
@@ -39,40 +38,6 @@ def quat_roll_tilt(roll: float, tilt: float) -> tuple[float, float, float, float
     sr, cr, st, ct = math.sin(roll / 2), math.cos(roll / 2), math.sin(tilt / 2), math.cos(tilt / 2)
     return (sr * ct, cr * st, sr * st, cr * ct)
 
-
-class Watch:
-    """Collects measured_js and the robot bridge's health from Zenoh."""
-
-    def __init__(self, session: object, keys: Keys) -> None:
-        self.js: list[JointState] = []
-        self.health: list[Health] = []
-        self.lock = threading.Lock()
-        session.declare_subscriber(keys.measured_js, self._on_js)  # type: ignore[attr-defined]
-        session.declare_subscriber(keys.health("robot-bridge", "robot-bridge"), self._on_health)  # type: ignore[attr-defined]
-
-    def _on_js(self, sample: object) -> None:
-        with self.lock:
-            self.js.append(JointState.decode(sample.payload.to_bytes()))  # type: ignore[attr-defined]
-
-    def _on_health(self, sample: object) -> None:
-        with self.lock:
-            self.health.append(Health.decode(sample.payload.to_bytes()))  # type: ignore[attr-defined]
-
-    def last_js(self) -> JointState | None:
-        with self.lock:
-            return self.js[-1] if self.js else None
-
-    def count(self) -> int:
-        with self.lock:
-            return len(self.js)
-
-    def last_health(self) -> Health | None:
-        with self.lock:
-            return self.health[-1] if self.health else None
-
-    def health_where(self, pred: object) -> Health | None:
-        h = self.last_health()
-        return h if h is not None and pred(h) else None  # type: ignore[operator]
 
 
 @contextlib.contextmanager
@@ -113,7 +78,7 @@ def test_roll_tilt_from_measured_cp_quaternion_and_mm_to_m(make_session, router,
         cfg = rosbridge_session(make_session, fake.port)
         router(cfg)
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
-            w = Watch(s, Keys(cfg.session))
+            w = RobotWatch(s, Keys(cfg.session))
             pos_mm = (12.5, -3.0, 250.0)
             for roll, tilt in [(0.0, 0.0), (0.3, -0.2), (-1.1, 0.7), (2.5, -1.3), (0.0, 0.5), (-0.4, 0.0)]:
                 fake.set_pose(pos_mm, quat_roll_tilt(roll, tilt))
@@ -153,7 +118,7 @@ def test_transform_stamped_old_crtk_state_and_joint_state_roll_tilt(make_session
         fake.set_pose((1.0, 2.0, 3.0), quat_roll_tilt(0.05, 0.05))
         fake.set_joints((0.9, 0.4, -0.1))
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
-            w = Watch(s, Keys(cfg.session))
+            w = RobotWatch(s, Keys(cfg.session))
             # roll and tilt come from measured_js (by joint name) when it is published, x y z from the pose
             wait_until(lambda: near(j := w.last_js(), [0.001, 0.002, 0.003, 0.4, -0.1], 1e-12) and j.enabled,
                        timeout=STARTUP_S, what="roll/tilt from measured_js, enabled from crtk_msgs/operating_state")
@@ -172,7 +137,7 @@ def test_reconnects_after_rosbridge_restart_and_staleness_shows_in_health(make_s
         cfg = rosbridge_session(make_session, fake.port)
         router(cfg)
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
-            w = Watch(s, Keys(cfg.session))
+            w = RobotWatch(s, Keys(cfg.session))
             # the bridge starts before rosbridge (robot PC still booting): error with the reason, then data
             wait_until(lambda: w.health_where(lambda h: h.state == "error" and "cannot connect" in h.last_error),
                        timeout=STARTUP_S, what="cannot-connect health")
@@ -208,7 +173,7 @@ def test_malformed_messages_are_counted_not_fatal_and_no_rosapi_falls_back(make_
         cfg = rosbridge_session(make_session, fake.port)
         router(cfg)
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
-            w = Watch(s, Keys(cfg.session))
+            w = RobotWatch(s, Keys(cfg.session))
             # without rosapi the default types are used: data still flows
             wait_until(lambda: w.count() >= 10, timeout=STARTUP_S, what="states without rosapi")
             bad = [
@@ -244,7 +209,7 @@ def test_wrong_topic_type_is_reported(make_session, router, tmp_path):
         cfg = rosbridge_session(make_session, fake.port)
         router(cfg)
         with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
-            w = Watch(s, Keys(cfg.session))
+            w = RobotWatch(s, Keys(cfg.session))
             h = wait_until(lambda: w.health_where(lambda h: "PointStamped" in h.last_error), timeout=STARTUP_S,
                            what="wrong type in last_error")
             assert h.state == "error" and h.counters["wrong_type"] >= 1

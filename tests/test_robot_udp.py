@@ -3,44 +3,18 @@
 from __future__ import annotations
 
 import socket
-import threading
 
 from fsd_common import robot_udp
 from fsd_common.config import parse_host_port
 from fsd_common.keys import Keys
-from fsd_common.messages import Health, JointState
 from fsd_common.zsession import open_session
 from services import robot_bridge
 from services.simulator.boxes import SimRobotController
 from services.simulator.scene import ConstantScene
-from tests.helpers import ServiceThread, wait_until
+from tests.helpers import RobotWatch, ServiceThread, wait_until
 
 POSE = {"x": 0.01, "y": -0.02, "z": 0.3, "roll": 0.25, "tilt": -0.4}
 
-
-class Watch:
-    def __init__(self, session: object, keys: Keys) -> None:
-        self.js: list[JointState] = []
-        self.health: list[Health] = []
-        self.lock = threading.Lock()
-        session.declare_subscriber(keys.measured_js, self._on_js)  # type: ignore[attr-defined]
-        session.declare_subscriber(keys.health("robot-bridge", "robot-bridge"), self._on_health)  # type: ignore[attr-defined]
-
-    def _on_js(self, sample: object) -> None:
-        with self.lock:
-            self.js.append(JointState.decode(sample.payload.to_bytes()))  # type: ignore[attr-defined]
-
-    def _on_health(self, sample: object) -> None:
-        with self.lock:
-            self.health.append(Health.decode(sample.payload.to_bytes()))  # type: ignore[attr-defined]
-
-    def count(self) -> int:
-        with self.lock:
-            return len(self.js)
-
-    def last_health(self) -> Health | None:
-        with self.lock:
-            return self.health[-1] if self.health else None
 
 
 def test_udp_adapter_publishes_the_controller_state(make_session, router):
@@ -49,7 +23,7 @@ def test_udp_adapter_publishes_the_controller_state(make_session, router):
     host, port = parse_host_port(cfg.robot["address"])
     scene = ConstantScene(pose=POSE)
     with SimRobotController(scene, host=host, port=port, rate_hz=200), open_session(cfg) as s:
-        w = Watch(s, Keys(cfg.session))
+        w = RobotWatch(s, Keys(cfg.session))
         bridge = ServiceThread(robot_bridge.run, cfg, "robot-bridge").start()
         try:
             wait_until(lambda: w.count() >= 50, what="50 robot states")
@@ -72,7 +46,7 @@ def test_udp_adapter_counts_junk_and_recovers_after_a_controller_restart(make_se
     host, port = parse_host_port(cfg.robot["address"])
     scene = ConstantScene(pose=POSE)
     with open_session(cfg) as s:
-        w = Watch(s, Keys(cfg.session))
+        w = RobotWatch(s, Keys(cfg.session))
         bridge = ServiceThread(robot_bridge.run, cfg, "robot-bridge").start()
         try:
             # a controller that answers the start request with junk and one good state
