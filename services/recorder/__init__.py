@@ -296,8 +296,10 @@ class Recorder:
         next_status = 0.0
         period = self.s["status_period_s"]
         while not self.stop.is_set():
-            self._handle_commands()
+            # drain before commands: after a slow step (finishing a file) the backlog must be counted
+            # before a start's pre-flight measures stream rates, or they read low and the start is refused
             n = self._drain(2000)
+            self._handle_commands()
             t = self.trial
             if t is not None:
                 try:
