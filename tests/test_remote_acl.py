@@ -121,11 +121,13 @@ def test_roles_and_denied_puts_are_dropped_and_counted(acl_router):
             # keep being denied while waiting: the count comes from zenoh's log lines, which lag
             mon.put(keys.measured_cf("drill"), fake, encoding=MSGPACK)
             op.put(keys.measured_cf("drill"), fake, encoding=MSGPACK)
-            return health and health[-1].counters.get("denied_put", 0) >= 10 and health[-1]
+            list(mon.get(keys.control("recorder"), timeout=0.05))  # and a denied query
+            c = health[-1].counters if health else {}
+            # both in one health message: it is published once a second and the counts lag the denials
+            return c.get("denied_put", 0) >= 10 and c.get("denied_query", 0) >= 1
 
-        counted = wait_until(denied_and_counted, 20, 0.1, "denied puts counted in the router's health")
+        wait_until(denied_and_counted, 20, 0.1, "denied puts and the denied query counted in the router's health")
         assert fake not in seen_by_rig, "a denied put reached the rig"
-        assert counted.counters["denied_query"] >= 1
     text = (d / "router.log").read_text()
     assert "denied put (ingress) by user 'fsd-monitor' on fsd/t/drill/measured_cf" in text
     assert "denied put (ingress) by user 'fsd-operator'" in text
