@@ -17,6 +17,7 @@ import json
 import math
 import sys
 import time
+from collections.abc import Callable
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -232,14 +233,21 @@ def _tool_weight(args: argparse.Namespace) -> int:
     art = b.build()
     save_artifact(art, out)
     text = f"# Calibration {art.id}\n\n" + tool_weight_markdown(reports)
+    return _finish(args, art, out, text, reports,
+                   lambda: tool_weight_figure(fits, out.with_suffix(".tool-weight.png")))
+
+
+def _finish(args: argparse.Namespace, art: Any, out: Path, text: str, report: dict[str, Any],
+            figure: Callable[[], Path]) -> int:
+    """Write the Markdown report (and the figure unless --no-figures), then print text or JSON."""
     files = [str(out), str(_write_report(out, text))]
     if not args.no_figures:
-        files.append(str(tool_weight_figure(fits, out.with_suffix(".tool-weight.png"))))
+        files.append(str(figure()))
     if args.json:
-        print(json.dumps({"artifact": str(out), "id": art.id, "files": files, "report": reports}, indent=2))
+        print(json.dumps({"artifact": str(out), "id": art.id, "files": files, "report": report}, indent=2))
     else:
         print(text)
-        print(f"wrote {', '.join(files)} (artifact {art.id}, {reports['fit_seconds']} s)")
+        print(f"wrote {', '.join(files)} (artifact {art.id}, {report['fit_seconds']} s)")
     return 0
 
 
@@ -329,15 +337,7 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
             "Table 1: percent improvement in RMSE before/after hand-force calibration, per axis, mean over "
             "held-out trials (the raw model everywhere; 'deployed' uses the linear fallback outside the domain).\n\n"
             + table1_markdown(report) + "\n" + tool_weight_markdown(tool.reports.get("tool_weight", {})))
-    files = [str(out), str(_write_report(out, text))]
-    if not args.no_figures:
-        files.append(str(hand_force_figure(report, out.with_suffix(".hand-force.png"))))
-    if args.json:
-        print(json.dumps({"artifact": str(out), "id": art.id, "files": files, "report": report}, indent=2))
-    else:
-        print(text)
-        print(f"wrote {', '.join(files)} (artifact {art.id}, {report['fit_seconds']} s)")
-    return 0
+    return _finish(args, art, out, text, report, lambda: hand_force_figure(report, out.with_suffix(".hand-force.png")))
 
 
 def _read_id(ref: str, trials: list[Any]) -> str:

@@ -174,6 +174,16 @@ def compensate(
             hf = ZERO6
         w = (d0, d1, d2, d3, d4, d5)
     fx, fy, fz = w[4] / d, -w[3] / d, w[2]
+    fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
+    r0, r1, r2, r3, r4, r5 = drill
+    overload = (r0 > fm or -r0 > fm or r1 > fm or -r1 > fm or r2 > fm or -r2 > fm
+                or r3 > tm or -r3 > tm or r4 > tm or -r4 > tm or r5 > tm or -r5 > tm)
+    flags = _flags(stale, moving, extrapolated, artifact is None, overload)
+    return TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), w, tw, hf, calibration, flags)
+
+
+def _flags(stale: bool, moving: bool, extrapolated: bool, no_calibration: bool, overload: bool) -> tuple[str, ...]:
+    """The output flags, always in the same order (per-sample and batch paths alike)."""
     flags = []
     if stale:
         flags.append(STALE)
@@ -181,14 +191,11 @@ def compensate(
         flags.append(MOVING)
     if extrapolated:
         flags.append(EXTRAPOLATED)
-    if artifact is None:
+    if no_calibration:
         flags.append(NO_CALIBRATION)
-    fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
-    r0, r1, r2, r3, r4, r5 = drill
-    if (r0 > fm or -r0 > fm or r1 > fm or -r1 > fm or r2 > fm or -r2 > fm
-            or r3 > tm or -r3 > tm or r4 > tm or -r4 > tm or r5 > tm or -r5 > tm):
+    if overload:
         flags.append(OVERLOAD)
-    return TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), w, tw, hf, calibration, tuple(flags))
+    return tuple(flags)
 
 
 def check_artifact(artifact: ArtifactLike, drill_sensor: str = "drill") -> None:
@@ -295,18 +302,9 @@ def compensate_many(
     out = []
     for f, w, tw, hf, e, o, s, m in zip(F.tolist(), Wc.tolist(), TW.tolist(), HF.tolist(), ext.tolist(),
                                         over.tolist(), st, mv, strict=True):
-        flags = []
-        if s:
-            flags.append(STALE)
-        if m:
-            flags.append(MOVING)
-        if e:
-            flags.append(EXTRAPOLATED)
-        if o:
-            flags.append(OVERLOAD)
         fx, fy, fz = f
         out.append(TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw),
-                             tuple(hf), cal, tuple(flags)))
+                             tuple(hf), cal, _flags(s, m, e, False, o)))
     return out
 
 
