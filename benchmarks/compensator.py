@@ -7,9 +7,9 @@ Per rate, one setup of separate processes on this machine:
                                                                   +-> relay       -> router -> subscriber
     aux process: wrist (200 Hz) and robot state (200 Hz) -> router -> compensator
 
-The relay is the baseline: a zenoh subscriber whose callback hands the payload to a queue and a
-thread that republishes the same bytes with the same kind of publisher (the threading every fsd
-service must use: no zenoh call inside a callback). Latency is the subscriber's receive time minus
+The relay is the baseline: a zenoh subscriber whose ring channel is read by one thread that
+republishes the same bytes with the same kind of publisher (the compensator's own intake and
+output, with nothing in between). Latency is the subscriber's receive time minus
 the drill bridge's UDP receive stamp, for both. During the run, calibration artifacts (Bernstein
 degree-4 tool weight for both sensors + an MLP 6-32-32-6 hand-force model) are pushed every
 `--reload-every` s through compensator/control, and once by atomic file replace; the latency of the
@@ -31,7 +31,6 @@ from __future__ import annotations
 import argparse
 import contextlib
 import os
-import queue
 import socket
 import subprocess
 import sys
@@ -118,25 +117,33 @@ def per_sample_cost(art: Artifact, n: int = 20000) -> dict[str, np.ndarray]:
 
 
 def role_relay(cfg_path: str) -> None:
-    """Baseline: subscribe drill, republish the same bytes through a queue and a thread."""
+    """Baseline: subscribe drill, republish the same bytes: the compensator's intake (a ring channel
+    read by one thread) and publisher, without the compensation."""
+    import signal
+
+    import zenoh
+
     from fsd_common.service import ServiceRuntime
 
     cfg = load_config(cfg_path)
     stop = threading.Event()
-    import signal
-
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     with ServiceRuntime(cfg, "bench-relay", "relay", stop) as rt:
         rate = cfg.sensors["drill"].rate_hz
         pub = rt.publisher(f"fsd/{cfg.session}/{RELAY_KEY}", rate_hz=rate)
-        q: queue.SimpleQueue[bytes] = queue.SimpleQueue()
-        sub = rt.session.declare_subscriber(rt.keys.measured_cf("drill"), lambda s: q.put(s.payload.to_bytes()))
-        try:
-            while not stop.is_set():
-                with contextlib.suppress(queue.Empty):
-                    pub.put(q.get(timeout=0.1))
-        finally:
-            sub.undeclare()
+        sub = rt.session.declare_subscriber(rt.keys.measured_cf("drill"), zenoh.handlers.RingChannel(20_000))
+        rx = sub.handler
+
+        def relay() -> None:
+            with contextlib.suppress(zenoh.ZError):  # undeclared: stopping
+                while True:
+                    pub.put(rx.recv().payload.to_bytes())
+
+        t = threading.Thread(target=relay, daemon=True)
+        t.start()
+        stop.wait()
+        sub.undeclare()
+        t.join(timeout=1.0)
 
 
 def role_aux(cfg_path: str) -> None:

@@ -204,19 +204,24 @@ class BernsteinEval:
         return y, True
 
     def predict(self, roll: np.ndarray, tilt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """Batch form: (N, 6) wrenches and (N,) outside flags."""
+        """Batch form: (N, 6) wrenches and (N,) outside flags (the per-sample power form, vectorised:
+        a handful of numpy calls whatever N, so a small backlog costs little more than one sample)."""
         roll = np.asarray(roll, dtype=np.float64).ravel()
         tilt = np.asarray(tilt, dtype=np.float64).ravel()
-        u = (roll - self.lo[0]) / self._span[0]
-        v = (tilt - self.lo[1]) / self._span[1]
+        u = (roll - self._lo_r) / self._sr
+        v = (tilt - self._lo_t) / self._st
         outside = (u < -_TOL) | (u > 1 + _TOL) | (v < -_TOL) | (v > 1 + _TOL)
-        uc, vc = np.clip(u, 0.0, 1.0), np.clip(v, 0.0, 1.0)
-        uc = np.where(outside, uc, u)
-        vc = np.where(outside, vc, v)
-        y = tensor_design(uc, vc, self.degree) @ self.coef
-        if self.physics is not None and outside.any():
-            rc = self.lo[0] + uc * self._span[0]
-            tc = self.lo[1] + vc * self._span[1]
+        any_outside = bool(outside.any())
+        if any_outside:  # clipped onto the box, as the per-sample path does
+            u = np.where(outside, np.clip(u, 0.0, 1.0), u)
+            v = np.where(outside, np.clip(v, 0.0, 1.0), v)
+        n1 = self.degree + 1
+        pu = (u[:, None] - 0.5) ** self._j
+        pv = (v[:, None] - 0.5) ** self._j
+        y = np.matmul(pv[:, None, :], (pu @ self._m2).reshape(-1, n1, 6))[:, 0, :]
+        if self.physics is not None and any_outside:
+            rc = self.lo[0] + u * self._span[0]
+            tc = self.lo[1] + v * self._span[1]
             y = y + np.where(outside[:, None], self.physics.predict(roll, tilt) - self.physics.predict(rc, tc), 0.0)
         return y, outside
 
@@ -228,10 +233,23 @@ class ToolWeightEval:
         self.model = model
         self.lo = np.asarray(lo, dtype=np.float64)
         self.hi = np.asarray(hi, dtype=np.float64)
-        # the per-sample callable: the Bernstein model's own (it flags), else this wrapper's
-        self.fn = model.__call__ if isinstance(model, BernsteinEval) else self.__call__
         self._box = (float(self.lo[0]) - _TOL, float(self.hi[0]) + _TOL,
                      float(self.lo[1]) - _TOL, float(self.hi[1]) + _TOL)
+        # the per-sample path: the Bernstein model's own call (it flags), else this wrapper's; while
+        # the robot holds still every drill sample asks for the same pose, so the last answer is kept
+        # (one tuple, replaced whole, so a reader on another thread never sees half of it)
+        self._eval = model.__call__ if isinstance(model, BernsteinEval) else self.__call__
+        self._last: tuple[float, float, tuple[np.ndarray, bool]] = (math.nan, math.nan, (np.zeros(6), False))
+
+    def fn(self, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
+        """`__call__` with a one-pose memo; the array it returns is read-only (it may be shared)."""
+        last = self._last
+        if last[0] == roll and last[1] == tilt:
+            return last[2]
+        y, outside = out = self._eval(roll, tilt)
+        y.flags.writeable = False
+        self._last = (roll, tilt, out)
+        return out
 
     def __call__(self, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
         if isinstance(self.model, BernsteinEval):
@@ -487,8 +505,8 @@ class Domain:
         self._t2 = self.threshold * self.threshold
 
     def distance(self, X: np.ndarray) -> np.ndarray:
-        d = np.atleast_2d(np.asarray(X, dtype=np.float64)) - self.mean
-        return np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", d, self.precision, d), 0.0))
+        W = (np.atleast_2d(np.asarray(X, dtype=np.float64)) - self.mean) @ self._whiten
+        return np.sqrt((W * W).sum(axis=1))
 
     def contains(self, x: np.ndarray) -> bool:
         if not (np.abs(x - self._centre) <= self._half).all():

@@ -120,7 +120,6 @@ def compensate(
     drill_sensor: str = "drill",
     limits: Limits = NANO43,
     fallback_tip_offset_m: float = 0.15,
-    tool: tuple[Any, bool] | None = None,
 ) -> TipResult:
     """Tip force of one drill sample.
 
@@ -132,8 +131,6 @@ def compensate(
         tip offset `fallback_tip_offset_m`).
     offset: the re-zero offset, subtracted after tool weight and hand force.
     stale, moving: the pose flags of the sample (from PoseTrack.at).
-    tool: `artifact.tool_weight(drill_sensor, roll, tilt)` when the caller already has it (the
-        service reuses it while the pose is exactly unchanged); computed here when None.
     """
     d0, d1, d2, d3, d4, d5 = drill
     o0, o1, o2, o3, o4, o5 = offset
@@ -147,7 +144,7 @@ def compensate(
     else:
         calibration = artifact.id
         d = artifact.tip_offset_m
-        tw_raw, ex = artifact.tool_weight(drill_sensor, roll, tilt) if tool is None else tool
+        tw_raw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
         t0, t1, t2, t3, t4, t5 = tw = tuple(_floats(tw_raw))
         extrapolated = bool(ex)
         d0 -= t0 + o0

@@ -1,17 +1,24 @@
 """The running compensator: three input streams in, tip force, alarm state and status out.
 
-Threads (zenoh callbacks only enqueue; every zenoh call and every slow step runs on a thread):
+Threads (no work inside a zenoh callback; every slow step runs on a thread of its own):
 
-- worker: the only thread that touches the pose/wrist histories, the active calibration and the
-  alarm state. It takes drill, wrist and robot payloads and re-zero requests from ONE queue, in
-  arrival order. A validated artifact waits in a one-slot hand-over that the worker takes before its
-  next queue item: the swap lands between two drill samples, none is dropped, and it is not delayed
-  behind a backlog of samples.
+- worker: the only thread that computes tip force. It blocks on the drill subscription's ring
+  channel (zenoh hands samples over without taking the GIL, and nothing else wakes the worker),
+  takes what else is waiting (up to `BATCH` samples), drains the wrist and robot rings into their
+  histories, then compensates (one sample at a time, or as one batch when a backlog has built up)
+  and publishes. It holds `_lock` while it does: whatever else changes the state it computes with
+  (a calibration swap, a re-zero request, an idle drain of wrist/robot) takes the same lock, so it
+  lands between two samples and every sample sees one calibration.
 - control: serves compensator/control (push, rezero, reload, status); loading and validating a
   pushed artifact happens here, never on the worker, so the stream keeps flowing meanwhile.
 - watcher: polls the artifact file (atomic replace = new inode/mtime), loads and validates it here.
-- ticker: tip/alarm at `alarm_rate_hz` (stale when no tip sample came for `alarm_stale_s`) and
-  compensator/status at 1 Hz.
+- ticker: tip/alarm at `alarm_rate_hz` when the worker has not just sent it (stale when no tip
+  sample came for `alarm_stale_s`), compensator/status at 1 Hz, and the wrist/robot rings drained
+  while no drill samples arrive.
+
+Why rings and not callbacks: on this kind of machine the cost of a wake-up, not of the arithmetic,
+dominates (docs/benchmarks.md); a callback per sample took the GIL on a zenoh thread and then woke
+the worker, twice per drill sample and once per wrist or robot sample.
 """
 
 from __future__ import annotations
@@ -63,9 +70,11 @@ SERVICE = "compensator"
 
 Loader = Callable[[bytes], ArtifactLike]
 
-# queue item kinds
-_DRILL, _WRIST, _ROBOT, _WAKE, _REZERO = range(5)
+AUX_RING = 1000  # wrist and robot samples kept between two drains (seconds of them at 200 Hz)
 BATCH = 64  # most queue items taken at once: a backlog is compensated as one batch
+# Below this many drill samples the per-sample path is cheaper: a numpy batch has a fixed cost of
+# ~250 µs (benchmarks/compensator.py prints the crossover; ~10 samples with a Bernstein + MLP artifact).
+BATCH_MIN = 12
 
 
 def default_loader(data: bytes) -> ArtifactLike:
@@ -149,7 +158,10 @@ class Compensator:
                                settings.roll_joint, settings.tilt_joint)
         self.wrists = WristTrack(settings.wrist_skew_ns)
         self.alarm = ForceAlarm(settings.warn_n, settings.limit_n, settings.hysteresis_n)
-        self._q: queue.SimpleQueue[tuple[int, Any]] = queue.SimpleQueue()
+        self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
+        self._last_seq = 0
+        self._alarm_period_ns = int(1e9 / settings.alarm_rate_hz)
+        self._last_alarm_ns = 0
         self._controlq: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
         self._rezero: _Rezero | None = None
         self._pending_swap: _Swap | None = None  # set by install() (one at a time), taken by the worker
@@ -170,31 +182,19 @@ class Compensator:
         self._threads: list[threading.Thread] = []
         self._closers: list[Callable[[], None]] = []
         self._last_error_ns = 0
-        self._tool_key: tuple[Any, float, float] | None = None
-        self._tool_val: tuple[Any, bool] = ((0.0,) * 6, False)
 
     # --- lifecycle -------------------------------------------------------------------------------
 
     def start(self) -> None:
         self._initial_load()
         s = self.rt.session
-        q = self._q
-        qmax = self.s.queue_max
-        counters = self.counters
-
-        def enqueue(kind: int) -> Callable[[zenoh.Sample], None]:
-            def cb(sample: zenoh.Sample) -> None:  # quick: copy the bytes and hand them over
-                if q.qsize() > qmax:
-                    counters.overflow += 1
-                    return
-                q.put((kind, sample.payload.to_bytes()))
-
-            return cb
-
-        for key, kind in ((self.keys.measured_cf(self.s.drill_sensor), _DRILL),
-                          (self.keys.measured_cf(self.s.wrist_sensor), _WRIST),
-                          (self.keys.measured_js, _ROBOT)):
-            self._closers.append(s.declare_subscriber(key, enqueue(kind)).undeclare)
+        ring = zenoh.handlers.RingChannel
+        drill = s.declare_subscriber(self.keys.measured_cf(self.s.drill_sensor), ring(self.s.queue_max))
+        wrist = s.declare_subscriber(self.keys.measured_cf(self.s.wrist_sensor), ring(AUX_RING))
+        robot = s.declare_subscriber(self.keys.measured_js, ring(AUX_RING))
+        # undeclaring a subscriber closes its channel: the worker's blocking recv ends with ZError
+        self._closers += [drill.undeclare, wrist.undeclare, robot.undeclare]
+        self._drill_rx, self._wrist_rx, self._robot_rx = drill.handler, wrist.handler, robot.handler
         self._closers.append(s.declare_queryable(self.keys.control(SERVICE), self._controlq.put).undeclare)
         if self.s.send_tip:
             from services.compensator.tipsender import TipSender
@@ -249,43 +249,62 @@ class Compensator:
     # --- the worker ------------------------------------------------------------------------------
 
     def _work(self) -> None:
-        """Take what is waiting (up to `BATCH` items), apply wrist/robot updates, compensate the drill
-        samples (one at a time when one is waiting, as a batch when there is a backlog), publish."""
-        q = self._q
+        """Wait for a drill sample, take the others already waiting (up to `BATCH`), compute, publish."""
+        rx = self._drill_rx
         stop = self.rt.stop
         while not stop.is_set():
             try:
-                items = [q.get(timeout=0.1)]
-            except queue.Empty:
-                continue
-            while len(items) < BATCH:
-                try:
-                    items.append(q.get_nowait())
-                except queue.Empty:
-                    break
-            sw = self._pending_swap
-            if sw is not None:  # between two samples, never behind a backlog of samples
-                self._pending_swap = None
-                self._on_swap(sw)
-            drills: list[WrenchSample] = []
-            for kind, item in items:
-                try:
-                    if kind == _DRILL:
-                        drills.append(WrenchSample.decode(item))
-                    elif kind == _WRIST:
-                        self._on_wrist(item)
-                    elif kind == _ROBOT:
-                        self._on_robot(item)
-                    elif kind == _REZERO:
-                        self._drills(drills)  # the re-zero starts after the samples before it
-                        drills = []
-                        self._on_rezero(item)
-                except Exception as exc:  # a service never dies on input
-                    self._dropped(exc)
+                samples = [rx.recv()]
+                while len(samples) < BATCH:
+                    more = rx.try_recv()
+                    if more is None:
+                        break
+                    samples.append(more)
+            except zenoh.ZError:  # the subscriber was undeclared: the service is stopping
+                return
+            with self._lock:
+                self._step([smp.payload.to_bytes() for smp in samples])
+
+    def _step(self, payloads: list[bytes]) -> None:
+        """One batch of drill payloads, in arrival order (called with `_lock` held)."""
+        sw = self._pending_swap
+        if sw is not None:  # between two samples, never behind a backlog of samples
+            self._on_swap(sw)
+        self._drain_aux()
+        drills: list[WrenchSample] = []
+        for payload in payloads:
             try:
-                self._drills(drills)
-            except Exception as exc:
+                drills.append(WrenchSample.decode(payload))
+            except Exception as exc:  # a service never dies on input
                 self._dropped(exc)
+        if drills:
+            self._count_gaps(drills)
+        try:
+            self._drills(drills)
+        except Exception as exc:
+            self._dropped(exc)
+
+    def _drain_aux(self) -> None:
+        """Everything the wrist and robot rings hold, into their histories (called with `_lock` held)."""
+        for rx, on in ((self._wrist_rx, self._on_wrist), (self._robot_rx, self._on_robot)):
+            try:
+                while (smp := rx.try_recv()) is not None:
+                    try:
+                        on(smp.payload.to_bytes())
+                    except Exception as exc:  # a service never dies on input
+                        self._dropped(exc)
+            except zenoh.ZError:  # closed: stopping
+                return
+
+    def _count_gaps(self, drills: list[WrenchSample]) -> None:
+        """Drill samples that never reached the worker (the ring overflowed while it fell more than
+        `queue_max` behind, or the transport lost them) show as gaps in the bridge's `seq`."""
+        last = self._last_seq
+        for w in drills:
+            if last and w.seq > last + 1:
+                self.counters.overflow += w.seq - last - 1
+            last = w.seq  # a smaller seq is a restarted bridge: start counting from it
+        self._last_seq = last
 
     def _dropped(self, exc: Exception) -> None:
         if isinstance(exc, (CodecError, ValueError)):  # malformed input: count it and drop it
@@ -323,28 +342,24 @@ class Compensator:
         s = self.s
         poses = [self.poses.at(w.stamp) for w in ws]
         wrists = [self.wrists.at(w.stamp) for w in ws]
-        if len(ws) == 1:
-            w, pose = ws[0], poses[0]
-            tool = None
-            if art is not None:  # the tool weight depends on the pose only: reuse it while the robot is still
-                key = (art, pose.roll, pose.tilt)
-                if key == self._tool_key:
-                    tool = self._tool_val
-                else:
-                    tool = self._tool_val = art.tool_weight(s.drill_sensor, pose.roll, pose.tilt)
-                    self._tool_key = key
-            results = [compensate(w.force + w.torque, pose.roll, pose.tilt, wrists[0], art, act.offset,
-                                  stale=pose.stale, moving=pose.moving, drill_sensor=s.drill_sensor,
-                                  limits=self.limits, fallback_tip_offset_m=s.fallback_tip_offset_m, tool=tool)]
+        if len(ws) < BATCH_MIN or not act.batch:
+            results = [self._one(w, pose, wrist, art, act.offset) for w, pose, wrist in zip(ws, poses, wrists, strict=True)]
         else:
             self.counters.batched += len(ws)
             results = compensate_many([w.force + w.torque for w in ws], [p.roll for p in poses],
                                       [p.tilt for p in poses], wrists, art, act.offset,
                                       stale=[p.stale for p in poses], moving=[p.moving for p in poses],
                                       drill_sensor=s.drill_sensor, limits=self.limits,
-                                      fallback_tip_offset_m=s.fallback_tip_offset_m, batch=act.batch)
+                                      fallback_tip_offset_m=s.fallback_tip_offset_m, batch=True)
         for w, pose, res in zip(ws, poses, results, strict=True):
             self._publish_tip(w, pose, res, art is None)
+
+    def _one(self, w: WrenchSample, pose: Pose, wrist: Vec6 | None, art: ArtifactLike | None,
+             offset: Vec6) -> TipResult:
+        s = self.s
+        return compensate(w.force + w.torque, pose.roll, pose.tilt, wrist, art, offset, stale=pose.stale,
+                          moving=pose.moving, drill_sensor=s.drill_sensor, limits=self.limits,
+                          fallback_tip_offset_m=s.fallback_tip_offset_m)
 
     def _publish_tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> None:
         stamp = w.stamp
@@ -363,7 +378,9 @@ class Compensator:
             self.counters.no_calibration += 1
         self._last_tip_ns = now
         before = self.alarm.state
-        if self.alarm.update(res.magnitude, res.flags) != before:
+        # on a change at once; otherwise once per alarm period, from here while samples come (this
+        # thread is awake anyway; the ticker only covers silence)
+        if self.alarm.update(res.magnitude, res.flags) != before or now - self._last_alarm_ns >= self._alarm_period_ns:
             self._publish_alarm(now)
         if self.sender is not None:
             self.sender.latest = (stamp, res.force)
@@ -372,6 +389,7 @@ class Compensator:
             self._accumulate(rz, res.wrench, pose.roll, pose.tilt, res.flags)
 
     def _on_swap(self, sw: _Swap) -> None:
+        self._pending_swap = None
         old = self.active
         self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns(), path=sw.path, batch=sw.batch)
         self.counters.reloads += 1
@@ -461,8 +479,11 @@ class Compensator:
             if art.id == self.active.id:
                 return art
             sw = _Swap(art, source, self._keep(art, data), self._batch_ok(art))
-            self._pending_swap = sw
-            self._q.put((_WAKE, None))
+            self._pending_swap = sw  # the worker takes it before its next batch of samples
+            if not sw.done.wait(0.05):  # no drill stream, or a long batch: swap it in here, between two
+                with self._lock:
+                    if self._pending_swap is sw:
+                        self._on_swap(sw)
             if not sw.done.wait(timeout_s):
                 raise CalibrationError("the worker did not take the new artifact in time")
             return art
@@ -583,7 +604,8 @@ class Compensator:
         if type(n) is not int or n < 1:
             return ControlReply(ok=False, error="samples must be a positive integer", result={})
         rz = _Rezero(samples=n, calibration="")
-        self._q.put((_REZERO, rz))
+        with self._lock:  # the samples after this one are averaged
+            self._on_rezero(rz)
         timeout = float(args.get("timeout_s", self.s.rezero_timeout_s))
         if not rz.done.wait(timeout):
             rz.cancelled = True
@@ -596,21 +618,25 @@ class Compensator:
     # --- periodic output -------------------------------------------------------------------------
 
     def _tick(self) -> None:
+        """The alarm when the worker has not sent one for a period and a quarter (so at least 80 % of
+        `alarm_rate_hz`, also while no sample comes: silence means failure), status at 1 Hz, and the
+        wrist/robot rings drained while no drill sample wakes the worker."""
         stop = self.rt.stop
-        period = 1.0 / self.s.alarm_rate_hz
-        next_alarm = time.monotonic()
-        next_status = next_alarm
+        slack_ns = int(self._alarm_period_ns * 1.25)
+        next_status = time.monotonic()
         while not stop.is_set():
-            now = time.monotonic()
-            if now >= next_alarm:
-                self._publish_alarm(time.time_ns())
-                next_alarm += period
-                if next_alarm < now:  # fell behind (a stall): do not burst to catch up
-                    next_alarm = now + period
-            if now >= next_status:
+            now_ns = time.time_ns()
+            due = self._last_alarm_ns + slack_ns
+            if now_ns >= due:
+                self._publish_alarm(now_ns)
+                due = now_ns + slack_ns
+            if time.monotonic() >= next_status:
                 self.publish_status()
-                next_status = now + 1.0
-            stop.wait(max(0.0, next_alarm - time.monotonic()))
+                next_status = time.monotonic() + 1.0
+            if now_ns - self._last_tip_ns > slack_ns:  # idle worker: keep the histories (and counters) current
+                with self._lock:
+                    self._drain_aux()
+            stop.wait(max(0.0, (due - time.time_ns()) / 1e9))
 
     def alarm_state(self, now_ns: int) -> str:
         if self._last_tip_ns == 0 or now_ns - self._last_tip_ns > self.s.alarm_stale_ns:
@@ -621,6 +647,7 @@ class Compensator:
         a = self.alarm
         msg = TipAlarm(stamp=now_ns, state=self.alarm_state(now_ns), magnitude=a.magnitude,
                        warn_level=a.warn_n, limit_level=a.limit_n, flags=a.flags)
+        self._last_alarm_ns = now_ns
         with self._pub_lock:
             self.alarm_pub.put(msg)
 
