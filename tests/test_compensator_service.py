@@ -387,3 +387,58 @@ def test_a_backlog_is_compensated_in_batches_with_the_per_sample_results(rig):
         one = compensate(d, *POSE, wrist, a)
         assert t.force == pytest.approx(one.force, abs=1e-9) and t.calibration == a.id
         assert t.force == pytest.approx(f, abs=1e-6)
+
+
+def test_drill_samples_missing_at_the_input_are_counted_as_overflow(rig):
+    """The drill ring drops the oldest samples when the worker falls too far behind; what never
+    reached the worker shows as a gap in the bridge's seq and is counted (here: gaps sent on purpose)."""
+    a = make_art(0.3, 0.12)
+    r = rig(artifact=a)
+    r.drain()
+    before = r.status().counters["overflow"]
+    base = r.feeder.seq
+    d = reading(a, (0.0, 0.0, 0.2))
+    now = time.time_ns()
+    sent = [base + i for i in range(1, 11)] + [base + i for i in range(21, 26)]  # 11..20 never sent
+    for k, seq in enumerate(sent):
+        r.feeder.drill_pub.put(WrenchSample(stamp=now + k, seq=seq, rdt_seq=seq, ft_seq=seq, status=0,
+                                            force=d[:3], torque=d[3:], frame="drill"))
+    wait_until(lambda: r.tips()[-1].seq == sent[-1], what="the samples after the gap")
+    assert r.status().counters["overflow"] - before == 10
+
+
+def test_a_push_lands_at_once_while_no_drill_sample_comes(rig):
+    """The worker waits on the drill stream; a push with the stream silent is swapped in by the
+    control thread under the worker's lock, not left waiting for the next sample."""
+    a, b = make_art(0.3, 0.12), make_art(0.32, 0.12)
+    r = rig(artifact=a)
+    r.drain()
+    t0 = time.monotonic()
+    result = r.control("push", data=b.raw)
+    assert result["calibration"] == b.id
+    assert time.monotonic() - t0 < 2.0
+    assert r.status().calibration == b.id
+    r.feeder.drill = reading(b, (0.0, 0.0, 0.3))
+    resume = r.feeder.seq
+    r.feeder.drill_on.set()
+    wait_until(lambda: r.tips()[-1].seq > resume, what="tips after the pause")
+    first = next(t for t in r.tips() if t.seq > resume)
+    assert first.calibration == b.id and first.force == pytest.approx((0.0, 0.0, 0.3), abs=1e-9)
+
+
+def test_robot_states_are_taken_in_while_the_drill_is_silent(rig):
+    """No drill sample wakes the worker, so the ticker drains the robot ring: the pose history (and
+    its counter) stay current and the first drill sample after a pause sees the robot's latest pose."""
+    a = make_art(0.3, 0.12)
+    r = rig(artifact=a)
+    r.drain()
+    n0 = r.status().counters["robot"]
+    wait_until(lambda: r.status().counters["robot"] > n0 + 20, what="robot states counted with the drill silent")
+    r.feeder.pose = (0.2, 0.1)
+    time.sleep(0.1)
+    r.feeder.drill = reading(a, (0.0, 0.0, 0.1), pose=(0.2, 0.1))
+    resume = r.feeder.seq
+    r.feeder.drill_on.set()
+    wait_until(lambda: r.tips()[-1].seq > resume, what="tips after the pause")
+    first = next(t for t in r.tips() if t.seq > resume)
+    assert first.force == pytest.approx((0.0, 0.0, 0.1), abs=1e-9)

@@ -272,6 +272,8 @@ class HandForceEval:
         self.wrist = wrist
         self._wrist_fn = wrist.fn
         self._minus = variant == "wrist-minus-drill"
+        # the per-sample path: the model gated by its domain (fused with its first layer for an MLP)
+        self._gated = model.gated(domain) if isinstance(model, MLPEval) else self._gate
 
     def features_of(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: float,
                     tilt: float) -> tuple[np.ndarray, bool]:
@@ -296,9 +298,14 @@ class HandForceEval:
             x[7] = tilt
         else:
             x = x6
-        if not outside and self.domain.contains(x):
-            return self.model(x), False
+        if not outside:
+            y = self._gated(x)
+            if y is not None:
+                return y, False
         return self.fallback(x), True
+
+    def _gate(self, x: np.ndarray) -> np.ndarray | None:
+        return self.model(x) if self.domain.contains(x) else None
 
     def features_many(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: np.ndarray,
                       tilt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:

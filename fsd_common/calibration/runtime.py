@@ -20,7 +20,7 @@ Evaluators
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 
 import numpy as np
 
@@ -176,7 +176,9 @@ class BernsteinEval:
         # the power form must reproduce the Bernstein form (it does to ~1e-14 relative for n <= 12)
         probe = np.linspace(0.0, 1.0, 5)
         ref = tensor_design(np.repeat(probe, 5), np.tile(probe, 5), degree) @ self.coef
-        fast = np.array([self._poly(u, v) for u in probe for v in probe])
+        U, V = np.repeat(probe, 5), np.tile(probe, 5)
+        fast = np.matmul(((V[:, None] - 0.5) ** self._j)[:, None, :],
+                         (((U[:, None] - 0.5) ** self._j) @ self._m2).reshape(-1, degree + 1, 6))[:, 0, :]
         scale = max(float(np.abs(self.coef).max()), 1e-300)
         if np.abs(fast - ref).max() > 1e-10 * scale + 1e-12:
             raise ValueError(f"degree {degree}: power form does not reproduce the polynomial (ill-conditioned)")
@@ -364,6 +366,34 @@ class MLPEval:
             return h @ self._wout + self._bout
         return h @ self._wout + x @ self._lin + self._bout
 
+    def gated(self, domain: Domain) -> Callable[[np.ndarray], np.ndarray | None]:
+        """`x -> model(x)` when `domain.contains(x)`, else None, with the domain's whitening computed in
+        the same matrix product as the first layer: on the per-sample path a numpy call costs more
+        than its arithmetic (and several times more on a cold cache), so this halves the calls."""
+        if not self._hidden:
+            def plain(x: np.ndarray) -> np.ndarray | None:
+                return self(x) if domain.contains(x) else None
+
+            return plain
+        (w0, b0), rest = self._hidden[0], self._hidden[1:]
+        n_hidden = w0.shape[1]
+        W = np.ascontiguousarray(np.hstack([w0, domain._whiten]))
+        b = np.concatenate([b0, -(domain.mean @ domain._whiten)])
+        inside_box, t2 = domain.inside_box, domain._t2
+        act, wout, bout, lin = self._act, self._wout, self._bout, self._lin
+
+        def evaluate(x: np.ndarray) -> np.ndarray | None:
+            z = x @ W + b
+            m = z[n_hidden:]
+            if float(m @ m) > t2 or not inside_box(x):
+                return None
+            h = act(z[:n_hidden])
+            for w, bb in rest:
+                h = act(h @ w + bb)
+            return h @ wout + bout if lin is None else h @ wout + x @ lin + bout
+
+        return evaluate
+
     def predict(self, X: np.ndarray) -> np.ndarray:
         x = h = np.asarray(X, dtype=np.float64)
         for w, b in self._hidden:
@@ -502,6 +532,7 @@ class Domain:
             raise ValueError("domain precision is not positive semi-definite")
         self._whiten = np.ascontiguousarray(vec @ np.diag(np.sqrt(np.clip(ev, 0.0, None))) @ vec.T)
         self._half = (self.hi - self.lo) / 2
+        self._lo_list, self._hi_list = self.lo.tolist(), self.hi.tolist()
         self._t2 = self.threshold * self.threshold
 
     def distance(self, X: np.ndarray) -> np.ndarray:
@@ -509,10 +540,14 @@ class Domain:
         return np.sqrt((W * W).sum(axis=1))
 
     def contains(self, x: np.ndarray) -> bool:
-        if not (np.abs(x - self._centre) <= self._half).all():
+        if not self.inside_box(x):
             return False
         w = (x - self.mean) @ self._whiten
         return float(w @ w) <= self._t2
+
+    def inside_box(self, x: np.ndarray) -> bool:
+        """lo <= x <= hi per feature, on plain floats (cheaper than numpy for under ten features)."""
+        return all(lo <= v <= hi for v, lo, hi in zip(x.tolist(), self._lo_list, self._hi_list))  # noqa: B905
 
     def contains_many(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))

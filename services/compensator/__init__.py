@@ -19,7 +19,7 @@ from services.compensator.service import SERVICE, Compensator, Loader
 
 log = logging.getLogger(__name__)
 
-SWITCH_INTERVAL_S = 0.0005
+SWITCH_INTERVAL_S = 0.0001
 
 
 def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | None = None, *,
@@ -28,7 +28,7 @@ def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | N
     stop = stop or threading.Event()
     settings = Settings.from_config(cfg)
     # A CPU-bound thread (loading and validating a pushed artifact) holds the GIL for up to the
-    # switch interval (5 ms by default) before the worker gets it back: keep that short, so a hot
+    # switch interval (5 ms by default) before the worker gets it back (at 7 kHz, 35 samples): keep that short, so a hot
     # reload does not show up as a latency spike on the tip stream.
     switch = sys.getswitchinterval()
     sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))

@@ -319,7 +319,7 @@ def batch_consistent(artifact: ArtifactLike | None, drill_sensor: str = "drill",
     import numpy as np
 
     rng = np.random.default_rng(12345)
-    n = 16
+    n = 8  # runs on every hot reload, on the control thread, next to the live stream: keep it short
     roll = rng.uniform(-0.9, 0.9, n)
     tilt = rng.uniform(-0.9, 0.9, n)
     drill = rng.normal(0.0, 1.0, (n, 6)) * [1, 1, 1, 0.02, 0.02, 0.02]

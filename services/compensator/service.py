@@ -111,6 +111,7 @@ class _Swap:
     path: str
     batch: bool
     done: threading.Event = field(default_factory=threading.Event)
+    old: Active = field(default_factory=lambda: Active(None))  # what it replaced (set by the swap)
 
 
 @dataclass
@@ -389,18 +390,24 @@ class Compensator:
             self._accumulate(rz, res.wrench, pose.roll, pose.tilt, res.flags)
 
     def _on_swap(self, sw: _Swap) -> None:
+        """Put a validated artifact in force (with `_lock` held, between two samples). Only the swap
+        itself happens here; install() logs and publishes the event and status afterwards, off the
+        worker, so the samples right after a swap do not wait for them."""
         self._pending_swap = None
-        old = self.active
+        sw.old = self.active
         self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns(), path=sw.path, batch=sw.batch)
         self.counters.reloads += 1
         rz = self._rezero
         if rz is not None:
             rz.error = "the calibration changed during the re-zero"
             self._finish_rezero(rz)
+        sw.done.set()
+
+    def _announce(self, sw: _Swap) -> None:
+        old = sw.old
         log.info("compensator: calibration %s -> %s (%s)", old.id or "none", sw.artifact.id, sw.source)
         cleared = "; re-zero offset cleared" if old.rezero_stamp else ""
         self._event("calibration", f"loaded {sw.artifact.id} from {sw.source} (was {old.id or 'none'}){cleared}")
-        sw.done.set()
         self.publish_status()
 
     def _on_rezero(self, rz: _Rezero) -> None:
@@ -486,6 +493,7 @@ class Compensator:
                         self._on_swap(sw)
             if not sw.done.wait(timeout_s):
                 raise CalibrationError("the worker did not take the new artifact in time")
+            self._announce(sw)
             return art
 
     def _batch_ok(self, art: ArtifactLike) -> bool:
