@@ -55,6 +55,7 @@ from fsd_common.zsession import open_session  # noqa: E402
 from services.compensator.oracle import synthetic_artifact  # noqa: E402
 
 RELAY_KEY = "bench/relay"
+SEEDS = (1, 2, 3)  # the artifacts pushed in turn
 NAMES = ("x", "y", "z", "roll", "tilt")
 
 
@@ -161,6 +162,33 @@ def role_relay(cfg_path: str) -> None:
         t.join(timeout=1.0)
 
 
+def role_reloader(cfg_path: str, seconds: float, reload_every: float, kind: str, seeds: list[int],
+                  art_file: str) -> None:
+    """Hot reloads every `reload_every` s for `seconds`: pushes through compensator/control, and once
+    (half-way) an atomic replace of the watched file. Prints `reload <time_ns>` per reload."""
+    cfg = load_config(cfg_path)
+    keys = Keys(cfg.session)
+    arts = [bench_artifact(seed, kind) for seed in seeds]
+    with open_session(cfg, timeout_s=5) as s:
+        print("ready", flush=True)
+        sys.stdin.readline()
+        t_start = time.monotonic()
+        k, filed = 1, False
+        while time.monotonic() - t_start < seconds:
+            time.sleep(reload_every)
+            art = arts[k % len(arts)]
+            print(f"reload {time.time_ns()}", flush=True)
+            if not filed and time.monotonic() - t_start > seconds / 2:
+                save_artifact(art, Path(art_file))  # one reload by atomic file replace
+                filed = True
+            else:
+                try:
+                    call(s, keys, "compensator", "push", data=art.raw, timeout_s=5)
+                except ControlError as exc:
+                    print(f"failed {exc}", flush=True)
+            k += 1
+
+
 def role_aux(cfg_path: str) -> None:
     """Wrist wrench and robot state at 200 Hz (what the compensator needs besides the drill)."""
     import signal
@@ -199,13 +227,13 @@ def stats(a: np.ndarray, unit: float = 1e3, name: str = "µs") -> str:
             f"max {a.max() / unit:8.1f} {name}  (n={a.size})")
 
 
-def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifact], tmp: Path) -> dict[str, Any]:
+def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: Path) -> dict[str, Any]:
     from services.simulator.boxes import SimNetFTBox
     from services.simulator.scene import ConstantScene
 
     udp, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     art_path = tmp / f"current-{int(rate)}.fsdcal"
-    save_artifact(arts[0], art_path)
+    save_artifact(bench_artifact(SEEDS[0], kind), art_path)
     cfg_path = tmp / f"bench-{int(rate)}.yaml"
     cfg_path.write_text(
         f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\n"
@@ -224,6 +252,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
     tips: list[tuple[int, bytes]] = []
     relays: list[tuple[int, bytes]] = []
     reloads: list[int] = []
+    failed = 0
     try:
         with open_session(cfg, timeout_s=5) as s:
             s.declare_subscriber(keys.tip, lambda x: tips.append((time.time_ns(), x.payload.to_bytes())))
@@ -234,31 +263,37 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
             aux = subprocess.Popen([*me, "--role", "aux", "--config", str(cfg_path)], env=env)
             bridge = subprocess.Popen([*run, "netft-bridge", "--config", str(cfg_path), "--name", "drill"], env=env)
             procs += [comp, relay, aux, bridge]
+            # the reloads come from a process of their own (pushing 18 kB from this one would stall the
+            # subscriber callbacks that take the receive stamps); it builds its artifacts first, then
+            # waits for "go"
+            reloader = subprocess.Popen([*me, "--role", "reloader", "--config", str(cfg_path), "--seconds",
+                                         str(seconds), "--reload-every", str(reload_every), "--artifact", kind,
+                                         "--seeds", ",".join(map(str, SEEDS)), "--file", str(art_path)],
+                                        env=env, stdin=subprocess.PIPE, stdout=subprocess.PIPE, text=True)
+            procs.append(reloader)
             deadline = time.monotonic() + 20
             while (not tips or not relays) and time.monotonic() < deadline:
                 time.sleep(0.05)
             if not tips or not relays:
                 raise RuntimeError("no output from the compensator or the relay")
+            for line in reloader.stdout:  # type: ignore[union-attr]
+                if line.startswith("ready"):
+                    break
             time.sleep(1.0)  # warm-up
             tips.clear()
             relays.clear()
             cpu0 = {p.pid: cpu_seconds(p.pid) for p in (comp, relay)}
             t_start = time.monotonic()
-            k, filed, failed = 1, False, 0
-            while time.monotonic() - t_start < seconds:
-                time.sleep(reload_every)
-                art = arts[k % len(arts)]
-                reloads.append(time.time_ns())
-                if not filed and time.monotonic() - t_start > seconds / 2:
-                    save_artifact(art, art_path)  # one reload by atomic file replace
-                    filed = True
-                else:
-                    try:
-                        call(s, keys, "compensator", "push", data=art.raw, timeout_s=5)
-                    except ControlError as exc:
-                        failed += 1
-                        print(f"  push failed: {exc}", flush=True)
-                k += 1
+            reloader.stdin.write("go\n")  # type: ignore[union-attr]
+            reloader.stdin.flush()  # type: ignore[union-attr]
+            out, _ = reloader.communicate(timeout=seconds + 60)
+            for line in out.splitlines():
+                kind_, _, value = line.partition(" ")
+                if kind_ == "reload":
+                    reloads.append(int(value))
+                elif kind_ == "failed":
+                    failed += 1
+                    print(f"  push failed: {value}", flush=True)
             elapsed = time.monotonic() - t_start
             cpu = {p.pid: cpu_seconds(p.pid) - cpu0[p.pid] for p in (comp, relay)}
             box.silence(3600)
@@ -271,7 +306,8 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
                 tip_stamp.append(m.stamp)
                 seqs.append(m.seq)
                 ids.append(m.calibration)
-            relay_lat = [recv - WrenchSample.decode(b).stamp for recv, b in relays[:n_relay]]
+            relay_stamp = [WrenchSample.decode(b).stamp for _, b in relays[:n_relay]]
+            relay_lat = [recv - st for (recv, _), st in zip(relays[:n_relay], relay_stamp, strict=True)]
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -282,11 +318,16 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
                 p.kill()
         box.close()
     tl, rl, ts = np.array(tip_lat), np.array(relay_lat), np.array(tip_stamp)
+    rs = np.array(relay_stamp)
     near = np.zeros(len(ts), dtype=bool)
+    near_relay = np.zeros(len(rs), dtype=bool)
     for r in reloads:
         near |= (ts >= r) & (ts < r + 100_000_000)
+        near_relay |= (rs >= r) & (rs < r + 100_000_000)
     gaps = int(np.sum(np.diff(seqs) != 1)) if len(seqs) > 1 else 0
-    return {"rate": rate, "elapsed": elapsed, "failed": failed, "tip": tl, "relay": rl, "tip_reload": tl[near], "n_tip": n_tip,
+    return {"rate": rate, "elapsed": elapsed, "failed": failed, "tip": tl, "tip_stamp": ts, "relay_stamp": np.array(relay_stamp),
+            "reload_ns": np.array(reloads),
+            "relay": rl, "tip_reload": tl[near], "relay_reload": rl[near_relay], "n_tip": n_tip,
             "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
             "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6}
 
@@ -294,7 +335,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, arts: list[Artifa
 def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic") -> int:
     from services.compensator.pipeline import batch_consistent
 
-    arts = [bench_artifact(seed, kind) for seed in (1, 2, 3)]
+    arts = [bench_artifact(seed, kind) for seed in SEEDS]
     what = "Bernstein deg 4 + MLP 6-32-32-6" if kind == "synthetic" else "rigid-body tool weight + linear leakage"
     print(f"per-sample cost, in process ({what} artifact; batch evaluators used for a backlog: "
           f"{batch_consistent(arts[0])}):")
@@ -303,7 +344,7 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
     tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-comp-"))
     ok = True
     for rate in rates:
-        r = run_rate(rate, seconds, reload_every, arts, tmp)
+        r = run_rate(rate, seconds, reload_every, kind, tmp)
         print(f"\n{rate:g} Hz drill stream, {r['elapsed']:.1f} s, {r['reloads']} hot reloads, {r['failed']} failed "
               f"({r['ids']} artifacts seen):")
         print(f"  throughput  tip {r['n_tip'] / r['elapsed']:8.0f} /s   relay {r['n_relay'] / r['elapsed']:8.0f} /s   "
@@ -312,10 +353,15 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
         print(f"  latency bridge rx -> tip at subscriber    {stats(r['tip'])}")
         print(f"  latency bridge rx -> relay at subscriber  {stats(r['relay'])}")
         print(f"  tip latency within 100 ms after a reload  {stats(r['tip_reload'])}")
+        print(f"  relay latency, the same windows           {stats(r['relay_reload'])}")
         if r["tip"].size and r["relay"].size:
             p50 = np.percentile(r["tip"], 50) / np.percentile(r["relay"], 50)
             p99 = np.percentile(r["tip"], 99) / np.percentile(r["relay"], 99)
             print(f"  ratio tip / relay   p50 {p50:.2f}   p99 {p99:.2f}   (goal <= 1.3)")
+            if r["tip_reload"].size and r["relay_reload"].size:
+                p50 = np.percentile(r["tip_reload"], 50) / np.percentile(r["relay_reload"], 50)
+                p99 = np.percentile(r["tip_reload"], 99) / np.percentile(r["relay_reload"], 99)
+                print(f"  ratio within 100 ms after a reload   p50 {p50:.2f}   p99 {p99:.2f}")
             ok = ok and r["gaps"] == 0
     return 0 if ok else 1
 
@@ -385,13 +431,17 @@ if __name__ == "__main__":
                     help="models of the pushed artifacts (default: Bernstein + MLP, the realistic cost)")
     ap.add_argument("--oracle", action="store_true", help="the fitted-vs-oracle RMSE report over trial files")
     ap.add_argument("--quick", action="store_true", help="--oracle: quick hand-force grid")
-    ap.add_argument("--role", choices=["relay", "aux"], help=argparse.SUPPRESS)
+    ap.add_argument("--role", choices=["relay", "aux", "reloader"], help=argparse.SUPPRESS)
     ap.add_argument("--config", help=argparse.SUPPRESS)
+    ap.add_argument("--seeds", help=argparse.SUPPRESS)
+    ap.add_argument("--file", help=argparse.SUPPRESS)
     a = ap.parse_args()
     if a.role == "relay":
         role_relay(a.config)
     elif a.role == "aux":
         role_aux(a.config)
+    elif a.role == "reloader":
+        role_reloader(a.config, a.seconds, a.reload_every, a.artifact, [int(x) for x in a.seeds.split(",")], a.file)
     elif a.oracle:
         sys.exit(oracle_report(a.quick))
     else:
