@@ -50,7 +50,7 @@ SECTION = Section(
         "fallback_tip_offset_m": Field(float, default=0.15, check=positive,
                                        doc="tip offset used while no artifact is loaded (flag no-calibration)"),
         "queue_max": Field(int, default=20_000, check=in_range(100, 1_000_000),
-                           doc="input backlog beyond which samples are counted as overflow and dropped"),
+                           doc="drill samples the input ring holds; beyond it the oldest are dropped, counted as overflow"),
         "send_tip_topic": Field(str, default="tip/measured_cf",
                                 doc="robot.send_tip: ROS topic (relative to robot.namespace) for the tip wrench"),
         "send_tip_rate_hz": Field(float, default=100.0, check=in_range(1, 1000),
