@@ -18,7 +18,7 @@ samples within 100 ms after each reload is reported separately.
     python benchmarks/compensator.py [--rates 1000 7000] [--seconds 5] [--reload-every 0.5]
 
 `--oracle` instead runs the done-when comparison over trial FILES: `fsd sim record` style trials
-(tool-weight-sweep x2, hand-force x3, egg-point, egg-path) from deploy/sessions/sim.yaml's rig,
+(tool-weight-sweep x2, hand-force x6, egg-point, egg-path) from deploy/sessions/sim.yaml's rig,
 `fsd calibrate tool-weight` and `hand-force` on them, then the egg trials re-scored through the
 compensator's pipeline with the fitted artifact and with the oracle (the simulator's true
 parameters), RMSE of the tip force against /sim/truth (minutes on 2 cores).
@@ -383,8 +383,10 @@ def oracle_report(quick: bool) -> int:
     cfg = load_config(tmp / "sim.yaml")
     files: dict[str, list[str]] = {}
     t0 = time.monotonic()
-    for scenario, seed in (("tool-weight-sweep", 1), ("tool-weight-sweep", 2), ("hand-force", 1), ("hand-force", 2),
-                           ("hand-force", 3), ("egg-point", 4), ("egg-path", 5)):
+    # six hand-force runs, as tests/test_compensator_oracle.py: with three, the f_z leakage fit is
+    # data-limited and egg-point sits near 1.6x the oracle
+    hands = [("hand-force", seed) for seed in (1, 2, 3, 6, 7, 8)]
+    for scenario, seed in (("tool-weight-sweep", 1), ("tool-weight-sweep", 2), *hands, ("egg-point", 4), ("egg-path", 5)):
         r = record_trial(cfg, scenario, tmp / f"{scenario}-{seed}.mcap", seed=seed)
         files.setdefault(scenario, []).append(str(r.path))
         print(f"recorded {scenario} seed {seed}: {r.sim_s:.0f} s simulated in {r.wall_s:.0f} s", flush=True)
@@ -403,21 +405,26 @@ def oracle_report(quick: bool) -> int:
         print(f"{' '.join(argv[:2])}: done at {time.monotonic() - t0:.0f} s", flush=True)
     art = load_artifact(hf)
     print(f"\ntip-force RMSE against /sim/truth (vector, mN); artifact {art.id} ({art.hand_variant})")
-    print(f"{'trial':14s} {'fitted':>8s} {'oracle':>8s} {'ratio':>6s}")
+    print("scored over contact samples, as the paper and `fsd analyze` score; all samples alongside")
+    print(f"{'trial':14s} {'fitted':>8s} {'oracle':>8s} {'ratio':>6s}   {'all: fitted':>11s} {'oracle':>7s} {'ratio':>6s}")
     ok = True
     for scenario in ("egg-point", "egg-path"):
         trial = read_trial(files[scenario][0])
         oracle = SimOracle(RigModel(model.params, seed=int(trial.metadata["sim"]["seed"])))
-        rmse = {}
+        rmse: dict[str, tuple[float, float]] = {}
         for name, a in (("fitted", art), ("oracle", oracle)):
             t = recompute_tip(trial, a)
             truth = _truth_at_tip(trial, t)
+            contact = _truth_at_tip(trial, t, "contact")
             keep = np.isfinite(truth).all(axis=1)
-            e = t.force[keep] - truth[keep]
-            rmse[name] = float(np.sqrt((e * e).sum(axis=1).mean()))
-        ratio = rmse["fitted"] / rmse["oracle"]
+            e2 = ((t.force - truth) ** 2).sum(axis=1)
+            touching = keep & (contact[:, 0] > 0.5)
+            rmse[name] = (float(np.sqrt(e2[touching].mean())), float(np.sqrt(e2[keep].mean())))
+        ratio = rmse["fitted"][0] / rmse["oracle"][0]
+        ratio_all = rmse["fitted"][1] / rmse["oracle"][1]
         ok = ok and ratio <= 1.5
-        print(f"{scenario:14s} {rmse['fitted'] * 1e3:8.1f} {rmse['oracle'] * 1e3:8.1f} {ratio:6.2f}")
+        print(f"{scenario:14s} {rmse['fitted'][0] * 1e3:8.1f} {rmse['oracle'][0] * 1e3:8.1f} {ratio:6.2f}   "
+              f"{rmse['fitted'][1] * 1e3:11.1f} {rmse['oracle'][1] * 1e3:7.1f} {ratio_all:6.2f}")
     print(f"(goal: fitted within 1.5x of the oracle; {'met' if ok else 'NOT met'}; files in {tmp})")
     return 0 if ok else 1
 

@@ -214,19 +214,21 @@ def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
     return TipStream(d["stamp"][order], force, wrench, d["seq"][order], "recomputed", getattr(artifact, "id", ""))
 
 
-def _truth_at_tip(trial: Trial, tip: TipStream) -> np.ndarray | None:
-    """The simulator's true tip force (drill frame) for each tip sample, joined by drill seq -> rdt_seq."""
+def _truth_at_tip(trial: Trial, tip: TipStream, field: str = "tip_force") -> np.ndarray | None:
+    """A /sim/truth field for each tip sample (default the true tip force, drill frame; `contact`
+    gives 1.0 / 0.0), joined by drill seq -> rdt_seq; NaN rows where no truth sample matches."""
     if TRUTH not in trial.topics or not trial.counts.get(TRUTH) or not trial.counts.get(DRILL):
         return None
     d = trial.arrays(DRILL)
     tr = trial.arrays(TRUTH)
     rdt_of_seq = dict(zip(d["seq"].tolist(), d["rdt_seq"].tolist(), strict=True))
     truth_of_rdt = {int(k): i for i, k in enumerate(tr["rdt_seq"].tolist())}
-    out = np.full((tip.seq.size, 3), np.nan)
+    values = np.asarray(tr[field], dtype=np.float64).reshape(len(truth_of_rdt), -1)
+    out = np.full((tip.seq.size, values.shape[1]), np.nan)
     for j, s in enumerate(tip.seq.tolist()):
         i = truth_of_rdt.get(rdt_of_seq.get(int(s), -1))
         if i is not None:
-            out[j] = tr["tip_force"][i]
+            out[j] = values[i]
     return out if np.isfinite(out).any() else None
 
 
