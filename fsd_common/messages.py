@@ -1,6 +1,9 @@
 """Wire messages: typed frozen dataclasses with one codec (msgpack) and a JSON Schema each.
 
-Every message crossing Zenoh is a msgpack map whose keys are the dataclass fields. Units are SI,
+Every message crossing Zenoh is a msgpack map whose keys are the dataclass fields. msgspec does the
+packing and the typed unpacking in C (about 7x faster than msgpack plus field checks in Python,
+which matters at 7 kHz); msgpack and the field checks here remain the reference and name the
+problem whenever msgspec refuses a payload. Units are SI,
 times are integer ns since the Unix epoch (CLOCK_REALTIME). A payload that does not decode or does
 not match the declared field types raises `CodecError`; receivers count it and drop it.
 
@@ -25,12 +28,28 @@ from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
 
 import msgpack
+import msgspec
 
 from fsd_common.errors import CodecError
 
 M = TypeVar("M", bound="Message")
 
 _REGISTRY: dict[str, type[Message]] = {}
+_ENCODER = msgspec.msgpack.Encoder()
+
+
+def _map_len(data: bytes) -> int:
+    """Entries of the msgpack map `data` starts with (-1 when it does not start with a map)."""
+    if not data:
+        return -1
+    b = data[0]
+    if 0x80 <= b <= 0x8F:
+        return b & 0x0F
+    if b == 0xDE and len(data) >= 3:
+        return int.from_bytes(data[1:3], "big")
+    if b == 0xDF and len(data) >= 5:
+        return int.from_bytes(data[1:5], "big")
+    return -1
 
 
 class Message:
@@ -41,6 +60,8 @@ class Message:
     _fields: ClassVar[tuple[tuple[str, Callable[[Any], Any]], ...]]
     _float_fields: ClassVar[tuple[str, ...]]  # float or tuple/list-of-float fields, checked on encode
     _check_nested: ClassVar[bool]             # has maps: fall back to the recursive check
+    _list_fields: ClassVar[tuple[str, ...]]   # list[...] fields (decoded to tuples)
+    _fast_decoder: ClassVar[Any]              # msgspec decoder of the class (None for classes with maps)
 
     def to_dict(self) -> dict[str, Any]:
         return {name: _plain(getattr(self, name)) for name, _ in self._fields}
@@ -55,12 +76,29 @@ class Message:
                 raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
         if self._check_nested:
             _check_finite(d, type(self).__name__)
-        return msgpack.packb(d, use_bin_type=True)
+            return msgpack.packb(d, use_bin_type=True)
+        return _ENCODER.encode(self)  # the same bytes as packb(d) (tests/test_messages.py), ~7x faster
 
     @classmethod
     def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:
+        data = bytes(payload)
+        fast = cls._fast_decoder
+        # msgspec checks the types in C; it ignores unknown keys and lets NaN through, so the map must
+        # have exactly our field count and the floats are checked here. Anything it refuses goes the
+        # slow way below, which names the field and the problem (or accepts what msgspec is stricter on).
+        if fast is not None and _map_len(data) == len(cls._fields):
+            try:
+                obj = fast.decode(data)
+            except (msgspec.ValidationError, msgspec.DecodeError):
+                pass
+            else:
+                if all(math.isfinite(sum(v) if type(v) in (tuple, list) else v)
+                       for v in map(obj.__getattribute__, cls._float_fields)):
+                    for name in cls._list_fields:  # our arrays are tuples (frozen, hashable)
+                        object.__setattr__(obj, name, tuple(getattr(obj, name)))
+                    return obj
         try:
-            raw = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+            raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
         except Exception as exc:  # msgpack raises several unrelated types
             raise CodecError(f"{cls.__name__}: not msgpack: {exc}") from None
         return cls.from_dict(raw)
@@ -100,6 +138,8 @@ def message(name: str) -> Callable[[type[M]], type[M]]:
         dc._fields = tuple((f.name, _checker(hints[f.name])) for f in dataclasses.fields(dc))
         dc._float_fields = tuple(f.name for f in dataclasses.fields(dc) if _is_floaty(hints[f.name]))
         dc._check_nested = any(typing.get_origin(hints[f.name]) is dict for f in dataclasses.fields(dc))
+        dc._list_fields = tuple(f.name for f in dataclasses.fields(dc) if typing.get_origin(hints[f.name]) is list)
+        dc._fast_decoder = None if dc._check_nested else msgspec.msgpack.Decoder(dc)
         dc.SCHEMA_NAME = name
         if name in _REGISTRY and _REGISTRY[name].__qualname__ != dc.__qualname__:
             raise TypeError(f"message name {name!r} registered twice")

@@ -8,6 +8,8 @@ from pathlib import Path
 
 import msgpack
 import pytest
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from fsd_common.errors import CodecError
 from fsd_common.messages import JointState, WrenchSample, all_message_types, schema_for
@@ -90,3 +92,93 @@ def test_json_form_is_strict_json():
     m = JointState(stamp=1, seq=1, name=("roll", "tilt"), position=(0.1, 0.2), velocity=(), enabled=True)
     text = json.dumps(m.to_json_dict(), allow_nan=False)
     assert json.loads(text)["name"] == ["roll", "tilt"]
+
+
+# --- the fast codec (msgspec) against the reference (msgpack + the field checks) -------------------
+
+
+def _value(tp):
+    import typing
+
+    simple = {int: 3, float: 0.25, str: "x", bool: True, bytes: b"\x00\xff"}
+    if tp in simple:
+        return simple[tp]
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is tuple:
+        return tuple(_value(a) for a in args)
+    if origin is list:
+        return (_value(args[0]), _value(args[0]))
+    if origin is dict:
+        return {"k": 1 if args[1] is typing.Any else _value(args[1])}
+    raise AssertionError(f"no sample value for {tp!r}")
+
+
+def _instance(cls):
+    import dataclasses
+    import typing
+
+    hints = typing.get_type_hints(cls)
+    return cls(**{f.name: _value(hints[f.name]) for f in dataclasses.fields(cls)})
+
+
+@pytest.mark.parametrize("name", sorted(all_message_types()))
+def test_every_message_encodes_to_the_reference_bytes_and_back(name):
+    cls = all_message_types()[name]
+    m = _instance(cls)
+    fields = [f for f, _ in cls._fields]
+    assert m.encode() == msgpack.packb({f: getattr(m, f) for f in fields}, use_bin_type=True)
+    back = cls.decode(m.encode())
+    assert back == m
+    assert all(type(getattr(back, f)) is tuple for f in cls._list_fields)
+
+
+def _reference(cls, payload: bytes):
+    """What the msgpack + field-check path alone makes of a payload: the object, or CodecError."""
+    try:
+        return cls.from_dict(msgpack.unpackb(payload, raw=False, strict_map_key=True))
+    except CodecError:
+        return CodecError
+    except Exception:
+        return CodecError
+
+
+_scalars = st.one_of(st.none(), st.booleans(), st.integers(min_value=-(2**63), max_value=2**64 - 1),
+                     st.floats(allow_nan=True, allow_infinity=True), st.text(max_size=3), st.binary(max_size=3))
+_values = st.one_of(_scalars, st.lists(_scalars, max_size=4), st.dictionaries(st.text(max_size=2), _scalars, max_size=2),
+                    st.sampled_from([math.nan, math.inf, [0.0, math.nan, 0.0], [1, 2, 3], [0.5, -math.inf]]))
+
+
+@settings(max_examples=300, deadline=None)
+@given(cls=st.sampled_from([WrenchSample, JointState]), data=st.data())
+def test_fast_decode_accepts_and_refuses_exactly_what_the_reference_does(cls, data):
+    """Start from a valid payload, then drop, replace or add fields with arbitrary msgpack values."""
+    base = msgpack.unpackb((sample() if cls is WrenchSample else JointState(
+        stamp=1, seq=2, name=("roll", "tilt"), position=(0.1, 0.2), velocity=(0.0, 0.0), enabled=True)).encode())
+    names = sorted(base)
+    for _ in range(data.draw(st.integers(0, 3))):
+        op = data.draw(st.sampled_from(["drop", "set", "add"]))
+        if op == "drop" and base:
+            base.pop(data.draw(st.sampled_from(sorted(base))))
+        elif op == "set":
+            base[data.draw(st.sampled_from(names))] = data.draw(_values)
+        else:
+            base[data.draw(st.text(min_size=1, max_size=3))] = data.draw(_values)
+    payload = msgpack.packb(base, use_bin_type=True)
+    want = _reference(cls, payload)
+    if want is CodecError:
+        with pytest.raises(CodecError):
+            cls.decode(payload)
+    else:
+        got = cls.decode(payload)
+        assert got == want and [type(getattr(got, f)) for f in names] == [type(getattr(want, f)) for f in names]
+
+
+@pytest.mark.parametrize("field, value", [("position", [0.1, math.nan]), ("velocity", [math.inf, 0.0]),
+                                          ("position", [0.1, "x"]), ("enabled", 1), ("unknown", 1)])
+def test_joint_state_payloads_the_fast_path_must_refuse(field, value):
+    """Where msgspec alone is looser than the contract (NaN, unknown keys), the codec still refuses."""
+    d = msgpack.unpackb(JointState(stamp=1, seq=2, name=("roll", "tilt"), position=(0.1, 0.2), velocity=(0.0, 0.0),
+                                   enabled=True).encode())
+    d[field] = value
+    with pytest.raises(CodecError):
+        JointState.decode(msgpack.packb(d))
