@@ -73,7 +73,7 @@ Loader = Callable[[bytes], ArtifactLike]
 AUX_RING = 1000  # wrist and robot samples kept between two drains (seconds of them at 200 Hz)
 BATCH = 64  # most queue items taken at once: a backlog is compensated as one batch
 # Below this many drill samples the per-sample path is cheaper: a numpy batch has a fixed cost of
-# ~250 µs (benchmarks/compensator.py prints the crossover; ~10 samples with a Bernstein + MLP artifact).
+# ~100 µs, the per-sample path ~12 µs a sample (Bernstein + MLP artifact, measured in process).
 BATCH_MIN = 12
 
 
