@@ -93,12 +93,8 @@ def per_sample_cost(art: Artifact, n: int = 20000) -> dict[str, np.ndarray]:
     out: dict[str, list[float]] = {"tool_weight (artifact)": [], "hand_force (artifact)": [],
                                    "compensate()": [], "decode + lookups + compensate + encode": []}
     pc = time.perf_counter_ns
-    # the same whole path after 1 ms asleep, as each sample of a 1 kHz stream meets it: on a VM the
-    # caches are cold again after an idle millisecond and the path costs several times more
-    idle: list[float] = []
-    for _ in range(min(n, 1000)):
-        time.sleep(0.001)
-        a = pc()
+
+    def whole_path() -> None:  # what the service does per drill sample, minus the zenoh put
         w = WrenchSample.decode(drill)
         pose = poses.at(w.stamp)
         res = compensate(w.force + w.torque, pose.roll, pose.tilt, wrists.at(w.stamp), art, stale=pose.stale,
@@ -106,6 +102,14 @@ def per_sample_cost(art: Artifact, n: int = 20000) -> dict[str, np.ndarray]:
         TipForce(stamp=w.stamp, seq=w.seq, force=res.force, magnitude=res.magnitude, wrench=res.wrench,
                  tool_weight=res.tool_weight, hand_force=res.hand_force, calibration=res.calibration,
                  flags=res.flags, latency_ns=0).encode()
+
+    # the same whole path after 1 ms asleep, as each sample of a 1 kHz stream meets it: on a VM the
+    # caches are cold again after an idle millisecond and the path costs several times more
+    idle: list[float] = []
+    for _ in range(min(n, 1000)):
+        time.sleep(0.001)
+        a = pc()
+        whole_path()
         idle.append((pc() - a) / 1e3)
     for _ in range(n):
         a = pc()
@@ -115,13 +119,7 @@ def per_sample_cost(art: Artifact, n: int = 20000) -> dict[str, np.ndarray]:
         c = pc()
         compensate((0.5, -1.0, -2.5, 0.01, 0.02, 0.0), 0.1, -0.1, wrist, art)
         d = pc()
-        w = WrenchSample.decode(drill)
-        pose = poses.at(w.stamp)
-        res = compensate(w.force + w.torque, pose.roll, pose.tilt, wrists.at(w.stamp), art, stale=pose.stale,
-                         moving=pose.moving)
-        TipForce(stamp=w.stamp, seq=w.seq, force=res.force, magnitude=res.magnitude, wrench=res.wrench,
-                 tool_weight=res.tool_weight, hand_force=res.hand_force, calibration=res.calibration,
-                 flags=res.flags, latency_ns=0).encode()
+        whole_path()
         e = pc()
         for k, v in zip(out, (b - a, c - b, d - c, e - d), strict=True):
             out[k].append(v / 1e3)
