@@ -525,13 +525,11 @@ class Domain:
             raise ValueError("domain: hi below lo")
         self.threshold = float(threshold)
         self.n_features = f
-        self._centre = (self.lo + self.hi) / 2
         # dᵀ P d = |d W|² with W a symmetric square root of P (P is symmetric positive semi-definite)
         ev, vec = np.linalg.eigh((self.precision + self.precision.T) / 2)
         if ev.min() < -1e-9 * max(abs(ev).max(), 1e-300):
             raise ValueError("domain precision is not positive semi-definite")
         self._whiten = np.ascontiguousarray(vec @ np.diag(np.sqrt(np.clip(ev, 0.0, None))) @ vec.T)
-        self._half = (self.hi - self.lo) / 2
         self._lo_list, self._hi_list = self.lo.tolist(), self.hi.tolist()
         self._t2 = self.threshold * self.threshold
 
