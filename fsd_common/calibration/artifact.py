@@ -273,7 +273,7 @@ class HandForceEval:
         self._wrist_fn = wrist.fn
         self._minus = variant == "wrist-minus-drill"
         # the per-sample path: the model gated by its domain (fused with its first layer for an MLP)
-        self._gated = model.gated(domain) if isinstance(model, MLPEval) else self._gate
+        self._gated = (model.gated(domain) if isinstance(model, MLPEval) else None) or self._gate
 
     def features_of(self, wrist: np.ndarray, drill_minus_tool: np.ndarray, roll: float,
                     tilt: float) -> tuple[np.ndarray, bool]:

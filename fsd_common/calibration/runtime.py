@@ -176,15 +176,19 @@ class BernsteinEval:
         # the power form must reproduce the Bernstein form (it does to ~1e-14 relative for n <= 12)
         probe = np.linspace(0.0, 1.0, 5)
         ref = tensor_design(np.repeat(probe, 5), np.tile(probe, 5), degree) @ self.coef
-        U, V = np.repeat(probe, 5), np.tile(probe, 5)
-        fast = np.matmul(((V[:, None] - 0.5) ** self._j)[:, None, :],
-                         (((U[:, None] - 0.5) ** self._j) @ self._m2).reshape(-1, degree + 1, 6))[:, 0, :]
+        fast = self._poly_many(np.repeat(probe, 5), np.tile(probe, 5))
         scale = max(float(np.abs(self.coef).max()), 1e-300)
         if np.abs(fast - ref).max() > 1e-10 * scale + 1e-12:
             raise ValueError(f"degree {degree}: power form does not reproduce the polynomial (ill-conditioned)")
         self._lo_r, self._lo_t = float(self.lo[0]), float(self.lo[1])
         self._hi_r, self._hi_t = float(self.hi[0]), float(self.hi[1])
         self._sr, self._st = float(self._span[0]), float(self._span[1])
+
+    def _poly_many(self, u: np.ndarray, v: np.ndarray) -> np.ndarray:
+        """`_poly` for (N,) u and v at once: (N, 6)."""
+        pu = (u[:, None] - 0.5) ** self._j
+        pv = (v[:, None] - 0.5) ** self._j
+        return np.matmul(pv[:, None, :], (pu @ self._m2).reshape(-1, self.degree + 1, 6))[:, 0, :]
 
     def _poly(self, u: float, v: float) -> np.ndarray:
         j = self._j
@@ -217,10 +221,7 @@ class BernsteinEval:
         if any_outside:  # clipped onto the box, as the per-sample path does
             u = np.where(outside, np.clip(u, 0.0, 1.0), u)
             v = np.where(outside, np.clip(v, 0.0, 1.0), v)
-        n1 = self.degree + 1
-        pu = (u[:, None] - 0.5) ** self._j
-        pv = (v[:, None] - 0.5) ** self._j
-        y = np.matmul(pv[:, None, :], (pu @ self._m2).reshape(-1, n1, 6))[:, 0, :]
+        y = self._poly_many(u, v)
         if self.physics is not None and any_outside:
             rc = self.lo[0] + u * self._span[0]
             tc = self.lo[1] + v * self._span[1]
@@ -366,15 +367,13 @@ class MLPEval:
             return h @ self._wout + self._bout
         return h @ self._wout + x @ self._lin + self._bout
 
-    def gated(self, domain: Domain) -> Callable[[np.ndarray], np.ndarray | None]:
+    def gated(self, domain: Domain) -> Callable[[np.ndarray], np.ndarray | None] | None:
         """`x -> model(x)` when `domain.contains(x)`, else None, with the domain's whitening computed in
         the same matrix product as the first layer: on the per-sample path a numpy call costs more
-        than its arithmetic (and several times more on a cold cache), so this halves the calls."""
+        than its arithmetic (and several times more on a cold cache), so this halves the calls.
+        None when there is no hidden layer to share the product with."""
         if not self._hidden:
-            def plain(x: np.ndarray) -> np.ndarray | None:
-                return self(x) if domain.contains(x) else None
-
-            return plain
+            return None
         (w0, b0), rest = self._hidden[0], self._hidden[1:]
         n_hidden = w0.shape[1]
         W = np.ascontiguousarray(np.hstack([w0, domain._whiten]))

@@ -223,7 +223,7 @@ def _truth_at_tip(trial: Trial, tip: TipStream, field: str = "tip_force") -> np.
     tr = trial.arrays(TRUTH)
     rdt_of_seq = dict(zip(d["seq"].tolist(), d["rdt_seq"].tolist(), strict=True))
     truth_of_rdt = {int(k): i for i, k in enumerate(tr["rdt_seq"].tolist())}
-    values = np.asarray(tr[field], dtype=np.float64).reshape(len(truth_of_rdt), -1)
+    values = np.asarray(tr[field], dtype=np.float64).reshape(tr["rdt_seq"].shape[0], -1)  # one row per message
     out = np.full((tip.seq.size, values.shape[1]), np.nan)
     for j, s in enumerate(tip.seq.tolist()):
         i = truth_of_rdt.get(rdt_of_seq.get(int(s), -1))
