@@ -146,6 +146,14 @@ class Rig:
         target = self.count() + n
         wait_until(lambda: self.count() >= target, timeout=timeout, what=f"{n} more tip samples")
 
+    def resume(self, drill: tuple[float, ...]) -> TipForce:
+        """Restart the drill stream with `drill` and return the first tip computed from it."""
+        self.feeder.drill = drill
+        resume = self.feeder.seq
+        self.feeder.drill_on.set()
+        wait_until(lambda: self.tips()[-1].seq > resume, what="tips after the pause")
+        return next(t for t in self.tips() if t.seq > resume)
+
     def drain(self) -> None:
         """Stop the drill stream and wait until every drill sample sent has come back as a tip."""
         self.feeder.drill_on.clear()
@@ -418,11 +426,7 @@ def test_a_push_lands_at_once_while_no_drill_sample_comes(rig):
     assert result["calibration"] == b.id
     assert time.monotonic() - t0 < 2.0
     assert r.status().calibration == b.id
-    r.feeder.drill = reading(b, (0.0, 0.0, 0.3))
-    resume = r.feeder.seq
-    r.feeder.drill_on.set()
-    wait_until(lambda: r.tips()[-1].seq > resume, what="tips after the pause")
-    first = next(t for t in r.tips() if t.seq > resume)
+    first = r.resume(reading(b, (0.0, 0.0, 0.3)))
     assert first.calibration == b.id and first.force == pytest.approx((0.0, 0.0, 0.3), abs=1e-9)
 
 
@@ -436,9 +440,5 @@ def test_robot_states_are_taken_in_while_the_drill_is_silent(rig):
     wait_until(lambda: r.status().counters["robot"] > n0 + 20, what="robot states counted with the drill silent")
     r.feeder.pose = (0.2, 0.1)
     time.sleep(0.1)
-    r.feeder.drill = reading(a, (0.0, 0.0, 0.1), pose=(0.2, 0.1))
-    resume = r.feeder.seq
-    r.feeder.drill_on.set()
-    wait_until(lambda: r.tips()[-1].seq > resume, what="tips after the pause")
-    first = next(t for t in r.tips() if t.seq > resume)
+    first = r.resume(reading(a, (0.0, 0.0, 0.1), pose=(0.2, 0.1)))
     assert first.force == pytest.approx((0.0, 0.0, 0.1), abs=1e-9)
