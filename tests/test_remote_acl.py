@@ -138,12 +138,21 @@ def test_roles_and_denied_puts_are_dropped_and_counted(acl_router):
 def _adv_history(cfg: Any, d: Path, key: str) -> list[bytes]:
     """Publish 5 cached samples as the service role; a monitor joining late asks for the history."""
     got: list[bytes] = []
+    live: list[bytes] = []
     with _open(cfg, d, "service") as svc, _open(cfg, d, "monitor") as mon:
         pub = zenoh.ext.declare_advanced_publisher(
             svc, key, encoding=MSGPACK, cache=zenoh.ext.CacheConfig(100),
             sample_miss_detection=zenoh.ext.MissDetectionConfig(heartbeat=0.5), publisher_detection=True)
+        # a barrier: a plain subscriber sees the 5 samples go through the router before the late
+        # subscriber exists, so whatever that one gets can only be history, never a put still in flight
+        plain = mon.declare_subscriber(key, lambda s: live.append(s.payload.to_bytes()))
+        probe = svc.declare_publisher(key)
+        wait_until(lambda: probe.matching_status.matching, what="the plain subscriber at the router")
+        probe.undeclare()
         for i in range(5):
             pub.put(bytes([i]))
+        wait_until(lambda: len(live) == 5, what="the 5 samples through the router")
+        plain.undeclare()
         sub = zenoh.ext.declare_advanced_subscriber(
             mon, key, lambda s: got.append(s.payload.to_bytes()),
             history=zenoh.ext.HistoryConfig(detect_late_publishers=True),
