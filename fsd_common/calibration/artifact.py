@@ -163,7 +163,7 @@ def _array(name: str, spec: Any, blob: bytes) -> np.ndarray:
     if offset + nbytes > len(blob):
         raise CalibrationError(f"array {name!r}: extends beyond the end of the data")
     a = np.frombuffer(blob, dtype=dtype, count=math.prod(shape), offset=offset).reshape(shape)
-    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
         raise CalibrationError(f"array {name!r}: non-finite values")
     return a.astype(_DTYPES[dtype])  # native-endian copy, detached from the file bytes
 
@@ -399,12 +399,12 @@ class Artifact:
         for sensor, m in self._tool.items():
             mid = (m.lo + m.hi) / 2
             y, _ = m(float(mid[0]), float(mid[1]))
-            if y.shape != (6,) or not np.all(np.isfinite(y)):
+            if y.shape != (6,) or not np.isfinite(y).all():
                 raise CalibrationError(f"malformed model: tool_weight.{sensor} does not evaluate")
         if self._hand is not None:
             mid = (self._tool["wrist"].lo + self._tool["wrist"].hi) / 2
             y, _ = self._hand(np.zeros(6), np.zeros(6), float(mid[0]), float(mid[1]))
-            if y.shape != (6,) or not np.all(np.isfinite(y)):
+            if y.shape != (6,) or not np.isfinite(y).all():
                 raise CalibrationError("malformed model: hand_force does not evaluate")
 
     # --- the compensator's API -------------------------------------------------------------------

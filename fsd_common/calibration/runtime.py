@@ -111,7 +111,7 @@ def gravity_ee(roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
 
 def _finite(name: str, a: np.ndarray) -> np.ndarray:
     a = np.asarray(a)
-    if a.dtype.kind == "f" and not np.all(np.isfinite(a)):
+    if a.dtype.kind == "f" and not np.isfinite(a).all():
         raise ValueError(f"{name}: non-finite values")
     return a
 
@@ -130,19 +130,21 @@ class PhysicsEval:
         self.A = _shape("A", A, (3, 3))
         self.c = _shape("c", c, (3,))
         self.bias = _shape("bias", bias, (6,))
+        # the wrench is linear in g: [F; τ] = [A; [c]ₓ A] g + bias, one (6, 3) product (np.cross costs
+        # tens of µs on small arrays, and this runs on every hot reload's probes)
+        cx, cy, cz = self.c.tolist()
+        skew = np.array([[0.0, -cz, cy], [cz, 0.0, -cx], [-cy, cx, 0.0]])
+        self._M = np.ascontiguousarray(np.vstack([self.A, skew @ self.A]))
+        self._MT = np.ascontiguousarray(self._M.T)
 
     def predict(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
         """(N, 6) wrench [N, N·m] at N poses."""
-        f = gravity_ee(roll, tilt).reshape(-1, 3) @ self.A.T
-        return np.concatenate([f, np.cross(self.c, f)], axis=1) + self.bias
+        return gravity_ee(roll, tilt).reshape(-1, 3) @ self._MT + self.bias
 
     def __call__(self, roll: float, tilt: float) -> np.ndarray:
         cr = math.cos(roll)
-        g = np.array([math.sin(tilt) * cr, -math.sin(roll), -math.cos(tilt) * cr]) * G
-        f = self.A @ g
-        c = self.c
-        t = np.array([c[1] * f[2] - c[2] * f[1], c[2] * f[0] - c[0] * f[2], c[0] * f[1] - c[1] * f[0]])
-        return np.concatenate([f, t]) + self.bias
+        g = np.array([math.sin(tilt) * cr * G, -math.sin(roll) * G, -math.cos(tilt) * cr * G])
+        return self._M @ g + self.bias
 
 
 class BernsteinEval:
