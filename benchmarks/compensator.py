@@ -15,7 +15,10 @@ degree-4 tool weight for both sensors + an MLP 6-32-32-6 hand-force model) are p
 `--reload-every` s through compensator/control, and once by atomic file replace; the latency of the
 samples within 100 ms after each reload is reported separately.
 
-    python benchmarks/compensator.py [--rates 1000 7000] [--seconds 5] [--reload-every 0.5]
+    python benchmarks/compensator.py [--rates 1000 7000] [--seconds 5] [--reload-every 0.5] [--realtime 10]
+
+`--realtime N` runs the compensator with `compensator.realtime_priority: N` (SCHED_FIFO) and the
+relay with the same policy, so the baseline is scheduled as the process it is compared with.
 
 `--oracle` instead runs the done-when comparison over trial FILES: `fsd sim record` style trials
 (tool-weight-sweep x2, hand-force x6, egg-point, egg-path) from deploy/sessions/sim.yaml's rig,
@@ -142,6 +145,11 @@ def role_relay(cfg_path: str) -> None:
     cfg = load_config(cfg_path)
     stop = threading.Event()
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    prio = (cfg.section("compensator") or {}).get("realtime_priority", 0)
+    if prio:  # scheduled as the compensator is, or the comparison would not be fair
+        from fsd_common.realtime import set_fifo
+
+        print(f"relay scheduling: {set_fifo(prio)}", flush=True)
     with ServiceRuntime(cfg, "bench-relay", "relay", stop) as rt:
         rate = cfg.sensors["drill"].rate_hz
         pub = rt.publisher(f"fsd/{cfg.session}/{RELAY_KEY}", rate_hz=rate)
@@ -218,6 +226,13 @@ def role_aux(cfg_path: str) -> None:
 
 
 
+def _policy(pid: int) -> str:
+    """The scheduling policy of a process's main thread, as fsd_common.realtime names it."""
+    if os.sched_getscheduler(pid) == os.SCHED_FIFO:
+        return f"fifo:{os.sched_getparam(pid).sched_priority}"
+    return "other"
+
+
 def stats(a: np.ndarray, unit: float = 1e3, name: str = "µs") -> str:
     if a.size == 0:
         return "n/a"
@@ -225,7 +240,8 @@ def stats(a: np.ndarray, unit: float = 1e3, name: str = "µs") -> str:
             f"max {a.max() / unit:8.1f} {name}  (n={a.size})")
 
 
-def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: Path) -> dict[str, Any]:
+def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: Path,
+             realtime: int = 0) -> dict[str, Any]:
     from services.simulator.boxes import SimNetFTBox
     from services.simulator.scene import ConstantScene
 
@@ -237,7 +253,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
         f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\n"
         f"sensors:\n  drill:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
         f"    counts_per_force: 1000000\n    counts_per_torque: 1000\n"
-        f"compensator:\n  artifact: {art_path}\n  watch_period_s: 0.1\n")
+        f"compensator:\n  artifact: {art_path}\n  watch_period_s: 0.1\n  realtime_priority: {realtime}\n")
     cfg = load_config(cfg_path)
     keys = Keys(cfg.session)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -280,6 +296,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             time.sleep(1.0)  # warm-up
             tips.clear()
             relays.clear()
+            sched = {name: _policy(p.pid) for name, p in (("compensator", comp), ("relay", relay))}
             cpu0 = {p.pid: cpu_seconds(p.pid) for p in (comp, relay)}
             t_start = time.monotonic()
             reloader.stdin.write("go\n")  # type: ignore[union-attr]
@@ -297,10 +314,11 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             box.silence(3600)
             time.sleep(0.5)
             n_tip, n_relay = len(tips), len(relays)
-            tip_lat, tip_stamp, seqs, ids = [], [], [], []
+            tip_lat, tip_pub, tip_stamp, seqs, ids = [], [], [], [], []
             for recv, b in tips[:n_tip]:
                 m = TipForce.decode(b)
                 tip_lat.append(recv - m.stamp)
+                tip_pub.append(m.latency_ns)
                 tip_stamp.append(m.stamp)
                 seqs.append(m.seq)
                 ids.append(m.calibration)
@@ -323,14 +341,14 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
         near |= (ts >= r) & (ts < r + 100_000_000)
         near_relay |= (rs >= r) & (rs < r + 100_000_000)
     gaps = int(np.sum(np.diff(seqs) != 1)) if len(seqs) > 1 else 0
-    return {"rate": rate, "elapsed": elapsed, "failed": failed, "tip": tl, "tip_stamp": ts, "relay_stamp": np.array(relay_stamp),
+    return {"rate": rate, "elapsed": elapsed, "failed": failed, "sched": sched, "tip": tl, "tip_pub": np.array(tip_pub), "tip_stamp": ts, "relay_stamp": np.array(relay_stamp),
             "reload_ns": np.array(reloads),
             "relay": rl, "tip_reload": tl[near], "relay_reload": rl[near_relay], "n_tip": n_tip,
             "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
             "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6}
 
 
-def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic") -> int:
+def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic", realtime: int = 0) -> int:
     from services.compensator.pipeline import batch_consistent
 
     arts = [bench_artifact(seed, kind) for seed in SEEDS]
@@ -342,13 +360,15 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
     tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-comp-"))
     ok = True
     for rate in rates:
-        r = run_rate(rate, seconds, reload_every, kind, tmp)
+        r = run_rate(rate, seconds, reload_every, kind, tmp, realtime)
         print(f"\n{rate:g} Hz drill stream, {r['elapsed']:.1f} s, {r['reloads']} hot reloads, {r['failed']} failed "
-              f"({r['ids']} artifacts seen):")
+              f"({r['ids']} artifacts seen); scheduling compensator {r['sched']['compensator']}, "
+              f"relay {r['sched']['relay']}:")
         print(f"  throughput  tip {r['n_tip'] / r['elapsed']:8.0f} /s   relay {r['n_relay'] / r['elapsed']:8.0f} /s   "
               f"seq gaps in tip {r['gaps']}")
         print(f"  CPU per sample  compensator {r['cpu_comp_us']:.1f} µs   relay {r['cpu_relay_us']:.1f} µs")
         print(f"  latency bridge rx -> tip at subscriber    {stats(r['tip'])}")
+        print(f"    of which bridge rx -> tip published     {stats(r['tip_pub'])}")
         print(f"  latency bridge rx -> relay at subscriber  {stats(r['relay'])}")
         print(f"  tip latency within 100 ms after a reload  {stats(r['tip_reload'])}")
         print(f"  relay latency, the same windows           {stats(r['relay_reload'])}")
@@ -434,6 +454,9 @@ if __name__ == "__main__":
     ap.add_argument("--reload-every", type=float, default=0.5)
     ap.add_argument("--artifact", choices=["synthetic", "physics"], default="synthetic",
                     help="models of the pushed artifacts (default: Bernstein + MLP, the realistic cost)")
+    ap.add_argument("--realtime", type=int, default=0, metavar="PRIORITY",
+                    help="run the compensator (compensator.realtime_priority) and, for a fair baseline, the relay "
+                         "with SCHED_FIFO at this priority (needs root or LimitRTPRIO)")
     ap.add_argument("--oracle", action="store_true", help="the fitted-vs-oracle RMSE report over trial files")
     ap.add_argument("--quick", action="store_true", help="--oracle: quick hand-force grid")
     ap.add_argument("--role", choices=["relay", "aux", "reloader"], help=argparse.SUPPRESS)
@@ -450,4 +473,4 @@ if __name__ == "__main__":
     elif a.oracle:
         sys.exit(oracle_report(a.quick))
     else:
-        sys.exit(main(a.rates, a.seconds, a.reload_every, a.artifact))
+        sys.exit(main(a.rates, a.seconds, a.reload_every, a.artifact, a.realtime))

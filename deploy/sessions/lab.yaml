@@ -27,6 +27,11 @@ sensors:
     address: 192.168.1.23:49152
     rate_hz: 100
 
+compensator:                      # tip force from drill + wrist + robot (docs/compensator.md)
+  # every thread SCHED_FIFO at this priority, so the tip stream does not wait behind other work on
+  # a busy PC (0 = normal scheduling); the unit's drop-in allows it: deploy/systemd/fsd@compensator.service.d
+  realtime_priority: 10
+
 robot:
   adapter: rosbridge              # REMS publishes CRTK topics on ROS 1 (docs/robot.md)
   host: 192.168.1.30

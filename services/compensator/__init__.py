@@ -12,6 +12,7 @@ import logging
 import sys
 import threading
 
+from fsd_common import realtime
 from fsd_common.config import SessionConfig
 from fsd_common.service import ServiceRuntime
 from services.compensator.config import Settings
@@ -32,8 +33,14 @@ def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | N
     # reload does not show up as a latency spike on the tip stream.
     switch = sys.getswitchinterval()
     sys.setswitchinterval(min(switch, SWITCH_INTERVAL_S))
+    scheduling = realtime.describe()
+    if settings.realtime_priority:  # before the session opens: zenoh's threads inherit it
+        scheduling = realtime.set_fifo(settings.realtime_priority)
+        if not scheduling.startswith("fifo"):
+            log.warning("compensator: compensator.realtime_priority: %s", scheduling)
     with ServiceRuntime(cfg, SERVICE, name, stop) as rt:
         comp = Compensator(rt, settings, loader)
+        comp.scheduling = scheduling
         comp.start()
         log.info("compensator: %s + %s + robot -> %s (artifact %s)", rt.keys.measured_cf(settings.drill_sensor),
                  rt.keys.measured_cf(settings.wrist_sensor), rt.keys.tip, settings.artifact)

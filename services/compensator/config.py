@@ -51,6 +51,9 @@ SECTION = Section(
                                        doc="tip offset used while no artifact is loaded (flag no-calibration)"),
         "queue_max": Field(int, default=20_000, check=in_range(100, 1_000_000),
                            doc="drill samples the input ring holds; beyond it the oldest are dropped, counted as overflow"),
+        "realtime_priority": Field(int, default=0, check=in_range(0, 99),
+                                   doc="SCHED_FIFO priority for every thread of the compensator (0 = normal "
+                                       "scheduling); needs CAP_SYS_NICE or LimitRTPRIO= (deploy/systemd)"),
         "send_tip_topic": Field(str, default="tip/measured_cf",
                                 doc="robot.send_tip: ROS topic (relative to robot.namespace) for the tip wrench"),
         "send_tip_rate_hz": Field(float, default=100.0, check=in_range(1, 1000),
@@ -86,6 +89,7 @@ class Settings:
     rezero_max_n: float
     fallback_tip_offset_m: float
     queue_max: int
+    realtime_priority: int
     send_tip: bool
     send_tip_topic: str
     send_tip_rate_hz: float
@@ -129,6 +133,7 @@ class Settings:
             rezero_max_n=sec["rezero_max_n"],
             fallback_tip_offset_m=sec["fallback_tip_offset_m"],
             queue_max=sec["queue_max"],
+            realtime_priority=sec["realtime_priority"],
             send_tip=bool(robot.get("send_tip", False)),
             send_tip_topic=sec["send_tip_topic"],
             send_tip_rate_hz=sec["send_tip_rate_hz"],

@@ -180,6 +180,7 @@ class Compensator:
         self.status_pub = rt.publisher(self.keys.status(SERVICE), rate_hz=1.0)
         self.event_pub = rt.publisher(self.keys.trial_event, rate_hz=1.0)
         self.sender: Any = None
+        self.scheduling = "other"  # set by run() (compensator.realtime_priority)
         self._threads: list[threading.Thread] = []
         self._closers: list[Callable[[], None]] = []
         self._last_error_ns = 0
@@ -684,6 +685,7 @@ class Compensator:
             info=self._info(act.artifact),
             offset=act.offset, rezero_stamp=act.rezero_stamp, rezero_pose=act.rezero_pose,
             last_refusal=self.last_refusal, refused_at=self.refused_at, send_tip=self.s.send_tip,
+            scheduling=self.scheduling,
             counters=self.counters.as_dict(),
         )
 
