@@ -259,8 +259,11 @@ def test_hot_reload_under_1khz_drops_nothing_and_never_mixes_artifacts(rig):
         r.control("push", data=c.raw[:-1] + bytes([c.raw[-1] ^ 1]))
     r.wait_tips(100)
     assert r.tips()[-1].calibration == b.id  # the old one kept working
+    slices0 = r.status().counters["reload_slices"]
     res = r.control("push", data=c.raw)
     assert res["calibration"] == c.id
+    # prepared on the worker, a slice after a sample at a time (decode, each model, probes, batch check)
+    assert r.status().counters["reload_slices"] - slices0 >= 10
     r.wait_tips(200)
     r.drain()
     tips = r.tips()
@@ -421,11 +424,14 @@ def test_a_push_lands_at_once_while_no_drill_sample_comes(rig):
     a, b = make_art(0.3, 0.12), make_art(0.32, 0.12)
     r = rig(artifact=a)
     r.drain()
+    slices0 = r.status().counters["reload_slices"]
     t0 = time.monotonic()
     result = r.control("push", data=b.raw)
     assert result["calibration"] == b.id
     assert time.monotonic() - t0 < 2.0
-    assert r.status().calibration == b.id
+    st = r.status()
+    assert st.calibration == b.id
+    assert st.counters["reload_slices"] == slices0  # no worker to wait for: loaded by the control thread
     first = r.resume(reading(b, (0.0, 0.0, 0.3)))
     assert first.calibration == b.id and first.force == pytest.approx((0.0, 0.0, 0.3), abs=1e-9)
 

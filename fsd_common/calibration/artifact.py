@@ -44,7 +44,7 @@ import os
 import struct
 import tempfile
 import time
-from collections.abc import Mapping
+from collections.abc import Generator, Iterator, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 from types import MappingProxyType
@@ -62,6 +62,7 @@ from fsd_common.calibration.runtime import (
     ToolWeightEval,
 )
 from fsd_common.errors import CalibrationError
+from fsd_common.steps import drive
 
 MAGIC = b"FSDCAL\n"
 FORMAT_VERSION = 1
@@ -107,6 +108,11 @@ def encode(meta: Mapping[str, Any], arrays: Mapping[str, np.ndarray]) -> bytes:
 
 
 def _decode(raw: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray], str]:
+    return drive(_decode_steps(raw))
+
+
+def _decode_steps(raw: bytes) -> Generator[None, None, tuple[dict[str, Any], dict[str, np.ndarray], str]]:
+    """_decode with a yield after the manifest and after every 8 arrays (`load_steps`)."""
     if len(raw) < _HEAD.size:
         raise CalibrationError(f"truncated: {len(raw)} bytes, shorter than the {_HEAD.size}-byte header")
     magic, version, length, digest = _HEAD.unpack_from(raw)
@@ -138,7 +144,9 @@ def _decode(raw: bytes) -> tuple[dict[str, Any], dict[str, np.ndarray], str]:
     if not isinstance(table, dict):
         raise CalibrationError("malformed manifest: no arrays table")
     arrays = {}
-    for name, spec in table.items():
+    for i, (name, spec) in enumerate(table.items()):
+        if i % 8 == 0:
+            yield
         arrays[name] = _array(name, spec, blob)
     return manifest, arrays, digest.hex()[:16]
 
@@ -332,6 +340,11 @@ class Artifact:
     """A loaded, fully validated calibration. Build one with `load_artifact` or `build_artifact`."""
 
     def __init__(self, raw: bytes, meta: dict[str, Any], arrays: dict[str, np.ndarray], art_id: str) -> None:
+        for _ in self._build(raw, meta, arrays, art_id):
+            pass
+
+    def _build(self, raw: bytes, meta: dict[str, Any], arrays: dict[str, np.ndarray], art_id: str) -> Iterator[None]:
+        """__init__ in slices of a few hundred µs, with a yield after each (`load_steps`)."""
         self.raw = raw
         self.id = art_id
         self._meta = meta
@@ -353,7 +366,9 @@ class Artifact:
         self._tool: dict[str, ToolWeightEval] = {}
         try:
             for sensor, spec in tw.items():
+                yield
                 self._tool[sensor] = _tool_weight(arrays, spec, f"tool_weight.{sensor}")
+            yield
             self._hand = self._hand_force(meta.get("hand_force"))
             reg = meta.get("registration")
             self.registration: np.ndarray | None = None
@@ -363,6 +378,7 @@ class Artifact:
                     raise CalibrationError("malformed manifest: registration is not a 3x3 rotation")
                 self.registration = R
             self._tool_fn = {s: m.fn for s, m in self._tool.items()}
+            yield
             self._self_test()
         except ValueError as exc:
             raise CalibrationError(f"malformed model: {exc}") from None
@@ -558,6 +574,19 @@ def load_artifact(source: bytes | bytearray | memoryview | str | os.PathLike[str
             raise CalibrationError(f"{path}: cannot read: {exc.strerror or exc}") from None
     meta, arrays, art_id = _decode(raw)
     return Artifact(raw, meta, arrays, art_id)
+
+
+def load_steps(raw: bytes) -> Generator[None, None, Artifact]:
+    """`load_artifact(raw)` in slices: each `next()` does a few hundred µs of the work (decoding, one
+    model, the self-test) and the generator returns the artifact (raises CalibrationError alike).
+
+    The compensator runs these slices on its worker thread while no drill sample waits, so a hot
+    reload never holds the GIL while a sample does (docs/compensator.md, "Hot reload")."""
+    raw = bytes(raw)
+    meta, arrays, art_id = yield from _decode_steps(raw)
+    art = Artifact.__new__(Artifact)
+    yield from art._build(raw, meta, arrays, art_id)
+    return art
 
 
 def save_artifact(art: Artifact, path: str | os.PathLike[str]) -> Path:

@@ -27,11 +27,12 @@ once with `tolist()`.
 from __future__ import annotations
 
 import math
-from collections.abc import Sequence
+from collections.abc import Generator, Sequence
 from dataclasses import dataclass
 from typing import Any, NamedTuple, Protocol
 
 from fsd_common.errors import CalibrationError
+from fsd_common.steps import drive
 
 Vec6 = tuple[float, float, float, float, float, float]
 ZERO6: Vec6 = (0.0, 0.0, 0.0, 0.0, 0.0, 0.0)
@@ -314,19 +315,30 @@ def batch_consistent(artifact: ArtifactLike | None, drill_sensor: str = "drill",
     probe inputs inside and outside its ranges. The service checks this once per loaded artifact
     and compensates a backlog per sample when it is False, so live output never depends on which
     evaluator ran."""
+    return drive(batch_consistent_steps(artifact, drill_sensor, tol))
+
+
+def batch_consistent_steps(artifact: ArtifactLike | None, drill_sensor: str = "drill",
+                           tol: float = 1e-9) -> Generator[None, None, bool]:
+    """`batch_consistent` in slices of a few hundred µs (the batch, then four probes at a time), for
+    the compensator's worker to run while no drill sample waits."""
     if artifact is None or not has_batch(artifact):
         return False
     import numpy as np
 
+    yield
     rng = np.random.default_rng(12345)
-    n = 8  # runs on every hot reload, on the control thread, next to the live stream: keep it short
+    n = 8  # runs on every hot reload, next to the live stream: keep it short
     roll = rng.uniform(-0.9, 0.9, n)
     tilt = rng.uniform(-0.9, 0.9, n)
     drill = rng.normal(0.0, 1.0, (n, 6)) * [1, 1, 1, 0.02, 0.02, 0.02]
     wrist = [tuple(x) for x in rng.normal(0.0, 5.0, (n, 6)) * [1, 1, 1, 0.1, 0.1, 0.1]]
     try:
+        yield
         many = compensate_many(drill, roll, tilt, wrist, artifact, drill_sensor=drill_sensor)
         for i, got in enumerate(many):
+            if i % 2 == 0:
+                yield
             one = compensate(tuple(drill[i].tolist()), float(roll[i]), float(tilt[i]), wrist[i], artifact,
                              drill_sensor=drill_sensor)
             if got.flags != one.flags or max(abs(a - b) for a, b in zip(got.wrench, one.wrench, strict=True)) > tol:

@@ -9,9 +9,14 @@ Threads (no work inside a zenoh callback; every slow step runs on a thread of it
   and publishes. It holds `_lock` while it does: whatever else changes the state it computes with
   (a calibration swap, a re-zero request, an idle drain of wrist/robot) takes the same lock, so it
   lands between two samples and every sample sees one calibration.
-- control: serves compensator/control (push, rezero, reload, status); loading and validating a
-  pushed artifact happens here, never on the worker, so the stream keeps flowing meanwhile.
-- watcher: polls the artifact file (atomic replace = new inode/mtime), loads and validates it here.
+- control: serves compensator/control (push, rezero, reload, status). A pushed artifact is loaded
+  and validated as a `_Job`: a generator of ~16 slices of 0.1-0.5 ms (decoding, each model, the
+  probes, the batch check, fsd_common.steps). The worker runs one slice right after each sample
+  it has published (at most one per `SLICE_EVERY_S`), in the idle time of a 1 kHz stream; with no
+  stream, the installing thread runs them. Why: as one ~5 ms burst on the control thread, a
+  reload delayed the samples around it by up to 2 ms on the busy 2-core VM (GIL hand-overs and
+  the scheduler's view of a CPU hog); spread out, by about 1.3 ms (docs/compensator.md).
+- watcher: polls the artifact file (atomic replace = new inode/mtime) and installs it like a push.
 - ticker: tip/alarm at `alarm_rate_hz` when the worker has not just sent it (stale when no tip
   sample came for `alarm_stale_s`), compensator/status at 1 Hz, and the wrist/robot rings drained
   while no drill samples arrive.
@@ -29,7 +34,7 @@ import os
 import queue
 import threading
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Generator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -46,6 +51,7 @@ from fsd_common.messages import (
     WrenchSample,
 )
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
+from fsd_common.steps import drive
 from fsd_common.zsession import MSGPACK
 from services.compensator.alarm import STALE, ForceAlarm
 from services.compensator.config import Settings
@@ -56,7 +62,7 @@ from services.compensator.pipeline import (
     Limits,
     TipResult,
     Vec6,
-    batch_consistent,
+    batch_consistent_steps,
     check_artifact,
     compensate,
     compensate_many,
@@ -68,22 +74,24 @@ log = logging.getLogger(__name__)
 
 SERVICE = "compensator"
 
-Loader = Callable[[bytes], ArtifactLike]
+Loader = Callable[[bytes], ArtifactLike]  # a whole load in one call, as one slice
 
 AUX_RING = 1000  # wrist and robot samples kept between two drains (seconds of them at 200 Hz)
 BATCH = 64  # most queue items taken at once: a backlog is compensated as one batch
 # Below this many drill samples the per-sample path is cheaper: a numpy batch has a fixed cost of
 # ~100 µs, the per-sample path ~12 µs a sample (Bernstein + MLP artifact, measured in process).
 BATCH_MIN = 12
+SLICE_EVERY_S = 0.0005  # reload slices at most this often: spread out, not one burst of CPU
+IDLE_NS = 20_000_000  # no tip for this long: no stream; the installing thread runs the slices itself
 
 
-def default_loader(data: bytes) -> ArtifactLike:
-    """fsd_common.calibration.artifact.load_artifact (validates fully; raises CalibrationError)."""
+def default_load_steps(data: bytes) -> Generator[None, None, ArtifactLike]:
+    """fsd_common.calibration.artifact.load_steps (validates fully; raises CalibrationError)."""
     try:
-        from fsd_common.calibration.artifact import load_artifact
+        from fsd_common.calibration.artifact import load_steps
     except ImportError as exc:
         raise CalibrationError(f"calibration artifacts cannot be read here: {exc}") from None
-    return load_artifact(data)
+    return (yield from load_steps(data))
 
 
 @dataclass(frozen=True)
@@ -115,6 +123,19 @@ class _Swap:
 
 
 @dataclass
+class _Job:
+    """A hot reload being prepared: `steps` yields between slices and returns (artifact, batch ok).
+    Whoever holds `lock` runs the next slice (the worker, or the installing thread with no stream)."""
+
+    steps: Generator[None, None, tuple[ArtifactLike, bool]]
+    lock: threading.Lock = field(default_factory=threading.Lock)
+    done: threading.Event = field(default_factory=threading.Event)
+    result: tuple[ArtifactLike, bool] | None = None
+    error: CalibrationError | None = None
+    last_slice: float = field(default_factory=time.monotonic)
+
+
+@dataclass
 class _Rezero:
     samples: int
     calibration: str
@@ -141,6 +162,7 @@ class Counters:
     no_calibration: int = 0
     nonfinite: int = 0
     batched: int = 0  # drill samples compensated as part of a backlog batch
+    reload_slices: int = 0  # slices of hot-reload work the worker ran between samples
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
@@ -150,7 +172,8 @@ class Compensator:
     def __init__(self, rt: ServiceRuntime, settings: Settings, loader: Loader | None = None) -> None:
         self.rt = rt
         self.s = settings
-        self.loader = loader or default_loader
+        self.loader = loader  # None: artifacts load in slices (default_load_steps)
+        self._job: _Job | None = None  # the reload being prepared, for the worker to run slices of
         self.keys = rt.keys
         self.counters = Counters()
         self.active = Active(None)
@@ -220,12 +243,12 @@ class Compensator:
             return
         self._file_sig = (st.st_ino, st.st_mtime_ns, st.st_size)
         try:
-            art = self.load(data)
+            art, batch = drive(self._prepare(data))
         except CalibrationError as exc:
             self._refused(f"file:{path}", exc)
             return
         self.active = Active(art, source=f"file:{path}", loaded_at=time.time_ns(), path=self._keep(art, data),
-                             batch=self._batch_ok(art))
+                             batch=batch)
         self.counters.reloads += 1
         log.info("compensator: calibration %s from %s", art.id, path)
 
@@ -251,7 +274,8 @@ class Compensator:
     # --- the worker ------------------------------------------------------------------------------
 
     def _work(self) -> None:
-        """Wait for a drill sample, take the others already waiting (up to `BATCH`), compute, publish."""
+        """Wait for a drill sample, take the others already waiting (up to `BATCH`), compute, publish;
+        while a reload is being prepared, one slice of it after that (`SLICE_EVERY_S` apart at most)."""
         rx = self._drill_rx
         stop = self.rt.stop
         while not stop.is_set():
@@ -266,6 +290,28 @@ class Compensator:
                 return
             with self._lock:
                 self._step([smp.payload.to_bytes() for smp in samples])
+            job = self._job
+            if job is not None and time.monotonic() - job.last_slice >= SLICE_EVERY_S:
+                self._run_slice(job, on_worker=True)
+
+    def _run_slice(self, job: _Job, on_worker: bool) -> None:
+        with job.lock:
+            if job.done.is_set():
+                return
+            try:
+                next(job.steps)
+            except StopIteration as fin:
+                job.result = fin.value
+                job.done.set()
+            except CalibrationError as exc:
+                job.error = exc
+                job.done.set()
+            except Exception as exc:  # a loader bug refuses the artifact; it never stops the worker
+                job.error = CalibrationError(f"{type(exc).__name__}: {exc}")
+                job.done.set()
+            job.last_slice = time.monotonic()
+            if on_worker:
+                self.counters.reload_slices += 1
 
     def _step(self, payloads: list[bytes]) -> None:
         """One batch of drill payloads, in arrival order (called with `_lock` held)."""
@@ -464,29 +510,57 @@ class Compensator:
 
     # --- artifacts -------------------------------------------------------------------------------
 
-    def load(self, data: bytes) -> ArtifactLike:
-        """Load and fully check an artifact (raises CalibrationError); runs off the worker thread."""
+    def _prepare(self, data: bytes) -> Generator[None, None, tuple[ArtifactLike, bool]]:
+        """Load and fully check an artifact, in slices; returns it and whether its batch evaluators
+        may be used (pipeline.batch_consistent). Raises CalibrationError when it is refused."""
         try:
-            art = self.loader(data)
+            if self.loader is None:
+                art = yield from default_load_steps(data)
+            else:
+                art = self.loader(data)
         except CalibrationError:
             raise
         except Exception as exc:  # a loader bug must refuse the artifact, not kill the caller
             raise CalibrationError(f"{type(exc).__name__}: {exc}") from None
+        yield
         check_artifact(art, self.s.drill_sensor)
-        return art
+        batch = yield from batch_consistent_steps(art, self.s.drill_sensor)
+        if not batch and has_batch(art):
+            log.warning("compensator: artifact %s: its batch evaluators disagree with the per-sample ones; "
+                        "a backlog is compensated per sample", art.id)
+        return art, batch
+
+    def load(self, data: bytes, timeout_s: float = 5.0) -> tuple[ArtifactLike, bool]:
+        """`_prepare` as a job: the worker runs its slices between samples; with no stream, this
+        thread does. Raises CalibrationError (refused, or not done in `timeout_s`)."""
+        job = _Job(self._prepare(data))
+        self._job = job
+        deadline = time.monotonic() + timeout_s
+        try:
+            while not job.done.wait(0.005):
+                if time.time_ns() - self._last_tip_ns > IDLE_NS:  # no stream: no worker to wait for
+                    self._run_slice(job, on_worker=False)
+                if time.monotonic() > deadline:
+                    raise CalibrationError(f"loading took longer than {timeout_s:g} s")
+        finally:
+            self._job = None
+        if job.error is not None:
+            raise job.error
+        assert job.result is not None
+        return job.result
 
     def install(self, data: bytes, source: str, timeout_s: float = 5.0) -> ArtifactLike:
         """Validate, then swap in between two samples; refuse with CalibrationError (old one stays)."""
         with self._load_lock:
             try:
-                art = self.load(data)
+                art, batch = self.load(data, timeout_s)
             except CalibrationError as exc:
                 self._refused(source, exc)
                 self.publish_status()
                 raise
             if art.id == self.active.id:
                 return art
-            sw = _Swap(art, source, self._keep(art, data), self._batch_ok(art))
+            sw = _Swap(art, source, self._keep(art, data), batch)
             self._pending_swap = sw  # the worker takes it before its next batch of samples
             if not sw.done.wait(0.05):  # no drill stream, or a long batch: swap it in here, between two
                 with self._lock:
@@ -496,13 +570,6 @@ class Compensator:
                 raise CalibrationError("the worker did not take the new artifact in time")
             self._announce(sw)
             return art
-
-    def _batch_ok(self, art: ArtifactLike) -> bool:
-        ok = batch_consistent(art, self.s.drill_sensor)
-        if not ok and has_batch(art):
-            log.warning("compensator: artifact %s: its batch evaluators disagree with the per-sample ones; "
-                        "a backlog is compensated per sample", art.id)
-        return ok
 
     def _keep(self, art: ArtifactLike, data: bytes) -> str:
         """Keep the bytes of an artifact put in force as history/<id>.fsdcal next to the watched file
