@@ -68,13 +68,13 @@ class Message:
 
     def encode(self) -> bytes:
         """msgpack bytes for the wire; refuses non-finite floats (JSON and Foxglove reject them)."""
-        d = {name: getattr(self, name) for name, _ in self._fields}  # msgpack packs tuples as arrays
         for name in self._float_fields:
-            v = d[name]
+            v = getattr(self, name)
             # NaN and ±inf survive a sum, so one isfinite per field covers a whole vector
             if not math.isfinite(sum(v) if type(v) is tuple else v):
                 raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
         if self._check_nested:
+            d = {name: getattr(self, name) for name, _ in self._fields}  # msgpack packs tuples as arrays
             _check_finite(d, type(self).__name__)
             return msgpack.packb(d, use_bin_type=True)
         return _ENCODER.encode(self)  # the same bytes as packb(d) (tests/test_messages.py), ~7x faster

@@ -278,31 +278,42 @@ def compensate_many(
     T = np.asarray(tilt, dtype=np.float64).reshape(n)
     TW, ex = artifact.tool_weight_many(drill_sensor, R, T)  # type: ignore[attr-defined]
     TW = np.asarray(TW, dtype=np.float64).reshape(n, 6)
-    ext = np.asarray(ex, dtype=bool).reshape(n).copy()
-    Wc = D - (TW + np.asarray(offset, dtype=np.float64))
-    HF = np.zeros((n, 6))
+    ext = np.asarray(ex, dtype=bool).reshape(n)
+    # D - (TW + offset), in the order `compensate` subtracts them
+    Wc = D - (TW + np.asarray(offset, dtype=np.float64)) if any(offset) else D - TW
+    HF = None
     if artifact.has_hand_force:
-        have = np.array([w is not None for w in wrist], dtype=bool)
-        for i in np.flatnonzero(~have):
-            st[i] = True
-        if have.any():
-            Wr = np.array([w for w in wrist if w is not None], dtype=np.float64).reshape(-1, 6)
-            hf, hex_ = artifact.hand_force_many(Wr, Wc[have], R[have], T[have])  # type: ignore[attr-defined]
-            HF[have] = hf
-            ext[have] |= np.asarray(hex_, dtype=bool).reshape(-1)
+        missing = [i for i, w in enumerate(wrist) if w is None]
+        if not missing:  # the usual case: every sample has its wrist sample, no masks needed
+            hf, hex_ = artifact.hand_force_many(np.asarray(wrist, dtype=np.float64).reshape(n, 6), Wc, R,  # type: ignore[attr-defined]
+                                                T)
+            HF = np.asarray(hf, dtype=np.float64).reshape(n, 6)
+            ext = ext | np.asarray(hex_, dtype=bool).reshape(n)
             Wc = Wc - HF
+        else:
+            for i in missing:
+                st[i] = True
+            HF = np.zeros((n, 6))
+            have = np.ones(n, dtype=bool)
+            have[missing] = False
+            if have.any():
+                Wr = np.array([w for w in wrist if w is not None], dtype=np.float64).reshape(-1, 6)
+                hf, hex_ = artifact.hand_force_many(Wr, Wc[have], R[have], T[have])  # type: ignore[attr-defined]
+                HF[have] = hf
+                ext = ext.copy()
+                ext[have] |= np.asarray(hex_, dtype=bool).reshape(-1)
+                Wc = Wc - HF
     d = artifact.tip_offset_m
-    F = np.column_stack([Wc[:, 4] / d, -Wc[:, 3] / d, Wc[:, 2]])
     fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
     A = np.abs(D)
-    over = (A[:, :3] > fm).any(axis=1) | (A[:, 3:] > tm).any(axis=1)
+    over = (A[:, :3].max(axis=1) > fm) | (A[:, 3:].max(axis=1) > tm)
     cal = artifact.id
+    hfs = [ZERO6] * n if HF is None else list(map(tuple, HF.tolist()))
     out = []
-    for f, w, tw, hf, e, o, s, m in zip(F.tolist(), Wc.tolist(), TW.tolist(), HF.tolist(), ext.tolist(),
-                                        over.tolist(), st, mv, strict=True):
-        fx, fy, fz = f
-        out.append(TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw),
-                             tuple(hf), cal, _flags(s, m, e, False, o)))
+    for w, tw, hf, e, o, s, m in zip(Wc.tolist(), TW.tolist(), hfs, ext.tolist(), over.tolist(), st, mv, strict=True):
+        fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
+        out.append(TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), hf, cal,
+                             _flags(s, m, e, False, o)))
     return out
 
 

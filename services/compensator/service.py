@@ -79,8 +79,9 @@ Loader = Callable[[bytes], ArtifactLike]  # a whole load in one call, as one sli
 AUX_RING = 1000  # wrist and robot samples kept between two drains (seconds of them at 200 Hz)
 BATCH = 64  # most queue items taken at once: a backlog is compensated as one batch
 # Below this many drill samples the per-sample path is cheaper: a numpy batch has a fixed cost of
-# ~100 µs, the per-sample path ~12 µs a sample (Bernstein + MLP artifact, measured in process).
-BATCH_MIN = 12
+# ~80 µs and ~4 µs a sample, the per-sample path 12-24 µs a sample (Bernstein + MLP artifact,
+# measured in process on the 2-core VM).
+BATCH_MIN = 6
 SLICE_EVERY_S = 0.0005  # reload slices at most this often: spread out, not one burst of CPU
 IDLE_NS = 20_000_000  # no tip for this long: no stream; the installing thread runs the slices itself
 

@@ -146,6 +146,11 @@ class WristTrack:
             t0, t1 = s[i - 1], s[i]
             a = (stamp - t0) / (t1 - t0)
             w0, w1 = self._w[i - 1], self._w[i]
+            if len(w0) == 6 == len(w1):  # a wrench, unrolled (a generator costs more than the arithmetic)
+                a0, a1, a2, a3, a4, a5 = w0
+                b0, b1, b2, b3, b4, b5 = w1
+                return (a0 + a * (b0 - a0), a1 + a * (b1 - a1), a2 + a * (b2 - a2),
+                        a3 + a * (b3 - a3), a4 + a * (b4 - a4), a5 + a * (b5 - a5))
             return tuple(x0 + a * (x1 - x0) for x0, x1 in zip(w0, w1, strict=True))
         if before:
             return self._w[i - 1]
