@@ -13,7 +13,9 @@ output, with nothing in between). Latency is the subscriber's receive time minus
 the drill bridge's UDP receive stamp, for both. During the run, calibration artifacts (Bernstein
 degree-4 tool weight for both sensors + an MLP 6-32-32-6 hand-force model) are pushed every
 `--reload-every` s through compensator/control, and once by atomic file replace; the latency of the
-samples within 100 ms after each reload is reported separately.
+samples within 100 ms after each reload is reported separately. "tip minus relay, same drill
+sample" pairs each tip with the relay's copy of the same drill sample: what the compensator adds,
+with the noise both paths share (the bridge, the router, this process) cancelled.
 
     python benchmarks/compensator.py [--rates 1000 7000] [--seconds 5] [--reload-every 0.5] [--realtime 10]
 
@@ -253,7 +255,8 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
         f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\n"
         f"sensors:\n  drill:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
         f"    counts_per_force: 1000000\n    counts_per_torque: 1000\n"
-        f"compensator:\n  artifact: {art_path}\n  watch_period_s: 0.1\n  realtime_priority: {realtime}\n")
+        f"compensator:\n  artifact: {art_path}\n  watch_period_s: 0.1\n"
+        + (f"  realtime_priority: {realtime}\n" if realtime else ""))
     cfg = load_config(cfg_path)
     keys = Keys(cfg.session)
     env = dict(os.environ, PYTHONUNBUFFERED="1")
@@ -341,9 +344,16 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
         near |= (ts >= r) & (ts < r + 100_000_000)
         near_relay |= (rs >= r) & (rs < r + 100_000_000)
     gaps = int(np.sum(np.diff(seqs) != 1)) if len(seqs) > 1 else 0
+    # the same drill sample through both paths: what the compensator adds, the transport's noise cancelled
+    both, it, ir = np.intersect1d(ts, rs, return_indices=True)
+    added = tl[it] - rl[ir]
+    near_both = np.zeros(len(both), dtype=bool)
+    for r in reloads:
+        near_both |= (both >= r) & (both < r + 100_000_000)
     return {"rate": rate, "elapsed": elapsed, "failed": failed, "sched": sched, "tip": tl, "tip_pub": np.array(tip_pub), "tip_stamp": ts, "relay_stamp": np.array(relay_stamp),
             "reload_ns": np.array(reloads),
-            "relay": rl, "tip_reload": tl[near], "relay_reload": rl[near_relay], "n_tip": n_tip,
+            "relay": rl, "tip_reload": tl[near], "relay_reload": rl[near_relay],
+            "added": added, "added_reload": added[near_both], "n_tip": n_tip,
             "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
             "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6}
 
@@ -372,6 +382,8 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
         print(f"  latency bridge rx -> relay at subscriber  {stats(r['relay'])}")
         print(f"  tip latency within 100 ms after a reload  {stats(r['tip_reload'])}")
         print(f"  relay latency, the same windows           {stats(r['relay_reload'])}")
+        print(f"  tip minus relay, same drill sample    {stats(r['added'])}")
+        print(f"    the same, within 100 ms after a reload  {stats(r['added_reload'])}")
         if r["tip"].size and r["relay"].size:
             p50 = np.percentile(r["tip"], 50) / np.percentile(r["relay"], 50)
             p99 = np.percentile(r["tip"], 99) / np.percentile(r["relay"], 99)
