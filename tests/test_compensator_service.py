@@ -448,3 +448,21 @@ def test_robot_states_are_taken_in_while_the_drill_is_silent(rig):
     time.sleep(0.1)
     first = r.resume(reading(a, (0.0, 0.0, 0.1), pose=(0.2, 0.1)))
     assert first.force == pytest.approx((0.0, 0.0, 0.1), abs=1e-9)
+
+
+def test_a_push_under_a_slow_stream_is_finished_by_whoever_is_free(rig):
+    """At 20 Hz the worker may run a slice of a reload after a sample and then sleeps 50 ms; the
+    installing thread runs the slices once no tip came for 20 ms. Whoever runs them, never both at
+    once (the generator would raise, refusing the push), and the push lands complete."""
+    a, b = make_art(0.3, 0.12), make_art(0.32, 0.11)
+    r = rig(artifact=a, rate_hz=20.0)
+    r.feeder.drill = reading(a, (0.0, 0.0, 0.2))
+    r.wait_tips(3)
+    slices0 = r.status().counters["reload_slices"]
+    result = r.control("push", data=b.raw)
+    assert result["calibration"] == b.id
+    assert r.status().counters["reload_slices"] - slices0 < 10  # mostly the control thread's
+    r.feeder.drill = reading(b, (0.0, 0.0, 0.2))  # a reading b compensates to 0.2 N along z
+    s0 = r.feeder.seq  # every later drill sample carries it
+    last = wait_until(lambda: (t := r.tips()[-1]).seq > s0 and t, what="a sample of the new reading")
+    assert last.calibration == b.id and last.force == pytest.approx((0.0, 0.0, 0.2), abs=1e-9)

@@ -538,9 +538,11 @@ class Compensator:
         self._job = job
         deadline = time.monotonic() + timeout_s
         try:
-            while not job.done.wait(0.005):
+            while not job.done.is_set():
                 if time.time_ns() - self._last_tip_ns > IDLE_NS:  # no stream: no worker to wait for
                     self._run_slice(job, on_worker=False)
+                else:
+                    job.done.wait(0.005)
                 if time.monotonic() > deadline:
                     raise CalibrationError(f"loading took longer than {timeout_s:g} s")
         finally:
