@@ -56,6 +56,7 @@ from fsd_common.control import call  # noqa: E402
 from fsd_common.errors import ControlError  # noqa: E402
 from fsd_common.keys import Keys  # noqa: E402
 from fsd_common.messages import TipForce, WrenchSample  # noqa: E402
+from fsd_common.realtime import describe  # noqa: E402
 from fsd_common.zsession import open_session  # noqa: E402
 from services.compensator.oracle import synthetic_artifact  # noqa: E402
 
@@ -228,13 +229,6 @@ def role_aux(cfg_path: str) -> None:
 
 
 
-def _policy(pid: int) -> str:
-    """The scheduling policy of a process's main thread, as fsd_common.realtime names it."""
-    if os.sched_getscheduler(pid) == os.SCHED_FIFO:
-        return f"fifo:{os.sched_getparam(pid).sched_priority}"
-    return "other"
-
-
 def stats(a: np.ndarray, unit: float = 1e3, name: str = "µs") -> str:
     if a.size == 0:
         return "n/a"
@@ -299,7 +293,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             time.sleep(1.0)  # warm-up
             tips.clear()
             relays.clear()
-            sched = {name: _policy(p.pid) for name, p in (("compensator", comp), ("relay", relay))}
+            sched = {name: describe(p.pid) for name, p in (("compensator", comp), ("relay", relay))}
             cpu0 = {p.pid: cpu_seconds(p.pid) for p in (comp, relay)}
             t_start = time.monotonic()
             reloader.stdin.write("go\n")  # type: ignore[union-attr]

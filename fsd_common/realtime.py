@@ -18,6 +18,7 @@ FIFO process from locking the machine up.
 
 from __future__ import annotations
 
+import contextlib
 import os
 from pathlib import Path
 
@@ -41,26 +42,36 @@ def set_fifo(priority: int) -> str:
     if not hasattr(os, "sched_setscheduler"):
         return f"other (fifo:{priority} refused: this platform has no sched_setscheduler)"
     param = os.sched_param(priority)
+    done: list[int] = []
     for tid in _threads():
         try:
             os.sched_setscheduler(tid, os.SCHED_FIFO, param)
         except ProcessLookupError:  # the thread ended meanwhile
             continue
-        except PermissionError:
-            return (f"other (fifo:{priority} refused: needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority}; "
-                    "systemd: LimitRTPRIO=)")
         except OSError as exc:
+            _undo(done)  # all or nothing: what the caller is told is what every thread runs with
+            if isinstance(exc, PermissionError):
+                return (f"other (fifo:{priority} refused: needs CAP_SYS_NICE or RLIMIT_RTPRIO >= {priority}; "
+                        "systemd: LimitRTPRIO=)")
             return f"other (fifo:{priority} refused: {exc.strerror or exc})"
+        done.append(tid)
     return f"fifo:{priority}"
 
 
-def describe() -> str:
-    """The calling thread's policy as set_fifo names it ("fifo:10", "other")."""
+def _undo(tids: list[int]) -> None:
+    for tid in tids:
+        with contextlib.suppress(OSError):  # ended meanwhile
+            os.sched_setscheduler(tid, os.SCHED_OTHER, os.sched_param(0))
+
+
+def describe(tid: int = 0) -> str:
+    """A thread's policy as set_fifo names it: "fifo:10", "rr:10" or "other" (tid 0 = the caller;
+    a process id names its main thread)."""
     if not hasattr(os, "sched_getscheduler"):
         return "other"
-    policy = os.sched_getscheduler(0)
+    policy = os.sched_getscheduler(tid)
     if policy == os.SCHED_FIFO:
-        return f"fifo:{os.sched_getparam(0).sched_priority}"
+        return f"fifo:{os.sched_getparam(tid).sched_priority}"
     if policy == getattr(os, "SCHED_RR", -1):
-        return f"rr:{os.sched_getparam(0).sched_priority}"
+        return f"rr:{os.sched_getparam(tid).sched_priority}"
     return "other"

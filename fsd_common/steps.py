@@ -13,7 +13,6 @@ from typing import TypeVar
 T = TypeVar("T")
 
 
-
 def drive(steps: Generator[None, None, T]) -> T:
     """Run a generator of slices to the end; its return value (its exceptions propagate)."""
     while True:

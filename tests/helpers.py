@@ -90,3 +90,14 @@ class RobotWatch:
     def health_where(self, pred: Callable[[Any], bool]) -> Any:
         h = self.last_health()
         return h if h is not None and pred(h) else None
+
+
+def run_slices(steps: Any) -> tuple[int, Any]:
+    """Run a generator of slices (fsd_common.steps) to the end: how many times it yielded, and its value."""
+    n = 0
+    while True:
+        try:
+            next(steps)
+        except StopIteration as done:
+            return n, done.value
+        n += 1

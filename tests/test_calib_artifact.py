@@ -22,6 +22,7 @@ from fsd_common.calibration.artifact import (
 from fsd_common.calibration.build import ArtifactBuilder
 from fsd_common.errors import CalibrationError
 from services.calibration.synthetic import toy_artifact
+from tests.helpers import run_slices
 
 
 @pytest.fixture(scope="module")
@@ -227,23 +228,13 @@ def test_errors_name_the_missing_model(toy: tuple[Artifact, dict]) -> None:
         bare.hand_force(np.zeros(6), np.zeros(6), 0.0, 0.0)
 
 
-def _slices(steps) -> tuple[int, object]:
-    n = 0
-    while True:
-        try:
-            next(steps)
-        except StopIteration as done:
-            return n, done.value
-        n += 1
-
-
-def test_load_steps_is_load_artifact_in_slices(toy: tuple[Artifact, dict]) -> None:
+def test_load_steps_is_load_artifact_inrun_slices(toy: tuple[Artifact, dict]) -> None:
     """The compensator runs a hot reload one slice after each drill sample: the sliced load must
     give exactly the artifact load_artifact gives, and refuse exactly what it refuses."""
     from fsd_common.calibration.artifact import load_steps
 
     art, _ = toy
-    n, sliced = _slices(load_steps(art.raw))
+    n, sliced = run_slices(load_steps(art.raw))
     assert n >= 5  # decoding, each model and the self-test are slices of their own
     assert isinstance(sliced, Artifact) and sliced.id == art.id and sliced.raw == art.raw
     for roll, tilt in ((0.0, 0.0), (0.2, -0.3), (1.5, 1.5)):  # inside and outside the range
@@ -255,8 +246,8 @@ def test_load_steps_is_load_artifact_in_slices(toy: tuple[Artifact, dict]) -> No
     h2, x2 = art.hand_force(wrist, np.zeros(6), 0.1, 0.1)
     assert np.array_equal(h1, h2) and x1 == x2
     with pytest.raises(CalibrationError, match="tampered"):
-        _slices(load_steps(art.raw[:-1] + bytes([art.raw[-1] ^ 1])))
+        run_slices(load_steps(art.raw[:-1] + bytes([art.raw[-1] ^ 1])))
     m, _ = _manifest(art.raw)
     m["tip_offset_m"] = 5.0
     with pytest.raises(CalibrationError, match="tip_offset_m"):
-        _slices(load_steps(_with_manifest(art.raw, m)))
+        run_slices(load_steps(_with_manifest(art.raw, m)))

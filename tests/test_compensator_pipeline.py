@@ -306,16 +306,9 @@ def test_batch_consistent_in_slices_gives_the_same_answer():
     from fsd_common.steps import drive
     from services.compensator.oracle import synthetic_artifact
     from services.compensator.pipeline import batch_consistent, batch_consistent_steps
+    from tests.helpers import run_slices
 
     art = synthetic_artifact(1)
-    steps = batch_consistent_steps(art)
-    n = 0
-    while True:
-        try:
-            next(steps)
-        except StopIteration as done:
-            result = done.value
-            break
-        n += 1
+    n, result = run_slices(batch_consistent_steps(art))
     assert n >= 3 and result is True and batch_consistent(art) is True
     assert drive(batch_consistent_steps(None)) is False  # nothing to batch

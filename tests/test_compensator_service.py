@@ -19,7 +19,7 @@ import pytest
 
 from fsd_common.calibration.artifact import save_artifact
 from fsd_common.control import call
-from fsd_common.errors import ControlError
+from fsd_common.errors import CalibrationError, ControlError
 from fsd_common.messages import JointState, TipAlarm, TipForce, TrialEvent, WrenchSample
 from fsd_common.service import ServiceRuntime
 from fsd_common.zsession import open_session
@@ -262,8 +262,8 @@ def test_hot_reload_under_1khz_drops_nothing_and_never_mixes_artifacts(rig):
     slices0 = r.status().counters["reload_slices"]
     res = r.control("push", data=c.raw)
     assert res["calibration"] == c.id
-    # prepared on the worker, a slice after a sample at a time (decode, each model, probes, batch check)
-    assert r.status().counters["reload_slices"] - slices0 >= 10
+    # prepared on the worker between samples (the control thread takes over only after a 20 ms gap)
+    assert r.status().counters["reload_slices"] - slices0 >= 1
     r.wait_tips(200)
     r.drain()
     tips = r.tips()
@@ -466,3 +466,75 @@ def test_a_push_under_a_slow_stream_is_finished_by_whoever_is_free(rig):
     s0 = r.feeder.seq  # every later drill sample carries it
     last = wait_until(lambda: (t := r.tips()[-1]).seq > s0 and t, what="a sample of the new reading")
     assert last.calibration == b.id and last.force == pytest.approx((0.0, 0.0, 0.2), abs=1e-9)
+
+
+def _bare_compensator(published: int = 0):
+    """What `_run_slice` and `_load` touch of a Compensator, without a session (their logic alone)."""
+    from types import SimpleNamespace
+
+    from services.compensator.service import Compensator, Counters
+
+    fake = SimpleNamespace(counters=Counters(published=published), _job=None,
+                           rt=SimpleNamespace(stop=threading.Event()))
+    fake._run_slice = lambda job, on_worker: Compensator._run_slice(fake, job, on_worker)
+    return fake, Compensator
+
+
+def test_two_threads_take_turns_on_one_job_and_errors_refuse_it():
+    from services.compensator.service import _Job
+
+    inside, release = threading.Event(), threading.Event()
+
+    def steps():
+        inside.set()
+        release.wait(5)  # a slow slice
+        yield
+        raise CalibrationError("bad in a late slice")
+
+    fake, comp = _bare_compensator()
+    job = _Job(steps())
+    first = threading.Thread(target=comp._run_slice, args=(fake, job, True))
+    first.start()
+    assert inside.wait(5)
+    second = threading.Thread(target=comp._run_slice, args=(fake, job, False))
+    second.start()
+    second.join(0.2)
+    assert second.is_alive()  # waits for the slice in progress instead of entering the generator
+    release.set()
+    first.join(5)
+    second.join(5)
+    assert job.done.is_set() and isinstance(job.error, CalibrationError) and "late slice" in str(job.error)
+    assert fake.counters.reload_slices == 1  # the worker's slice; the other ran on the installing thread
+    comp._run_slice(fake, job, True)  # a finished job: nothing more happens
+    assert fake.counters.reload_slices == 1
+
+
+def test_a_load_that_never_finishes_times_out_and_clears_the_job():
+    from services.compensator.service import Compensator
+
+    def forever():
+        while True:
+            yield
+
+    fake, comp = _bare_compensator()
+    fake._steps_for = lambda data: forever()
+    # tips keep coming (the counter moves), so the slices are left to a worker that never runs one
+    ticker = threading.Event()
+
+    def publish():
+        while not ticker.is_set():
+            fake.counters.published += 1
+            time.sleep(0.002)
+
+    t = threading.Thread(target=publish, daemon=True)
+    t.start()
+    try:
+        with pytest.raises(CalibrationError, match="longer than 0.2 s"):
+            Compensator._load(fake, b"x", timeout_s=0.2)
+    finally:
+        ticker.set()
+        t.join()
+    assert fake._job is None
+    fake.rt.stop.set()
+    with pytest.raises(CalibrationError, match="stopping"):
+        Compensator._load(fake, b"x", timeout_s=5)

@@ -109,8 +109,13 @@ def test_the_compensator_reports_its_scheduling(make_session, router, tmp_path):
                     return None
 
             st = wait_until(status, timeout=20, what=f"compensator status ({log.read_text(errors='replace')})")
-        threads = [int(t) for t in os.listdir(f"/proc/{proc.pid}/task")]
-        policies = {os.sched_getscheduler(t) for t in threads}
+        threads, policies = [], set()
+        for t in map(int, os.listdir(f"/proc/{proc.pid}/task")):
+            try:
+                policies.add(os.sched_getscheduler(t))
+                threads.append(t)
+            except ProcessLookupError:  # a thread that just ended
+                pass
         if _may_use_fifo():
             assert st["scheduling"] == "fifo:2"
             assert policies == {os.SCHED_FIFO} and len(threads) > 4

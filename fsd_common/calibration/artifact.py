@@ -44,7 +44,7 @@ import os
 import struct
 import tempfile
 import time
-from collections.abc import Generator, Iterator, Mapping
+from collections.abc import Generator, Mapping
 from datetime import UTC, datetime
 from pathlib import Path
 from types import MappingProxyType
@@ -343,7 +343,8 @@ class Artifact:
         for _ in self._build(raw, meta, arrays, art_id):
             pass
 
-    def _build(self, raw: bytes, meta: dict[str, Any], arrays: dict[str, np.ndarray], art_id: str) -> Iterator[None]:
+    def _build(self, raw: bytes, meta: dict[str, Any], arrays: dict[str, np.ndarray],
+               art_id: str) -> Generator[None, None, None]:
         """__init__ in slices of a few hundred µs, with a yield after each (`load_steps`)."""
         self.raw = raw
         self.id = art_id
@@ -580,8 +581,9 @@ def load_steps(raw: bytes) -> Generator[None, None, Artifact]:
     """`load_artifact(raw)` in slices: each `next()` does a few hundred µs of the work (decoding, one
     model, the self-test) and the generator returns the artifact (raises CalibrationError alike).
 
-    The compensator runs these slices on its worker thread while no drill sample waits, so a hot
-    reload never holds the GIL while a sample does (docs/compensator.md, "Hot reload")."""
+    The compensator runs these slices on its worker thread between drill samples, so a hot reload
+    is spread over the idle time of the stream instead of one burst next to it (docs/compensator.md,
+    "Hot reload"). A slice is not bounded in time: a large model is built in one."""
     raw = bytes(raw)
     meta, arrays, art_id = yield from _decode_steps(raw)
     art = Artifact.__new__(Artifact)

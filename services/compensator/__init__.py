@@ -25,7 +25,8 @@ SWITCH_INTERVAL_S = 0.0001
 
 def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | None = None, *,
         loader: Loader | None = None) -> None:
-    """Run until `stop` is set. `loader` turns artifact bytes into an artifact (default: load_artifact)."""
+    """Run until `stop` is set. `loader` turns artifact bytes into an artifact in one call (default:
+    fsd_common.calibration.artifact.load_steps, in slices the worker runs between samples)."""
     stop = stop or threading.Event()
     settings = Settings.from_config(cfg)
     # A CPU-bound thread (loading and validating a pushed artifact) holds the GIL for up to the

@@ -25,6 +25,7 @@ class CompensatorStatus(Message):
     last_refusal: str = doc("why the most recent refused artifact was refused, empty when none")
     refused_at: int = doc("when that refusal happened, 0 = never")
     send_tip: bool = doc("the tip wrench is also sent to the robot (robot.send_tip)")
-    scheduling: str = doc("how the compensator's threads are scheduled: other, or fifo:<priority> "
-                          "(compensator.realtime_priority; 'other (fifo:N refused: why)' when the OS refused)")
+    scheduling: str = doc("how the compensator's threads are scheduled: other, fifo:<priority> "
+                          "(compensator.realtime_priority; 'other (fifo:N refused: why)' when the OS refused), "
+                          "or rr:<priority> when started so from outside")
     counters: dict[str, int] = doc("drill, wrist, robot, published, malformed, overflow, reloads, refused, rezeros")

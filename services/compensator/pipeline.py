@@ -331,8 +331,8 @@ def batch_consistent(artifact: ArtifactLike | None, drill_sensor: str = "drill",
 
 def batch_consistent_steps(artifact: ArtifactLike | None, drill_sensor: str = "drill",
                            tol: float = 1e-9) -> Generator[None, None, bool]:
-    """`batch_consistent` in slices of a few hundred µs (the batch, then four probes at a time), for
-    the compensator's worker to run while no drill sample waits."""
+    """`batch_consistent` in slices of a few hundred µs (each batch, then two probes at a time), for
+    the compensator's worker to run between drill samples."""
     if artifact is None or not has_batch(artifact):
         return False
     import numpy as np
@@ -343,17 +343,22 @@ def batch_consistent_steps(artifact: ArtifactLike | None, drill_sensor: str = "d
     roll = rng.uniform(-0.9, 0.9, n)
     tilt = rng.uniform(-0.9, 0.9, n)
     drill = rng.normal(0.0, 1.0, (n, 6)) * [1, 1, 1, 0.02, 0.02, 0.02]
-    wrist = [tuple(x) for x in rng.normal(0.0, 5.0, (n, 6)) * [1, 1, 1, 0.1, 0.1, 0.1]]
+    wrist: list[tuple[float, ...] | None] = [tuple(x) for x in rng.normal(0.0, 5.0, (n, 6)) * [1, 1, 1, 0.1, 0.1, 0.1]]
+    # the usual batch (every wrist sample there, no offset), and one through the other branches: a
+    # missing wrist sample and a re-zero offset
+    offset = tuple(rng.normal(0.0, 0.01, 6).tolist())
+    probes = ((list(range(n)), wrist, ZERO6), ([0, 1, 2, 3], [wrist[0], None, wrist[2], wrist[3]], offset))
     try:
-        yield
-        many = compensate_many(drill, roll, tilt, wrist, artifact, drill_sensor=drill_sensor)
-        for i, got in enumerate(many):
-            if i % 2 == 0:
-                yield
-            one = compensate(tuple(drill[i].tolist()), float(roll[i]), float(tilt[i]), wrist[i], artifact,
-                             drill_sensor=drill_sensor)
-            if got.flags != one.flags or max(abs(a - b) for a, b in zip(got.wrench, one.wrench, strict=True)) > tol:
-                return False
+        for rows, wr, off in probes:
+            yield
+            many = compensate_many(drill[rows], roll[rows], tilt[rows], wr, artifact, off, drill_sensor=drill_sensor)
+            for k, (i, got) in enumerate(zip(rows, many, strict=True)):
+                if k % 2 == 0:
+                    yield
+                one = compensate(tuple(drill[i].tolist()), float(roll[i]), float(tilt[i]), wr[k], artifact, off,
+                                 drill_sensor=drill_sensor)
+                if got.flags != one.flags or max(abs(a - b) for a, b in zip(got.wrench, one.wrench, strict=True)) > tol:
+                    return False
     except Exception:  # a batch evaluator that fails is not used
         return False
     return True

@@ -10,12 +10,13 @@ Threads (no work inside a zenoh callback; every slow step runs on a thread of it
   (a calibration swap, a re-zero request, an idle drain of wrist/robot) takes the same lock, so it
   lands between two samples and every sample sees one calibration.
 - control: serves compensator/control (push, rezero, reload, status). A pushed artifact is loaded
-  and validated as a `_Job`: a generator of ~16 slices of 0.1-0.5 ms (decoding, each model, the
-  probes, the batch check, fsd_common.steps). The worker runs one slice right after each sample
-  it has published (at most one per `SLICE_EVERY_S`), in the idle time of a 1 kHz stream; with no
-  stream, the installing thread runs them. Why: as one ~5 ms burst on the control thread, a
-  reload delayed the samples around it by up to 2 ms on the busy 2-core VM (GIL hand-overs and
-  the scheduler's view of a CPU hog); spread out, by about 1.3 ms (docs/compensator.md).
+  and validated as a `_Job`: a generator of 12-16 slices, most of 0.1-0.5 ms (decoding, each
+  model, the probes, the batch check; fsd_common.steps). The worker runs a slice after a batch
+  of samples that emptied its ring (at most one per `SLICE_EVERY_S`; at least one per
+  `SLICE_FORCED_S` through a backlog), in the idle time of a 1 kHz stream; with no stream, the
+  installing thread runs them. Why: as one ~5 ms burst on the control thread, a reload added up
+  to ~1.8 ms to the samples around it on the busy 2-core VM (p99, GIL hand-overs and the
+  scheduler's view of a CPU hog); sliced, 0.6-1.0 ms (docs/compensator.md, Speed).
 - watcher: polls the artifact file (atomic replace = new inode/mtime) and installs it like a push.
 - ticker: tip/alarm at `alarm_rate_hz` when the worker has not just sent it (stale when no tip
   sample came for `alarm_stale_s`), compensator/status at 1 Hz, and the wrist/robot rings drained
@@ -74,7 +75,7 @@ log = logging.getLogger(__name__)
 
 SERVICE = "compensator"
 
-Loader = Callable[[bytes], ArtifactLike]  # a whole load in one call, as one slice
+Loader = Callable[[bytes], ArtifactLike]  # a whole load in one call (on the installing thread)
 
 AUX_RING = 1000  # wrist and robot samples kept between two drains (seconds of them at 200 Hz)
 BATCH = 64  # most queue items taken at once: a backlog is compensated as one batch
@@ -83,7 +84,8 @@ BATCH = 64  # most queue items taken at once: a backlog is compensated as one ba
 # measured in process on the 2-core VM).
 BATCH_MIN = 6
 SLICE_EVERY_S = 0.0005  # reload slices at most this often: spread out, not one burst of CPU
-IDLE_NS = 20_000_000  # no tip for this long: no stream; the installing thread runs the slices itself
+SLICE_FORCED_S = 0.005  # ... and at least this often while samples keep waiting (a backlog)
+IDLE_S = 0.02  # no tip published for this long: no stream; the installing thread runs the slices
 
 
 def default_load_steps(data: bytes) -> Generator[None, None, ArtifactLike]:
@@ -244,7 +246,7 @@ class Compensator:
             return
         self._file_sig = (st.st_ino, st.st_mtime_ns, st.st_size)
         try:
-            art, batch = drive(self._prepare(data))
+            art, batch = drive(self._steps_for(data))
         except CalibrationError as exc:
             self._refused(f"file:{path}", exc)
             return
@@ -276,15 +278,18 @@ class Compensator:
 
     def _work(self) -> None:
         """Wait for a drill sample, take the others already waiting (up to `BATCH`), compute, publish;
-        while a reload is being prepared, one slice of it after that (`SLICE_EVERY_S` apart at most)."""
+        while a reload is being prepared, a slice of it when no sample is left waiting (at most one
+        per `SLICE_EVERY_S`, and at least one per `SLICE_FORCED_S` however busy the stream is)."""
         rx = self._drill_rx
         stop = self.rt.stop
         while not stop.is_set():
+            emptied = False  # the ring had nothing more when the batch was taken
             try:
                 samples = [rx.recv()]
                 while len(samples) < BATCH:
                     more = rx.try_recv()
                     if more is None:
+                        emptied = True
                         break
                     samples.append(more)
             except zenoh.ZError:  # the subscriber was undeclared: the service is stopping
@@ -292,10 +297,13 @@ class Compensator:
             with self._lock:
                 self._step([smp.payload.to_bytes() for smp in samples])
             job = self._job
-            if job is not None and time.monotonic() - job.last_slice >= SLICE_EVERY_S:
-                self._run_slice(job, on_worker=True)
+            if job is not None:
+                since = time.monotonic() - job.last_slice
+                if (emptied and since >= SLICE_EVERY_S) or since >= SLICE_FORCED_S:
+                    self._run_slice(job, on_worker=True)
 
     def _run_slice(self, job: _Job, on_worker: bool) -> None:
+        """The next slice of `job` (whoever calls it: the lock makes the two callers take turns)."""
         with job.lock:
             if job.done.is_set():
                 return
@@ -307,7 +315,8 @@ class Compensator:
             except CalibrationError as exc:
                 job.error = exc
                 job.done.set()
-            except Exception as exc:  # a loader bug refuses the artifact; it never stops the worker
+            except Exception as exc:  # a bug refuses the artifact; it never stops the worker
+                log.exception("compensator: preparing an artifact failed")
                 job.error = CalibrationError(f"{type(exc).__name__}: {exc}")
                 job.done.set()
             job.last_slice = time.monotonic()
@@ -515,14 +524,14 @@ class Compensator:
         """Load and fully check an artifact, in slices; returns it and whether its batch evaluators
         may be used (pipeline.batch_consistent). Raises CalibrationError when it is refused."""
         try:
-            if self.loader is None:
-                art = yield from default_load_steps(data)
-            else:
-                art = self.loader(data)
+            art = yield from default_load_steps(data)
         except CalibrationError:
             raise
         except Exception as exc:  # a loader bug must refuse the artifact, not kill the caller
             raise CalibrationError(f"{type(exc).__name__}: {exc}") from None
+        return (yield from self._check_steps(art))
+
+    def _check_steps(self, art: ArtifactLike) -> Generator[None, None, tuple[ArtifactLike, bool]]:
         yield
         check_artifact(art, self.s.drill_sensor)
         batch = yield from batch_consistent_steps(art, self.s.drill_sensor)
@@ -531,18 +540,40 @@ class Compensator:
                         "a backlog is compensated per sample", art.id)
         return art, batch
 
-    def load(self, data: bytes, timeout_s: float = 5.0) -> tuple[ArtifactLike, bool]:
-        """`_prepare` as a job: the worker runs its slices between samples; with no stream, this
-        thread does. Raises CalibrationError (refused, or not done in `timeout_s`)."""
-        job = _Job(self._prepare(data))
+    def _steps_for(self, data: bytes) -> Generator[None, None, tuple[ArtifactLike, bool]]:
+        """The slices that load `data`. A custom `loader` (one call) runs here, on the calling thread,
+        never on the worker: only the checks after it are sliced."""
+        if self.loader is None:
+            return self._prepare(data)
+        try:
+            art = self.loader(data)
+        except CalibrationError:
+            raise
+        except Exception as exc:
+            raise CalibrationError(f"{type(exc).__name__}: {exc}") from None
+        return self._check_steps(art)
+
+    def _load(self, data: bytes, timeout_s: float = 5.0) -> tuple[ArtifactLike, bool]:
+        """Prepare an artifact as a job: the worker runs its slices between samples; with no stream,
+        this thread does. Raises CalibrationError (refused, stopping, or not done in `timeout_s`).
+        Called by install() with `_load_lock` held: one job at a time."""
+        job = _Job(self._steps_for(data))
         self._job = job
         deadline = time.monotonic() + timeout_s
+        seen, moved = self.counters.published, time.monotonic()
         try:
             while not job.done.is_set():
-                if time.time_ns() - self._last_tip_ns > IDLE_NS:  # no stream: no worker to wait for
+                now = time.monotonic()
+                if self.counters.published != seen:
+                    seen, moved = self.counters.published, now
+                if now - moved > IDLE_S:  # no tip for a while: no worker to leave the slices to
                     self._run_slice(job, on_worker=False)
                 else:
                     job.done.wait(0.005)
+                if job.done.is_set():
+                    break
+                if self.rt.stop.is_set():
+                    raise CalibrationError("the compensator is stopping")
                 if time.monotonic() > deadline:
                     raise CalibrationError(f"loading took longer than {timeout_s:g} s")
         finally:
@@ -556,7 +587,7 @@ class Compensator:
         """Validate, then swap in between two samples; refuse with CalibrationError (old one stays)."""
         with self._load_lock:
             try:
-                art, batch = self.load(data, timeout_s)
+                art, batch = self._load(data, timeout_s)
             except CalibrationError as exc:
                 self._refused(source, exc)
                 self.publish_status()
