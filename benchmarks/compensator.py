@@ -160,6 +160,9 @@ def role_relay(cfg_path: str) -> None:
         rx = sub.handler
 
         def relay() -> None:
+            from fsd_common.realtime import below_io
+
+            below_io()  # as the compensator's worker is scheduled
             with contextlib.suppress(zenoh.ZError):  # undeclared: stopping
                 while True:
                     pub.put(rx.recv().payload.to_bytes())

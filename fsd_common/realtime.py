@@ -58,6 +58,20 @@ def set_fifo(priority: int) -> str:
     return f"fifo:{priority}"
 
 
+def below_io() -> str:
+    """Put the calling thread one SCHED_FIFO priority below the rest of the process (nothing when
+    the process is not FIFO): a compute thread that runs to completion then never keeps the
+    process's own I/O threads (zenoh's receive and transmit) from moving samples in and out. With
+    all at one priority, a FIFO thread runs until it blocks, and the I/O waited behind the worker
+    (docs/compensator.md, Speed). Returns what the thread now runs with."""
+    if not hasattr(os, "sched_getscheduler") or os.sched_getscheduler(0) != os.SCHED_FIFO:
+        return describe()
+    prio = os.sched_getparam(0).sched_priority
+    if prio > 1:
+        os.sched_setscheduler(0, os.SCHED_FIFO, os.sched_param(prio - 1))
+    return describe()
+
+
 def _undo(tids: list[int]) -> None:
     for tid in tids:
         with contextlib.suppress(OSError):  # ended meanwhile

@@ -38,6 +38,9 @@ result = realtime.set_fifo(3)
 late = threading.Thread(target=lambda: print(json.dumps({"late": realtime.describe()}), flush=True))
 late.start()
 late.join()
+below = threading.Thread(target=lambda: print(json.dumps({"below": realtime.below_io()}), flush=True))
+below.start()
+below.join()
 threads, priorities = [], []
 for t in map(int, os.listdir("/proc/self/task")):
     try:
@@ -75,13 +78,14 @@ def test_set_fifo_covers_every_thread_and_the_ones_started_later():
     assert len(out["threads"]) >= 2 and all(p == os.SCHED_FIFO for p in out["threads"])
     assert set(out["priorities"]) == {3}
     assert out["late"] == "fifo:3"  # a thread started after the call inherits it
+    assert out["below"] == "fifo:2"  # a compute thread one below the process's I/O threads
 
 
 def test_set_fifo_refused_names_the_remedy_and_changes_nothing():
     out = _child("unprivileged")
     assert out["result"].startswith("other (fifo:3 refused:") and "LimitRTPRIO" in out["result"]
     assert all(p == os.SCHED_OTHER for p in out["threads"])
-    assert out["late"] == "other"
+    assert out["late"] == "other" and out["below"] == "other"
 
 
 def test_realtime_priority_is_checked_in_the_config(make_session):
@@ -92,7 +96,7 @@ def test_realtime_priority_is_checked_in_the_config(make_session):
 
 def test_the_compensator_reports_its_scheduling(make_session, router, tmp_path):
     """A real compensator process with realtime_priority: 2 says in its status what it got, and when
-    it got it, every one of its threads (zenoh's too) runs SCHED_FIFO."""
+    it got it, every one of its threads (zenoh's too) runs SCHED_FIFO, the worker one below."""
     cfg = make_session(f"compensator:\n  artifact: {tmp_path / 'none.fsdcal'}\n  realtime_priority: 2\n")
     router(cfg)
     log = tmp_path / "compensator.log"
@@ -109,16 +113,18 @@ def test_the_compensator_reports_its_scheduling(make_session, router, tmp_path):
                     return None
 
             st = wait_until(status, timeout=20, what=f"compensator status ({log.read_text(errors='replace')})")
-        threads, policies = [], set()
+        threads, policies, priorities = [], set(), []
         for t in map(int, os.listdir(f"/proc/{proc.pid}/task")):
             try:
                 policies.add(os.sched_getscheduler(t))
+                priorities.append(os.sched_getparam(t).sched_priority)
                 threads.append(t)
             except ProcessLookupError:  # a thread that just ended
                 pass
         if _may_use_fifo():
             assert st["scheduling"] == "fifo:2"
             assert policies == {os.SCHED_FIFO} and len(threads) > 4
+            assert priorities.count(1) == 1 and set(priorities) == {1, 2}  # the worker, below zenoh's I/O
         else:
             assert st["scheduling"].startswith("other (fifo:2 refused:")
             assert policies == {os.SCHED_OTHER}

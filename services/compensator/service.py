@@ -41,6 +41,7 @@ from typing import Any
 
 import zenoh
 
+from fsd_common import realtime
 from fsd_common.errors import CalibrationError, CodecError
 from fsd_common.messages import (
     ControlReply,
@@ -280,6 +281,7 @@ class Compensator:
         """Wait for a drill sample, take the others already waiting (up to `BATCH`), compute, publish;
         while a reload is being prepared, a slice of it when no sample is left waiting (at most one
         per `SLICE_EVERY_S`, and at least one per `SLICE_FORCED_S` however busy the stream is)."""
+        realtime.below_io()  # under realtime_priority: zenoh's I/O threads preempt this one
         rx = self._drill_rx
         stop = self.rt.stop
         while not stop.is_set():
