@@ -340,8 +340,7 @@ class Artifact:
     """A loaded, fully validated calibration. Build one with `load_artifact` or `build_artifact`."""
 
     def __init__(self, raw: bytes, meta: dict[str, Any], arrays: dict[str, np.ndarray], art_id: str) -> None:
-        for _ in self._build(raw, meta, arrays, art_id):
-            pass
+        drive(self._build(raw, meta, arrays, art_id))
 
     def _build(self, raw: bytes, meta: dict[str, Any], arrays: dict[str, np.ndarray],
                art_id: str) -> Generator[None, None, None]:

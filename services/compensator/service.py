@@ -29,13 +29,14 @@ the worker, twice per drill sample and once per wrist or robot sample.
 
 from __future__ import annotations
 
+import contextlib
 import json
 import logging
 import os
 import queue
 import threading
 import time
-from collections.abc import Callable, Generator
+from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from typing import Any
 
@@ -80,9 +81,9 @@ Loader = Callable[[bytes], ArtifactLike]  # a whole load in one call (on the ins
 
 AUX_RING = 1000  # wrist and robot samples kept between two drains (seconds of them at 200 Hz)
 BATCH = 64  # most queue items taken at once: a backlog is compensated as one batch
-# Below this many drill samples the per-sample path is cheaper: a numpy batch has a fixed cost of
-# ~80 µs and ~4 µs a sample, the per-sample path 12-24 µs a sample (Bernstein + MLP artifact,
-# measured in process on the 2-core VM).
+# Below this many drill samples the per-sample path is as cheap or cheaper: on the 2-core VM 8
+# samples cost 125-201 µs as a batch and 188-195 µs one by one, 32 samples 223-403 against 472-786
+# (Bernstein + MLP artifact; benchmarks/compensator.py, "compensate_many" lines).
 BATCH_MIN = 6
 SLICE_EVERY_S = 0.0005  # reload slices at most this often: spread out, not one burst of CPU
 SLICE_FORCED_S = 0.005  # ... and at least this often while samples keep waiting (a backlog)
@@ -96,6 +97,17 @@ def default_load_steps(data: bytes) -> Generator[None, None, ArtifactLike]:
     except ImportError as exc:
         raise CalibrationError(f"calibration artifacts cannot be read here: {exc}") from None
     return (yield from load_steps(data))
+
+
+@contextlib.contextmanager
+def _refusing() -> Iterator[None]:
+    """Whatever a loader raises refuses the artifact (CalibrationError); it never kills the caller."""
+    try:
+        yield
+    except CalibrationError:
+        raise
+    except Exception as exc:
+        raise CalibrationError(f"{type(exc).__name__}: {exc}") from None
 
 
 @dataclass(frozen=True)
@@ -525,12 +537,8 @@ class Compensator:
     def _prepare(self, data: bytes) -> Generator[None, None, tuple[ArtifactLike, bool]]:
         """Load and fully check an artifact, in slices; returns it and whether its batch evaluators
         may be used (pipeline.batch_consistent). Raises CalibrationError when it is refused."""
-        try:
+        with _refusing():
             art = yield from default_load_steps(data)
-        except CalibrationError:
-            raise
-        except Exception as exc:  # a loader bug must refuse the artifact, not kill the caller
-            raise CalibrationError(f"{type(exc).__name__}: {exc}") from None
         return (yield from self._check_steps(art))
 
     def _check_steps(self, art: ArtifactLike) -> Generator[None, None, tuple[ArtifactLike, bool]]:
@@ -547,12 +555,8 @@ class Compensator:
         never on the worker: only the checks after it are sliced."""
         if self.loader is None:
             return self._prepare(data)
-        try:
+        with _refusing():
             art = self.loader(data)
-        except CalibrationError:
-            raise
-        except Exception as exc:
-            raise CalibrationError(f"{type(exc).__name__}: {exc}") from None
         return self._check_steps(art)
 
     def _load(self, data: bytes, timeout_s: float = 5.0) -> tuple[ArtifactLike, bool]:
