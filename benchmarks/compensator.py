@@ -56,7 +56,7 @@ from fsd_common.control import call  # noqa: E402
 from fsd_common.errors import ControlError  # noqa: E402
 from fsd_common.keys import Keys  # noqa: E402
 from fsd_common.messages import TipForce, WrenchSample  # noqa: E402
-from fsd_common.realtime import describe  # noqa: E402
+from fsd_common.realtime import below_io, describe, set_fifo  # noqa: E402
 from fsd_common.zsession import open_session  # noqa: E402
 from services.compensator.oracle import synthetic_artifact  # noqa: E402
 
@@ -133,6 +133,38 @@ def per_sample_cost(art: Artifact, n: int = 20000) -> dict[str, np.ndarray]:
     return {k: np.array(v) for k, v in out.items()}
 
 
+def batch_and_reload_cost(art: Artifact, n: int = 300) -> dict[str, np.ndarray]:
+    """A backlog of 8 and 32 samples as one batch and one by one (the choice behind BATCH_MIN), and
+    what a hot reload prepares (the load, the checks), each run whole in process."""
+    from fsd_common.calibration.artifact import load_artifact
+    from services.compensator.pipeline import batch_consistent, check_artifact, compensate, compensate_many
+
+    rng = np.random.default_rng(0)
+    wrist = (1.0, 2.0, 3.0, 0.1, 0.1, 0.1)
+    jobs = {}
+    for k in (8, 32):
+        drill = [tuple(x) for x in rng.normal(0.0, 1.0, (k, 6)) * [1, 1, 1, 0.02, 0.02, 0.02]]
+        jobs[f"compensate_many, {k} samples (whole batch)"] = (
+            lambda d=drill, k=k: compensate_many(d, [0.1] * k, [-0.1] * k, [wrist] * k, art))
+        jobs[f"compensate() x {k}, one by one"] = (
+            lambda d=drill: [compensate(x, 0.1, -0.1, wrist, art) for x in d])
+    jobs["reload: load_artifact"] = lambda: load_artifact(art.raw)
+    jobs["reload: check_artifact"] = lambda: check_artifact(art)
+    jobs["reload: batch_consistent"] = lambda: batch_consistent(art)
+    out = {}
+    pc = time.perf_counter_ns
+    for name, job in jobs.items():
+        for _ in range(20):
+            job()
+        times = []
+        for _ in range(n):
+            a = pc()
+            job()
+            times.append((pc() - a) / 1e3)
+        out[name] = np.array(times)
+    return out
+
+
 # --- helper processes --------------------------------------------------------------------------------
 
 
@@ -150,8 +182,6 @@ def role_relay(cfg_path: str) -> None:
     signal.signal(signal.SIGTERM, lambda *a: stop.set())
     prio = (cfg.section("compensator") or {}).get("realtime_priority", 0)
     if prio:  # scheduled as the compensator is, or the comparison would not be fair
-        from fsd_common.realtime import set_fifo
-
         print(f"relay scheduling: {set_fifo(prio)}", flush=True)
     with ServiceRuntime(cfg, "bench-relay", "relay", stop) as rt:
         rate = cfg.sensors["drill"].rate_hz
@@ -160,8 +190,6 @@ def role_relay(cfg_path: str) -> None:
         rx = sub.handler
 
         def relay() -> None:
-            from fsd_common.realtime import below_io
-
             below_io()  # as the compensator's worker is scheduled
             with contextlib.suppress(zenoh.ZError):  # undeclared: stopping
                 while True:
@@ -230,6 +258,14 @@ def role_aux(cfg_path: str) -> None:
 
 
 
+
+
+def _after_reloads(stamps: np.ndarray, reloads: list[int], window_ns: int = 100_000_000) -> np.ndarray:
+    """Which stamps fall within `window_ns` after a reload."""
+    near = np.zeros(len(stamps), dtype=bool)
+    for r in reloads:
+        near |= (stamps >= r) & (stamps < r + window_ns)
+    return near
 
 
 def stats(a: np.ndarray, unit: float = 1e3, name: str = "µs") -> str:
@@ -335,18 +371,12 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
         box.close()
     tl, rl, ts = np.array(tip_lat), np.array(relay_lat), np.array(tip_stamp)
     rs = np.array(relay_stamp)
-    near = np.zeros(len(ts), dtype=bool)
-    near_relay = np.zeros(len(rs), dtype=bool)
-    for r in reloads:
-        near |= (ts >= r) & (ts < r + 100_000_000)
-        near_relay |= (rs >= r) & (rs < r + 100_000_000)
+    near, near_relay = _after_reloads(ts, reloads), _after_reloads(rs, reloads)
     gaps = int(np.sum(np.diff(seqs) != 1)) if len(seqs) > 1 else 0
     # the same drill sample through both paths: what the compensator adds, the transport's noise cancelled
     both, it, ir = np.intersect1d(ts, rs, return_indices=True)
     added = tl[it] - rl[ir]
-    near_both = np.zeros(len(both), dtype=bool)
-    for r in reloads:
-        near_both |= (both >= r) & (both < r + 100_000_000)
+    near_both = _after_reloads(both, reloads)
     return {"rate": rate, "elapsed": elapsed, "failed": failed, "sched": sched, "tip": tl, "tip_pub": np.array(tip_pub), "tip_stamp": ts, "relay_stamp": np.array(relay_stamp),
             "reload_ns": np.array(reloads),
             "relay": rl, "tip_reload": tl[near], "relay_reload": rl[near_relay],
@@ -362,7 +392,7 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
     what = "Bernstein deg 4 + MLP 6-32-32-6" if kind == "synthetic" else "rigid-body tool weight + linear leakage"
     print(f"per-sample cost, in process ({what} artifact; batch evaluators used for a backlog: "
           f"{batch_consistent(arts[0])}):")
-    for name, v in per_sample_cost(arts[0]).items():
+    for name, v in (per_sample_cost(arts[0]) | batch_and_reload_cost(arts[0])).items():
         print(f"  {name:40s} mean {v.mean():6.1f} µs  p50 {np.percentile(v, 50):6.1f} µs  p99 {np.percentile(v, 99):6.1f} µs")
     tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-comp-"))
     ok = True
