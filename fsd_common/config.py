@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import math
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
@@ -175,10 +176,20 @@ SENSOR = Section(
         "counts_per_torque": Field(float, check=positive, doc="counts per N·m"),
         "rate_hz": Field(float, default=100.0, check=positive, doc="expected rate, for health"),
         "frame": Field(str, doc="sensor frame name (default: the sensor name)"),
-        "stall_timeout_s": Field(float, default=0.25, check=positive,
+        "stall_timeout_s": Field(float, default=0.25, check=in_range(0.01, 60.0),
                                  doc="silence after which the bridge re-sends the start request"),
+        "rated_range": Field(list, check=lambda v: _six_positive(v),
+                             doc="calibrated range [Fx, Fy, Fz, Tx, Ty, Tz] in N and N·m, for boxes whose "
+                                 "netftapi2.xml has no cfgmr (overrides it)"),
     }
 )
+
+
+def _six_positive(v: list[Any]) -> str | None:
+    if len(v) != 6 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < math.inf
+                              for x in v):
+        return "must be six finite numbers > 0 (N, N, N, N·m, N·m, N·m)"
+    return None
 
 ROBOT = Section(
     {
@@ -246,6 +257,7 @@ class SensorConfig:
     rate_hz: float
     frame: str
     stall_timeout_s: float
+    rated_range: tuple[float, ...] | None = None
 
 
 @dataclass(frozen=True)
@@ -317,6 +329,7 @@ def parse_config(text: str, file: str = "<string>") -> SessionConfig:
             name=name, host=host, port=port, http_port=s["http_port"],
             counts_per_force=s.get("counts_per_force"), counts_per_torque=s.get("counts_per_torque"),
             rate_hz=s["rate_hz"], frame=s.get("frame", name), stall_timeout_s=s["stall_timeout_s"],
+            rated_range=tuple(float(x) for x in s["rated_range"]) if "rated_range" in s else None,
         )
     if "robot" in doc and raw["robot"]["adapter"] == "udp" and "address" not in raw["robot"]:
         raise ConfigError(file, "robot.address", "required for adapter udp")

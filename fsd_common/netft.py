@@ -12,6 +12,7 @@ record. The simulator needs the codec anyway. `RdtClient` keeps pynetft's accoun
 from __future__ import annotations
 
 import logging
+import math
 import socket
 import struct
 import threading
@@ -117,12 +118,15 @@ class Calibration:
     force_unit: str = "N"
     torque_unit: str = "Nm"
     product: str = ""
+    rated: tuple[float, ...] | None = None  # calibrated range per axis, N and N·m (netftapi2 cfgmr)
     force_si: float = field(init=False)
     torque_si: float = field(init=False)
 
     def __post_init__(self) -> None:
-        if not self.counts_per_force > 0 or not self.counts_per_torque > 0:
-            raise ProtocolError("counts per force/torque must be > 0")
+        if not 0 < self.counts_per_force < math.inf or not 0 < self.counts_per_torque < math.inf:
+            raise ProtocolError("counts per force/torque must be finite and > 0")
+        if self.rated is not None and (len(self.rated) != 6 or not all(0 < r < math.inf for r in self.rated)):
+            raise ProtocolError(f"rated range must be six finite values > 0, got {self.rated}")
         object.__setattr__(self, "force_si", force_unit_si(self.force_unit) / self.counts_per_force)
         object.__setattr__(self, "torque_si", torque_unit_si(self.torque_unit) / self.counts_per_torque)
 
@@ -143,12 +147,16 @@ def si_to_counts(cal: Calibration, force: tuple[float, ...], torque: tuple[float
 
 def netftapi2_xml(product: str, cal: Calibration, rate_hz: int, *, serial: str = "") -> str:
     """The calibration page as a box serves it (the subset fsd reads, plus a few neighbours)."""
+    mr = ""
+    if cal.rated is not None:  # cfgmr is in the configured units, like the counts
+        f, t = force_unit_si(cal.force_unit), torque_unit_si(cal.torque_unit)
+        mr = "<cfgmr>" + ";".join(f"{r / u:g}" for r, u in zip(cal.rated, (f, f, f, t, t, t), strict=True)) + "</cfgmr>"
     return (
         '<?xml version="1.0" encoding="utf-8"?>\n<netft>'
         f"<setcfgsel>0</setcfgsel><cfgnam>fsd-sim</cfgnam><prodname>{product}</prodname>"
         f"<serial>{serial}</serial>"
         f"<cfgcpf>{cal.counts_per_force:g}</cfgcpf><cfgcpt>{cal.counts_per_torque:g}</cfgcpt>"
-        f"<scfgfu>{cal.force_unit}</scfgfu><scfgtu>{cal.torque_unit}</scfgtu>"
+        f"<scfgfu>{cal.force_unit}</scfgfu><scfgtu>{cal.torque_unit}</scfgtu>{mr}"
         f"<comrdtrate>{rate_hz}</comrdtrate><comrdtbsiz>1</comrdtbsiz><runstat>0</runstat>"
         "</netft>"
     )
@@ -168,11 +176,22 @@ def parse_netftapi2(text: str) -> tuple[Calibration, int]:
         return el.text.strip()
 
     try:
-        cal = Calibration(float(tag("cfgcpf")), float(tag("cfgcpt")), tag("scfgfu"), tag("scfgtu"),
-                          product=tag("prodname"))
+        cpf, cpt = float(tag("cfgcpf")), float(tag("cfgcpt"))
+        fu, tu = tag("scfgfu"), tag("scfgtu")
+        rated = None
+        mr = root.find(".//cfgmr")
+        if mr is not None and mr.text:
+            f, t = force_unit_si(fu), torque_unit_si(tu)
+            values = [float(x) for x in mr.text.strip().split(";")]
+            if len(values) != 6:
+                raise ProtocolError(f"netftapi2.xml: <cfgmr> has {len(values)} values, not 6")
+            rated = tuple(v * u for v, u in zip(values, (f, f, f, t, t, t), strict=True))
+        cal = Calibration(cpf, cpt, fu, tu, product=tag("prodname"), rated=rated)
         rate = int(float(tag("comrdtrate")))
-    except ValueError as exc:
+    except (ValueError, OverflowError) as exc:
         raise ProtocolError(f"netftapi2.xml: bad number: {exc}") from None
+    if not 1 <= rate <= FT_RATE_HZ:
+        raise ProtocolError(f"netftapi2.xml: <comrdtrate> {rate} is not 1..{FT_RATE_HZ} Hz")
     return cal, rate
 
 
@@ -193,55 +212,251 @@ class RdtCounters:
     """Monotonic counters of one stream (what health publishes)."""
 
     samples: int = 0        # records delivered
-    lost: int = 0           # records the box sent that never arrived (RDT gaps)
-    malformed: int = 0      # datagrams that were not RDT records
+    lost: int = 0           # records the box sent that never arrived (RDT gaps; a late arrival gives one back)
+    malformed: int = 0      # datagrams that were not exactly one RDT record
     status_errors: int = 0  # records with a nonzero status word
-    reconnects: int = 0     # start requests re-sent after silence
+    reconnects: int = 0     # start requests re-sent after silence or sustained disorder
     duplicates: int = 0
-    out_of_order: int = 0
+    out_of_order: int = 0   # records that came after a later one (within the reorder window), delivered
     overflow: int = 0       # records our own queues discarded (none: we publish inline)
+    suspect: int = 0        # records with an implausible sequence that no following record confirmed
+    implausible: int = 0    # records whose values exceed the sensor's range: never published
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
 
 
-class SequenceTracker:
-    """Classifies each rdt_sequence: new (with the gap it closes), duplicate or out of order.
+RANGE_MARGIN = 1.5     # values beyond this times the rated range cannot come from the transducer
+REORDER_WINDOW = 32    # records a late one may trail the newest and still be delivered
+CONFIRM = 3            # records of one consistent run that make a far jump the new baseline
+_CHAIN_TTL = 16        # arrivals a candidate run may go without growing before it is dropped
+_MAX_CHAINS = 4
+_MAX_CHAIN = 64        # records one refused run may hold
 
-    Wrap-safe: deltas are taken mod 2^32. After a start request the box restarts at 1, so the first
-    record of a new stream sets a new baseline instead of counting a huge gap.
+
+def limit_counts(calibration: Calibration, rated: tuple[float, ...]) -> tuple[float, ...]:
+    """Per-axis count limits for `rated` (six magnitudes in N and N·m: the sensor's calibrated
+    range), RANGE_MARGIN above it, so genuine saturation (flagged in the status word) still passes."""
+    fs, ts = calibration.force_si, calibration.torque_si
+    return tuple([RANGE_MARGIN * r / fs for r in rated[:3]] + [RANGE_MARGIN * r / ts for r in rated[3:]])
+
+
+def _signed(delta: int) -> int:
+    """A mod-2^32 difference as a signed number in [-2^31, 2^31)."""
+    delta &= 0xFFFFFFFF
+    return delta - (1 << 32) if delta >= 1 << 31 else delta
+
+
+@dataclass
+class _Chain:
+    """Records that agree with each other but not with the baseline: a stream restart, or junk."""
+
+    records: list[tuple[RdtRecord, int]]
+    idle: int = 0
+
+    @property
+    def last(self) -> RdtRecord:
+        return self.records[-1][0]
+
+
+class StreamGuard:
+    """Decides which RDT records are genuine: each one delivered once, nothing injected delivered.
+
+    Two witnesses say how much time passed since the newest accepted record: its rdt_sequence
+    (the box's record counter) and its ft_sequence (the box's 7 kHz clock). A record is accepted at
+    once when it is at most `max_jump` records ahead, or at most REORDER_WINDOW behind (late but
+    not yet seen), and its ft_sequence moved about as far as the rdt_sequence says. Anything else is
+    held as a candidate: a box that restarted its stream (at 1 after a start request, or at a new
+    ft_sequence after a reboot) produces CONFIRM consistent records in a row, which then become the
+    new baseline and are all delivered; a random or corrupted datagram never does and is counted
+    `suspect`. So `lost` only grows by what both witnesses allow.
+
+    A record whose sequence is genuine but with a count beyond `limit_counts` (six per-axis
+    magnitudes, see `limit_counts`) is `implausible`: counted, never delivered, and not lost.
+    Pure: no sockets, no clock.
     """
 
-    def __init__(self) -> None:
-        self.last: int | None = None
-        self.restarted = True
+    def __init__(self, rate_hz: float, *, window_s: float = 3.0,
+                 limit_counts: tuple[float, ...] | None = None, counters: RdtCounters | None = None) -> None:
+        self.counters = counters or RdtCounters()
+        self.max_jump = max(64, int(window_s * rate_hz))
+        self.ft_step = FT_RATE_HZ / rate_hz  # ft ticks per record, re-learned from each confirmed run
+        self.limit_counts = limit_counts
+        self.alive_ns = int(max(0.05, 10 / rate_hz) * 1e9)  # the baseline is live if it spoke this recently
+        self._last_accept_ns = 0
+        self.base: RdtRecord | None = None
+        self._seen = 0  # bit i: record base-1-i was delivered
+        self._chains: list[_Chain] = []
 
-    def expect_restart(self) -> None:
-        """A start request went out: the next backward jump is a new stream, not disorder."""
-        self.restarted = True
+    @property
+    def pending(self) -> int:
+        """Records held as candidates (neither delivered nor counted yet)."""
+        return sum(len(ch.records) for ch in self._chains)
 
-    def classify(self, seq: int) -> tuple[str, int]:
-        """("new", records lost before this one) | ("duplicate", 0) | ("out_of_order", 0)."""
-        if self.last is None:
-            self.last, self.restarted = seq, False
-            return "new", max(seq - 1, 0)
-        delta = (seq - self.last) & 0xFFFFFFFF
-        if delta == 0:
-            return "duplicate", 0
-        if delta >= 2**31:
-            if not self.restarted:
-                return "out_of_order", 0
-            # the box began a new stream at 1 after our start request
-            self.last, self.restarted = seq, False
-            return "new", max(seq - 1, 0)
-        self.last = seq
-        return "new", delta - 1
+    def feed(self, rec: RdtRecord, recv_ns: int) -> list[tuple[RdtRecord, int]]:
+        """The records this one releases for delivery, oldest first (often [rec], sometimes [])."""
+        c = self.counters
+        if self.base is not None:
+            d = _signed(rec.rdt_sequence - self.base.rdt_sequence)
+            if d == 0 or (-REORDER_WINDOW <= d < 0 and self._seen >> (-d - 1) & 1):
+                if self._ft_agrees(d, rec.ft_sequence - self.base.ft_sequence):
+                    c.duplicates += 1
+                    return []
+            elif -REORDER_WINDOW <= d <= self.max_jump and self._ft_agrees(d, rec.ft_sequence - self.base.ft_sequence):
+                self._age_chains()
+                self._advance(d)
+                if d > 0:
+                    self.base = rec
+                self._last_accept_ns = recv_ns
+                return [(rec, recv_ns)] if self._release(rec) else []
+        return self._candidate(rec, recv_ns)
+
+    def _within_limit(self, rec: RdtRecord) -> bool:
+        lim = self.limit_counts
+        return lim is None or all(-m <= v <= m for v, m in zip(rec.counts, lim, strict=True))
+
+    def _ft_agrees(self, d: int, dft: int) -> bool:
+        if self.ft_step < 0.5:  # a box whose ft_sequence does not count: rdt_sequence alone decides
+            return True
+        expected = d * self.ft_step
+        return abs(_signed(dft) - expected) <= 0.25 * abs(expected) + 2 * self.ft_step + 2
+
+    def _advance(self, d: int) -> None:
+        """Move the window for an accepted record d ahead of the baseline (d < 0: a late one)."""
+        c = self.counters
+        if d > 0:
+            c.lost += d - 1
+            self._seen = ((self._seen << 1 | 1) << (d - 1)) & ((1 << REORDER_WINDOW) - 1)
+        else:  # late: it was counted lost when the record after it arrived
+            c.lost -= 1
+            c.out_of_order += 1
+            self._seen |= 1 << (-d - 1)
+
+    def _release(self, rec: RdtRecord) -> bool:
+        """Count a record whose sequence is genuine; False when its values cannot be physical."""
+        c = self.counters
+        if not self._within_limit(rec):
+            c.implausible += 1
+            return False
+        c.samples += 1
+        if rec.status:
+            c.status_errors += 1
+        return True
+
+    # --- candidates ---------------------------------------------------------------------------
+
+    def _candidate(self, rec: RdtRecord, recv_ns: int) -> list[tuple[RdtRecord, int]]:
+        for chain in self._chains:
+            if self._extends(chain, rec):
+                chain.records.append((rec, recv_ns))
+                chain.idle = 0
+                if len(chain.records) >= CONFIRM and self._may_adopt(chain, recv_ns):
+                    return self._adopt(chain)
+                if len(chain.records) > _MAX_CHAIN:  # a run the live stream keeps contradicting
+                    chain.records.pop(0)
+                    self.counters.suspect += 1
+                self._age_chains(but=chain)
+                return []
+        self._age_chains()
+        self._chains.append(_Chain([(rec, recv_ns)]))
+        if len(self._chains) > _MAX_CHAINS:
+            self.counters.suspect += len(self._chains.pop(0).records)
+        return []
+
+    def _extends(self, chain: _Chain, rec: RdtRecord) -> bool:
+        first, last = chain.records[0][0], chain.last
+        g = _signed(rec.rdt_sequence - last.rdt_sequence)
+        if not 1 <= g <= 4:
+            return False
+        dft = _signed(rec.ft_sequence - last.ft_sequence)
+        if len(chain.records) == 1:  # no step yet: between 0 and 1 s of box time per record
+            return 0 <= dft <= g * FT_RATE_HZ
+        span = _signed(last.rdt_sequence - first.rdt_sequence)
+        step = _signed(last.ft_sequence - first.ft_sequence) / span
+        expected = g * step
+        return abs(dft - expected) <= 0.25 * abs(expected) + 2 * step + 2
+
+    def _age_chains(self, but: _Chain | None = None) -> None:
+        keep = []
+        for chain in self._chains:
+            if chain is not but:
+                chain.idle += 1
+            if chain.idle > _CHAIN_TTL:
+                self.counters.suspect += len(chain.records)
+            else:
+                keep.append(chain)
+        self._chains = keep
+
+    def _may_adopt(self, chain: _Chain, now_ns: int) -> bool:
+        """While the baseline stream is alive, only a run its ft clock can explain (the box went on
+        counting, or paused) may replace it; a run that jumps further than the time that passed is
+        someone else's. Once the baseline has gone quiet, any confirmed run is the new stream."""
+        if self.base is None or now_ns - self._last_accept_ns > self.alive_ns:
+            return True
+        first = chain.records[0][0]
+        d = _signed(first.rdt_sequence - self.base.rdt_sequence)
+        dft = _signed(first.ft_sequence - self.base.ft_sequence)
+        return d > 0 and dft >= 0.75 * d * self.ft_step - 2 * self.ft_step
+
+    def _adopt(self, chain: _Chain) -> list[tuple[RdtRecord, int]]:
+        """A confirmed run becomes the baseline; what it skipped counts lost as far as time allows."""
+        first, last = chain.records[0][0], chain.last
+        span = _signed(last.rdt_sequence - first.rdt_sequence)
+        self.ft_step = _signed(last.ft_sequence - first.ft_sequence) / span
+        c = self.counters
+        new_stream = True
+        if self.base is not None:
+            d = _signed(first.rdt_sequence - self.base.rdt_sequence)
+            dft = _signed(first.ft_sequence - self.base.ft_sequence)
+            if d > 0 and dft > 0 and self.ft_step >= 0.5:  # same stream, a longer gap than the window
+                c.lost += max(0, min(d - 1, round(dft / self.ft_step) - 1))
+                new_stream = False
+        if new_stream and 1 <= first.rdt_sequence <= self.max_jump:
+            # the first stream, or the box restarted at 1: its records before this one were lost; a
+            # run that starts further away tells nothing about what came before it
+            c.lost += first.rdt_sequence - 1
+        out: list[tuple[RdtRecord, int]] = []
+        prev: RdtRecord | None = None
+        for rec, recv_ns in chain.records:
+            if prev is not None:
+                c.lost += _signed(rec.rdt_sequence - prev.rdt_sequence) - 1
+            prev = rec
+            if self._release(rec):
+                out.append((rec, recv_ns))
+        # late records may still fill the run's own gaps; anything older than the run is not
+        # deliverable any more (it was never counted lost, so it must not be given back)
+        self.base = last
+        self._last_accept_ns = chain.records[-1][1]
+        self._seen = (1 << REORDER_WINDOW) - 1
+        for (a, _), (b, _) in zip(chain.records, chain.records[1:], strict=False):
+            for k in range(1, _signed(b.rdt_sequence - a.rdt_sequence)):
+                back = _signed(last.rdt_sequence - a.rdt_sequence - k)
+                if back <= REORDER_WINDOW:
+                    self._seen &= ~(1 << (back - 1))
+        others = [r for ch in self._chains if ch is not chain for r in ch.records]
+        others.sort(key=lambda r: r[1])
+        self._chains = []
+        for rec, recv_ns in others:  # late records of the new stream, or junk that stays junk
+            out.extend(self.feed(rec, recv_ns))
+        return out
+
+
+def decode_record(data: bytes | memoryview) -> RdtRecord:
+    """The one record of a real-time-mode datagram: exactly 36 bytes; ProtocolError otherwise."""
+    if len(data) != RECORD.size:
+        raise ProtocolError(f"RDT datagram of {len(data)} bytes in real-time mode (one record is {RECORD.size})")
+    r, f, s, *c = RECORD.unpack(data)
+    return RdtRecord(r, f, s, tuple(c))  # type: ignore[arg-type]
 
 
 class RdtClient:
     """Owns one box's RDT stream: start, receive, account, restart on silence, stop on exit.
 
-    `on_record(record, recv_ns, force_si, torque_si)` runs on the receive thread for every new
+    It requests real-time mode, so a datagram that is not exactly one record is `malformed`.
+    `StreamGuard` decides which records are genuine. No genuine record for `stall_timeout_s` (a
+    silent box, or one that only sends what the guard refuses) re-sends the start request.
+
+    `on_record(record, recv_ns, force_si, torque_si)` runs on the receive thread for every genuine
     record; it must not block for long (the kernel buffer absorbs short stalls).
     """
 
@@ -252,6 +467,8 @@ class RdtClient:
         calibration: Calibration,
         on_record: Callable[[RdtRecord, int, tuple[float, float, float], tuple[float, float, float]], None],
         *,
+        rate_hz: float = 100.0,
+        rated: tuple[float, ...] | None = None,
         stall_timeout_s: float = 0.25,
         recv_buffer: int = 4 << 20,
     ) -> None:
@@ -260,9 +477,11 @@ class RdtClient:
         self.on_record = on_record
         self.stall_timeout_s = stall_timeout_s
         self.counters = RdtCounters()
-        self.tracker = SequenceTracker()
+        limits = limit_counts(calibration, rated) if rated is not None else None
+        self.guard = StreamGuard(rate_hz, limit_counts=limits, counters=self.counters)
         self.last_status = 0
         self.last_error = ""
+        self.last_error_ns = 0
         self.last_record_ns = 0
         self._stop = threading.Event()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -270,14 +489,16 @@ class RdtClient:
         self._sock.connect((host, port))
         self._sock.settimeout(min(0.05, stall_timeout_s / 2))
 
+    def _error(self, text: str) -> None:
+        self.last_error, self.last_error_ns = text, time.time_ns()
+
     def _send(self, command: int) -> None:
         try:
             self._sock.send(encode_request(command))
         except OSError as exc:  # ECONNREFUSED from an earlier ICMP, unreachable host, ...
-            self.last_error = f"send to {self.host}:{self.port}: {exc.strerror or exc}"
+            self._error(f"send to {self.host}:{self.port}: {exc.strerror or exc}")
 
     def start(self) -> None:
-        self.tracker.expect_restart()
         self._send(CMD_START_REALTIME)
 
     def stop(self) -> None:
@@ -288,8 +509,8 @@ class RdtClient:
         buf = bytearray(65536)
         view = memoryview(buf)
         self.start()
-        last_rx = time.monotonic()
-        last_start = last_rx
+        last_ok = time.monotonic()  # last genuine record
+        last_start = last_ok
         in_outage = False
         try:
             while not self._stop.is_set():
@@ -298,49 +519,37 @@ class RdtClient:
                 except TimeoutError:
                     n = -1
                 except ConnectionRefusedError:
-                    self.last_error = f"{self.host}:{self.port} refused (box down or wrong address)"
+                    self._error(f"{self.host}:{self.port} refused (box down or wrong address)")
                     n = -1
                     time.sleep(0.01)
                 now = time.monotonic()
-                if n < 0:
-                    if now - last_rx > self.stall_timeout_s and now - last_start > self.stall_timeout_s:
-                        if not in_outage:
-                            self.counters.reconnects += 1
-                            in_outage = True
-                            log.warning("%s:%d silent for %.2f s, restarting the stream",
-                                        self.host, self.port, now - last_rx)
-                        self.start()
-                        last_start = now
-                    continue
-                recv_ns = time.time_ns()
-                try:
-                    records = decode_records(view[:n].tobytes())
-                except ProtocolError as exc:
-                    self.counters.malformed += 1
-                    self.last_error = str(exc)
-                    continue
-                last_rx = now
-                in_outage = False
-                for rec in records:
-                    self._deliver(rec, recv_ns)
+                if n >= 0:
+                    recv_ns = time.time_ns()
+                    try:
+                        rec = decode_record(view[:n])
+                    except ProtocolError as exc:
+                        self.counters.malformed += 1
+                        self._error(str(exc))
+                    else:
+                        released = self.guard.feed(rec, recv_ns)
+                        if released:
+                            last_ok, in_outage = now, False
+                            for r, t in released:
+                                self._deliver(r, t)
+                if now - last_ok > self.stall_timeout_s and now - last_start > self.stall_timeout_s:
+                    if not in_outage:
+                        self.counters.reconnects += 1
+                        in_outage = True
+                        log.warning("%s:%d: no genuine record for %.2f s, restarting the stream",
+                                    self.host, self.port, now - last_ok)
+                    self.start()
+                    last_start = now
         finally:
             self._send(CMD_STOP)
             self._sock.close()
 
     def _deliver(self, rec: RdtRecord, recv_ns: int) -> None:
-        kind, gap = self.tracker.classify(rec.rdt_sequence)
-        c = self.counters
-        if kind == "duplicate":
-            c.duplicates += 1
-            return
-        if kind == "out_of_order":
-            c.out_of_order += 1
-            return
-        c.lost += gap
-        c.samples += 1
         self.last_status = rec.status
         self.last_record_ns = recv_ns
-        if rec.status:
-            c.status_errors += 1
         force, torque = self.calibration.to_si(rec.counts)
         self.on_record(rec, recv_ns, force, torque)

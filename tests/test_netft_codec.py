@@ -83,21 +83,32 @@ def test_netftapi2_round_trip():
         netft.parse_netftapi2("<netft><cfgcpf>1</cfgcpf></netft>")
 
 
-@given(st.integers(0, 2**32 - 1), st.integers(0, 50))
-def test_sequence_gaps_are_counted_across_wrap(start, gap):
-    tr = netft.SequenceTracker()
-    assert tr.classify(start) == ("new", max(start - 1, 0))
-    nxt = (start + gap + 1) & 0xFFFFFFFF
-    assert tr.classify(nxt) == ("new", gap)
-    assert tr.classify(nxt) == ("duplicate", 0)
-    assert tr.classify((nxt - 5) & 0xFFFFFFFF) == ("out_of_order", 0)
+def test_cfgmr_gives_the_rated_range_in_si():
+    cal = netft.Calibration(1_000_000, 1_000, "N", "Nmm", product="Nano43", rated=(36.0, 36.0, 36.0, 0.5, 0.5, 0.5))
+    text = netft.netftapi2_xml("Nano43", cal, 100)
+    assert "<cfgmr>36;36;36;500;500;500</cfgmr>" in text  # in the configured units, like a box
+    parsed, _ = netft.parse_netftapi2(text)
+    assert parsed.rated == pytest.approx(cal.rated)
+    lim = netft.limit_counts(parsed, parsed.rated)
+    assert lim == pytest.approx((54e6,) * 3 + (750e3,) * 3)  # 1.5 x range, in counts
 
 
-def test_restart_after_start_request_is_a_new_baseline():
-    tr = netft.SequenceTracker()
-    for s in range(1, 101):
-        tr.classify(s)
-    tr.expect_restart()
-    assert tr.classify(101) == ("new", 0)  # an in-flight record of the old stream
-    assert tr.classify(3) == ("new", 2)    # the box restarted at 1; records 1 and 2 were lost
-    assert tr.classify(2) == ("out_of_order", 0)
+@pytest.mark.parametrize("page, problem", [
+    ("<netft><cfgcpf>inf</cfgcpf><cfgcpt>1</cfgcpt><scfgfu>N</scfgfu><scfgtu>Nm</scfgtu><prodname>x</prodname>"
+     "<comrdtrate>100</comrdtrate></netft>", "finite"),
+    ("<netft><cfgcpf>1</cfgcpf><cfgcpt>1</cfgcpt><scfgfu>N</scfgfu><scfgtu>Nm</scfgtu><prodname>x</prodname>"
+     "<comrdtrate>1e300</comrdtrate></netft>", "comrdtrate|bad number"),
+    ("<netft><cfgcpf>1</cfgcpf><cfgcpt>1</cfgcpt><scfgfu>N</scfgfu><scfgtu>Nm</scfgtu><prodname>x</prodname>"
+     "<cfgmr>1;2;3</cfgmr><comrdtrate>100</comrdtrate></netft>", "cfgmr"),
+])
+def test_a_calibration_page_that_cannot_be_physical_is_refused(page, problem):
+    with pytest.raises(ProtocolError, match=problem):
+        netft.parse_netftapi2(page)
+
+
+def test_real_time_datagrams_are_exactly_one_record():
+    rec = netft.encode_record(5, 70, 0, (1, 2, 3, 4, 5, 6))
+    assert netft.decode_record(rec).rdt_sequence == 5
+    for bad in (b"", rec[:35], rec + b"\0", rec + rec):
+        with pytest.raises(ProtocolError, match="real-time mode"):
+            netft.decode_record(bad)

@@ -9,6 +9,7 @@ on exit.
 
 from __future__ import annotations
 
+import dataclasses
 import logging
 import threading
 import time
@@ -22,10 +23,12 @@ from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
 log = logging.getLogger(__name__)
 
 
-def discover_calibration(sensor: SensorConfig, stop: threading.Event) -> netft.Calibration:
-    """Counts per unit from the config, or from the box's netftapi2.xml (retrying until it answers)."""
+def discover_calibration(sensor: SensorConfig, stop: threading.Event) -> tuple[netft.Calibration, float]:
+    """(counts per unit, box rate) from the config, or from the box's netftapi2.xml (retrying until it
+    answers); `rated_range` in the session overrides the range the box reports."""
     if sensor.counts_per_force is not None and sensor.counts_per_torque is not None:
-        return netft.Calibration(sensor.counts_per_force, sensor.counts_per_torque, "N", "Nm", product="")
+        return netft.Calibration(sensor.counts_per_force, sensor.counts_per_torque, "N", "Nm", product="",
+                                 rated=sensor.rated_range), sensor.rate_hz
     warned = False
     while not stop.is_set():
         try:
@@ -40,23 +43,36 @@ def discover_calibration(sensor: SensorConfig, stop: threading.Event) -> netft.C
                  cal.counts_per_force, cal.force_unit, cal.counts_per_torque, cal.torque_unit, rate)
         if abs(rate - sensor.rate_hz) > 0.05 * sensor.rate_hz:
             log.warning("%s: box streams at %d Hz, session expects %g Hz", sensor.name, rate, sensor.rate_hz)
-        return cal
+        if sensor.rated_range is not None:
+            cal = dataclasses.replace(cal, rated=sensor.rated_range)
+        elif cal.rated is None:
+            log.warning("%s: the box reports no calibrated range (cfgmr) and the session gives no "
+                        "rated_range: values are not range-checked", sensor.name)
+        return cal, float(rate)
     raise FsdError("stopped before the box answered")
+
+
+# counters whose growth in the last RECENT_S seconds makes the stream `degraded`, with why
+_TROUBLE = (("lost", "lost"), ("suspect", "with an implausible sequence (dropped)"),
+            ("implausible", "beyond the sensor's range (dropped)"), ("malformed", "malformed datagrams"),
+            ("duplicates", "duplicated"), ("out_of_order", "out of order"))
+RECENT_S = 5.0
 
 
 class Bridge:
     """Turns RDT records into WrenchSample messages; health from the client's counters."""
 
-    def __init__(self, rt: ServiceRuntime, sensor: SensorConfig, calibration: netft.Calibration) -> None:
+    def __init__(self, rt: ServiceRuntime, sensor: SensorConfig, calibration: netft.Calibration,
+                 box_rate_hz: float | None = None) -> None:
         self.rt = rt
         self.sensor = sensor
         self.pub = rt.publisher(rt.keys.measured_cf(sensor.name), rate_hz=sensor.rate_hz)
         self.client = netft.RdtClient(sensor.host, sensor.port, calibration, self._on_record,
+                                      rate_hz=box_rate_hz or sensor.rate_hz, rated=calibration.rated,
                                       stall_timeout_s=sensor.stall_timeout_s)
         self.seq = 0
         self.rate = RateMeter()
-        self._lost_seen = 0
-        self._lost_at = 0.0
+        self._history: list[tuple[float, dict[str, int]]] = []  # (monotonic, counters) over RECENT_S
 
     def _on_record(self, rec: netft.RdtRecord, recv_ns: int, force: tuple[float, float, float],
                    torque: tuple[float, float, float]) -> None:
@@ -65,28 +81,32 @@ class Bridge:
                                   status=rec.status, force=force, torque=torque, frame=self.sensor.frame))
 
     def health(self) -> HealthSnapshot:
-        c = self.client.counters
-        rate = self.rate.update(c.samples)
+        """State and the reason as of now: silence is `error`; recent loss, dropped records, a
+        nonzero status word or a low rate are `degraded`; a reason that is over is not repeated."""
+        counters = self.client.counters.as_dict()
+        rate = self.rate.update(counters["samples"])
         now = time.monotonic()
-        if c.lost != self._lost_seen:
-            self._lost_seen, self._lost_at = c.lost, now
-        recent_loss = now - self._lost_at < 5.0 and self._lost_at > 0
-        silent = self.client.last_record_ns == 0 or time.time_ns() - self.client.last_record_ns > 1e9
-        if silent:
-            state = "error"
-        elif rate < 0.9 * self.sensor.rate_hz or recent_loss or self.client.last_status:
-            state = "degraded"
-        else:
-            state = "ok"
-        counters = {"samples": c.samples, "lost": c.lost, "malformed": c.malformed,
-                    "status_errors": c.status_errors, "reconnects": c.reconnects, "overflow": c.overflow,
-                    "duplicates": c.duplicates, "out_of_order": c.out_of_order}
-        last_error = self.client.last_error
-        if self.client.last_status:
-            last_error = f"status 0x{self.client.last_status:08x}"
-        elif silent:
-            last_error = last_error or f"no records from {self.sensor.host}:{self.sensor.port}"
-        return HealthSnapshot(state=state, rate_hz=rate, counters=counters, last_error=last_error)
+        self._history = [(t, c) for t, c in self._history if now - t <= RECENT_S] + [(now, counters)]
+        before = self._history[0][1]
+        recent = [f"{counters[k] - before[k]} {what}" for k, what in _TROUBLE if counters[k] > before[k]]
+        last_ns = self.client.last_record_ns
+        silent_s = (time.time_ns() - last_ns) / 1e9 if last_ns else None
+        c = self.client
+        error_now = c.last_error if c.last_error_ns and time.time_ns() - c.last_error_ns < RECENT_S * 1e9 else ""
+        if silent_s is None or silent_s > 1.0:
+            since = f" for {silent_s:.1f} s" if silent_s is not None else " yet"
+            detail = f" ({error_now})" if error_now else ""
+            return HealthSnapshot(state="error", rate_hz=rate, counters=counters,
+                                  last_error=f"no records from {self.sensor.host}:{self.sensor.port}{since}{detail}")
+        reasons = []
+        if c.last_status:
+            reasons.append(f"status 0x{c.last_status:08x}")
+        if recent:
+            reasons.append(f"in the last {RECENT_S:g} s: " + ", ".join(recent))
+        if rate < 0.9 * self.sensor.rate_hz and len(self._history) > 2:
+            reasons.append(f"{rate:.0f} Hz, expected {self.sensor.rate_hz:g} Hz")
+        return HealthSnapshot(state="degraded" if reasons else "ok", rate_hz=rate, counters=counters,
+                              last_error="; ".join(reasons))
 
 
 def run(cfg: SessionConfig, name: str, stop: threading.Event | None = None) -> None:
@@ -96,8 +116,8 @@ def run(cfg: SessionConfig, name: str, stop: threading.Event | None = None) -> N
                           f"no such sensor (configured: {', '.join(cfg.sensors) or 'none'})")
     sensor = cfg.sensors[name]
     with ServiceRuntime(cfg, "netft-bridge", name, stop) as rt:
-        calibration = discover_calibration(sensor, stop)
-        bridge = Bridge(rt, sensor, calibration)
+        calibration, box_rate = discover_calibration(sensor, stop)
+        bridge = Bridge(rt, sensor, calibration, box_rate)
         rt.start_health(bridge.health)
         receiver = threading.Thread(target=bridge.client.run, name=f"rdt-{name}", daemon=True)
         receiver.start()

@@ -82,12 +82,14 @@ def build_boxes(cfg: SessionConfig, scene: ConstantScene | RigScene) -> list[Sim
     boxes = []
     for name, sensor in cfg.sensors.items():
         b = boxes_cfg.get(name, {})
+        spec = scene.model.params.spec(name) if isinstance(scene, RigScene) and name in DEFAULT_PRODUCTS else None
+        # the box's page gives the transducer's calibrated range (cfgmr), as a real box does
+        rated = (spec.range_force,) * 3 + (spec.range_torque,) * 3 if spec is not None else None
         cal = netft.Calibration(
             b.get("counts_per_force", 1_000_000.0), b.get("counts_per_torque", 1_000.0),
             b.get("force_unit", "N"), b.get("torque_unit", "Nmm"),
-            product=b.get("product", DEFAULT_PRODUCTS.get(name, "Nano43")),
+            product=b.get("product", DEFAULT_PRODUCTS.get(name, "Nano43")), rated=rated,
         )
-        spec = scene.model.params.spec(name) if isinstance(scene, RigScene) and name in DEFAULT_PRODUCTS else None
         boxes.append(SimNetFTBox(
             name, scene, host=sensor.host, port=sensor.port, http_port=sensor.http_port,
             rate_hz=b.get("rate_hz", sensor.rate_hz), calibration=cal, product=cal.product,
