@@ -15,6 +15,7 @@ import pkgutil
 import signal
 import sys
 import threading
+import time
 from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
@@ -98,6 +99,38 @@ def install_stop_handlers(stop: threading.Event) -> None:
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)
+    signal.signal(signal.SIGHUP, handler)
+
+
+PARENT_FD_ENV = "FSD_PARENT_FD"
+PARENT_GONE_EXIT_S = 1.5
+
+
+def watch_parent(stop: threading.Event) -> None:
+    """Under `fsd up`: stop when the launcher is gone, however it went (even SIGKILL).
+
+    The launcher passes the read end of a pipe whose write end only it holds; the kernel closes
+    that end when the launcher dies, so the read returns EOF. (PR_SET_PDEATHSIG would fire when the
+    launcher *thread* that spawned us exits, which the supervisor's restarts make unsafe.)
+    """
+    fd_text = os.environ.pop(PARENT_FD_ENV, "")
+    if not fd_text.isdigit():
+        return
+    fd = int(fd_text)
+
+    def wait_for_eof() -> None:
+        try:
+            while os.read(fd, 1):
+                pass
+        except OSError:
+            pass
+        if not stop.is_set():
+            logging.getLogger("fsd").warning("the launcher is gone; stopping")
+            stop.set()
+        time.sleep(PARENT_GONE_EXIT_S)  # a service that cannot stop in time must not outlive it
+        os._exit(1)
+
+    threading.Thread(target=wait_for_eof, name="parent-watch", daemon=True).start()
 
 
 def cmd_run(args: argparse.Namespace) -> int:
@@ -105,6 +138,7 @@ def cmd_run(args: argparse.Namespace) -> int:
     module = importlib.import_module(SERVICES[args.service])
     stop = threading.Event()
     install_stop_handlers(stop)
+    watch_parent(stop)
     name = args.name or ("router" if args.service == "router" else args.service)
     module.run(cfg, name, stop)
     return 0

@@ -23,6 +23,7 @@ Reading (calibration, analysis, export, replay):
 
 from __future__ import annotations
 
+import fcntl
 import json
 import os
 import struct
@@ -155,6 +156,20 @@ def _compression(name: str) -> CompressionType:
         raise ValueError(f"compression must be zstd, lz4 or none, got {name!r}") from None
 
 
+def part_in_use(part: Path) -> bool:
+    """True while a live TrialWriter (in any process) holds `part` open for writing."""
+    try:
+        with open(part, "rb") as f:
+            try:
+                fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+            except BlockingIOError:
+                return True
+            fcntl.flock(f, fcntl.LOCK_UN)
+    except FileNotFoundError:
+        return False
+    return False
+
+
 class TrialWriter:
     """A crash-safe MCAP trial writer: `<path>.part` while open, renamed to `<path>` by `finish()`.
 
@@ -175,6 +190,8 @@ class TrialWriter:
             raise FileExistsError(f"{self.path} (or its .part) exists: trial files are never overwritten")
         self.path.parent.mkdir(parents=True, exist_ok=True)
         self._f = open(self.part, "wb")  # noqa: SIM115 - closed by finish()/abort()
+        # held while writing: a second recorder's crash recovery must not take a file that is alive
+        fcntl.flock(self._f, fcntl.LOCK_EX | fcntl.LOCK_NB)
         self._w = Writer(self._f, chunk_size=chunk_size, compression=_compression(compression))
         self._w.start(profile=PROFILE, library=LIBRARY)
         self._add = _fast_adder(self._w, chunk_size) or self._w.add_message

@@ -13,7 +13,9 @@ whatever is left after 2 s, so nothing is left behind.
 
 from __future__ import annotations
 
+import collections
 import contextlib
+import fcntl
 import logging
 import os
 import signal
@@ -36,6 +38,8 @@ STOP_BUDGET_S = 2.0
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 15.0
 STABLE_AFTER_S = 30.0  # a service that ran this long gets its backoff reset
+MAX_QUICK_RESTARTS = 3  # restarts without ever running STABLE_AFTER_S: the failure is deterministic
+EXIT_CONFIG_ERROR = 2   # what `fsd run` exits with on a bad config: restarting cannot help
 
 
 @dataclass
@@ -58,6 +62,8 @@ class Child:
     next_start: float = 0.0
     reader: threading.Thread | None = None
     exit_codes: list[int] = field(default_factory=list)
+    last_lines: collections.deque[str] = field(default_factory=lambda: collections.deque(maxlen=20))
+    quick_restarts: int = 0
 
 
 def plan(cfg: SessionConfig, *, router: bool = True) -> list[ProcSpec]:
@@ -92,6 +98,13 @@ class Launcher:
         self._out_lock = threading.Lock()
         self._supervisor: threading.Thread | None = None
         self._session: Any = None
+        self.failed: str | None = None  # why the supervisor gave up on the session
+        self.gave_up = threading.Event()
+        self.output_closed = threading.Event()
+        self.ended = threading.Event()  # any reason to end the session: a signal, gave_up, output_closed
+        self._lock_file: IO[str] | None = None
+        # children watch the read end; only we hold the write end, so our death (even SIGKILL) is EOF
+        self._life_r, self._life_w = os.pipe()
 
     # --- lifecycle --------------------------------------------------------------------------------
 
@@ -103,6 +116,12 @@ class Launcher:
         self.stop()
 
     def start(self) -> None:
+        self._take_session_lock()
+        try:
+            self._check_router_free()
+        except FsdError:
+            self._release_session_lock()
+            raise
         for child in self.children:
             self._spawn(child)
             if child.spec.service == "router":
@@ -141,6 +160,58 @@ class Launcher:
         for c in self.children:
             if c.reader is not None:
                 c.reader.join(timeout=0.5)
+        self._release_session_lock()
+        for fd in (self._life_w, self._life_r):
+            with contextlib.suppress(OSError):
+                os.close(fd)
+
+    # --- one session, one set of services ---------------------------------------------------------
+
+    def lock_path(self) -> Path:
+        return session_lock_path(self.cfg.session)
+
+    def _take_session_lock(self) -> None:
+        path = self.lock_path()
+        path.parent.mkdir(parents=True, exist_ok=True)
+        f = open(path, "a+")  # noqa: SIM115 - held for the launcher's life
+        try:
+            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+        except BlockingIOError:
+            f.seek(0)
+            holder = f.read().strip() or "unknown"
+            f.close()
+            raise FsdError(f"session {self.cfg.session!r} is already up ({holder}; lock {path}): "
+                           "stop it first (Ctrl-C in its terminal, or kill that launcher pid)") from None
+        self._lock_file = f
+        self._write_lock()
+
+    def _write_lock(self) -> None:
+        if self._lock_file is None:
+            return
+        pids = " ".join(str(p) for p in self.pids())
+        self._lock_file.seek(0)
+        self._lock_file.truncate()
+        self._lock_file.write(f"launcher pid {os.getpid()}, config {self.config_path}"
+                              + (f", service pids {pids}" if pids else ""))
+        self._lock_file.flush()
+
+    def _release_session_lock(self) -> None:
+        if self._lock_file is not None:
+            with contextlib.suppress(OSError):
+                self._lock_file.truncate(0)
+            self._lock_file.close()  # closing drops the flock
+            self._lock_file = None
+
+    def _check_router_free(self) -> None:
+        """A router of ours must not start where one already listens (an orphaned session)."""
+        if not any(c.spec.service == "router" for c in self.children):
+            return
+        import socket
+
+        host, port = self.cfg.router.split("/", 1)[1].rsplit(":", 1)
+        with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), int(port)), timeout=0.2):
+            raise FsdError(f"something already listens on the session's router endpoint {self.cfg.router}: "
+                           "another session (or its leftover router) is running; stop it first")
 
     def _terminate(self, children: list[Child], until: float) -> None:
         for c in children:
@@ -167,12 +238,14 @@ class Launcher:
                 "--name", spec.name]
 
     def _spawn(self, child: Child) -> None:
-        env = dict(os.environ, PYTHONUNBUFFERED="1")
+        env = dict(os.environ, PYTHONUNBUFFERED="1", FSD_PARENT_FD=str(self._life_r))
         child.proc = subprocess.Popen(
             self.command(child.spec), stdout=subprocess.PIPE, stderr=subprocess.STDOUT, stdin=subprocess.DEVNULL,
             env=env, start_new_session=True,  # own process group: Ctrl-C reaches the launcher only
+            pass_fds=(self._life_r,),
         )
         child.started = time.monotonic()
+        self._write_lock()
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True)
         child.reader.start()
 
@@ -181,8 +254,10 @@ class Launcher:
             return
         prefix = f"[{child.spec.label}] "
         for raw in iter(stream.readline, b""):
+            line = raw.decode("utf-8", "replace").rstrip()
+            child.last_lines.append(line)
             if not self.quiet:
-                self._emit(prefix + raw.decode("utf-8", "replace").rstrip())
+                self._emit(prefix + line)
         stream.close()
 
     def _notice(self, line: str) -> None:
@@ -193,8 +268,15 @@ class Launcher:
             self._emit(line)
 
     def _emit(self, line: str) -> None:
+        if self.output_closed.is_set():
+            return
         with self._out_lock:
-            print(line, file=self.out, flush=True)
+            try:
+                print(line, file=self.out, flush=True)
+            except (BrokenPipeError, ValueError, OSError):
+                # `fsd up | head -1`, a closed terminal: nobody reads us any more, so stop the session
+                self.output_closed.set()
+                self.ended.set()
 
     def _wait_router(self, timeout: float = 10.0) -> None:
         import socket
@@ -231,8 +313,15 @@ class Launcher:
                     self._notice(f"[launcher] {c.spec.label} exited with status {rc}")
                     c.next_start = float("inf")
                     continue
-                if now - c.started > STABLE_AFTER_S:
+                stable = now - c.started > STABLE_AFTER_S
+                if stable:
                     c.backoff = BACKOFF_START_S
+                    c.quick_restarts = 0
+                else:
+                    c.quick_restarts += 1
+                if rc == EXIT_CONFIG_ERROR or c.quick_restarts > MAX_QUICK_RESTARTS:
+                    self._give_up(c, rc)
+                    return
                 c.restarts += 1
                 c.next_start = now + c.backoff
                 self._notice(f"[launcher] {c.spec.label} exited with status {rc}; "
@@ -241,6 +330,17 @@ class Launcher:
             if self.status_every_s and now - last_status >= self.status_every_s:
                 last_status = now
                 self._emit("[status] " + self.status_line())
+
+    def _give_up(self, c: Child, rc: int) -> None:
+        if c.reader is not None:
+            c.reader.join(timeout=1.0)  # its last words
+        last = next((ln for ln in reversed(c.last_lines) if ln.strip()), "")
+        why = "a configuration error" if rc == EXIT_CONFIG_ERROR else f"{c.quick_restarts} restarts in a row"
+        self.failed = (f"{c.spec.label} exited with status {rc} ({why}); not restarting it"
+                       + (f": {last}" if last else ""))
+        self._notice(f"[launcher] {self.failed}")
+        self.gave_up.set()
+        self.ended.set()
 
     # --- status -----------------------------------------------------------------------------------
 
@@ -273,11 +373,13 @@ class Launcher:
         else:
             self.alive.discard(label)
 
-    def wait_alive(self, timeout: float = 20.0) -> None:
-        """Block until every planned service holds its liveliness token."""
+    def wait_alive(self, timeout: float = 20.0, abort: threading.Event | None = None) -> None:
+        """Block until every planned service holds its liveliness token (or `abort` is set)."""
         want = {f"{s.service}/{s.name}" for s in self.specs}
         deadline = time.monotonic() + timeout
         while not want <= self.alive:
+            if abort is not None and abort.is_set():
+                raise FsdError(self.failed or "the session is stopping")
             if time.monotonic() > deadline:
                 missing = ", ".join(sorted(want - self.alive))
                 raise FsdError(f"services not alive after {timeout:g} s: {missing}")
@@ -307,31 +409,62 @@ class Launcher:
         return [c.proc.pid for c in self.children if c.proc is not None]
 
 
+def session_lock_path(session: str) -> Path:
+    """Where `fsd up` locks a session: per user, outside data_dir (which may be read-only)."""
+    base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/fsd-{os.getuid()}"
+    return Path(base) / "fsd" / f"{session}.lock"
+
+
 def up(config_path: str, *, duration_s: float | None = None, status_every_s: float = 5.0,
        router: bool = True) -> int:
-    """`fsd up`: run a session until Ctrl-C / SIGTERM (or `duration_s`)."""
-    stop = threading.Event()
+    """`fsd up`: run a session until Ctrl-C, SIGTERM, SIGHUP or a closed stdout (or `duration_s`).
+
+    Exit status: 0 after a requested stop; 1 when the session could not start or a service kept
+    failing (its last error is printed)."""
+    launcher = Launcher(config_path, router=router, status_every_s=status_every_s)
 
     def on_signal(signum: int, frame: Any) -> None:
-        stop.set()
+        launcher.ended.set()
 
-    signal.signal(signal.SIGINT, on_signal)
-    signal.signal(signal.SIGTERM, on_signal)
-    launcher = Launcher(config_path, router=router, status_every_s=status_every_s)
+    for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
+        signal.signal(sig, on_signal)
+    say = launcher._emit
     where = Path(launcher.cfg.data_dir).resolve()
-    print(f"fsd up: session {launcher.cfg.session!r} from {config_path} (data under {where})", flush=True)
-    print("fsd up: starting " + ", ".join(s.label for s in launcher.specs), flush=True)
-    t0 = time.monotonic()
+    say(f"fsd up: session {launcher.cfg.session!r} from {config_path} (data under {where})")
+    say("fsd up: starting " + ", ".join(s.label for s in launcher.specs))
     try:
         launcher.start()
-        try:
-            launcher.wait_alive(timeout=30.0 if duration_s is None else max(1.0, min(30.0, duration_s)))
-            print("fsd up: all services alive; Ctrl-C stops the session", flush=True)
-        except FsdError as exc:
-            print(f"fsd up: {exc}", flush=True)
-        stop.wait(None if duration_s is None else max(0.0, duration_s - (time.monotonic() - t0)))
-    finally:
-        print("fsd up: stopping", flush=True)
+    except FsdError as exc:
         launcher.stop()
-        print("fsd up: stopped; restarts: " + ", ".join(f"{k}={v}" for k, v in launcher.restarts().items()), flush=True)
+        print(f"fsd up: refused: {exc}", file=sys.stderr, flush=True)
+        return 1
+    t0 = time.monotonic()
+    try:
+        try:
+            launcher.wait_alive(timeout=30.0 if duration_s is None else max(1.0, min(30.0, duration_s)),
+                                abort=launcher.ended)
+            say("fsd up: all services alive; Ctrl-C stops the session")
+        except FsdError as exc:
+            say(f"fsd up: {exc}")
+        deadline = None if duration_s is None else t0 + duration_s
+        while not launcher.ended.is_set():
+            if deadline is not None and time.monotonic() >= deadline:
+                break
+            launcher.ended.wait(0.1)
+    finally:
+        say("fsd up: stopping")
+        launcher.stop()
+        say("fsd up: stopped; restarts: " + ", ".join(f"{k}={v}" for k, v in launcher.restarts().items()))
+    if launcher.output_closed.is_set():
+        _quiet_stdout()
+    if launcher.failed:
+        print(f"fsd up: {launcher.failed}", file=sys.stderr, flush=True)
+        return 1
     return 0
+
+
+def _quiet_stdout() -> None:
+    """Point stdout at /dev/null so the interpreter's final flush cannot raise on a closed pipe."""
+    with contextlib.suppress(OSError):
+        devnull = os.open(os.devnull, os.O_WRONLY)
+        os.dup2(devnull, sys.stdout.fileno())

@@ -50,7 +50,14 @@ from fsd_common.messages import (
     all_message_types,
 )
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
-from fsd_common.trialfile import Recovery, TrialWriter, encode_json, json_encoder_for, recover_part
+from fsd_common.trialfile import (
+    Recovery,
+    TrialWriter,
+    encode_json,
+    json_encoder_for,
+    part_in_use,
+    recover_part,
+)
 from services.recorder.config import SECTION
 from services.recorder.messages import ClockSample, RecorderStatus
 
@@ -906,6 +913,9 @@ class Recorder:
         for stale in self.session_dir.rglob("*.mcap.recovering"):
             stale.unlink(missing_ok=True)
         for part in sorted(self.session_dir.rglob("*.mcap.part")):
+            if part_in_use(part):  # another recorder is writing it right now
+                log.warning("%s is being written by a live recorder (locked): not recovering it", part)
+                continue
             try:
                 info = _recover_one(part)
             except Exception as exc:
