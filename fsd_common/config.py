@@ -52,6 +52,8 @@ class Section:
     each: Section | None = None
     open: bool = False  # accept keys not listed (free-form settings passed through)
     doc: str = ""
+    # cross-field rules, checked at load: each returns (key, reason) when the section is inconsistent
+    rules: tuple[Callable[[dict[str, Any]], tuple[str, str] | None], ...] = ()
 
 
 def validate(spec: Section, value: Any, file: str, path: str) -> dict[str, Any]:
@@ -95,6 +97,11 @@ def validate(spec: Section, value: Any, file: str, path: str) -> dict[str, Any]:
         raise ConfigError(file, key, f"unknown key (known here: {known})")
     for k in unknown:
         out[k] = value[k]
+    for rule in spec.rules:
+        broken = rule(out)
+        if broken is not None:
+            key, reason = broken
+            raise ConfigError(file, f"{path}.{key}" if path else key, reason)
     return out
 
 
@@ -104,6 +111,8 @@ def _check_field(f: Field, v: Any, file: str, key: str) -> Any:
         v, ok = float(v), True
     if not ok:
         raise ConfigError(file, key, f"expected {_TYPE_NAMES.get(f.type, f.type.__name__)}, got {_describe(v)}")
+    if f.type is float and not math.isfinite(v):
+        raise ConfigError(file, key, f"must be a finite number, got {v}")
     if f.check is not None:
         reason = f.check(v)
         if reason:
@@ -118,12 +127,15 @@ def _describe(v: Any) -> str:
 # --- reusable checks ------------------------------------------------------------------------------
 
 
+MAX_VALUE = 1e12  # no setting of fsd is meaningfully larger, in any unit it uses
+
+
 def positive(v: float) -> str | None:
-    return None if v > 0 else "must be > 0"
+    return None if 0 < v <= MAX_VALUE else f"must be > 0 and <= {MAX_VALUE:g}"
 
 
 def non_negative(v: float) -> str | None:
-    return None if v >= 0 else "must be >= 0"
+    return None if 0 <= v <= MAX_VALUE else f"must be >= 0 and <= {MAX_VALUE:g}"
 
 
 def in_range(lo: float, hi: float) -> Callable[[float], str | None]:
@@ -172,9 +184,11 @@ SENSOR = Section(
     {
         "address": Field(str, required=True, check=host_port, doc="host:port of the box's RDT UDP port"),
         "http_port": Field(int, default=80, check=in_range(1, 65535), doc="port of netftapi2.xml"),
-        "counts_per_force": Field(float, check=positive, doc="counts per N; with counts_per_torque, no HTTP"),
-        "counts_per_torque": Field(float, check=positive, doc="counts per N·m"),
-        "rate_hz": Field(float, default=100.0, check=positive, doc="expected rate, for health"),
+        "counts_per_force": Field(float, check=in_range(1e-3, 1e12),
+                                  doc="counts per N; with counts_per_torque, no HTTP"),
+        "counts_per_torque": Field(float, check=in_range(1e-3, 1e12), doc="counts per N·m"),
+        "rate_hz": Field(float, default=100.0, check=in_range(1, 7000),
+                         doc="the box's RDT rate (1..7000 Hz), for health and the plausibility window"),
         "frame": Field(str, doc="sensor frame name (default: the sensor name)"),
         "stall_timeout_s": Field(float, default=0.25, check=in_range(0.01, 60.0),
                                  doc="silence after which the bridge re-sends the start request"),
@@ -195,7 +209,7 @@ ROBOT = Section(
     {
         "adapter": Field(str, default="udp", check=one_of("udp", "rosbridge")),
         "address": Field(str, check=host_port, doc="udp: host:port of the robot controller"),
-        "rate_hz": Field(float, default=100.0, check=positive, doc="expected rate, for health"),
+        "rate_hz": Field(float, default=100.0, check=in_range(1, 10_000), doc="expected rate, for health"),
         "host": Field(str, default="127.0.0.1", doc="rosbridge: host"),
         "port": Field(int, default=9090, check=in_range(1, 65535), doc="rosbridge: port"),
         "namespace": Field(str, default="/REMS/Research", doc="rosbridge: CRTK namespace"),
@@ -215,7 +229,8 @@ ZENOH = Section(
         "config": Field(dict, default={}, doc="further zenoh settings, inserted as JSON5 paths"),
         "credentials": Field(str, doc="file with `user:` and `password:` (never the session file itself)"),
         "listen": Field(list, doc="router: extra endpoints to listen on (e.g. the lab network)"),
-        "lease_ms": Field(int, default=3000, check=positive, doc="transport lease (link-loss detection)"),
+        "lease_ms": Field(int, default=3000, check=in_range(100, 600_000),
+                          doc="transport lease (link-loss detection)"),
         "router_config": Field(str, doc="router: a zenoh JSON5 config file (ACL, auth, TLS)"),
     },
     required=True,
@@ -306,9 +321,28 @@ def load_config(path: str | os.PathLike[str]) -> SessionConfig:
     return parse_config(text, file)
 
 
+class _UniqueKeyLoader(yaml.SafeLoader):
+    """safe_load that refuses a key given twice in one mapping (YAML would keep the last silently)."""
+
+    def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
+        seen: dict[Any, int] = {}
+        for key_node, _ in node.value:
+            key = self.construct_object(key_node, deep=True)  # type: ignore[no-untyped-call]
+            if key in seen:
+                raise yaml.constructor.ConstructorError(
+                    None, None, f"key {key!r} given twice (first on line {seen[key] + 1})", key_node.start_mark)
+            seen[key] = key_node.start_mark.line
+        return super().construct_mapping(node, deep=deep)
+
+
+def load_yaml(text: str) -> Any:
+    """YAML as fsd reads every file it is given: safe types only, no duplicate keys."""
+    return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
+
+
 def parse_config(text: str, file: str = "<string>") -> SessionConfig:
     try:
-        doc = yaml.safe_load(text)
+        doc = load_yaml(text)
     except yaml.YAMLError as exc:
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else ""

@@ -7,8 +7,9 @@ import sys
 from pathlib import Path
 
 import pytest
+import yaml
 
-from fsd_common.config import load_config, parse_config, redacted_text
+from fsd_common.config import Section, load_config, parse_config, redacted_text
 from fsd_common.errors import ConfigError
 
 ROOT = Path(__file__).resolve().parent.parent
@@ -41,7 +42,7 @@ def test_shipped_sessions_load(path):
         (MINIMAL + "sensors:\n  drill: {}\n", "sensors.drill.address", "required"),
         (MINIMAL + "sensors:\n  drill:\n    address: nohost\n", "sensors.drill.address", "host:port"),
         (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: fast\n", "sensors.drill.rate_hz", "expected a number"),
-        (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: -3\n", "sensors.drill.rate_hz", "> 0"),
+        (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: -3\n", "sensors.drill.rate_hz", "between 1 and 7000"),
         (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    counts_per_force: 5\n", "sensors.drill", "both"),
         (MINIMAL + "robot:\n  adapter: can\n", "robot.adapter", "one of"),
         (MINIMAL + "robot:\n  adapter: udp\n", "robot.address", "required"),
@@ -83,3 +84,59 @@ def test_redaction_blanks_credentials():
     cfg = parse_config(MINIMAL.replace("zenoh:\n", "zenoh:\n  config:\n    transport/auth/usrpwd/password: hunter2\n"))
     text = redacted_text(cfg)
     assert "hunter2" not in text and "<redacted>" in text
+
+
+def _float_keys(spec: Section, path: tuple[str, ...] = ()) -> list[tuple[str, ...]]:
+    """Every float setting of a spec, with `drill` standing for the name in name-keyed sections."""
+    if spec.each is not None:
+        return _float_keys(spec.each, (*path, "drill"))
+    out = []
+    for name, sub in spec.fields.items():
+        if isinstance(sub, Section):
+            out += _float_keys(sub, (*path, name))
+        elif sub.type is float:
+            out.append((*path, name))
+    return out
+
+
+def _all_float_keys() -> list[tuple[str, ...]]:
+    from fsd_common.config import BACKBONE, SERVICE_SECTIONS, _section_spec
+
+    fields = dict(BACKBONE)
+    for name in SERVICE_SECTIONS:
+        fields[name] = _section_spec(name)
+    return _float_keys(Section(fields))
+
+
+@pytest.mark.parametrize("bad", [".inf", "-.inf", ".nan", "1.0e+300"])
+@pytest.mark.parametrize("key", _all_float_keys(), ids=".".join)
+def test_no_float_setting_accepts_a_non_finite_or_absurd_value(key, bad):
+    """Seen on c0a5c7e: rate_hz 1e300 or .inf crash-looped a bridge, reserve_mb .inf the recorder,
+    counts_per_force .inf made every force 0.0. Every float key of every spec must refuse them."""
+    doc: dict = {"session": "s", "zenoh": {"router": "tcp/127.0.0.1:7447"},
+                 "sensors": {"drill": {"address": "127.0.0.1:49152"}}, "robot": {"address": "127.0.0.1:1"}}
+    node = doc
+    for part in key[:-1]:
+        node = node.setdefault(part, {})
+    node[key[-1]] = "BAD"
+    text = yaml.safe_dump(doc).replace("BAD", bad)
+    with pytest.raises(ConfigError) as err:
+        parse_config(text, "x.yaml")
+    assert err.value.key == ".".join(key), err.value
+
+
+def test_a_key_given_twice_is_refused_with_both_lines():
+    with pytest.raises(ConfigError) as err:
+        parse_config(MINIMAL + "data_dir: a\ndata_dir: b\n", "x.yaml")
+    assert "given twice" in err.value.reason and "line" in err.value.reason
+
+
+def test_warn_above_limit_is_refused_at_load_so_fsd_up_starts_nothing(tmp_path):
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(MINIMAL + "compensator:\n  warn_n: 3\n  limit_n: 2\n")
+    with pytest.raises(ConfigError) as err:
+        parse_config(bad.read_text(), str(bad))
+    assert err.value.key == "compensator.limit_n" and "warn_n" in err.value.reason
+    r = subprocess.run([sys.executable, "-m", "fsd_common.cli", "up", str(bad)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "compensator.limit_n" in r.stderr

@@ -58,7 +58,9 @@ SECTION = Section(
                                 doc="robot.send_tip: ROS topic (relative to robot.namespace) for the tip wrench"),
         "send_tip_rate_hz": Field(float, default=100.0, check=in_range(1, 1000),
                                   doc="robot.send_tip: rate at which the newest tip wrench is sent"),
-    }
+    },
+    rules=(lambda sec: ("limit_n", f"must be >= warn_n ({sec['warn_n']:g} N), got {sec['limit_n']:g}")
+           if sec["limit_n"] < sec["warn_n"] else None,),
 )
 
 

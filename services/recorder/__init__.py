@@ -77,10 +77,26 @@ def settings(cfg: SessionConfig) -> dict[str, Any]:
     return cfg.section("recorder") or validate(SECTION, {}, cfg.path, "recorder")
 
 
+LABEL_MAX = 64
+TEXT_MAX_BYTES = 4096  # operator, specimen, notes, a mark: a trial's words, not its data
+
+
 def check_label(label: Any) -> str:
+    if isinstance(label, str) and len(label) > LABEL_MAX:
+        raise ValueError(f"label is {len(label)} characters long: at most {LABEL_MAX}")
     if not isinstance(label, str) or not LABEL_RE.fullmatch(label):
         raise ValueError(f"bad label {label!r}: labels match [a-z0-9][a-z0-9-]* (e.g. egg-point, freehand)")
     return label
+
+
+def check_text(name: str, value: Any) -> str:
+    if not isinstance(value, str):
+        raise ValueError(f"{name} must be text")
+    size = len(value.encode("utf-8", "surrogatepass"))
+    if size > TEXT_MAX_BYTES:
+        raise ValueError(f"{name} is {size} bytes: at most {TEXT_MAX_BYTES} (put long notes in a file "
+                         "and attach its name)")
+    return value
 
 
 # --- streams ---------------------------------------------------------------------------------------
@@ -565,10 +581,10 @@ class Recorder:
             raise Refused(str(exc)) from None
         meta = {}
         for k in ("operator", "specimen", "notes"):
-            v = args.get(k, "")
-            if not isinstance(v, str):
-                raise Refused(f"{k} must be text")
-            meta[k] = v
+            try:
+                meta[k] = check_text(k, args.get(k, ""))
+            except ValueError as exc:
+                raise Refused(str(exc)) from None
         force = bool(args.get("force", False))
         include_replay = bool(args.get("include_replay", False))
         self.free_bytes = _free_bytes(self.session_dir)
@@ -661,6 +677,10 @@ class Recorder:
         text = args.get("text", "")
         if not isinstance(text, str) or not text:
             raise Refused("a mark needs text")
+        try:
+            check_text("a mark", text)
+        except ValueError as exc:
+            raise Refused(str(exc)) from None
         ev = self._event("mark", text)
         out = self._trial_dict()
         out["stamp"] = ev.stamp
