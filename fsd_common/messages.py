@@ -61,6 +61,7 @@ class Message:
     _float_fields: ClassVar[tuple[str, ...]]  # float or tuple/list-of-float fields, checked on encode
     _check_nested: ClassVar[bool]             # has maps: fall back to the recursive check
     _list_fields: ClassVar[tuple[str, ...]]   # list[...] fields (decoded to tuples)
+    _int_fields: ClassVar[tuple[str, ...]]    # int fields, range-checked after msgspec (which allows uint64)
     _fast_decoder: ClassVar[Any]              # msgspec decoder of the class (None for classes with maps)
 
     def to_dict(self) -> dict[str, Any]:
@@ -93,7 +94,8 @@ class Message:
                 pass
             else:
                 if all(math.isfinite(sum(v) if type(v) in (tuple, list) else v)
-                       for v in map(obj.__getattribute__, cls._float_fields)):
+                       for v in map(obj.__getattribute__, cls._float_fields)) and all(
+                        INT_MIN <= v <= INT_MAX for v in map(obj.__getattribute__, cls._int_fields)):
                     for name in cls._list_fields:  # our arrays are tuples (frozen, hashable)
                         object.__setattr__(obj, name, tuple(getattr(obj, name)))
                     return obj
@@ -139,6 +141,7 @@ def message(name: str) -> Callable[[type[M]], type[M]]:
         dc._float_fields = tuple(f.name for f in dataclasses.fields(dc) if _is_floaty(hints[f.name]))
         dc._check_nested = any(typing.get_origin(hints[f.name]) is dict for f in dataclasses.fields(dc))
         dc._list_fields = tuple(f.name for f in dataclasses.fields(dc) if typing.get_origin(hints[f.name]) is list)
+        dc._int_fields = tuple(f.name for f in dataclasses.fields(dc) if hints[f.name] is int)
         dc._fast_decoder = None if dc._check_nested else msgspec.msgpack.Decoder(dc)
         dc.SCHEMA_NAME = name
         if name in _REGISTRY and _REGISTRY[name].__qualname__ != dc.__qualname__:
@@ -152,9 +155,14 @@ def message(name: str) -> Callable[[type[M]], type[M]]:
 # --- field checks -------------------------------------------------------------------------------
 
 
+INT_MIN, INT_MAX = -(2**63), 2**63 - 1  # every integer on the wire fits int64 (SQLite, numpy, MATLAB)
+
+
 def _check_int(v: Any) -> int:
     if type(v) is not int:
         raise CodecError(f"expected integer, got {type(v).__name__}")
+    if not INT_MIN <= v <= INT_MAX:
+        raise CodecError(f"integer {v} does not fit in 64 bits")
     return v
 
 

@@ -10,6 +10,8 @@ import math
 
 import numpy as np
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from fsd_common.errors import CalibrationError
 from fsd_common.kinematics import gravity_in_frame
@@ -312,3 +314,28 @@ def test_batch_consistent_in_slices_gives_the_same_answer():
     n, result = run_slices(batch_consistent_steps(art))
     assert n >= 3 and result is True and batch_consistent(art) is True
     assert drive(batch_consistent_steps(None)) is False  # nothing to batch
+
+
+@given(history=st.integers(1, 50), step_s=st.floats(-86400.0, 86400.0).filter(lambda x: abs(x) > 1.0))
+def test_tracks_survive_a_clock_step_or_a_future_stamp(history, step_s):
+    """Seen on c0a5c7e: one robot state stamped +1 day made every later tip sample stale until a
+    restart. After a step of the sender's clock, either way, the tracks follow within REBASE_AFTER
+    samples (a single far-future stamp is a step forward and back)."""
+    from services.compensator.tracks import REBASE_AFTER
+
+    period = 5_000_000  # 200 Hz
+    poses, wrists = PoseTrack(50_000_000, 0.05, 0.005), WristTrack(20_000_000)
+    t = 1_700_000_000_000_000_000
+    for k in range(history):
+        poses.add(t + k * period, ("roll", "tilt"), (0.1, 0.2), ())
+        wrists.add(t + k * period, (0.0,) * 6)
+    stepped = t + history * period + int(step_s * 1e9)
+    poses.add(stepped, ("roll", "tilt"), (0.1, 0.2), ())  # a stray stamp, or the clock stepping
+    wrists.add(stepped, (0.0,) * 6)
+    now = t + (history + 1) * period  # the genuine clock goes on
+    for k in range(REBASE_AFTER + 1):
+        poses.add(now + k * period, ("roll", "tilt"), (0.3, 0.4), ())
+        wrists.add(now + k * period, (1.0,) * 6)
+    at = now + REBASE_AFTER * period
+    assert poses.at(at).stale is False and poses.at(at).roll == pytest.approx(0.3)
+    assert wrists.at(at) == (1.0,) * 6

@@ -4,8 +4,6 @@ from __future__ import annotations
 
 import os
 import signal
-import subprocess
-import sys
 import time
 
 from fsd_common.messages import WrenchSample
@@ -72,24 +70,3 @@ def test_up_streams_restarts_a_crash_and_stops_everything(make_session, tmp_path
         took = time.monotonic() - t0
     assert took < 2.5, f"stop took {took:.2f} s"
     assert not [p for p in pids if alive(p)], "no process left behind"
-
-
-def test_sigterm_to_fsd_up_leaves_no_process(make_session):
-    cfg = make_session(sensors=("drill",), extra=EXTRA)
-    proc = subprocess.Popen([sys.executable, "-m", "fsd_common.cli", "up", cfg.path, "--status-every", "0"],
-                            stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True)
-    out = []
-    deadline = time.monotonic() + 30
-    for line in proc.stdout:  # type: ignore[union-attr]
-        out.append(line)
-        if "all services alive" in line or time.monotonic() > deadline:
-            break
-    assert any("all services alive" in x for x in out), "".join(out)
-    children = subprocess.run(["pgrep", "-f", "--", f"--config {cfg.path}"], capture_output=True, text=True).stdout.split()
-    assert len(children) == 3  # router, simulator, bridge
-    t0 = time.monotonic()
-    proc.send_signal(signal.SIGTERM)
-    proc.wait(timeout=10)
-    assert time.monotonic() - t0 < 3.0
-    proc.stdout.close()  # type: ignore[union-attr]
-    wait_until(lambda: not [p for p in children if alive(int(p))], timeout=2, what="children gone")

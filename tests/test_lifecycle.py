@@ -94,6 +94,19 @@ def test_kill_9_of_the_launcher_leaves_no_service_within_2_s(make_session):
     stop_up(again)
 
 
+def test_sigterm_to_fsd_up_leaves_no_process(make_session):
+    cfg = make_session(sensors=("drill",), extra=EXTRA)
+    proc, _ = start_up(cfg.path)
+    children = services_of(cfg.path)
+    assert len(children) == 3  # router, simulator, bridge
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGTERM)
+    assert proc.wait(timeout=10) == 0
+    assert time.monotonic() - t0 < 3.0
+    proc.stdout.close()  # type: ignore[union-attr]
+    wait_until(lambda: not [p for p in children if alive(p)], timeout=2, what="children gone")
+
+
 def test_sighup_stops_everything_cleanly(make_session):
     cfg = make_session(sensors=("drill",), extra=EXTRA)
     proc, _ = start_up(cfg.path)

@@ -13,7 +13,7 @@ from fsd_common.cli import main as fsd_main
 from fsd_common.control import call
 from fsd_common.errors import ControlError
 from fsd_common.keys import Keys
-from fsd_common.messages import TrialEvent, WrenchSample, schema_for
+from fsd_common.messages import JointState, TrialEvent, WrenchSample, schema_for
 from fsd_common.trialfile import read_trial
 from fsd_common.zsession import open_session
 from services import recorder
@@ -207,15 +207,22 @@ def test_preflight_labels_and_cli(make_session, router, capsys):
     assert fh.metadata["trial_end"]["outcome"] == "fine"
 
 
+GOOD = WrenchSample(stamp=1, seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2.0, 3.0), torque=(0.0, 0.0, 0.0),
+                    frame="drill")
+
+
+def _bare_recorder(make_session, router):
+    """A recorder with no pre-trigger on a session with a drill sensor, its router running."""
+    cfg = make_session("recorder:\n  pretrigger_s: 0\n  postroll_s: 0.2\n  reserve_mb: 1\n", sensors=("drill",))
+    router(cfg)
+    return cfg, ServiceThread(recorder.run, cfg, "recorder").start(), Keys(cfg.session)
+
+
 def test_malformed_payloads_counted_and_dropped(make_session, router):
     import msgpack
 
-    cfg = make_session("recorder:\n  pretrigger_s: 0\n  postroll_s: 0.2\n  reserve_mb: 1\n", sensors=("drill",))
-    router(cfg)
-    rec = ServiceThread(recorder.run, cfg, "recorder").start()
-    keys = Keys(cfg.session)
-    good = WrenchSample(stamp=1, seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2.0, 3.0),
-                        torque=(0.0, 0.0, 0.0), frame="drill")
+    cfg, rec, keys = _bare_recorder(make_session, router)
+    good = GOOD
     nan = dict(good.to_dict(), force=[1.0, float("nan"), 0.0])
     try:
         with open_session(cfg) as s:
@@ -237,3 +244,33 @@ def test_malformed_payloads_counted_and_dropped(make_session, router):
     assert t.messages("/drill/measured_cf") == [good]
     end = json.loads(t.metadata["trial_end"]["streams"])
     assert end["/drill/measured_cf"]["malformed"] == 4
+
+
+def test_hostile_values_never_enter_the_file_or_the_catalog(make_session, router):
+    """Seen on c0a5c7e: seq 2^64-1 overflowed the catalog (trial stuck `recording`, reindex and export
+    crashed) and a JointState with position ["a", ...] was written, so arrays() raised on reading."""
+    import msgpack
+
+    cfg, rec, keys = _bare_recorder(make_session, router)
+    good = GOOD
+    huge = dict(good.to_dict(), seq=2**64 - 1)
+    js = JointState(stamp=2, seq=1, name=("x", "roll"), position=(0.0, 0.1), velocity=(), enabled=True)
+    letters = dict(js.to_dict(), position=["a", "b"])
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            r = call(s, keys, "recorder", "start", {"label": "hostile", "force": True})
+            s.put(keys.measured_cf("drill"), good.encode())
+            s.put(keys.measured_js, js.encode())
+            s.put(keys.measured_cf("drill"), msgpack.packb(huge))
+            s.put(keys.measured_js, msgpack.packb(letters))
+            wait_until(lambda: _status(s, keys)["malformed"] >= 2, timeout=5, what="both hostile samples refused")
+            call(s, keys, "recorder", "stop", {})
+            wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle" and x, timeout=5, what="idle")
+    finally:
+        rec.stop()
+    t = read_trial(r["path"])
+    assert t.messages("/drill/measured_cf") == [good]
+    assert t.arrays("/robot/measured_js")["position"].tolist() == [[0.0, 0.1]]
+    (row,) = Catalog(cfg.data_dir).list()
+    assert row["status"] == "complete"

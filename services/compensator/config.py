@@ -29,6 +29,9 @@ SECTION = Section(
                               doc="|roll/tilt velocity| above this -> flag moving"),
         "moving_m_s": Field(float, default=0.005, check=non_negative,
                             doc="|x/y/z velocity| above this -> flag moving"),
+        "max_stamp_skew_s": Field(float, default=5.0, check=in_range(0.01, 3600),
+                                  doc="inputs stamped further than this from this host's clock are dropped "
+                                      "(counted implausible_stamp)"),
         "warn_n": Field(float, default=1.0, check=positive, doc="tip force magnitude that raises warn, N"),
         "limit_n": Field(float, default=2.0, check=positive, doc="tip force magnitude that raises limit, N"),
         "hysteresis_n": Field(float, default=0.1, check=non_negative,
@@ -80,6 +83,7 @@ class Settings:
     moving_m_s: float
     warn_n: float
     limit_n: float
+    max_stamp_skew_s: float
     hysteresis_n: float
     overload_force_n: float
     overload_torque_nm: float
@@ -123,6 +127,7 @@ class Settings:
             moving_rad_s=sec["moving_rad_s"],
             moving_m_s=sec["moving_m_s"],
             warn_n=sec["warn_n"],
+            max_stamp_skew_s=sec["max_stamp_skew_s"],
             limit_n=sec["limit_n"],
             hysteresis_n=sec["hysteresis_n"],
             overload_force_n=sec["overload_force_n"],

@@ -177,6 +177,7 @@ class Counters:
     rezeros: int = 0
     no_calibration: int = 0
     nonfinite: int = 0
+    implausible_stamp: int = 0  # inputs stamped further from this host's clock than max_stamp_skew_s
     batched: int = 0  # drill samples compensated as part of a backlog batch
     reload_slices: int = 0  # slices of hot-reload work the worker ran between samples
 
@@ -188,6 +189,7 @@ class Compensator:
     def __init__(self, rt: ServiceRuntime, settings: Settings, loader: Loader | None = None) -> None:
         self.rt = rt
         self.s = settings
+        self._max_skew_ns = int(settings.max_stamp_skew_s * 1e9)
         self.loader = loader  # None: artifacts load in slices (default_load_steps)
         self._job: _Job | None = None  # the reload being prepared, for the worker to run slices of
         self.keys = rt.keys
@@ -346,9 +348,12 @@ class Compensator:
         drills: list[WrenchSample] = []
         for payload in payloads:
             try:
-                drills.append(WrenchSample.decode(payload))
+                w = WrenchSample.decode(payload)
             except Exception as exc:  # a service never dies on input
                 self._dropped(exc)
+                continue
+            if self._plausible(w.stamp, "drill sample"):
+                drills.append(w)
         if drills:
             self._count_gaps(drills)
         try:
@@ -395,15 +400,28 @@ class Compensator:
     def _recent_error(self) -> str:
         return self._last_error if time.time_ns() - self._last_error_ns < 5e9 else ""
 
+    def _plausible(self, stamp: int, what: str) -> bool:
+        """A stamp far from this host's clock (a day ahead, a sender whose clock is wrong) would
+        stale every later sample or pair it with the wrong pose: count it and drop it."""
+        skew = stamp - time.time_ns()
+        if -self._max_skew_ns <= skew <= self._max_skew_ns:
+            return True
+        self.counters.implausible_stamp += 1
+        self._error(f"{what} stamped {skew / 1e9:+.3f} s from this host's clock (limit "
+                    f"±{self._max_skew_ns / 1e9:g} s): dropped")
+        return False
+
     def _on_robot(self, payload: bytes) -> None:
         js = JointState.decode(payload)
         self.counters.robot += 1
-        self.poses.add(js.stamp, js.name, js.position, js.velocity)
+        if self._plausible(js.stamp, "robot state"):
+            self.poses.add(js.stamp, js.name, js.position, js.velocity)
 
     def _on_wrist(self, payload: bytes) -> None:
         w = WrenchSample.decode(payload)
         self.counters.wrist += 1
-        self.wrists.add(w.stamp, w.force + w.torque)
+        if self._plausible(w.stamp, "wrist sample"):
+            self.wrists.add(w.stamp, w.force + w.torque)
 
     def _drills(self, ws: list[WrenchSample]) -> None:
         if not ws:

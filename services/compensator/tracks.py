@@ -11,6 +11,9 @@ from collections.abc import Sequence
 from typing import NamedTuple
 
 LINEAR_JOINTS = ("x", "y", "z")
+# this many samples in a row older than the newest kept one: the sender's clock stepped back (or
+# the newest was stamped in the future): forget the history and start again from them
+REBASE_AFTER = 5
 
 
 class Pose(NamedTuple):
@@ -47,6 +50,8 @@ class PoseTrack:
         self._index: dict[tuple[str, ...], tuple[int, int, tuple[int, ...]]] = {}
         self._last_pos: tuple[float, ...] = ()
         self.out_of_order = 0
+        self.rebased = 0  # times the history was dropped for a clock step
+        self._behind = 0
 
     def __len__(self) -> int:
         return len(self._stamps)
@@ -70,7 +75,14 @@ class PoseTrack:
             raise ValueError("joint state: name and position lengths differ")
         if self._stamps and stamp <= self._stamps[-1]:
             self.out_of_order += 1
-            return
+            self._behind += 1
+            if self._behind < REBASE_AFTER:
+                return
+            self.rebased += 1
+            for lst in (self._stamps, self._roll, self._tilt, self._moving):
+                lst.clear()
+            self._last_pos = ()
+        self._behind = 0
         roll, tilt = float(position[ir]), float(position[it])
         if len(velocity) == len(key):
             vr, vt = abs(velocity[ir]), abs(velocity[it])
@@ -119,6 +131,8 @@ class WristTrack:
         self._stamps: list[int] = []
         self._w: list[tuple[float, ...]] = []
         self.out_of_order = 0
+        self.rebased = 0
+        self._behind = 0
 
     def __len__(self) -> int:
         return len(self._stamps)
@@ -126,7 +140,13 @@ class WristTrack:
     def add(self, stamp: int, wrench: tuple[float, ...]) -> None:
         if self._stamps and stamp <= self._stamps[-1]:
             self.out_of_order += 1
-            return
+            self._behind += 1
+            if self._behind < REBASE_AFTER:
+                return
+            self.rebased += 1
+            self._stamps.clear()
+            self._w.clear()
+        self._behind = 0
         self._stamps.append(stamp)
         self._w.append(wrench)
         if len(self._stamps) > 2 * self.keep:

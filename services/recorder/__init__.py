@@ -471,6 +471,8 @@ class Recorder:
         cls = st.cls
         assert cls is not None
         try:
+            if not st.slow:  # the wire contract (types, finite numbers, int64) before anything enters a file
+                cls.decode(payload)
             data = encode_json(cls.from_dict(d)) if st.slow else st.enc(d)  # type: ignore[misc]
         except (ValueError, TypeError, CodecError):
             self._malformed(st, t)
