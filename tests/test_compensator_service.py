@@ -175,14 +175,12 @@ def rig(make_session, router, tmp_path) -> Iterator[Callable[..., Rig]]:
         path = tmp_path / "cal" / "current.fsdcal"
         if artifact is not None:
             save_artifact(artifact, path)
-        cfg = make_session(f"""
-compensator:
-  artifact: {path}
-  watch_period_s: 0.05
-  alarm_rate_hz: 100
-  alarm_stale_s: 0.1
-  rezero_samples: 50
-{extra}""")
+        # `extra` (indented compensator keys) overrides these defaults: a key given twice is refused
+        defaults = {"artifact": str(path), "watch_period_s": "0.05", "alarm_rate_hz": "100",
+                    "alarm_stale_s": "0.1", "rezero_samples": "50"}
+        given = {line.split(":", 1)[0].strip() for line in extra.splitlines() if line.startswith("  ")}
+        base = "".join(f"  {k}: {v}\n" for k, v in defaults.items() if k not in given)
+        cfg = make_session(f"compensator:\n{base}{extra}")
         router(cfg)
         svc = ServiceThread(compensator.run, cfg, "compensator").start()
         rt = ServiceRuntime(cfg, "test-feeder", "feeder").__enter__()
