@@ -178,6 +178,13 @@ def session_name(v: str) -> str | None:
     return None
 
 
+def _six_positive(v: list[Any]) -> str | None:
+    if len(v) != 6 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < math.inf
+                              for x in v):
+        return "must be six finite numbers > 0 (N, N, N, N·m, N·m, N·m)"
+    return None
+
+
 # --- the backbone spec ----------------------------------------------------------------------------
 
 SENSOR = Section(
@@ -192,18 +199,12 @@ SENSOR = Section(
         "frame": Field(str, doc="sensor frame name (default: the sensor name)"),
         "stall_timeout_s": Field(float, default=0.25, check=in_range(0.01, 60.0),
                                  doc="silence after which the bridge re-sends the start request"),
-        "rated_range": Field(list, check=lambda v: _six_positive(v),
+        "rated_range": Field(list, check=_six_positive,
                              doc="calibrated range [Fx, Fy, Fz, Tx, Ty, Tz] in N and N·m, for boxes whose "
                                  "netftapi2.xml has no cfgmr (overrides it)"),
     }
 )
 
-
-def _six_positive(v: list[Any]) -> str | None:
-    if len(v) != 6 or not all(isinstance(x, (int, float)) and not isinstance(x, bool) and 0 < x < math.inf
-                              for x in v):
-        return "must be six finite numbers > 0 (N, N, N, N·m, N·m, N·m)"
-    return None
 
 ROBOT = Section(
     {

@@ -241,6 +241,17 @@ def limit_counts(calibration: Calibration, rated: tuple[float, ...]) -> tuple[fl
     return tuple([RANGE_MARGIN * r / fs for r in rated[:3]] + [RANGE_MARGIN * r / ts for r in rated[3:]])
 
 
+def _ft_step(first: RdtRecord, last: RdtRecord) -> float:
+    """ft ticks per record between two records of one run."""
+    return _signed(last.ft_sequence - first.ft_sequence) / _signed(last.rdt_sequence - first.rdt_sequence)
+
+
+def _ft_close(dft: int, records: int, step: float) -> bool:
+    """Does the box clock's advance match `records` records of `step` ticks (±25 % + 2 records)?"""
+    expected = records * step
+    return abs(dft - expected) <= 0.25 * abs(expected) + 2 * step + 2
+
+
 def _signed(delta: int) -> int:
     """A mod-2^32 difference as a signed number in [-2^31, 2^31)."""
     delta &= 0xFFFFFFFF
@@ -318,8 +329,13 @@ class StreamGuard:
     def _ft_agrees(self, d: int, dft: int) -> bool:
         if self.ft_step < 0.5:  # a box whose ft_sequence does not count: rdt_sequence alone decides
             return True
-        expected = d * self.ft_step
-        return abs(_signed(dft) - expected) <= 0.25 * abs(expected) + 2 * self.ft_step + 2
+        return _ft_close(_signed(dft), d, self.ft_step)
+
+    def _jump(self, rec: RdtRecord) -> tuple[int, int]:
+        """(records, ft ticks) from the baseline to `rec`, both signed."""
+        assert self.base is not None
+        return (_signed(rec.rdt_sequence - self.base.rdt_sequence),
+                _signed(rec.ft_sequence - self.base.ft_sequence))
 
     def _advance(self, d: int) -> None:
         """Move the window for an accepted record d ahead of the baseline (d < 0: a late one)."""
@@ -371,10 +387,7 @@ class StreamGuard:
         dft = _signed(rec.ft_sequence - last.ft_sequence)
         if len(chain.records) == 1:  # no step yet: between 0 and 1 s of box time per record
             return 0 <= dft <= g * FT_RATE_HZ
-        span = _signed(last.rdt_sequence - first.rdt_sequence)
-        step = _signed(last.ft_sequence - first.ft_sequence) / span
-        expected = g * step
-        return abs(dft - expected) <= 0.25 * abs(expected) + 2 * step + 2
+        return _ft_close(dft, g, _ft_step(first, last))
 
     def _age_chains(self, but: _Chain | None = None) -> None:
         keep = []
@@ -393,21 +406,17 @@ class StreamGuard:
         someone else's. Once the baseline has gone quiet, any confirmed run is the new stream."""
         if self.base is None or now_ns - self._last_accept_ns > self.alive_ns:
             return True
-        first = chain.records[0][0]
-        d = _signed(first.rdt_sequence - self.base.rdt_sequence)
-        dft = _signed(first.ft_sequence - self.base.ft_sequence)
+        d, dft = self._jump(chain.records[0][0])
         return d > 0 and dft >= 0.75 * d * self.ft_step - 2 * self.ft_step
 
     def _adopt(self, chain: _Chain) -> list[tuple[RdtRecord, int]]:
         """A confirmed run becomes the baseline; what it skipped counts lost as far as time allows."""
         first, last = chain.records[0][0], chain.last
-        span = _signed(last.rdt_sequence - first.rdt_sequence)
-        self.ft_step = _signed(last.ft_sequence - first.ft_sequence) / span
+        self.ft_step = _ft_step(first, last)
         c = self.counters
         new_stream = True
         if self.base is not None:
-            d = _signed(first.rdt_sequence - self.base.rdt_sequence)
-            dft = _signed(first.ft_sequence - self.base.ft_sequence)
+            d, dft = self._jump(first)
             if d > 0 and dft > 0 and self.ft_step >= 0.5:  # same stream, a longer gap than the window
                 c.lost += max(0, min(d - 1, round(dft / self.ft_step) - 1))
                 new_stream = False
@@ -468,7 +477,6 @@ class RdtClient:
         on_record: Callable[[RdtRecord, int, tuple[float, float, float], tuple[float, float, float]], None],
         *,
         rate_hz: float = 100.0,
-        rated: tuple[float, ...] | None = None,
         stall_timeout_s: float = 0.25,
         recv_buffer: int = 4 << 20,
     ) -> None:
@@ -477,7 +485,7 @@ class RdtClient:
         self.on_record = on_record
         self.stall_timeout_s = stall_timeout_s
         self.counters = RdtCounters()
-        limits = limit_counts(calibration, rated) if rated is not None else None
+        limits = limit_counts(calibration, calibration.rated) if calibration.rated is not None else None
         self.guard = StreamGuard(rate_hz, limit_counts=limits, counters=self.counters)
         self.last_status = 0
         self.last_error = ""

@@ -42,7 +42,7 @@ from mcap.writer import CompressionType, Writer
 
 from fsd_common import __version__
 from fsd_common.errors import FsdError
-from fsd_common.messages import Message, all_message_types, schema_for
+from fsd_common.messages import INT_MAX, INT_MIN, Message, all_message_types, schema_for
 
 PART_SUFFIX = ".part"
 PROFILE = "fsd"
@@ -79,8 +79,9 @@ def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
     """A fast dict -> json bytes encoder for the msgpack-decoded fields of `cls` (the recorder's path).
 
     For classes made of scalars and fixed-length tuples it is generated code (one % format), about
-    twice as fast as json.dumps, checking types and finiteness as it goes (TypeError / ValueError on
-    a bad value); other classes use json.dumps with allow_nan=False. The dict must have exactly the
+    twice as fast as json.dumps, checking types, finiteness and the 64-bit integer range as it goes
+    (TypeError / ValueError on a bad value); other classes are checked by the class's own field
+    checks (CodecError) and written with json.dumps, allow_nan=False. The dict must have exactly the
     class's fields (the caller checks the key set).
     """
     kinds = _field_kinds(cls)
@@ -98,7 +99,8 @@ def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
             for v in names:
                 lines.append(f"    if type({v}) is float:\n        if {v} - {v} != 0.0: raise ValueError('non-finite')"
                              if item == "number" else
-                             f"    if type({v}) is not int: raise TypeError('{name}: expected integers')")
+                             f"    if type({v}) is not int or not _IMIN <= {v} <= _IMAX: "
+                             f"raise TypeError('{name}: expected 64-bit integers')")
                 if item == "number":
                     lines.append(f"    elif type({v}) is not int: raise TypeError('{name}: expected numbers')")
             fmt.append(f"{sep}{key}:[" + ",".join("%r" for _ in names) + "]")
@@ -113,7 +115,8 @@ def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
         elif base == "integer" and not item:
             v = f"v{i}"
             lines.append(f"    {v} = d[{name!r}]")
-            lines.append(f"    if type({v}) is not int: raise TypeError('{name}: expected an integer')")
+            lines.append(f"    if type({v}) is not int or not _IMIN <= {v} <= _IMAX: "
+                         f"raise TypeError('{name}: expected a 64-bit integer')")
             fmt.append(f"{sep}{key}:%r")
             args.append(v)
         elif base == "boolean" and not item:
@@ -129,10 +132,10 @@ def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
             fmt.append(f"{sep}{key}:%s")
             args.append(f"_dumps({v})")
         else:
-            return _json_dict_encoder
+            return _checked_json_encoder(cls)
     template = "".join(fmt).replace("{", "{", 1) + "}"
     src = "def encode(d):\n" + "\n".join(lines) + f"\n    return (_FMT % ({', '.join(args)},)).encode()\n"
-    scope: dict[str, Any] = {"_FMT": template, "_dumps": json.dumps}
+    scope: dict[str, Any] = {"_FMT": template, "_dumps": json.dumps, "_IMIN": INT_MIN, "_IMAX": INT_MAX}
     exec(compile(src, f"<json encoder {cls.SCHEMA_NAME}>", "exec"), scope)  # generated, like dataclasses
     return scope["encode"]  # type: ignore[no-any-return]
 
@@ -140,8 +143,14 @@ def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
 _JSON_ENC = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 
 
-def _json_dict_encoder(d: dict[str, Any]) -> bytes:
-    return _JSON_ENC(d).encode()
+def _checked_json_encoder(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
+    """json.dumps of the dict once the class's own field checks accept it (CodecError otherwise)."""
+
+    def encode(d: dict[str, Any]) -> bytes:
+        cls.from_dict(d)
+        return _JSON_ENC(d).encode()
+
+    return encode
 
 
 def _tuple_len(cls: type[Message], name: str) -> int:

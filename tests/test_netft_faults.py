@@ -123,8 +123,7 @@ COUNTED = ("samples", "lost", "malformed", "duplicates", "out_of_order", "suspec
 def run_client(script: list[object], *, stall_timeout_s: float = 5.0) -> tuple[netft.RdtClient, Received, ScriptedBox]:
     got = Received()
     with ScriptedBox(script) as box:
-        client = netft.RdtClient("127.0.0.1", box.port, CAL, got, rate_hz=RATE_HZ, rated=CAL.rated,
-                                 stall_timeout_s=stall_timeout_s)
+        client = netft.RdtClient("127.0.0.1", box.port, CAL, got, rate_hz=RATE_HZ, stall_timeout_s=stall_timeout_s)
         t = threading.Thread(target=client.run, daemon=True)
         t.start()
         try:

@@ -108,10 +108,6 @@ class Settings:
         sec = cfg.section("compensator")
         if sec is None:  # no section: every default
             sec = validate(SECTION, {}, cfg.path, "compensator")
-        if sec["limit_n"] < sec["warn_n"]:
-            from fsd_common.errors import ConfigError
-
-            raise ConfigError(cfg.path, "compensator.limit_n", "must be >= warn_n")
         artifact = Path(sec["artifact"]).expanduser() if sec["artifact"] else (
             cfg.session_dir() / "calibration" / "current.fsdcal")
         robot = cfg.robot or {}

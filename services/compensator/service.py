@@ -346,13 +346,14 @@ class Compensator:
             self._on_swap(sw)
         self._drain_aux()
         drills: list[WrenchSample] = []
+        now_ns = time.time_ns()  # one clock read per batch: the samples arrived within microseconds
         for payload in payloads:
             try:
                 w = WrenchSample.decode(payload)
             except Exception as exc:  # a service never dies on input
                 self._dropped(exc)
                 continue
-            if self._plausible(w.stamp, "drill sample"):
+            if self._plausible(w.stamp, now_ns, "drill sample"):
                 drills.append(w)
         if drills:
             self._count_gaps(drills)
@@ -400,10 +401,10 @@ class Compensator:
     def _recent_error(self) -> str:
         return self._last_error if time.time_ns() - self._last_error_ns < 5e9 else ""
 
-    def _plausible(self, stamp: int, what: str) -> bool:
+    def _plausible(self, stamp: int, now_ns: int, what: str) -> bool:
         """A stamp far from this host's clock (a day ahead, a sender whose clock is wrong) would
         stale every later sample or pair it with the wrong pose: count it and drop it."""
-        skew = stamp - time.time_ns()
+        skew = stamp - now_ns
         if -self._max_skew_ns <= skew <= self._max_skew_ns:
             return True
         self.counters.implausible_stamp += 1
@@ -414,13 +415,13 @@ class Compensator:
     def _on_robot(self, payload: bytes) -> None:
         js = JointState.decode(payload)
         self.counters.robot += 1
-        if self._plausible(js.stamp, "robot state"):
+        if self._plausible(js.stamp, time.time_ns(), "robot state"):
             self.poses.add(js.stamp, js.name, js.position, js.velocity)
 
     def _on_wrist(self, payload: bytes) -> None:
         w = WrenchSample.decode(payload)
         self.counters.wrist += 1
-        if self._plausible(w.stamp, "wrist sample"):
+        if self._plausible(w.stamp, time.time_ns(), "wrist sample"):
             self.wrists.add(w.stamp, w.force + w.torque)
 
     def _drills(self, ws: list[WrenchSample]) -> None:

@@ -26,7 +26,33 @@ class Pose(NamedTuple):
 NO_POSE = Pose(0.0, 0.0, True, False)
 
 
-class PoseTrack:
+class _Track:
+    """Stamps kept in order: a stamp not newer than the newest kept is counted and dropped, and
+    REBASE_AFTER of them in a row drop the history instead (the sender's clock stepped)."""
+
+    def __init__(self) -> None:
+        self._stamps: list[int] = []
+        self.out_of_order = 0
+        self.rebased = 0
+        self._behind = 0
+
+    def __len__(self) -> int:
+        return len(self._stamps)
+
+    def _admit(self, stamp: int) -> bool:
+        """True: append `stamp` (the subclass clears its own lists when `_stamps` is empty now)."""
+        if self._stamps and stamp <= self._stamps[-1]:
+            self.out_of_order += 1
+            self._behind += 1
+            if self._behind < REBASE_AFTER:
+                return False
+            self.rebased += 1
+            self._stamps.clear()
+        self._behind = 0
+        return True
+
+
+class PoseTrack(_Track):
     """Roll/tilt from robot/measured_js, interpolated at a stamp.
 
     `stale`: no state yet, the newest state is older than `stale_after_ns` at the stamp, or the two
@@ -43,18 +69,12 @@ class PoseTrack:
         self.roll_joint = roll_joint
         self.tilt_joint = tilt_joint
         self.keep = keep
-        self._stamps: list[int] = []
+        super().__init__()
         self._roll: list[float] = []
         self._tilt: list[float] = []
         self._moving: list[bool] = []
         self._index: dict[tuple[str, ...], tuple[int, int, tuple[int, ...]]] = {}
         self._last_pos: tuple[float, ...] = ()
-        self.out_of_order = 0
-        self.rebased = 0  # times the history was dropped for a clock step
-        self._behind = 0
-
-    def __len__(self) -> int:
-        return len(self._stamps)
 
     @property
     def newest_ns(self) -> int:
@@ -73,16 +93,12 @@ class PoseTrack:
         ir, it, lin = idx
         if len(position) != len(key):
             raise ValueError("joint state: name and position lengths differ")
-        if self._stamps and stamp <= self._stamps[-1]:
-            self.out_of_order += 1
-            self._behind += 1
-            if self._behind < REBASE_AFTER:
-                return
-            self.rebased += 1
-            for lst in (self._stamps, self._roll, self._tilt, self._moving):
+        if not self._admit(stamp):
+            return
+        if not self._stamps:  # the first state, or the history was dropped for a clock step
+            for lst in (self._roll, self._tilt, self._moving):
                 lst.clear()
             self._last_pos = ()
-        self._behind = 0
         roll, tilt = float(position[ir]), float(position[it])
         if len(velocity) == len(key):
             vr, vt = abs(velocity[ir]), abs(velocity[it])
@@ -121,32 +137,21 @@ class PoseTrack:
                     self._moving[i - 1] or self._moving[i])
 
 
-class WristTrack:
+class WristTrack(_Track):
     """Wrist wrenches by stamp: the value at a drill stamp from the nearest samples within `skew_ns`
     (linear interpolation when samples on both sides are within it, else the nearest one, else None)."""
 
     def __init__(self, skew_ns: int, keep: int = 8000) -> None:
         self.skew_ns = skew_ns
         self.keep = keep
-        self._stamps: list[int] = []
+        super().__init__()
         self._w: list[tuple[float, ...]] = []
-        self.out_of_order = 0
-        self.rebased = 0
-        self._behind = 0
-
-    def __len__(self) -> int:
-        return len(self._stamps)
 
     def add(self, stamp: int, wrench: tuple[float, ...]) -> None:
-        if self._stamps and stamp <= self._stamps[-1]:
-            self.out_of_order += 1
-            self._behind += 1
-            if self._behind < REBASE_AFTER:
-                return
-            self.rebased += 1
-            self._stamps.clear()
+        if not self._admit(stamp):
+            return
+        if not self._stamps:
             self._w.clear()
-        self._behind = 0
         self._stamps.append(stamp)
         self._w.append(wrench)
         if len(self._stamps) > 2 * self.keep:

@@ -19,6 +19,7 @@ import fcntl
 import logging
 import os
 import signal
+import socket
 import subprocess
 import sys
 import threading
@@ -202,14 +203,17 @@ class Launcher:
             self._lock_file.close()  # closing drops the flock
             self._lock_file = None
 
+    def _router_listening(self) -> bool:
+        host, port = self.cfg.router.split("/", 1)[1].rsplit(":", 1)
+        try:
+            with socket.create_connection((host.strip("[]"), int(port)), timeout=0.2):
+                return True
+        except OSError:
+            return False
+
     def _check_router_free(self) -> None:
         """A router of ours must not start where one already listens (an orphaned session)."""
-        if not any(c.spec.service == "router" for c in self.children):
-            return
-        import socket
-
-        host, port = self.cfg.router.split("/", 1)[1].rsplit(":", 1)
-        with contextlib.suppress(OSError), socket.create_connection((host.strip("[]"), int(port)), timeout=0.2):
+        if any(c.spec.service == "router" for c in self.children) and self._router_listening():
             raise FsdError(f"something already listens on the session's router endpoint {self.cfg.router}: "
                            "another session (or its leftover router) is running; stop it first")
 
@@ -279,20 +283,14 @@ class Launcher:
                 self.ended.set()
 
     def _wait_router(self, timeout: float = 10.0) -> None:
-        import socket
-
-        host_port = self.cfg.router.split("/", 1)[1]
-        host, port = host_port.rsplit(":", 1)
         deadline = time.monotonic() + timeout
         router = self.children[0]
         while time.monotonic() < deadline:
             if router.proc is not None and router.proc.poll() is not None:
                 raise FsdError(f"the router exited with status {router.proc.returncode} (is {self.cfg.router} in use?)")
-            try:
-                with socket.create_connection((host.strip("[]"), int(port)), timeout=0.2):
-                    return
-            except OSError:
-                time.sleep(0.05)
+            if self._router_listening():
+                return
+            time.sleep(0.05)
         raise FsdError(f"the router did not listen on {self.cfg.router} within {timeout:g} s")
 
     def _supervise(self) -> None:

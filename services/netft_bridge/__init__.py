@@ -63,12 +63,12 @@ class Bridge:
     """Turns RDT records into WrenchSample messages; health from the client's counters."""
 
     def __init__(self, rt: ServiceRuntime, sensor: SensorConfig, calibration: netft.Calibration,
-                 box_rate_hz: float | None = None) -> None:
+                 box_rate_hz: float) -> None:
         self.rt = rt
         self.sensor = sensor
         self.pub = rt.publisher(rt.keys.measured_cf(sensor.name), rate_hz=sensor.rate_hz)
         self.client = netft.RdtClient(sensor.host, sensor.port, calibration, self._on_record,
-                                      rate_hz=box_rate_hz or sensor.rate_hz, rated=calibration.rated,
+                                      rate_hz=box_rate_hz,
                                       stall_timeout_s=sensor.stall_timeout_s)
         self.seq = 0
         self.rate = RateMeter()

@@ -470,9 +470,7 @@ class Recorder:
             st.set_class(cls)
         cls = st.cls
         assert cls is not None
-        try:
-            if not st.slow:  # the wire contract (types, finite numbers, int64) before anything enters a file
-                cls.decode(payload)
+        try:  # both paths check the wire contract (types, finite numbers, int64) before anything is written
             data = encode_json(cls.from_dict(d)) if st.slow else st.enc(d)  # type: ignore[misc]
         except (ValueError, TypeError, CodecError):
             self._malformed(st, t)
