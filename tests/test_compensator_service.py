@@ -240,6 +240,23 @@ def test_stale_and_moving_flags_and_alarm_stale(rig):
     wait_until(lambda: r.tips()[-1].flags == () and r.alarms()[-1].state == "ok", what="recovery")
 
 
+def test_a_robot_state_stamped_a_day_ahead_is_dropped_and_stales_nothing(rig):
+    """Seen on c0a5c7e: one robot state stamped +1 day made every later tip sample `stale` and kept
+    tip/alarm stale until a restart."""
+    art = make_art(0.3, 0.12)
+    r = rig(artifact=art)
+    r.feeder.drill = reading(art, (0.0, 0.0, 0.2))
+    wait_until(lambda: r.tips()[-1].flags == () and r.alarms()[-1].state == "ok", what="a clean stream")
+    day = 86_400 * 10**9
+    r.feeder.robot_pub.put(JointState(stamp=time.time_ns() + day, seq=10**6, name=NAMES,
+                                      position=(0.0, 0.0, 0.0, *POSE), velocity=(0.0,) * 5, enabled=True))
+    wait_until(lambda: r.status().counters["implausible_stamp"] >= 1, what="the future state counted")
+    n = r.count()
+    r.wait_tips(100)
+    assert all(t.flags == () for t in r.tips()[n:]), "no tip sample went stale"
+    assert r.alarms()[-1].state == "ok"
+
+
 def test_hot_reload_under_1khz_drops_nothing_and_never_mixes_artifacts(rig):
     a, b, c = make_art(0.3, 0.12), make_art(0.35, 0.10, bias_z=0.05), make_art(0.25, 0.14, bias_z=-0.03)
     r = rig(artifact=a)
