@@ -175,7 +175,7 @@ def role_relay(cfg_path: str) -> None:
 
     import zenoh
 
-    from fsd_common.service import ServiceRuntime
+    from fsd_common.service import ServiceRuntime, recovering_subscriber
 
     cfg = load_config(cfg_path)
     stop = threading.Event()
@@ -186,7 +186,8 @@ def role_relay(cfg_path: str) -> None:
     with ServiceRuntime(cfg, "bench-relay", "relay", stop) as rt:
         rate = cfg.sensors["drill"].rate_hz
         pub = rt.publisher(f"fsd/{cfg.session}/{RELAY_KEY}", rate_hz=rate)
-        sub = rt.session.declare_subscriber(rt.keys.measured_cf("drill"), zenoh.handlers.RingChannel(20_000))
+        # the compensator's own intake: a recovering subscriber into a ring channel
+        sub = recovering_subscriber(rt.session, rt.keys.measured_cf("drill"), zenoh.handlers.RingChannel(20_000))
         rx = sub.handler
 
         def relay() -> None:

@@ -47,6 +47,16 @@ class HealthSnapshot:
     last_error: str = ""
 
 
+def recovering_subscriber(session: zenoh.Session, key: str, handler: Any, *,
+                          history: zenoh.ext.HistoryConfig | None = None) -> Any:
+    """The other half of `Publisher`: a zenoh-ext advanced subscriber with heartbeat recovery, so
+    what an advanced publisher cached while the router was away arrives late and in order instead
+    of missing. `handler` is a callback or a channel; `.sample_miss_listener(cb)` reports what no
+    cache could give back."""
+    return zenoh.ext.declare_advanced_subscriber(session, key, handler, history=history,
+                                                 recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+
+
 class Publisher:
     """A typed publisher. Data streams use zenoh-ext advanced publishers: a cache sized for an outage
     and heartbeat miss detection, so a recovering subscriber (the recorder) loses nothing across a

@@ -2,12 +2,16 @@
 
 from __future__ import annotations
 
+import zenoh
+import zenoh.ext
+
 from fsd_common.control import call
 from fsd_common.errors import ControlError
 from fsd_common.keys import Keys
+from fsd_common.messages import TipForce
 from fsd_common.trialfile import read_trial
 from fsd_common.zsession import open_session
-from services import recorder
+from services import compensator, recorder
 from services.recorder.testing import Feeder
 from tests.helpers import ServiceThread, wait_until
 
@@ -54,3 +58,36 @@ def test_router_restart_loses_nothing(make_session, router):
         assert not gaps, f"{topic}: lost samples across the router restart: {gaps[:5]}"
         assert seq[-1] - seq[0] > 100
     assert st["overflow"] == 0
+
+
+def test_router_restart_leaves_no_gap_in_the_tip_stream(make_session, router):
+    """Seen on c0a5c7e: a router restart lost 304 tip samples although the raw streams had no gap.
+    The compensator's inputs recover what the bridges' caches hold, so every drill sample still
+    becomes a tip sample (late, never missing), and a recovering subscriber gets all of them."""
+    cfg = make_session("compensator:\n  stale_after_s: 0.5\n", sensors=("drill", "wrist"), robot=True,
+                       rates={"drill": 500, "wrist": 500, "robot": 100})
+    rt = router(cfg)
+    comp = ServiceThread(compensator.run, cfg, "compensator").start()
+    feeder = Feeder(cfg, {"drill": 500, "wrist": 500}, robot_hz=100).start()
+    keys = Keys(cfg.session)
+    seqs: list[int] = []
+    with open_session(cfg) as s:
+        sub = zenoh.ext.declare_advanced_subscriber(
+            s, keys.tip, lambda smp: seqs.append(TipForce.decode(smp.payload.to_bytes()).seq),
+            recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+        try:
+            wait_until(lambda: len(seqs) > 300, timeout=15, what="tip samples")
+            rt.stop()  # the router goes away; bridges (the feeder) keep publishing into their caches
+            before = feeder.counts["drill"]
+            wait_until(lambda: feeder.counts["drill"] > before + 500, timeout=10, what="1 s without a router")
+            router(cfg)
+            mark = feeder.counts["drill"] + 500
+            wait_until(lambda: seqs and max(seqs) > mark, timeout=15, what="tips flowing again")
+        finally:
+            sub.undeclare()
+            feeder.close()
+            comp.stop()
+    got = sorted(set(seqs))
+    gaps = [(a, b) for a, b in zip(got, got[1:], strict=False) if b != a + 1]
+    assert not gaps, f"tip samples missing across the router restart: {gaps[:5]}"
+    assert len(seqs) == len(got), "no tip sample twice"

@@ -53,7 +53,7 @@ from fsd_common.messages import (
     TrialEvent,
     WrenchSample,
 )
-from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
+from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime, recovering_subscriber
 from fsd_common.steps import drive
 from fsd_common.zsession import MSGPACK
 from services.compensator.alarm import STALE, ForceAlarm
@@ -177,6 +177,7 @@ class Counters:
     rezeros: int = 0
     no_calibration: int = 0
     nonfinite: int = 0
+    missed: int = 0  # input samples lost in transport that recovery could not fetch again
     implausible_stamp: int = 0  # inputs stamped further from this host's clock than max_stamp_skew_s
     batched: int = 0  # drill samples compensated as part of a backlog batch
     reload_slices: int = 0  # slices of hot-reload work the worker ran between samples
@@ -232,11 +233,17 @@ class Compensator:
         self._initial_load()
         s = self.rt.session
         ring = zenoh.handlers.RingChannel
-        drill = s.declare_subscriber(self.keys.measured_cf(self.s.drill_sensor), ring(self.s.queue_max))
-        wrist = s.declare_subscriber(self.keys.measured_cf(self.s.wrist_sensor), ring(AUX_RING))
-        robot = s.declare_subscriber(self.keys.measured_js, ring(AUX_RING))
-        # undeclaring a subscriber closes its channel: the worker's blocking recv ends with ZError
-        self._closers += [drill.undeclare, wrist.undeclare, robot.undeclare]
+        subs = []
+        for key, size in ((self.keys.measured_cf(self.s.drill_sensor), self.s.queue_max),
+                          (self.keys.measured_cf(self.s.wrist_sensor), AUX_RING), (self.keys.measured_js, AUX_RING)):
+            # recovering, like the recorder's: after a router restart the bridges' caches give back
+            # what was published meanwhile, in order, so the tip stream has no gap (late, not missing)
+            sub = recovering_subscriber(s, key, ring(size))
+            miss = sub.sample_miss_listener(self._on_miss)
+            subs.append(sub)
+            # undeclaring a subscriber closes its channel: the worker's blocking recv ends with ZError
+            self._closers += [miss.undeclare, sub.undeclare]
+        drill, wrist, robot = subs
         self._drill_rx, self._wrist_rx, self._robot_rx = drill.handler, wrist.handler, robot.handler
         self._closers.append(s.declare_queryable(self.keys.control(SERVICE), self._controlq.put).undeclare)
         if self.s.send_tip:
@@ -400,6 +407,10 @@ class Compensator:
 
     def _recent_error(self) -> str:
         return self._last_error if time.time_ns() - self._last_error_ns < 5e9 else ""
+
+    def _on_miss(self, miss: Any) -> None:
+        """Samples a publisher's cache could no longer give back (zenoh thread): counted, never hidden."""
+        self.counters.missed += int(miss.nb)
 
     def _plausible(self, stamp: int, now_ns: int, what: str) -> bool:
         """A stamp far from this host's clock (a day ahead, a sender whose clock is wrong) would

@@ -49,7 +49,7 @@ from fsd_common.messages import (
     WrenchSample,
     all_message_types,
 )
-from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
+from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime, recovering_subscriber
 from fsd_common.trialfile import (
     Recovery,
     TrialWriter,
@@ -284,10 +284,7 @@ class Recorder:
                 history = None
                 if self.s["history_s"] > 0:
                     history = zenoh.ext.HistoryConfig(detect_late_publishers=True, max_age=self.s["history_s"])
-                sub = zenoh.ext.declare_advanced_subscriber(
-                    rt.session, rt.keys.all, self._on_sample, history=history,
-                    recovery=zenoh.ext.RecoveryConfig(heartbeat=True),
-                )
+                sub = recovering_subscriber(rt.session, rt.keys.all, self._on_sample, history=history)
                 miss = sub.sample_miss_listener(self._on_miss)
                 clock = threading.Thread(target=self._clock_loop, name="recorder-clock", daemon=True)
                 try:
