@@ -2,7 +2,7 @@
 
 The files are the truth; the catalog is an index that `reindex()` rebuilds from them (keeping the
 exclusions and analysis metrics it already had). Rows hold the trial id, label, path (relative to
-data_dir), times, status (complete | incomplete | stopped-disk | recording), outcome, excluded flag
+data_dir), times, status (complete | gaps | incomplete | stopped-disk | recording), outcome, excluded flag
 and reason, operator, specimen, calibration id, per-stream counts and analysis metrics (JSON).
 """
 
@@ -20,7 +20,7 @@ from fsd_common.errors import FsdError
 
 CATALOG_NAME = "catalog.sqlite"
 
-STATUSES = ("recording", "complete", "incomplete", "stopped-disk")
+STATUSES = ("recording", "complete", "gaps", "incomplete", "stopped-disk")
 
 _COLUMNS = {
     "id": "TEXT PRIMARY KEY",
@@ -258,7 +258,7 @@ def row_from_file(path: Path | str) -> dict[str, Any]:
     lost = 0
     try:
         streams = json.loads(end.get("streams", "{}"))
-        lost = sum(int(s.get("lost", 0)) for s in streams.values())
+        lost = sum(int(s.get("lost", 0)) + int(s.get("source_lost", 0)) for s in streams.values())
     except (ValueError, AttributeError):
         pass
     return {

@@ -55,7 +55,7 @@ def test_second_up_refuses_and_the_first_trial_is_untouched(make_session):
     cfg = make_session(sensors=("drill",), extra=RECORDER)
     first, _ = start_up(cfg.path)
     try:
-        started = fsd("trial", "start", "freehand", "--force", "--config", cfg.path)
+        started = fsd("trial", "start", "egg-point", "--force", "--config", cfg.path)  # needs drill only here
         assert started.returncode == 0, started.stdout + started.stderr
         parts = list(Path(cfg.session_dir()).rglob("*.mcap.part"))
         assert len(parts) == 1

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import pytest
 import yaml
@@ -212,8 +213,10 @@ GOOD = WrenchSample(stamp=1, seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2
 
 
 def _bare_recorder(make_session, router):
-    """A recorder with no pre-trigger on a session with a drill sensor, its router running."""
-    cfg = make_session("recorder:\n  pretrigger_s: 0\n  postroll_s: 0.2\n  reserve_mb: 1\n", sensors=("drill",))
+    """A recorder with no pre-trigger on a session with a drill sensor, its router running. No
+    stream is required: these trials hold single hand-made samples, not a live stream."""
+    cfg = make_session("recorder:\n  pretrigger_s: 0\n  postroll_s: 0.2\n  reserve_mb: 1\n  required: {default: []}\n",
+                       sensors=("drill",))
     router(cfg)
     return cfg, ServiceThread(recorder.run, cfg, "recorder").start(), Keys(cfg.session)
 
@@ -274,3 +277,57 @@ def test_hostile_values_never_enter_the_file_or_the_catalog(make_session, router
     assert t.arrays("/robot/measured_js")["position"].tolist() == [[0.0, 0.1]]
     (row,) = Catalog(cfg.data_dir).list()
     assert row["status"] == "complete"
+
+
+def test_a_gap_and_the_bridges_losses_reach_trial_end_and_the_catalog(make_session, router):
+    """Seen on c0a5c7e: a trial recorded across an 8 s jam of the drill stream was `complete` with
+    lost 0. Now each stream's gaps and its bridge's own losses are in trial_end and the catalog, and
+    a required stream without data for > 0.5 s makes the trial `gaps`, with the reason."""
+    from fsd_common.messages import Health
+    from fsd_common.service import ServiceRuntime
+
+    cfg = make_session("recorder:\n  pretrigger_s: 0\n  postroll_s: 0.2\n  reserve_mb: 1\n"
+                       "  required:\n    default: [drill]\n", sensors=("drill",))
+    router(cfg)
+    rec = ServiceThread(recorder.run, cfg, "recorder").start()
+    keys = Keys(cfg.session)
+    with ServiceRuntime(cfg, "test-bridge", "drill") as rt, open_session(cfg) as s:
+        pub = rt.publisher(keys.measured_cf("drill"), rate_hz=100)
+        health = rt.publisher(keys.health("netft-bridge", "drill"))
+        seq = 0
+
+        def bridge_health(lost: int, suspect: int) -> None:
+            health.put(Health(stamp=time.time_ns(), service="netft-bridge", name="drill", state="ok", rate_hz=100.0,
+                              counters={"samples": seq, "lost": lost, "suspect": suspect}, last_error=""))
+
+        def stream(seconds: float) -> None:
+            nonlocal seq
+            for _ in range(int(seconds * 100)):
+                seq += 1
+                pub.put(WrenchSample(stamp=time.time_ns(), seq=seq, rdt_seq=seq, ft_seq=seq, status=0,
+                                     force=(0.0, 0.0, 1.0), torque=(0.0, 0.0, 0.0), frame="drill"))
+                time.sleep(0.01)
+
+        try:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            bridge_health(lost=7, suspect=1)  # what the bridge had lost before the trial: not this trial's
+            stream(0.5)
+            r = call(s, keys, "recorder", "start", {"label": "freehand", "force": True})
+            stream(0.5)
+            gap_from = time.time_ns()
+            time.sleep(1.2)  # the jam: the box's records never reach the wire
+            bridge_health(lost=7 + 120, suspect=1 + 3)
+            stream(0.5)
+            call(s, keys, "recorder", "stop", {})
+            wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle", timeout=5, what="idle")
+        finally:
+            rec.stop()
+    t = read_trial(r["path"])
+    end = json.loads(t.metadata["trial_end"]["streams"])["/drill/measured_cf"]
+    assert end["gap_count"] == 1 and 1.1 < end["gap_max_s"] < 1.6
+    (start_ns, length_s), = end["gaps"]
+    assert abs(start_ns - gap_from) < 50_000_000 and length_s == end["gap_max_s"]
+    assert (end["source_lost"], end["source_dropped"]) == (120, 3)
+    assert t.metadata["trial_end"]["status"] == "gaps"
+    (row,) = Catalog(cfg.data_dir).list()
+    assert row["status"] == "gaps" and "/drill/measured_cf" in row["reason"] and row["lost"] >= 120

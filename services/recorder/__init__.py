@@ -151,6 +151,12 @@ def _schema_props(cls: type[Message]) -> dict[str, Any]:
     return schema_for(cls)["properties"]
 
 
+GAP_NS = 200_000_000        # consecutive stamps further apart than this are a gap in trial_end
+GAPS_KEPT = 50              # gaps listed per stream (all are counted)
+REQUIRED_GAP_S = 0.5        # a required stream without data this long makes the trial `gaps`
+BRIDGE_LOSS = ("lost", "suspect", "implausible", "malformed")  # netft-bridge counters a trial reports
+
+
 @dataclass
 class TrialStream:
     """Per-stream accounting inside one trial (the `trial_end` record)."""
@@ -165,17 +171,37 @@ class TrialStream:
     malformed: int = 0
     replayed: int = 0
     overflow0: int = 0
+    gaps: list[tuple[int, int]] = field(default_factory=list)  # (start ns, length ns) without data
+    gap_count: int = 0
 
-    def summary(self, overflow_now: int) -> dict[str, Any]:
+    def stamped(self, stamp: int) -> None:
+        """Account one written message's acquisition stamp (span and gaps)."""
+        if self.count == 0:
+            self.first_stamp = self.last_stamp = stamp
+            return
+        if stamp - self.last_stamp > GAP_NS:
+            self.gap_count += 1
+            if len(self.gaps) < GAPS_KEPT:
+                self.gaps.append((self.last_stamp, stamp - self.last_stamp))
+        self.last_stamp = max(self.last_stamp, stamp)
+
+    def summary(self, overflow_now: int, source: dict[str, int] | None = None) -> dict[str, Any]:
+        """The stream's `trial_end` record: counts, its gaps and what its bridge lost before the wire
+        (`source_lost`, `source_dropped`: the bridge's own counters over the trial)."""
         span = (self.last_stamp - self.first_stamp) / 1e9
         rate = (self.count - 1) / span if self.count > 1 and span > 0 else 0.0
         lost = 0
         if self.seq_min is not None and self.seq_max is not None:
             lost = max(0, self.seq_max - self.seq_min + 1 - self.count)
-        return {"key": self.key, "schema": self.schema, "count": self.count, "first_stamp": self.first_stamp,
-                "last_stamp": self.last_stamp, "rate_hz": round(rate, 3), "lost": lost,
-                "malformed": self.malformed, "overflow": overflow_now - self.overflow0,
-                "replayed": self.replayed}
+        out = {"key": self.key, "schema": self.schema, "count": self.count, "first_stamp": self.first_stamp,
+               "last_stamp": self.last_stamp, "rate_hz": round(rate, 3), "lost": lost,
+               "malformed": self.malformed, "overflow": overflow_now - self.overflow0,
+               "replayed": self.replayed, "gap_count": self.gap_count,
+               "gaps": [[start, round(length / 1e9, 3)] for start, length in self.gaps],
+               "gap_max_s": round(max((g for _, g in self.gaps), default=0) / 1e9, 3)}
+        if source is not None:
+            out.update(source)
+        return out
 
 
 @dataclass
@@ -197,6 +223,7 @@ class ActiveTrial:
     overflow0: int = 0
     overflow_by_key0: dict[str, int] = field(default_factory=dict)
     missed0: int = 0
+    bridge0: dict[str, dict[str, int]] = field(default_factory=dict)  # bridge loss counters at start
     t0_mono: float = field(default_factory=time.monotonic)
 
     @property
@@ -268,6 +295,8 @@ class Recorder:
         self.keys_prefix = f"fsd/{cfg.session}"
         self._status_key = f"{self.keys_prefix}/{SERVICE}/status"
         self._comp_status_key = f"{self.keys_prefix}/compensator/status"
+        self._bridge_health_prefix = f"{self.keys_prefix}/health/netft-bridge/"
+        self.bridge_counters: dict[str, dict[str, int]] = {}  # sensor -> latest BRIDGE_LOSS counters
         self.catalog: Catalog | None = None
 
     # --- lifecycle ------------------------------------------------------------------------------
@@ -425,6 +454,8 @@ class Recorder:
             return
         if key == self._comp_status_key:
             self._note_calibration(payload)
+        elif key.startswith(self._bridge_health_prefix):
+            self._note_bridge_health(key, payload)
         entry = (recv_ns, payload, att, ts, st)
         t = self.trial
         if t is not None:
@@ -478,9 +509,7 @@ class Recorder:
                                                    overflow0=t.overflow_by_key0.get(st.key, 0))
         stamp = d.get("stamp")
         if type(stamp) is int:
-            if ts.count == 0:
-                ts.first_stamp = stamp
-            ts.last_stamp = stamp
+            ts.stamped(stamp)
         seq = d.get("seq")
         if type(seq) is int:
             if ts.seq_min is None or seq < ts.seq_min:
@@ -513,6 +542,43 @@ class Recorder:
             ts = t.streams[st.topic] = TrialStream(st.key, st.cls.SCHEMA_NAME if st.cls else "",
                                                    overflow0=t.overflow_by_key0.get(st.key, 0))
         ts.malformed += 1
+
+    def _note_bridge_health(self, key: str, payload: bytes) -> None:
+        """The latest loss counters of each Net F/T bridge: losses before the wire reach the trial."""
+        try:
+            h = Health.decode(payload)
+        except CodecError:
+            return
+        self.bridge_counters[key[len(self._bridge_health_prefix):]] = {
+            k: int(h.counters.get(k, 0)) for k in BRIDGE_LOSS}
+
+    def _source_losses(self, t: ActiveTrial) -> dict[str, dict[str, int]]:
+        """Per topic: what its bridge lost and dropped during the trial (from its health counters)."""
+        out = {}
+        zero = dict.fromkeys(BRIDGE_LOSS, 0)
+        for sensor, now in self.bridge_counters.items():
+            then = t.bridge0.get(sensor, zero)  # a bridge first heard during the trial: all of it counts
+            out[f"/{sensor}/measured_cf"] = {
+                "source_lost": max(0, now["lost"] - then["lost"]),
+                "source_dropped": max(0, sum(now[k] - then[k] for k in ("suspect", "implausible", "malformed")))}
+        return out
+
+    def _required_gaps(self, t: ActiveTrial, streams: dict[str, dict[str, Any]], stop_ns: int) -> list[str]:
+        """Required streams with no data for longer than REQUIRED_GAP_S inside the trial window."""
+        problems = []
+        for name in self.required_streams(t.label):
+            topic, _ = self.stream_topic(name)
+            st = streams.get(topic)
+            if st is None or st["count"] == 0:
+                problems.append(f"{topic}: no data")
+                continue
+            worst = st["gap_max_s"]
+            tail = (stop_ns - st["last_stamp"]) / 1e9
+            if tail > worst:
+                worst = tail
+            if worst > REQUIRED_GAP_S:
+                problems.append(f"{topic}: {worst:.1f} s without data ({st['gap_count']} gap(s))")
+        return problems
 
     def _note_calibration(self, payload: bytes) -> None:
         try:
@@ -618,7 +684,7 @@ class Recorder:
             writer.add_attachment(art[0], "application/octet-stream", art[1], log_time_ns=start_ns)
         self.trial = ActiveTrial(trial_id, label, seq, path, writer, start_ns, meta, include_replay,
                                  overflow0=self.overflow, overflow_by_key0=self._overflow_snapshot(),
-                                 missed0=self.missed)
+                                 missed0=self.missed, bridge0={k: dict(v) for k, v in self.bridge_counters.items()})
         self.trials += 1
         self._event("start", meta["notes"])
         if self._last_clock:
@@ -771,7 +837,13 @@ class Recorder:
             return
         self.trial = None
         stop_ns = t.stop_ns or time.time_ns()
-        streams = {topic: ts.summary(self.overflow_by_key.get(ts.key, 0)) for topic, ts in sorted(t.streams.items())}
+        source = self._source_losses(t)
+        streams = {topic: ts.summary(self.overflow_by_key.get(ts.key, 0), source.get(topic))
+                   for topic, ts in sorted(t.streams.items())}
+        if status == "complete":
+            problems = self._required_gaps(t, streams, stop_ns)
+            if problems:
+                status, reason = "gaps", "required stream(s) with gaps: " + "; ".join(problems)
         final: Path | None = None
         try:
             t.writer.add_metadata("streams", {topic: json.dumps(s, sort_keys=True) for topic, s in streams.items()})

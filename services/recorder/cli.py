@@ -45,7 +45,7 @@ def register(sub: Any) -> None:
     p = cs.add_parser("list", help="list trials")
     p.add_argument("--label", default=None)
     p.add_argument("--since", default=None, help="a date (2026-12-13) or ISO time")
-    p.add_argument("--status", default=None, help="complete | incomplete | stopped-disk | recording")
+    p.add_argument("--status", default=None, help="complete | gaps | incomplete | stopped-disk | recording")
     p.add_argument("--no-excluded", action="store_true", help="hide excluded trials")
     p.add_argument("--json", action="store_true")
     _add_data_args(p)
@@ -141,8 +141,10 @@ def cmd_trial_stop(args: argparse.Namespace) -> int:
         else:
             raise FsdError(f"{r['trial']}: the recorder did not finish the file in time")
     status = last.get("status", "?")
-    print(f"stopped {r['trial']} ({status}) -> {last.get('path', r['path'])}")
-    return 0 if status in ("complete", "?") else 1
+    reason = f": {last['reason']}" if last.get("reason") else ""
+    print(f"stopped {r['trial']} ({status}{reason}) -> {last.get('path', r['path'])}")
+    # `gaps`: a whole file that says where data is missing (usable, flagged); anything else failed
+    return 0 if status in ("complete", "gaps", "?") else 1
 
 
 def cmd_trial_mark(args: argparse.Namespace) -> int:
