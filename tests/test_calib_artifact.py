@@ -251,3 +251,14 @@ def test_load_steps_is_load_artifact_inrun_slices(toy: tuple[Artifact, dict]) ->
     m["tip_offset_m"] = 5.0
     with pytest.raises(CalibrationError, match="tip_offset_m"):
         run_slices(load_steps(_with_manifest(art.raw, m)))
+
+
+@pytest.mark.parametrize("depth", [40, 100_000])
+def test_a_deeply_nested_manifest_is_refused_not_a_recursion_error(toy: tuple[Artifact, dict], depth: int) -> None:
+    """Seen on c0a5c7e: a deeply nested manifest crashed `fsd calibrate push` with RecursionError."""
+    art, _ = toy
+    _, blob = _manifest(art.raw)
+    text = b'{"arrays":{},"x":' + b"[" * depth + b"]" * depth + b"}"
+    raw = _rehash(art.raw, struct.pack("<I", len(text)) + text + blob)
+    with pytest.raises(CalibrationError, match="nested"):
+        load_artifact(raw)

@@ -339,3 +339,35 @@ def test_tracks_survive_a_clock_step_or_a_future_stamp(history, step_s):
     at = now + REBASE_AFTER * period
     assert poses.at(at).stale is False and poses.at(at).roll == pytest.approx(0.3)
     assert wrists.at(at) == (1.0,) * 6
+
+
+@pytest.mark.parametrize("scale", [1e300, 1e6])
+def test_a_model_that_is_absurd_inside_its_domain_is_refused_however_well_formed(scale):
+    """Seen on c0a5c7e: an MLP scaled to 1e300 (hash recomputed, so the file is well formed) was
+    accepted; every tip result was then non-finite and the tip stream went silent. The check now
+    runs the hand-force model itself at probes inside its training domain."""
+    from fsd_common.calibration.artifact import build_artifact
+    from services.calibration.synthetic import toy_artifact
+
+    good, _ = toy_artifact(hand="mlp")
+    check_artifact(good)
+    arrays = dict(good.arrays)
+    arrays["hf.model.W1"] = arrays["hf.model.W1"] * scale  # the output layer: big or inf at the domain mean
+    with np.errstate(over="ignore", invalid="ignore"):
+        bad = build_artifact(good.meta, arrays)  # a valid, re-hashed artifact
+        with pytest.raises(CalibrationError, match="hand.force .*(beyond what the drill sensor can read|finite)"):
+            check_artifact(bad)
+
+
+def test_a_tool_weight_the_sensor_could_never_read_is_refused():
+    class Heavy:
+        id, tip_offset_m, has_hand_force = "heavy", 0.1, False
+
+        def has_tool_weight(self, sensor):
+            return True
+
+        def tool_weight(self, sensor, roll, tilt):  # 40 kg on an 18 N sensor, at some poses only
+            return np.array([0.0, 0.0, 400.0 * roll, 0.0, 0.0, 0.0]), False
+
+    with pytest.raises(CalibrationError, match="beyond what the drill sensor can read"):
+        check_artifact(Heavy())

@@ -328,6 +328,14 @@ def test_rezero_zeroes_the_compensated_wrench_and_is_recorded(rig):
     wait_until(lambda: any(e.event == "rezero" for e in r.events()), what="the rezero event")
     st = r.status()
     assert st.offset == pytest.approx(drift, abs=1e-9) and st.rezero_pose == pytest.approx(POSE)
+    # a request with a bad argument is refused whole, before anything acts (seen on c0a5c7e: no
+    # reply, yet the re-zero happened)
+    rezeros = r.status().counters["rezeros"]
+    for bad in ({"timeout_s": "abc"}, {"samples": 0}, {"timeout_s": 1e9}, {"sample": 5}):
+        with pytest.raises(ControlError, match="timeout_s|samples|unknown"):
+            r.control("rezero", bad)
+    r.wait_tips(60)
+    assert r.status().counters["rezeros"] == rezeros
     # with contact the re-zero is refused and the offset kept
     r.feeder.drill = reading(a, (0.0, 0.0, 1.5), drift=drift)
     with pytest.raises(ControlError, match="touching"):

@@ -41,6 +41,7 @@ import hashlib
 import json
 import math
 import os
+import re
 import struct
 import tempfile
 import time
@@ -133,9 +134,13 @@ def _decode_steps(raw: bytes) -> Generator[None, None, tuple[dict[str, Any], dic
     (mlen,) = struct.unpack_from("<I", body)
     if 4 + mlen > len(body):
         raise CalibrationError("malformed: manifest length beyond the body")
+    text = body[4:4 + mlen]
+    depth = _nesting(text)
+    if depth > MAX_NESTING:  # before parsing: json.loads would recurse once per level
+        raise CalibrationError(f"malformed manifest: nested {depth} levels deep (at most {MAX_NESTING})")
     try:
-        manifest = json.loads(body[4:4 + mlen].decode("utf-8"), parse_constant=_no_constant)
-    except (UnicodeDecodeError, json.JSONDecodeError, ValueError) as exc:
+        manifest = json.loads(text.decode("utf-8"), parse_constant=_no_constant)
+    except (UnicodeDecodeError, json.JSONDecodeError, ValueError, RecursionError) as exc:
         raise CalibrationError(f"malformed manifest: {exc}") from None
     if not isinstance(manifest, dict):
         raise CalibrationError("malformed manifest: not a JSON object")
@@ -149,6 +154,25 @@ def _decode_steps(raw: bytes) -> Generator[None, None, tuple[dict[str, Any], dic
             yield
         arrays[name] = _array(name, spec, blob)
     return manifest, arrays, digest.hex()[:16]
+
+
+MAX_NESTING = 32  # a manifest is a few levels deep; anything deeper is not one of ours
+
+
+_JSON_STRING = re.compile(rb'"(?:[^"\\]|\\.)*"')
+_BRACKETS = re.compile(rb"[\[\]{}]")
+
+
+def _nesting(text: bytes) -> int:
+    """The deepest bracket nesting of JSON text, counted without parsing (strings removed first)."""
+    depth = deepest = 0
+    for b in _BRACKETS.findall(_JSON_STRING.sub(b"", text)):
+        if b in (b"[", b"{"):
+            depth += 1
+            deepest = max(deepest, depth)
+        else:
+            depth -= 1
+    return deepest
 
 
 def _no_constant(name: str) -> Any:

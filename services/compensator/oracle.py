@@ -115,7 +115,8 @@ def synthetic_artifact(seed: int, degree: int = 4, hidden: tuple[int, ...] = (32
         arrays[f"{s}_A"] = np.eye(3) * mass
         arrays[f"{s}_c"] = np.array([0.001, 0.0, 0.04])
         arrays[f"{s}_bias"] = rng.normal(0, 0.01, 6)
-        arrays[f"{s}_coef"] = rng.normal(0, 0.5, ((n + 1) ** 2, 6))
+        # N and N·m within what a Nano43 can read (check_artifact refuses what it could not)
+        arrays[f"{s}_coef"] = rng.normal(0, 1.0, ((n + 1) ** 2, 6)) * [0.5, 0.5, 0.5, 0.02, 0.02, 0.02]
         tw[s] = {"kind": "bernstein", "degree": n, "coef": f"{s}_coef", "lo": [-0.6, -0.6], "hi": [0.6, 0.6],
                  "axis_degrees": [n] * 6, "physics": {"A": f"{s}_A", "c": f"{s}_c", "bias": f"{s}_bias"}}
     sizes = (6, *hidden, 6)
@@ -123,8 +124,9 @@ def synthetic_artifact(seed: int, degree: int = 4, hidden: tuple[int, ...] = (32
         arrays[f"W{i}"] = rng.normal(0, 0.3, (sizes[i], sizes[i + 1]))
         arrays[f"b{i}"] = rng.normal(0, 0.1, sizes[i + 1])
     arrays |= {"xm": np.zeros(6), "xs": np.ones(6), "ym": np.zeros(6), "ys": np.full(6, 0.01),
-               "fW": rng.normal(0, 0.01, (6, 6)), "fb": np.zeros(6), "adj": np.eye(6),
-               "lo": np.full(6, -50.0), "hi": np.full(6, 50.0), "mean": np.zeros(6), "prec": np.eye(6) * 1e-4}
+               "fW": rng.normal(0, 0.01, (6, 6)) * np.array([1.0] * 3 + [0.05] * 3)[:, None], "fb": np.zeros(6), "adj": np.eye(6),
+               "lo": np.array([-50.0] * 3 + [-5.0] * 3), "hi": np.array([50.0] * 3 + [5.0] * 3),
+               "mean": np.zeros(6), "prec": np.eye(6) * 1e-4}
     hand = {"variant": "wrist-change", "orientation_features": False, "features": [f"f{i}" for i in range(6)],
             "drill_to_wrist": "adj",
             "model": {"kind": "mlp", "weights": [f"W{i}" for i in range(len(sizes) - 1)],

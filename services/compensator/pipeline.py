@@ -196,11 +196,26 @@ def _flags(stale: bool, moving: bool, extrapolated: bool, no_calibration: bool, 
     return tuple(flags)
 
 
-def check_artifact(artifact: ArtifactLike, drill_sensor: str = "drill") -> None:
+IMPOSSIBLE = 2.0  # a tool weight or leakage beyond twice the drill sensor's range cannot be read by it
+POSE_PROBES = (-0.6, -0.3, 0.0, 0.3, 0.6)  # rad, roll x tilt: the working range and beyond
+
+
+def check_artifact(artifact: ArtifactLike, drill_sensor: str = "drill", limits: Limits = NANO43) -> None:
     """Everything the live pipeline will ask of an artifact, asked once before it is swapped in.
 
     Raises CalibrationError naming what is wrong, so a push is refused before a sample sees it.
     """
+    drive(check_artifact_steps(artifact, drill_sensor, limits))
+
+
+def check_artifact_steps(artifact: ArtifactLike, drill_sensor: str = "drill",
+                         limits: Limits = NANO43) -> Generator[None, None, None]:
+    """`check_artifact` in slices (a yield between probe groups), for the worker between samples.
+
+    Beyond its shape, the artifact is run on probes: the tool weight over a roll x tilt grid, and the
+    hand-force model (not only its fallback) at points inside its own training domain. Any
+    non-finite output, or one beyond IMPOSSIBLE x the sensor's range, refuses it: an artifact that
+    passes cannot make the live tip stream non-finite or absurd where it was trained."""
     aid = getattr(artifact, "id", None)
     if not isinstance(aid, str) or not aid:
         raise CalibrationError("artifact has no id")
@@ -209,35 +224,66 @@ def check_artifact(artifact: ArtifactLike, drill_sensor: str = "drill") -> None:
         raise CalibrationError(f"tip offset {d!r} m is not a plausible distance (0 < d < 1 m)")
     if not artifact.has_tool_weight(drill_sensor):
         raise CalibrationError(f"artifact has no tool-weight model for the {drill_sensor!r} sensor")
+    bound = (IMPOSSIBLE * limits.force_n,) * 3 + (IMPOSSIBLE * limits.torque_nm,) * 3
     try:
-        _probe(artifact, drill_sensor)
+        yield from _probe_steps(artifact, drill_sensor, bound)
     except CalibrationError:
         raise
     except Exception as exc:  # whatever the model raises, the artifact is refused with it
         raise CalibrationError(f"artifact fails a probe evaluation: {type(exc).__name__}: {exc}") from None
 
 
-def _probe(artifact: ArtifactLike, drill_sensor: str) -> None:
+def _probe_steps(artifact: ArtifactLike, drill_sensor: str, bound: tuple[float, ...]) -> Generator[None, None, None]:
+    for roll in POSE_PROBES:
+        yield
+        for tilt in POSE_PROBES:
+            tw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
+            _check6(tw, f"tool weight at roll {roll:g}, tilt {tilt:g} rad", bound)
+            bool(ex)
     wrist = (0.1, -0.2, 0.3, 0.001, -0.002, 0.003)
-    for roll, tilt in ((0.0, 0.0), (0.3, -0.3), (-0.3, 0.3)):
-        tw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
-        _check6(tw, "tool weight")
-        bool(ex)
-        if artifact.has_hand_force:
+    if artifact.has_hand_force:
+        for roll, tilt in ((0.0, 0.0), (0.3, -0.3), (-0.3, 0.3)):
             hf, _ = artifact.hand_force(wrist, ZERO6, roll, tilt)
-            _check6(hf, "hand force")
+            _check6(hf, "hand force", bound)
+        hand = getattr(artifact, "hand", None)
+        domain = getattr(hand, "domain", None)
+        if domain is not None:  # the selected model where it is used: inside its training domain
+            for k, x in enumerate(_domain_probes(domain)):
+                if k % 4 == 0:
+                    yield
+                if domain.contains(x):
+                    _check6(hand.model(x), "hand-force model inside its training domain", bound)  # type: ignore[union-attr]
+                _check6(hand.fallback(x), "hand-force fallback", bound)  # type: ignore[union-attr]
+    yield
     res = compensate((0.0,) * 6, 0.0, 0.0, wrist, artifact, drill_sensor=drill_sensor)
     if not all(math.isfinite(x) for x in res.wrench):
         raise CalibrationError("artifact gives a non-finite tip force at the home pose")
 
 
-def _check6(v: Any, what: str) -> None:
+def _domain_probes(domain: Any) -> list[Any]:
+    """The domain's mean, and half-way to each bound of each feature from it."""
+    import numpy as np
+
+    mean, lo, hi = (np.asarray(a, dtype=np.float64) for a in (domain.mean, domain.lo, domain.hi))
+    out = [mean]
+    for i in range(mean.shape[0]):
+        for edge in (lo[i], hi[i]):
+            x = mean.copy()
+            x[i] = (mean[i] + edge) / 2
+            out.append(x)
+    return out
+
+
+def _check6(v: Any, what: str, bound: tuple[float, ...] | None = None) -> None:
     try:
         xs = _floats(v)
     except (TypeError, ValueError) as exc:
         raise CalibrationError(f"{what} is not a wrench: {exc}") from None
     if len(xs) != 6 or not all(math.isfinite(x) for x in xs):
         raise CalibrationError(f"{what} must be 6 finite numbers, got {xs!r}")
+    if bound is not None and any(abs(x) > b for x, b in zip(xs, bound, strict=True)):
+        raise CalibrationError(f"{what} is {[float(f'{x:.3g}') for x in xs]}: beyond what the drill sensor "
+                               f"can read ({IMPOSSIBLE:g} x its range, {bound[0]:g} N / {bound[3]:g} N·m)")
 
 
 def compensate_many(

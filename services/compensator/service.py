@@ -66,7 +66,7 @@ from services.compensator.pipeline import (
     TipResult,
     Vec6,
     batch_consistent_steps,
-    check_artifact,
+    check_artifact_steps,
     compensate,
     compensate_many,
     has_batch,
@@ -572,8 +572,7 @@ class Compensator:
         return (yield from self._check_steps(art))
 
     def _check_steps(self, art: ArtifactLike) -> Generator[None, None, tuple[ArtifactLike, bool]]:
-        yield
-        check_artifact(art, self.s.drill_sensor)
+        yield from check_artifact_steps(art, self.s.drill_sensor, self.limits)
         batch = yield from batch_consistent_steps(art, self.s.drill_sensor)
         if not batch and has_batch(art):
             log.warning("compensator: artifact %s: its batch evaluators disagree with the per-sample ones; "
@@ -746,13 +745,21 @@ class Compensator:
                             result={})
 
     def _rezero_request(self, args: dict[str, Any]) -> ControlReply:
+        # every argument is checked before anything acts: a bad one refuses the request whole
+        unknown = sorted(set(args) - {"samples", "timeout_s"})
+        if unknown:
+            return ControlReply(ok=False, error=f"unknown rezero argument(s) {unknown} (samples, timeout_s)",
+                                result={})
         n = args.get("samples", self.s.rezero_samples)
-        if type(n) is not int or n < 1:
-            return ControlReply(ok=False, error="samples must be a positive integer", result={})
+        if type(n) is not int or not 1 <= n <= 100_000:
+            return ControlReply(ok=False, error="samples must be an integer from 1 to 100000", result={})
+        timeout = args.get("timeout_s", self.s.rezero_timeout_s)
+        if type(timeout) not in (int, float) or not 0 < timeout <= 600:
+            return ControlReply(ok=False, error="timeout_s must be a number of seconds, > 0 and <= 600", result={})
+        timeout = float(timeout)
         rz = _Rezero(samples=n, calibration="")
         with self._lock:  # the samples after this one are averaged
             self._on_rezero(rz)
-        timeout = float(args.get("timeout_s", self.s.rezero_timeout_s))
         if not rz.done.wait(timeout):
             rz.cancelled = True
             return ControlReply(ok=False, error=f"only {rz.n} of {n} drill samples arrived in {timeout:g} s",
