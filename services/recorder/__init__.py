@@ -14,10 +14,12 @@ from __future__ import annotations
 import contextlib
 import json
 import logging
+import os
 import queue
 import re
 import shutil
 import socket
+import sqlite3
 import threading
 import time
 from collections import deque
@@ -241,14 +243,34 @@ class Pending:
     ok: bool = False
     error: str = ""
     result: dict[str, Any] = field(default_factory=dict)
+    abandoned: bool = False  # the asker stopped waiting: what the command did must be undone
+    _lock: threading.Lock = field(default_factory=threading.Lock)
 
-    def reply(self, result: dict[str, Any]) -> None:
-        self.ok, self.result = True, result
-        self.done.set()
+    def reply(self, result: dict[str, Any]) -> bool:
+        """Deliver the answer; False when nobody waits for it any more (undo what was done)."""
+        with self._lock:
+            self.ok, self.result = True, result
+            self.done.set()
+            return not self.abandoned
 
     def refuse(self, error: str) -> None:
         self.ok, self.error = False, error
         self.done.set()
+
+    def wait(self, timeout: float) -> bool:
+        """The asker's side: True with an answer; False (and abandoned) after `timeout`."""
+        if self.done.wait(timeout):
+            return True
+        with self._lock:
+            if self.done.is_set():  # answered just now
+                return True
+            self.abandoned = True
+            return False
+
+
+FLOOR_NAME = ".fsd-floor"
+FLOOR_BYTES = 2_000_000  # set aside during a trial: the file's summary and the catalog fit in it
+CONTROL_WAIT_S = 5.0  # how long a control request waits for the main loop
 
 
 class Refused(Exception):
@@ -298,14 +320,37 @@ class Recorder:
         self._bridge_health_prefix = f"{self.keys_prefix}/health/netft-bridge/"
         self.bridge_counters: dict[str, dict[str, int]] = {}  # sensor -> latest BRIDGE_LOSS counters
         self.catalog: Catalog | None = None
+        self.storage_error = ""  # why data_dir cannot be used, "" when it can
+        self._floor = self.session_dir / FLOOR_NAME
 
     # --- lifecycle ------------------------------------------------------------------------------
 
-    def run(self) -> None:
-        self.session_dir.mkdir(parents=True, exist_ok=True)
-        self.catalog = Catalog(self.cfg.data_dir)
+    def open_storage(self) -> str:
+        """Make the session directory and open the catalog; the problem as text, or "" when usable.
+
+        A missing, read-only or unusable data_dir is not a crash (a restart loop cannot fix it):
+        the recorder runs, says why in health and status, refuses starts with the reason, and
+        tries again at every start (a disk mounted later is taken)."""
+        if self.catalog is not None:
+            return ""
         try:
+            self.session_dir.mkdir(parents=True, exist_ok=True)
+            probe = self.session_dir / f".write-test-{os.getpid()}"
+            probe.write_bytes(b"")
+            probe.unlink()
+            self.catalog = Catalog(self.cfg.data_dir)
+        except (OSError, sqlite3.Error) as exc:
+            self.storage_error = f"data_dir {self.cfg.data_dir} is not usable: {exc}"
+            return self.storage_error
+        self.storage_error = ""
+        with contextlib.suppress(Exception):
             self.recover_leftovers()
+        return ""
+
+    def run(self) -> None:
+        if self.open_storage():
+            log.error("recorder: %s; recording is refused until it is fixed", self.storage_error)
+        try:
             with ServiceRuntime(self.cfg, SERVICE, self.name, self.stop) as rt:
                 self.rt = rt
                 self.status_pub = rt.publisher(self._status_key)
@@ -338,7 +383,8 @@ class Recorder:
                             closer()
                     clock.join(timeout=2.0)
         finally:
-            self.catalog.close()
+            if self.catalog is not None:
+                self.catalog.close()
 
     def _loop(self) -> None:
         next_tick = 0.0
@@ -599,8 +645,10 @@ class Recorder:
             return ControlReply(ok=False, error="the recorder is stopping", result={})
         p = Pending(req.command, dict(req.args))
         self._cmds.put(p)
-        if not p.done.wait(5.0):
-            return ControlReply(ok=False, error="the recorder did not answer within 5 s (overloaded?)", result={})
+        if not p.wait(CONTROL_WAIT_S):
+            what = " (a start is undone if it completes later)" if req.command == "start" else ""
+            return ControlReply(ok=False, error=f"the recorder did not answer within {CONTROL_WAIT_S:g} s "
+                                f"(overloaded, or the catalog is locked?){what}", result={})
         return ControlReply(ok=p.ok, error=p.error, result=p.result)
 
     def _handle_commands(self) -> None:
@@ -610,10 +658,15 @@ class Recorder:
             except queue.Empty:
                 return
             after: Callable[[], None] | None = None
+            if p.abandoned:  # the asker gave up before we got to it: do nothing
+                continue
             try:
                 handler = getattr(self, f"_cmd_{p.command}")
                 result, after = handler(p.args)
-                p.reply(result)
+                if not p.reply(result):
+                    after = None
+                    if p.command == "start":
+                        self._undo_start("the start was not answered in time")
             except Refused as exc:
                 p.refuse(str(exc))
             except Exception as exc:
@@ -650,10 +703,17 @@ class Recorder:
                 raise Refused(str(exc)) from None
         force = bool(args.get("force", False))
         include_replay = bool(args.get("include_replay", False))
+        if self.open_storage():
+            raise Refused(f"{self.storage_error}: no trial can be recorded (check the path and its permissions)")
         self.free_bytes = _free_bytes(self.session_dir)
         if self.free_bytes < self.reserve_bytes:
             raise Refused(f"only {self.free_bytes / 1e6:.1f} MB free in {self.session_dir}, below the reserve "
                           f"of {self.reserve_bytes / 1e6:.1f} MB (recorder.reserve_mb): free space first")
+        try:
+            self._hold_floor()
+        except OSError as exc:
+            raise Refused(f"cannot set aside {FLOOR_BYTES // 1_000_000} MB in {self.session_dir} for the "
+                          f"trial's summary and catalog: {exc.strerror or exc}: free space first") from None
         problems = self.preflight(label)
         if problems and not force:
             raise Refused(f"pre-flight for {label!r} failed: " + "; ".join(problems)
@@ -682,6 +742,18 @@ class Recorder:
         art = _calibration_artifact(self.calibration)
         if art is not None:
             writer.add_attachment(art[0], "application/octet-stream", art[1], log_time_ns=start_ns)
+        # the catalog row first: a start either fully happens (row, file, event, reply) or not at all
+        assert self.catalog is not None
+        try:
+            self.catalog.upsert({"id": trial_id, "session": self.cfg.session, "label": label, "seq": seq,
+                                 "path": str(path), "start_ns": start_ns, "status": "recording",
+                                 "operator": meta["operator"], "specimen": meta["specimen"],
+                                 "notes": meta["notes"], "calibration": cal_id})
+        except Exception as exc:
+            _discard(writer)
+            self._release_floor()
+            raise Refused(f"the catalog ({self.catalog.path}) could not be written: {exc}; "
+                          "no trial was started") from None
         self.trial = ActiveTrial(trial_id, label, seq, path, writer, start_ns, meta, include_replay,
                                  overflow0=self.overflow, overflow_by_key0=self._overflow_snapshot(),
                                  missed0=self.missed, bridge0={k: dict(v) for k, v in self.bridge_counters.items()})
@@ -689,16 +761,35 @@ class Recorder:
         self._event("start", meta["notes"])
         if self._last_clock:
             self._write_clock(self._last_clock)
-        assert self.catalog is not None
-        self.catalog.upsert({"id": trial_id, "session": self.cfg.session, "label": label, "seq": seq,
-                             "path": str(path), "start_ns": start_ns, "status": "recording",
-                             "operator": meta["operator"], "specimen": meta["specimen"],
-                             "notes": meta["notes"], "calibration": cal_id})
         log.info("trial %s started -> %s%s", trial_id, path, " (forced: " + "; ".join(problems) + ")"
                  if problems and force else "")
         result = self._trial_dict()
         result["warnings"] = problems
         return result, self._write_pretrigger
+
+    def _hold_floor(self) -> None:
+        """Set FLOOR_BYTES aside while a trial records: a disk that fills under it still leaves room
+        to end the file with its summary and to write the catalog's true state."""
+        with open(self._floor, "wb") as f:
+            os.posix_fallocate(f.fileno(), 0, FLOOR_BYTES)
+
+    def _release_floor(self) -> None:
+        with contextlib.suppress(OSError):
+            self._floor.unlink(missing_ok=True)
+
+    def _undo_start(self, why: str) -> None:
+        """Take back a start nobody heard about: no file, no catalog row, no trial."""
+        t = self.trial
+        if t is None:
+            return
+        self.trial = None
+        self.trials -= 1
+        _discard(t.writer)
+        self._release_floor()
+        with contextlib.suppress(Exception):
+            assert self.catalog is not None
+            self.catalog.delete(t.trial_id)
+        log.warning("trial %s undone: %s", t.trial_id, why)
 
     def _write_pretrigger(self) -> None:
         t = self.trial
@@ -836,6 +927,7 @@ class Recorder:
         if t is None:
             return
         self.trial = None
+        self._release_floor()  # the room set aside for exactly this: the summary and the catalog
         stop_ns = t.stop_ns or time.time_ns()
         source = self._source_losses(t)
         streams = {topic: ts.summary(self.overflow_by_key.get(ts.key, 0), source.get(topic))
@@ -963,7 +1055,7 @@ class Recorder:
             "streams": {st.topic: {"rate_hz": round(st.rate_hz(now), 1), "received": st.received,
                                    "age_s": round((now - st.last_recv_ns) / 1e9, 2)}
                         for st in self._streams.values() if not st.ignored},
-            "last_error": self.last_error,
+            "last_error": self.storage_error or self.last_error,
         })
         return d
 
@@ -987,12 +1079,14 @@ class Recorder:
         recent = time.monotonic() - self._error_at < 10 and self._error_at > 0
         low_disk = 0 < self.free_bytes < self.reserve_bytes
         state = "degraded" if recent or low_disk or len(self._q) > self.qmax // 2 else "ok"
+        if self.storage_error:
+            state = "error"
         return HealthSnapshot(state=state, rate_hz=self._rx_rate.rate_hz, counters={
             "received": self.received, "written": self.written, "overflow": self.overflow,
             "malformed": self.malformed, "zenoh_missed": self.missed, "trials": self.trials,
             "recovered": len(self.recovered), "queue": len(self._q),
             "replay_skipped": sum(s.replay_skipped for s in self._streams.values())},
-            last_error=self.last_error)
+            last_error=self.storage_error or self.last_error)
 
     # --- crash recovery ---------------------------------------------------------------------------
 
@@ -1018,6 +1112,12 @@ class Recorder:
             log.warning("recovered %s after a crash: %d messages from the chunks complete on disk; "
                         "marked incomplete in the catalog", info["path"], info["messages"])
         return self.recovered
+
+
+def _discard(writer: TrialWriter) -> None:
+    """Close a trial file that must not exist and remove it."""
+    with contextlib.suppress(OSError):
+        writer.abort().unlink(missing_ok=True)
 
 
 def _recover_one(part: Path) -> dict[str, Any]:
