@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import time
 
 import zenoh
 
@@ -33,7 +34,7 @@ def test_overflow_counted_and_calibration_attached(make_session, router, tmp_pat
     router(cfg)
     rec = ServiceThread(recorder.run, cfg, "recorder").start()
     keys = Keys(cfg.session)
-    comp = CompensatorStatus(stamp=1, name="compensator", state="ok", calibration="cal-abc123", source="push",
+    comp = CompensatorStatus(stamp=time.time_ns(), name="compensator", state="ok", calibration="cal-abc123", source="push",
                              loaded_at=1, artifact_path=str(artifact), watch_path="", info={"kind": "test"},
                              offset=(0.0,) * 6, rezero_stamp=0, rezero_pose=(0.0, 0.0), last_refusal="",
                              refused_at=0, send_tip=False, scheduling="other", counters={})
@@ -51,7 +52,7 @@ def test_overflow_counted_and_calibration_attached(make_session, router, tmp_pat
             drill = s.declare_publisher(keys.measured_cf("drill"), congestion_control=zenoh.CongestionControl.BLOCK)
             n = 20000
             for i in range(n):  # as fast as one session can put: far beyond a 20-sample queue
-                drill.put(WrenchSample(stamp=i, seq=i + 1, rdt_seq=i, ft_seq=i, status=0, force=(0.0, 0.0, 1.0),
+                drill.put(WrenchSample(stamp=time.time_ns(), seq=i + 1, rdt_seq=i, ft_seq=i, status=0, force=(0.0, 0.0, 1.0),
                                         torque=(0.0, 0.0, 0.0), frame="drill").encode())
             st = wait_until(lambda: (x := _try(s, keys, "status")) and x["overflow"] > 0 and x, timeout=5,
                             what="overflow counted")

@@ -208,7 +208,8 @@ def test_preflight_labels_and_cli(make_session, router, capsys):
     assert fh.metadata["trial_end"]["outcome"] == "fine"
 
 
-GOOD = WrenchSample(stamp=1, seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2.0, 3.0), torque=(0.0, 0.0, 0.0),
+NOW = time.time_ns()  # samples must be stamped near the recorder's clock (max_stamp_skew_s)
+GOOD = WrenchSample(stamp=NOW, seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2.0, 3.0), torque=(0.0, 0.0, 0.0),
                     frame="drill")
 
 
@@ -257,7 +258,7 @@ def test_hostile_values_never_enter_the_file_or_the_catalog(make_session, router
     cfg, rec, keys = _bare_recorder(make_session, router)
     good = GOOD
     huge = dict(good.to_dict(), seq=2**64 - 1)
-    js = JointState(stamp=2, seq=1, name=("x", "roll"), position=(0.0, 0.1), velocity=(), enabled=True)
+    js = JointState(stamp=time.time_ns(), seq=1, name=("x", "roll"), position=(0.0, 0.1), velocity=(), enabled=True)
     letters = dict(js.to_dict(), position=["a", "b"])
     try:
         with open_session(cfg) as s:
@@ -331,3 +332,27 @@ def test_a_gap_and_the_bridges_losses_reach_trial_end_and_the_catalog(make_sessi
     assert t.metadata["trial_end"]["status"] == "gaps"
     (row,) = Catalog(cfg.data_dir).list()
     assert row["status"] == "gaps" and "/drill/measured_cf" in row["reason"] and row["lost"] >= 120
+
+
+def test_a_sample_stamped_a_day_off_is_counted_and_not_written(make_session, router):
+    """The recorder validates what it takes in like every service: a stamp a day from its clock is
+    counted `implausible_stamp` and dropped; the genuine samples around it are written."""
+    cfg, rec, keys = _bare_recorder(make_session, router)
+    day = 86_400 * 10**9
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            r = call(s, keys, "recorder", "start", {"label": "hostile", "force": True})
+            for k, skew in enumerate((0, day, -day, 0)):
+                s.put(keys.measured_cf("drill"), WrenchSample(
+                    stamp=time.time_ns() + skew, seq=k + 1, rdt_seq=k + 1, ft_seq=k + 1, status=0,
+                    force=(1.0, 2.0, 3.0), torque=(0.0, 0.0, 0.0), frame="drill").encode())
+            wait_until(lambda: _status(s, keys)["messages"] >= 3, timeout=5, what="the two genuine samples")
+            call(s, keys, "recorder", "stop", {})
+            wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle", timeout=5, what="idle")
+    finally:
+        rec.stop()
+    t = read_trial(r["path"])
+    assert [m.seq for m in t.messages("/drill/measured_cf")] == [1, 4]
+    end = json.loads(t.metadata["trial_end"]["streams"])["/drill/measured_cf"]
+    assert end["implausible_stamp"] == 2

@@ -175,6 +175,7 @@ class TrialStream:
     overflow0: int = 0
     gaps: list[tuple[int, int]] = field(default_factory=list)  # (start ns, length ns) without data
     gap_count: int = 0
+    implausible_stamp: int = 0  # samples stamped further than max_stamp_skew_s from their arrival
 
     def stamped(self, stamp: int) -> None:
         """Account one written message's acquisition stamp (span and gaps)."""
@@ -198,7 +199,7 @@ class TrialStream:
         out = {"key": self.key, "schema": self.schema, "count": self.count, "first_stamp": self.first_stamp,
                "last_stamp": self.last_stamp, "rate_hz": round(rate, 3), "lost": lost,
                "malformed": self.malformed, "overflow": overflow_now - self.overflow0,
-               "replayed": self.replayed, "gap_count": self.gap_count,
+               "replayed": self.replayed, "gap_count": self.gap_count, "implausible_stamp": self.implausible_stamp,
                "gaps": [[start, round(length / 1e9, 3)] for start, length in self.gaps],
                "gap_max_s": round(max((g for _, g in self.gaps), default=0) / 1e9, 3)}
         if source is not None:
@@ -321,6 +322,8 @@ class Recorder:
         self.bridge_counters: dict[str, dict[str, int]] = {}  # sensor -> latest BRIDGE_LOSS counters
         self.catalog: Catalog | None = None
         self.storage_error = ""  # why data_dir cannot be used, "" when it can
+        self.max_skew_ns = int(self.s["max_stamp_skew_s"] * 1e9)
+        self.implausible_stamp = 0
         self._floor = self.session_dir / FLOOR_NAME
 
     # --- lifecycle ------------------------------------------------------------------------------
@@ -555,6 +558,12 @@ class Recorder:
                                                    overflow0=t.overflow_by_key0.get(st.key, 0))
         stamp = d.get("stamp")
         if type(stamp) is int:
+            # a stamp a day off (a sender's wrong clock, a forged sample) would put the sample where
+            # no reader looks for it; replayed trials carry their old stamps on purpose
+            if abs(stamp - recv_ns) > self.max_skew_ns and not (att is not None and att.startswith(REPLAY_MARK)):
+                ts.implausible_stamp += 1
+                self.implausible_stamp += 1
+                return
             ts.stamped(stamp)
         seq = d.get("seq")
         if type(seq) is int:
@@ -1084,6 +1093,7 @@ class Recorder:
         return HealthSnapshot(state=state, rate_hz=self._rx_rate.rate_hz, counters={
             "received": self.received, "written": self.written, "overflow": self.overflow,
             "malformed": self.malformed, "zenoh_missed": self.missed, "trials": self.trials,
+            "implausible_stamp": self.implausible_stamp,
             "recovered": len(self.recovered), "queue": len(self._q),
             "replay_skipped": sum(s.replay_skipped for s in self._streams.values())},
             last_error=self.storage_error or self.last_error)

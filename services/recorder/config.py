@@ -45,6 +45,9 @@ SECTION = Section(
         "clock_exchanges": Field(int, default=4, check=in_range(1, 50),
                                  doc="NTP-style exchanges per measurement (min-RTT one kept)"),
         "status_period_s": Field(float, default=1.0, check=positive, doc="recorder/status period"),
+        "max_stamp_skew_s": Field(float, default=60.0, check=in_range(1, 86_400),
+                                  doc="samples stamped further than this from their arrival are counted "
+                                      "implausible_stamp and not written (replays excepted)"),
         "history_s": Field(float, default=0.0, check=in_range(0, 60),
                            doc="on (re)start, fetch this much history from publisher caches"),
     }
