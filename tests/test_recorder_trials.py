@@ -356,3 +356,20 @@ def test_a_sample_stamped_a_day_off_is_counted_and_not_written(make_session, rou
     assert [m.seq for m in t.messages("/drill/measured_cf")] == [1, 4]
     end = json.loads(t.metadata["trial_end"]["streams"])["/drill/measured_cf"]
     assert end["implausible_stamp"] == 2
+
+
+def test_control_arguments_are_checked_whole_before_anything_acts(make_session, router):
+    """`"force": "no"` used to mean force (bool("no")); an unknown argument passed silently."""
+    cfg, rec, keys = _bare_recorder(make_session, router)
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            for bad, why in (({"label": "egg-point", "force": "no"}, "force must be true or false"),
+                             ({"label": "egg-point", "forse": True}, "unknown argument"),
+                             ({"label": "egg-point", "notes": "x" * 5000}, "at most 4096")):
+                with pytest.raises(ControlError, match=why):
+                    call(s, keys, "recorder", "start", bad)
+            assert _status(s, keys)["state"] == "idle"
+    finally:
+        rec.stop()
+    assert Catalog(cfg.data_dir).list() == []

@@ -91,6 +91,32 @@ def check_label(label: Any) -> str:
     return label
 
 
+# every control command's arguments and their types: anything else is refused before it acts
+COMMAND_ARGS: dict[str, dict[str, type]] = {
+    "start": {"label": str, "operator": str, "specimen": str, "notes": str, "force": bool, "include_replay": bool},
+    "stop": {"outcome": str},
+    "mark": {"text": str},
+    "status": {},
+}
+
+
+def check_args(command: str, args: dict[str, Any]) -> None:
+    """Raise Refused naming the first unknown or mistyped argument of `command`."""
+    spec = COMMAND_ARGS[command]
+    for key, value in args.items():
+        want = spec.get(key)
+        if want is None:
+            known = ", ".join(spec) or "none"
+            raise Refused(f"{command}: unknown argument {str(key)[:40]!r} (known: {known})")
+        if type(value) is not want:
+            raise Refused(f"{command}: {key} must be {'true or false' if want is bool else 'text'}")
+        if want is str:
+            try:
+                check_text(f"{command} {key}", value)
+            except ValueError as exc:
+                raise Refused(str(exc)) from None
+
+
 def check_text(name: str, value: Any) -> str:
     if not isinstance(value, str):
         raise ValueError(f"{name} must be text")
@@ -647,7 +673,7 @@ class Recorder:
 
     def _on_control(self, req: ControlRequest) -> ControlReply:
         """Zenoh thread: hand the command to the main loop and wait (briefly) for its answer."""
-        if req.command not in ("start", "stop", "mark", "status"):
+        if req.command not in COMMAND_ARGS:
             return ControlReply(ok=False, error=f"unknown command {req.command!r} (start, stop, mark, status)",
                                 result={})
         if self.stop.is_set():
@@ -670,6 +696,7 @@ class Recorder:
             if p.abandoned:  # the asker gave up before we got to it: do nothing
                 continue
             try:
+                check_args(p.command, p.args)
                 handler = getattr(self, f"_cmd_{p.command}")
                 result, after = handler(p.args)
                 if not p.reply(result):
