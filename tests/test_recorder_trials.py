@@ -208,9 +208,10 @@ def test_preflight_labels_and_cli(make_session, router, capsys):
     assert fh.metadata["trial_end"]["outcome"] == "fine"
 
 
-NOW = time.time_ns()  # samples must be stamped near the recorder's clock (max_stamp_skew_s)
-GOOD = WrenchSample(stamp=NOW, seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2.0, 3.0), torque=(0.0, 0.0, 0.0),
-                    frame="drill")
+def _good() -> WrenchSample:
+    """A genuine sample, stamped now (the recorder drops stamps max_stamp_skew_s from its clock)."""
+    return WrenchSample(stamp=time.time_ns(), seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2.0, 3.0),
+                        torque=(0.0, 0.0, 0.0), frame="drill")
 
 
 def _bare_recorder(make_session, router):
@@ -226,7 +227,7 @@ def test_malformed_payloads_counted_and_dropped(make_session, router):
     import msgpack
 
     cfg, rec, keys = _bare_recorder(make_session, router)
-    good = GOOD
+    good = _good()
     nan = dict(good.to_dict(), force=[1.0, float("nan"), 0.0])
     try:
         with open_session(cfg) as s:
@@ -256,7 +257,7 @@ def test_hostile_values_never_enter_the_file_or_the_catalog(make_session, router
     import msgpack
 
     cfg, rec, keys = _bare_recorder(make_session, router)
-    good = GOOD
+    good = _good()
     huge = dict(good.to_dict(), seq=2**64 - 1)
     js = JointState(stamp=time.time_ns(), seq=1, name=("x", "roll"), position=(0.0, 0.1), velocity=(), enabled=True)
     letters = dict(js.to_dict(), position=["a", "b"])
@@ -373,3 +374,11 @@ def test_control_arguments_are_checked_whole_before_anything_acts(make_session, 
     finally:
         rec.stop()
     assert Catalog(cfg.data_dir).list() == []
+
+
+def test_a_10000_character_label_is_a_one_line_refusal(make_session, capsys):
+    """Seen on c0a5c7e: a 10 000-character label gave a 10 KB traceback."""
+    cfg = make_session(sensors=("drill",))
+    assert fsd_main(["trial", "start", "a" * 10_000, "--config", cfg.path]) == 1
+    err = capsys.readouterr().err
+    assert "at most 64" in err and len(err) < 300 and "Traceback" not in err
