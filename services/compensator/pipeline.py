@@ -197,7 +197,7 @@ def _flags(stale: bool, moving: bool, extrapolated: bool, no_calibration: bool, 
 
 
 IMPOSSIBLE = 2.0  # a tool weight or leakage beyond twice the drill sensor's range cannot be read by it
-POSE_PROBES = (-0.6, -0.3, 0.0, 0.3, 0.6)  # rad, roll x tilt: the working range and beyond
+POSE_PROBES = (-0.6, -0.3, 0.0, 0.3, 0.6)  # rad, roll x tilt, for models that do not say their range
 
 
 def check_artifact(artifact: ArtifactLike, drill_sensor: str = "drill", limits: Limits = NANO43) -> None:
@@ -234,40 +234,61 @@ def check_artifact_steps(artifact: ArtifactLike, drill_sensor: str = "drill",
 
 
 def _probe_steps(artifact: ArtifactLike, drill_sensor: str, bound: tuple[float, ...]) -> Generator[None, None, None]:
-    for roll in POSE_PROBES:
+    rolls, tilts = _pose_grid(artifact, drill_sensor)
+    for roll in rolls:
         yield
-        for tilt in POSE_PROBES:
+        for tilt in tilts:
             tw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
             _check6(tw, f"tool weight at roll {roll:g}, tilt {tilt:g} rad", bound)
             bool(ex)
     wrist = (0.1, -0.2, 0.3, 0.001, -0.002, 0.003)
     if artifact.has_hand_force:
         for roll, tilt in ((0.0, 0.0), (0.3, -0.3), (-0.3, 0.3)):
-            hf, _ = artifact.hand_force(wrist, ZERO6, roll, tilt)
-            _check6(hf, "hand force", bound)
+            hf, _ = artifact.hand_force(wrist, ZERO6, roll, tilt)  # wherever this lands: finite
+            _check6(hf, "hand force")
         hand = getattr(artifact, "hand", None)
         domain = getattr(hand, "domain", None)
-        if domain is not None:  # the selected model where it is used: inside its training domain
-            for k, x in enumerate(_domain_probes(domain)):
+        if domain is not None:  # both models where the selected one is used: inside its training domain
+            rolls, tilts = _pose_grid(artifact, drill_sensor)
+            pose = {"roll": (rolls[0], rolls[-1]), "tilt": (tilts[0], tilts[-1])}
+            for k, x in enumerate(_domain_probes(domain, list(getattr(hand, "features", [])), pose)):
                 if k % 4 == 0:
                     yield
                 if domain.contains(x):
                     _check6(hand.model(x), "hand-force model inside its training domain", bound)  # type: ignore[union-attr]
-                _check6(hand.fallback(x), "hand-force fallback", bound)  # type: ignore[union-attr]
+                    _check6(hand.fallback(x), "hand-force fallback inside the training domain", bound)  # type: ignore[union-attr]
     yield
     res = compensate((0.0,) * 6, 0.0, 0.0, wrist, artifact, drill_sensor=drill_sensor)
     if not all(math.isfinite(x) for x in res.wrench):
         raise CalibrationError("artifact gives a non-finite tip force at the home pose")
 
 
-def _domain_probes(domain: Any) -> list[Any]:
-    """The domain's mean, and half-way to each bound of each feature from it."""
+def _pose_grid(artifact: ArtifactLike, drill_sensor: str) -> tuple[list[float], list[float]]:
+    """5 x 5 roll and tilt probes over the drill model's calibrated range (POSE_PROBES without one)."""
+    tool_range = getattr(artifact, "tool_range", None)
+    if tool_range is None:
+        return list(POSE_PROBES), list(POSE_PROBES)
+    lo, hi = tool_range(drill_sensor)
+    return ([float(lo[0] + (hi[0] - lo[0]) * k / 4) for k in range(5)],
+            [float(lo[1] + (hi[1] - lo[1]) * k / 4) for k in range(5)])
+
+
+PROBE_REACH = 100.0  # N or N·m: a domain bound further than this from the mean is not probed beyond it
+
+
+def _domain_probes(domain: Any, features: list[str], pose: dict[str, tuple[float, float]]) -> list[Any]:
+    """The domain's mean, and half-way to each bound of each feature from it. A domain may leave a
+    feature unbounded (roll and tilt: lo/hi of ±1e6 with no weight in the distance), so orientation
+    features reach only the calibrated pose range and others at most PROBE_REACH from the mean:
+    the probes stay where real inputs can be."""
     import numpy as np
 
     mean, lo, hi = (np.asarray(a, dtype=np.float64) for a in (domain.mean, domain.lo, domain.hi))
     out = [mean]
     for i in range(mean.shape[0]):
-        for edge in (lo[i], hi[i]):
+        name = features[i] if i < len(features) else ""
+        reach_lo, reach_hi = pose.get(name, (mean[i] - PROBE_REACH, mean[i] + PROBE_REACH))
+        for edge in (max(lo[i], reach_lo), min(hi[i], reach_hi)):
             x = mean.copy()
             x[i] = (mean[i] + edge) / 2
             out.append(x)
