@@ -61,39 +61,46 @@ def tmpfs(path: Path, options: str) -> Iterator[Path]:
         subprocess.run(["umount", "-l", str(path)], check=False)
 
 
+@contextlib.contextmanager
+def _live(cfg, router, *, drill_hz: float) -> Iterator[tuple]:
+    """Router, recorder and a drill stream for `cfg`; yields (session, keys) once the recorder answers."""
+    router(cfg)
+    rec = ServiceThread(recorder.run, cfg, "recorder").start()
+    keys = Keys(cfg.session)
+    feeder = Feeder(cfg, {"drill": drill_hz}).start()
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            yield s, keys
+    finally:
+        feeder.close()
+        rec.stop()
+
+
 def test_a_start_the_catalog_blocks_is_undone_never_half_done(make_session, router, tmp_path):
     """Seen on c0a5c7e: with the catalog locked, `trial start` "did not answer within 5 s" (exit 1),
     yet the trial recorded for 22 s and never entered the catalog."""
     cfg = make_session(RECORDER, sensors=("drill",))
-    router(cfg)
-    rec = ServiceThread(recorder.run, cfg, "recorder").start()
-    keys = Keys(cfg.session)
-    feeder = Feeder(cfg, {"drill": 100}).start()
-    try:
-        with open_session(cfg) as s:
-            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
-            lock = sqlite3.connect(Catalog(cfg.data_dir).path, isolation_level=None, check_same_thread=False)
-            lock.execute("BEGIN EXCLUSIVE")  # another process holds the catalog
-            release = threading.Timer(7.0, lambda: lock.execute("COMMIT"))
-            release.start()
-            t0 = time.monotonic()
-            with pytest.raises(ControlError, match="did not answer"):
-                call(s, keys, "recorder", "start", {"label": "egg-point", "force": True}, timeout_s=9.0)
-            release.join()
-            # the recorder gets the lock at ~7 s, finishes the start, finds nobody waiting: undoes it
-            wait_until(lambda: (st := _status(s, keys)) and st["state"] == "idle" and time.monotonic() - t0 > 8,
-                       timeout=10, what="the recorder idle again")
-            assert _files(cfg.session_dir()) == []
-            assert Catalog(cfg.data_dir).list() == []
-            # and the next start is a whole one
-            r = call(s, keys, "recorder", "start", {"label": "egg-point", "force": True}, timeout_s=9.0)
-            time.sleep(0.3)
-            call(s, keys, "recorder", "stop", {})
-            wait_until(lambda: (st := _status(s, keys)) and st["state"] == "idle", timeout=5, what="idle")
-            lock.close()
-    finally:
-        feeder.close()
-        rec.stop()
+    with _live(cfg, router, drill_hz=100) as (s, keys):
+        lock = sqlite3.connect(Catalog(cfg.data_dir).path, isolation_level=None, check_same_thread=False)
+        lock.execute("BEGIN EXCLUSIVE")  # another process holds the catalog
+        release = threading.Timer(7.0, lambda: lock.execute("COMMIT"))
+        release.start()
+        t0 = time.monotonic()
+        with pytest.raises(ControlError, match="did not answer"):
+            call(s, keys, "recorder", "start", {"label": "egg-point", "force": True}, timeout_s=9.0)
+        release.join()
+        # the recorder gets the lock at ~7 s, finishes the start, finds nobody waiting: undoes it
+        wait_until(lambda: (st := _status(s, keys)) and st["state"] == "idle" and time.monotonic() - t0 > 8,
+                   timeout=10, what="the recorder idle again")
+        assert _files(cfg.session_dir()) == []
+        assert Catalog(cfg.data_dir).list() == []
+        # and the next start is a whole one
+        r = call(s, keys, "recorder", "start", {"label": "egg-point", "force": True}, timeout_s=9.0)
+        time.sleep(0.3)
+        call(s, keys, "recorder", "stop", {})
+        wait_until(lambda: (st := _status(s, keys)) and st["state"] == "idle", timeout=5, what="idle")
+        lock.close()
     assert [row["status"] for row in Catalog(cfg.data_dir).list()] == ["complete"]
     assert read_trial(r["path"]).messages("/drill/measured_cf")
 
@@ -132,28 +139,19 @@ def test_a_disk_that_fills_leaves_a_valid_file_and_a_true_catalog(make_session, 
     """Seen on c0a5c7e: on a truly full disk the file stayed .part and the catalog said `recording`."""
     with tmpfs(tmp_path / "small", "size=6m") as data:
         cfg = _at(make_session(RECORDER + "  flush_s: 0.1\n", sensors=("drill",)), data)
-        router(cfg)
-        rec = ServiceThread(recorder.run, cfg, "recorder").start()
-        keys = Keys(cfg.session)
-        feeder = Feeder(cfg, {"drill": 1000}).start()
-        try:
-            with open_session(cfg) as s:
-                wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
-                r = call(s, keys, "recorder", "start", {"label": "egg-point", "force": True})
-                time.sleep(0.5)
-                filler = data / "filler"
-                with open(filler, "wb") as f, contextlib.suppress(OSError):  # fill the disk to the last byte
-                    while True:
-                        f.write(b"\0" * 65536)
-                        f.flush()
-                wait_until(lambda: (st := _status(s, keys)) and st["state"] == "idle", timeout=15,
-                           what="the trial stopped by the full disk")
-            (row,) = Catalog(data).list()
-            assert row["status"] == "stopped-disk" and "space" in row["reason"].lower()
-            path = Path(row["path"]) if Path(row["path"]).is_absolute() else data / row["path"]
-            assert path.name.endswith(".mcap") and path.exists() and not path.with_name(path.name + ".part").exists()
-            assert read_trial(path).messages("/drill/measured_cf"), "a valid, closed file that reads back"
-            assert path.resolve() == Path(r["path"]).resolve()
-        finally:
-            feeder.close()
-            rec.stop()
+        with _live(cfg, router, drill_hz=1000) as (s, keys):
+            r = call(s, keys, "recorder", "start", {"label": "egg-point", "force": True})
+            time.sleep(0.5)
+            filler = data / "filler"
+            with open(filler, "wb") as f, contextlib.suppress(OSError):  # fill the disk to the last byte
+                while True:
+                    f.write(b"\0" * 65536)
+                    f.flush()
+            wait_until(lambda: (st := _status(s, keys)) and st["state"] == "idle", timeout=15,
+                       what="the trial stopped by the full disk")
+        (row,) = Catalog(data).list()
+        assert row["status"] == "stopped-disk" and "space" in row["reason"].lower()
+        path = Path(row["path"]) if Path(row["path"]).is_absolute() else data / row["path"]
+        assert path.name.endswith(".mcap") and path.exists() and not path.with_name(path.name + ".part").exists()
+        assert read_trial(path).messages("/drill/measured_cf"), "a valid, closed file that reads back"
+        assert path.resolve() == Path(r["path"]).resolve()
