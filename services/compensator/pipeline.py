@@ -249,7 +249,6 @@ def _probe_steps(artifact: ArtifactLike, drill_sensor: str, bound: tuple[float, 
         hand = getattr(artifact, "hand", None)
         domain = getattr(hand, "domain", None)
         if domain is not None:  # both models where the selected one is used: inside its training domain
-            rolls, tilts = _pose_grid(artifact, drill_sensor)
             pose = {"roll": (rolls[0], rolls[-1]), "tilt": (tilts[0], tilts[-1])}
             for k, x in enumerate(_domain_probes(domain, list(getattr(hand, "features", [])), pose)):
                 if k % 4 == 0:

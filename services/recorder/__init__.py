@@ -372,8 +372,10 @@ class Recorder:
             self.storage_error = f"data_dir {self.cfg.data_dir} is not usable: {exc}"
             return self.storage_error
         self.storage_error = ""
-        with contextlib.suppress(Exception):
+        try:
             self.recover_leftovers()
+        except Exception as exc:  # leftovers stay where they are; recording goes on
+            self._note_error(f"crash recovery: {type(exc).__name__}: {exc}")
         return ""
 
     def run(self) -> None:
@@ -641,7 +643,7 @@ class Recorder:
             then = t.bridge0.get(sensor, zero)  # a bridge first heard during the trial: all of it counts
             out[f"/{sensor}/measured_cf"] = {
                 "source_lost": max(0, now["lost"] - then["lost"]),
-                "source_dropped": max(0, sum(now[k] - then[k] for k in ("suspect", "implausible", "malformed")))}
+                "source_dropped": max(0, sum(now[k] - then[k] for k in BRIDGE_LOSS if k != "lost"))}
         return out
 
     def _required_gaps(self, t: ActiveTrial, streams: dict[str, dict[str, Any]], stop_ns: int) -> list[str]:
@@ -731,25 +733,15 @@ class Recorder:
             label = check_label(args.get("label"))
         except ValueError as exc:
             raise Refused(str(exc)) from None
-        meta = {}
-        for k in ("operator", "specimen", "notes"):
-            try:
-                meta[k] = check_text(k, args.get(k, ""))
-            except ValueError as exc:
-                raise Refused(str(exc)) from None
-        force = bool(args.get("force", False))
-        include_replay = bool(args.get("include_replay", False))
+        meta = {k: args.get(k, "") for k in ("operator", "specimen", "notes")}  # checked by check_args
+        force = args.get("force", False)
+        include_replay = args.get("include_replay", False)
         if self.open_storage():
             raise Refused(f"{self.storage_error}: no trial can be recorded (check the path and its permissions)")
         self.free_bytes = _free_bytes(self.session_dir)
         if self.free_bytes < self.reserve_bytes:
             raise Refused(f"only {self.free_bytes / 1e6:.1f} MB free in {self.session_dir}, below the reserve "
                           f"of {self.reserve_bytes / 1e6:.1f} MB (recorder.reserve_mb): free space first")
-        try:
-            self._hold_floor()
-        except OSError as exc:
-            raise Refused(f"cannot set aside {FLOOR_BYTES // 1_000_000} MB in {self.session_dir} for the "
-                          f"trial's summary and catalog: {exc.strerror or exc}: free space first") from None
         problems = self.preflight(label)
         if problems and not force:
             raise Refused(f"pre-flight for {label!r} failed: " + "; ".join(problems)
@@ -778,6 +770,12 @@ class Recorder:
         art = _calibration_artifact(self.calibration)
         if art is not None:
             writer.add_attachment(art[0], "application/octet-stream", art[1], log_time_ns=start_ns)
+        try:
+            self._hold_floor()
+        except OSError as exc:
+            _discard(writer)
+            raise Refused(f"cannot set aside {FLOOR_BYTES // 1_000_000} MB in {self.session_dir} for the "
+                          f"trial's summary and catalog: {exc.strerror or exc}: free space first") from None
         # the catalog row first: a start either fully happens (row, file, event, reply) or not at all
         assert self.catalog is not None
         try:
@@ -850,8 +848,6 @@ class Recorder:
         if t is None or t.state != "recording":
             raise Refused("no trial is running" if t is None else f"trial {t.trial_id} is already stopping")
         outcome = args.get("outcome", "")
-        if not isinstance(outcome, str):
-            raise Refused("outcome must be text")
         t.state = "stopping"
         t.stop_ns = time.time_ns()
         t.stop_deadline_ns = t.stop_ns + self.post_ns
@@ -865,12 +861,8 @@ class Recorder:
         if t is None or t.state != "recording":
             raise Refused("no trial is running: marks go inside a trial (fsd trial start LABEL)")
         text = args.get("text", "")
-        if not isinstance(text, str) or not text:
+        if not text:
             raise Refused("a mark needs text")
-        try:
-            check_text("a mark", text)
-        except ValueError as exc:
-            raise Refused(str(exc)) from None
         ev = self._event("mark", text)
         out = self._trial_dict()
         out["stamp"] = ev.stamp
