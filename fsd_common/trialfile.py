@@ -24,6 +24,7 @@ Reading (calibration, analysis, export, replay):
 from __future__ import annotations
 
 import fcntl
+import functools
 import json
 import os
 import struct
@@ -43,6 +44,7 @@ from mcap.writer import CompressionType, Writer
 from fsd_common import __version__
 from fsd_common.errors import FsdError
 from fsd_common.messages import INT_MAX, INT_MIN, Message, all_message_types, schema_for
+from fsd_common.timebase import AcquisitionTime, ClockOffset, acquisition_times, clock_offsets, trial_start_ns
 
 PART_SUFFIX = ".part"
 PROFILE = "fsd"
@@ -67,12 +69,54 @@ def final_path(path: Path | str) -> Path:
     return p.with_name(p.name[: -len(PART_SUFFIX)]) if p.name.endswith(PART_SUFFIX) else p
 
 
-def encode_json(msg: Message) -> bytes:
-    """The MCAP json payload of a message (NaN refused: Foxglove's JSON.parse rejects it)."""
-    return json.dumps(msg.to_json_dict(), separators=(",", ":"), allow_nan=False).encode()
-
-
+# file-only: the stamp as `header.stamp` {sec, nsec}, where Foxglove's plots look for a message's own
+# time ("header stamp" timestamp method), as in ROS messages
+TIME_FIELD = "header"
+_NS = 1_000_000_000
 _JSON_ENC = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
+
+
+@functools.cache
+def has_time(cls: type[Message]) -> bool:
+    """True when the files give `cls` a `header.stamp`: it has an integer `stamp` (and no own `header`)."""
+    kinds = _field_kinds(cls)
+    return kinds.get("stamp") == "integer" and TIME_FIELD not in kinds
+
+
+def file_schema_for(cls: type[Message]) -> dict[str, Any]:
+    """The JSON Schema of `cls` as stored in trial files: the wire schema plus, for stamped classes,
+    `header.stamp` = the stamp as {sec, nsec} (Foxglove's time type), which Foxglove's plots use
+    with their "header stamp" timestamp method."""
+    schema = schema_for(cls)
+    if not has_time(cls):
+        return schema
+    schema = {**schema, "properties": dict(schema["properties"]), "required": [*schema.get("required", []), TIME_FIELD]}
+    stamp = {
+        "type": "object", "title": "time",
+        "description": "the stamp as {sec, nsec} since the Unix epoch (Foxglove time)",
+        "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0,
+                                                                          "maximum": _NS - 1}},
+        "required": ["sec", "nsec"], "additionalProperties": False,
+    }
+    schema["properties"][TIME_FIELD] = {
+        "type": "object", "description": "files only: the stamp where Foxglove looks for a message's time",
+        "properties": {"stamp": stamp}, "required": ["stamp"], "additionalProperties": False,
+    }
+    return schema
+
+
+def _with_time(d: dict[str, Any]) -> dict[str, Any]:
+    stamp = d["stamp"]
+    return {**d, TIME_FIELD: {"stamp": {"sec": stamp // _NS, "nsec": stamp % _NS}}}
+
+
+def encode_json(msg: Message) -> bytes:
+    """The MCAP json payload of a message (NaN refused: Foxglove's JSON.parse rejects it), with the
+    file-only `header.stamp` of stamped classes (`file_schema_for`)."""
+    d = msg.to_json_dict()
+    if has_time(type(msg)):
+        d = _with_time(d)
+    return _JSON_ENC(d).encode()
 
 
 def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
@@ -85,6 +129,7 @@ def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
     class's fields (the caller checks the key set).
     """
     kinds = _field_kinds(cls)
+    stamp_var = ""
     fmt: list[str] = []
     lines: list[str] = []
     args: list[str] = []
@@ -133,22 +178,25 @@ def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
             args.append(f"_dumps({v})")
         else:
             return _checked_json_encoder(cls)
-    template = "".join(fmt).replace("{", "{", 1) + "}"
+        if name == "stamp" and has_time(cls):
+            stamp_var = f"v{i}"
+    if has_time(cls):  # the Foxglove time, from the stamp checked above
+        fmt.append(f',"{TIME_FIELD}":{{"stamp":{{"sec":%d,"nsec":%d}}}}')
+        args += [f"{stamp_var} // {_NS}", f"{stamp_var} % {_NS}"]
+    template = "".join(fmt) + "}"
     src = "def encode(d):\n" + "\n".join(lines) + f"\n    return (_FMT % ({', '.join(args)},)).encode()\n"
     scope: dict[str, Any] = {"_FMT": template, "_dumps": json.dumps, "_IMIN": INT_MIN, "_IMAX": INT_MAX}
     exec(compile(src, f"<json encoder {cls.SCHEMA_NAME}>", "exec"), scope)  # generated, like dataclasses
     return scope["encode"]  # type: ignore[no-any-return]
 
 
-_JSON_ENC = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
-
-
 def _checked_json_encoder(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
     """json.dumps of the dict once the class's own field checks accept it (CodecError otherwise)."""
+    timed = has_time(cls)
 
     def encode(d: dict[str, Any]) -> bytes:
         cls.from_dict(d)
-        return _JSON_ENC(d).encode()
+        return _JSON_ENC(_with_time(d) if timed else d).encode()
 
     return encode
 
@@ -218,7 +266,7 @@ class TrialWriter:
     def schema_id(self, cls: type[Message]) -> int:
         sid = self._schemas.get(cls.SCHEMA_NAME)
         if sid is None:
-            data = json.dumps(schema_for(cls), separators=(",", ":")).encode()
+            data = json.dumps(file_schema_for(cls), separators=(",", ":")).encode()
             sid = self._w.register_schema(cls.SCHEMA_NAME, SCHEMA_ENCODING, data)
             self._schemas[cls.SCHEMA_NAME] = sid
         return sid
@@ -244,22 +292,50 @@ class TrialWriter:
         if enc is None:
             enc = self._encoders[cls] = json_encoder_for(cls) if not _bytes_fields(cls) else None
         data = enc(msg.to_dict()) if enc is not None else encode_json(msg)
-        self.write_json(topic, cls, data, log_time_ns, publish_time_ns)
+        seq = getattr(msg, "seq", None)
+        self.write_json(topic, cls, data, log_time_ns, publish_time_ns, seq if type(seq) is int else None)
 
     def write_json(self, topic: str, cls: type[Message], data: bytes, log_time_ns: int,
-                   publish_time_ns: int | None = None, sequence: int = 0) -> None:
-        """Add an already encoded json payload of class `cls` (the recorder's fast path)."""
+                   publish_time_ns: int | None = None, sequence: int | None = None) -> None:
+        """Add an already encoded json payload of class `cls` (the recorder's fast path).
+
+        `sequence` is the publisher's counter (its `seq`, modulo 2**32: MCAP's field is uint32); with
+        none, the writer numbers the channel's messages from 1, as MCAP asks a recorder to."""
         if self.closed:
             raise TrialFileError(f"{self.path}: write after finish")
         cid = self._channels.get(topic)
         if cid is None or self._channel_schema[topic] != cls.SCHEMA_NAME:
             cid = self.channel_id(topic, cls)
+        n = self.counts[topic] + 1
         self._add(cid, int(log_time_ns), data,
-                  int(publish_time_ns if publish_time_ns is not None else log_time_ns), sequence)
-        self.counts[topic] += 1
+                  int(publish_time_ns if publish_time_ns is not None else log_time_ns),
+                  n & 0xFFFFFFFF if sequence is None else sequence & 0xFFFFFFFF)
+        self.counts[topic] = n
         self.bytes_written += len(data)
-        if self.flush_interval_s > 0 and self.counts[topic] % 64 == 0:
+        if self.flush_interval_s > 0 and n % 64 == 0:
             self.maybe_flush()
+
+    def write_foreign(self, topic: str, schema_name: str, schema: dict[str, Any], payload: dict[str, Any],
+                      log_time_ns: int) -> None:
+        """Add a json message of a schema fsd does not define as a Message class (e.g. foxglove.Log,
+        so Foxglove's panels understand it); readers skip such topics (`Trial.fsd_topics`)."""
+        if self.closed:
+            raise TrialFileError(f"{self.path}: write after finish")
+        cid = self._channels.get(topic)
+        if cid is None:
+            sid = self._schemas.get(schema_name)
+            if sid is None:
+                sid = self._schemas[schema_name] = self._w.register_schema(
+                    schema_name, SCHEMA_ENCODING, json.dumps(schema, separators=(",", ":")).encode())
+            cid = self._channels[topic] = self._w.register_channel(topic, MESSAGE_ENCODING, sid, {})
+            self._channel_schema[topic] = schema_name
+            self.counts[topic] = 0
+        elif self._channel_schema[topic] != schema_name:
+            raise TypeError(f"{topic} carries {self._channel_schema[topic]}, not {schema_name}")
+        data = _JSON_ENC(payload).encode()
+        self.counts[topic] += 1
+        self._add(cid, int(log_time_ns), data, int(log_time_ns), self.counts[topic] & 0xFFFFFFFF)
+        self.bytes_written += len(data)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         if self.closed:
@@ -522,6 +598,9 @@ class Trial:
         self._counts: dict[str, int] = {}
         self._loaded = False
         self._loaded_once = False
+        self._parsed: dict[str, list[dict[str, Any]]] = {}
+        self._acq: dict[str, AcquisitionTime] = {}
+        self._offsets: dict[str, ClockOffset] | None = None
         self._load()
 
     def _load(self) -> None:
@@ -611,6 +690,12 @@ class Trial:
         return sorted(self._topic_list)
 
     @property
+    def fsd_topics(self) -> list[str]:
+        """The topics whose schema is an fsd message class (not e.g. the foxglove.Log copy of events)."""
+        known = all_message_types()
+        return [t for t in self.topics if self.schema_names.get(t) in known]
+
+    @property
     def counts(self) -> dict[str, int]:
         """Messages per topic (from the summary: no message is read for this)."""
         return {t: self._counts.get(t, 0) for t in self.topics}
@@ -645,7 +730,9 @@ class Trial:
 
     def decode(self, m: RawMessage) -> Message:
         cls = self.message_class(m.topic)
-        return cls.from_dict(_from_json(cls, json.loads(m.data)))
+        d = json.loads(m.data)
+        d.pop(TIME_FIELD, None)
+        return cls.from_dict(_from_json(cls, d))
 
     def messages(self, topic: str) -> list[Message]:
         """The messages of `topic` as their dataclasses, in log_time order."""
@@ -654,6 +741,7 @@ class Trial:
         out = []
         for m in self.raw(topic):
             d = json.loads(m.data)
+            d.pop(TIME_FIELD, None)  # the file-only Foxglove header (file_schema_for)
             if conv:
                 d = _from_json(cls, d)
             out.append(cls.from_dict(d))
@@ -662,13 +750,21 @@ class Trial:
     def log_times(self, topic: str) -> np.ndarray:
         return np.fromiter((m.log_time for m in self.raw(topic)), dtype=np.int64)
 
-    def arrays(self, topic: str) -> dict[str, np.ndarray]:
+    def _rows(self, topic: str) -> list[dict[str, Any]]:
+        rows = self._parsed.get(topic)
+        if rows is None:
+            rows = self._parsed[topic] = [json.loads(m.data) for m in self.raw(topic)]
+        return rows
+
+    def arrays(self, topic: str, *, times: bool = True) -> dict[str, np.ndarray]:
         """Column arrays of `topic`: one per field (int -> int64, float -> float64, bool -> bool,
         fixed tuples -> (N, k) float64, equal-length lists -> (N, k), str -> object), plus
-        `log_time` and `publish_time` (int64)."""
+        `log_time` and `publish_time` (int64, recorder receive time and the sender's Zenoh time) and,
+        with `times`, `acq_time` (int64 ns, the acquisition time on the recorder's clock:
+        `fsd_common.timebase`) and `t` (float64 s since the trial's start)."""
         cls = self.message_class(topic)
         msgs = self.raw(topic)
-        rows = [json.loads(m.data) for m in msgs]
+        rows = self._rows(topic)
         out: dict[str, np.ndarray] = {}
         hints = _field_kinds(cls)
         for name, kind in hints.items():
@@ -676,7 +772,30 @@ class Trial:
             out[name] = _column(col, kind)
         out["log_time"] = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
         out["publish_time"] = np.fromiter((m.publish_time for m in msgs), dtype=np.int64, count=len(msgs))
+        if times:
+            acq = self.acquisition_time(topic)
+            out["acq_time"] = acq.ns.copy()
+            out["t"] = (acq.ns - self.start_ns).astype(np.float64) * 1e-9
         return out
+
+    def acquisition_time(self, topic: str) -> AcquisitionTime:
+        """The acquisition times of `topic` (`fsd_common.timebase.acquisition_times`), computed once."""
+        acq = self._acq.get(topic)
+        if acq is None:
+            if self._offsets is None:
+                self._offsets = clock_offsets(self)
+            acq = self._acq[topic] = acquisition_times(self, topic, offsets=self._offsets)
+        return acq
+
+    @property
+    def start_ns(self) -> int:
+        """The trial's start on the recorder's clock (the `fsd trial start` command; for a file with
+        no trial metadata, its first message's log time): where `t` = 0."""
+        start = trial_start_ns(self)
+        if start:
+            return start
+        firsts = [m[0].log_time for m in self._messages_by_topic().values() if m]
+        return min(firsts) if firsts else 0
 
     def events(self) -> list[Message]:
         """The trial events (/trial/event) of the file."""
@@ -686,12 +805,31 @@ class Trial:
         return f"Trial({str(self.path)!r}, label={self.label!r}, topics={self.topics})"
 
 
-def read_trial(path: Path | str) -> Trial:
-    """Read a trial file (a `.part` file too: up to its last complete chunk, `complete=False`)."""
+MCAP_MAGIC = b"\x89MCAP0\r\n"
+
+
+def check_mcap(path: Path | str) -> Path:
+    """`path` if it is an MCAP file (by its magic bytes), else TrialFileError saying what it is."""
     p = Path(path)
     if not p.exists():
-        raise TrialFileError(f"{p}: no such trial file")
-    return Trial(p)
+        raise TrialFileError(f"{p}: no such file")
+    if p.is_dir():
+        raise TrialFileError(f"{p}: a directory, not an MCAP trial file")
+    try:
+        with open(p, "rb") as f:
+            head = f.read(len(MCAP_MAGIC))
+    except OSError as exc:
+        raise TrialFileError(f"{p}: cannot read: {exc.strerror or exc}") from None
+    if head != MCAP_MAGIC:
+        what = "empty" if not head else f"starts with {head[:8]!r}"
+        raise TrialFileError(f"{p}: not an MCAP file ({what}; MCAP files start with {MCAP_MAGIC!r})")
+    return p
+
+
+def read_trial(path: Path | str) -> Trial:
+    """Read a trial file (a `.part` file too: up to its last complete chunk, `complete=False`).
+    Anything that is not an MCAP file is refused (TrialFileError, one line saying why)."""
+    return Trial(check_mcap(path))
 
 
 def resolve_trial(ref: str | Path, cfg_or_data_dir: Any = None) -> Path:

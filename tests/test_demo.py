@@ -74,6 +74,25 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
             assert t["calibration"], t  # the pushed artifact produced the tip stream
     m = re.search(r"report: (\S+report\.md)", out)
     assert m and Path(m.group(1)).exists()
+    # `fsd info` on a demo trial: the configured rates within 1 % and the trial's true duration
+    egg = sorted((data / "demo").glob("*/egg-point-001.mcap"))[0]
+    info_run = subprocess.run([sys.executable, "-m", "fsd_common.cli", "info", str(egg), "--json"],
+                              capture_output=True, text=True, timeout=60)
+    assert info_run.returncode == 0, info_run.stderr
+    info = json.loads(info_run.stdout)
+    import yaml
+
+    session = yaml.safe_load((data / "demo-session.yaml").read_text())
+    for sensor, spec in session["sensors"].items():
+        rate = info["topics"][f"/{sensor}/measured_cf"]["rate_hz"]
+        assert abs(rate - spec["rate_hz"]) <= 0.01 * spec["rate_hz"], (sensor, rate)
+    assert abs(info["topics"]["/robot/measured_js"]["rate_hz"] - session["robot"]["rate_hz"]) <= \
+        0.01 * session["robot"]["rate_hz"]
+    assert info["duration_s"] == pytest.approx((info["stop_ns"] - info["start_ns"]) / 1e9, abs=1e-3)
+    pre, post = float(session["recorder"]["pretrigger_s"]), float(session["recorder"]["postroll_s"])
+    # the file spans the pre-trigger, the trial and the post-roll: no stale clock round before it
+    assert info["first_ns"] >= info["start_ns"] - pre * 1e9 - 1
+    assert info["file_span_s"] <= info["duration_s"] + pre + post + 0.1
     assert not _leftovers(data)
     assert not _processes_using(data / "demo-session.yaml")
 

@@ -3,6 +3,7 @@
 from __future__ import annotations
 
 import json
+import re
 from pathlib import Path
 
 import numpy as np
@@ -13,6 +14,7 @@ from fsd_common.catalog import Catalog, CatalogError
 from fsd_common.cli import main as fsd_main
 from fsd_common.messages import Health, JointState, TrialEvent, WrenchSample
 from fsd_common.trialfile import (
+    TrialFileError,
     TrialWriter,
     part_path,
     read_trial,
@@ -196,23 +198,40 @@ def test_export_round_trip(tmp_path, fmt, capsys):
         files = export_trial(t, fmt, out)
     drill = t.arrays("/drill/measured_cf")
     wrist = t.arrays("/wrist/measured_cf")
+    robot = t.arrays("/robot/measured_js")
     if fmt == "mat":
         m = loadmat(files[0], squeeze_me=True, struct_as_record=False)
         d = m["drill_measured_cf"]
         np.testing.assert_array_equal(d.stamp.astype(np.int64), drill["stamp"])
+        np.testing.assert_array_equal(d.acq_time.astype(np.int64), drill["acq_time"])
         np.testing.assert_allclose(d.force_z, drill["force"][:, 2])
         res = m["resampled"]
         wz = res.wrist_measured_cf__force_z
-        stamp = res.stamp.astype(np.int64)
+        stamp = res.acq_time.astype(np.int64)
+        enabled = res.robot_measured_js__enabled
+        seq = res.robot_measured_js__seq
         assert m["metadata"].trial.label == "egg-point"
+        # metadata JSON strings arrive as structs, with valid names
+        assert m["metadata"].trial_end.streams.drill_measured_cf.lost == 0
+        assert m["units"].drill_measured_cf.force_z == "N" and m["units"].drill_measured_cf.t == "s"
+        assert m["units"].robot_measured_js.position_roll == "rad"
+        assert "recorder's clock" in m["columns"].drill_measured_cf.acq_time
+        ident = re.compile(r"^[A-Za-z][A-Za-z0-9_]{0,62}$")
+        for name in (k for k in m if not k.startswith("__")):
+            assert ident.match(name), name
+            for f in m[name]._fieldnames:
+                assert ident.match(f), (name, f)
     else:
         names = {f.name.split(".")[-2]: f for f in files}
         assert set(names) == {"drill_measured_cf", "wrist_measured_cf", "robot_measured_js", "trial_event",
-                              "health_netft_bridge_drill", "resampled"}
+                              "health_netft_bridge_drill", "resampled", "columns" if fmt == "csv" else "resampled"}
         h = read_export(names["health_netft_bridge_drill"])
         assert json.loads(h["counters"][0]) == {"lost": 0, "samples": 500}
         d = read_export(names["drill_measured_cf"])
+        assert list(d.columns[:2]) == ["t", "acq_time"]
         np.testing.assert_array_equal(d["stamp"].to_numpy(), drill["stamp"])
+        np.testing.assert_array_equal(d["acq_time"].to_numpy(), drill["acq_time"])
+        np.testing.assert_allclose(d["t"].to_numpy(), (drill["acq_time"] - T0) / 1e9)
         np.testing.assert_allclose(d[["force_x", "force_y", "force_z"]].to_numpy(), drill["force"])
         assert list(d["frame"].unique()) == ["drill"]
         js = read_export(names["robot_measured_js"])
@@ -221,13 +240,34 @@ def test_export_round_trip(tmp_path, fmt, capsys):
         np.testing.assert_array_equal(w["seq"].to_numpy(), wrist["seq"])
         res = read_export(names["resampled"])
         assert len(res) == len(drill["stamp"])
+        assert not [c for c in res.columns if res[c].dtype == object], "text columns are not resampled"
         wz = res["wrist_measured_cf.force_z"].to_numpy()
-        stamp = res["stamp"].to_numpy()
+        stamp = res["acq_time"].to_numpy()
+        enabled = res["robot_measured_js.enabled"].to_numpy()
+        seq = res["robot_measured_js.seq"].to_numpy()
+        if fmt == "parquet":
+            import pyarrow.parquet as pq
+
+            schema = pq.read_schema(names["drill_measured_cf"])
+            assert schema.field("force_z").metadata[b"unit"] == b"N"
+            assert schema.field("torque_x").metadata[b"unit"] == "N·m".encode()
+            assert schema.field("t").metadata[b"unit"] == b"s"
+            assert b"recorder's clock" in schema.field("acq_time").metadata[b"description"]
+            about = json.loads(schema.metadata[b"fsd"])
+            assert about["topic"] == "/drill/measured_cf" and about["columns"]["acq_time"]["unit"] == "ns"
+        else:
+            cols = read_export(names["columns"])
+            row = cols[(cols.table == "drill_measured_cf") & (cols.column == "force_z")]
+            assert list(row.unit) == ["N"]
     # wrist fz is its own time in s since start: interpolated at the drill stamps it equals them
-    inside = (stamp >= wrist["stamp"][0]) & (stamp <= wrist["stamp"][-1])
+    inside = (stamp >= wrist["acq_time"][0]) & (stamp <= wrist["acq_time"][-1])
     assert inside.sum() > 0.9 * len(stamp)
     np.testing.assert_allclose(wz[inside], (stamp[inside] - T0) / 1e9, atol=1e-9)
     assert np.isnan(wz[~inside]).all()
+    # counters and booleans are the nearest earlier row's, never interpolated
+    assert (enabled.dtype == np.bool_ if fmt != "mat" else set(np.unique(enabled)) == {1}) and enabled.all()
+    prev = np.searchsorted(robot["acq_time"], stamp, side="right") - 1
+    np.testing.assert_array_equal(seq, np.where(prev >= 0, robot["seq"][np.clip(prev, 0, None)], -1))
 
 
 def test_fast_message_path_is_byte_identical_to_mcap():
@@ -253,3 +293,74 @@ def test_fast_message_path_is_byte_identical_to_mcap():
         return buf.getvalue()
 
     assert write(True) == write(False)
+
+
+@pytest.mark.parametrize("content", [b"", b"session: lab\n", b"\x89PNG\r\n\x1a\n" + bytes(64), b"\x89MCAP"])
+def test_every_command_refuses_a_file_that_is_not_mcap(tmp_path, capsys, content):
+    """A YAML file, a PNG, an empty file or a cut magic: exit 1 and one line naming the file, from
+    every command that takes a trial, and a TrialFileError from read_trial (not an empty trial)."""
+    bad = tmp_path / "errors.png"
+    bad.write_bytes(content)
+    out = tmp_path / "out"
+    for argv in (["info", str(bad)], ["info", str(bad), "--json"], ["export", str(bad), "--out", str(out)],
+                 ["export", str(bad), "--format", "mat", "--out", str(out)],
+                 ["trials", "show", str(bad), "--data-dir", str(tmp_path)],
+                 ["analyze", str(bad), "--data-dir", str(tmp_path), "--out", str(out), "--no-catalog"]):
+        assert fsd_main(argv) == 1, argv
+        err = capsys.readouterr().err.strip().splitlines()
+        assert len(err) == 1 and "not an MCAP file" in err[0] and str(bad) in err[0], (argv, err)
+    assert not out.exists() or not any(out.iterdir())
+    with pytest.raises(TrialFileError, match="not an MCAP file"):
+        read_trial(bad)
+    with pytest.raises(TrialFileError, match="a directory"):
+        read_trial(tmp_path)
+
+
+def test_info_on_an_mcap_file_fsd_did_not_write(tmp_path, capsys):
+    """`fsd info` reads any MCAP file: channels, counts, rates from log times, no trial fields."""
+    from mcap.writer import Writer
+
+    path = tmp_path / "other.mcap"
+    with open(path, "wb") as f:
+        w = Writer(f)
+        w.start("ros2", "someone else")
+        sid = w.register_schema("std_msgs/String", "ros2msg", b"string data")
+        cid = w.register_channel("/chatter", "cdr", sid)
+        for i in range(101):
+            w.add_message(cid, T0 + i * 10_000_000, b"\x00\x01\x00\x00", T0 + i * 10_000_000, i)
+        w.finish()
+    assert fsd_main(["info", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert not info["fsd_trial"] and info["messages"] == 101
+    assert info["topics"]["/chatter"]["schema"] == "std_msgs/String"
+    assert info["topics"]["/chatter"]["rate_hz"] == pytest.approx(100.0)
+    assert info["file_span_s"] == pytest.approx(1.0)
+    assert fsd_main(["info", str(path)]) == 0
+    text = capsys.readouterr().out
+    assert "/chatter" in text and "not an fsd trial" in text
+
+
+def test_info_and_trials_show_on_a_recorded_trial(tmp_path, capsys):
+    data = tmp_path / "data"
+    path = make_trial(data / "lab" / "2027-01-15" / "egg-point-001.mcap", seconds=1.0)
+    assert fsd_main(["info", str(path), "--json"]) == 0
+    info = json.loads(capsys.readouterr().out)
+    assert info["label"] == "egg-point" and info["operator"] == "ana" and info["status"] == "complete"
+    assert info["topics"]["/drill/measured_cf"]["rate_hz"] == pytest.approx(1000.0)
+    assert info["topics"]["/wrist/measured_cf"]["rate_hz"] == pytest.approx(500.0)
+    assert info["topics"]["/drill/measured_cf"]["schema"] == "fsd.WrenchSample"
+    assert info["duration_s"] == pytest.approx(1.0)
+    # a file outside the catalog: shown from the file, not a KeyError
+    assert fsd_main(["trials", "show", str(path), "--data-dir", str(tmp_path / "elsewhere")]) == 0
+    out = capsys.readouterr().out
+    assert "not in the catalog" in out and "/drill/measured_cf" in out and "1000.000" in out
+    with Catalog(data) as cat:
+        cat.reindex()
+    assert fsd_main(["trials", "show", "egg-point-001", "--data-dir", str(data)]) == 0
+    out = capsys.readouterr().out
+    assert "Catalog id:" in out and "lab-20270115-egg-point-001" in out
+    lines = [ln for ln in out.splitlines() if ln.strip().startswith("/") and ln.split()[2][0].isdigit()]
+    assert len(lines) == 3
+    # aligned: every topic row has its rate column at the same place
+    cols = {ln.index(ln.split()[2]) + len(ln.split()[2]) for ln in lines}
+    assert len(cols) == 1, lines

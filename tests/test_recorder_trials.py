@@ -106,7 +106,24 @@ def test_trial_over_zenoh_file_contents(make_session, router):
             assert chans[topic].message_encoding == "json"
         sch = summary.schemas[chans["/drill/measured_cf"].schema_id]
         assert sch.name == "fsd.WrenchSample" and sch.encoding == "jsonschema"
-        assert json.loads(sch.data) == schema_for(WrenchSample)
+        # the wire schema plus the file-only header.stamp, where Foxglove's plots look for a time
+        file_schema = json.loads(sch.data)
+        assert {k: v for k, v in file_schema["properties"].items() if k != "header"} == \
+            schema_for(WrenchSample)["properties"]
+        assert set(file_schema["properties"]["header"]["properties"]["stamp"]["properties"]) == {"sec", "nsec"}
+        assert chans["/drill/measured_cf"].metadata["stamp_clock"] == "netft-bridge/drill"
+        assert chans["/robot/measured_js"].metadata["stamp_clock"] == "robot-bridge/robot-bridge"
+        log_chan = chans["/trial/log"]
+        assert summary.schemas[log_chan.schema_id].name == "foxglove.Log"
+        logs = [json.loads(m.data) for _, _, m in reader.iter_messages(topics=["/trial/log"])]
+        assert [x["message"].split()[0] for x in logs] == ["start", "mark", "stop"]
+        assert all(set(x["timestamp"]) == {"sec", "nsec"} and x["level"] == 2 for x in logs)
+        drill_msgs = [m for _, _, m in reader.iter_messages(topics=["/drill/measured_cf"])]
+        for m in drill_msgs:  # MCAP sequence = the publisher's seq; header.stamp = the stamp
+            body = json.loads(m.data)
+            assert m.sequence == body["seq"]
+            stamp = body["header"]["stamp"]
+            assert stamp["sec"] * 1_000_000_000 + stamp["nsec"] == body["stamp"] and 0 <= stamp["nsec"] < 1e9
         counts = {chans_t: summary.statistics.channel_message_counts[c.id] for chans_t, c in chans.items()}
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         atts = {a.name: a for a in reader.iter_attachments()}
@@ -115,6 +132,9 @@ def test_trial_over_zenoh_file_contents(make_session, router):
         assert abs(first_msg.publish_time - first_msg.log_time) < 1e9  # the router's timestamp, ns since 1970
     trial, end = meta["trial"], meta["trial_end"]
     assert {"trial", "streams", "trial_end"} <= set(meta)
+    # the file spans its pre-trigger window, not the recorder's last clock round before it
+    assert summary.statistics.message_start_time >= int(trial["start_ns"]) - 1.0e9 - 1
+    assert 0.9 <= float(end["pretrigger_recorded_s"]) <= 1.0
     assert trial["label"] == "egg-point" and trial["operator"] == "ana" and trial["specimen"] == "egg-7"
     assert trial["session"] == cfg.session and trial["config_hash"] == cfg.config_hash
     for k in ("start_ns", "host", "fsd_version", "calibration", "notes", "trial"):
@@ -382,3 +402,36 @@ def test_a_10000_character_label_is_a_one_line_refusal(make_session, capsys):
     assert fsd_main(["trial", "start", "a" * 10_000, "--config", cfg.path]) == 1
     err = capsys.readouterr().err
     assert "at most 64" in err and len(err) < 300 and "Traceback" not in err
+
+
+def test_back_to_back_trials_each_get_the_full_pretrigger(make_session, router):
+    """The second trial starts the moment the first is done: its file still opens a full pre-trigger
+    (1.0 s) before its start, overlapping the first file's post-roll, and says so in trial_end."""
+    cfg = make_session(RECORDER, sensors=("drill",), robot=False, rates={"drill": 500})
+    router(cfg)
+    rec = ServiceThread(recorder.run, cfg, "recorder").start()
+    feeder = Feeder(cfg, {"drill": 500}, robot_hz=0).start()
+    keys = Keys(cfg.session)
+    paths = []
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            _wait_rate(s, keys, "/drill/measured_cf", 500)
+            for _ in range(2):
+                r = call(s, keys, "recorder", "start", {"label": "egg-point", "force": True})
+                paths.append(r["path"])
+                time.sleep(0.4)
+                call(s, keys, "recorder", "stop", {})
+                wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle", timeout=5, what="idle")
+    finally:
+        feeder.close()
+        rec.stop()
+    for path in paths:
+        t = read_trial(path)
+        start = t.start_ns
+        log_time = t.arrays("/drill/measured_cf")["log_time"]
+        lead = (start - log_time.min()) / 1e9
+        assert 0.95 <= lead <= 1.0 + 1e-9, (path, lead)
+        assert float(t.metadata["trial_end"]["pretrigger_recorded_s"]) == pytest.approx(lead, abs=0.01)
+        # no message of the file (clock rounds included) lies before the pre-trigger window
+        assert min(m.log_time for m in t.raw()) >= start - 1_000_000_000

@@ -1,5 +1,9 @@
 """One timeline for streams from several hosts: clock offsets, then the residual lag.
 
+The clock offsets and the box-counter acquisition times live in `fsd_common.timebase` (the one
+acquisition time of every sample, shared with export, `read_trial`, calibration and replay); they
+are re-exported here.
+
 Clock offsets come from the NTP-style samples the recorder stores in every trial. One sample is the
 four stamps (t0 local send, t1 remote receive, t2 remote send, t3 local receive), all ns:
 
@@ -18,64 +22,21 @@ a grid step by fitting a parabola through the peak.
 from __future__ import annotations
 
 import math
-from collections.abc import Iterable, Sequence
+from collections.abc import Sequence
 from dataclasses import dataclass
 
 import numpy as np
 
-
-@dataclass(frozen=True)
-class ClockSample:
-    """One NTP-style exchange (ns): local send, remote receive, remote send, local receive."""
-
-    t0: int
-    t1: int
-    t2: int
-    t3: int
-
-    @property
-    def offset_ns(self) -> float:
-        return ((self.t1 - self.t0) + (self.t2 - self.t3)) / 2.0
-
-    @property
-    def delay_ns(self) -> int:
-        return (self.t3 - self.t0) - (self.t2 - self.t1)
-
-
-@dataclass(frozen=True)
-class ClockOffset:
-    """The offset (remote minus local, ns) from the minimum-delay sample, with its error bound."""
-
-    offset_ns: float
-    delay_ns: int
-    samples: int
-
-    @property
-    def bound_ns(self) -> float:
-        return self.delay_ns / 2.0
-
-
-def best_offset(samples: Iterable[ClockSample]) -> ClockOffset | None:
-    """The minimum-delay sample's offset; None for no samples (same host: offset 0)."""
-    ss = [s for s in samples if s.delay_ns >= 0]
-    if not ss:
-        return None
-    best = min(ss, key=lambda s: s.delay_ns)
-    return ClockOffset(best.offset_ns, best.delay_ns, len(ss))
-
-
-def to_local(stamps_ns: np.ndarray, offset: ClockOffset | None) -> np.ndarray:
-    """Remote stamps (ns) onto the local timeline."""
-    s = np.asarray(stamps_ns, dtype=np.int64)
-    if offset is None:
-        return s
-    return s - np.int64(round(offset.offset_ns))
-
-
-def median_period(t_s: np.ndarray) -> float:
-    d = np.diff(np.asarray(t_s, dtype=float))
-    d = d[d > 0]
-    return float(np.median(d)) if d.size else math.nan
+from fsd_common.timebase import (  # noqa: F401 - re-exported: the analysis API predates fsd_common.timebase
+    FT_RATE_HZ,
+    ClockOffset,
+    ClockSample,
+    Dejitter,
+    best_offset,
+    dejitter,
+    median_period,
+    to_local,
+)
 
 
 @dataclass(frozen=True)
@@ -164,65 +125,3 @@ def in_intervals(t: np.ndarray, intervals: Sequence[tuple[float, float]]) -> np.
     for a, b in intervals:
         mask |= (t >= a) & (t <= b)
     return mask
-
-
-FT_RATE_HZ = 7000  # the Net F/T box's internal sample counter (ft_sequence) runs at 7000 Hz
-
-
-@dataclass(frozen=True)
-class Dejitter:
-    """How `dejitter` moved a stream's stamps: the receive delay it removed (ms)."""
-
-    applied: bool
-    p50_ms: float
-    p95_ms: float
-    max_ms: float
-    reason: str = ""
-
-
-def dejitter(stamp_ns: np.ndarray, ft_seq: np.ndarray, *, window_s: float = 2.0,
-             tick_hz: float = FT_RATE_HZ) -> tuple[np.ndarray, Dejitter]:
-    """Acquisition times from the box's own sample counter instead of the host receive stamps.
-
-    A Net F/T record's host stamp is its *receive* time: true time plus a delay that is never
-    negative and, on a busy host, sometimes tens of ms. The box's ft_sequence counts its 7000 Hz
-    internal samples, so x = ft_seq / 7000 s is the acquisition time on the box's clock. The
-    least-delayed records (the minimum of stamp - x in each `window_s`) pin the box clock to the
-    host clock; a line through them (offset and rate: the box's crystal against the host's clock)
-    maps every x to a host time. Returns the stamps unchanged when the counter is not strictly
-    increasing (a box restart inside the trial) or there are too few records.
-    """
-    s = np.asarray(stamp_ns, dtype=np.int64)
-    q = np.asarray(ft_seq, dtype=np.int64)
-    if s.size < 10 or q.size != s.size:
-        return s, Dejitter(False, math.nan, math.nan, math.nan, "too few records")
-    if np.any(np.diff(q) <= 0):
-        return s, Dejitter(False, math.nan, math.nan, math.nan, "ft_sequence not increasing (box restart?)")
-    x = (q - q[0]).astype(float) * (1e9 / tick_hz)          # ns since the first record, box clock
-    host_span = float(s[-1] - s[0])
-    if host_span <= 0 or not 0.8 < x[-1] / host_span < 1.25:  # a stall may delay the last record
-        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter does not run at 7000 Hz of host time")
-    r = (s - s[0]).astype(float) - x                          # receive delay + clock offset/drift
-    span = x[-1]
-    nwin = max(1, int(span / (window_s * 1e9)))
-    edges = np.linspace(0.0, span, nwin + 1)
-    xs, rs = [], []
-    for a, b in zip(edges[:-1], edges[1:], strict=True):
-        m = (x >= a) & (x <= b)
-        if m.any():
-            i = np.flatnonzero(m)[np.argmin(r[m])]
-            xs.append(x[i])
-            rs.append(r[i])
-    if len(xs) >= 2:
-        slope, icpt = np.polyfit(np.asarray(xs), np.asarray(rs), 1)
-    else:
-        slope, icpt = 0.0, float(rs[0])
-    if abs(slope) > 1e-3:  # a 7000 Hz counter agrees with the host clock to far better than 1000 ppm
-        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter does not run at 7000 Hz")
-    fitted = icpt + slope * x
-    delay = r - fitted
-    if np.min(delay) < -50e6:  # more than 50 ms "early": the counter does not track the clock
-        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter and stamps disagree")
-    out = s[0] + np.round(x + fitted).astype(np.int64)
-    d = np.clip(delay, 0.0, None) / 1e6
-    return out, Dejitter(True, float(np.median(d)), float(np.percentile(d, 95)), float(np.max(d)))

@@ -33,23 +33,14 @@ from typing import Any
 
 import numpy as np
 
+from fsd_common.timebase import ClockOffset, Dejitter, clock_offsets, offset_for, stamp_clock
 from fsd_common.trialfile import Trial, read_trial
 from services.analysis.metrics import distribution, max_error, mean_force, rmse, top_n_mean
 from services.analysis.registration import apply_registration
 from services.analysis.report import ToolWeightResidual
 from services.analysis.results import FREEHAND_LABEL, TrialResult, TrialSeries
 from services.analysis.segment import Segmentation, SegmentParams, segment_contacts
-from services.analysis.timeline import (
-    ClockOffset,
-    ClockSample,
-    Dejitter,
-    best_offset,
-    dejitter,
-    estimate_lag,
-    in_intervals,
-    interp_rows,
-    median_period,
-)
+from services.analysis.timeline import estimate_lag, in_intervals, interp_rows, median_period
 
 DRILL = "/drill/measured_cf"
 WRIST = "/wrist/measured_cf"
@@ -100,19 +91,19 @@ def pose_aware_mount(artifact: Any) -> np.ndarray | None:
     return mount_from_artifact(artifact)
 
 
-def robot_pose_at(trial: Trial, stamps_ns: np.ndarray, offsets: dict[str, ClockOffset],
-                  stamp_key: str = "netft-bridge/drill") -> tuple[np.ndarray, np.ndarray] | None:
-    """Roll and tilt (rad) at drill stamps, interpolated from the robot track on one timeline."""
+def robot_pose_at(trial: Trial, acq_ns: np.ndarray) -> tuple[np.ndarray, np.ndarray] | None:
+    """Roll and tilt (rad) at acquisition times (recorder clock, ns), interpolated from the robot
+    track's own acquisition times."""
     if not trial.counts.get(ROBOT):
         return None
     r = trial.arrays(ROBOT)
     names = list(r["name"][0])
     if "roll" not in names or "tilt" not in names:
         return None
-    order = np.argsort(r["stamp"], kind="stable")
-    rs = (r["stamp"][order] - _offset_ns(offsets, "robot-bridge/robot-bridge")).astype(float)
+    order = np.argsort(r["acq_time"], kind="stable")
+    rs = r["acq_time"][order].astype(float)
     pos = np.asarray([list(p) for p in r["position"][order]], float)
-    t = (np.asarray(stamps_ns) - _offset_ns(offsets, stamp_key)).astype(float)
+    t = np.asarray(acq_ns).astype(float)
     return np.interp(t, rs, pos[:, names.index("roll")]), np.interp(t, rs, pos[:, names.index("tilt")])
 
 
@@ -125,29 +116,6 @@ def trial_name(trial: Trial) -> str:
 
 
 # --- streams ------------------------------------------------------------------------------------
-
-
-def clock_offsets(trial: Trial) -> dict[str, ClockOffset]:
-    """Per `service/name`, the minimum-RTT offset (remote minus recorder) over the trial's samples."""
-    if CLOCK not in trial.topics:
-        return {}
-    a = trial.arrays(CLOCK)
-    groups: dict[str, list[ClockSample]] = {}
-    for i in range(a["t0"].size):
-        key = f"{a['service'][i]}/{a['name'][i]}"
-        groups.setdefault(key, []).append(ClockSample(int(a["t0"][i]), int(a["t1"][i]), int(a["t2"][i]),
-                                                      int(a["t3"][i])))
-    out = {}
-    for key, ss in groups.items():
-        off = best_offset(ss)
-        if off is not None:
-            out[key] = off
-    return out
-
-
-def _offset_ns(offsets: dict[str, ClockOffset], key: str) -> int:
-    off = offsets.get(key)
-    return 0 if off is None else int(round(off.offset_ns))
 
 
 def _wrenches(a: dict[str, np.ndarray]) -> np.ndarray:
@@ -253,9 +221,10 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
         raise AnalysisError(f"{trial.path.name}: no {PHANTOM} messages (the ground truth)")
     offsets = clock_offsets(trial)
     pa = trial.arrays(PHANTOM)
-    order = np.argsort(pa["stamp"], kind="stable")
-    p_raw, dj_p = dejitter(pa["stamp"][order], pa["ft_seq"][order])
-    p_stamp = p_raw - _offset_ns(offsets, "netft-bridge/phantom")
+    acq_p = trial.acquisition_time(PHANTOM)
+    order = np.argsort(acq_p.ns, kind="stable")
+    p_stamp = acq_p.ns[order]
+    dj_p = acq_p.dejitter or Dejitter(False, math.nan, math.nan, math.nan, "no ft_seq")
     phantom = _wrenches(pa)[order]
     t0 = int(trial.metadata.get("trial", {}).get("start_ns", 0) or 0) or int(p_stamp[0])
     t_p = (p_stamp - t0) * 1e-9
@@ -311,8 +280,8 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
     res.source, res.calibration = tip.source, tip.calibration
     if not tip.calibration:
         res.notes.append("tip stream computed without a calibration (no-calibration)")
-    stamp = _drill_times(trial, tip, res)
-    t_tip = (stamp - _offset_ns(offsets, "netft-bridge/drill") - t0) * 1e-9
+    stamp = _tip_times(trial, tip, res, offsets)
+    t_tip = (stamp - t0) * 1e-9
     tip_mag = np.linalg.norm(tip.force, axis=1)
     truth_mag_p = np.linalg.norm(seg.zeroed[:, :3], axis=1)
     lag = estimate_lag(t_p, truth_mag_p, t_tip, tip_mag, max_lag_s=opt.max_lag_s)
@@ -323,7 +292,7 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
     mask = in_intervals(t_al, seg.intervals) & inside
     truth_xyz = interp_rows(t_al, t_p, seg.zeroed[:, :3])
     m, sign = registration_of(artifact)
-    pose = robot_pose_at(trial, tip.stamp, offsets)
+    pose = robot_pose_at(trial, stamp)
     if m is not None:
         res.comparison = "components"
         r_mount = pose_aware_mount(artifact)
@@ -362,20 +331,22 @@ def _timing(res: TrialResult, stream: str, dj: Dejitter) -> None:
                          "removed using the box's 7000 Hz sample counter")
 
 
-def _drill_times(trial: Trial, tip: TipStream, res: TrialResult) -> np.ndarray:
-    """Tip stamps (the drill sample's host stamp) replaced by the drill box's counter time (see
-    `timeline.dejitter`), joined by the drill sample's seq; unchanged where no drill sample matches."""
+def _tip_times(trial: Trial, tip: TipStream, res: TrialResult | None = None,
+               offsets: dict[str, ClockOffset] | None = None) -> np.ndarray:
+    """Acquisition times of the tip samples (recorder clock): the drill record's acquisition time
+    (`fsd_common.timebase`: the box counter), joined by the drill sample's seq; the tip stamp on
+    the recorder's clock where no drill sample matches."""
+    shift = offset_for(trial, stamp_clock(trial, TIP), offsets)
     if not trial.counts.get(DRILL):
-        return tip.stamp
-    d = trial.arrays(DRILL)
-    order = np.argsort(d["stamp"], kind="stable")
-    fixed, dj = dejitter(d["stamp"][order], d["ft_seq"][order])
-    _timing(res, "drill", dj)
-    if not dj.applied:
-        return tip.stamp
-    by_seq = dict(zip(d["seq"][order].tolist(), fixed.tolist(), strict=True))
-    return np.fromiter((by_seq.get(int(q), int(s)) for q, s in zip(tip.seq.tolist(), tip.stamp.tolist(),
-                                                                   strict=True)), dtype=np.int64, count=tip.seq.size)
+        return tip.stamp - shift
+    acq = trial.acquisition_time(DRILL)
+    if acq.dejitter is not None and res is not None:
+        _timing(res, "drill", acq.dejitter)
+    seqs = trial.arrays(DRILL, times=False)["seq"]
+    by_seq = dict(zip(seqs.tolist(), acq.ns.tolist(), strict=True))
+    return np.fromiter((by_seq.get(int(q), int(s) - shift) for q, s in zip(tip.seq.tolist(), tip.stamp.tolist(),
+                                                                          strict=True)),
+                       dtype=np.int64, count=tip.seq.size)
 
 
 # --- calibration trials ---------------------------------------------------------------------------
@@ -391,13 +362,10 @@ def tool_weight_residual(path: Path | str, *, artifact: Any = None,
         return None
     if not trial.counts.get(ROBOT):
         raise AnalysisError(f"{trial.path.name}: no {ROBOT} messages: orientation unknown")
-    r = trial.arrays(ROBOT)
-    names = list(r["name"][0])
-    order = np.argsort(r["stamp"], kind="stable")
-    rs = r["stamp"][order].astype(float)
-    pos = np.asarray([list(p) for p in r["position"][order]], float)
-    roll = np.interp(tip.stamp.astype(float), rs, pos[:, names.index("roll")])
-    tilt = np.interp(tip.stamp.astype(float), rs, pos[:, names.index("tilt")])
+    pose = robot_pose_at(trial, _tip_times(trial, tip))
+    if pose is None:
+        raise AnalysisError(f"{trial.path.name}: {ROBOT} has no roll and tilt")
+    roll, tilt = pose
     return ToolWeightResidual(trial_name(trial), roll, tilt, np.linalg.norm(tip.wrench[:, :3], axis=1),
                               np.linalg.norm(tip.wrench[:, 3:], axis=1))
 

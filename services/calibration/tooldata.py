@@ -98,7 +98,8 @@ def interp_wrench(src_stamp: np.ndarray, src: np.ndarray, stamp: np.ndarray,
 
 def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
                cfg_or_data_dir: Any = None) -> TrialData:
-    """Read a recorder trial: each sensor's wrench with roll/tilt interpolated at its stamps."""
+    """Read a recorder trial: each sensor's wrench with roll/tilt interpolated at its acquisition
+    times (`fsd_common.timebase`: the box counter for Net F/T records, on the recorder's clock)."""
     from fsd_common.trialfile import read_trial, resolve_trial
 
     try:
@@ -120,7 +121,7 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
         raise CalibrationInputError(f"{p}: joint state has no roll/tilt joints (names {names})")
     pos = np.asarray(js["position"], dtype=np.float64)
     js_roll, js_tilt = pos[:, names.index("roll")], pos[:, names.index("tilt")]
-    js_stamp = np.asarray(js["stamp"], dtype=np.int64)
+    js_stamp = np.asarray(js["acq_time"], dtype=np.int64)  # acquisition times (fsd_common.timebase)
     out: dict[str, PoseWrench] = {}
     info: dict[str, dict[str, str]] = {}
     window = _scenario_window(meta)
@@ -130,7 +131,7 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
         if topic not in topics:
             raise CalibrationInputError(f"{p}: no {topic} stream")
         a = t.arrays(topic)
-        stamp = np.asarray(a["stamp"], dtype=np.int64)
+        stamp = np.asarray(a["acq_time"], dtype=np.int64)  # poses paired on acquisition time, not receipt
         wrench = np.column_stack([np.asarray(a["force"], dtype=np.float64), np.asarray(a["torque"], dtype=np.float64)])
         roll, tilt, inside = interp_pose(js_stamp, js_roll, js_tilt, stamp)
         if "status" in a:

@@ -61,6 +61,13 @@ from fsd_common.trialfile import (
     recover_part,
 )
 from services.recorder.config import SECTION
+from services.recorder.conventions import (
+    LOG_SCHEMA,
+    LOG_SCHEMA_NAME,
+    LOG_TOPIC,
+    channel_metadata,
+    foxglove_log,
+)
 from services.recorder.messages import ClockSample, RecorderStatus
 
 log = logging.getLogger(__name__)
@@ -254,6 +261,8 @@ class ActiveTrial:
     missed0: int = 0
     bridge0: dict[str, dict[str, int]] = field(default_factory=dict)  # bridge loss counters at start
     t0_mono: float = field(default_factory=time.monotonic)
+    pretrigger: list[tuple[int, bytes, bytes | None, Any, Stream]] = field(default_factory=list)
+    first_ns: int = 0  # receive time of the first sample written (the pre-trigger's true start)
 
     @property
     def messages(self) -> int:
@@ -540,8 +549,8 @@ class Recorder:
                 self._finish_trial("complete")  # the post-roll is over: this sample is after the window
             else:
                 self._write(entry)
-                return
-        # idle: keep the raw sample for the pre-trigger buffer (decoded only if a trial claims it)
+        # always kept (during a trial too) as the raw pre-trigger buffer, decoded only if a trial
+        # claims it: a trial that follows another still gets its full pre-trigger
         ring = self._ring
         ring.append(entry)
         limit = recv_ns - self.pre_ns - 200_000_000
@@ -584,6 +593,7 @@ class Recorder:
         if ts is None:
             ts = t.streams[st.topic] = TrialStream(st.key, cls.SCHEMA_NAME,
                                                    overflow0=t.overflow_by_key0.get(st.key, 0))
+            t.writer.channel_id(st.topic, cls, channel_metadata(self.cfg, st.topic, cls))
         stamp = d.get("stamp")
         if type(stamp) is int:
             # a stamp a day off (a sender's wrong clock, a forged sample) would put the sample where
@@ -599,7 +609,9 @@ class Recorder:
                 ts.seq_min = seq
             if ts.seq_max is None or seq > ts.seq_max:
                 ts.seq_max = seq
-        t.writer.write_json(st.topic, cls, data, recv_ns, pub_ns)
+        else:
+            seq = None
+        t.writer.write_json(st.topic, cls, data, recv_ns, pub_ns, seq)
         ts.count += 1
         self.written += 1
 
@@ -791,6 +803,10 @@ class Recorder:
         self.trial = ActiveTrial(trial_id, label, seq, path, writer, start_ns, meta, include_replay,
                                  overflow0=self.overflow, overflow_by_key0=self._overflow_snapshot(),
                                  missed0=self.missed, bridge0={k: dict(v) for k, v in self.bridge_counters.items()})
+        cutoff = start_ns - self.pre_ns
+        self.trial.pretrigger = [e for e in self._ring if e[0] >= cutoff]
+        if self.trial.pretrigger:
+            self.trial.first_ns = self.trial.pretrigger[0][0]
         self.trials += 1
         self._event("start", meta["notes"])
         if self._last_clock:
@@ -826,22 +842,20 @@ class Recorder:
         log.warning("trial %s undone: %s", t.trial_id, why)
 
     def _write_pretrigger(self) -> None:
+        """Write the ring's samples of the pre-trigger window (the ring itself stays: a later trial
+        may need them too). Everything received since the start was written directly."""
         t = self.trial
         if t is None:
             return
-        cutoff = t.start_ns - self.pre_ns
-        ring = self._ring
-        while ring:
-            entry = ring.popleft()
-            if entry[0] >= cutoff:
-                try:
-                    self._write(entry)
-                except OSError as exc:
-                    self._disk_failure(exc)
-                    ring.clear()
-                    return
-                except Exception as exc:
-                    self._note_error(f"pre-trigger: {exc}")
+        for entry in t.pretrigger:
+            try:
+                self._write(entry)
+            except OSError as exc:
+                self._disk_failure(exc)
+                return
+            except Exception as exc:
+                self._note_error(f"pre-trigger: {exc}")
+        t.pretrigger = []
 
     def _cmd_stop(self, args: dict[str, Any]) -> tuple[dict[str, Any], None]:
         t = self.trial
@@ -929,7 +943,10 @@ class Recorder:
             self._note_error(f"trial event: {exc}")
         if t is not None:
             try:
+                if EVENT_TOPIC not in t.streams:
+                    t.writer.channel_id(EVENT_TOPIC, TrialEvent, channel_metadata(self.cfg, EVENT_TOPIC, TrialEvent))
                 t.writer.write(EVENT_TOPIC, ev, ev.stamp)
+                t.writer.write_foreign(LOG_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, foxglove_log(ev), ev.stamp)
                 t.streams.setdefault(EVENT_TOPIC, TrialStream(self.rt.keys.trial_event, TrialEvent.SCHEMA_NAME))
                 ts = t.streams[EVENT_TOPIC]
                 ts.first_stamp = ts.first_stamp or ev.stamp
@@ -944,9 +961,12 @@ class Recorder:
         t = self.trial
         if t is None:
             return
+        # the last round may be up to clock_period_s old: log it no earlier than the pre-trigger
+        # window, so a file's first message lies inside it (the message keeps its true stamps)
+        floor = t.start_ns - self.pre_ns
         try:
             for cs in samples:
-                t.writer.write(CLOCK_TOPIC, cs, cs.t3)
+                t.writer.write(CLOCK_TOPIC, cs, max(cs.t3, floor))
         except OSError as exc:
             self._disk_failure(exc)
 
@@ -974,6 +994,8 @@ class Recorder:
                 "malformed": str(t.malformed), "zenoh_missed": str(self.missed - t.missed0),
                 "streams": json.dumps(streams, sort_keys=True),
                 "clock_offsets": json.dumps(self.clock_best, sort_keys=True),
+                # the configured pre-trigger is what was asked; this is what the ring held
+                "pretrigger_recorded_s": f"{max(0, t.start_ns - t.first_ns) / 1e9:.3f}" if t.first_ns else "0",
             })
             final = t.writer.finish()
         except OSError as exc:

@@ -65,9 +65,16 @@ def register(sub: Any) -> None:
     _add_data_args(p)
     p.set_defaults(func=cmd_trials_reindex)
 
+    i = sub.add_parser("info", help="what a trial file holds (like `ros2 bag info`): any MCAP file or a catalog id")
+    i.add_argument("trial", help="trial file (any MCAP file) or catalog id / row number")
+    i.add_argument("--json", action="store_true", help="print the summary as JSON")
+    _add_data_args(i)
+    i.set_defaults(func=cmd_info)
+
     e = sub.add_parser("export", help="a trial as tables: one per stream plus one on the drill timeline")
     e.add_argument("trial", help="trial id or path")
-    e.add_argument("--format", choices=("csv", "parquet", "mat"), default="csv")
+    e.add_argument("--format", choices=("csv", "parquet", "mat"), default="csv",
+                   help="csv (plus a columns.csv of units), parquet (units in the schema) or mat (MATLAB)")
     e.add_argument("--out", default=None, help="output directory (default: next to the trial file)")
     _add_data_args(e)
     e.set_defaults(func=cmd_export)
@@ -202,48 +209,62 @@ def cmd_trials_list(args: argparse.Namespace) -> int:
     if not rows:
         print("no trials")
         return 0
-    print(f"{'#':>4} {'id':40s} {'start':19s} {'dur s':>7s} {'status':12s} {'msgs':>8s}  outcome")
-    for r in rows:
-        flag = f"  [excluded: {r['exclude_reason']}]" if r["excluded"] else ""
-        print(f"{r['rowid']:>4} {r['id']:40s} {_fmt_time(r['start_ns']):19s} {r['duration_s']:7.1f} "
-              f"{r['status']:12s} {r['messages']:8d}  {r['outcome']}{flag}")
+    from fsd_common.table import format_table
+
+    table = [[r["rowid"], r["id"], _fmt_time(r["start_ns"]), round(r["duration_s"], 1), r["status"],
+              r["messages"], r["outcome"] + (f"  [excluded: {r['exclude_reason']}]" if r["excluded"] else "")]
+             for r in rows]
+    print(format_table(["#", "id", "start", "dur s", "status", "msgs", "outcome"], table))
     return 0
 
 
 def cmd_trials_show(args: argparse.Namespace) -> int:
+    """The catalog row (exclusion, metrics) and what the file holds (`fsd info`). A file that is not
+    in the catalog is shown from the file alone; anything that is not an MCAP file is refused."""
     from fsd_common.catalog import Catalog, CatalogError
+    from fsd_common.trialfile import check_mcap
+    from services.recorder.info import format_info, trial_info
 
-    data_dir = _data_dir(args)
-    with Catalog(data_dir) as cat:
+    row: dict[str, Any] | None = None
+    path: Path | None = None
+    if Path(args.trial).exists():
+        path = check_mcap(args.trial)
         try:
-            row = cat.find(args.trial)
-        except CatalogError as exc:
-            raise FsdError(str(exc)) from None
-        if row is None and Path(args.trial).exists():
-            from fsd_common.catalog import row_from_file
-
-            row = row_from_file(args.trial)
-        if row is None:
-            raise FsdError(f"no trial {args.trial!r} in the catalog at {data_dir}")
-        path = cat.abspath(row)
-    meta: dict[str, Any] = {}
-    if path.exists():
-        from fsd_common.trialfile import trial_summary
-
-        meta, _ = trial_summary(path)
+            data_dir: Path | None = _data_dir(args)
+        except FsdError:  # no session here: a file needs none
+            data_dir = None
+        if data_dir is not None and (data_dir / "catalog.sqlite").exists():
+            with Catalog(data_dir) as cat:
+                row = next((r for r in cat.list() if cat.abspath(r).resolve() == path.resolve()), None)
+    else:
+        data_dir = _data_dir(args)
+        with Catalog(data_dir) as cat:
+            try:
+                row = cat.find(args.trial)
+            except CatalogError as exc:
+                raise FsdError(str(exc)) from None
+            if row is None:
+                raise FsdError(f"no trial {args.trial!r} in the catalog at {data_dir}")
+            path = cat.abspath(row)
+    info = trial_info(path) if path.exists() else None
     if args.json:
-        print(json.dumps({"catalog": row, "metadata": meta}, indent=2, sort_keys=True, default=str))
+        print(json.dumps({"catalog": row, "file": info}, indent=2, sort_keys=True, default=str))
         return 0
-    for k in ("id", "label", "status", "outcome", "reason", "path", "operator", "specimen", "notes",
-              "calibration", "messages", "lost", "size_bytes"):
-        print(f"{k:12s} {row.get(k, '')}")
-    print(f"{'start':12s} {_fmt_time(row['start_ns'])}   duration {row['duration_s']:.2f} s")
-    if row["excluded"]:
-        print(f"{'excluded':12s} {row['exclude_reason']}")
-    for topic, n in sorted(row.get("counts", {}).items()):
-        print(f"  {topic:28s} {n:8d}")
-    if row.get("metrics"):
-        print("metrics " + json.dumps(row["metrics"], sort_keys=True))
+    if row is None:
+        print("(not in the catalog: from the file alone)")
+    else:
+        fields = [("Catalog id", row["id"]), ("Catalog row", row.get("rowid", "")),
+                  ("Status", row["status"] + (f" ({row['reason']})" if row.get("reason") else ""))]
+        if row.get("excluded"):
+            fields.append(("Excluded", row["exclude_reason"]))
+        if row.get("metrics"):
+            fields.append(("Metrics", json.dumps(row["metrics"], sort_keys=True)))
+        for k, v in fields:
+            print(f"{k + ':':<15}{v}")
+    if info is None:
+        print(f"{'File:':<15}{path} is missing (fsd trials reindex?)")
+        return 1
+    print(format_info(info))
     return 0
 
 
@@ -273,14 +294,22 @@ def cmd_trials_reindex(args: argparse.Namespace) -> int:
 
 def _resolve(args: argparse.Namespace) -> Path:
     from fsd_common.catalog import CatalogError
-    from fsd_common.trialfile import resolve_trial
+    from fsd_common.trialfile import check_mcap, resolve_trial
 
     if Path(args.trial).exists():
-        return Path(args.trial)
+        return check_mcap(args.trial)  # anything else is refused here, in one line
     try:
-        return resolve_trial(args.trial, _data_dir(args))
+        return check_mcap(resolve_trial(args.trial, _data_dir(args)))
     except CatalogError as exc:
         raise FsdError(str(exc)) from None
+
+
+def cmd_info(args: argparse.Namespace) -> int:
+    from services.recorder.info import format_info, trial_info
+
+    info = trial_info(_resolve(args))
+    print(json.dumps(info, indent=2, sort_keys=True) if args.json else format_info(info))
+    return 0
 
 
 def cmd_export(args: argparse.Namespace) -> int:

@@ -1,7 +1,8 @@
 """`fsd replay`: publish a recorded trial back onto Zenoh with its original timing (scaled by a rate).
 
 Each message goes out on `fsd/<session><topic>` as the same msgpack payload a live service sends,
-at `t0 + (log_time - first_log_time) / rate`, through advanced publishers like the live bridges'
+at `t0 + (acq_time - first_acq_time) / rate` (the acquisition times of `fsd_common.timebase`: the
+timing the sensors had, not the jitter of the recording host's receive path), through advanced publishers like the live bridges'
 (so a recovering recorder loses nothing), with the attachment `fsd-replay` so the recorder skips
 it (or records it when asked: `fsd trial start --include-replay`, `recorder.record_replayed`).
 The recorder's own topics (/trial/event, /recorder/...) are not replayed unless named in --topics.
@@ -37,7 +38,7 @@ class ReplayStats:
 
 
 def default_topics(trial: Trial) -> list[str]:
-    return [t for t in trial.topics if not any(t == s or t.startswith(s) for s in SKIP_BY_DEFAULT)
+    return [t for t in trial.fsd_topics if not any(t == s or t.startswith(s) for s in SKIP_BY_DEFAULT)
             and not t.startswith("/health/")]
 
 
@@ -55,15 +56,16 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
     msgs = []
     for topic in chosen:
         cls = trial.message_class(topic)
-        for m in trial.raw(topic):
-            msgs.append((m.log_time, topic, cls, m))
+        acq = trial.acquisition_time(topic).ns
+        for m, at in zip(trial.raw(topic), acq.tolist(), strict=True):
+            msgs.append((at, topic, cls, m))
     msgs.sort(key=lambda x: x[0])
     if not msgs:
         raise FsdError(f"{trial.path}: nothing to replay")
     keys = Keys(session or cfg.session)
     payloads: list[tuple[int, str, bytes]] = []
-    for log_time, topic, _cls, m in msgs:
-        payloads.append((log_time, topic, trial.decode(m).encode()))
+    for acq_time, topic, _cls, m in msgs:
+        payloads.append((acq_time, topic, trial.decode(m).encode()))
     first, last = payloads[0][0], payloads[-1][0]
     span = max(1, last - first)
     rates: dict[str, float] = {}
@@ -79,8 +81,8 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
         t_start = time.monotonic()
         while not stop.is_set():
             t0 = time.monotonic()
-            for log_time, topic, payload in payloads:
-                due = t0 + (log_time - first) / 1e9 / rate
+            for acq_time, topic, payload in payloads:
+                due = t0 + (acq_time - first) / 1e9 / rate
                 delay = due - time.monotonic()
                 if delay > 0.0005:
                     if stop.wait(delay):

@@ -1,0 +1,309 @@
+"""The one acquisition time of every recorded sample, and the clock maths behind it.
+
+A sample's `stamp` is what its sender wrote: for a Net F/T record the bridge's host *receive* time
+(true time plus a delay that is never negative and, on a busy host, sometimes tens of ms), for the
+robot state the bridge's stamp, for the tip force the drill record's stamp. Each is on the clock of
+the host that wrote it. `acquisition_times(trial, topic)` puts every sample of a topic on one
+timeline, the recorder's clock (ns since the Unix epoch), as well as a file allows:
+
+1. Net F/T streams (`ft_seq`, the box's 7000 Hz sample counter): the counter times, pinned to the
+   stamp clock by the least-delayed records (`dejitter`): the time the box sampled, not when the
+   host heard of it.
+2. The tip force: the acquisition time of the drill record it was computed from (joined by `seq`).
+3. Any other stream with an integer `stamp`: the stamp.
+4. Streams without a stamp: the recorder's receive time (`log_time`).
+
+Then each stamp clock (`service/name`, from the channel's `stamp_clock` metadata or fsd's naming for
+older files) is moved onto the recorder's clock by its offset, measured NTP-style by the recorder
+and stored in the trial (`/recorder/clock`). A service on the recorder's own host shares its
+clock: no offset (a measured one would only add its error bound). docs/recorder.md says how to do
+the same without fsd.
+
+Clock offsets: one sample is the four stamps (t0 local send, t1 remote receive, t2 remote send,
+t3 local receive), all ns:
+
+    offset = ((t1 - t0) + (t2 - t3)) / 2      remote clock minus local clock
+    delay  = (t3 - t0) - (t2 - t1)             round trip spent on the network
+
+The sample with the smallest delay bounds the offset best (its error is at most delay / 2), so
+that one is used. A remote stamp goes onto the local (recorder's) timeline as `t - offset`.
+"""
+
+from __future__ import annotations
+
+import math
+from collections.abc import Iterable
+from dataclasses import dataclass
+from typing import TYPE_CHECKING
+
+import numpy as np
+
+if TYPE_CHECKING:
+    from fsd_common.trialfile import Trial
+
+CLOCK_TOPIC = "/recorder/clock"
+TIP_TOPIC = "/tip/measured_cf"
+ROBOT_TOPIC = "/robot/measured_js"
+WRENCH_SCHEMA = "fsd.WrenchSample"
+
+
+@dataclass(frozen=True)
+class ClockSample:
+    """One NTP-style exchange (ns): local send, remote receive, remote send, local receive."""
+
+    t0: int
+    t1: int
+    t2: int
+    t3: int
+
+    @property
+    def offset_ns(self) -> float:
+        return ((self.t1 - self.t0) + (self.t2 - self.t3)) / 2.0
+
+    @property
+    def delay_ns(self) -> int:
+        return (self.t3 - self.t0) - (self.t2 - self.t1)
+
+
+@dataclass(frozen=True)
+class ClockOffset:
+    """The offset (remote minus local, ns) from the minimum-delay sample, with its error bound."""
+
+    offset_ns: float
+    delay_ns: int
+    samples: int
+
+    @property
+    def bound_ns(self) -> float:
+        return self.delay_ns / 2.0
+
+
+def best_offset(samples: Iterable[ClockSample]) -> ClockOffset | None:
+    """The minimum-delay sample's offset; None for no samples (same host: offset 0)."""
+    ss = [s for s in samples if s.delay_ns >= 0]
+    if not ss:
+        return None
+    best = min(ss, key=lambda s: s.delay_ns)
+    return ClockOffset(best.offset_ns, best.delay_ns, len(ss))
+
+
+def to_local(stamps_ns: np.ndarray, offset: ClockOffset | None) -> np.ndarray:
+    """Remote stamps (ns) onto the local timeline."""
+    s = np.asarray(stamps_ns, dtype=np.int64)
+    if offset is None:
+        return s
+    return s - np.int64(round(offset.offset_ns))
+
+
+def median_period(t_s: np.ndarray) -> float:
+    d = np.diff(np.asarray(t_s, dtype=float))
+    d = d[d > 0]
+    return float(np.median(d)) if d.size else math.nan
+
+
+FT_RATE_HZ = 7000  # the Net F/T box's internal sample counter (ft_sequence) runs at 7000 Hz
+
+
+@dataclass(frozen=True)
+class Dejitter:
+    """How `dejitter` moved a stream's stamps: the receive delay it removed (ms)."""
+
+    applied: bool
+    p50_ms: float
+    p95_ms: float
+    max_ms: float
+    reason: str = ""
+
+
+def dejitter(stamp_ns: np.ndarray, ft_seq: np.ndarray, *, window_s: float = 2.0,
+             tick_hz: float = FT_RATE_HZ) -> tuple[np.ndarray, Dejitter]:
+    """Acquisition times from the box's own sample counter instead of the host receive stamps.
+
+    A Net F/T record's host stamp is its *receive* time: true time plus a delay that is never
+    negative and, on a busy host, sometimes tens of ms. The box's ft_sequence counts its 7000 Hz
+    internal samples, so x = ft_seq / 7000 s is the acquisition time on the box's clock. The
+    least-delayed records (the minimum of stamp - x in each `window_s`) pin the box clock to the
+    host clock; a line through them (offset and rate: the box's crystal against the host's clock)
+    maps every x to a host time. Returns the stamps unchanged when the counter is not strictly
+    increasing (a box restart inside the trial) or there are too few records.
+    """
+    s = np.asarray(stamp_ns, dtype=np.int64)
+    q = np.asarray(ft_seq, dtype=np.int64)
+    if s.size < 10 or q.size != s.size:
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "too few records")
+    if np.any(np.diff(q) <= 0):
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "ft_sequence not increasing (box restart?)")
+    x = (q - q[0]).astype(float) * (1e9 / tick_hz)          # ns since the first record, box clock
+    host_span = float(s[-1] - s[0])
+    if host_span <= 0 or not 0.8 < x[-1] / host_span < 1.25:  # a stall may delay the last record
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter does not run at 7000 Hz of host time")
+    r = (s - s[0]).astype(float) - x                          # receive delay + clock offset/drift
+    span = x[-1]
+    nwin = max(1, int(span / (window_s * 1e9)))
+    edges = np.linspace(0.0, span, nwin + 1)
+    xs, rs = [], []
+    for a, b in zip(edges[:-1], edges[1:], strict=True):
+        m = (x >= a) & (x <= b)
+        if m.any():
+            i = np.flatnonzero(m)[np.argmin(r[m])]
+            xs.append(x[i])
+            rs.append(r[i])
+    if len(xs) >= 2:
+        slope, icpt = np.polyfit(np.asarray(xs), np.asarray(rs), 1)
+    else:
+        slope, icpt = 0.0, float(rs[0])
+    if abs(slope) > 1e-3:  # a 7000 Hz counter agrees with the host clock to far better than 1000 ppm
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter does not run at 7000 Hz")
+    fitted = icpt + slope * x
+    delay = r - fitted
+    if np.min(delay) < -50e6:  # more than 50 ms "early": the counter does not track the clock
+        return s, Dejitter(False, math.nan, math.nan, math.nan, "counter and stamps disagree")
+    out = s[0] + np.round(x + fitted).astype(np.int64)
+    d = np.clip(delay, 0.0, None) / 1e6
+    return out, Dejitter(True, float(np.median(d)), float(np.percentile(d, 95)), float(np.max(d)))
+
+
+# --- the acquisition time of a trial's samples ----------------------------------------------------
+
+METHODS = {
+    "box-counter": "the Net F/T box's 7000 Hz sample counter (ft_seq), pinned to the stamp clock by the "
+                   "least-delayed records, on the recorder's clock",
+    "drill-record": "the acquisition time of the drill record the sample was computed from (joined by seq)",
+    "stamp": "the sender's stamp, on the recorder's clock",
+    "receive": "the recorder's receive time (log_time)",
+}
+
+
+@dataclass(frozen=True)
+class AcquisitionTime:
+    """Acquisition times of one topic's messages, in the order `Trial.raw(topic)` gives them.
+
+    `ns`: int64 ns since the Unix epoch on the recorder's clock; `method`: a key of METHODS (the
+    one most samples got); `stamp_clock`: the `service/name` clock the stamps were on ("" = the
+    recorder's); `offset_ns`: what was subtracted for it (0 on the recorder's host)."""
+
+    ns: np.ndarray
+    method: str
+    stamp_clock: str
+    offset_ns: int
+    dejitter: Dejitter | None = None
+
+    @property
+    def clock(self) -> str:
+        """One line saying which clock the column is (for export metadata and `fsd info`)."""
+        where = f", stamps of {self.stamp_clock}" if self.stamp_clock else ""
+        return f"{METHODS[self.method]}{where}"
+
+
+def clock_offsets(trial: Trial) -> dict[str, ClockOffset]:
+    """Per `service/name`: the minimum-delay offset (remote minus recorder) over the trial's samples."""
+    if CLOCK_TOPIC not in trial.topics or not trial.counts.get(CLOCK_TOPIC):
+        return {}
+    a = trial.arrays(CLOCK_TOPIC, times=False)
+    groups: dict[str, list[ClockSample]] = {}
+    for i in range(a["t0"].size):
+        key = f"{a['service'][i]}/{a['name'][i]}"
+        groups.setdefault(key, []).append(ClockSample(int(a["t0"][i]), int(a["t1"][i]), int(a["t2"][i]),
+                                                      int(a["t3"][i])))
+    out = {}
+    for key, ss in groups.items():
+        off = best_offset(ss)
+        if off is not None:
+            out[key] = off
+    return out
+
+
+def clock_hosts(trial: Trial) -> dict[str, str]:
+    """Per `service/name`: the host that answered its clock queries."""
+    if CLOCK_TOPIC not in trial.topics or not trial.counts.get(CLOCK_TOPIC):
+        return {}
+    a = trial.arrays(CLOCK_TOPIC, times=False)
+    return {f"{s}/{n}": str(h) for s, n, h in zip(a["service"], a["name"], a["host"], strict=True)}
+
+
+def stamp_clock(trial: Trial, topic: str) -> str:
+    """The `service/name` whose clock a topic's stamps are on ("" = the recorder's own).
+
+    The recorder writes it into each channel's metadata (`stamp_clock`); files from before it did
+    are read with fsd's naming: a sensor's bridge is `netft-bridge/<sensor>`, the tip force carries
+    the drill record's stamp, the robot state comes from `robot-bridge/robot-bridge`."""
+    meta = trial.channel_metadata.get(topic, {})
+    if "stamp_clock" in meta:
+        return meta["stamp_clock"]
+    parts = topic.strip("/").split("/")
+    if trial.schema_names.get(topic) == WRENCH_SCHEMA and len(parts) == 2:
+        return f"netft-bridge/{parts[0]}"
+    if topic == TIP_TOPIC:
+        return "netft-bridge/drill"
+    if topic == ROBOT_TOPIC:
+        return "robot-bridge/robot-bridge"
+    return ""
+
+
+def offset_for(trial: Trial, key: str, offsets: dict[str, ClockOffset] | None = None,
+               hosts: dict[str, str] | None = None) -> int:
+    """ns to subtract from stamps of clock `key` to put them on the recorder's clock."""
+    if not key:
+        return 0
+    offsets = clock_offsets(trial) if offsets is None else offsets
+    off = offsets.get(key)
+    if off is None:
+        return 0
+    hosts = clock_hosts(trial) if hosts is None else hosts
+    own = trial.metadata.get("trial", {}).get("host", "")
+    if own and hosts.get(key) == own:
+        return 0  # one host, one CLOCK_REALTIME: the measured offset is only its own error
+    return int(round(off.offset_ns))
+
+
+def acquisition_times(trial: Trial, topic: str, *, offsets: dict[str, ClockOffset] | None = None,
+                      ) -> AcquisitionTime:
+    """The acquisition time of every message of `topic` (see the module doc for the rules)."""
+    offsets = clock_offsets(trial) if offsets is None else offsets
+    hosts = clock_hosts(trial)
+    raw = trial.raw(topic)
+    key = stamp_clock(trial, topic)
+    shift = offset_for(trial, key, offsets, hosts)
+    log_time = np.fromiter((m.log_time for m in raw), dtype=np.int64, count=len(raw))
+    cls = trial.message_class(topic)
+    fields = {n for n, _ in cls._fields}
+    if "stamp" not in fields or not raw:
+        return AcquisitionTime(log_time, "receive", "", 0)
+    a = trial.arrays(topic, times=False)
+    stamp = a["stamp"].astype(np.int64)
+    if "ft_seq" in fields:
+        order = np.argsort(stamp, kind="stable")
+        fixed, dj = dejitter(stamp[order], a["ft_seq"][order])
+        if dj.applied:
+            out = np.empty_like(stamp)
+            out[order] = fixed
+            return AcquisitionTime(out - shift, "box-counter", key, shift, dj)
+        return AcquisitionTime(stamp - shift, "stamp", key, shift, dj)
+    if topic == TIP_TOPIC and "seq" in fields:
+        drill = _drill_topic(trial)
+        if drill is not None:
+            d = acquisition_times(trial, drill, offsets=offsets)
+            if d.method == "box-counter":
+                dseq = trial.arrays(drill, times=False)["seq"]
+                by_seq = dict(zip(dseq.tolist(), d.ns.tolist(), strict=True))
+                out = np.fromiter((by_seq.get(int(q), int(s) - shift) for q, s in
+                                   zip(a["seq"].tolist(), stamp.tolist(), strict=True)),
+                                  dtype=np.int64, count=stamp.size)
+                return AcquisitionTime(out, "drill-record", key, shift, d.dejitter)
+    return AcquisitionTime(stamp - shift, "stamp", key, shift)
+
+
+def _drill_topic(trial: Trial) -> str | None:
+    """The Net F/T topic whose clock the tip's stamps are on."""
+    key = stamp_clock(trial, TIP_TOPIC)
+    sensor = key.split("/", 1)[1] if key.startswith("netft-bridge/") else "drill"
+    topic = f"/{sensor}/measured_cf"
+    return topic if trial.counts.get(topic) else None
+
+
+def trial_start_ns(trial: Trial) -> int:
+    """The trial's start (the `fsd trial start` command, recorder clock); 0 when the file has none."""
+    try:
+        return int(trial.metadata.get("trial", {}).get("start_ns", 0) or 0)
+    except ValueError:
+        return 0
