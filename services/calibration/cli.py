@@ -39,8 +39,9 @@ def register(subparsers: Any) -> None:
     t = calsub.add_parser("tool-weight", help="fit the tool-weight models of the drill and wrist sensors",
                           description="Physics and Bernstein models of both sensors from calib-tool-weight "
                                       "trials; the Bernstein model (degree by grouped CV) goes into the artifact.")
-    t.add_argument("trials", nargs="+", metavar="TRIAL")
-    t.add_argument("-o", "--output", default=None, metavar="ARTIFACT")
+    t.add_argument("trials", nargs="+", metavar="TRIAL", help="calib-tool-weight trials (files or catalog ids)")
+    t.add_argument("-o", "--output", default=None, metavar="ARTIFACT",
+                   help="artifact to write (default: under the session's calibration directory)")
     t.add_argument("--tip-offset", type=float, default=None, metavar="M",
                    help="drill sensor origin to burr tip along the tool axis, m (default: the trials' rig metadata)")
     t.add_argument("--model", choices=("bernstein", "physics"), default="bernstein",
@@ -53,12 +54,14 @@ def register(subparsers: Any) -> None:
     h = calsub.add_parser("hand-force", help="fit the hand-force leakage model against a tool-weight artifact",
                           description="Linear, random-forest and MLP leakage models, each tuned by grid search "
                                       "grouped by trial, scored on held-out trials (Table 1), one selected.")
-    h.add_argument("trials", nargs="+", metavar="TRIAL")
+    h.add_argument("trials", nargs="+", metavar="TRIAL", help="calib-hand-force trials (files or catalog ids)")
     h.add_argument("--tool-weight", required=True, metavar="ARTIFACT", help="artifact with both tool-weight models")
-    h.add_argument("-o", "--output", default=None, metavar="ARTIFACT")
+    h.add_argument("-o", "--output", default=None, metavar="ARTIFACT",
+                   help="artifact to write (default: under the session's calibration directory)")
     h.add_argument("--test", nargs="+", default=None, metavar="TRIAL",
                    help="held-out trials (default: the trials least covered by the others)")
-    h.add_argument("--variant", choices=("auto", "wrist-change", "wrist-minus-drill"), default="auto")
+    h.add_argument("--variant", choices=("auto", "wrist-change", "wrist-minus-drill"), default="auto",
+                   help="hand-force features: the wrist change, or wrist minus drill (auto: the better on held-out trials)")
     h.add_argument("--models", default="linear,forest,mlp", help="comma-separated subset of linear,forest,mlp")
     h.add_argument("--criterion", default="fz,tx,ty", help="axes the selection maximises (default: the tip-force axes)")
     h.add_argument("--drill-in-wrist", default=None, metavar="X,Y,Z",
@@ -73,8 +76,8 @@ def register(subparsers: Any) -> None:
     h.set_defaults(func=cmd_hand_force)
 
     s = calsub.add_parser("show", help="validate an artifact and print its summary and reports")
-    s.add_argument("artifact")
-    s.add_argument("--json", action="store_true")
+    s.add_argument("artifact", help="the .fsdcal file")
+    s.add_argument("--json", action="store_true", help="print the manifest and reports as JSON")
     s.set_defaults(func=cmd_show)
 
     try:

@@ -74,7 +74,7 @@ def register(sub: Any) -> None:
     ss = p.add_subparsers(dest="sim_command", required=True, metavar="SIMCOMMAND")
 
     sc = ss.add_parser("scenario", help="run a scenario in the running simulator; replies when it ends")
-    sc.add_argument("name", choices=SCENARIOS)
+    sc.add_argument("name", choices=SCENARIOS, help="the scenario to run")
     sc.add_argument("--speed", type=float, default=None, help="time scale (2 = twice as fast)")
     sc.add_argument("--set", action="append", metavar="KEY=VALUE", help="scenario option, e.g. points=3")
     sc.add_argument("--no-wait", action="store_true", help="reply at once instead of at the scenario's end")
@@ -85,12 +85,12 @@ def register(sub: Any) -> None:
     for name, text in (("status", "the running scenario"), ("stop", "end the running scenario now"),
                        ("list", "scenario names")):
         q = ss.add_parser(name, help=text)
-        q.add_argument("--timeout", type=float, default=5.0)
+        q.add_argument("--timeout", type=float, default=5.0, help="seconds to wait for the simulator")
         add_session_args(q)
         q.set_defaults(func=_simple(name))
 
     r = ss.add_parser("record", help="simulate a scenario faster than real time into a trial file")
-    r.add_argument("scenario", choices=SCENARIOS)
+    r.add_argument("scenario", choices=SCENARIOS, help="the scenario to simulate")
     r.add_argument("-o", "--output", required=True, help="trial file to write (.mcap; never overwritten)")
     r.add_argument("--seed", type=int, default=None, help="random seed (default: simulator.seed)")
     r.add_argument("--speed", type=float, default=None, help="time scale (2 = twice as fast)")
