@@ -8,11 +8,14 @@ import struct
 import threading
 import time
 
+import pytest
+
 from fsd_common.cli import Target
 from fsd_common.keys import Keys
-from fsd_common.messages import TipForce, WrenchSample, schema_for
+from fsd_common.messages import TipForce, WrenchSample
+from fsd_common.trialfile import file_schema_for
 from services.monitor.foxglove_bridge import serve_foxglove
-from services.monitor.wsclient import TEXT, WebSocket
+from services.monitor.wsclient import TEXT, WebSocket, WebSocketError
 from tests.helpers import free_port
 from tests.test_remote_fakerig import FakeRig
 
@@ -67,13 +70,17 @@ def test_foxglove_client_decodes_a_live_tip_message(make_session, router):
         tip = channels["/tip/measured_cf"]
         assert tip["encoding"] == "json" and tip["schemaEncoding"] == "jsonschema"
         assert tip["schemaName"] == TipForce.SCHEMA_NAME
-        assert json.loads(tip["schema"]) == schema_for(TipForce)
+        assert json.loads(tip["schema"]) == file_schema_for(TipForce)  # what trial files carry
         drill = channels.get("/drill/measured_cf")
         assert drill is not None and drill["schemaName"] == WrenchSample.SCHEMA_NAME
         log_time, body = tip_msg
+        header = body.pop("header")  # the files' header.stamp, for "header stamp" plots
         decoded = TipForce.from_dict(body)  # the trial files' json: every field, right types
         assert decoded.calibration == FakeRig.CALIBRATION and len(decoded.force) == 3
-        assert log_time == decoded.stamp
+        assert log_time == decoded.stamp == header["stamp"]["sec"] * 1_000_000_000 + header["stamp"]["nsec"]
+        # only foxglove.sdk.v1 is spoken (docs/remote.md): an old client is told so at the handshake
+        with pytest.raises(WebSocketError, match="400"):
+            WebSocket(f"ws://127.0.0.1:{port}/", subprotocols=("foxglove.websocket.v1",)).close()
     finally:
         stop.set()
         t.join(10)

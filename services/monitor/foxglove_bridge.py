@@ -1,9 +1,14 @@
 """`fsd foxglove`: the live session in the Foxglove app, exactly as trial files show it afterwards.
 
 Topics are the Zenoh keys without `fsd/<session>` (`/drill/measured_cf`, `/tip/measured_cf`, ...),
-messages are `msg.to_json_dict()` as json, schemas are `schema_for(cls)` as jsonschema named
-`cls.SCHEMA_NAME`: the encoding, schemas and names the recorder writes, so a Foxglove layout made
-for trial files works live and back.
+messages are json exactly as in trial files (`encode_json`: the fields plus the file-only
+`header.stamp`), schemas `file_schema_for(cls)` named `cls.SCHEMA_NAME`: the encoding, schemas and
+names the recorder writes, so a Foxglove layout made for trial files (deploy/foxglove/) works live
+and back, "header stamp" plots included.
+
+It speaks what foxglove-sdk speaks: the WebSocket subprotocol `foxglove.sdk.v1` only (foxglove-sdk
+0.30); a client that offers only the older `foxglove.websocket.v1` (older Foxglove Studio and
+Lichtblick releases) gets HTTP 400 at the handshake.
 
 The bridge is a Zenoh client that only subscribes (router role `monitor`). Samples go into a zenoh
 RingChannel; one worker thread decodes and logs them, so a slow Foxglove client or a 7 kHz stream
@@ -26,7 +31,8 @@ import msgpack
 import zenoh
 
 from fsd_common.errors import CodecError, FsdError
-from fsd_common.messages import Message, all_message_types, schema_for
+from fsd_common.messages import Message, all_message_types
+from fsd_common.trialfile import encode_json, file_schema_for
 
 log = logging.getLogger(__name__)
 
@@ -70,7 +76,7 @@ class FoxgloveBridge:
         ch = self.channels.get(topic)
         if ch is None:
             schema = self._fg.Schema(name=cls.SCHEMA_NAME, encoding="jsonschema",
-                                     data=json.dumps(schema_for(cls)).encode())
+                                     data=json.dumps(file_schema_for(cls)).encode())
             ch = self.channels[topic] = self._fg.Channel(topic, schema=schema, message_encoding="json",
                                                          context=self.ctx)
             log.info("foxglove: advertising %s (%s)", topic, cls.SCHEMA_NAME)
@@ -111,7 +117,7 @@ class FoxgloveBridge:
         except CodecError:
             self.counts["undecodable"] += 1
             return
-        ch.log(json.dumps(msg.to_json_dict(), allow_nan=False, separators=(",", ":")).encode(), log_time=log_time)
+        ch.log(encode_json(msg), log_time=log_time)
         self.counts["logged"] += 1
 
     def run(self, stop: threading.Event) -> None:

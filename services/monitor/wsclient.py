@@ -37,6 +37,13 @@ class WebSocket:
                  f"Sec-WebSocket-Key: {key}", "Sec-WebSocket-Version: 13"]
         if subprotocols:
             lines.append(f"Sec-WebSocket-Protocol: {', '.join(subprotocols)}")
+        try:
+            self._handshake(lines, key)
+        except BaseException:
+            self.sock.close()  # a refused handshake must not leak the socket
+            raise
+
+    def _handshake(self, lines: list[str], key: str) -> None:
         self.sock.sendall(("\r\n".join(lines) + "\r\n\r\n").encode())
         head = b""
         while b"\r\n\r\n" not in head:
