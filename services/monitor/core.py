@@ -109,6 +109,8 @@ class SessionWatch:
         self._alive: dict[str, bool] = {}  # "service/name" -> alive
         self._alive_since: dict[str, float] = {}
         self._small: dict[str, tuple[float, bytes]] = {}  # key -> (monotonic rx, payload)
+        # every trial event (not only the newest), for views that mark them: (wall rx ns, payload)
+        self._events: deque[tuple[int, bytes]] = deque(maxlen=256)
         self._subs: list[Any] = []
         self.ever_connected = False
         p = keys.prefix
@@ -123,8 +125,11 @@ class SessionWatch:
 
     def _on_small(self, sample: zenoh.Sample) -> None:
         payload = sample.payload.to_bytes()
+        key = str(sample.key_expr)
         with self._lock:
-            self._small[str(sample.key_expr)] = (time.monotonic(), payload)
+            self._small[key] = (time.monotonic(), payload)
+            if key == self.keys.trial_event:
+                self._events.append((time.time_ns(), payload))
 
     def _on_alive(self, sample: zenoh.Sample) -> None:
         rest = str(sample.key_expr)[len(self.keys.prefix) + len("/alive/"):]
@@ -260,6 +265,19 @@ class SessionWatch:
             "trial": trial,
             "statuses": statuses,
         }
+
+    def take_trial_events(self) -> list[dict[str, Any]]:
+        """Trial events received since the last call, oldest first (at most the newest 256), each a
+        JSON-ready map of the event's fields plus `rx_ns` (this host's wall clock at receipt)."""
+        with self._lock:
+            got = list(self._events)
+            self._events.clear()
+        out = []
+        for rx_ns, payload in got:
+            d = _decode_map(payload)
+            if d is not None:
+                out.append({**{str(k): _jsonable(v) for k, v in d.items()}, "rx_ns": rx_ns})
+        return out
 
     def series(self, topic: str, n: int) -> list[float]:
         st = self.streams.get(topic)
