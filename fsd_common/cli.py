@@ -27,6 +27,9 @@ from fsd_common.keys import Keys
 
 log = logging.getLogger("fsd")
 
+# where a command without --config finds its session (fsd_common.config.default_session_file)
+CONFIG_HELP = f"session YAML (default: {DEFAULT_SESSION_FILE} here, else the simulated session installed with fsd)"
+
 # `fsd run NAME` -> package under services/ whose `run(cfg, name, stop)` runs it
 SERVICES = {
     "router": "services.router",
@@ -53,7 +56,7 @@ def setup_logging(level: str = "INFO") -> None:
 def add_session_args(p: argparse.ArgumentParser) -> None:
     """--config SESSION.yaml, or --connect ENDPOINT --session NAME (e.g. from another machine)."""
     g = p.add_argument_group("session")
-    g.add_argument("--config", "-c", default=None, help=f"session YAML (default: {DEFAULT_SESSION_FILE})")
+    g.add_argument("--config", "-c", default=None, help=CONFIG_HELP)
     g.add_argument("--connect", default=None, help="router endpoint, e.g. tcp/lab-pc:7447 (with --session)")
     g.add_argument("--session", default=None, help="session name (with --connect)")
     g.add_argument("--credentials", default=None, help="YAML file with user and password for the router")
@@ -155,17 +158,18 @@ def cmd_schemas(args: argparse.Namespace) -> int:
 def build_parser() -> argparse.ArgumentParser:
     p = argparse.ArgumentParser(prog="fsd", description="Force-sensing drill data acquisition and logging.")
     p.add_argument("--version", action="version", version=f"fsd {__version__}")
-    p.add_argument("--log-level", default=os.environ.get("FSD_LOG_LEVEL", "INFO"))
+    p.add_argument("--log-level", default=os.environ.get("FSD_LOG_LEVEL", "INFO"),
+                   help="DEBUG, INFO, WARNING or ERROR (default: $FSD_LOG_LEVEL, else INFO)")
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("run", help="run one service in the foreground (what `fsd up` and systemd use)")
-    r.add_argument("service", choices=sorted(SERVICES))
-    r.add_argument("--config", "-c", default=None, help=f"session YAML (default: {DEFAULT_SESSION_FILE})")
+    r.add_argument("service", choices=sorted(SERVICES), help="the service to run")
+    r.add_argument("--config", "-c", default=None, help=CONFIG_HELP)
     r.add_argument("--name", default=None, help="instance name (netft-bridge: the sensor, e.g. drill)")
     r.set_defaults(func=cmd_run)
 
     s = sub.add_parser("schemas", help="write the JSON Schemas of every wire message")
-    s.add_argument("--out", default="schemas")
+    s.add_argument("--out", default="schemas", help="directory to write them to (default: schemas)")
     s.set_defaults(func=cmd_schemas)
 
     for register in _registrars():

@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import hashlib
 import importlib
+import importlib.util
 import math
 import os
 from collections.abc import Callable, Mapping
@@ -24,7 +25,42 @@ import yaml
 from fsd_common.errors import ConfigError
 from fsd_common.keys import check_name
 
+# The session a command uses without --config (or `fsd up` without a file): this path, relative to
+# the working directory, as in a checkout of the repository; anywhere else, the same file as
+# installed with fsd (`packaged_session`). A packaged session keeps a relative data_dir under the
+# user's home directory (./fsd-data -> ~/fsd-data), never inside the installation.
 DEFAULT_SESSION_FILE = "deploy/sessions/sim.yaml"
+
+
+def packaged_deploy_dir() -> Path:
+    """Where fsd's copy of deploy/ is installed: the package data `services/launcher/deploy`
+    (in a checkout, a symlink to deploy/), found without importing the launcher."""
+    spec = importlib.util.find_spec("services")
+    roots = list(spec.submodule_search_locations or []) if spec is not None else []
+    base = Path(roots[0]) if roots else Path(__file__).parent.parent / "services"
+    return base / "launcher" / "deploy"
+
+
+def packaged_session(name: str = "sim") -> Path:
+    """A session file that ships with fsd (deploy/sessions/NAME.yaml: sim, lab)."""
+    return packaged_deploy_dir() / "sessions" / f"{name}.yaml"
+
+
+def default_session_file() -> str:
+    """DEFAULT_SESSION_FILE when it exists here (the repository root), else the packaged one."""
+    if Path(DEFAULT_SESSION_FILE).is_file():
+        return DEFAULT_SESSION_FILE
+    return str(packaged_session("sim"))
+
+
+def is_packaged(file: str | os.PathLike[str]) -> bool:
+    """Whether `file` is one of the session files installed with fsd (by its path, not its target:
+    deploy/sessions/sim.yaml in the checkout itself is not)."""
+    if not os.path.isfile(file):
+        return False
+    where = Path(os.path.abspath(file)).parent
+    return where == Path(os.path.abspath(packaged_deploy_dir() / "sessions"))
+
 
 # --- a small declarative spec --------------------------------------------------------------------
 
@@ -314,6 +350,8 @@ class SessionConfig:
 
 def load_config(path: str | os.PathLike[str]) -> SessionConfig:
     """Load and check a session YAML; raises ConfigError naming file, key and problem."""
+    if str(path) == DEFAULT_SESSION_FILE:
+        path = default_session_file()
     file = str(path)
     try:
         text = Path(path).read_text()
@@ -370,8 +408,18 @@ def parse_config(text: str, file: str = "<string>") -> SessionConfig:
         raise ConfigError(file, "robot.address", "required for adapter udp")
     return SessionConfig(
         path=file, text=text, session=raw["session"], router=raw["zenoh"]["router"],
-        data_dir=Path(raw["data_dir"]).expanduser(), sensors=sensors, raw=raw,
+        data_dir=_data_dir(raw["data_dir"], file), sensors=sensors, raw=raw,
     )
+
+
+def _data_dir(value: str, file: str) -> Path:
+    """data_dir as given (relative: to the working directory), except that a packaged session's
+    relative data_dir is taken relative to the home directory (not to site-packages or wherever
+    `fsd up` happens to be run)."""
+    path = Path(value).expanduser()
+    if not path.is_absolute() and is_packaged(file):
+        return Path.home() / path
+    return path
 
 
 def redacted_text(cfg: SessionConfig) -> str:

@@ -84,8 +84,8 @@ def plan(cfg: SessionConfig, *, router: bool = True) -> list[ProcSpec]:
 class Launcher:
     def __init__(self, config_path: str | os.PathLike[str], *, router: bool = True, quiet: bool = False,
                  out: IO[str] | None = None, restart: bool = True, status_every_s: float = 0.0) -> None:
-        self.config_path = str(config_path)
-        self.cfg = load_config(self.config_path)
+        self.cfg = load_config(config_path)
+        self.config_path = self.cfg.path  # the file it came from (the default: where it was found)
         self.specs = plan(self.cfg, router=router)
         self.children = [Child(s) for s in self.specs]
         self.quiet = quiet
@@ -428,7 +428,7 @@ def up(config_path: str, *, duration_s: float | None = None, status_every_s: flo
         signal.signal(sig, on_signal)
     say = launcher._emit
     where = Path(launcher.cfg.data_dir).resolve()
-    say(f"fsd up: session {launcher.cfg.session!r} from {config_path} (data under {where})")
+    say(f"fsd up: session {launcher.cfg.session!r} from {launcher.config_path} (data under {where})")
     say("fsd up: starting " + ", ".join(s.label for s in launcher.specs))
     try:
         launcher.start()
