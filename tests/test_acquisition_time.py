@@ -74,6 +74,8 @@ def test_exported_acquisition_times_match_the_simulators_truth_under_load(make_s
     truth_ns = rows["ft_seq"].map(true_ns).to_numpy(np.int64)
     acq_err_ms = (rows["acq_time"].to_numpy(np.int64) - truth_ns) / 1e6
     stamp_err_ms = (rows["stamp"].to_numpy(np.int64) - truth_ns) / 1e6
+    print(f"acquisition-time error max {np.abs(acq_err_ms).max():.3f} ms; receive stamps p99 "
+          f"{np.percentile(stamp_err_ms, 99):.2f} ms, max {stamp_err_ms.max():.2f} ms")
     # the counter's 7 kHz tick (0.14 ms) and loopback's least delay are all that is left
     assert np.abs(acq_err_ms).max() < 1.0, (np.abs(acq_err_ms).max(), np.percentile(stamp_err_ms, 99))
     assert np.percentile(stamp_err_ms, 99) > np.percentile(np.abs(acq_err_ms), 99)
