@@ -91,7 +91,7 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
     assert info["duration_s"] == pytest.approx((info["stop_ns"] - info["start_ns"]) / 1e9, abs=1e-3)
     pre, post = float(session["recorder"]["pretrigger_s"]), float(session["recorder"]["postroll_s"])
     # the file spans the pre-trigger, the trial and the post-roll: no stale clock round before it
-    assert info["first_ns"] >= info["start_ns"] - pre * 1e9 - 1
+    assert info["first_ns"] >= info["start_ns"] - int(pre * 1e9)  # integers: ns since 1970 overflow float precision
     assert info["file_span_s"] <= info["duration_s"] + pre + post + 0.1
     assert not _leftovers(data)
     assert not _processes_using(data / "demo-session.yaml")

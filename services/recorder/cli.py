@@ -177,8 +177,11 @@ def cmd_trial_status(args: argparse.Namespace) -> int:
               f"-> {r['path']}")
     print(f"queue {r['queue']}, overflow {r['overflow']}, malformed {r['malformed']}, "
           f"free {r['free_mb']:.0f} MB (reserve {r['reserve_mb']:.0f} MB)")
-    for topic, s in sorted(r.get("streams", {}).items()):
-        print(f"  {topic:28s} {s['rate_hz']:8.1f} Hz  last {s['age_s']:.2f} s ago")
+    from fsd_common.table import format_table
+
+    rows = [[topic, round(s["rate_hz"], 1), round(s["age_s"], 2)] for topic, s in sorted(r.get("streams", {}).items())]
+    if rows:
+        print(format_table(["stream", "rate Hz", "last s ago"], rows, indent="  "))
     for rec in r.get("recovered") or []:
         print(f"recovered after a crash: {rec['path']} ({rec['messages']} messages, incomplete)")
     return 0

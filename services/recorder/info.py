@@ -1,7 +1,8 @@
 """`fsd info FILE|ID`: what a trial file holds, like `ros2 bag info` — on any MCAP file.
 
 Per topic: messages, rate (from the acquisition times: `fsd_common.timebase`; for topics of schemas
-fsd does not know, from the log times), schema, span, gaps and losses (from the recorder's
+fsd does not know, from the log times), schema, first and last log time (the file's own timeline,
+as any MCAP reader shows it), gaps and losses (from the recorder's
 `trial_end` record when the file has one). Trial fields (label, operator, specimen, start/end,
 calibration, outcome) come from the `trial` and `trial_end` metadata; a file without them (not
 written by fsd's recorder) shows its channels only.
@@ -36,24 +37,26 @@ def trial_info(path: Path | str) -> dict[str, Any]:
     first_all, last_all = [], []
     for topic in t.topics:
         n = t.counts.get(topic, 0)
+        # the file's own timeline (what any MCAP reader shows) is log time; rates come from the
+        # acquisition times, which do not carry the receive path's jitter
+        logs = np.sort(np.fromiter((m.log_time for m in t.raw(topic)), dtype=np.int64)) if n else np.zeros(0)
         if topic in known and n:
             acq = t.acquisition_time(topic)
             times, clock = np.sort(acq.ns), acq.method
         else:
-            times = np.sort(np.fromiter((m.log_time for m in t.raw(topic)), dtype=np.int64)) if n else np.zeros(0)
-            clock = "receive"
+            times, clock = logs, "receive"
         span = (int(times[-1]) - int(times[0])) / 1e9 if times.size > 1 else 0.0
         rec = streams.get(topic, {})
         rate = (times.size - 1) / span if span > 0 else None
         if rate is not None and rate < 1e9 / GAP_NS:  # a 1 Hz status stream is not "gapped" every second
             rec = {k: v for k, v in rec.items() if k not in ("gap_count", "gap_max_s")}
-        if times.size:
-            first_all.append(int(times[0]))
-            last_all.append(int(times[-1]))
+        if logs.size:
+            first_all.append(int(logs[0]))
+            last_all.append(int(logs[-1]))
         topics[topic] = {
             "messages": n, "schema": t.schema_names.get(topic, ""),
             "rate_hz": round(rate, 3) if rate is not None else None,
-            "first_ns": int(times[0]) if times.size else None, "last_ns": int(times[-1]) if times.size else None,
+            "first_ns": int(logs[0]) if logs.size else None, "last_ns": int(logs[-1]) if logs.size else None,
             "span_s": round(span, 3), "time": clock,
             "gaps": rec.get("gap_count"), "gap_max_s": rec.get("gap_max_s"),
             "lost": (int(rec.get("lost", 0)) + int(rec.get("source_lost", 0))) if rec else None,
