@@ -22,6 +22,7 @@ from typing import Any
 
 import yaml
 
+from fsd_common import rig
 from fsd_common.errors import ConfigError
 from fsd_common.keys import check_name
 
@@ -273,12 +274,66 @@ ZENOH = Section(
     required=True,
 )
 
+# the rig's geometry as the lab knows it (fsd_common/rig.py): recorded into every trial
+def _rig_triple(v: Any) -> str | None:
+    if not isinstance(v, list) or len(v) != 3:
+        return "must be a list of 3 numbers"
+    if not all(isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+        return "must be a list of 3 finite numbers"
+    return None
+
+
+def _small_offset(v: Any) -> str | None:
+    bad = _rig_triple(v)
+    if bad is None and any(abs(x) > 2.0 for x in v):
+        return "must be within ±2 m (a drill sensor sits centimetres from the wrist sensor)"
+    return bad
+
+
+def _angles(v: Any) -> str | None:
+    bad = _rig_triple(v)
+    if bad is None and any(abs(x) > 360.0 for x in v):
+        return "must be degrees within ±360"
+    return bad
+
+
+def _tip_offset(v: Any) -> str | None:
+    return None if 0.0 < v <= 1.0 else "must be in (0, 1] m (drill sensor origin to burr tip)"
+
+
+def _convention(v: Any) -> str | None:
+    return None if v in rig.CONVENTIONS else f"must be one of {', '.join(rig.CONVENTIONS)}"
+
+
+def _serials(v: Any) -> str | None:
+    if not isinstance(v, dict) or not all(isinstance(k, str) and isinstance(x, (str, int)) for k, x in v.items()):
+        return "must map sensor names to serial numbers"
+    return None
+
+
+RIG = Section(
+    {
+        "tip_offset_m": Field(float, check=_tip_offset, doc="drill sensor origin to the burr tip along the tool axis, m"),
+        "drill_in_wrist_xyz_m": Field(list, check=_small_offset,
+                                      doc="drill sensor origin in the wrist sensor frame [x, y, z], m"),
+        "drill_in_wrist_rpy_deg": Field(list, check=_angles,
+                                        doc="drill sensor axes in the wrist sensor frame, [roll, pitch, yaw] "
+                                            "deg, R = Rz(yaw)·Ry(pitch)·Rx(roll)"),
+        "roll_tilt_convention": Field(str, default=rig.DEFAULT_CONVENTION, check=_convention,
+                                      doc="how the robot composes roll and tilt: roll-tilt = Rx(roll)·Ry(tilt), "
+                                          "tilt-roll = Ry(tilt)·Rx(roll)"),
+        "serials": Field(dict, default={}, check=_serials, doc="sensor serial numbers, e.g. {drill: FT12345}"),
+        "source": Field(str, default="", doc="where the values come from (e.g. CAD rev C, measured 2026-11-02)"),
+    }
+)
+
 BACKBONE = {
     "session": Field(str, required=True, check=session_name),
     "data_dir": Field(str, default="./fsd-data"),
     "zenoh": ZENOH,
     "sensors": Section(each=SENSOR),
     "robot": ROBOT,
+    "rig": RIG,
 }
 
 # service sections whose spec lives with the service (services/<module>/config.py: SECTION)
@@ -335,6 +390,11 @@ class SessionConfig:
     @property
     def present(self) -> frozenset[str]:
         return frozenset(self.raw.get("_present", ()))
+
+    @property
+    def rig(self) -> dict[str, Any] | None:
+        """The `rig:` section (geometry as the lab knows it, fsd_common/rig.py), None when absent."""
+        return self.raw.get("rig") if "rig" in self.present else None
 
     def section(self, name: str) -> dict[str, Any] | None:
         """A service's section with defaults, or None when the session has none."""

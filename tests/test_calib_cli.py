@@ -10,6 +10,7 @@ import pytest
 
 from fsd_common.calibration.artifact import load_artifact
 from fsd_common.cli import main
+from fsd_common.config import load_config
 
 SESSION = Path(__file__).resolve().parents[1] / "deploy" / "sessions" / "sim.yaml"
 
@@ -36,7 +37,8 @@ def test_tool_weight_then_hand_force_then_show(trials, tmp_path, capsys) -> None
     assert main(["calibrate", "tool-weight", *map(str, trials["tw"]), "-o", str(tw), "-q", "--degrees", "2-6"]) == 0
     art = load_artifact(tw)
     assert art.has_tool_weight("drill") and art.has_tool_weight("wrist") and not art.has_hand_force
-    assert art.tip_offset_m == pytest.approx(0.125)  # from the simulator's parameters in the trial
+    # the session's rig: section (nominal CAD), not the simulator's true 0.125 m
+    assert art.tip_offset_m == pytest.approx(load_config(SESSION).rig["tip_offset_m"]) != pytest.approx(0.125)
     assert tw.with_suffix(".md").exists() and tw.with_suffix(".tool-weight.png").stat().st_size > 10_000
     rep = art.reports["tool_weight"]["drill"]
     assert np.all(np.array(rep["ratio_physics_over_bernstein"]) > 3)
@@ -52,7 +54,7 @@ def test_tool_weight_then_hand_force_then_show(trials, tmp_path, capsys) -> None
     assert art2.hand_variant == printed["report"]["selected"]["variant"]
     assert art2.meta["derived_from"] == art.id
     assert "table1" in art2.reports["hand_force"] and "tool_weight" in art2.reports
-    assert art2.reports["hand_force"]["drill_to_wrist"]["rotation"] == "from the trials' rig metadata"
+    assert art2.reports["hand_force"]["drill_to_wrist"]["rotation"].startswith("from the trials' rig metadata")
     assert hf.with_suffix(".hand-force.png").exists()
     # simulated trials carry the true leakage (/sim/truth): the report scores the models against it
     truth = art2.reports["hand_force"]["truth_relative_error"]
@@ -62,7 +64,7 @@ def test_tool_weight_then_hand_force_then_show(trials, tmp_path, capsys) -> None
 
     assert main(["calibrate", "show", str(hf)]) == 0
     out = capsys.readouterr().out
-    assert art2.id in out and "Table 1" in out and "tip offset 125.0 mm" in out
+    assert art2.id in out and "Table 1" in out and f"tip offset {art2.tip_offset_m * 1e3:.1f} mm" in out
     assert main(["calibrate", "show", str(hf), "--json"]) == 0
     assert json.loads(capsys.readouterr().out)["id"] == art2.id
 

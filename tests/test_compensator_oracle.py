@@ -85,12 +85,17 @@ def _score(trial: dict[str, np.ndarray], artifact: Any) -> dict[str, float]:
 
 def _fitted_artifact(m: Any) -> Any:
     from fsd_common.calibration.build import ArtifactBuilder
+    from fsd_common.calibration.handforce import adjoint, rpy_matrix
     from services.calibration.handfit import QUICK_GRIDS, fit_hand_force, hand_trial
     from services.calibration.simdata import simulate
     from services.calibration.toolweight import fit_sensor
+    from services.simulator.cad import nominal_rig
 
+    # what a lab has: nominal CAD geometry, 1.5 mm and 1.5 deg off the truth (only the oracle has it)
+    cad = nominal_rig(m.params)
+    drill_to_wrist = adjoint(rpy_matrix(tuple(cad["drill_in_wrist_rpy_deg"])), np.asarray(cad["drill_in_wrist_xyz_m"]))
     sweeps = [simulate("tool-weight-sweep", seed=m.seed, run=r, rig=m) for r in (0, 1)]
-    b = ArtifactBuilder(tip_offset_m=float(m.r_tip[2]), source_trials=[s.trial for s in sweeps])
+    b = ArtifactBuilder(tip_offset_m=float(cad["tip_offset_m"]), source_trials=[s.trial for s in sweeps])
     for sensor in ("drill", "wrist"):
         f = fit_sensor([getattr(s, sensor) for s in sweeps], degrees=(2, 4, 6, 8), max_samples=6000)
         b.add_tool_weight(sensor, physics=f.physics.to_eval(), lo=f.lo, hi=f.hi,
@@ -99,10 +104,10 @@ def _fitted_artifact(m: Any) -> Any:
     # six hand-force runs: with three, egg-point sat at 1.6x the oracle (data-limited f_z leakage fit)
     hands = [simulate("hand-force", seed=m.seed, run=r, rig=m) for r in range(6)]
     hts = [hand_trial(h.drill, h.wrist, tool) for h in hands]
-    fit, _report = fit_hand_force(hts, drill_to_wrist=m.Ad_wd, models=("linear", "mlp"), grids=QUICK_GRIDS,
+    fit, _report = fit_hand_force(hts, drill_to_wrist=drill_to_wrist, models=("linear", "mlp"), grids=QUICK_GRIDS,
                                   max_samples=2000)
     b = ArtifactBuilder.from_artifact(tool)
-    b.set_hand_force(variant=fit.variant, orientation=True, drill_to_wrist=m.Ad_wd, model=fit.model,
+    b.set_hand_force(variant=fit.variant, orientation=True, drill_to_wrist=drill_to_wrist, model=fit.model,
                      fallback=fit.fallback, domain=fit.domain)
     return b.build()
 

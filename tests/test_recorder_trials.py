@@ -30,6 +30,12 @@ recorder:
   clock_exchanges: 2
 simulator:
   physics: {api_token: s3cret-value}
+rig:
+  tip_offset_m: 0.126
+  drill_in_wrist_xyz_m: [0.001, 0.034, -0.059]
+  drill_in_wrist_rpy_deg: [145.5, 1.0, 19.5]
+  roll_tilt_convention: tilt-roll
+  serials: {drill: FT4711}
 """
 
 
@@ -140,6 +146,11 @@ def test_trial_over_zenoh_file_contents(make_session, router):
     for k in ("start_ns", "host", "fsd_version", "calibration", "notes", "trial"):
         assert k in trial
     assert end["outcome"] == "good" and end["status"] == "complete"
+    # the lab's rig: section, for fsd calibrate (JSON values)
+    rig = {k: json.loads(v) for k, v in meta["rig"].items()}
+    assert rig["tip_offset_m"] == 0.126 and rig["drill_in_wrist_xyz"] == [0.001, 0.034, -0.059]
+    assert rig["drill_in_wrist_rpy_deg"] == [145.5, 1.0, 19.5] and rig["roll_tilt_convention"] == "tilt-roll"
+    assert rig["serials"] == {"drill": "FT4711"}
     start_ns, stop_ns = int(trial["start_ns"]), int(end["stop_ns"])
     window = (stop_ns - start_ns) / 1e9 + 1.0 + 0.3  # pre-trigger + trial + post-roll
     for topic, hz in (("/drill/measured_cf", 500), ("/phantom/measured_cf", 250), ("/robot/measured_js", 200)):

@@ -41,3 +41,15 @@ robot:
   measured_js: measured_js        # roll/tilt are derived from measured_cp when this is absent
   position_scale: 0.001           # REMS poses are in mm
   rate_hz: 100
+
+# The rig's geometry as the lab knows it: from the CAD of the drill holder and the sleeve, checked
+# with a ruler. Written into every trial; `fsd calibrate` uses it (its flags override it). Fill in
+# before fitting a calibration; a wrong roll/tilt convention shows as a physics tool-weight fit far
+# worse than the Bernstein fit, and the report then says so (docs/calibration.md).
+# rig:
+#   tip_offset_m: 0.125                        # drill sensor origin to the burr tip along the tool axis, m
+#   drill_in_wrist_xyz_m: [0.0, 0.035, -0.06]  # drill sensor origin in the wrist sensor frame, m
+#   drill_in_wrist_rpy_deg: [145, 0, 20]       # drill sensor axes in the wrist frame, deg, Rz·Ry·Rx
+#   roll_tilt_convention: roll-tilt            # R = Rx(roll)·Ry(tilt); tilt-roll = Ry(tilt)·Rx(roll)
+#   serials: {drill: FT00000, wrist: FT00001, phantom: FT00002}
+#   source: "CAD rev A, measured YYYY-MM-DD"

@@ -56,3 +56,15 @@ recorder:                        # synchronized MCAP trials (docs/recorder.md)
   required:                      # pre-flight: streams that must be alive and at rate, per label
     freehand: [phantom]          # the hand-held drill has no robot and no drill sensor in the loop
     default: [drill, wrist, phantom, robot]
+
+# The rig's geometry as a lab knows it (CAD drawings, a ruler), written into every trial and read by
+# `fsd calibrate` (its flags override it; docs/calibration.md). For the simulated rig these are
+# nominal values 1.5 mm and 1.5 deg off the simulator's truth, as real CAD would be
+# (services.simulator.cad.nominal_rig; tests/test_sim_cad.py keeps them in step).
+rig:
+  tip_offset_m: 0.1265                              # drill sensor origin to burr tip, along the tool axis
+  drill_in_wrist_xyz_m: [0.000903, 0.034248, -0.059067]   # drill sensor origin in the wrist sensor frame
+  drill_in_wrist_rpy_deg: [145.8265, 0.9791, 19.2272]     # drill sensor axes in the wrist frame, Rz·Ry·Rx
+  roll_tilt_convention: roll-tilt                   # the robot: R = Rx(roll)·Ry(tilt) (tilt-roll: Ry·Rx)
+  serials: {drill: SIM-drill, wrist: SIM-wrist, phantom: SIM-phantom}
+  source: "nominal CAD of the simulated rig (its truth off by 1.5 mm and 1.5 deg)"

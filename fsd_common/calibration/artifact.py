@@ -63,6 +63,7 @@ from fsd_common.calibration.runtime import (
     ToolWeightEval,
 )
 from fsd_common.errors import CalibrationError
+from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
 from fsd_common.steps import drive
 
 MAGIC = b"FSDCAL\n"
@@ -237,8 +238,12 @@ def _arr(arrays: Mapping[str, np.ndarray], d: Any, key: str, where: str) -> np.n
 
 
 def _physics(arrays: Mapping[str, np.ndarray], spec: Any, where: str) -> PhysicsEval:
+    convention = spec.get("convention", DEFAULT_CONVENTION)  # artifacts before it was stored: roll-tilt
+    if convention not in CONVENTIONS:
+        raise CalibrationError(f"malformed manifest: {where}.convention {convention!r} is not one of "
+                               f"{', '.join(CONVENTIONS)}")
     return PhysicsEval(_arr(arrays, spec, "A", where), _arr(arrays, spec, "c", where),
-                       _arr(arrays, spec, "bias", where))
+                       _arr(arrays, spec, "bias", where), convention)
 
 
 def _tool_weight(arrays: Mapping[str, np.ndarray], spec: Any, where: str) -> ToolWeightEval:

@@ -55,7 +55,8 @@ class ArtifactBuilder:
         p = f"tw.{sensor}."
         self._arrays |= {p + "A": physics.A, p + "c": physics.c, p + "bias": physics.bias}
         spec: dict[str, Any] = {"lo": [float(x) for x in lo], "hi": [float(x) for x in hi],
-                                "physics": {"A": p + "A", "c": p + "c", "bias": p + "bias"}}
+                                "physics": {"A": p + "A", "c": p + "c", "bias": p + "bias",
+                                            "convention": physics.convention}}
         if bernstein is None:
             spec["kind"] = "physics"
         else:

@@ -29,6 +29,8 @@ class GravityWrenchRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
     ----------
     fit_bias : bool, default=True
         Identify the six sensor biases (else they are taken as zero).
+    convention : {"roll-tilt", "tilt-roll"}, default="roll-tilt"
+        How the robot composes roll and tilt into the tool's orientation (fsd_common.rig).
 
     Attributes
     ----------
@@ -49,8 +51,9 @@ class GravityWrenchRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
         Always 2: roll and tilt in rad. Outputs: 6 (fx, fy, fz, tx, ty, tz).
     """
 
-    def __init__(self, *, fit_bias: bool = True) -> None:
+    def __init__(self, *, fit_bias: bool = True, convention: str = "roll-tilt") -> None:
         self.fit_bias = fit_bias
+        self.convention = convention
 
     def fit(self, X: Any, y: Any) -> GravityWrenchRegressor:
         X, y = validate_data(self, X, y, multi_output=True, y_numeric=True, dtype=np.float64)
@@ -59,7 +62,7 @@ class GravityWrenchRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
         if y.ndim != 2 or y.shape[1] != 6:
             raise ValueError("GravityWrenchRegressor needs y of shape (N, 6): fx fy fz tx ty tz")
         n = len(X)
-        g = gravity_ee(X[:, 0], X[:, 1])
+        g = gravity_ee(X[:, 0], X[:, 1], self.convention)
         Xf = np.column_stack([g, np.ones(n)]) if self.fit_bias else g
         sol, *_ = np.linalg.lstsq(Xf, y[:, :3], rcond=None)
         A = sol[:3].T
@@ -115,4 +118,4 @@ class GravityWrenchRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
 
     def to_eval(self) -> PhysicsEval:
         check_is_fitted(self)
-        return PhysicsEval(self.A_, self.c_, self.bias_)
+        return PhysicsEval(self.A_, self.c_, self.bias_, self.convention)

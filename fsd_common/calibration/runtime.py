@@ -25,6 +25,7 @@ from collections.abc import Callable, Sequence
 import numpy as np
 
 from fsd_common.kinematics import G
+from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION, gravity_in_ee
 
 _TOL = 1e-9
 
@@ -97,12 +98,15 @@ def _elevate_axis(c: np.ndarray, n: int, axis: int) -> np.ndarray:
 # --- gravity ----------------------------------------------------------------------------------------
 
 
-def gravity_ee(roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+def gravity_ee(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
     """Gravity in the end-effector frame, R(roll, tilt)ᵀ g_world, shape (N, 3), m/s².
 
     With R = Rx(roll) Ry(tilt) and g_world = (0, 0, -G) this is
-    G · (sin t cos r, -sin r, -cos t cos r) — the vectorised form of `kinematics.gravity_in_frame`.
+    G · (sin t cos r, -sin r, -cos t cos r) — the vectorised form of `kinematics.gravity_in_frame`;
+    a robot that composes them the other way (`tilt-roll`) through fsd_common.rig.
     """
+    if convention != DEFAULT_CONVENTION:
+        return gravity_in_ee(roll, tilt, convention)
     r = np.asarray(roll, dtype=np.float64)
     t = np.asarray(tilt, dtype=np.float64)
     cr = np.cos(r)
@@ -124,9 +128,13 @@ def _shape(name: str, a: np.ndarray, shape: tuple[int, ...]) -> np.ndarray:
 
 
 class PhysicsEval:
-    """Rigid-body gravity wrench: F = A g + b_F, τ = c × (A g) + b_τ (A = m R_mountᵀ, 3×3)."""
+    """Rigid-body gravity wrench: F = A g + b_F, τ = c × (A g) + b_τ (A = m R_mountᵀ, 3×3), with g
+    the gravity in the end-effector frame under the robot's roll/tilt `convention`."""
 
-    def __init__(self, A: np.ndarray, c: np.ndarray, bias: np.ndarray) -> None:
+    def __init__(self, A: np.ndarray, c: np.ndarray, bias: np.ndarray, convention: str = DEFAULT_CONVENTION) -> None:
+        if convention not in CONVENTIONS:
+            raise ValueError(f"roll/tilt convention {convention!r} is not one of {', '.join(CONVENTIONS)}")
+        self.convention = convention
         self.A = _shape("A", A, (3, 3))
         self.c = _shape("c", c, (3,))
         self.bias = _shape("bias", bias, (6,))
@@ -139,9 +147,11 @@ class PhysicsEval:
 
     def predict(self, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
         """(N, 6) wrench [N, N·m] at N poses."""
-        return gravity_ee(roll, tilt).reshape(-1, 3) @ self._MT + self.bias
+        return gravity_ee(roll, tilt, self.convention).reshape(-1, 3) @ self._MT + self.bias
 
     def __call__(self, roll: float, tilt: float) -> np.ndarray:
+        if self.convention != DEFAULT_CONVENTION:
+            return self._M @ gravity_in_ee(roll, tilt, self.convention).reshape(3) + self.bias
         cr = math.cos(roll)
         g = np.array([math.sin(tilt) * cr * G, -math.sin(roll) * G, -math.cos(tilt) * cr * G])
         return self._M @ g + self.bias

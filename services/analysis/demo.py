@@ -117,7 +117,16 @@ recorder:
   pretrigger_s: 1.0
   postroll_s: 0.3
   reserve_mb: 50
-"""
+
+{_rig_section()}"""
+
+
+def _rig_section() -> str:
+    """The lab's view of the simulated rig: nominal CAD, 1.5 mm and 1.5 deg off its truth."""
+    from services.simulator.cad import nominal_rig, rig_yaml
+    from services.simulator.physics import RigParams
+
+    return rig_yaml(nominal_rig(RigParams()))
 
 
 # --- running commands ----------------------------------------------------------------------------
@@ -408,10 +417,11 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
     artifact: Path | None = None
     if demo.need("calibrate tool-weight", "no tool-weight fit; the drilling trials run uncalibrated"):
         d = _tip_offset_m(demo.config)
-        demo.say(f"fitting the tool-weight models (physics and Bernstein, both sensors; tip offset {d * 1e3:.1f} mm)")
+        demo.say(f"fitting the tool-weight models (physics and Bernstein, both sensors; tip offset {d * 1e3:.1f} mm "
+                 "from the session's rig: section, CAD)")
         extra = ["--no-figures"] if demo.quick else []
         if _fit(demo, "calibrate", "tool-weight", *map(str, demo.trials["calib-tool-weight"]), "-o", str(tw),
-                "--tip-offset", f"{d:.6f}", *extra):
+                *extra):
             demo.say(f"  -> {tw.relative_to(demo.data_dir)}")
             artifact = tw
     demo.say("hand-force calibration: actuators disabled, the hand pushes in varied directions")
@@ -440,12 +450,12 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
 
 
 def _tip_offset_m(config: Path) -> float:
-    """The burr tip's distance along the drill sensor's z axis: a geometric constant of the drill
-    (CAD on the real rig); here the simulated rig's, which live trials do not carry."""
+    """The burr tip's distance along the drill sensor's z axis as the lab knows it (the session's
+    rig: section, which the recorder writes into every trial and `fsd calibrate` reads from there)."""
     from fsd_common.config import load_config
-    from services.simulator import build_model
 
-    return float(build_model(load_config(config)).r_tip[2])
+    rig = load_config(config).rig or {}
+    return float(rig.get("tip_offset_m") or 0.0)
 
 
 def _fit(demo: Demo, *argv: str) -> bool:

@@ -25,6 +25,7 @@ from typing import Any
 import numpy as np
 
 from fsd_common.errors import CalibrationError, ConfigError
+from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
 
 
 def register(subparsers: Any) -> None:
@@ -44,6 +45,9 @@ def register(subparsers: Any) -> None:
                    help="artifact to write (default: under the session's calibration directory)")
     t.add_argument("--tip-offset", type=float, default=None, metavar="M",
                    help="drill sensor origin to burr tip along the tool axis, m (default: the trials' rig metadata)")
+    t.add_argument("--roll-tilt-convention", choices=CONVENTIONS, default=None,
+                   help="how the robot composes roll and tilt, for the physics model (default: the trials' rig "
+                        "metadata, else roll-tilt = Rx(roll)·Ry(tilt))")
     t.add_argument("--model", choices=("bernstein", "physics"), default="bernstein",
                    help="which model the artifact uses (both are fitted and reported)")
     t.add_argument("--degrees", default="1-8", help="Bernstein degrees to try, e.g. 1-8 or 2,4,6")
@@ -218,19 +222,27 @@ def _tool_weight(args: argparse.Namespace) -> int:
     trials = _read(args.trials, where, progress, "calib-tool-weight")
     tip = args.tip_offset if args.tip_offset is not None else _rig(trials, "tip_offset_m")
     if tip is None:
-        raise ConfigError("<command line>", "--tip-offset", "no rig metadata in the trials: give --tip-offset M")
+        raise ConfigError("<command line>", "--tip-offset",
+                          "no rig metadata in the trials (a rig: section in the session file): give --tip-offset M")
+    convention = args.roll_tilt_convention or _rig(trials, "roll_tilt_convention") or DEFAULT_CONVENTION
+    if convention not in CONVENTIONS:
+        raise ConfigError("<trial metadata>", "rig.roll_tilt_convention", f"{convention!r} is not one of "
+                          f"{', '.join(CONVENTIONS)}")
     b = ArtifactBuilder(tip_offset_m=float(tip), sensors=_sensor_info(trials), source_trials=[t.trial for t in trials])
     fits = []
     reports: dict[str, Any] = {}
     for sensor in ("drill", "wrist"):
         progress(f"tool weight, {sensor}: physics and Bernstein (degrees {degrees[0]}..{degrees[-1]}), grouped CV")
         f = fit_sensor([t.sensors[sensor] for t in trials], degrees=degrees, max_samples=args.max_samples,
-                       progress=progress)
+                       progress=progress, convention=convention)
+        for line in f.report["plausibility"]["diagnosis"]:
+            print(f"fsd calibrate: {sensor}: {line}", file=sys.stderr)
         fits.append(f)
         reports[sensor] = f.report
         bern = None if args.model == "physics" else (f.coef, f.degree, f.axis_degrees)
         b.add_tool_weight(sensor, physics=f.physics.to_eval(), lo=f.lo, hi=f.hi, bernstein=bern)
     reports["model"] = args.model
+    reports["roll_tilt_convention"] = convention
     reports["fit_seconds"] = round(time.perf_counter() - t0, 2)
     b.reports["tool_weight"] = reports
     art = b.build()
@@ -290,13 +302,15 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
     if xyz is None and _rig(trials, "drill_in_wrist_xyz") is not None:
         xyz = np.asarray(_rig(trials, "drill_in_wrist_xyz"), dtype=float)
     rpy = _triple(args.drill_in_wrist_rpy, "--drill-in-wrist-rpy")
+    rpy_source = "given"
     if rpy is None and _rig(trials, "drill_in_wrist_R") is None and _rig(trials, "drill_in_wrist_rpy_deg") is not None:
         rpy = np.asarray(_rig(trials, "drill_in_wrist_rpy_deg"), dtype=float)
+        rpy_source = "from the trials' rig metadata"
     geometry: dict[str, Any] = {}
     R_meta = _rig(trials, "drill_in_wrist_R")
     if rpy is not None:
         R = rpy_matrix(tuple(rpy))
-        geometry["rotation"] = f"given: rpy {list(map(float, rpy))} deg"
+        geometry["rotation"] = f"{rpy_source}: rpy {list(map(float, rpy))} deg"
     elif args.drill_in_wrist_rpy is None and R_meta is not None:
         R = np.asarray(R_meta, dtype=float)
         geometry["rotation"] = "from the trials' rig metadata"

@@ -45,6 +45,16 @@ def tool_weight_markdown(reports: dict[str, Any]) -> str:
             lines.append(f"| {name} RMSE | " + " | ".join(f"{v * s:.3f}" for v, s in zip(h["rmse"], _SCALE, strict=True)) + " |")
             lines.append(f"| {name} max | " + " | ".join(f"{v * s:.3f}" for v, s in zip(h["max"], _SCALE, strict=True)) + " |")
         lines.append("| physics / Bernstein | " + " | ".join(f"{v:.1f}×" for v in r["ratio_physics_over_bernstein"]) + " |")
+        pl = r.get("plausibility")
+        if pl:
+            lines.append("| noise floor | " + " | ".join(f"{v * s:.3f}" for v, s in zip(pl["noise_floor"], _SCALE, strict=True))
+                         + " |")
+            conv = "; ".join(f"{c}: {v['force_rmse'] * 1e3:.1f} mN, {v['mass_kg'] * 1e3:.0f} g"
+                             for c, v in pl.get("conventions", {}).items())
+            lines += ["", f"Roll/tilt convention {r.get('convention', 'roll-tilt')}: the physics fit is "
+                          f"{pl['worst_force_ratio']:.1f}× what the noise floor and the Bernstein fit allow on the "
+                          f"force axes ({'plausible' if pl['plausible'] else 'IMPLAUSIBLE'}; limit {pl['limit']:g}×). "
+                          f"Both conventions, in-sample force RMSE and mass: {conv}."]
         lines.append("")
     return "\n".join(lines)
 

@@ -7,7 +7,6 @@ fitting code (`toolweight.py`, `handfit.py`) only sees these arrays, so it is te
 
 from __future__ import annotations
 
-import contextlib
 import json
 from dataclasses import dataclass
 from pathlib import Path
@@ -175,14 +174,11 @@ def _scenario_window(meta: dict[str, dict[str, str]]) -> tuple[int, int] | None:
 
 
 def _rig_metadata(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
-    """Rig geometry from the trial: an optional `rig` metadata record (tip_offset_m,
-    drill_in_wrist_xyz, drill_in_wrist_rpy_deg or drill_in_wrist_R, as JSON values), else, for a
-    simulated trial (`fsd sim record`), the simulator's own parameters in its `sim` record."""
+    """Rig geometry as the lab knows it: the trial's `rig` metadata record (the session's `rig:`
+    section, written by the recorder: tip_offset_m, drill_in_wrist_xyz, drill_in_wrist_rpy_deg or
+    drill_in_wrist_R, roll_tilt_convention, serials; JSON values). Never the simulator's `sim`
+    record: that is its truth, which no lab has (only the oracle comparison reads it)."""
     out: dict[str, Any] = {}
-    sim = meta.get("sim", {})
-    if "params" in sim:
-        with contextlib.suppress(TypeError, ValueError, KeyError, IndexError):
-            out |= _sim_geometry(json.loads(sim["params"]))
     for k, v in meta.get("rig", {}).items():
         try:
             out[k] = json.loads(v)
@@ -191,20 +187,13 @@ def _rig_metadata(meta: dict[str, dict[str, str]]) -> dict[str, Any]:
     return out
 
 
-def _sim_geometry(p: dict[str, Any]) -> dict[str, Any]:
-    from fsd_common.calibration.handforce import rpy_matrix
-
-    tip = p.get("tip_position") or [0.0, 0.0, p["tip_offset"]]
-    R_d = rpy_matrix(p["drill_mount_rpy_deg"])
-    R_w = rpy_matrix(p["wrist_mount_rpy_deg"])
-    return {"tip_offset_m": float(np.linalg.norm(tip)), "drill_in_wrist_R": (R_w.T @ R_d).tolist(),
-            "drill_in_wrist_xyz": (R_w.T @ np.asarray(p["drill_position"], dtype=float)).tolist(),
-            "source": "simulator parameters (sim metadata)"}
-
-
 def _sensor_metadata(meta: dict[str, dict[str, str]]) -> dict[str, dict[str, str]]:
     """Serial numbers / product names if the recorder or bridge wrote a `sensors` record (JSON per sensor)."""
-    rec = meta.get("sensors", {})
+    rec = dict(meta.get("sensors", {}))
+    serials = _rig_metadata(meta).get("serials")
+    if isinstance(serials, dict):  # serials the lab wrote into its rig: section
+        for s, serial in serials.items():
+            rec.setdefault(s, json.dumps({"serial": str(serial)}))
     out: dict[str, dict[str, str]] = {}
     for s, v in rec.items():
         try:

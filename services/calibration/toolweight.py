@@ -27,6 +27,7 @@ from sklearn.model_selection import GroupKFold
 from fsd_common.calibration.bernstein import BernsteinRegressor
 from fsd_common.calibration.physics import GravityWrenchRegressor
 from fsd_common.calibration.runtime import elevate
+from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
 from services.calibration.tooldata import CalibrationInputError, PoseWrench
 
 AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
@@ -96,8 +97,9 @@ class SensorFit:
 
 
 def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES, max_samples: int = 6000,
-               progress: Progress = quiet) -> SensorFit:
-    """Fit both models for one sensor from its samples over one or more trials."""
+               progress: Progress = quiet, convention: str = DEFAULT_CONVENTION) -> SensorFit:
+    """Fit both models for one sensor from its samples over one or more trials; the physics model
+    under the robot's roll/tilt `convention` (the Bernstein model needs none)."""
     if not series:
         raise CalibrationInputError("no samples")
     sensor = series[0].sensor
@@ -115,8 +117,8 @@ def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES
 
     oof_phys = np.zeros_like(Y)
     for tr, te in splits:
-        oof_phys[te] = GravityWrenchRegressor().fit(X[tr], Y[tr]).predict(X[te])
-    phys = GravityWrenchRegressor().fit(X, Y)
+        oof_phys[te] = GravityWrenchRegressor(convention=convention).fit(X[tr], Y[tr]).predict(X[te])
+    phys = GravityWrenchRegressor(convention=convention).fit(X, Y)
 
     cv_rmse = np.full((len(degrees), 6), np.inf)
     oof_by_degree: dict[int, np.ndarray] = {}
@@ -171,8 +173,68 @@ def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES
         "ratio_physics_over_bernstein": [float(p / max(b, 1e-15)) for p, b in
                                          zip(_errors(rp)["rmse"], _errors(rb)["rmse"], strict=True)],
         "axes": list(AXES), "units": ["N"] * 3 + ["N·m"] * 3,
+        "convention": convention,
     }
+    report["plausibility"] = physics_plausibility(X, Y, parts, rp, rb, phys, convention)
+    report["physics"]["notes"] += report["plausibility"]["diagnosis"]
     return SensorFit(sensor, phys, coef, n, axis_degrees, lo, hi, report, X[:, 0], X[:, 1], rp, rb, trials)
+
+
+IMPLAUSIBLE_RATIO = 30.0  # physics held-out force RMSE over what noise and the Bernstein fit allow
+CONVENTION_MARGIN = 1.5   # the other roll/tilt convention fits this much better: the session's is wrong
+
+
+def noise_floor(parts: Sequence[PoseWrench]) -> np.ndarray:
+    """Per axis, the sensor's sample noise (N, N·m): the robust spread of sample-to-sample changes
+    over √2 (a sweep moves slowly next to the sample rate, so the changes are mostly noise)."""
+    diffs = [np.diff(p.wrench, axis=0) for p in parts if len(p) > 2]
+    if not diffs:
+        return np.full(6, np.nan)
+    d = np.concatenate(diffs)
+    mad = np.median(np.abs(d - np.median(d, axis=0)), axis=0)
+    return 1.4826 * mad / math.sqrt(2.0)
+
+
+def physics_plausibility(X: np.ndarray, Y: np.ndarray, parts: Sequence[PoseWrench], rp: np.ndarray,
+                         rb: np.ndarray, phys: GravityWrenchRegressor, convention: str) -> dict[str, Any]:
+    """Is the physics fit what this sensor allows, under the convention it assumed?
+
+    Two checks, on the force axes: the same rigid-body fit under the other roll/tilt convention
+    (if it fits CONVENTION_MARGIN times better, the session's convention is wrong), and the held-out
+    RMSE against the larger of the noise floor and the Bernstein fit (over IMPLAUSIBLE_RATIO times
+    that, and not the convention: the frame, the mass or motion during the sweep)."""
+    floor = noise_floor(parts)
+    rmse_p = np.sqrt(np.mean(rp**2, axis=0))
+    rmse_b = np.sqrt(np.mean(rb**2, axis=0))
+    allowed = np.maximum(np.nan_to_num(floor, nan=0.0), rmse_b)
+    ratio = rmse_p / np.maximum(allowed, 1e-12)
+    worst = float(np.max(ratio[:3]))
+    alt = next(c for c in CONVENTIONS if c != convention)
+    other = GravityWrenchRegressor(convention=alt).fit(X, Y)
+    own_f = float(np.sqrt(np.mean((Y - phys.predict(X))[:, :3] ** 2)))
+    alt_f = float(np.sqrt(np.mean((Y - other.predict(X))[:, :3] ** 2)))
+    out: dict[str, Any] = {
+        "noise_floor": [float(v) for v in floor], "ratio_to_allowed": [float(v) for v in ratio],
+        "worst_force_ratio": worst, "limit": IMPLAUSIBLE_RATIO,
+        "conventions": {convention: {"force_rmse": own_f, "mass_kg": phys.mass_},
+                        alt: {"force_rmse": alt_f, "mass_kg": other.mass_}},
+        "plausible": True, "likely": "", "diagnosis": [],
+    }
+    if alt_f * CONVENTION_MARGIN < own_f:
+        out["plausible"], out["likely"] = False, "convention"
+        out["diagnosis"].append(
+            f"IMPLAUSIBLE: the physics fit assumes roll/tilt convention {convention}, but {alt} fits "
+            f"{own_f / max(alt_f, 1e-12):.1f}x better ({own_f * 1e3:.0f} vs {alt_f * 1e3:.0f} mN RMS on the forces; "
+            f"mass {phys.mass_ * 1e3:.0f} vs {other.mass_ * 1e3:.0f} g): set rig.roll_tilt_convention: {alt} in the "
+            f"session (or --roll-tilt-convention {alt}) and fit again")
+    elif worst > IMPLAUSIBLE_RATIO:
+        out["plausible"], out["likely"] = False, "frame or mass"
+        out["diagnosis"].append(
+            f"IMPLAUSIBLE: the physics fit is {worst:.0f}x worse than this sensor's noise and the Bernstein fit allow "
+            f"({1e3 * float(np.max(rmse_p[:3])):.0f} mN RMS), and the other roll/tilt convention does not explain it: "
+            f"check the sensor's frame (axes, units), the mass ({phys.mass_ * 1e3:.0f} g identified) and whether the "
+            "robot moved during the sweep")
+    return out
 
 
 def drill_to_wrist_rotation(drill: GravityWrenchRegressor, wrist: GravityWrenchRegressor) -> tuple[np.ndarray, float]:

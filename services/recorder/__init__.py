@@ -51,6 +51,7 @@ from fsd_common.messages import (
     WrenchSample,
     all_message_types,
 )
+from fsd_common.rig import rig_metadata
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime, recovering_subscriber
 from fsd_common.trialfile import (
     Recovery,
@@ -777,6 +778,9 @@ class Recorder:
             "forced": "true" if force and problems else "false", "preflight": "; ".join(problems),
             "replay": "true" if include_replay else "false",
         })
+        rig = rig_metadata(self.cfg.rig)
+        if rig:  # the lab's geometry and conventions, for `fsd calibrate` (fsd_common/rig.py)
+            writer.add_metadata("rig", rig)
         writer.add_attachment("session.yaml", "application/yaml", redacted_text(self.cfg).encode(),
                               log_time_ns=start_ns)
         art = _calibration_artifact(self.calibration)

@@ -38,6 +38,7 @@ from typing import Any
 import numpy as np
 
 from fsd_common.kinematics import G
+from fsd_common.rig import CONVENTIONS, rotation_in_world
 
 Vec3 = tuple[float, float, float]
 Vec6 = tuple[float, float, float, float, float, float]
@@ -48,8 +49,11 @@ SENSORS = ("drill", "wrist", "phantom")
 # --- small vectorised helpers -----------------------------------------------------------------------
 
 
-def rotation_batch(roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
-    """R(roll, tilt) = Rx(roll) @ Ry(tilt) for arrays of angles: shape (N, 3, 3)."""
+def rotation_batch(roll: np.ndarray, tilt: np.ndarray, convention: str = "roll-tilt") -> np.ndarray:
+    """R(roll, tilt) = Rx(roll) @ Ry(tilt) for arrays of angles: shape (N, 3, 3); a robot that
+    composes them the other way (`tilt-roll`: Ry(tilt) @ Rx(roll)) via fsd_common.rig."""
+    if convention != "roll-tilt":
+        return rotation_in_world(roll, tilt, convention).reshape(np.shape(roll) + (3, 3))
     roll = np.asarray(roll, dtype=float)
     tilt = np.asarray(tilt, dtype=float)
     cr, sr, ct, st = np.cos(roll), np.sin(roll), np.cos(tilt), np.sin(tilt)
@@ -238,6 +242,9 @@ class RigParams:
     # d'Alembert forces of the drill and sleeve under end-effector acceleration (the paper's
     # quasi-static pipeline cannot remove them); off by default, not part of the ground truth
     inertia: bool = False
+    # how the robot composes its roll and tilt joints (fsd_common.rig): a rig that does it the other
+    # way is what a physics tool-weight fit with the wrong convention meets
+    roll_tilt_convention: str = "roll-tilt"
     # sensors
     thermal_drift: bool = False
     drill: SensorSpec = field(default_factory=_nano43)
@@ -261,7 +268,10 @@ class RigParams:
                 kw[k] = dataclasses.replace(cur, **{n: _coerce(getattr(cur, n), x) for n, x in v.items()})
             else:
                 kw[k] = _coerce(cur, v)
-        return cls(**kw)
+        out = cls(**kw)
+        if out.roll_tilt_convention not in CONVENTIONS:
+            raise ValueError(f"physics.roll_tilt_convention must be one of {', '.join(CONVENTIONS)}")
+        return out
 
     def spec(self, sensor: str) -> SensorSpec:
         return {"drill": self.drill, "wrist": self.wrist, "phantom": self.phantom}[sensor]
@@ -329,7 +339,7 @@ class RigModel:
     def gravity(self, sensor: str, roll: np.ndarray, tilt: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
         """Gravity acceleration (m/s², (N,3)) in the axes of sensor drill|wrist (R: R(roll, tilt) if known)."""
         if R is None:
-            R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+            R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt), self.params.roll_tilt_convention)
         g_e = G * np.stack([R[:, 2, 0], R[:, 2, 1], R[:, 2, 2]], -1) * -1.0  # Rᵀ (0,0,-g)
         mount = self.R_drill if sensor == "drill" else self.R_wrist
         return g_e @ mount
@@ -385,7 +395,7 @@ class RigModel:
             f = np.broadcast_to(self.R_phantom.T @ np.array([0.0, 0.0, -G * p.specimen_mass]), (roll.size, 3))
             return _wrench(np.array(f), np.asarray(p.specimen_com))
         if R is None:
-            R = rotation_batch(roll, tilt)
+            R = rotation_batch(roll, tilt, self.params.roll_tilt_convention)
         drill = (self.rigid_tool_weight(roll, tilt, R) + self.cable_wrench(roll, tilt, R)) * m
         if sensor == "drill":
             return drill
@@ -400,7 +410,7 @@ class RigModel:
     def hand_at_grip(self, roll: np.ndarray, tilt: np.ndarray, f_world: np.ndarray,
                      tau_world: np.ndarray) -> np.ndarray:
         """Hand wrench in W (about the W origin) from a world force applied at the grip + a world torque."""
-        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt), self.params.roll_tilt_convention)
         f_w = _rotate_t(self.R_wrist, _rotate_t(R, np.atleast_2d(f_world)))
         t_w = _rotate_t(self.R_wrist, _rotate_t(R, np.atleast_2d(tau_world)))
         grip = self.R_wrist.T @ np.asarray(self.params.grip_position)
@@ -429,18 +439,18 @@ class RigModel:
     def drill_to_world(self, roll: np.ndarray, tilt: np.ndarray, R: np.ndarray | None = None) -> np.ndarray:
         """Rotation of D axes in the world, (N,3,3)."""
         if R is None:
-            R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+            R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt), self.params.roll_tilt_convention)
         return R @ self.R_drill
 
     def tip_world(self, pos: np.ndarray, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
         """Burr tip position in the world for end-effector positions pos (N,3)."""
-        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt), self.params.roll_tilt_convention)
         return np.atleast_2d(pos) + _rotate(R, np.broadcast_to(self.p_drill + self.R_drill @ self.r_tip,
                                                                (R.shape[0], 3)))
 
     def ee_for_tip(self, tip: np.ndarray, roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
         """End-effector position that puts the burr tip at `tip` (N,3)."""
-        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt))
+        R = rotation_batch(np.atleast_1d(roll), np.atleast_1d(tilt), self.params.roll_tilt_convention)
         return np.atleast_2d(tip) - _rotate(R, np.broadcast_to(self.p_drill + self.R_drill @ self.r_tip,
                                                                (R.shape[0], 3)))
 
@@ -466,7 +476,7 @@ class RigModel:
         tilt = np.atleast_1d(np.asarray(tilt, float))
         mounted = np.broadcast_to(np.asarray(mounted, bool), roll.shape)
         m = mounted.astype(float)[:, None]
-        R = rotation_batch(roll, tilt)
+        R = rotation_batch(roll, tilt, self.params.roll_tilt_convention)
         Rd = self.drill_to_world(roll, tilt, R)
         f_tip_d = _rotate_t(Rd, np.atleast_2d(f_tip_world))
         tip_w = self.tip_wrench(f_tip_d) * m

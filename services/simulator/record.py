@@ -25,6 +25,7 @@ from fsd_common import __version__
 from fsd_common.config import SessionConfig, redacted_text
 from fsd_common.keys import Keys
 from fsd_common.messages import JointState, Message, SimTruth, TrialEvent, WrenchSample
+from fsd_common.rig import rig_metadata
 from fsd_common.robot_udp import JOINT_NAMES
 from fsd_common.trialfile import TrialWriter
 from services.simulator import build_boxes, build_model
@@ -165,6 +166,10 @@ def record_trial(cfg: SessionConfig, scenario: str, path: Path | str, *, seed: i
             "simulated": "true", "scenario": scenario, "seed": str(info["seed"]),
             "scenario_start_ns": str(info["scenario_start_ns"]), "scenario_end_ns": str(info["scenario_end_ns"]),
         })
+        rig = rig_metadata(cfg.rig)
+        if rig:  # what the lab knows (the session's rig: section), as a live trial carries it
+            w.add_metadata("rig", rig)
+        # the simulator's truth, for the oracle comparison only: nothing in the fitted path reads it
         w.add_metadata("sim", {k: str(v) for k, v in info.items() if k != "params"}
                        | {"params": _json(info["params"])})
         w.add_attachment("session.yaml", "application/yaml", redacted_text(cfg).encode(), log_time_ns=epoch,

@@ -226,7 +226,7 @@ class Plan:
         hand = np.zeros((n, 6))
         tremor = self._tremor(t_abs)
         if self.guided:
-            R = rotation_batch(pose[:, 3], pose[:, 4])
+            R = rotation_batch(pose[:, 3], pose[:, 4], p.roll_tilt_convention)
             f_adm = vel[:, :3] / p.admittance
             cr, sr = np.cos(pose[:, 3]), np.sin(pose[:, 3])
             omega = np.stack([vel[:, 3], vel[:, 4] * cr, vel[:, 4] * sr], -1) / p.admittance_rot

@@ -1,0 +1,74 @@
+"""The rig's geometry as the lab knows it (CAD drawings, a ruler), and the robot's roll/tilt convention.
+
+The session file's `rig:` section (spec `RIG` in fsd_common/config.py) holds it; the recorder writes it into every trial as the `rig`
+metadata record, and `fsd calibrate` reads it from there (its flags override it). It is what a lab
+has, not the truth: on a real rig the values are a few mm and degrees off, and the simulated
+sessions carry nominal values that differ from the simulator's true rig by such a CAD error.
+
+Roll/tilt conventions (how the robot composes its two orientation joints into the tool's
+orientation R, end-effector frame in world):
+
+- `roll-tilt`: R = Rx(roll) · Ry(tilt) (the REMS as fsd reads it, docs/robot.md)
+- `tilt-roll`: R = Ry(tilt) · Rx(roll)
+
+A physics tool-weight model needs the right one; the Bernstein model does not care (it is fitted
+on roll and tilt directly), which is why a wrong convention shows up as a physics fit far worse
+than the Bernstein fit (services/calibration/toolweight.py says so in its report).
+"""
+
+from __future__ import annotations
+
+import json
+from typing import Any
+
+import numpy as np
+
+G = 9.80665
+CONVENTIONS = ("roll-tilt", "tilt-roll")
+DEFAULT_CONVENTION = "roll-tilt"
+
+
+def rig_metadata(section: dict[str, Any] | None) -> dict[str, str]:
+    """The `rig` metadata record of a trial (JSON values) from a validated `rig:` section; empty
+    when the session has none (then `fsd calibrate` needs its flags)."""
+    if not section:
+        return {}
+    out: dict[str, str] = {"roll_tilt_convention": json.dumps(section.get("roll_tilt_convention",
+                                                                          DEFAULT_CONVENTION))}
+    for src, dst in (("tip_offset_m", "tip_offset_m"), ("drill_in_wrist_xyz_m", "drill_in_wrist_xyz"),
+                     ("drill_in_wrist_rpy_deg", "drill_in_wrist_rpy_deg")):
+        if section.get(src) is not None:
+            out[dst] = json.dumps(section[src])
+    if section.get("serials"):
+        out["serials"] = json.dumps({k: str(v) for k, v in section["serials"].items()}, sort_keys=True)
+    out["source"] = json.dumps(section.get("source") or "session rig: section")
+    return out
+
+
+def gravity_in_ee(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
+    """Gravity in the end-effector frame, Rᵀ·(0, 0, -G), shape (N, 3), m/s², for either convention.
+
+    roll-tilt: G·(sin t·cos r, -sin r, -cos t·cos r); tilt-roll: G·(sin t, -sin r·cos t, -cos r·cos t).
+    """
+    r = np.asarray(roll, dtype=np.float64)
+    t = np.asarray(tilt, dtype=np.float64)
+    if convention == "roll-tilt":
+        return G * np.stack([np.sin(t) * np.cos(r), -np.sin(r), -np.cos(t) * np.cos(r)], axis=-1)
+    if convention == "tilt-roll":
+        return G * np.stack([np.sin(t), -np.sin(r) * np.cos(t), -np.cos(r) * np.cos(t)], axis=-1)
+    raise ValueError(f"unknown roll/tilt convention {convention!r} (one of {', '.join(CONVENTIONS)})")
+
+
+def rotation_in_world(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
+    """R (end effector in world) for arrays of angles: shape (N, 3, 3)."""
+    r = np.atleast_1d(np.asarray(roll, dtype=np.float64))
+    t = np.atleast_1d(np.asarray(tilt, dtype=np.float64))
+    cr, sr, ct, st = np.cos(r), np.sin(r), np.cos(t), np.sin(t)
+    z, o = np.zeros_like(r), np.ones_like(r)
+    rx = np.stack([np.stack([o, z, z], -1), np.stack([z, cr, -sr], -1), np.stack([z, sr, cr], -1)], -2)
+    ry = np.stack([np.stack([ct, z, st], -1), np.stack([z, o, z], -1), np.stack([-st, z, ct], -1)], -2)
+    if convention == "roll-tilt":
+        return rx @ ry
+    if convention == "tilt-roll":
+        return ry @ rx
+    raise ValueError(f"unknown roll/tilt convention {convention!r} (one of {', '.join(CONVENTIONS)})")
