@@ -48,6 +48,9 @@ def register(subparsers: Any) -> None:
     t.add_argument("--roll-tilt-convention", choices=CONVENTIONS, default=None,
                    help="how the robot composes roll and tilt, for the physics model (default: the trials' rig "
                         "metadata, else roll-tilt = Rx(roll)·Ry(tilt))")
+    t.add_argument("--all-samples", action="store_true",
+                   help="fit on every sample, also those taken while the robot moves (default: only where it "
+                        "dwelt, roll/tilt rates below 0.01 rad/s for 0.15 s)")
     t.add_argument("--model", choices=("bernstein", "physics"), default="bernstein",
                    help="which model the artifact uses (both are fitted and reported)")
     t.add_argument("--degrees", default="1-8", help="Bernstein degrees to try, e.g. 1-8 or 2,4,6")
@@ -234,7 +237,7 @@ def _tool_weight(args: argparse.Namespace) -> int:
     for sensor in ("drill", "wrist"):
         progress(f"tool weight, {sensor}: physics and Bernstein (degrees {degrees[0]}..{degrees[-1]}), grouped CV")
         f = fit_sensor([t.sensors[sensor] for t in trials], degrees=degrees, max_samples=args.max_samples,
-                       progress=progress, convention=convention)
+                       progress=progress, convention=convention, quasi_static=not args.all_samples)
         for line in f.report["plausibility"]["diagnosis"]:
             print(f"fsd calibrate: {sensor}: {line}", file=sys.stderr)
         fits.append(f)

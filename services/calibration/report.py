@@ -21,9 +21,12 @@ def tool_weight_markdown(reports: dict[str, Any]) -> str:
             continue
         ph, bp = r["physics"], r["bernstein"]
         rg = r["range"]
+        qs = r.get("quasi_static") or {}
+        kept = (f" ({qs['kept']} of {qs['of']} taken while the robot dwelt)" if qs and not qs.get("disabled")
+                else " (all samples, the robot's motion included)" if qs else "")
         lines += [
             f"### {sensor} sensor",
-            f"{r['samples']} samples from {len(r['trials'])} trial(s); held-out errors from {r['folds']}-fold CV "
+            f"{r['samples']} samples{kept} from {len(r['trials'])} trial(s); held-out errors from {r['folds']}-fold CV "
             f"grouped by {r['cv_groups']}; calibrated range roll {rg['roll_deg'][0]:.1f}..{rg['roll_deg'][1]:.1f} deg, "
             f"tilt {rg['tilt_deg'][0]:.1f}..{rg['tilt_deg'][1]:.1f} deg.",
             "",

@@ -31,9 +31,12 @@ class PoseWrench:
     roll: np.ndarray
     tilt: np.ndarray
     wrench: np.ndarray
+    still: np.ndarray | None = None  # (N,) bool: the robot had dwelt (quasi_static) at the sample, None = unknown
 
     def __post_init__(self) -> None:
         n = len(self.stamp)
+        if self.still is not None and self.still.shape != (n,):
+            raise CalibrationInputError(f"{self.trial}/{self.sensor}: inconsistent array shapes")
         if self.roll.shape != (n,) or self.tilt.shape != (n,) or self.wrench.shape != (n, 6):
             raise CalibrationInputError(f"{self.trial}/{self.sensor}: inconsistent array shapes")
         if n == 0:
@@ -49,7 +52,8 @@ class PoseWrench:
         return len(self.stamp)
 
     def take(self, idx: np.ndarray) -> PoseWrench:
-        return PoseWrench(self.trial, self.sensor, self.stamp[idx], self.roll[idx], self.tilt[idx], self.wrench[idx])
+        return PoseWrench(self.trial, self.sensor, self.stamp[idx], self.roll[idx], self.tilt[idx], self.wrench[idx],
+                          None if self.still is None else self.still[idx])
 
     def decimate(self, max_samples: int) -> PoseWrench:
         if len(self) <= max_samples:
@@ -78,6 +82,32 @@ def interp_pose(js_stamp: np.ndarray, js_roll: np.ndarray, js_tilt: np.ndarray,
     t = stamp.astype(np.float64)
     inside = (t >= ts[0]) & (t <= ts[-1])
     return np.interp(t, ts, js_roll[order]), np.interp(t, ts, js_tilt[order]), inside
+
+
+DWELL_SPEED_RAD_S = 0.01  # roll/tilt slower than this counts as still
+SETTLE_S = 0.15           # ... for this long before a sample: the tool has stopped swinging
+
+
+def quasi_static(js_stamp: np.ndarray, js_roll: np.ndarray, js_tilt: np.ndarray, stamp: np.ndarray, *,
+                 speed_rad_s: float = DWELL_SPEED_RAD_S, settle_s: float = SETTLE_S) -> np.ndarray:
+    """True for the samples at `stamp` (ns) where the robot has dwelt: its roll and tilt rates stayed
+    below `speed_rad_s` over the `settle_s` before the sample (acquisition times, one clock). Samples
+    taken while the robot moves carry inertia, cable swing and pose-pairing error: a tool-weight fit
+    on them models the motion, not the weight."""
+    order = np.argsort(js_stamp, kind="stable")
+    t = js_stamp[order].astype(np.float64) * 1e-9
+    if t.size < 2:
+        return np.zeros(len(stamp), dtype=bool)
+    dt = np.maximum(np.diff(t), 1e-6)
+    rate = np.maximum(np.abs(np.diff(js_roll[order])), np.abs(np.diff(js_tilt[order]))) / dt
+    moving = np.concatenate([[True], rate > speed_rad_s])  # moving[k]: the step that ends at robot sample k
+    ends = np.cumsum(moving)
+    ts = stamp.astype(np.float64) * 1e-9
+    hi = np.searchsorted(t, ts, side="right")                # robot samples up to the sample
+    lo = np.searchsorted(t, ts - settle_s, side="left")      # ... since settle_s before it
+    n_moving = ends[np.clip(hi - 1, 0, None)] - np.where(lo > 0, ends[np.clip(lo - 1, 0, None)], 0)
+    # still: the window has robot samples, none of them ends a moving step, and the window is covered
+    return (hi - lo >= 2) & (n_moving == 0) & (ts - settle_s >= t[0]) & (ts <= t[-1])
 
 
 def interp_wrench(src_stamp: np.ndarray, src: np.ndarray, stamp: np.ndarray,
@@ -133,13 +163,14 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
         stamp = np.asarray(a["acq_time"], dtype=np.int64)  # poses paired on acquisition time, not receipt
         wrench = np.column_stack([np.asarray(a["force"], dtype=np.float64), np.asarray(a["torque"], dtype=np.float64)])
         roll, tilt, inside = interp_pose(js_stamp, js_roll, js_tilt, stamp)
+        still = quasi_static(js_stamp, js_roll, js_tilt, stamp)
         if "status" in a:
             inside &= np.asarray(a["status"]) == 0
         if window is not None:  # a simulated trial: only the scenario itself (not the idle lead-in/out)
             inside &= (stamp >= window[0]) & (stamp <= window[1])
         if not inside.any():
             raise CalibrationInputError(f"{p}: {topic} does not overlap the robot track in time")
-        out[s] = PoseWrench(trial_id, s, stamp[inside], roll[inside], tilt[inside], wrench[inside])
+        out[s] = PoseWrench(trial_id, s, stamp[inside], roll[inside], tilt[inside], wrench[inside], still[inside])
         if s == "drill" and "/sim/truth" in topics and "rdt_seq" in a:
             truth = _truth_leakage(t.arrays("/sim/truth"), np.asarray(a["rdt_seq"])[inside])
         info[s] = {"frame": str(a["frame"][0]) if "frame" in a and len(a["frame"]) else s}

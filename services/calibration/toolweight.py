@@ -28,7 +28,7 @@ from fsd_common.calibration.bernstein import BernsteinRegressor
 from fsd_common.calibration.physics import GravityWrenchRegressor
 from fsd_common.calibration.runtime import elevate
 from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
-from services.calibration.tooldata import CalibrationInputError, PoseWrench
+from services.calibration.tooldata import DWELL_SPEED_RAD_S, SETTLE_S, CalibrationInputError, PoseWrench
 
 AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
 DEGREES = tuple(range(1, 9))
@@ -96,13 +96,43 @@ class SensorFit:
     trial: np.ndarray = field(default_factory=lambda: np.zeros(0))
 
 
+MIN_STILL = 100  # dwell samples a trial needs before the fit keeps only those
+
+
+def select_quasi_static(series: Sequence[PoseWrench]) -> tuple[list[PoseWrench], dict[str, Any]]:
+    """Each trial's samples where the robot dwelt (`PoseWrench.still`), when there are at least
+    MIN_STILL of them; otherwise all of that trial's samples (said in the report)."""
+    out: list[PoseWrench] = []
+    per_trial: dict[str, dict[str, Any]] = {}
+    for s in series:
+        n_still = int(s.still.sum()) if s.still is not None else 0
+        if s.still is not None and n_still >= MIN_STILL:
+            out.append(s.take(np.flatnonzero(s.still)))
+            per_trial[s.trial] = {"kept": n_still, "of": len(s), "used": "dwell samples"}
+        else:
+            out.append(s)
+            why = "robot motion unknown" if s.still is None else f"only {n_still} dwell samples"
+            per_trial[s.trial] = {"kept": len(s), "of": len(s), "used": f"all samples ({why})"}
+    return out, {"kept": sum(v["kept"] for v in per_trial.values()), "of": sum(v["of"] for v in per_trial.values()),
+                 "speed_rad_s": DWELL_SPEED_RAD_S, "settle_s": SETTLE_S, "per_trial": per_trial}
+
+
 def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES, max_samples: int = 6000,
-               progress: Progress = quiet, convention: str = DEFAULT_CONVENTION) -> SensorFit:
+               progress: Progress = quiet, convention: str = DEFAULT_CONVENTION,
+               quasi_static: bool = True) -> SensorFit:
     """Fit both models for one sensor from its samples over one or more trials; the physics model
-    under the robot's roll/tilt `convention` (the Bernstein model needs none)."""
+    under the robot's roll/tilt `convention` (the Bernstein model needs none). With `quasi_static`,
+    only the samples where the robot dwelt (speed below DWELL_SPEED_RAD_S for SETTLE_S) are used."""
     if not series:
         raise CalibrationInputError("no samples")
     sensor = series[0].sensor
+    if quasi_static:
+        series, qs = select_quasi_static(series)
+    else:
+        n = sum(len(s) for s in series)
+        qs = {"kept": n, "of": n, "per_trial": {}, "disabled": True}
+    progress(f"  {sensor}: {qs['kept']} of {qs['of']} samples "
+             + ("(all: --all-samples)" if not quasi_static else "taken while the robot dwelt"))
     per_trial = max(200, max_samples // len(series))
     parts = [s.decimate(per_trial) for s in series]
     X = np.concatenate([p.X for p in parts])
@@ -174,6 +204,7 @@ def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES
                                          zip(_errors(rp)["rmse"], _errors(rb)["rmse"], strict=True)],
         "axes": list(AXES), "units": ["N"] * 3 + ["N·m"] * 3,
         "convention": convention,
+        "quasi_static": qs,
     }
     report["plausibility"] = physics_plausibility(X, Y, parts, rp, rb, phys, convention)
     report["physics"]["notes"] += report["plausibility"]["diagnosis"]

@@ -1,0 +1,88 @@
+"""Quasi-static tool-weight fits: only samples where the robot dwelt. With the robot's pose reported
+late (as the REMS does, tens of ms), samples taken while it moves pair a wrench with the wrong
+pose; a fit on every sample learns that error, a fit on the dwell samples does not."""
+
+from __future__ import annotations
+
+from pathlib import Path
+
+import numpy as np
+import pytest
+
+from fsd_common.calibration.build import ArtifactBuilder
+from fsd_common.cli import main
+from fsd_common.trialfile import read_trial
+from services.calibration.tooldata import PoseWrench, quasi_static
+from services.calibration.toolweight import fit_sensor
+
+SIM = Path(__file__).resolve().parents[1] / "deploy" / "sessions" / "sim.yaml"
+LATENCY_NS = 60_000_000
+
+
+def _series(path: Path, latency_ns: int) -> tuple[PoseWrench, PoseWrench]:
+    """The drill samples with poses as a late robot reports them, and with the true poses."""
+    t = read_trial(path)
+    js, d = t.arrays("/robot/measured_js"), t.arrays("/drill/measured_cf")
+    names = list(js["name"][0])
+    pos = np.asarray([list(p) for p in js["position"]], float)
+    roll, tilt = pos[:, names.index("roll")], pos[:, names.index("tilt")]
+    ts, td = js["acq_time"], d["acq_time"]
+    w = np.column_stack([d["force"], d["torque"]])
+    ok = (td > ts[0] + LATENCY_NS) & (td < ts[-1])
+    still = quasi_static(ts, roll, tilt, td)
+    late = PoseWrench(path.stem, "drill", td[ok], np.interp(td[ok] - latency_ns, ts, roll),
+                      np.interp(td[ok] - latency_ns, ts, tilt), w[ok], still[ok])
+    true = PoseWrench(path.stem, "drill", td[ok], np.interp(td[ok], ts, roll), np.interp(td[ok], ts, tilt), w[ok],
+                      still[ok])
+    return late, true
+
+
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory) -> list[Path]:
+    d = tmp_path_factory.mktemp("qs")
+    out = []
+    for seed in (1, 2):
+        p = d / f"tw{seed}.mcap"
+        assert main(["sim", "record", "tool-weight-sweep", "-o", str(p), "--seed", str(seed), "-c", str(SIM),
+                     "--set", "grid=5"]) == 0
+        out.append(p)
+    return out
+
+
+def _rmse_at_rest(fit, truths: list[PoseWrench]) -> float:
+    b = ArtifactBuilder(tip_offset_m=0.125)
+    b.add_tool_weight("drill", physics=fit.physics.to_eval(), lo=fit.lo, hi=fit.hi,
+                      bernstein=(fit.coef, fit.degree, fit.axis_degrees))
+    art = b.build()
+    res = []
+    for tr in truths:  # what the compensator must remove: the wrench at the true pose, robot at rest
+        m = tr.still
+        pred, _ = art.tool_weight_many("drill", tr.roll[m], tr.tilt[m])
+        res.append(tr.wrench[m] - pred)
+    return float(np.sqrt(np.mean(np.concatenate(res)[:, :3] ** 2)))
+
+
+def test_dwell_samples_only_keep_a_late_pose_out_of_the_fit(sweeps):
+    pairs = [_series(p, LATENCY_NS) for p in sweeps]
+    late, true = [a for a, _ in pairs], [b for _, b in pairs]
+    for s in late:  # the sweep dwells about half the time: both kinds of sample are there
+        assert 0.25 < s.still.mean() < 0.75
+    qs = fit_sensor(late, degrees=(2, 3, 4), quasi_static=True)
+    everything = fit_sensor(late, degrees=(2, 3, 4), quasi_static=False)
+    rep = qs.report["quasi_static"]
+    assert rep["kept"] == sum(int(s.still.sum()) for s in late) and rep["of"] == sum(len(s) for s in late)
+    assert everything.report["quasi_static"]["kept"] == everything.report["quasi_static"]["of"]
+    e_qs, e_all = _rmse_at_rest(qs, true), _rmse_at_rest(everything, true)
+    print(f"tool weight at rest, late poses: dwell-only fit {e_qs * 1e3:.1f} mN RMS, all samples {e_all * 1e3:.1f} mN")
+    assert e_qs < 0.7 * e_all, (e_qs, e_all)
+    assert e_qs < 0.010  # near the sensor's noise: the late pose is harmless at rest
+
+
+def test_quasi_static_marks_only_settled_samples():
+    t = np.arange(0, 3_000_000_000, 5_000_000)                     # robot at 200 Hz for 3 s
+    roll = np.where(t < 1_000_000_000, t * 0.2e-9, 0.2)             # moves for 1 s, then dwells
+    tilt = np.zeros_like(roll, dtype=float)
+    s = np.arange(0, 3_000_000_000, 10_000_000)                     # sensor at 100 Hz
+    still = quasi_static(t, roll.astype(float), tilt, s, speed_rad_s=0.01, settle_s=0.15)
+    assert not still[s < 1_150_000_000].any()                       # moving, or not yet settled
+    assert still[(s > 1_160_000_000) & (s < 2_990_000_000)].all()
