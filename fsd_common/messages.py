@@ -464,7 +464,7 @@ class TipForce(Message):
     tool_weight: tuple[float, float, float, float, float, float] = doc("removed tool weight [N, N·m]")
     hand_force: tuple[float, float, float, float, float, float] = doc("removed hand-force leakage [N, N·m]")
     calibration: str = doc("artifact id that produced this sample, empty when none")
-    flags: list[str] = doc("stale, moving, extrapolated, no-calibration, overload")
+    flags: list[str] = doc("stale, moving, extrapolated, no-calibration, overload, hand-outside-domain")
     latency_ns: int = doc("publish time minus drill stamp")
 
 

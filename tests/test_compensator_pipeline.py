@@ -17,7 +17,15 @@ from fsd_common.errors import CalibrationError
 from fsd_common.kinematics import gravity_in_frame
 from services.compensator.alarm import LIMIT, OK, STALE, WARN, ForceAlarm
 from services.compensator.oracle import LinearHand, Ranges, RigidTool, physics_artifact
-from services.compensator.pipeline import NANO43, ZERO6, Limits, check_artifact, compensate, tip_force
+from services.compensator.pipeline import (
+    NANO43,
+    ZERO6,
+    Limits,
+    check_artifact,
+    compensate,
+    compensate_many,
+    tip_force,
+)
 from services.compensator.tracks import PoseTrack, WristTrack
 
 D = 0.12  # tip offset, m
@@ -105,8 +113,11 @@ def test_extrapolated_pose_and_hand_domain(art):
     wrist = expected_tool(WRIST_MASS, WRIST_COM, WRIST_BIAS, roll, tilt) + hand
     drill = expected_tool(MASS, COM, BIAS, roll, tilt)
     res = compensate(tuple(drill), roll, tilt, tuple(wrist), art)
-    assert res.flags == ("extrapolated",)
+    assert res.flags == ("extrapolated", "hand-outside-domain")  # the alarm will not vouch for it
     assert res.hand_force == pytest.approx(tuple(0.5 * W_LEAK @ hand), abs=1e-12)
+    # the batch path says the same
+    many = compensate_many([tuple(drill)] * 3, [roll] * 3, [tilt] * 3, [tuple(wrist)] * 3, art)
+    assert all(m.flags == res.flags for m in many)
 
 
 def test_overload_near_the_sensor_range(tool_only):
@@ -247,6 +258,10 @@ def test_wrist_nearest_within_skew():
     assert w.at(120 * MS) is None
     assert w.at(91 * MS) == (1.0,) * 6
     assert w.at(80 * MS) is None
+    # late neighbours: the newest sample up to the hold, never a future one
+    assert w.held(150 * MS, 50 * MS) == (2.0,) * 6
+    assert w.held(156 * MS, 50 * MS) is None
+    assert w.held(99 * MS, 50 * MS) is None
 
 
 # --- alarm ------------------------------------------------------------------------------------------
@@ -263,6 +278,14 @@ def test_alarm_hysteresis():
     assert a.update(0.1, ("no-calibration",)) == STALE
     assert a.update(0.1, ("stale",)) == STALE
     assert a.update(0.1, ("moving", "extrapolated")) == OK
+    # a hand wrench outside the model's domain: below warn it is ok, above it neither ok nor limit
+    a = ForceAlarm(warn_n=1.0, limit_n=2.0, hysteresis_n=0.1)
+    outside = ("moving", "extrapolated", "hand-outside-domain")
+    assert a.update(0.5, outside) == OK
+    assert a.update(1.6, outside) == STALE
+    assert a.update(5.0, outside) == STALE       # never limit on a guess ...
+    assert a.update(5.0, (*outside, "overload")) == LIMIT  # ... but a clipped sensor is as bad as it gets
+    assert a.update(2.5, ("moving",)) == LIMIT   # inside the domain a force above the limit is a limit
 
 
 # --- the batch form used when a backlog builds up ---------------------------------------------------

@@ -561,3 +561,23 @@ def test_a_load_that_never_finishes_times_out_and_clears_the_job():
     fake.rt.stop.set()
     with pytest.raises(CalibrationError, match="stopping"):
         Compensator._load(fake, b"x", timeout_s=5)
+
+
+def test_a_hand_wrench_outside_the_domain_is_flagged_counted_and_never_a_limit(rig):
+    """A hand wrench beyond the hand-force model's training domain: the tip samples say so, the
+    status's in_domain share falls, and the alarm calls a large estimate stale, not limit (it may be
+    the fallback's error) and not ok; back inside, a real force above the limit is a limit."""
+    art = make_art(0.3, 0.12, hand=True)
+    r = rig(artifact=art)
+    wrist_base, _ = art.tool_weight("wrist", *POSE)
+    r.wait_tips(50)
+    assert r.status().in_domain == 1.0
+    hand = np.array([80.0, 0.0, 0.0, 0.0, 0.0, 0.0])  # LinearHand's domain ends at 50 N
+    r.feeder.wrist = tuple((wrist_base + hand).tolist())
+    r.feeder.drill = reading(art, (0.0, 0.0, 3.0))  # 3 N on the tip, above the 2 N limit
+    wait_until(lambda: "hand-outside-domain" in r.tips()[-1].flags, what="the outside-domain flag")
+    wait_until(lambda: r.alarms()[-1].state == "stale", what="alarm stale on an estimate it cannot vouch for")
+    assert r.status().in_domain < 1.0
+    assert r.status().counters["hand_outside_domain"] > 0
+    r.feeder.wrist = tuple(wrist_base.tolist())
+    wait_until(lambda: r.alarms()[-1].state == "limit", what="a real force above the limit is a limit")

@@ -74,6 +74,19 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
             assert t["calibration"], t  # the pushed artifact produced the tip stream
     m = re.search(r"report: (\S+report\.md)", out)
     assert m and Path(m.group(1)).exists()
+    # no false force on the approach: without contact (the simulator's truth) no tip sample of the
+    # pushed calibration is near the 1.6 N the fast approaches used to read (issue 15 aims at 50 mN)
+    from fsd_common.trialfile import read_trial
+
+    for label in ("egg-point", "egg-path", "phantom"):
+        t = read_trial(sorted((data / "demo").glob(f"*/{label}-001.mcap"))[0])
+        tip, truth, drill = (t.arrays(x, times=False) for x in ("/tip/measured_cf", "/sim/truth", "/drill/measured_cf"))
+        rdt = dict(zip(drill["seq"].tolist(), drill["rdt_seq"].tolist(), strict=True))
+        contact = dict(zip(truth["rdt_seq"].tolist(), truth["contact"].tolist(), strict=True))
+        final = str(tip["calibration"][-1])
+        free = [m for s, m, c in zip(tip["seq"].tolist(), tip["magnitude"].tolist(), tip["calibration"], strict=True)
+                if str(c) == final and contact.get(rdt.get(s, -1)) is False]
+        assert len(free) > 50 and max(free) < 0.15, (label, max(free))
     # `fsd info` on a demo trial: the configured rates within 1 % and the trial's true duration
     egg = sorted((data / "demo").glob("*/egg-point-001.mcap"))[0]
     info_run = subprocess.run([sys.executable, "-m", "fsd_common.cli", "info", str(egg), "--json"],

@@ -213,7 +213,28 @@ def test_scenarios_have_short_default_durations() -> None:
     assert 20 <= durations["tool-weight-sweep"] <= 32
     assert all(10 <= d <= 46 for d in durations.values()), durations
     assert sum(durations.values()) < 240
-    assert build_plan("egg-point", m, options={"speed": 2}).duration == pytest.approx(durations["egg-point"] / 2)
+    # speed 2 halves dwell and drilling, not the approach, which keeps a surgeon's pace
+    fast = build_plan("egg-point", m, options={"speed": 2}).duration
+    assert durations["egg-point"] / 2 <= fast < durations["egg-point"] / 2 + 1.0
+
+
+@pytest.mark.parametrize("speed", [1, 2])
+def test_approaches_stay_inside_what_the_hand_force_trials_cover(speed) -> None:
+    """Without contact the surgeon's hand wrench stays within the hand-force scenario's range (twists
+    included), so the calibrated model, not its fallback, removes the leakage on the way in: a 4 N·m
+    swing at speed 2 read as 1.6 N of tip force."""
+    m = RigModel(seed=3)
+
+    def reach(name: str, **options: float) -> tuple[float, float]:
+        plan = build_plan(name, m, options=options)
+        x = plan.inputs(np.arange(0.0, plan.duration, 0.005))
+        h = x.hand_w[~x.contact]
+        return float(np.linalg.norm(h[:, :3], axis=1).max()), float(np.linalg.norm(h[:, 3:], axis=1).max())
+
+    f_cal, t_cal = reach("hand-force")
+    for name in ("egg-point", "egg-path", "phantom"):
+        f, t = reach(name, speed=speed)
+        assert t <= t_cal and f <= 1.25 * f_cal, (name, f, t, f_cal, t_cal)
 
 
 def test_tool_weight_sweep_covers_the_range_without_hand_or_contact() -> None:

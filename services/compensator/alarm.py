@@ -12,12 +12,17 @@ STATES = (OK, WARN, LIMIT, STALE)
 
 # a tip sample with one of these flags cannot vouch for its force: the alarm says stale
 UNTRUSTED = frozenset({"stale", "no-calibration"})
+# the hand wrench is outside the hand-force model's training domain: a force above warn may be real
+# or the leakage fallback's error, so it is neither ok nor limit but stale (docs/compensator.md)
+UNVOUCHED_ABOVE_WARN = "hand-outside-domain"
 
 
 class ForceAlarm:
     """Raises warn at `warn_n` and limit at `limit_n` (or on sensor overload); a raised state is left
     only when the magnitude falls `hysteresis_n` below its level, so noise near a level does not
-    chatter. A sample flagged stale or no-calibration makes the state stale (it cannot be trusted)."""
+    chatter. A sample flagged stale or no-calibration makes the state stale (it cannot be trusted),
+    and so does one above warn whose hand wrench is outside the hand-force model's domain (the force
+    may be real or the fallback's error: not ok, and not a limit the approach would trip)."""
 
     def __init__(self, warn_n: float, limit_n: float, hysteresis_n: float) -> None:
         if limit_n < warn_n:
@@ -35,7 +40,13 @@ class ForceAlarm:
         if UNTRUSTED.intersection(flags):
             self.state = STALE
             return STALE
-        if "overload" in flags or magnitude >= self.limit_n:
+        if "overload" in flags:  # a clipped reading can hide any force: as bad as it gets
+            self.state = LIMIT
+            return LIMIT
+        if UNVOUCHED_ABOVE_WARN in flags and magnitude >= self.warn_n:
+            self.state = STALE
+            return STALE
+        if magnitude >= self.limit_n:
             self.state = LIMIT
             return LIMIT
         h = self.hysteresis_n

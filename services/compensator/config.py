@@ -25,6 +25,9 @@ SECTION = Section(
                                doc="robot state older than this at a drill stamp -> flag stale"),
         "wrist_skew_s": Field(float, default=0.02, check=positive,
                               doc="wrist samples farther than this from a drill stamp are not used"),
+        "wrist_hold_s": Field(float, default=0.1, check=positive,
+                              doc="no wrist sample within wrist_skew_s: use the newest one up to this old (flag "
+                                  "stale) rather than remove no hand force at all"),
         "moving_rad_s": Field(float, default=0.05, check=non_negative,
                               doc="|roll/tilt velocity| above this -> flag moving"),
         "moving_m_s": Field(float, default=0.005, check=non_negative,
@@ -79,6 +82,7 @@ class Settings:
     tilt_joint: str
     stale_after_ns: int
     wrist_skew_ns: int
+    wrist_hold_ns: int
     moving_rad_s: float
     moving_m_s: float
     warn_n: float
@@ -120,6 +124,7 @@ class Settings:
             tilt_joint=sec["tilt_joint"],
             stale_after_ns=int(sec["stale_after_s"] * 1e9),
             wrist_skew_ns=int(sec["wrist_skew_s"] * 1e9),
+            wrist_hold_ns=int(sec["wrist_hold_s"] * 1e9),
             moving_rad_s=sec["moving_rad_s"],
             moving_m_s=sec["moving_m_s"],
             warn_n=sec["warn_n"],

@@ -10,7 +10,8 @@ Steps (issue 6; docs/compensator.md):
 2. the tool weight the artifact predicts at that pose (biases included) is removed; outside the
    calibrated range the output is flagged `extrapolated`;
 3. the hand-force leakage the artifact predicts from the wrist sample at the same instant is
-   removed (outside the model's training domain: `extrapolated`, the artifact's linear fallback);
+   removed (outside the model's training domain: `extrapolated` and `hand-outside-domain`, the
+   artifact's linear fallback);
 4. the re-zero offset is removed, then the tip force follows from the compensated wrench and the tip
    offset d along the drill sensor's z axis: τ = r × F with r = (0, 0, d) gives
    F_x = τ_y / d, F_y = -τ_x / d, F_z = f_z.
@@ -43,7 +44,10 @@ MOVING = "moving"
 EXTRAPOLATED = "extrapolated"
 NO_CALIBRATION = "no-calibration"
 OVERLOAD = "overload"
-FLAGS = (STALE, MOVING, EXTRAPOLATED, NO_CALIBRATION, OVERLOAD)
+# the hand wrench lies outside the hand-force model's training domain: the leakage is the fallback's
+# guess, so a large tip force may be that guess's error (the alarm will not call it limit or ok)
+OUTSIDE_DOMAIN = "hand-outside-domain"
+FLAGS = (STALE, MOVING, EXTRAPOLATED, NO_CALIBRATION, OVERLOAD, OUTSIDE_DOMAIN)
 
 
 class ArtifactLike(Protocol):
@@ -135,7 +139,7 @@ def compensate(
     """
     d0, d1, d2, d3, d4, d5 = drill
     o0, o1, o2, o3, o4, o5 = offset
-    extrapolated = False
+    extrapolated = outside = False
     if artifact is None:
         tw = ZERO6
         hf = ZERO6
@@ -161,7 +165,8 @@ def compensate(
             else:
                 hf_raw, ex = artifact.hand_force(wrist, (d0, d1, d2, d3, d4, d5), roll, tilt)
                 h0, h1, h2, h3, h4, h5 = hf = tuple(_floats(hf_raw))
-                extrapolated = extrapolated or bool(ex)
+                outside = bool(ex)
+                extrapolated = extrapolated or outside
                 d0 -= h0
                 d1 -= h1
                 d2 -= h2
@@ -176,11 +181,12 @@ def compensate(
     r0, r1, r2, r3, r4, r5 = drill
     overload = (r0 > fm or -r0 > fm or r1 > fm or -r1 > fm or r2 > fm or -r2 > fm
                 or r3 > tm or -r3 > tm or r4 > tm or -r4 > tm or r5 > tm or -r5 > tm)
-    flags = _flags(stale, moving, extrapolated, artifact is None, overload)
+    flags = _flags(stale, moving, extrapolated, artifact is None, overload, outside)
     return TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), w, tw, hf, calibration, flags)
 
 
-def _flags(stale: bool, moving: bool, extrapolated: bool, no_calibration: bool, overload: bool) -> tuple[str, ...]:
+def _flags(stale: bool, moving: bool, extrapolated: bool, no_calibration: bool, overload: bool,
+           outside: bool = False) -> tuple[str, ...]:
     """The output flags, always in the same order (per-sample and batch paths alike)."""
     flags = []
     if stale:
@@ -193,6 +199,8 @@ def _flags(stale: bool, moving: bool, extrapolated: bool, no_calibration: bool, 
         flags.append(NO_CALIBRATION)
     if overload:
         flags.append(OVERLOAD)
+    if outside:
+        flags.append(OUTSIDE_DOMAIN)
     return tuple(flags)
 
 
@@ -345,6 +353,7 @@ def compensate_many(
     TW, ex = artifact.tool_weight_many(drill_sensor, R, T)  # type: ignore[attr-defined]
     TW = np.asarray(TW, dtype=np.float64).reshape(n, 6)
     ext = np.asarray(ex, dtype=bool).reshape(n)
+    outside = np.zeros(n, dtype=bool)
     # D - (TW + offset), in the order `compensate` subtracts them
     Wc = D - (TW + np.asarray(offset, dtype=np.float64)) if any(offset) else D - TW
     HF = None
@@ -354,7 +363,8 @@ def compensate_many(
             hf, hex_ = artifact.hand_force_many(np.asarray(wrist, dtype=np.float64).reshape(n, 6), Wc, R,  # type: ignore[attr-defined]
                                                 T)
             HF = np.asarray(hf, dtype=np.float64).reshape(n, 6)
-            ext = ext | np.asarray(hex_, dtype=bool).reshape(n)
+            outside = np.asarray(hex_, dtype=bool).reshape(n)
+            ext = ext | outside
             Wc = Wc - HF
         else:
             for i in missing:
@@ -367,7 +377,8 @@ def compensate_many(
                 hf, hex_ = artifact.hand_force_many(Wr, Wc[have], R[have], T[have])  # type: ignore[attr-defined]
                 HF[have] = hf
                 ext = ext.copy()
-                ext[have] |= np.asarray(hex_, dtype=bool).reshape(-1)
+                outside[have] = np.asarray(hex_, dtype=bool).reshape(-1)
+                ext[have] |= outside[have]
                 Wc = Wc - HF
     d = artifact.tip_offset_m
     fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
@@ -376,10 +387,11 @@ def compensate_many(
     cal = artifact.id
     hfs = [ZERO6] * n if HF is None else list(map(tuple, HF.tolist()))
     out = []
-    for w, tw, hf, e, o, s, m in zip(Wc.tolist(), TW.tolist(), hfs, ext.tolist(), over.tolist(), st, mv, strict=True):
+    for w, tw, hf, e, o, s, m, u in zip(Wc.tolist(), TW.tolist(), hfs, ext.tolist(), over.tolist(), st, mv,
+                                        outside.tolist(), strict=True):
         fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
         out.append(TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), hf, cal,
-                             _flags(s, m, e, False, o)))
+                             _flags(s, m, e, False, o, u)))
     return out
 
 

@@ -36,6 +36,7 @@ import os
 import queue
 import threading
 import time
+from collections import deque
 from collections.abc import Callable, Generator, Iterator
 from dataclasses import dataclass, field
 from typing import Any
@@ -60,6 +61,7 @@ from services.compensator.alarm import STALE, ForceAlarm
 from services.compensator.config import Settings
 from services.compensator.messages import CompensatorStatus
 from services.compensator.pipeline import (
+    OUTSIDE_DOMAIN,
     ZERO6,
     ArtifactLike,
     Limits,
@@ -163,6 +165,9 @@ class _Rezero:
     result: dict[str, Any] = field(default_factory=dict)
 
 
+DOMAIN_WINDOW = 1000  # tip samples the status's in_domain share is taken over (10 s at 100 Hz)
+
+
 @dataclass
 class Counters:
     drill: int = 0
@@ -180,6 +185,8 @@ class Counters:
     missed: int = 0  # input samples lost in transport that recovery could not fetch again
     implausible_stamp: int = 0  # inputs stamped further from this host's clock than max_stamp_skew_s
     batched: int = 0  # drill samples compensated as part of a backlog batch
+    wrist_held: int = 0  # drill samples with no wrist sample within wrist_skew_s: the newest one held
+    hand_outside_domain: int = 0  # tip samples whose hand wrench was outside the model's training domain
     reload_slices: int = 0  # slices of hot-reload work the worker ran between samples
 
     def as_dict(self) -> dict[str, int]:
@@ -195,6 +202,8 @@ class Compensator:
         self._job: _Job | None = None  # the reload being prepared, for the worker to run slices of
         self.keys = rt.keys
         self.counters = Counters()
+        self._domain: deque[bool] = deque()  # the last DOMAIN_WINDOW tip samples: hand wrench outside the domain?
+        self._outside_recent = 0
         self.active = Active(None)
         self.limits = Limits(settings.overload_force_n, settings.overload_torque_nm, settings.overload_fraction)
         self.poses = PoseTrack(settings.stale_after_ns, settings.moving_rad_s, settings.moving_m_s,
@@ -444,26 +453,42 @@ class Compensator:
         s = self.s
         poses = [self.poses.at(w.stamp) for w in ws]
         wrists = [self.wrists.at(w.stamp) for w in ws]
+        stale = [p.stale for p in poses]
+        for i, x in enumerate(wrists):
+            if x is None:  # late or lost wrist samples: hold the newest (flagged stale), not remove nothing
+                x = self.wrists.held(ws[i].stamp, s.wrist_hold_ns)
+                if x is not None:
+                    wrists[i] = x
+                    stale[i] = True
+                    self.counters.wrist_held += 1
         if len(ws) < BATCH_MIN or not act.batch:
-            results = [self._one(w, pose, wrist, art, act.offset) for w, pose, wrist in zip(ws, poses, wrists, strict=True)]
+            results = [self._one(w, pose, wrist, art, act.offset, st)
+                       for w, pose, wrist, st in zip(ws, poses, wrists, stale, strict=True)]
         else:
             self.counters.batched += len(ws)
             results = compensate_many([w.force + w.torque for w in ws], [p.roll for p in poses],
                                       [p.tilt for p in poses], wrists, art, act.offset,
-                                      stale=[p.stale for p in poses], moving=[p.moving for p in poses],
+                                      stale=stale, moving=[p.moving for p in poses],
                                       drill_sensor=s.drill_sensor, limits=self.limits,
                                       fallback_tip_offset_m=s.fallback_tip_offset_m, batch=True)
         for w, pose, res in zip(ws, poses, results, strict=True):
             self._publish_tip(w, pose, res, art is None)
 
     def _one(self, w: WrenchSample, pose: Pose, wrist: Vec6 | None, art: ArtifactLike | None,
-             offset: Vec6) -> TipResult:
+             offset: Vec6, stale: bool) -> TipResult:
         s = self.s
-        return compensate(w.force + w.torque, pose.roll, pose.tilt, wrist, art, offset, stale=pose.stale,
+        return compensate(w.force + w.torque, pose.roll, pose.tilt, wrist, art, offset, stale=stale,
                           moving=pose.moving, drill_sensor=s.drill_sensor, limits=self.limits,
                           fallback_tip_offset_m=s.fallback_tip_offset_m)
 
     def _publish_tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> None:
+        outside = OUTSIDE_DOMAIN in res.flags
+        self._domain.append(outside)
+        if outside:
+            self.counters.hand_outside_domain += 1
+            self._outside_recent += 1
+        if len(self._domain) > DOMAIN_WINDOW:
+            self._outside_recent -= self._domain.popleft()
         stamp = w.stamp
         now = time.time_ns()
         msg = TipForce(stamp=stamp, seq=w.seq, force=res.force, magnitude=res.magnitude, wrench=res.wrench,
@@ -831,7 +856,14 @@ class Compensator:
             last_refusal=self.last_refusal, refused_at=self.refused_at, send_tip=self.s.send_tip,
             scheduling=self.scheduling,
             counters=self.counters.as_dict(),
+            in_domain=self.in_domain_share(),
         )
+
+    def in_domain_share(self) -> float:
+        """Share of the last DOMAIN_WINDOW tip samples whose hand wrench lay inside the hand-force
+        model's training domain (1.0 before any sample)."""
+        n = len(self._domain)
+        return 1.0 if n == 0 else round(1.0 - self._outside_recent / n, 4)
 
     def publish_status(self) -> None:
         msg = self.status()

@@ -182,3 +182,12 @@ class WristTrack(_Track):
         if after:
             return self._w[i]
         return None
+
+    def held(self, stamp: int, hold_ns: int) -> tuple[float, ...] | None:
+        """The newest sample at or before `stamp` when it is at most `hold_ns` old (for a drill
+        sample whose wrist neighbours are late: the held value beats removing no hand force)."""
+        s = self._stamps
+        i = bisect_right(s, stamp)
+        if i > 0 and stamp - s[i - 1] <= hold_ns:
+            return self._w[i - 1]
+        return None

@@ -325,6 +325,22 @@ def _sweep(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[st
     return Plan("tool-weight-sweep", model, path.end_time, path, steps=steps, info={"poses": poses})
 
 
+TWIST_MAX_NM = 1.2  # sleeve torque of a reorientation: the approaches' (APPROACH_RAD_S) and then some
+# how fast a surgeon brings the tool over the specimen; the `speed` option compresses dwell and
+# drilling time, not these (a 4 N·m swing at speed 2 read as 1.6 N of tip force)
+APPROACH_M_S = 0.08
+APPROACH_RAD_S = 0.3
+
+
+def approach_time(a: np.ndarray, b: np.ndarray, nominal: float) -> float:
+    """Duration of a move from pose a to b (x, y, z, roll, tilt): the nominal time, or longer if
+    the tip would move faster than APPROACH_M_S or the tool turn faster than APPROACH_RAD_S (a
+    minimum-jerk move peaks at 1.875x its mean speed)."""
+    d_pos = float(np.linalg.norm(np.asarray(b[:3]) - np.asarray(a[:3])))
+    d_ang = float(np.max(np.abs(np.asarray(b[3:]) - np.asarray(a[3:]))))
+    return max(nominal, 1.875 * d_pos / APPROACH_M_S, 1.875 * d_ang / APPROACH_RAD_S)
+
+
 def _hand_force(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
     p = model.params
     trials, pushes = int(o.get("trials", 3)), int(o.get("pushes", 8))
@@ -337,13 +353,17 @@ def _hand_force(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: di
         tilt = rng.uniform(*p.tilt_range) * 0.8
         path.move(np.array([q0[0], q0[1], q0[2], roll, tilt]), 1.2 * k).hold(0.3 * k)
         t_dis = path.end_time
-        for _ in range(pushes):
+        for i in range(pushes):
             t0 = path.end_time
             d = rng.normal(size=3)
             d /= np.linalg.norm(d)
             e = rng.normal(size=3)
             e /= np.linalg.norm(e)
-            plan_pushes.append(Push(t0, t0 + 1.4 * k, d * rng.uniform(1.5, 7.0), e * rng.uniform(0.0, 0.25), 0.45 * k))
+            # every other push also twists the sleeve the way reorienting the tool does (a surgeon
+            # swinging it into place applies N·m, not tenths): the model must have seen that range,
+            # or every approach reads as tip force (docs/calibration.md, "what range to cover")
+            twist = rng.uniform(0.0, 0.25) if i % 2 == 0 else rng.uniform(0.5, TWIST_MAX_NM)
+            plan_pushes.append(Push(t0, t0 + 1.4 * k, d * rng.uniform(1.5, 7.0), e * twist, 0.45 * k))
             steps.append((t0, len(steps)))
             path.hold(1.6 * k)
         disabled.append((t_dis, path.end_time))
@@ -383,7 +403,8 @@ def _points(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[s
     steps: list[tuple[float, int]] = []
     for i, pt in enumerate(pts):
         hover = pt - 0.004 * axis
-        tp.move(np.array([*hover, roll, tilt]), (1.2 if i == 0 else 0.6) * k)
+        to = np.array([*hover, roll, tilt])
+        tp.move(to, approach_time(tp.last(), to, 1.2 * k) if i == 0 else 0.6 * k)
         tp.move(np.array([*pt, roll, tilt]), 0.35 * k)
         t0 = tp.end_time
         tp.hold(1.7 * k)
@@ -429,7 +450,8 @@ def _egg_path(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict
     start = circle(np.zeros(1))[0, :3]
     tip0 = model.tip_world(q0[None, :3], q0[3:4], q0[4:5])[0]
     tp = Path(np.array([*tip0, q0[3], q0[4]]))
-    tp.move(np.array([*(start - 0.004 * axis), roll, tilt]), 1.2 * k)
+    to = np.array([*(start - 0.004 * axis), roll, tilt])
+    tp.move(to, approach_time(tp.last(), to, 1.2 * k))
     tp.move(np.array([*start, roll, tilt]), 0.4 * k)
     t0 = tp.end_time
     path_s = float(o.get("path_s", 14.0)) * k
@@ -460,7 +482,8 @@ def _phantom(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[
         d /= np.linalg.norm(d)
         b_loc = a_loc + np.array([*(0.012 * d), 0.0])
         a, b = model.specimen_to_world(a_loc)[0], model.specimen_to_world(b_loc)[0]
-        tp.move(np.array([*(a - 0.002 * axis), roll, tilt]), (1.2 if i == 0 else 0.4) * k)
+        to = np.array([*(a - 0.002 * axis), roll, tilt])
+        tp.move(to, approach_time(tp.last(), to, 1.2 * k) if i == 0 else 0.4 * k)
         tp.move(np.array([*a, roll, tilt]), 0.3 * k)
         t0 = tp.end_time
         tp.move(np.array([*b, roll, tilt]), 1.4 * k)
