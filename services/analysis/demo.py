@@ -109,6 +109,7 @@ simulator:
   seed: {seed}
   scenario: idle
   robot_rate_hz: 200
+  profile: realistic             # inertia, drift, burr radius, motor vibration, pose latency (docs/simulator.md)
 
 compensator:
   artifact: {art}
@@ -490,9 +491,16 @@ def _finish(demo: Demo) -> int:
     for s in skipped:
         demo.say("skipped " + s)
     write_catalog(results, demo.data_dir)
+    oracle = _oracle_rmse(demo, results)
     print("", file=demo.out)
-    print("Tip-force accuracy against the phantom sensor, next to the paper (mN; top-100 in N):", file=demo.out)
+    print("Tip-force accuracy against the phantom sensor, next to the paper (mN; top-100 in N).", file=demo.out)
+    print("Simulated rig: the 'phantom' is the simulator's own Gamma model, so these figures say how close the\n"
+          "fitted calibration gets on this simulator, not what a lab will measure:", file=demo.out)
     print(plain_table(summarize_labels(results)), file=demo.out)
+    if oracle:
+        print("fitted / oracle RMSE (the oracle compensates with the simulator's true parameters, same trials, "
+              "same scoring): " + ", ".join(f"{k} {f:.1f} / {o:.1f} mN ({f / o:.2f}x)" for k, (f, o) in oracle.items()
+                                            if o > 0), file=demo.out)
     sims = [r for r in results if r.rmse_truth is not None]
     if sims:
         by: dict[str, list[float]] = {}
@@ -519,6 +527,35 @@ def _finish(demo: Demo) -> int:
     demo.say(f"report: {files['report']}")
     _missing(demo)
     return 0 if not demo.missing else 1
+
+
+def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float]]:
+    """Per label, the mean fitted and oracle contact RMSE (mN) of the drilling trials: the oracle is
+    the only reader of the simulator's truth (services.compensator.oracle.SimOracle)."""
+    from fsd_common.config import load_config
+    from services.analysis.trials import AnalysisError, analyze_trial
+    from services.compensator.oracle import SimOracle
+    from services.simulator import build_model
+
+    try:
+        oracle = SimOracle(build_model(load_config(demo.config)))
+    except Exception as exc:  # the comparison is extra: never fail the demo on it
+        demo.say(f"no oracle comparison: {exc}")
+        return {}
+    by: dict[str, tuple[list[float], list[float]]] = {}
+    for r in results:
+        if r.label not in ("egg-point", "egg-path", "phantom") or r.rmse is None:
+            continue
+        try:
+            o = analyze_trial(r.path, artifact=oracle)
+        except (AnalysisError, OSError) as exc:
+            demo.say(f"no oracle score for {r.trial}: {exc}")
+            continue
+        if o.rmse is not None:
+            f_list, o_list = by.setdefault(r.label, ([], []))
+            f_list.append(r.rmse * 1e3)
+            o_list.append(o.rmse * 1e3)
+    return {k: (sum(f) / len(f), sum(o) / len(o)) for k, (f, o) in by.items()}
 
 
 def _missing(demo: Demo) -> None:

@@ -54,7 +54,7 @@ def rig_mode(cfg: SessionConfig) -> bool:
 def build_model(cfg: SessionConfig) -> RigModel:
     sim = cfg.section("simulator") or {}
     try:
-        params = RigParams.from_config(sim.get("physics"))
+        params = RigParams.from_config(sim.get("physics"), sim.get("profile", "ideal"))
     except (ValueError, TypeError) as exc:
         raise ConfigError(cfg.path, "simulator.physics", str(exc)) from None
     return RigModel(params, seed=int(sim.get("seed", 1)))

@@ -31,6 +31,9 @@ SECTION = Section(
         "robot_rate_hz": Field(float, default=200.0, check=in_range(1, 2000), doc="robot controller rate"),
         "scene": Field(str, default="auto", check=one_of("auto", "rig", "constant"),
                        doc="rig physics, or the backbone's constant wrenches (auto: constant when a box has `wrench`)"),
+        "profile": Field(str, default="ideal", check=one_of("ideal", "realistic"),
+                         doc="ideal: the clean rig; realistic: inertia, drift, burr radius, motor vibration, "
+                             "robot pose latency and jitter (docs/simulator.md); physics overrides either"),
         "physics": Section(open=True, doc="rig physics parameters (RigParams fields, docs/simulator.md)"),
         "scenarios": Section(open=True, doc="per scenario name: options, e.g. {speed: 2, points: 9}"),
         "truth": Field(bool, default=True, doc="publish sim/truth for every drill record"),

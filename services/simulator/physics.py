@@ -245,6 +245,11 @@ class RigParams:
     # how the robot composes its roll and tilt joints (fsd_common.rig): a rig that does it the other
     # way is what a physics tool-weight fit with the wrong convention meets
     roll_tilt_convention: str = "roll-tilt"
+    # the realistic profile's effects (PROFILES; docs/simulator.md tabulates them with sources)
+    burr_radius: float = 0.0          # m: the burr touches the specimen on its side, off the tool axis
+    motor_vibration: float = 0.0      # N: the spinning motor shakes the drill sensor while drilling, contact or not
+    pose_latency_s: float = 0.0       # s: the robot reports the pose it had this long ago ...
+    pose_jitter_s: float = 0.0        # s: ... plus up to this much more, varying sample to sample
     # sensors
     thermal_drift: bool = False
     drill: SensorSpec = field(default_factory=_nano43)
@@ -252,9 +257,12 @@ class RigParams:
     phantom: SensorSpec = field(default_factory=_gamma)
 
     @classmethod
-    def from_config(cls, physics: Mapping[str, Any] | None) -> RigParams:
-        """Defaults overridden by a `simulator.physics` mapping; sensor specs by nested mappings."""
-        physics = dict(physics or {})
+    def from_config(cls, physics: Mapping[str, Any] | None, profile: str = "ideal") -> RigParams:
+        """Defaults, then the `profile`'s settings (PROFILES), then a `simulator.physics` mapping;
+        sensor specs by nested mappings."""
+        if profile not in PROFILES:
+            raise ValueError(f"profile must be one of {', '.join(PROFILES)}, got {profile!r}")
+        physics = {**PROFILES[profile], **dict(physics or {})}
         known = {f.name: f for f in dataclasses.fields(cls)}
         kw: dict[str, Any] = {}
         base = cls()
@@ -275,6 +283,21 @@ class RigParams:
 
     def spec(self, sensor: str) -> SensorSpec:
         return {"drill": self.drill, "wrist": self.wrist, "phantom": self.phantom}[sensor]
+
+
+# simulator profiles: `ideal` is the clean rig the noise levels were tuned on; `realistic` adds what a
+# lab's rig has (docs/simulator.md: each effect, its size and where the size comes from)
+PROFILES: dict[str, dict[str, Any]] = {
+    "ideal": {},
+    "realistic": {
+        "inertia": True,            # the tool's d'Alembert load under the robot's acceleration
+        "thermal_drift": True,      # strain-gauge bias creeping over minutes
+        "burr_radius": 0.002,       # a 4 mm burr touches on its side
+        "motor_vibration": 0.015,   # N, imbalance of the running drill (at the motor speed, aliased)
+        "pose_latency_s": 0.008,    # REMS-like: the pose reaches the PC ~8 ms late ...
+        "pose_jitter_s": 0.004,     # ... give or take 4 ms
+    },
+}
 
 
 def _coerce(cur: Any, v: Any) -> Any:
@@ -427,8 +450,27 @@ class RigModel:
         return self.K_leak @ self.Ad_dw
 
     def tip_wrench(self, f_tip: np.ndarray) -> np.ndarray:
-        """[f, r_tip × f] on the drill sensor for a force f (N,3) at the burr tip (D axes)."""
-        return _wrench(np.atleast_2d(f_tip), self.r_tip)
+        """[f, r × f] on the drill sensor for a force f (N,3) at the burr (D axes): r = r_tip, or with
+        `burr_radius` the point on the burr's side that touches, opposite the force's lateral part
+        (the specimen pushes the burr away from itself), so r × f gains radius × axial force."""
+        f = np.atleast_2d(f_tip)
+        radius = self.params.burr_radius
+        if radius <= 0.0:
+            return _wrench(f, self.r_tip)
+        axis = self.r_tip / max(float(np.linalg.norm(self.r_tip)), 1e-12)
+        lateral = f - (f @ axis)[:, None] * axis
+        norm = np.linalg.norm(lateral, axis=1, keepdims=True)
+        side = -np.divide(lateral, norm, out=np.zeros_like(lateral), where=norm > 1e-9)
+        return _wrench(f, self.r_tip + radius * side)
+
+    def motor_vibration(self, t_s: np.ndarray) -> np.ndarray:
+        """(N,6) the running drill motor adds to the drill sensor: an imbalance at the motor's speed
+        (aliased by the box's sampling), amplitude `motor_vibration` N, with its moment at the burr."""
+        t = np.asarray(t_s, float)
+        ph = 2 * np.pi * self.params.burr_rpm / 60.0 * t
+        amp = self.params.motor_vibration * (1.0 + 0.2 * np.sin(2 * np.pi * 0.7 * t))
+        f = np.stack([np.cos(ph), np.sin(ph), 0.2 * np.sin(2 * ph + 0.3)], -1) * amp[:, None]
+        return _wrench(f, 0.6 * self.r_tip)
 
     def tip_force_from_wrench(self, w: np.ndarray) -> np.ndarray:
         """Invert `tip_wrench` for a point force at the tip: least squares over the six components."""

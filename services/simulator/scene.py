@@ -46,6 +46,17 @@ class ConstantScene:
         self.records[sensor] = self.records.get(sensor, 0) + 1
 
 
+DRILLING = ("egg-point", "egg-path", "phantom")  # scenarios run with the drill motor on
+
+
+def _unit_hash(t_ns: int, seed: int) -> float:
+    """A reproducible number in [0, 1) for one instant (the jitter of one robot report)."""
+    x = (t_ns // 1000 * 0x9E3779B97F4A7C15 + seed * 0xBF58476D1CE4E5B9) & 0xFFFFFFFFFFFFFFFF
+    x ^= x >> 31
+    x = (x * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    return (x >> 11) / float(1 << 53)
+
+
 # --- the rig scene ------------------------------------------------------------------------------------
 
 TICK_HZ = 7000   # physics is evaluated on the boxes' internal 7 kHz sample clock
@@ -237,6 +248,8 @@ class RigScene:
             out["pose"][sel] = x.pose
             out["vel"][sel] = x.vel
             out["drill"][sel] = loads.drill + m.bias("drill", ts)
+            if m.params.motor_vibration > 0 and r.name in DRILLING:  # the motor runs through the scenario
+                out["drill"][sel] += m.motor_vibration(ts)
             out["wrist"][sel] = loads.wrist + m.bias("wrist", ts)
             out["phantom"][sel] = loads.phantom + m.bias("phantom", ts)
             out["tool_weight"][sel] = loads.tool_weight
@@ -277,6 +290,11 @@ class RigScene:
         return tuple(s.rows(sensor)[i])  # type: ignore[return-value]
 
     def robot_state(self, t_ns: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
+        """What the robot controller reports at t_ns: with `pose_latency_s`/`pose_jitter_s` the state
+        it had a little earlier (a REMS-like controller and link), so a stamp-paired pose lags."""
+        p = self.model.params
+        if p.pose_latency_s > 0 or p.pose_jitter_s > 0:
+            t_ns -= int((p.pose_latency_s + p.pose_jitter_s * _unit_hash(t_ns, self.model.seed)) * 1e9)
         s, i = self._row(t_ns)
         return bool(s.enabled[i]), tuple(s.rows("pose")[i]), tuple(s.rows("vel")[i])
 
