@@ -189,6 +189,9 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
             domains[(variant, kind)] = model_domain(X, int(gs.best_estimator_.get_params().get("exclude_trailing", 0)))
             results.setdefault(variant, {})[kind] = {
                 "best_params": _jsonable(gs.best_params_), "cv_score": float(gs.best_score_),
+                # the same scale as Table 1 (percent RMSE improvement over the criterion axes), but
+                # from the grouped CV on the training trials: what the model is selected by
+                "cv_criterion_pct": 100.0 * (1.0 + float(gs.best_score_)),
                 "cv_folds": int(n_splits), "candidates": n_cand,
             }
             progress(f"    best {gs.best_params_} (CV criterion {-gs.best_score_:.3f} of target RMS)")
@@ -234,14 +237,16 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
     cands = [(v, k) for v in variants for k in models]
     if select_variant != "auto":
         cands = [(v, k) for v, k in cands if v == select_variant]
-    best_score = max(table[v][k]["deployed_criterion_pct"] for v, k in cands)
+    # selected by the inner (grouped) CV on the training trials only: the held-out trials Table 1
+    # reports never choose the model they score
+    best_score = max(table[v][k]["cv_criterion_pct"] for v, k in cands)
     # the variants score alike on no-contact trials; within 1 point prefer wrist-minus-drill (it keeps
     # tip force out of the features), then the best model of that variant (ties of 0.1 point: simpler)
     simple = {"linear": 0, "mlp": 1, "forest": 2}
-    near = [(v, k) for v, k in cands if table[v][k]["deployed_criterion_pct"] >= best_score - 1.0]
+    near = [(v, k) for v, k in cands if table[v][k]["cv_criterion_pct"] >= best_score - 1.0]
     variant = "wrist-minus-drill" if any(v == "wrist-minus-drill" for v, _ in near) else near[0][0]
-    top = max(table[variant][k]["deployed_criterion_pct"] for v, k in cands if v == variant)
-    kind = min((k for v, k in cands if v == variant and table[v][k]["deployed_criterion_pct"] >= top - 0.1),
+    top = max(table[variant][k]["cv_criterion_pct"] for v, k in cands if v == variant)
+    kind = min((k for v, k in cands if v == variant and table[v][k]["cv_criterion_pct"] >= top - 0.1),
                key=lambda k: simple.get(k, 9))
     before = [float(v) for v in np.mean([np.sqrt(np.mean(t.y**2, axis=0)) for t in heldout], axis=0)]
     truth = None
@@ -259,10 +264,10 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
         "train_trials": [t.trial for t in train], "heldout_trials": [t.trial for t in heldout],
         "heldout_choice": "given" if test is not None else "least covered by the other trials' domain",
         "novelty": {t.trial: (nv if np.isfinite(nv) else None) for t, nv in zip(trials, novelty, strict=True)},
-        "criterion": {"axes": list(criterion), "rule": "highest mean percent RMSE improvement over these axes on "
-                      "held-out trials, as deployed (model inside its domain, linear fallback outside); within 1 "
-                      "point prefer the wrist-minus-drill variant; within 0.1 point the simpler model "
-                      "(linear < mlp < forest)"},
+        "criterion": {"axes": list(criterion), "rule": "highest mean percent RMSE improvement over these axes in "
+                      "the grouped cross-validation on the training trials (cv_criterion_pct; the held-out trials "
+                      "of Table 1 play no part); within 1 point prefer the wrist-minus-drill variant; within 0.1 "
+                      "point the simpler model (linear < mlp < forest)"},
         "selected": {"variant": variant, "model": kind},
         "heldout_rmse_before": before,
         "table1": table, "axes": list(AXES),
