@@ -32,40 +32,22 @@ from fsd_common.zsession import MSGPACK, open_session
 from services.monitor.dashboard import serve_dashboard
 from services.monitor.wsclient import WebSocket
 from tests.helpers import free_port, wait_until
-from tests.test_remote_fakerig import FakeRig, chromium, stop_proc, wait_tcp
+from tests.test_remote_fakerig import FakeRig, RigThread, chromium, stop_proc, wait_tcp
 
 UPLOT_VERSION = "1.6.32"
 
 
-class SteadyRig:
+class SteadyRig(RigThread):
     """A session whose tip force is constant up to `noise` N (what a resting drill looks like), with
     the tip alarm's levels (or no tip/alarm at all: no compensator running)."""
+
+    name = "steady-rig"
 
     def __init__(self, cfg: Any, *, tip_n: float, noise: float = 0.01, alarm: tuple[float, float] | None,
                  rate_hz: float = 100.0) -> None:
         self.cfg, self.keys = cfg, Keys(cfg.session)
         self.tip_n, self.noise, self.alarm, self.rate_hz = tip_n, noise, alarm, rate_hz
-        self._stop, self._ready = threading.Event(), threading.Event()
-        self._thread = threading.Thread(target=self._run, name="steady-rig", daemon=True)
-        self.error: BaseException | None = None
-
-    def start(self) -> SteadyRig:
-        self._thread.start()
-        assert self._ready.wait(10), f"steady rig did not start: {self.error}"
-        return self
-
-    def stop(self) -> None:
-        self._stop.set()
-        self._thread.join(10)
-        assert not self._thread.is_alive()
-
-    def _run(self) -> None:
-        try:
-            with open_session(self.cfg) as s:
-                self._publish(s)
-        except BaseException as exc:
-            self.error = exc
-            self._ready.set()
+        super().__init__()
 
     def _publish(self, s: Any) -> None:
         k = self.keys

@@ -79,25 +79,21 @@ def chromium() -> str | None:
     return None
 
 
-class FakeRig:
-    """Publish a plausible live session at `rate_hz` until stop()."""
+class RigThread:
+    """A thread that publishes into a session until stop(): `_publish(session)` is the rig, and it
+    sets `_ready` once its publishers exist; an error in it is shown by start()."""
 
-    CALIBRATION = "cal-test-0042"
+    name = "rig"
 
-    def __init__(self, cfg: Any = None, *, connect: str | None = None, session: str = "t",
-                 credentials: str | None = None, rate_hz: float = 200.0) -> None:
-        self.keys = Keys(cfg.session if cfg is not None else session)
-        self.cfg, self.connect, self.credentials = cfg, connect, credentials
-        self.rate_hz = rate_hz
-        self.sent = 0
+    def __init__(self) -> None:
         self._stop = threading.Event()
         self._ready = threading.Event()
-        self._thread = threading.Thread(target=self._run, name="fake-rig", daemon=True)
+        self._thread = threading.Thread(target=self._run, name=self.name, daemon=True)
         self.error: BaseException | None = None
 
-    def start(self) -> FakeRig:
+    def start(self) -> Any:
         self._thread.start()
-        assert self._ready.wait(10), f"fake rig did not start: {self.error}"
+        assert self._ready.wait(10), f"{self.name} did not start: {self.error}"
         return self
 
     def stop(self) -> None:
@@ -105,13 +101,37 @@ class FakeRig:
         self._thread.join(10)
         assert not self._thread.is_alive()
 
+    def _open(self) -> Any:
+        return open_session(self.cfg)  # type: ignore[attr-defined]
+
     def _run(self) -> None:
         try:
-            with open_session(self.cfg, connect=self.connect, credentials=self.credentials) as s:
+            with self._open() as s:
                 self._publish(s)
         except BaseException as exc:  # shown by start()
             self.error = exc
             self._ready.set()
+
+    def _publish(self, s: Any) -> None:
+        raise NotImplementedError
+
+
+class FakeRig(RigThread):
+    """Publish a plausible live session at `rate_hz` until stop()."""
+
+    CALIBRATION = "cal-test-0042"
+    name = "fake-rig"
+
+    def __init__(self, cfg: Any = None, *, connect: str | None = None, session: str = "t",
+                 credentials: str | None = None, rate_hz: float = 200.0) -> None:
+        self.keys = Keys(cfg.session if cfg is not None else session)
+        self.cfg, self.connect, self.credentials = cfg, connect, credentials
+        self.rate_hz = rate_hz
+        self.sent = 0
+        super().__init__()
+
+    def _open(self) -> Any:
+        return open_session(self.cfg, connect=self.connect, credentials=self.credentials)
 
     def _publish(self, s: Any) -> None:
         k = self.keys
