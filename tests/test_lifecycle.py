@@ -160,3 +160,37 @@ def test_a_foreign_process_on_the_router_port_is_refused_before_anything_starts(
         done = subprocess.run([*FSD, "up", cfg.path], capture_output=True, text=True, timeout=30)
     assert done.returncode == 1 and "already listens" in done.stderr, done.stderr
     assert not services_of(cfg.path)
+
+
+def test_a_pushed_artifact_is_the_one_in_use_after_fsd_up_restarts(make_session, tmp_path):
+    """`fsd calibrate push` to a running session, `fsd up` stopped and started again: the compensator
+    comes back with the pushed artifact, and `fsd calibrate current` says installed and live agree."""
+    from fsd_common.calibration.artifact import save_artifact
+    from services.compensator.oracle import RigidTool, physics_artifact
+
+    cfg = make_session(sensors=("drill",), extra=EXTRA + "compensator:\n  watch_period_s: 0.1\n")
+    art = physics_artifact(RigidTool.of(0.3, (0.001, 0.0, 0.04)), tip_offset_m=0.12, note="pushed")
+    path = tmp_path / "pushed.fsdcal"
+    save_artifact(art, path)
+
+    def live_id() -> str:
+        r = fsd("calibrate", "current", "--config", cfg.path, "--timeout", "5")
+        assert r.returncode == 0, r.stdout + r.stderr
+        return r.stdout
+
+    up, _ = start_up(cfg.path)
+    try:
+        wait_until(lambda: "compensator uses" in live_id(), timeout=20, interval=0.5, what="the compensator")
+        assert art.id not in live_id()
+        pushed = fsd("calibrate", "push", str(path), "--config", cfg.path)
+        assert pushed.returncode == 0, pushed.stdout + pushed.stderr
+    finally:
+        stop_up(up)
+    up, _ = start_up(cfg.path)  # the next session: nothing pushed this time
+    try:
+        out = wait_until(lambda: (o := live_id()) and f"compensator uses {art.id}" in o and o, timeout=20,
+                         interval=0.5, what="the compensator with the pushed artifact")
+        assert f"calibration {art.id}" in out  # installed
+        assert "agree" in out, out
+    finally:
+        stop_up(up)
