@@ -598,7 +598,7 @@ class Trial:
         self._counts: dict[str, int] = {}
         self._loaded = False
         self._loaded_once = False
-        self._parsed: dict[str, list[dict[str, Any]]] = {}
+        self._parsed: dict[str, dict[str, np.ndarray]] = {}
         self._acq: dict[str, AcquisitionTime] = {}
         self._offsets: dict[str, ClockOffset] | None = None
         self._load()
@@ -750,28 +750,29 @@ class Trial:
     def log_times(self, topic: str) -> np.ndarray:
         return np.fromiter((m.log_time for m in self.raw(topic)), dtype=np.int64)
 
-    def _rows(self, topic: str) -> list[dict[str, Any]]:
-        rows = self._parsed.get(topic)
-        if rows is None:
-            rows = self._parsed[topic] = [json.loads(m.data) for m in self.raw(topic)]
-        return rows
+    def _columns(self, topic: str) -> dict[str, np.ndarray]:
+        """The field and time columns of `topic`, parsed once (numpy arrays, not the parsed rows:
+        a long 7 kHz trial's rows would not fit in memory twice)."""
+        cols = self._parsed.get(topic)
+        if cols is None:
+            cls = self.message_class(topic)
+            msgs = self.raw(topic)
+            rows = [json.loads(m.data) for m in msgs]
+            cols = {name: _column([r.get(name) for r in rows], kind) for name, kind in _field_kinds(cls).items()}
+            del rows
+            cols["log_time"] = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
+            cols["publish_time"] = np.fromiter((m.publish_time for m in msgs), dtype=np.int64, count=len(msgs))
+            self._parsed[topic] = cols
+        return cols
 
     def arrays(self, topic: str, *, times: bool = True) -> dict[str, np.ndarray]:
         """Column arrays of `topic`: one per field (int -> int64, float -> float64, bool -> bool,
         fixed tuples -> (N, k) float64, equal-length lists -> (N, k), str -> object), plus
         `log_time` and `publish_time` (int64, recorder receive time and the sender's Zenoh time) and,
         with `times`, `acq_time` (int64 ns, the acquisition time on the recorder's clock:
-        `fsd_common.timebase`) and `t` (float64 s since the trial's start)."""
-        cls = self.message_class(topic)
-        msgs = self.raw(topic)
-        rows = self._rows(topic)
-        out: dict[str, np.ndarray] = {}
-        hints = _field_kinds(cls)
-        for name, kind in hints.items():
-            col = [r.get(name) for r in rows]
-            out[name] = _column(col, kind)
-        out["log_time"] = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
-        out["publish_time"] = np.fromiter((m.publish_time for m in msgs), dtype=np.int64, count=len(msgs))
+        `fsd_common.timebase`) and `t` (float64 s since the trial's start). The arrays are the
+        caller's own (copies)."""
+        out = {k: v.copy() for k, v in self._columns(topic).items()}
         if times:
             acq = self.acquisition_time(topic)
             out["acq_time"] = acq.ns.copy()
