@@ -56,6 +56,11 @@ def channel_metadata(cfg: SessionConfig, topic: str, cls: type[Message]) -> dict
         clock, what = "simulator/simulator", "simulated acquisition time"
     elif topic.startswith("/health/") and len(parts) == 3:
         clock = f"{parts[1]}/{parts[2]}"
+    elif topic == "/tip/alarm":
+        clock, what = "compensator/compensator", "the compensator's time of the alarm state"
+    elif len(parts) == 2 and parts[1] == "status":  # /<service>/status from that service's instance
+        service = {"sim": "simulator"}.get(parts[0], parts[0])
+        clock = f"{service}/{service}"
     elif cls is TrialEvent:
         what = "recorder time of the event"
     return {"stamp_clock": clock, "stamp": what}
