@@ -487,7 +487,9 @@ def _finish(demo: Demo) -> int:
         return 1
     demo.say(f"analysing {len(paths)} trial file(s) just recorded")
     out_dir = demo.data_dir / "report"
-    results, residuals, files, skipped = analyze_paths(paths, out_dir=out_dir)
+    # no lag fitted on the trials being scored: acquisition times (box counters) already put drill and
+    # phantom on one timeline, and a lag fitted on the evaluation data flatters the result
+    results, residuals, files, skipped = analyze_paths(paths, out_dir=out_dir, correct_lag=False)
     for s in skipped:
         demo.say("skipped " + s)
     write_catalog(results, demo.data_dir)
@@ -497,6 +499,10 @@ def _finish(demo: Demo) -> int:
     print("Simulated rig: the 'phantom' is the simulator's own Gamma model, so these figures say how close the\n"
           "fitted calibration gets on this simulator, not what a lab will measure:", file=demo.out)
     print(plain_table(summarize_labels(results)), file=demo.out)
+    lags = [r.lag_s * 1e3 for r in results if r.lag_s is not None]
+    if lags:
+        print(f"residual drill-phantom lag (measured, not corrected): {min(lags):+.1f} .. {max(lags):+.1f} ms",
+              file=demo.out)
     if oracle:
         print("fitted / oracle RMSE (the oracle compensates with the simulator's true parameters, same trials, "
               "same scoring): " + ", ".join(f"{k} {f:.1f} / {o:.1f} mN ({f / o:.2f}x)" for k, (f, o) in oracle.items()
@@ -533,7 +539,7 @@ def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float
     """Per label, the mean fitted and oracle contact RMSE (mN) of the drilling trials: the oracle is
     the only reader of the simulator's truth (services.compensator.oracle.SimOracle)."""
     from fsd_common.config import load_config
-    from services.analysis.trials import AnalysisError, analyze_trial
+    from services.analysis.trials import AnalysisError, AnalysisOptions, analyze_trial
     from services.compensator.oracle import SimOracle
     from services.simulator import build_model
 
@@ -547,7 +553,7 @@ def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float
         if r.label not in ("egg-point", "egg-path", "phantom") or r.rmse is None:
             continue
         try:
-            o = analyze_trial(r.path, artifact=oracle)
+            o = analyze_trial(r.path, artifact=oracle, options=AnalysisOptions(correct_lag=False))
         except (AnalysisError, OSError) as exc:
             demo.say(f"no oracle score for {r.trial}: {exc}")
             continue
