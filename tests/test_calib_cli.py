@@ -54,6 +54,11 @@ def test_tool_weight_then_hand_force_then_show(trials, tmp_path, capsys) -> None
     assert art2.hand_variant == printed["report"]["selected"]["variant"]
     assert art2.meta["derived_from"] == art.id
     assert "table1" in art2.reports["hand_force"] and "tool_weight" in art2.reports
+    # Table 1 over rotated held-out trials: each of the 3 held out once, mean ± sd
+    rot = art2.reports["hand_force"]["table1_rotated"]
+    assert rot["rotations"] == 3 and sorted(rot["heldout_trials"]) == sorted(art2.source_trials[-3:])
+    lin = rot["table"]["wrist-change"]["linear"]
+    assert len(lin["mean_pct"]) == 6 and len(lin["sd_pct"]) == 6 and all(v >= 0 for v in lin["sd_pct"])
     assert art2.reports["hand_force"]["drill_to_wrist"]["rotation"].startswith("from the trials' rig metadata")
     assert hf.with_suffix(".hand-force.png").exists()
     # simulated trials carry the true leakage (/sim/truth): the report scores the models against it

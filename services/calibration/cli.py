@@ -77,6 +77,8 @@ def register(subparsers: Any) -> None:
                    help="drill sensor axes in the wrist frame, deg, Rz·Ry·Rx (default: rig metadata, else "
                         "estimated from the two physics fits)")
     h.add_argument("--quick", action="store_true", help="one candidate per model (tests, smoke runs)")
+    h.add_argument("--no-rotation", action="store_true",
+                   help="skip the rotated Table 1 (each trial held out once, tuning redone; default with 3+ trials)")
     h.add_argument("--jobs", type=int, default=1, help="parallel fits (the lab PC has 2 cores)")
     h.add_argument("--max-samples", type=int, default=2000, help="samples per trial used for fitting")
     _common(h)
@@ -273,7 +275,15 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
     from fsd_common.calibration.artifact import load_artifact, save_artifact
     from fsd_common.calibration.build import ArtifactBuilder
     from fsd_common.calibration.handforce import adjoint, rpy_matrix
-    from services.calibration.handfit import GRIDS, QUICK_GRIDS, fit_hand_force, hand_trial, table1_markdown
+    from services.calibration.handfit import (
+        GRIDS,
+        QUICK_GRIDS,
+        fit_hand_force,
+        hand_trial,
+        rotated_table1,
+        rotated_table1_markdown,
+        table1_markdown,
+    )
     from services.calibration.report import hand_force_figure, tool_weight_markdown
     from services.calibration.toolweight import drill_to_wrist_rotation
 
@@ -339,6 +349,11 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
                                  test=test, criterion=criterion, select_variant=args.variant,
                                  max_samples=args.max_samples, n_jobs=max(1, min(args.jobs, 2)), progress=progress)
     report["drill_to_wrist"] = geometry
+    if len(hts) >= 3 and not args.no_rotation:
+        report["table1_rotated"] = rotated_table1(
+            hts, drill_to_wrist=Ad, models=models, grids=QUICK_GRIDS if args.quick else GRIDS, criterion=criterion,
+            select_variant=args.variant, max_samples=args.max_samples, n_jobs=max(1, min(args.jobs, 2)),
+            random_state=0, variants=("wrist-change", "wrist-minus-drill"), progress=progress)
     report["fit_seconds"] = round(time.perf_counter() - t0, 2)
     report["tool_weight_artifact"] = tool.id
     b = ArtifactBuilder.from_artifact(tool)
@@ -356,7 +371,9 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
             f"axes {', '.join(report['criterion']['axes'])}).\n\n"
             "Table 1: percent improvement in RMSE before/after hand-force calibration, per axis, mean over "
             "held-out trials (the raw model everywhere; 'deployed' uses the linear fallback outside the domain).\n\n"
-            + table1_markdown(report) + "\n" + tool_weight_markdown(tool.reports.get("tool_weight", {})))
+            + table1_markdown(report) + "\n"
+            + (rotated_table1_markdown(report["table1_rotated"]) + "\n" if "table1_rotated" in report else "")
+            + tool_weight_markdown(tool.reports.get("tool_weight", {})))
     return _finish(args, art, out, text, report, lambda: hand_force_figure(report, out.with_suffix(".hand-force.png")))
 
 

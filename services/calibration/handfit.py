@@ -280,6 +280,50 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
                    report), report
 
 
+def rotated_table1(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, progress: Progress = lambda s: None,
+                   **kwargs: Any) -> dict[str, Any]:
+    """Table 1 as a reviewer asks for it: every trial held out once, the models tuned (grouped CV)
+    on the others each time, the deployed percent improvement per axis as mean ± sd over the
+    rotations. The deployed model is not one of these fits: they only estimate how well the
+    procedure generalises to a trial it has not seen."""
+    from threadpoolctl import threadpool_limits
+
+    per: dict[tuple[str, str], list[list[float]]] = {}
+    crit: dict[tuple[str, str], list[float]] = {}
+    held = []
+    for i in range(len(trials)):
+        progress(f"[Table 1 rotation {i + 1}/{len(trials)}] holding out {trials[i].trial}")
+        with threadpool_limits(limits=1):
+            _, rep = _fit_hand_force(trials, drill_to_wrist=drill_to_wrist, test=[i], progress=lambda s: None,
+                                     **kwargs)
+        held.append(trials[i].trial)
+        for variant, rows in rep["table1"].items():
+            for kind, r in rows.items():
+                per.setdefault((variant, kind), []).append(r["deployed_improvement_pct"])
+                crit.setdefault((variant, kind), []).append(r["deployed_criterion_pct"])
+    out: dict[str, Any] = {"rotations": len(held), "heldout_trials": held, "table": {}}
+    for (variant, kind), vals in per.items():
+        a = np.asarray(vals, dtype=float)
+        out["table"].setdefault(variant, {})[kind] = {
+            "mean_pct": [float(v) for v in a.mean(axis=0)],
+            "sd_pct": [float(v) for v in (a.std(axis=0, ddof=1) if len(a) > 1 else np.zeros(a.shape[1]))],
+            "criterion_mean_pct": float(np.mean(crit[(variant, kind)])),
+            "criterion_sd_pct": float(np.std(crit[(variant, kind)], ddof=1)) if len(a) > 1 else 0.0,
+        }
+    return out
+
+
+def rotated_table1_markdown(rot: dict[str, Any]) -> str:
+    lines = [f"**Table 1, rotated** (each of {rot['rotations']} trials held out once, tuning redone on the "
+             "others; deployed improvement, mean ± sd)\n",
+             "| variant | model | fx | fy | fz | τx | τy | τz | criterion |", "|---|---|---|---|---|---|---|---|---|"]
+    for variant, rows in rot["table"].items():
+        for kind, r in rows.items():
+            cells = " | ".join(f"{m:.1f} ± {s:.1f}%" for m, s in zip(r["mean_pct"], r["sd_pct"], strict=True))
+            lines.append(f"| {variant} | {kind} | {cells} | {r['criterion_mean_pct']:.1f} ± {r['criterion_sd_pct']:.1f}% |")
+    return "\n".join(lines) + "\n"
+
+
 def model_domain(X: np.ndarray, exclude_trailing: int = 0) -> Domain:
     """The training domain over the features a model uses; ignored trailing features (roll, tilt)
     get wide bounds and no weight in the distance, so they never flag a sample."""
