@@ -81,6 +81,14 @@ def test_analyze_synthetic_egg_points(tmp_path: Path) -> None:
     assert 0.5 < r.top100_mean < 1.2
     js = r.to_json()
     assert js["events"] == 9 and js["trial"] == "egg-point-001"
+    # beside the contact RMSE: signed bias, whole trial, error per force band (the bands hold the tip
+    # samples inside the events once each; the phantom's contact samples are at the same rate here)
+    assert r.bias is not None and abs(r.bias) < r.rmse
+    assert r.rmse_whole is not None and r.rmse_whole > 0
+    assert abs(sum(b["samples"] for b in r.error_by_force) - r.contact_samples) < 0.02 * r.contact_samples
+    assert [b["lo_n"] for b in r.error_by_force] == sorted({b["lo_n"] for b in r.error_by_force})
+    assert all(b["rmse"] >= abs(b["bias"]) for b in r.error_by_force)
+    assert js["error_by_force"] == r.error_by_force and js["bias"] == pytest.approx(r.bias)
 
 
 def test_registration_from_trials_and_component_comparison(tmp_path: Path) -> None:

@@ -499,6 +499,19 @@ def _finish(demo: Demo) -> int:
     print("Simulated rig: the 'phantom' is the simulator's own Gamma model, so these figures say how close the\n"
           "fitted calibration gets on this simulator, not what a lab will measure:", file=demo.out)
     print(plain_table(summarize_labels(results)), file=demo.out)
+    scored = [r for r in results if r.rmse is not None]
+    if scored:
+        by: dict[str, list[Any]] = {}
+        for r in scored:
+            by.setdefault(r.label, []).append(r)
+
+        def mean_mn(rs: list[Any], attr: str) -> str:
+            vals = [getattr(r, attr) for r in rs if getattr(r, attr) is not None]
+            return f"{1e3 * sum(vals) / len(vals):+.1f}" if vals else "–"
+
+        print("signed bias over contact / RMSE over the whole trial (approach included), mN: " + ", ".join(
+            f"{k} {mean_mn(v, 'bias')} / {mean_mn(v, 'rmse_whole').lstrip('+')}" for k, v in by.items()),
+            file=demo.out)
     lags = [r.lag_s * 1e3 for r in results if r.lag_s is not None]
     if lags:
         print(f"residual drill-phantom lag (measured, not corrected): {min(lags):+.1f} .. {max(lags):+.1f} ms",

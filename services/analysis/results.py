@@ -66,6 +66,12 @@ class TrialResult:
     notes: list[str] = field(default_factory=list)
     series: TrialSeries | None = None
     pairs: tuple[np.ndarray, ...] | None = None  # (zeroed phantom xyz, tip xyz, roll, tilt) over contact
+    # what a reviewer asks for beside the contact RMSE (services/analysis/trials.py `_reviewer_metrics`)
+    bias: float | None = None                # signed mean error over contact samples (tip - truth), N
+    rmse_whole: float | None = None          # over every tip sample of the trial, contact or not
+    rmse_axial: float | None = None          # component comparison only: the drill's z axis
+    rmse_lateral: float | None = None        # ... and the norm of its x-y error
+    error_by_force: list[dict[str, object]] = field(default_factory=list)  # RMSE per truth-force band
 
     def to_json(self) -> dict[str, object]:
         d: dict[str, object] = {
@@ -77,6 +83,8 @@ class TrialResult:
             "contact_samples": self.contact_samples, "rmse_truth": _num(self.rmse_truth),
             "lag_correlation": _num(self.lag_correlation), "clock_offsets_ns": self.clock_offsets,
             "timing": self.timing,
+            "bias": _num(self.bias), "rmse_whole": _num(self.rmse_whole), "rmse_axial": _num(self.rmse_axial),
+            "rmse_lateral": _num(self.rmse_lateral), "error_by_force": self.error_by_force,
             "event_list": self.event_list, "notes": self.notes,
         }
         if self.distribution is not None:

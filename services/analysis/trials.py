@@ -305,11 +305,16 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
             truth_cmp = apply_registration(m, truth_xyz)
         res.rmse = rmse(tip.force[mask], truth_cmp[mask]) if mask.any() else None
         res.max_error = max_error(tip.force[mask], truth_cmp[mask]) if mask.any() else None
+        if mask.any():
+            e = tip.force[mask] - truth_cmp[mask]
+            res.rmse_axial = float(np.sqrt(np.mean(e[:, 2] ** 2)))
+            res.rmse_lateral = float(np.sqrt(np.mean(np.sum(e[:, :2] ** 2, axis=1))))
     else:
         res.comparison = "magnitude"
         truth_m = np.linalg.norm(truth_xyz, axis=1)
         res.rmse = rmse(tip_mag[mask], truth_m[mask]) if mask.any() else None
         res.max_error = max_error(tip_mag[mask], truth_m[mask]) if mask.any() else None
+    _reviewer_metrics(res, tip_mag, np.linalg.norm(truth_xyz, axis=1), mask, inside)
     if not mask.any():
         res.notes.append("no tip samples inside the contact events")
     truth_sim = _truth_at_tip(trial, tip)
@@ -329,6 +334,27 @@ def _timing(res: TrialResult, stream: str, dj: Dejitter) -> None:
     if dj.applied and dj.p95_ms > 2.0:
         res.notes.append(f"{stream}: host receive delays up to {dj.max_ms:.0f} ms (p95 {dj.p95_ms:.1f} ms) "
                          "removed using the box's 7000 Hz sample counter")
+
+
+FORCE_BANDS = (0.0, 0.1, 0.3, 1.0, 3.0, math.inf)  # N, truth magnitude bands of `error_by_force`
+
+
+def _reviewer_metrics(res: TrialResult, tip_mag: np.ndarray, truth_mag: np.ndarray, contact: np.ndarray,
+                      inside: np.ndarray) -> None:
+    """Signed bias over contact, RMSE over the whole trial (approach included), and the contact
+    RMSE per band of true force level: the numbers beside the contact RMSE a reviewer asks for."""
+    if contact.any():
+        res.bias = float(np.mean(tip_mag[contact] - truth_mag[contact]))
+    if inside.any():
+        res.rmse_whole = float(np.sqrt(np.mean((tip_mag[inside] - truth_mag[inside]) ** 2)))
+    bands = []
+    for lo, hi in zip(FORCE_BANDS[:-1], FORCE_BANDS[1:], strict=True):
+        m = contact & (truth_mag >= lo) & (truth_mag < hi)
+        if m.any():
+            e = tip_mag[m] - truth_mag[m]
+            bands.append({"lo_n": lo, "hi_n": hi if math.isfinite(hi) else None, "samples": int(m.sum()),
+                          "rmse": float(np.sqrt(np.mean(e**2))), "bias": float(np.mean(e))})
+    res.error_by_force = bands
 
 
 def _tip_times(trial: Trial, tip: TipStream, res: TrialResult | None = None,
