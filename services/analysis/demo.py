@@ -517,8 +517,8 @@ def _finish(demo: Demo) -> int:
         print(f"residual drill-phantom lag (measured, not corrected): {min(lags):+.1f} .. {max(lags):+.1f} ms",
               file=demo.out)
     if oracle:
-        print("fitted / oracle RMSE (the oracle compensates with the simulator's true parameters, same trials, "
-              "same scoring): " + ", ".join(f"{k} {f:.1f} / {o:.1f} mN ({f / o:.2f}x)" for k, (f, o) in oracle.items()
+        print("fitted / oracle RMSE, both recomputed from the raw streams (the oracle compensates with the "
+              "simulator's true parameters; same trials, same scoring): " + ", ".join(f"{k} {f:.1f} / {o:.1f} mN ({f / o:.2f}x)" for k, (f, o) in oracle.items()
                                             if o > 0), file=demo.out)
     sims = [r for r in results if r.rmse_truth is not None]
     if sims:
@@ -549,10 +549,13 @@ def _finish(demo: Demo) -> int:
 
 
 def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float]]:
-    """Per label, the mean fitted and oracle contact RMSE (mN) of the drilling trials: the oracle is
-    the only reader of the simulator's truth (services.compensator.oracle.SimOracle)."""
+    """Per label, the mean contact RMSE (mN) of the drilling trials with the pushed calibration and
+    with the oracle, both recomputed from the raw streams through the same pipeline (so the ratio
+    compares calibrations, not the live compensator with an offline one). The oracle is the only
+    reader of the simulator's truth (services.compensator.oracle.SimOracle)."""
     from fsd_common.config import load_config
-    from services.analysis.trials import AnalysisError, AnalysisOptions, analyze_trial
+    from fsd_common.trialfile import read_trial
+    from services.analysis.trials import AnalysisError, AnalysisOptions, analyze_trial, attached_artifact
     from services.compensator.oracle import SimOracle
     from services.simulator import build_model
 
@@ -561,18 +564,24 @@ def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float
     except Exception as exc:  # the comparison is extra: never fail the demo on it
         demo.say(f"no oracle comparison: {exc}")
         return {}
+    opt = AnalysisOptions(correct_lag=False)
     by: dict[str, tuple[list[float], list[float]]] = {}
     for r in results:
-        if r.label not in ("egg-point", "egg-path", "phantom") or r.rmse is None:
+        if r.label not in ("egg-point", "egg-path", "phantom") or r.rmse is None or not r.calibration:
             continue
         try:
-            o = analyze_trial(r.path, artifact=oracle, options=AnalysisOptions(correct_lag=False))
+            trial = read_trial(r.path)
+            fitted = attached_artifact(trial, r.calibration)
+            if fitted is None:
+                continue
+            f = analyze_trial(r.path, artifact=fitted, options=opt, trial=trial)
+            o = analyze_trial(r.path, artifact=oracle, options=opt, trial=trial)
         except (AnalysisError, OSError) as exc:
             demo.say(f"no oracle score for {r.trial}: {exc}")
             continue
-        if o.rmse is not None:
+        if f.rmse is not None and o.rmse is not None:
             f_list, o_list = by.setdefault(r.label, ([], []))
-            f_list.append(r.rmse * 1e3)
+            f_list.append(f.rmse * 1e3)
             o_list.append(o.rmse * 1e3)
     return {k: (sum(f) / len(f), sum(o) / len(o)) for k, (f, o) in by.items()}
 

@@ -155,25 +155,27 @@ def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
     s = validate(SECTION, {}, "<defaults>", "compensator")
     d = trial.arrays(DRILL)
     r = trial.arrays(ROBOT)
+    # every stream on its acquisition time (fsd_common.timebase): poses and wrist samples pair with
+    # the drill sample they were taken with, not with what the host's receive path made of them
     poses = PoseTrack(int(s["stale_after_s"] * 1e9), s["moving_rad_s"], s["moving_m_s"],
                       keep=int(r["stamp"].size) + 1)
-    order = np.argsort(r["stamp"], kind="stable")
+    order = np.argsort(r["acq_time"], kind="stable")
     for i in order:
-        poses.add(int(r["stamp"][i]), list(r["name"][i]), list(r["position"][i]), list(r["velocity"][i]))
+        poses.add(int(r["acq_time"][i]), list(r["name"][i]), list(r["position"][i]), list(r["velocity"][i]))
     wrists = WristTrack(int(s["wrist_skew_s"] * 1e9), keep=int(trial.counts.get(WRIST, 0)) + 1)
     if trial.counts.get(WRIST):
         w = trial.arrays(WRIST)
         ww = _wrenches(w)
-        for i in np.argsort(w["stamp"], kind="stable"):
-            wrists.add(int(w["stamp"][i]), tuple(float(x) for x in ww[i]))
+        for i in np.argsort(w["acq_time"], kind="stable"):
+            wrists.add(int(w["acq_time"][i]), tuple(float(x) for x in ww[i]))
     limits = Limits(s["overload_force_n"], s["overload_torque_nm"], s["overload_fraction"])
     dw = _wrenches(d)
-    order = np.argsort(d["stamp"], kind="stable")
+    order = np.argsort(d["acq_time"], kind="stable")
     n = order.size
     force = np.zeros((n, 3))
     wrench = np.zeros((n, 6))
     for j, i in enumerate(order):
-        stamp = int(d["stamp"][i])
+        stamp = int(d["acq_time"][i])
         pose = poses.at(stamp)
         res = compensate(dw[i], pose.roll, pose.tilt, wrists.at(stamp), artifact, stale=pose.stale,
                          moving=pose.moving, limits=limits)
