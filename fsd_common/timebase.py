@@ -240,35 +240,28 @@ def stamp_clock(trial: Trial, topic: str) -> str:
     return ""
 
 
-def offset_for(trial: Trial, key: str, offsets: dict[str, ClockOffset] | None = None,
-               hosts: dict[str, str] | None = None) -> int:
+def offset_for(trial: Trial, key: str) -> int:
     """ns to subtract from stamps of clock `key` to put them on the recorder's clock."""
-    if not key:
-        return 0
-    offsets = clock_offsets(trial) if offsets is None else offsets
-    off = offsets.get(key)
+    off = trial.offsets.get(key) if key else None
     if off is None:
         return 0
-    hosts = clock_hosts(trial) if hosts is None else hosts
     own = trial.metadata.get("trial", {}).get("host", "")
-    if own and hosts.get(key) == own:
+    if own and trial.hosts.get(key) == own:
         return 0  # one host, one CLOCK_REALTIME: the measured offset is only its own error
     return int(round(off.offset_ns))
 
 
-def acquisition_times(trial: Trial, topic: str, *, offsets: dict[str, ClockOffset] | None = None,
-                      ) -> AcquisitionTime:
-    """The acquisition time of every message of `topic` (see the module doc for the rules)."""
-    offsets = clock_offsets(trial) if offsets is None else offsets
-    hosts = clock_hosts(trial)
+def acquisition_times(trial: Trial, topic: str) -> AcquisitionTime:
+    """The acquisition time of every message of `topic` (see the module doc for the rules).
+    `Trial.acquisition_time(topic)` caches it."""
     raw = trial.raw(topic)
-    key = stamp_clock(trial, topic)
-    shift = offset_for(trial, key, offsets, hosts)
-    log_time = np.fromiter((m.log_time for m in raw), dtype=np.int64, count=len(raw))
     cls = trial.message_class(topic)
     fields = {n for n, _ in cls._fields}
     if "stamp" not in fields or not raw:
+        log_time = np.fromiter((m.log_time for m in raw), dtype=np.int64, count=len(raw))
         return AcquisitionTime(log_time, "receive", "", 0)
+    key = stamp_clock(trial, topic)
+    shift = offset_for(trial, key)
     a = trial.arrays(topic, times=False)
     stamp = a["stamp"].astype(np.int64)
     if "ft_seq" in fields:
@@ -280,17 +273,26 @@ def acquisition_times(trial: Trial, topic: str, *, offsets: dict[str, ClockOffse
             return AcquisitionTime(out - shift, "box-counter", key, shift, dj)
         return AcquisitionTime(stamp - shift, "stamp", key, shift, dj)
     if topic == TIP_TOPIC and "seq" in fields:
-        drill = _drill_topic(trial)
-        if drill is not None:
-            d = acquisition_times(trial, drill, offsets=offsets)
-            if d.method == "box-counter":
-                dseq = trial.arrays(drill, times=False)["seq"]
-                by_seq = dict(zip(dseq.tolist(), d.ns.tolist(), strict=True))
-                out = np.fromiter((by_seq.get(int(q), int(s) - shift) for q, s in
-                                   zip(a["seq"].tolist(), stamp.tolist(), strict=True)),
-                                  dtype=np.int64, count=stamp.size)
-                return AcquisitionTime(out, "drill-record", key, shift, d.dejitter)
+        out, drill = drill_record_times(trial, a["seq"], stamp)
+        if drill is not None and drill.method == "box-counter":
+            return AcquisitionTime(out, "drill-record", key, shift, drill.dejitter)
     return AcquisitionTime(stamp - shift, "stamp", key, shift)
+
+
+def drill_record_times(trial: Trial, seq: np.ndarray, stamp: np.ndarray) -> tuple[np.ndarray, AcquisitionTime | None]:
+    """Acquisition times of samples computed from drill records (the tip force: `seq` is the drill
+    record's, `stamp` its stamp): the drill record's acquisition time, joined by seq; the stamp on
+    the recorder's clock where no drill record matches. Also the drill stream's own times (None
+    without a drill stream)."""
+    fallback = np.asarray(stamp, dtype=np.int64) - offset_for(trial, stamp_clock(trial, TIP_TOPIC))
+    topic = _drill_topic(trial)
+    if topic is None:
+        return fallback, None
+    drill = trial.acquisition_time(topic)
+    by_seq = dict(zip(trial.arrays(topic, times=False)["seq"].tolist(), drill.ns.tolist(), strict=True))
+    out = np.fromiter((by_seq.get(q, s) for q, s in zip(np.asarray(seq).tolist(), fallback.tolist(), strict=True)),
+                      dtype=np.int64, count=fallback.size)
+    return out, drill
 
 
 def _drill_topic(trial: Trial) -> str | None:

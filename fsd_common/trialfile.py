@@ -44,7 +44,14 @@ from mcap.writer import CompressionType, Writer
 from fsd_common import __version__
 from fsd_common.errors import FsdError
 from fsd_common.messages import INT_MAX, INT_MIN, Message, all_message_types, schema_for
-from fsd_common.timebase import AcquisitionTime, ClockOffset, acquisition_times, clock_offsets, trial_start_ns
+from fsd_common.timebase import (
+    AcquisitionTime,
+    ClockOffset,
+    acquisition_times,
+    clock_hosts,
+    clock_offsets,
+    trial_start_ns,
+)
 
 PART_SUFFIX = ".part"
 PROFILE = "fsd"
@@ -264,23 +271,29 @@ class TrialWriter:
     # --- registration ---------------------------------------------------------------------------
 
     def schema_id(self, cls: type[Message]) -> int:
-        sid = self._schemas.get(cls.SCHEMA_NAME)
+        return self._schema_id(cls.SCHEMA_NAME, lambda: file_schema_for(cls))
+
+    def _schema_id(self, name: str, schema: Callable[[], dict[str, Any]]) -> int:
+        sid = self._schemas.get(name)
         if sid is None:
-            data = json.dumps(file_schema_for(cls), separators=(",", ":")).encode()
-            sid = self._w.register_schema(cls.SCHEMA_NAME, SCHEMA_ENCODING, data)
-            self._schemas[cls.SCHEMA_NAME] = sid
+            data = json.dumps(schema(), separators=(",", ":")).encode()
+            sid = self._schemas[name] = self._w.register_schema(name, SCHEMA_ENCODING, data)
         return sid
 
     def channel_id(self, topic: str, cls: type[Message], metadata: dict[str, str] | None = None) -> int:
         """The channel of `topic` (registered on first use; one message class per topic)."""
+        return self._channel_id(topic, cls.SCHEMA_NAME, lambda: file_schema_for(cls), metadata)
+
+    def _channel_id(self, topic: str, schema_name: str, schema: Callable[[], dict[str, Any]],
+                    metadata: dict[str, str] | None = None) -> int:
         cid = self._channels.get(topic)
         if cid is None:
-            cid = self._w.register_channel(topic, MESSAGE_ENCODING, self.schema_id(cls), metadata or {})
-            self._channels[topic] = cid
-            self._channel_schema[topic] = cls.SCHEMA_NAME
+            sid = self._schema_id(schema_name, schema)
+            cid = self._channels[topic] = self._w.register_channel(topic, MESSAGE_ENCODING, sid, metadata or {})
+            self._channel_schema[topic] = schema_name
             self.counts[topic] = 0
-        elif self._channel_schema[topic] != cls.SCHEMA_NAME:
-            raise TypeError(f"{topic} carries {self._channel_schema[topic]}, not {cls.SCHEMA_NAME}")
+        elif self._channel_schema[topic] != schema_name:
+            raise TypeError(f"{topic} carries {self._channel_schema[topic]}, not {schema_name}")
         return cid
 
     # --- records --------------------------------------------------------------------------------
@@ -306,6 +319,19 @@ class TrialWriter:
         cid = self._channels.get(topic)
         if cid is None or self._channel_schema[topic] != cls.SCHEMA_NAME:
             cid = self.channel_id(topic, cls)
+        self._append(topic, cid, data, log_time_ns, publish_time_ns, sequence)
+
+    def write_foreign(self, topic: str, schema_name: str, schema: dict[str, Any], payload: dict[str, Any],
+                      log_time_ns: int) -> None:
+        """Add a json message of a schema fsd does not define as a Message class (e.g. foxglove.Log,
+        so Foxglove's panels understand it); readers skip such topics (`Trial.fsd_topics`)."""
+        if self.closed:
+            raise TrialFileError(f"{self.path}: write after finish")
+        cid = self._channel_id(topic, schema_name, lambda: schema)
+        self._append(topic, cid, _JSON_ENC(payload).encode(), log_time_ns, None, None)
+
+    def _append(self, topic: str, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int | None,
+                sequence: int | None) -> None:
         n = self.counts[topic] + 1
         self._add(cid, int(log_time_ns), data,
                   int(publish_time_ns if publish_time_ns is not None else log_time_ns),
@@ -314,28 +340,6 @@ class TrialWriter:
         self.bytes_written += len(data)
         if self.flush_interval_s > 0 and n % 64 == 0:
             self.maybe_flush()
-
-    def write_foreign(self, topic: str, schema_name: str, schema: dict[str, Any], payload: dict[str, Any],
-                      log_time_ns: int) -> None:
-        """Add a json message of a schema fsd does not define as a Message class (e.g. foxglove.Log,
-        so Foxglove's panels understand it); readers skip such topics (`Trial.fsd_topics`)."""
-        if self.closed:
-            raise TrialFileError(f"{self.path}: write after finish")
-        cid = self._channels.get(topic)
-        if cid is None:
-            sid = self._schemas.get(schema_name)
-            if sid is None:
-                sid = self._schemas[schema_name] = self._w.register_schema(
-                    schema_name, SCHEMA_ENCODING, json.dumps(schema, separators=(",", ":")).encode())
-            cid = self._channels[topic] = self._w.register_channel(topic, MESSAGE_ENCODING, sid, {})
-            self._channel_schema[topic] = schema_name
-            self.counts[topic] = 0
-        elif self._channel_schema[topic] != schema_name:
-            raise TypeError(f"{topic} carries {self._channel_schema[topic]}, not {schema_name}")
-        data = _JSON_ENC(payload).encode()
-        self.counts[topic] += 1
-        self._add(cid, int(log_time_ns), data, int(log_time_ns), self.counts[topic] & 0xFFFFFFFF)
-        self.bytes_written += len(data)
 
     def add_metadata(self, name: str, data: dict[str, str]) -> None:
         if self.closed:
@@ -600,7 +604,6 @@ class Trial:
         self._loaded_once = False
         self._parsed: dict[str, dict[str, np.ndarray]] = {}
         self._acq: dict[str, AcquisitionTime] = {}
-        self._offsets: dict[str, ClockOffset] | None = None
         self._load()
 
     def _load(self) -> None:
@@ -783,10 +786,18 @@ class Trial:
         """The acquisition times of `topic` (`fsd_common.timebase.acquisition_times`), computed once."""
         acq = self._acq.get(topic)
         if acq is None:
-            if self._offsets is None:
-                self._offsets = clock_offsets(self)
-            acq = self._acq[topic] = acquisition_times(self, topic, offsets=self._offsets)
+            acq = self._acq[topic] = acquisition_times(self, topic)
         return acq
+
+    @functools.cached_property
+    def offsets(self) -> dict[str, ClockOffset]:
+        """Per `service/name`: its clock's offset to the recorder's (`fsd_common.timebase.clock_offsets`)."""
+        return clock_offsets(self)
+
+    @functools.cached_property
+    def hosts(self) -> dict[str, str]:
+        """Per `service/name`: the host that answered its clock queries."""
+        return clock_hosts(self)
 
     @property
     def start_ns(self) -> int:

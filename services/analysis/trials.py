@@ -33,7 +33,7 @@ from typing import Any
 
 import numpy as np
 
-from fsd_common.timebase import ClockOffset, Dejitter, clock_offsets, offset_for, stamp_clock
+from fsd_common.timebase import Dejitter, drill_record_times
 from fsd_common.trialfile import Trial, read_trial
 from services.analysis.metrics import distribution, max_error, mean_force, rmse, top_n_mean
 from services.analysis.registration import apply_registration
@@ -221,7 +221,6 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
         notes.append(f"incomplete file (read up to its last complete chunk: {trial.error})")
     if not trial.counts.get(PHANTOM):
         raise AnalysisError(f"{trial.path.name}: no {PHANTOM} messages (the ground truth)")
-    offsets = clock_offsets(trial)
     pa = trial.arrays(PHANTOM)
     acq_p = trial.acquisition_time(PHANTOM)
     order = np.argsort(acq_p.ns, kind="stable")
@@ -241,7 +240,7 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
         lag_s=None, events=len(seg.events), comparison="none", source="none", calibration="",
         contact_samples=int(contact_mag.size), event_list=[e.to_dict() for e in seg.events],
         distribution=distribution(contact_mag), notes=notes,
-        clock_offsets={k2: v.offset_ns for k2, v in offsets.items()},
+        clock_offsets={k2: v.offset_ns for k2, v in trial.offsets.items()},
     )
     _timing(res, "phantom", dj_p)
     truth_mag_p = np.linalg.norm(seg.zeroed[:, :3], axis=1)
@@ -257,7 +256,7 @@ def analyze_trial(path: Path | str, *, artifact: Any = None, options: AnalysisOp
     reg_source = artifact if artifact is not None else registration
     if reg_source is None:
         reg_source = attached_artifact(trial, tip.calibration, notes)
-    _score(res, trial, tip, seg, t_p, t0, offsets, reg_source, opt)
+    _score(res, trial, tip, seg, t_p, t0, reg_source, opt)
     return res
 
 
@@ -278,11 +277,11 @@ def attached_artifact(trial: Trial, artifact_id: str, notes: list[str] | None = 
 
 
 def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_p: np.ndarray, t0: int,
-           offsets: dict[str, ClockOffset], artifact: Any, opt: AnalysisOptions) -> None:
+           artifact: Any, opt: AnalysisOptions) -> None:
     res.source, res.calibration = tip.source, tip.calibration
     if not tip.calibration:
         res.notes.append("tip stream computed without a calibration (no-calibration)")
-    stamp = _tip_times(trial, tip, res, offsets)
+    stamp = _tip_times(trial, tip, res)
     t_tip = (stamp - t0) * 1e-9
     tip_mag = np.linalg.norm(tip.force, axis=1)
     truth_mag_p = np.linalg.norm(seg.zeroed[:, :3], axis=1)
@@ -359,22 +358,13 @@ def _reviewer_metrics(res: TrialResult, tip_mag: np.ndarray, truth_mag: np.ndarr
     res.error_by_force = bands
 
 
-def _tip_times(trial: Trial, tip: TipStream, res: TrialResult | None = None,
-               offsets: dict[str, ClockOffset] | None = None) -> np.ndarray:
-    """Acquisition times of the tip samples (recorder clock): the drill record's acquisition time
-    (`fsd_common.timebase`: the box counter), joined by the drill sample's seq; the tip stamp on
-    the recorder's clock where no drill sample matches."""
-    shift = offset_for(trial, stamp_clock(trial, TIP), offsets)
-    if not trial.counts.get(DRILL):
-        return tip.stamp - shift
-    acq = trial.acquisition_time(DRILL)
-    if acq.dejitter is not None and res is not None:
-        _timing(res, "drill", acq.dejitter)
-    seqs = trial.arrays(DRILL, times=False)["seq"]
-    by_seq = dict(zip(seqs.tolist(), acq.ns.tolist(), strict=True))
-    return np.fromiter((by_seq.get(int(q), int(s) - shift) for q, s in zip(tip.seq.tolist(), tip.stamp.tolist(),
-                                                                          strict=True)),
-                       dtype=np.int64, count=tip.seq.size)
+def _tip_times(trial: Trial, tip: TipStream, res: TrialResult | None = None) -> np.ndarray:
+    """Acquisition times of the tip samples (recorder clock): the drill record's, joined by seq
+    (`fsd_common.timebase.drill_record_times`)."""
+    out, drill = drill_record_times(trial, tip.seq, tip.stamp)
+    if drill is not None and drill.dejitter is not None and res is not None:
+        _timing(res, "drill", drill.dejitter)
+    return out
 
 
 # --- calibration trials ---------------------------------------------------------------------------
