@@ -43,6 +43,7 @@ from mcap.writer import CompressionType, Writer
 
 from fsd_common import __version__
 from fsd_common.errors import FsdError
+from fsd_common.files import fsync_dir
 from fsd_common.messages import INT_MAX, INT_MIN, Message, all_message_types, schema_for
 from fsd_common.timebase import (
     AcquisitionTime,
@@ -387,7 +388,7 @@ class TrialWriter:
         self._f.close()
         self.closed = True
         os.replace(self.part, self.path)
-        _fsync_dir(self.path.parent)
+        fsync_dir(self.path.parent)
         return self.path
 
     def abort(self) -> Path:
@@ -454,19 +455,6 @@ def _fast_adder(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int, i
             finalize()
 
     return add
-
-
-def _fsync_dir(d: Path) -> None:
-    try:
-        fd = os.open(d, os.O_RDONLY)
-    except OSError:
-        return
-    try:
-        os.fsync(fd)
-    except OSError:
-        pass
-    finally:
-        os.close(fd)
 
 
 # --- recovery -------------------------------------------------------------------------------------
@@ -566,7 +554,7 @@ def recover_part(part: Path | str, out: Path | str | None = None, *,
         f.flush()
         os.fsync(f.fileno())
     os.replace(tmp, dest)
-    _fsync_dir(dest.parent)
+    fsync_dir(dest.parent)
     part.unlink()
     return Recovery(dest, n, not errors, errors[0] if errors else "", meta, counts, first, last)
 

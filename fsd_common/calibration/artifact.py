@@ -43,7 +43,6 @@ import math
 import os
 import re
 import struct
-import tempfile
 import time
 from collections.abc import Generator, Mapping
 from datetime import UTC, datetime
@@ -63,6 +62,7 @@ from fsd_common.calibration.runtime import (
     ToolWeightEval,
 )
 from fsd_common.errors import CalibrationError
+from fsd_common.files import write_atomic
 from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
 from fsd_common.steps import drive
 
@@ -623,14 +623,4 @@ def save_artifact(art: Artifact, path: str | os.PathLike[str]) -> Path:
     """Write atomically (temporary file in the same directory, fsync, rename). Returns the path."""
     path = Path(path)
     path.parent.mkdir(parents=True, exist_ok=True)
-    fd, tmp = tempfile.mkstemp(prefix=path.name + ".", suffix=".tmp", dir=path.parent)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(art.raw)
-            f.flush()
-            os.fsync(f.fileno())
-        os.replace(tmp, path)
-    except BaseException:
-        Path(tmp).unlink(missing_ok=True)
-        raise
-    return path
+    return write_atomic(path, art.raw)

@@ -17,10 +17,8 @@ installed; `--install-only` installs without the compensator, after the checks i
 from __future__ import annotations
 
 import argparse
-import contextlib
 import json
 import os
-import tempfile
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -28,6 +26,7 @@ from typing import Any
 from fsd_common.cli import Target, add_session_args, resolve_target
 from fsd_common.control import call
 from fsd_common.errors import CalibrationError, ConfigError, ControlError, FsdError
+from fsd_common.files import write_atomic
 from services.compensator.service import SERVICE
 
 HISTORY = "history"
@@ -115,27 +114,16 @@ def install_artifact(data: bytes, art_id: str, current: Path) -> Path:
     history = current.parent / HISTORY
     history.mkdir(parents=True, exist_ok=True)
     stamp = datetime.now(UTC).strftime("%Y%m%dT%H%M%S.%fZ")
-    tmp = _write_temp(history, f".{art_id}.fsdcal.", data)
-    try:
-        for n in range(1000):
-            kept = history / (f"{stamp}-{art_id}.fsdcal" if n == 0 else f"{stamp}-{n}-{art_id}.fsdcal")
-            try:
-                os.link(tmp, kept)  # fails on an existing name: a history file is never replaced
-                break
-            except FileExistsError:
-                continue
-        else:
-            raise FsdError(f"no free name for a history copy in {history}")
-    finally:
-        tmp.unlink(missing_ok=True)
-    _fsync_dir(history)
-    tmp = _write_temp(current.parent, f".{current.name}.", data)
-    try:
-        os.replace(tmp, current)
-    except BaseException:
-        tmp.unlink(missing_ok=True)
-        raise
-    _fsync_dir(current.parent)
+    for n in range(1000):
+        kept = history / (f"{stamp}-{art_id}.fsdcal" if n == 0 else f"{stamp}-{n}-{art_id}.fsdcal")
+        try:
+            write_atomic(kept, data, replace=False, sync_dir=True)  # a history file is never replaced
+            break
+        except FileExistsError:
+            continue
+    else:
+        raise FsdError(f"no free name for a history copy in {history}")
+    write_atomic(current, data, sync_dir=True)
     return kept
 
 
@@ -145,28 +133,6 @@ def history_of(current: Path) -> list[Path]:
     if not history.is_dir():
         return []
     return sorted(p for p in history.glob("*-*.fsdcal") if not p.name.startswith("."))
-
-
-def _write_temp(directory: Path, prefix: str, data: bytes) -> Path:
-    fd, name = tempfile.mkstemp(prefix=prefix, suffix=".tmp", dir=directory)
-    try:
-        with os.fdopen(fd, "wb") as f:
-            f.write(data)
-            f.flush()
-            os.fsync(f.fileno())
-    except BaseException:
-        Path(name).unlink(missing_ok=True)
-        raise
-    return Path(name)
-
-
-def _fsync_dir(directory: Path) -> None:
-    with contextlib.suppress(OSError):  # not every filesystem lets a directory be opened and synced
-        fd = os.open(directory, os.O_RDONLY)
-        try:
-            os.fsync(fd)
-        finally:
-            os.close(fd)
 
 
 def _check_like_the_compensator(art: Any, target: Target) -> None:

@@ -45,6 +45,7 @@ import zenoh
 
 from fsd_common import realtime
 from fsd_common.errors import CalibrationError, CodecError
+from fsd_common.files import write_atomic
 from fsd_common.messages import (
     ControlReply,
     ControlRequest,
@@ -675,12 +676,7 @@ class Compensator:
             if target.exists() and target.read_bytes() == data:
                 return str(target)
             target.parent.mkdir(parents=True, exist_ok=True)
-            tmp = target.with_name(f".{target.name}.{os.getpid()}.tmp")
-            with open(tmp, "wb") as f:
-                f.write(data)
-                f.flush()
-                os.fsync(f.fileno())
-            os.replace(tmp, target)
+            write_atomic(target, data)
         except OSError as exc:
             log.warning("compensator: cannot keep a copy of %s at %s: %s", art.id, target, exc)
             return ""

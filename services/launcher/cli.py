@@ -11,6 +11,7 @@ from typing import Any
 
 from fsd_common.config import DEFAULT_SESSION_FILE
 from fsd_common.errors import FsdError
+from fsd_common.files import write_atomic
 
 DEFAULT_HELP = (f"session YAML (default: {DEFAULT_SESSION_FILE} when it exists here, as in the repository; "
                 "anywhere else the simulated session installed with fsd, data under ~/fsd-data)")
@@ -115,20 +116,9 @@ def _absolute(value: str) -> bool:
 
 def _write(path: Path, text: str, *, replace: bool) -> None:
     """Create `path` (never over an existing file unless `replace`), in one piece."""
-    tmp = path.with_name(f".{path.name}.{os.getpid()}.tmp")
     try:
-        with open(tmp, "w") as f:
-            f.write(text)
-            f.flush()
-            os.fsync(f.fileno())
-        if replace:
-            os.replace(tmp, path)
-        else:
-            try:
-                os.link(tmp, path)  # fails if the file appeared meanwhile: never overwritten
-            except FileExistsError:
-                raise FsdError(f"{path} exists; not overwritten (--force replaces it)") from None
+        write_atomic(path, text.encode(), replace=replace)
+    except FileExistsError:
+        raise FsdError(f"{path} exists; not overwritten (--force replaces it)") from None
     except OSError as exc:
         raise FsdError(f"{path}: cannot write: {exc.strerror or exc}") from None
-    finally:
-        tmp.unlink(missing_ok=True)
