@@ -20,8 +20,7 @@ import numpy as np
 
 from fsd_common.table import format_table
 from fsd_common.trialfile import read_trial
-
-GAP_NS = 200_000_000  # the recorder's gap threshold (trial_end): meaningful above 5 Hz
+from services.recorder import GAP_NS  # the recorder's gap threshold in trial_end: meaningful above 5 Hz
 
 
 def trial_info(path: Path | str) -> dict[str, Any]:
