@@ -60,15 +60,16 @@ def gravity_in_ee(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_
 
 
 def rotation_in_world(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
-    """R (end effector in world) for arrays of angles: shape (N, 3, 3)."""
+    """R (end effector in world) for arrays of angles: shape (N, 3, 3) (the batch form of
+    `fsd_common.kinematics.rotation` for roll-tilt)."""
     r = np.atleast_1d(np.asarray(roll, dtype=np.float64))
     t = np.atleast_1d(np.asarray(tilt, dtype=np.float64))
     cr, sr, ct, st = np.cos(r), np.sin(r), np.cos(t), np.sin(t)
-    z, o = np.zeros_like(r), np.ones_like(r)
-    rx = np.stack([np.stack([o, z, z], -1), np.stack([z, cr, -sr], -1), np.stack([z, sr, cr], -1)], -2)
-    ry = np.stack([np.stack([ct, z, st], -1), np.stack([z, o, z], -1), np.stack([-st, z, ct], -1)], -2)
-    if convention == "roll-tilt":
-        return rx @ ry
-    if convention == "tilt-roll":
-        return ry @ rx
+    z = np.zeros_like(cr)
+    if convention == "roll-tilt":  # Rx(roll) @ Ry(tilt), written out
+        return np.stack([np.stack([ct, z, st], -1), np.stack([sr * st, cr, -sr * ct], -1),
+                         np.stack([-cr * st, sr, cr * ct], -1)], -2)
+    if convention == "tilt-roll":  # Ry(tilt) @ Rx(roll)
+        return np.stack([np.stack([ct, st * sr, st * cr], -1), np.stack([z, cr, -sr], -1),
+                         np.stack([-st, ct * sr, ct * cr], -1)], -2)
     raise ValueError(f"unknown roll/tilt convention {convention!r} (one of {', '.join(CONVENTIONS)})")

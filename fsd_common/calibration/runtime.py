@@ -99,18 +99,9 @@ def _elevate_axis(c: np.ndarray, n: int, axis: int) -> np.ndarray:
 
 
 def gravity_ee(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
-    """Gravity in the end-effector frame, R(roll, tilt)ᵀ g_world, shape (N, 3), m/s².
-
-    With R = Rx(roll) Ry(tilt) and g_world = (0, 0, -G) this is
-    G · (sin t cos r, -sin r, -cos t cos r) — the vectorised form of `kinematics.gravity_in_frame`;
-    a robot that composes them the other way (`tilt-roll`) through fsd_common.rig.
-    """
-    if convention != DEFAULT_CONVENTION:
-        return gravity_in_ee(roll, tilt, convention)
-    r = np.asarray(roll, dtype=np.float64)
-    t = np.asarray(tilt, dtype=np.float64)
-    cr = np.cos(r)
-    return G * np.stack([np.sin(t) * cr, -np.sin(r), -np.cos(t) * cr], axis=-1)
+    """Gravity in the end-effector frame, R(roll, tilt)ᵀ g_world, shape (N, 3), m/s²
+    (`fsd_common.rig.gravity_in_ee`: roll-tilt G · (sin t cos r, -sin r, -cos t cos r))."""
+    return gravity_in_ee(roll, tilt, convention)
 
 
 def _finite(name: str, a: np.ndarray) -> np.ndarray:

@@ -50,19 +50,9 @@ SENSORS = ("drill", "wrist", "phantom")
 
 
 def rotation_batch(roll: np.ndarray, tilt: np.ndarray, convention: str = "roll-tilt") -> np.ndarray:
-    """R(roll, tilt) = Rx(roll) @ Ry(tilt) for arrays of angles: shape (N, 3, 3); a robot that
-    composes them the other way (`tilt-roll`: Ry(tilt) @ Rx(roll)) via fsd_common.rig."""
-    if convention != "roll-tilt":
-        return rotation_in_world(roll, tilt, convention).reshape(np.shape(roll) + (3, 3))
-    roll = np.asarray(roll, dtype=float)
-    tilt = np.asarray(tilt, dtype=float)
-    cr, sr, ct, st = np.cos(roll), np.sin(roll), np.cos(tilt), np.sin(tilt)
-    z = np.zeros_like(cr)
-    return np.stack([
-        np.stack([ct, z, st], -1),
-        np.stack([sr * st, cr, -sr * ct], -1),
-        np.stack([-cr * st, sr, cr * ct], -1),
-    ], -2)
+    """R(roll, tilt) for arrays of angles, (N, 3, 3) (scalars: (3, 3)): Rx(roll) @ Ry(tilt), or for a
+    robot that composes them the other way Ry(tilt) @ Rx(roll) (fsd_common.rig)."""
+    return rotation_in_world(roll, tilt, convention).reshape(np.shape(roll) + (3, 3))
 
 
 def rpy_matrix(rpy_deg: Vec3) -> np.ndarray:
