@@ -55,6 +55,8 @@ def test_wrong_convention_is_named_and_the_right_one_fits(sweeps, tmp_path, caps
     pl = wrong["drill"]["plausibility"]
     assert not pl["plausible"] and pl["likely"] == "convention", pl
     cv = pl["conventions"]
+    print(f"tilt-roll robot fitted as roll-tilt: {cv['roll-tilt']['force_rmse'] * 1e3:.0f} mN RMS on the forces, "
+          f"as tilt-roll {cv['tilt-roll']['force_rmse'] * 1e3:.0f} mN")
     assert cv["roll-tilt"]["force_rmse"] > 1.5 * cv["tilt-roll"]["force_rmse"]
     assert "IMPLAUSIBLE" in err and "rig.roll_tilt_convention: tilt-roll" in err
     assert any("IMPLAUSIBLE" in n for n in wrong["drill"]["physics"]["notes"])

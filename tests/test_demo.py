@@ -95,6 +95,7 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
         final = str(tip["calibration"][-1])
         free = [m for s, m, c in zip(tip["seq"].tolist(), tip["magnitude"].tolist(), tip["calibration"], strict=True)
                 if str(c) == final and contact.get(rdt.get(s, -1)) is False]
+        print(f"{label}: largest tip force without contact {max(free) * 1e3:.0f} mN over {len(free)} samples")
         assert len(free) > 50 and max(free) < 0.8, (label, max(free))
     # `fsd info` on a demo trial: the configured rates within 1 % and the trial's true duration
     egg = sorted((data / "demo").glob("*/egg-point-001.mcap"))[0]
