@@ -211,7 +211,8 @@ def test_scenarios_have_short_default_durations() -> None:
     m = RigModel(seed=3)
     durations = {s: build_plan(s, m).duration for s in SCENARIOS}
     assert 20 <= durations["tool-weight-sweep"] <= 32
-    assert all(10 <= d <= 46 for d in durations.values()), durations
+    # hand-force visits 3 orientations per trial (the drilling poses must be in its domain): ~53 s
+    assert all(10 <= d <= (56 if s == "hand-force" else 46) for s, d in durations.items()), durations
     assert sum(durations.values()) < 240
     # speed 2 halves dwell and drilling, not the approach, which keeps a surgeon's pace
     fast = build_plan("egg-point", m, options={"speed": 2}).duration
@@ -249,10 +250,21 @@ def test_hand_force_pushes_with_actuators_disabled() -> None:
     m, plan, t = _run("hand-force", trials=2, pushes=4)
     x = plan.inputs(t)
     assert not x.contact.any()
-    assert (~x.enabled).mean() > 0.6
+    assert (~x.enabled).mean() > 0.5  # moves between its 3 orientations per trial take the rest
     assert np.all(x.vel[~x.enabled] == 0)
     assert np.linalg.norm(x.hand_w[:, :3], axis=1).max() > 1.5
     assert len({int(s) for s in x.step}) == 8
+    # the pushes happen at orientations spread over the range (a Latin hypercube per trial), so the
+    # drilling poses are inside the hand-force model's domain: each trial's 3 poses fall in
+    # different thirds of the roll range and of the tilt range
+    held = np.round(x.pose[~x.enabled][:, 3:], 6)
+    poses = np.unique(held, axis=0)
+    assert len(poses) == 6
+    lo, hi = np.array([m.params.roll_range[0], m.params.tilt_range[0]]) * 0.9, np.array([m.params.roll_range[1], m.params.tilt_range[1]]) * 0.9
+    order = [tuple(p) for p in held[np.sort(np.unique(held, axis=0, return_index=True)[1])]]
+    for trial in (order[:3], order[3:]):
+        thirds = np.floor((np.asarray(trial) - lo) / (hi - lo) * 3).astype(int)
+        assert sorted(thirds[:, 0]) == [0, 1, 2] and sorted(thirds[:, 1]) == [0, 1, 2], trial
 
 
 def test_egg_point_nine_contacts_of_tens_to_hundreds_of_millinewtons() -> None:

@@ -7,7 +7,7 @@ pure: the same (scenario, seed, start pose, options) gives the same inputs at th
 | scenario | robot | hand | contact |
 |---|---|---|---|
 | tool-weight-sweep | moves itself over a roll × tilt grid, dwelling at each pose | none | none |
-| hand-force | moves to a random pose, then actuators disabled | pushes/twists in varied directions | none |
+| hand-force | visits `poses` orientations spread over the range, actuators disabled at each | pushes/twists in varied directions | none |
 | egg-point | hand guided | admittance + tremor | nine point contacts, 0.05-0.35 N |
 | egg-path | hand guided | admittance + tremor | one circular path of fine contact |
 | phantom | hand guided | admittance + tremor | coarse strokes on a bone phantom, 1-2.3 N |
@@ -23,7 +23,7 @@ from typing import Any
 
 import numpy as np
 
-from services.simulator.physics import RigModel, rotation_batch
+from services.simulator.physics import RigModel, RigParams, rotation_batch
 
 SCENARIOS = ("tool-weight-sweep", "hand-force", "egg-point", "egg-path", "phantom", "freehand", "idle")
 HOME = (0.0, 0.0, 0.0, 0.0, 0.0)
@@ -282,7 +282,7 @@ def build_plan(name: str, model: RigModel, start_pose: np.ndarray | tuple[float,
     """The plan of scenario `name` starting at `start_pose`; `run` numbers repeated runs of one seed.
 
     Options (all optional): speed (time scale, 2 = twice as fast), and per scenario: grid, dwell, move
-    (tool-weight-sweep); trials, pushes (hand-force); points (egg-point, freehand); path_s
+    (tool-weight-sweep); trials, pushes, poses (hand-force); points (egg-point, freehand); path_s
     (egg-path); strokes (phantom); duration (idle).
     """
     if name not in _BUILDERS:
@@ -341,32 +341,54 @@ def approach_time(a: np.ndarray, b: np.ndarray, nominal: float) -> float:
     return max(nominal, 1.875 * d_pos / APPROACH_M_S, 1.875 * d_ang / APPROACH_RAD_S)
 
 
+HAND_POSE_RAD_S = 1.0
+
+
+def hand_force_poses(p: RigParams, rng: np.random.Generator, n: int) -> np.ndarray:
+    """(n, 2) roll, tilt for one hand-force run: a Latin hypercube over 90 % of the robot's range, so
+    even three poses span the orientations drilling uses (the paper: data "collected at different
+    robot orientations"). One random pose per run left the drilling poses outside the model's
+    training domain, so the linear fallback removed the leakage there (docs/calibration.md)."""
+    u = np.column_stack([(rng.permutation(n) + rng.uniform(size=n)) / n for _ in range(2)])
+    lo = np.array([p.roll_range[0], p.tilt_range[0]]) * 0.9
+    hi = np.array([p.roll_range[1], p.tilt_range[1]]) * 0.9
+    return lo + u * (hi - lo)
+
+
 def _hand_force(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
     p = model.params
     trials, pushes = int(o.get("trials", 3)), int(o.get("pushes", 8))
+    n_poses = max(1, int(o.get("poses", 3)))
     path = Path(q0)
     plan_pushes: list[Push] = []
     disabled: list[tuple[float, float]] = []
     steps: list[tuple[float, int]] = []
     for _ in range(trials):
-        roll = rng.uniform(*p.roll_range) * 0.8
-        tilt = rng.uniform(*p.tilt_range) * 0.8
-        path.move(np.array([q0[0], q0[1], q0[2], roll, tilt]), 1.2 * k).hold(0.3 * k)
-        t_dis = path.end_time
-        for i in range(pushes):
-            t0 = path.end_time
-            d = rng.normal(size=3)
-            d /= np.linalg.norm(d)
-            e = rng.normal(size=3)
-            e /= np.linalg.norm(e)
-            # every other push also twists the sleeve the way reorienting the tool does (a surgeon
-            # swinging it into place applies N·m, not tenths): the model must have seen that range,
-            # or every approach reads as tip force (docs/calibration.md, "what range to cover")
-            twist = rng.uniform(0.0, 0.25) if i % 2 == 0 else rng.uniform(0.5, TWIST_MAX_NM)
-            plan_pushes.append(Push(t0, t0 + 1.4 * k, d * rng.uniform(1.5, 7.0), e * twist, 0.45 * k))
-            steps.append((t0, len(steps)))
-            path.hold(1.6 * k)
-        disabled.append((t_dis, path.end_time))
+        poses = hand_force_poses(p, rng, n_poses)
+        for j, (roll, tilt) in enumerate(poses):
+            # the trial's pushes shared over its poses (the first ones get the remainder)
+            at_pose = pushes // n_poses + (1 if j < pushes % n_poses else 0)
+            if at_pose == 0:
+                continue
+            target = np.array([q0[0], q0[1], q0[2], roll, tilt])
+            # no drilling here: the robot may turn faster than an approach (1 rad/s peak at most)
+            turn = float(np.max(np.abs(target[3:] - path.last()[3:])))
+            path.move(target, max(1.2 * k, 1.875 * turn / HAND_POSE_RAD_S)).hold(0.3 * k)
+            t_dis = path.end_time
+            for i in range(at_pose):
+                t0 = path.end_time
+                d = rng.normal(size=3)
+                d /= np.linalg.norm(d)
+                e = rng.normal(size=3)
+                e /= np.linalg.norm(e)
+                # every other push also twists the sleeve the way reorienting the tool does (a surgeon
+                # swinging it into place applies N·m, not tenths): the model must have seen that range,
+                # or every approach reads as tip force (docs/calibration.md, "what range to cover")
+                twist = rng.uniform(0.0, 0.25) if (len(plan_pushes) + i) % 2 == 0 else rng.uniform(0.5, TWIST_MAX_NM)
+                plan_pushes.append(Push(t0, t0 + 1.4 * k, d * rng.uniform(1.5, 7.0), e * twist, 0.45 * k))
+                steps.append((t0, len(steps)))
+                path.hold(1.6 * k)
+            disabled.append((t_dis, path.end_time))
     hold = rng.normal(size=3)
     hold *= 0.3 / np.linalg.norm(hold)
     return Plan("hand-force", model, path.end_time, path, pushes=plan_pushes, disabled=disabled, steps=steps,
