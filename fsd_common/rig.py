@@ -19,6 +19,7 @@ than the Bernstein fit (services/calibration/toolweight.py says so in its report
 from __future__ import annotations
 
 import json
+import math
 from typing import Any
 
 import numpy as np
@@ -72,4 +73,17 @@ def rotation_in_world(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFA
     if convention == "tilt-roll":  # Ry(tilt) @ Rx(roll)
         return np.stack([np.stack([ct, st * sr, st * cr], -1), np.stack([z, cr, -sr], -1),
                          np.stack([-st, ct * sr, ct * cr], -1)], -2)
+    raise ValueError(f"unknown roll/tilt convention {convention!r} (one of {', '.join(CONVENTIONS)})")
+
+
+def world_to_ee(roll: float, tilt: float, v: tuple[float, float, float],
+                convention: str = DEFAULT_CONVENTION) -> tuple[float, float, float]:
+    """Rᵀ·v for one vector on plain floats (a world vector in end-effector axes; the per-sample
+    form of `rotation_in_world`, used on the compensator's hot path)."""
+    cr, sr, ct, st = math.cos(roll), math.sin(roll), math.cos(tilt), math.sin(tilt)
+    x, y, z = v
+    if convention == "roll-tilt":
+        return (ct * x + sr * st * y - cr * st * z, cr * y + sr * z, st * x - sr * ct * y + cr * ct * z)
+    if convention == "tilt-roll":
+        return (ct * x - st * z, st * sr * x + cr * y + ct * sr * z, st * cr * x - sr * y + ct * cr * z)
     raise ValueError(f"unknown roll/tilt convention {convention!r} (one of {', '.join(CONVENTIONS)})")

@@ -4,6 +4,7 @@ pose; a fit on every sample learns that error, a fit on the dwell samples does n
 
 from __future__ import annotations
 
+import re
 from pathlib import Path
 
 import numpy as np
@@ -86,3 +87,55 @@ def test_quasi_static_marks_only_settled_samples():
     still = quasi_static(t, roll.astype(float), tilt, s, speed_rad_s=0.01, settle_s=0.15)
     assert not still[s < 1_150_000_000].any()                       # moving, or not yet settled
     assert still[(s > 1_160_000_000) & (s < 2_990_000_000)].all()
+
+
+def _art(fit) -> object:
+    b = ArtifactBuilder(tip_offset_m=0.125)
+    b.add_tool_weight("drill", physics=fit.physics.to_eval(), lo=fit.lo, hi=fit.hi,
+                      bernstein=(fit.coef, fit.degree, fit.axis_degrees))
+    return b.build()
+
+
+def test_the_pose_latency_is_recovered_from_the_sweeps_moving_samples(sweeps):
+    """A robot that reports its pose 60 ms late: the shift that best explains the samples taken
+    while it turns is 60 ms; with the true poses it is none."""
+    from services.calibration.toolweight import estimate_pose_latency
+
+    pairs = [_series(p, LATENCY_NS) for p in sweeps]
+    late, true = [a for a, _ in pairs], [b for _, b in pairs]
+    for series, expected in ((late, LATENCY_NS * 1e-9), (true, 0.0)):
+        art = _art(fit_sensor(series, degrees=(2, 3, 4), quasi_static=True))
+        est = estimate_pose_latency(series, lambda r, t, a=art: a.tool_weight_many("drill", r, t)[0], 0.125)
+        print(f"pose latency {expected * 1e3:.0f} ms estimated {est['latency_s'] * 1e3:.2f} ms ({est['reason']})")
+        assert est["used"] and abs(est["latency_s"] - expected) < 0.0015, est
+        assert est["rmse_at_latency_mN"] <= est["rmse_at_zero_mN"]
+
+
+def test_fsd_calibrate_stores_the_robots_pose_latency_in_the_artifact(tmp_path):
+    """End to end: sweeps from a simulated robot whose pose arrives 20 ms late give an artifact
+    whose pose_latency_s says so; --pose-latency overrides the estimate."""
+    import yaml
+
+    from fsd_common.calibration.artifact import load_artifact
+
+    doc = yaml.safe_load(SIM.read_text())
+    doc.setdefault("simulator", {}).setdefault("physics", {}).update(pose_latency_s=0.02, pose_jitter_s=0.0)
+    cfg = tmp_path / "late.yaml"
+    cfg.write_text(yaml.safe_dump(doc))
+    files = []
+    for seed in (1, 2):
+        p = tmp_path / f"tw{seed}.mcap"
+        assert main(["sim", "record", "tool-weight-sweep", "-o", str(p), "--seed", str(seed), "-c", str(cfg),
+                     "--set", "grid=5"]) == 0
+        files.append(str(p))
+    out = tmp_path / "tw.fsdcal"
+    assert main(["calibrate", "tool-weight", *files, "-o", str(out), "--no-figures", "--degrees", "2-4"]) == 0
+    art = load_artifact(out.read_bytes())
+    assert art.pose_latency_s == pytest.approx(0.02, abs=0.0015)
+    assert art.reports["tool_weight"]["pose_latency"]["used"] is True
+    m = re.search(r"Robot pose latency ([\d.]+) ms", out.with_suffix(".md").read_text())
+    assert m and abs(float(m.group(1)) - 20.0) < 1.5
+    given = tmp_path / "given.fsdcal"
+    assert main(["calibrate", "tool-weight", *files, "-o", str(given), "--no-figures", "--degrees", "2-4",
+                 "--pose-latency", "0.012"]) == 0
+    assert load_artifact(given.read_bytes()).pose_latency_s == pytest.approx(0.012)

@@ -21,7 +21,9 @@ Manifest keys::
 
     format "fsdcal", version, created (ISO 8601 UTC), created_ns, sensors {name: {serial, product}},
     source_trials [ids], tip_offset_m, tool_weight {sensor: model}, hand_force (null | {...}),
-    registration (null | array name of a 3x3 phantom->drill rotation), reports {...}, derived_from
+    registration (null | array name of a 3x3 phantom->drill rotation), reports {...}, derived_from,
+    pose_latency_s (optional, default 0: how late the robot's pose reaches the PC, estimated on the
+    tool-weight sweeps; the compensator pairs poses on stamp minus it)
 
 Model entries (values that are strings are array names)::
 
@@ -63,11 +65,13 @@ from fsd_common.calibration.runtime import (
 )
 from fsd_common.errors import CalibrationError
 from fsd_common.files import write_atomic
-from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
+from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION, rotation_in_world, world_to_ee
 from fsd_common.steps import drive
 
 MAGIC = b"FSDCAL\n"
 FORMAT_VERSION = 1
+# a pose later than this is not latency but a broken link (the compensator marks it stale at 50 ms)
+POSE_LATENCY_MAX_S = 0.2
 SUFFIX = ".fsdcal"
 HAND_VARIANTS = ("wrist-change", "wrist-minus-drill")
 _HEAD = struct.Struct("<7sHQ32s")
@@ -391,6 +395,10 @@ class Artifact:
         if not 0.0 < self.tip_offset_m < 2.0:
             raise CalibrationError(f"malformed manifest: tip_offset_m {self.tip_offset_m} not in (0, 2) m")
         self.reports: dict[str, Any] = _get(meta, "reports", dict, where)
+        self.pose_latency_s: float = _num(meta, "pose_latency_s", where) if "pose_latency_s" in meta else 0.0
+        if not -POSE_LATENCY_MAX_S <= self.pose_latency_s <= POSE_LATENCY_MAX_S:
+            raise CalibrationError(f"malformed manifest: pose_latency_s {self.pose_latency_s} s not within "
+                                   f"±{POSE_LATENCY_MAX_S} s")
         tw = _get(meta, "tool_weight", dict, where)
         self._tool: dict[str, ToolWeightEval] = {}
         try:
@@ -407,6 +415,9 @@ class Artifact:
                     raise CalibrationError("malformed manifest: registration is not a 3x3 rotation")
                 self.registration = R
             self._tool_fn = {s: m.fn for s, m in self._tool.items()}
+            # the rigid-body part of each tool-weight model, for the inertial load: [A; [c]x A] (6, 3)
+            self._inertia = {s: (m.physics_eval._M.tolist(), m.physics_eval.convention)
+                             for s, m in self._tool.items() if m.physics_eval is not None}
             yield
             self._self_test()
         except ValueError as exc:
@@ -466,6 +477,29 @@ class Artifact:
             raise CalibrationError(f"artifact {self.id} has no tool-weight model for sensor {sensor!r}") from None
         return fn(float(roll), float(tilt))
 
+    def inertial_load(self, sensor: str, roll: float, tilt: float,
+                      acc: tuple[float, float, float]) -> tuple[float, float, float, float, float, float] | None:
+        """The d'Alembert wrench the tool puts on the sensor when the end effector accelerates by
+        `acc` (world axes, m/s²): the rigid-body tool-weight model with gravity g replaced by -a
+        (the tool feels g - a), i.e. -[A; [c]x A]·Rᵀa, so it carries the identified mass and centre
+        of mass (cables included). None when the model has no rigid-body part."""
+        spec = self._inertia.get(sensor)
+        if spec is None:
+            return None
+        M, convention = spec
+        x, y, z = world_to_ee(roll, tilt, acc, convention)
+        return tuple(-(r[0] * x + r[1] * y + r[2] * z) for r in M)  # type: ignore[return-value]
+
+    def inertial_load_many(self, sensor: str, roll: np.ndarray, tilt: np.ndarray, acc: np.ndarray) -> np.ndarray | None:
+        """Batch form of `inertial_load`: (N, 6)."""
+        spec = self._inertia.get(sensor)
+        if spec is None:
+            return None
+        M, convention = spec
+        R = rotation_in_world(roll, tilt, convention)
+        a_ee = np.einsum("nji,nj->ni", R, np.asarray(acc, dtype=np.float64).reshape(-1, 3))
+        return -(a_ee @ np.asarray(M).T)
+
     def tool_weight_many(self, sensor: str, roll: np.ndarray, tilt: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
         """Batch form of `tool_weight`: (N, 6) and (N,) flags."""
         if sensor not in self._tool:
@@ -524,6 +558,7 @@ class Artifact:
         return {
             "id": self.id, "format_version": FORMAT_VERSION, "created": self.created,
             "sensors": self.sensors, "source_trials": self.source_trials, "tip_offset_m": self.tip_offset_m,
+            "pose_latency_s": self.pose_latency_s,
             "models": {"tool_weight": tw, "hand_force": hf},
             "registration": None if self.registration is None else self.registration.tolist(),
             "derived_from": self._meta.get("derived_from"), "bytes": len(self.raw),

@@ -35,6 +35,7 @@ class ArtifactBuilder:
         self._arrays: dict[str, np.ndarray] = {}
         self._registration: np.ndarray | None = None
         self._derived_from: str | None = None
+        self.pose_latency_s = 0.0  # how late the robot's pose arrives (estimated on the tool-weight sweeps)
 
     @classmethod
     def from_artifact(cls, art: Artifact) -> ArtifactBuilder:
@@ -46,6 +47,7 @@ class ArtifactBuilder:
         b._arrays = {k: v for k, v in art.arrays.items() if k != "registration"}
         b._registration = art.registration
         b._derived_from = art.id
+        b.pose_latency_s = art.pose_latency_s
         return b
 
     def add_tool_weight(self, sensor: str, *, physics: PhysicsEval, lo: Any, hi: Any,
@@ -88,7 +90,7 @@ class ArtifactBuilder:
         meta: dict[str, Any] = {
             "sensors": self.sensors, "source_trials": self.source_trials, "tip_offset_m": self.tip_offset_m,
             "tool_weight": self._tool, "hand_force": self._hand, "reports": self.reports,
-            "registration": None, "derived_from": self._derived_from,
+            "registration": None, "derived_from": self._derived_from, "pose_latency_s": float(self.pose_latency_s),
         }
         if self._registration is not None:
             arrays["registration"] = self._registration

@@ -247,6 +247,13 @@ class ToolWeightEval:
         self._eval = model.__call__ if isinstance(model, BernsteinEval) else self.__call__
         self._last: tuple[float, float, tuple[np.ndarray, bool]] = (math.nan, math.nan, (np.zeros(6), False))
 
+    @property
+    def physics_eval(self) -> PhysicsEval | None:
+        """The rigid-body model (alone, or the Bernstein model's continuation)."""
+        if isinstance(self.model, PhysicsEval):
+            return self.model
+        return self.model.physics
+
     def fn(self, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
         """`__call__` with a one-pose memo; the array it returns is read-only (it may be shared)."""
         last = self._last

@@ -51,6 +51,9 @@ def register(subparsers: Any) -> None:
     t.add_argument("--all-samples", action="store_true",
                    help="fit on every sample, also those taken while the robot moves (default: only where it "
                         "dwelt, roll/tilt rates below 0.01 rad/s for 0.15 s)")
+    t.add_argument("--pose-latency", type=float, default=None, metavar="S",
+                   help="how late the robot's pose reaches the PC, s (default: estimated from the sweeps while "
+                        "the robot turns; stored in the artifact as pose_latency_s)")
     t.add_argument("--model", choices=("bernstein", "physics"), default="bernstein",
                    help="which model the artifact uses (both are fitted and reported)")
     t.add_argument("--degrees", default="1-8", help="Bernstein degrees to try, e.g. 1-8 or 2,4,6")
@@ -217,7 +220,7 @@ def _tool_weight(args: argparse.Namespace) -> int:
     from fsd_common.calibration.artifact import save_artifact
     from fsd_common.calibration.build import ArtifactBuilder
     from services.calibration.report import tool_weight_figure, tool_weight_markdown
-    from services.calibration.toolweight import fit_sensor
+    from services.calibration.toolweight import estimate_pose_latency, fit_sensor
 
     progress = _progress(args)
     where, default_dir = _where(args)
@@ -248,6 +251,15 @@ def _tool_weight(args: argparse.Namespace) -> int:
         b.add_tool_weight(sensor, physics=f.physics.to_eval(), lo=f.lo, hi=f.hi, bernstein=bern)
     reports["model"] = args.model
     reports["roll_tilt_convention"] = convention
+    art = b.build()
+    if args.pose_latency is not None:
+        latency: dict[str, Any] = {"latency_s": float(args.pose_latency), "used": True, "reason": "given (--pose-latency)"}
+    else:
+        progress("pose latency: the lag between the robot's pose and the drill sensor while the robot turns")
+        latency = estimate_pose_latency([t.sensors["drill"] for t in trials],
+                                        lambda r, t: art.tool_weight_many("drill", r, t)[0], float(tip))
+    b.pose_latency_s = latency["latency_s"]
+    reports["pose_latency"] = latency
     reports["fit_seconds"] = round(time.perf_counter() - t0, 2)
     b.reports["tool_weight"] = reports
     art = b.build()

@@ -16,6 +16,15 @@ _UNIT = ["mN"] * 3 + ["N·mm"] * 3
 
 def tool_weight_markdown(reports: dict[str, Any]) -> str:
     lines = ["## Tool-weight calibration", ""]
+    lat = reports.get("pose_latency")
+    if isinstance(lat, dict):
+        if lat.get("used"):
+            extra = (f": the moving samples' RMS at the tip {lat['rmse_at_zero_mN']:.1f} mN unshifted, "
+                     f"{lat['rmse_at_latency_mN']:.1f} mN shifted" if "rmse_at_zero_mN" in lat else "")
+            lines += [f"Robot pose latency {lat['latency_s'] * 1e3:.1f} ms ({lat['reason']}){extra}. The compensator "
+                      "pairs each drill sample with the pose stamped this much later.", ""]
+        else:
+            lines += [f"Robot pose latency: not estimated ({lat.get('reason', '')}); 0 is stored.", ""]
     for sensor, r in reports.items():
         if not isinstance(r, dict) or "physics" not in r:
             continue

@@ -281,3 +281,54 @@ def drill_to_wrist_rotation(drill: GravityWrenchRegressor, wrist: GravityWrenchR
     R = U @ D @ Vt
     spread = float(np.degrees(np.arctan2(S.max() - S.min(), S.mean()))) if S.mean() > 0 else 90.0
     return R, spread
+
+
+# --- how late the robot's pose arrives --------------------------------------------------------------
+
+LATENCY_GRID_S = np.arange(-0.030, 0.1005, 0.0005)  # searched; a lag beyond 100 ms is a broken link, not latency
+LATENCY_MIN_MOVING = 200  # moving samples needed before a latency is claimed
+LATENCY_SPEED_RAD_S = 0.05  # samples turning faster than this carry the lag's signature
+
+
+def estimate_pose_latency(series: Sequence[PoseWrench], predict: Callable[[np.ndarray, np.ndarray], np.ndarray],
+                          tip_offset_m: float) -> dict[str, Any]:
+    """How late the robot's pose reaches the PC, from the tool-weight sweeps: while the robot turns,
+    the drill sensor feels gravity at the true pose and the recorded pose lags it. The latency is the
+    shift L that makes the fitted model (`predict(roll, tilt)` -> (N, 6), fitted on dwell samples)
+    best explain the moving samples when each drill sample takes the pose stamped L later.
+
+    Returns {latency_s, moving_samples, rmse_at_zero_mN, rmse_at_latency_mN, used, reason}; latency_s
+    is 0 when it cannot be told (too few moving samples, or the best shift at the search's edge)."""
+    scale = np.array([1.0, 1.0, 1.0, 1.0 / tip_offset_m, 1.0 / tip_offset_m, 1.0 / tip_offset_m])  # N·m -> N at the tip
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    for s in series:
+        if len(s) < 10:
+            continue
+        t = (s.stamp - s.stamp[0]) * 1e-9
+        rate = np.maximum(np.abs(np.gradient(s.roll, t)), np.abs(np.gradient(s.tilt, t)))
+        edge = (t > t[0] + LATENCY_GRID_S[-1]) & (t < t[-1] - LATENCY_GRID_S[-1])  # np.interp clamps at the ends
+        sel = np.flatnonzero((rate > LATENCY_SPEED_RAD_S) & edge)
+        if sel.size:
+            parts.append((t, s.roll, s.tilt, t[sel], s.wrench[sel]))
+    n = sum(p[3].size for p in parts)
+    out: dict[str, Any] = {"latency_s": 0.0, "moving_samples": int(n), "used": False}
+    if n < LATENCY_MIN_MOVING:
+        return out | {"reason": f"only {n} samples while the robot turned (need {LATENCY_MIN_MOVING})"}
+    cost = np.zeros(LATENCY_GRID_S.size)
+    for k, lag in enumerate(LATENCY_GRID_S):
+        for t, roll, tilt, tq, w in parts:
+            r = w - predict(np.interp(tq + lag, t, roll), np.interp(tq + lag, t, tilt))
+            cost[k] += float(((r * scale) ** 2).sum())
+    best = int(np.argmin(cost))
+    rmse = np.sqrt(cost / n) * 1e3
+    zero = int(np.argmin(np.abs(LATENCY_GRID_S)))
+    out |= {"rmse_at_zero_mN": round(float(rmse[zero]), 2), "rmse_at_latency_mN": round(float(rmse[best]), 2)}
+    if best in (0, LATENCY_GRID_S.size - 1):
+        return out | {"reason": f"best shift {LATENCY_GRID_S[best] * 1e3:+.1f} ms is at the search's edge"}
+    # a parabola through the minimum and its neighbours: sub-grid resolution
+    c0, c1, c2 = cost[best - 1], cost[best], cost[best + 1]
+    den = c0 - 2 * c1 + c2
+    step = float(LATENCY_GRID_S[1] - LATENCY_GRID_S[0])
+    lag = float(LATENCY_GRID_S[best]) + (0.5 * step * (c0 - c2) / den if den > 0 else 0.0)
+    return out | {"latency_s": round(lag, 5), "used": True,
+                  "reason": f"from {n} samples taken while the robot turned"}
