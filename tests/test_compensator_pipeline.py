@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given
+from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fsd_common.errors import CalibrationError
@@ -394,3 +394,93 @@ def test_a_tool_weight_the_sensor_could_never_read_is_refused():
 
     with pytest.raises(CalibrationError, match="beyond what the drill sensor can read"):
         check_artifact(Heavy())
+
+
+def test_pose_paired_on_acquisition_time_when_the_robot_reports_late():
+    """States stamped t carry the pose of t - 10 ms: with latency_ns the lookup at a drill sample's
+    time returns the pose the robot had then (interpolated, or extrapolated with the reported
+    velocity while the later state has not arrived); without it, the stale pose."""
+    lat = 10 * MS
+    rate = 0.2  # rad/s roll
+    late = PoseTrack(stale_after_ns=50 * MS, moving_rad_s=0.05, moving_m_s=0.005, latency_ns=lat)
+    plain = PoseTrack(stale_after_ns=50 * MS, moving_rad_s=0.05, moving_m_s=0.005)
+    for k in range(0, 41):
+        t = 1000 * MS + k * 5 * MS
+        roll = rate * (t - lat - 1000 * MS) * 1e-9
+        for p in (late, plain):
+            p.add(t, NAMES, (0, 0, 0, roll, 0.0), (0, 0, 0, rate, 0.0))
+    newest = 1200 * MS
+    for at in (1100 * MS + 2 * MS, newest - 3 * MS, newest + 4 * MS):  # inside, near the end, past the newest
+        truth = rate * (at - 1000 * MS) * 1e-9
+        assert late.at(at).roll == pytest.approx(truth, abs=1e-9), at
+        assert abs(plain.at(at).roll - truth) > 0.5 * rate * lat * 1e-9
+    assert not late.at(newest + 4 * MS).stale
+
+
+def test_acceleration_from_velocities_survives_jitter_and_a_stall():
+    """v = a·t reported at 200 Hz with receive jitter, once delivered in a burst after a 60 ms
+    stall: the estimate stays near a, never the huge slope of velocities over bunched stamps."""
+    import random
+
+    rng = random.Random(3)
+    a = (0.8, -0.3, 0.1)
+    p = PoseTrack(stale_after_ns=50 * MS, moving_rad_s=0.05, moving_m_s=0.005)
+    stamps = []
+    for k in range(200):
+        t_true = k * 5 * MS
+        recv = t_true + int(rng.uniform(0.2, 2.0) * MS)
+        if 100 <= k < 112:  # a stall: twelve states arrive together 60 ms late
+            recv = 112 * 5 * MS + (k - 100) * 50_000
+        recv = max(recv, stamps[-1] + 1) if stamps else recv
+        stamps.append(recv)
+        v = tuple(ai * t_true * 1e-9 for ai in a)
+        p.add(recv, NAMES, (*(0.5 * ai * (t_true * 1e-9) ** 2 for ai in a), 0.0, 0.0), (*v, 0.0, 0.0))
+        if k >= 10:
+            got = p.at(recv).acc
+            # during the burst the 60 ms delay is inside the period's averaging span: a little low
+            assert got == pytest.approx(a, rel=0.2 if 100 <= k < 112 else 0.0, abs=0.05), (k, got)
+
+
+# --- inertia ------------------------------------------------------------------------------------------
+
+def _mount() -> np.ndarray:
+    from services.simulator.physics import rpy_matrix
+
+    return rpy_matrix((145.0, 0.0, 20.0))
+
+
+@settings(deadline=None)  # the first example builds (and fully validates) an artifact
+@given(st.floats(-0.6, 0.6), st.floats(-0.5, 0.5))
+def test_an_upward_acceleration_of_one_g_weighs_like_gravity_once_more(roll, tilt):
+    """The tool feels g − a: accelerating up at G doubles its weight, so the inertial load at
+    a = (0, 0, G) equals the tool weight without its biases, at every pose and for either convention."""
+    G = 9.80665
+    bias = (0.1, -0.2, 0.3, 0.01, -0.02, 0.005)
+    art = physics_artifact(RigidTool.of(0.41, (0.002, -0.003, 0.03), bias, mount=_mount()), tip_offset_m=0.125)
+    tw, _ = art.tool_weight("drill", roll, tilt)
+    load = art.inertial_load("drill", roll, tilt, (0.0, 0.0, G))
+    assert np.asarray(load) == pytest.approx(np.asarray(tw) - np.asarray(bias), abs=1e-9)
+
+
+def test_inertia_is_removed_with_the_tool_weight_and_batch_equals_single():
+    art = physics_artifact(RigidTool.of(0.41, (0.002, -0.003, 0.03), mount=_mount()), tip_offset_m=0.125)
+    rng = np.random.default_rng(5)
+    n = 40
+    roll, tilt = rng.uniform(-0.5, 0.5, n), rng.uniform(-0.4, 0.4, n)
+    acc = [tuple(x) for x in rng.normal(0.0, 0.8, (n, 3)).tolist()]
+    drill = rng.normal(0.0, 0.5, (n, 6)) * [1, 1, 1, 0.02, 0.02, 0.02]
+    many = compensate_many(drill, roll, tilt, [None] * n, art, acc=acc)
+    for i in range(n):
+        plain = compensate(tuple(drill[i]), roll[i], tilt[i], None, art)
+        with_acc = compensate(tuple(drill[i]), roll[i], tilt[i], None, art, acc=acc[i])
+        load = np.asarray(art.inertial_load("drill", roll[i], tilt[i], acc[i]))
+        # -m·Rdᵀa from first principles: the drill frame's rotation in the world is R(roll, tilt)·R_mount
+        from fsd_common.rig import rotation_in_world
+
+        Rd = rotation_in_world(roll[i:i + 1], tilt[i:i + 1])[0] @ _mount()
+        f = -0.41 * Rd.T @ np.asarray(acc[i])
+        assert load[:3] == pytest.approx(f, abs=1e-12)
+        assert load[3:] == pytest.approx(np.cross((0.002, -0.003, 0.03), f), abs=1e-12)
+        assert np.asarray(with_acc.tool_weight) == pytest.approx(np.asarray(plain.tool_weight) + load, abs=1e-12)
+        assert np.asarray(with_acc.wrench) == pytest.approx(np.asarray(plain.wrench) - load, abs=1e-12)
+        assert many[i].wrench == pytest.approx(with_acc.wrench, abs=1e-12)

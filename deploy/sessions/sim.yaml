@@ -43,6 +43,7 @@ compensator:                     # tip force from drill + wrist + robot (docs/co
   stale_after_s: 0.05            # robot state older than this at a drill stamp -> flag stale
   wrist_skew_s: 0.02             # nearest wrist samples within this of the drill stamp
   moving_rad_s: 0.05             # roll/tilt speed above this -> flag moving
+  inertia: false                 # the ideal profile simulates no inertia (a real rig, and profile realistic: true)
   warn_n: 1.0                    # force-limit state: warn / limit levels and hysteresis, N
   limit_n: 2.0
   hysteresis_n: 0.1

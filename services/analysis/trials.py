@@ -142,9 +142,26 @@ def recorded_tip(trial: Trial, notes: list[str] | None = None) -> TipStream | No
     return TipStream(a["stamp"][o], a["force"][o], a["wrench"][o], a["seq"][o], "recorded", final)
 
 
+def _compensator_section(trial: Trial) -> dict[str, Any]:
+    """The recording session's `compensator:` settings (the trial's session.yaml attachment), so a
+    recomputed tip force is produced as the live one was (inertia on or off, pose latency)."""
+    import yaml
+
+    raw = trial.attachments.get("session.yaml") if hasattr(trial, "attachments") else None
+    if not raw:
+        return {}
+    try:
+        doc = yaml.safe_load(raw)
+    except yaml.YAMLError:
+        return {}
+    sec = doc.get("compensator") if isinstance(doc, dict) else None
+    return dict(sec) if isinstance(sec, dict) else {}
+
+
 def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
     """The tip stream recomputed from the raw drill, wrist and robot streams with `artifact`."""
     from fsd_common.config import validate
+    from fsd_common.errors import ConfigError
     from services.compensator.config import SECTION
     from services.compensator.pipeline import Limits, compensate
     from services.compensator.tracks import PoseTrack, WristTrack
@@ -152,13 +169,19 @@ def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
     for topic in (DRILL, ROBOT):
         if not trial.counts.get(topic):
             raise AnalysisError(f"{trial.path.name}: no {topic} messages to recompute the tip force from")
-    s = validate(SECTION, {}, "<defaults>", "compensator")
+    try:
+        s = validate(SECTION, _compensator_section(trial), f"{trial.path.name}: session.yaml", "compensator")
+    except ConfigError:  # a session written by another fsd version: its settings are not ours to guess
+        s = validate(SECTION, {}, "<defaults>", "compensator")
     d = trial.arrays(DRILL)
     r = trial.arrays(ROBOT)
     # every stream on its acquisition time (fsd_common.timebase): poses and wrist samples pair with
     # the drill sample they were taken with, not with what the host's receive path made of them
+    latency = s.get("pose_latency_s")
+    if latency is None:
+        latency = float(getattr(artifact, "pose_latency_s", 0.0) or 0.0)
     poses = PoseTrack(int(s["stale_after_s"] * 1e9), s["moving_rad_s"], s["moving_m_s"],
-                      keep=int(r["stamp"].size) + 1)
+                      keep=int(r["stamp"].size) + 1, latency_ns=int(latency * 1e9))
     order = np.argsort(r["acq_time"], kind="stable")
     for i in order:
         poses.add(int(r["acq_time"][i]), list(r["name"][i]), list(r["position"][i]), list(r["velocity"][i]))
@@ -178,7 +201,7 @@ def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
         stamp = int(d["acq_time"][i])
         pose = poses.at(stamp)
         res = compensate(dw[i], pose.roll, pose.tilt, wrists.at(stamp), artifact, stale=pose.stale,
-                         moving=pose.moving, limits=limits)
+                         moving=pose.moving, limits=limits, acc=pose.acc if s["inertia"] else None)
         force[j] = res.force
         wrench[j] = res.wrench
     return TipStream(d["stamp"][order], force, wrench, d["seq"][order], "recomputed", getattr(artifact, "id", ""))

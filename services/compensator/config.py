@@ -32,6 +32,12 @@ SECTION = Section(
                               doc="|roll/tilt velocity| above this -> flag moving"),
         "moving_m_s": Field(float, default=0.005, check=non_negative,
                             doc="|x/y/z velocity| above this -> flag moving"),
+        "inertia": Field(bool, default=True,
+                         doc="remove the tool's inertial load (identified mass x the robot's x/y/z acceleration); "
+                             "off only for a rig model without inertia (the simulator's ideal profile)"),
+        "pose_latency_s": Field(float, default=None, check=in_range(-0.2, 0.2),
+                                doc="how late robot states arrive, s; unset = the artifact's pose_latency_s "
+                                    "(estimated on the tool-weight sweeps)"),
         "max_stamp_skew_s": Field(float, default=5.0, check=in_range(0.01, 3600),
                                   doc="inputs stamped further than this from this host's clock are dropped "
                                       "(counted implausible_stamp)"),
@@ -85,6 +91,8 @@ class Settings:
     wrist_hold_ns: int
     moving_rad_s: float
     moving_m_s: float
+    inertia: bool
+    pose_latency_s: float | None
     warn_n: float
     limit_n: float
     max_stamp_skew_s: float
@@ -127,6 +135,8 @@ class Settings:
             wrist_hold_ns=int(sec["wrist_hold_s"] * 1e9),
             moving_rad_s=sec["moving_rad_s"],
             moving_m_s=sec["moving_m_s"],
+            inertia=bool(sec["inertia"]),
+            pose_latency_s=sec.get("pose_latency_s"),
             warn_n=sec["warn_n"],
             max_stamp_skew_s=sec["max_stamp_skew_s"],
             limit_n=sec["limit_n"],

@@ -164,6 +164,9 @@ class SimOracle:
         self.id = f"oracle-seed{model.seed}"
         self._bias = {s: np.asarray(model.bias(s, np.zeros(1)), dtype=float).reshape(-1, 6)[0] for s in ("drill", "wrist")}
         self.raw = b""
+        p = model.params
+        # the robot's true mean report delay (a fixed latency plus, on average, half its jitter)
+        self.pose_latency_s = float(p.pose_latency_s + p.pose_jitter_s / 2)
 
     def has_tool_weight(self, sensor: str) -> bool:
         return sensor in self._bias
@@ -171,6 +174,16 @@ class SimOracle:
     def tool_weight(self, sensor: str, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
         w = self.model.true_tool_weight(sensor, np.array([roll]), np.array([tilt]))[0]
         return w + self._bias[sensor], False
+
+    def inertial_load(self, sensor: str, roll: float, tilt: float, acc: Any) -> tuple[float, ...] | None:
+        """The true d'Alembert load of the drill (the simulator's model of it: drill mass at its
+        centre of mass, linear acceleration only); None on a rig simulated without inertia."""
+        m = self.model
+        if sensor != "drill" or not m.params.inertia:
+            return None
+        w = m.loads(np.array([roll]), np.array([tilt]), np.zeros((1, 6)), np.zeros((1, 3)), np.zeros((1, 3)),
+                    np.array([True]), acc_world=np.asarray(acc, dtype=float).reshape(1, 3)).inertia
+        return None if w is None else tuple(float(x) for x in w[0])
 
     def hand_force(self, wrist_raw6: Any, drill_minus_tool6: Any, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
         m = self.model

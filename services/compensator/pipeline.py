@@ -8,7 +8,9 @@ Steps (issue 6; docs/compensator.md):
 1. the robot orientation (roll, tilt) at the drill stamp is an input (`PoseTrack` in tracks.py
    interpolates robot/measured_js and says whether it is `stale` or `moving`);
 2. the tool weight the artifact predicts at that pose (biases included) is removed; outside the
-   calibrated range the output is flagged `extrapolated`;
+   calibrated range the output is flagged `extrapolated`. With the robot's acceleration `acc`, the
+   tool's inertial load (the rigid-body model with g replaced by -a: identified mass and centre of
+   mass) is part of the removed tool weight;
 3. the hand-force leakage the artifact predicts from the wrist sample at the same instant is
    removed (outside the model's training domain: `extrapolated` and `hand-outside-domain`, the
    artifact's linear fallback);
@@ -125,6 +127,7 @@ def compensate(
     drill_sensor: str = "drill",
     limits: Limits = NANO43,
     fallback_tip_offset_m: float = 0.15,
+    acc: tuple[float, float, float] | None = None,
 ) -> TipResult:
     """Tip force of one drill sample.
 
@@ -136,6 +139,8 @@ def compensate(
         tip offset `fallback_tip_offset_m`).
     offset: the re-zero offset, subtracted after tool weight and hand force.
     stale, moving: the pose flags of the sample (from PoseTrack.at).
+    acc: the end effector's linear acceleration (world axes, m/s², PoseTrack.at) for the inertial
+        load, or None (no inertia compensation).
     """
     d0, d1, d2, d3, d4, d5 = drill
     o0, o1, o2, o3, o4, o5 = offset
@@ -152,6 +157,11 @@ def compensate(
         tw_raw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
         t0, t1, t2, t3, t4, t5 = tw = tuple(_floats(tw_raw))
         extrapolated = bool(ex)
+        if acc is not None and (acc[0] or acc[1] or acc[2]) and hasattr(artifact, "inertial_load"):
+            inertia = artifact.inertial_load(drill_sensor, roll, tilt, acc)
+            if inertia is not None:
+                i0, i1, i2, i3, i4, i5 = inertia
+                t0, t1, t2, t3, t4, t5 = tw = (t0 + i0, t1 + i1, t2 + i2, t3 + i3, t4 + i4, t5 + i5)
         d0 -= t0 + o0
         d1 -= t1 + o1
         d2 -= t2 + o2
@@ -328,6 +338,7 @@ def compensate_many(
     limits: Limits = NANO43,
     fallback_tip_offset_m: float = 0.15,
     batch: bool = True,
+    acc: Sequence[tuple[float, float, float]] | None = None,
 ) -> list[TipResult]:
     """`compensate` for N samples at once, with the same result per sample (tested to 1e-12).
 
@@ -344,7 +355,8 @@ def compensate_many(
     if not batch or artifact is None or not has_batch(artifact):
         return [compensate(tuple(float(x) for x in drill[i]), float(roll[i]), float(tilt[i]), wrist[i], artifact, offset,
                            stale=st[i], moving=mv[i], drill_sensor=drill_sensor, limits=limits,
-                           fallback_tip_offset_m=fallback_tip_offset_m) for i in range(n)]
+                           fallback_tip_offset_m=fallback_tip_offset_m, acc=None if acc is None else acc[i])
+                for i in range(n)]
     import numpy as np
 
     D = np.asarray(drill, dtype=np.float64).reshape(n, 6)
@@ -352,6 +364,14 @@ def compensate_many(
     T = np.asarray(tilt, dtype=np.float64).reshape(n)
     TW, ex = artifact.tool_weight_many(drill_sensor, R, T)  # type: ignore[attr-defined]
     TW = np.asarray(TW, dtype=np.float64).reshape(n, 6)
+    if acc is not None and hasattr(artifact, "inertial_load_many"):
+        A3 = np.asarray(acc, dtype=np.float64).reshape(n, 3)
+        moved = A3.any(axis=1)
+        if moved.any():
+            inertia = artifact.inertial_load_many(drill_sensor, R[moved], T[moved], A3[moved])  # type: ignore[attr-defined]
+            if inertia is not None:
+                TW = TW.copy()
+                TW[moved] += inertia
     ext = np.asarray(ex, dtype=bool).reshape(n)
     outside = np.zeros(n, dtype=bool)
     # D - (TW + offset), in the order `compensate` subtracts them
@@ -423,18 +443,21 @@ def batch_consistent_steps(artifact: ArtifactLike | None, drill_sensor: str = "d
     drill = rng.normal(0.0, 1.0, (n, 6)) * [1, 1, 1, 0.02, 0.02, 0.02]
     wrist: list[tuple[float, ...] | None] = [tuple(x) for x in rng.normal(0.0, 5.0, (n, 6)) * [1, 1, 1, 0.1, 0.1, 0.1]]
     # the usual batch (every wrist sample there, no offset), and one through the other branches: a
-    # missing wrist sample and a re-zero offset
+    # missing wrist sample, a re-zero offset and accelerations (one of them none)
     offset = tuple(rng.normal(0.0, 0.01, 6).tolist())
-    probes = ((list(range(n)), wrist, ZERO6), ([0, 1, 2, 3], [wrist[0], None, wrist[2], wrist[3]], offset))
+    accs = [tuple(x) for x in rng.normal(0.0, 0.5, (4, 3)).tolist()]
+    accs[2] = (0.0, 0.0, 0.0)
+    probes = ((list(range(n)), wrist, ZERO6, None), ([0, 1, 2, 3], [wrist[0], None, wrist[2], wrist[3]], offset, accs))
     try:
-        for rows, wr, off in probes:
+        for rows, wr, off, acc in probes:
             yield
-            many = compensate_many(drill[rows], roll[rows], tilt[rows], wr, artifact, off, drill_sensor=drill_sensor)
+            many = compensate_many(drill[rows], roll[rows], tilt[rows], wr, artifact, off, drill_sensor=drill_sensor,
+                                   acc=acc)
             for k, (i, got) in enumerate(zip(rows, many, strict=True)):
                 if k % 2 == 0:
                     yield
                 one = compensate(tuple(drill[i].tolist()), float(roll[i]), float(tilt[i]), wr[k], artifact, off,
-                                 drill_sensor=drill_sensor)
+                                 drill_sensor=drill_sensor, acc=None if acc is None else acc[k])
                 if got.flags != one.flags or max(abs(a - b) for a, b in zip(got.wrench, one.wrench, strict=True)) > tol:
                     return False
     except Exception:  # a batch evaluator that fails is not used

@@ -471,7 +471,8 @@ class Compensator:
                                       [p.tilt for p in poses], wrists, art, act.offset,
                                       stale=stale, moving=[p.moving for p in poses],
                                       drill_sensor=s.drill_sensor, limits=self.limits,
-                                      fallback_tip_offset_m=s.fallback_tip_offset_m, batch=True)
+                                      fallback_tip_offset_m=s.fallback_tip_offset_m, batch=True,
+                                      acc=[p.acc for p in poses] if s.inertia else None)
         for w, pose, res in zip(ws, poses, results, strict=True):
             self._publish_tip(w, pose, res, art is None)
 
@@ -480,7 +481,7 @@ class Compensator:
         s = self.s
         return compensate(w.force + w.torque, pose.roll, pose.tilt, wrist, art, offset, stale=stale,
                           moving=pose.moving, drill_sensor=s.drill_sensor, limits=self.limits,
-                          fallback_tip_offset_m=s.fallback_tip_offset_m)
+                          fallback_tip_offset_m=s.fallback_tip_offset_m, acc=pose.acc if s.inertia else None)
 
     def _publish_tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> None:
         outside = OUTSIDE_DOMAIN in res.flags
@@ -523,6 +524,7 @@ class Compensator:
         self._pending_swap = None
         sw.old = self.active
         self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns(), path=sw.path, batch=sw.batch)
+        self.poses.latency_ns = pose_latency_ns(self.s, sw.artifact)
         self.counters.reloads += 1
         rz = self._rezero
         if rz is not None:
@@ -879,6 +881,14 @@ class Compensator:
         if self.sender is not None:
             counters |= self.sender.counters()
         return HealthSnapshot(state=state, rate_hz=rate, counters=counters, last_error=err)
+
+
+def pose_latency_ns(s: Settings, artifact: ArtifactLike | None) -> int:
+    """The robot-state latency the pose lookups use: the session's `pose_latency_s`, else the
+    artifact's (estimated on its tool-weight sweeps), else none."""
+    if s.pose_latency_s is not None:
+        return int(s.pose_latency_s * 1e9)
+    return int(float(getattr(artifact, "pose_latency_s", 0.0) or 0.0) * 1e9)
 
 
 def settings_rate(rt: ServiceRuntime, sensor: str) -> float:

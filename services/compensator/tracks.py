@@ -2,6 +2,12 @@
 
 Both are appended in stamp order by the compensator's worker thread (one writer, no locks) and
 trimmed to a few seconds. Lookups are a bisect plus a little float arithmetic.
+
+The robot reports its pose late (REMS: ~10 ms from the controller to the PC), so a state stamped t
+says where the robot was at t - latency. `PoseTrack(latency_ns=...)` pairs on that acquisition
+time: the pose of a drill sample taken at t is the one stamped t + latency, extrapolated with the
+reported velocity while it has not arrived yet. The latency is estimated on the tool-weight sweeps
+(`fsd calibrate tool-weight`, stored in the artifact as `pose_latency_s`).
 """
 
 from __future__ import annotations
@@ -16,11 +22,22 @@ LINEAR_JOINTS = ("x", "y", "z")
 REBASE_AFTER = 5
 
 
+ZERO3 = (0.0, 0.0, 0.0)
+# the linear acceleration is the slope of the reported x/y/z velocities over this many states (25 ms
+# at 200 Hz): fewer are noisier, more lag the touch-down pulses it is there to remove. The slope is
+# taken against the state's index times the robot's period, not against receive stamps: the robot
+# samples on its own clock, and a stall that delivers five states within a millisecond would
+# otherwise read as a huge acceleration (and a false force of newtons).
+ACC_STATES = 5
+ACC_MAX_M_S2 = 5.0  # beyond what a cooperatively guided tool does: an estimate this large is an error
+
+
 class Pose(NamedTuple):
     roll: float
     tilt: float
     stale: bool
     moving: bool
+    acc: tuple[float, float, float] = ZERO3  # end-effector linear acceleration, world axes, m/s²
 
 
 NO_POSE = Pose(0.0, 0.0, True, False)
@@ -59,11 +76,18 @@ class PoseTrack(_Track):
     states around the stamp are farther apart than that (a hole: interpolating would be a guess).
     `moving`: a joint velocity of either state around the stamp exceeds its threshold (measured
     velocities when the message has them, else finite differences of positions).
+    `acc`: the x/y/z joints' acceleration (the slope of their velocity over ACC_STATES states,
+    placed at the window's middle), for the tool's inertial load.
+    `latency_ns`: how late the states arrive (see the module docstring); lookups are at stamp +
+    latency_ns. Past the newest state the pose is extrapolated with its velocity (at most
+    stale_after_ns; the pose is stale beyond that anyway).
     """
 
     def __init__(self, stale_after_ns: int, moving_rad_s: float, moving_m_s: float,
-                 roll_joint: str = "roll", tilt_joint: str = "tilt", keep: int = 4000) -> None:
+                 roll_joint: str = "roll", tilt_joint: str = "tilt", keep: int = 4000,
+                 latency_ns: int = 0) -> None:
         self.stale_after_ns = stale_after_ns
+        self.latency_ns = latency_ns
         self.moving_rad_s = moving_rad_s
         self.moving_m_s = moving_m_s
         self.roll_joint = roll_joint
@@ -73,6 +97,10 @@ class PoseTrack(_Track):
         self._roll: list[float] = []
         self._tilt: list[float] = []
         self._moving: list[bool] = []
+        self._rate: list[tuple[float, float]] = []  # signed roll/tilt velocities, rad/s
+        self._lin_v: list[tuple[float, ...]] = []  # x/y/z velocities, m/s
+        self._acc_t: list[int] = []  # where each acceleration estimate belongs (window middles)
+        self._acc: list[tuple[float, float, float]] = []
         self._index: dict[tuple[str, ...], tuple[int, int, tuple[int, ...]]] = {}
         self._last_pos: tuple[float, ...] = ()
 
@@ -96,45 +124,103 @@ class PoseTrack(_Track):
         if not self._admit(stamp):
             return
         if not self._stamps:  # the first state, or the history was dropped for a clock step
-            for lst in (self._roll, self._tilt, self._moving):
+            for lst in (self._roll, self._tilt, self._moving, self._rate, self._lin_v, self._acc_t, self._acc):
                 lst.clear()
             self._last_pos = ()
         roll, tilt = float(position[ir]), float(position[it])
         if len(velocity) == len(key):
-            vr, vt = abs(velocity[ir]), abs(velocity[it])
-            vl = max((abs(velocity[i]) for i in lin), default=0.0)
+            vr, vt = float(velocity[ir]), float(velocity[it])
+            lin_v = tuple(float(velocity[i]) for i in lin)
         elif self._stamps and len(self._last_pos) == len(key):
             dt = (stamp - self._stamps[-1]) * 1e-9
             p = self._last_pos
-            vr, vt = abs(roll - self._roll[-1]) / dt, abs(tilt - self._tilt[-1]) / dt
-            vl = max((abs(position[i] - p[i]) / dt for i in lin), default=0.0)
+            vr, vt = (roll - self._roll[-1]) / dt, (tilt - self._tilt[-1]) / dt
+            lin_v = tuple((position[i] - p[i]) / dt for i in lin)
         else:
-            vr = vt = vl = 0.0
+            vr = vt = 0.0
+            lin_v = tuple(0.0 for _ in lin)
+        vl = max((abs(v) for v in lin_v), default=0.0)
         self._last_pos = tuple(float(x) for x in position)
         self._stamps.append(stamp)
         self._roll.append(roll)
         self._tilt.append(tilt)
-        self._moving.append(max(vr, vt) > self.moving_rad_s or vl > self.moving_m_s)
+        self._rate.append((vr, vt))
+        self._lin_v.append(lin_v)
+        self._moving.append(max(abs(vr), abs(vt)) > self.moving_rad_s or vl > self.moving_m_s)
+        if len(lin) == 3:
+            self._add_acc()
         if len(self._stamps) > 2 * self.keep:
-            for lst in (self._stamps, self._roll, self._tilt, self._moving):
+            for lst in (self._stamps, self._roll, self._tilt, self._moving, self._rate, self._lin_v):
                 del lst[: self.keep]
+        if len(self._acc_t) > 2 * self.keep:
+            del self._acc_t[: self.keep]
+            del self._acc[: self.keep]
+
+    def _add_acc(self) -> None:
+        """The least-squares slope of the newest ACC_STATES x/y/z velocities against their index
+        times the robot's period (the mean interval of the kept history), clamped to ±ACC_MAX_M_S2."""
+        n = ACC_STATES
+        s = self._stamps
+        if len(self._lin_v) < n or len(s) <= n:
+            return
+        # the robot's period: the mean interval over the whole kept history (seconds of states), so a
+        # state that arrived late at either end moves it by a fraction of a per cent
+        period = (s[-1] - s[0]) / (len(s) - 1) * 1e-9
+        if period <= 0.0:
+            return
+        v = self._lin_v[-n:]
+        xm = (n - 1) / 2
+        den = sum((i - xm) ** 2 for i in range(n)) * period
+        acc = []
+        for k in range(3):
+            a = sum((i - xm) * row[k] for i, row in enumerate(v)) / den
+            acc.append(max(-ACC_MAX_M_S2, min(ACC_MAX_M_S2, a)))
+        t_mid = self._stamps[-1] - int(xm * period * 1e9)
+        if self._acc_t and t_mid <= self._acc_t[-1]:
+            return
+        self._acc_t.append(t_mid)
+        self._acc.append((acc[0], acc[1], acc[2]))
+
+    def acc_at(self, stamp: int) -> tuple[float, float, float]:
+        """Linear acceleration at `stamp` (a state-clock stamp): interpolated between estimates, the
+        newest held after them, zero before them."""
+        s = self._acc_t
+        n = len(s)
+        if n == 0:
+            return ZERO3
+        i = bisect_right(s, stamp)
+        if i >= n:
+            return self._acc[-1]
+        if i == 0:
+            return ZERO3
+        t0, t1 = s[i - 1], s[i]
+        a = (stamp - t0) / (t1 - t0)
+        a0, a1 = self._acc[i - 1], self._acc[i]
+        return (a0[0] + a * (a1[0] - a0[0]), a0[1] + a * (a1[1] - a0[1]), a0[2] + a * (a1[2] - a0[2]))
 
     def at(self, stamp: int) -> Pose:
+        """The pose at a drill sample's (acquisition) `stamp`."""
+        stamp += self.latency_ns
         s = self._stamps
         n = len(s)
         if n == 0:
             return NO_POSE
+        acc = self.acc_at(stamp) if self._acc else ZERO3
         i = bisect_right(s, stamp)
-        if i >= n:  # newer than every state: hold the newest, stale once it is too old
-            return Pose(self._roll[-1], self._tilt[-1], stamp - s[-1] > self.stale_after_ns, self._moving[-1])
+        if i >= n:  # newer than every state: the newest, extrapolated with its velocity; stale once too old
+            ahead = stamp - s[-1]
+            vr, vt = self._rate[-1]
+            dt = min(ahead, self.stale_after_ns) * 1e-9
+            roll, tilt = self._roll[-1] + vr * dt, self._tilt[-1] + vt * dt
+            return Pose(roll, tilt, ahead > self.stale_after_ns, self._moving[-1], acc)
         if i == 0:  # older than every state kept
-            return Pose(self._roll[0], self._tilt[0], s[0] - stamp > self.stale_after_ns, self._moving[0])
+            return Pose(self._roll[0], self._tilt[0], s[0] - stamp > self.stale_after_ns, self._moving[0], acc)
         t0, t1 = s[i - 1], s[i]
         a = (stamp - t0) / (t1 - t0)
         r0, r1 = self._roll[i - 1], self._roll[i]
         k0, k1 = self._tilt[i - 1], self._tilt[i]
         return Pose(r0 + a * (r1 - r0), k0 + a * (k1 - k0), t1 - t0 > self.stale_after_ns,
-                    self._moving[i - 1] or self._moving[i])
+                    self._moving[i - 1] or self._moving[i], acc)
 
 
 class WristTrack(_Track):
