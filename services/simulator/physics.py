@@ -240,6 +240,18 @@ class RigParams:
     motor_vibration: float = 0.0      # N: the spinning motor shakes the drill sensor while drilling, contact or not
     pose_latency_s: float = 0.0       # s: the robot reports the pose it had this long ago ...
     pose_jitter_s: float = 0.0        # s: ... plus up to this much more, varying sample to sample
+    # hysteresis of the cables and the printed parts: a Prandtl-Ishlinskii operator on roll and tilt
+    # (RigModel.hysteresis); the same pose reached from opposite directions reads differently by the
+    # loop width (+width/2 coming one way, -width/2 the other, once the turn exceeds the span)
+    hysteresis: bool = False
+    hysteresis_force: float = 0.015   # N: loop width per joint on the drill sensor, at the cable exit
+    hysteresis_internal: float = 0.4  # share of it through the printed sleeve/clamp (internal: drill sensor only)
+    hysteresis_holder: float = 0.010  # N: loop width per joint on the wrist, the cable on the printed holder
+    hysteresis_span: float = 0.10     # rad: turn after a reversal over which the loop saturates
+    # the hanging cable pulls harder the farther the cable holder is from where the bundle hangs from
+    cable_position: bool = False
+    cable_anchor: Vec3 = (-0.30, 0.40, 0.25)   # world: the boom / console the cables come from
+    cable_position_gain: float = 0.25          # N per m of holder-anchor distance beyond home (drill side)
     # sensors
     thermal_drift: bool = False
     drill: SensorSpec = field(default_factory=_nano43)
@@ -286,6 +298,8 @@ PROFILES: dict[str, dict[str, Any]] = {
         "motor_vibration": 0.015,   # N, imbalance of the running drill (at the motor speed, aliased)
         "pose_latency_s": 0.008,    # REMS-like: the pose reaches the PC ~8 ms late ...
         "pose_jitter_s": 0.004,     # ... give or take 4 ms
+        "hysteresis": True,         # cable and printed parts: 15 mN loop on the drill, 10 mN on the wrist
+        "cable_position": True,     # cable pull grows with the distance from its anchor (~20 mN over the workspace)
     },
 }
 
@@ -298,6 +312,71 @@ def _coerce(cur: Any, v: Any) -> Any:
     if isinstance(cur, float):
         return float(v)
     return v
+
+
+# --- hysteresis: a Prandtl-Ishlinskii operator of stop (elastic-plastic) elements -----------------
+
+HYST_ELEMENTS = 4  # stop elements of radii span/2 · (1..K)/K: a rounded loop, saturated after `span`
+
+# force directions of the loop per joint (rows: roll, tilt), assumed: the drill-side cable in D axes,
+# the holder cable in W axes
+_HYST_DIR_D = ((0.85, 0.35, 0.20), (-0.25, 0.90, 0.35))
+_HYST_DIR_W = ((0.30, 0.90, -0.20), (0.90, -0.30, 0.30))
+
+
+def _unit_rows(rows: tuple[Vec3, ...]) -> np.ndarray:
+    a = np.asarray(rows, float)
+    return a / np.linalg.norm(a, axis=1, keepdims=True)
+
+
+def hysteresis_relaxed(roll: float, tilt: float) -> np.ndarray:
+    """The operator's state with no history at (roll, tilt): every play position at the input, (2, K)."""
+    return np.repeat(np.array([[float(roll)], [float(tilt)]]), HYST_ELEMENTS, axis=1)
+
+
+def _play_radii(span: float) -> list[float]:
+    return [max(span, 1e-9) / 2.0 * (k + 1) / HYST_ELEMENTS for k in range(HYST_ELEMENTS)]
+
+
+def hysteresis_step(x: np.ndarray, state: np.ndarray, span: float) -> np.ndarray:
+    """One step of the operator for N independent samples: x (N, 2) after the states (N, 2, K);
+    returns the output (N, 2) in [-1, 1] (vectorised; for the value between two known states)."""
+    r = np.asarray(_play_radii(span))
+    xe = np.asarray(x, float)[:, :, None]
+    z = np.clip(state, xe - r, xe + r)
+    return np.mean((xe - z) / r, axis=-1)
+
+
+def hysteresis_run(x: np.ndarray, state: np.ndarray, span: float) -> tuple[np.ndarray, np.ndarray]:
+    """The operator along a trajectory x (N, 2) (roll, tilt, in time order) from `state` (2, K).
+
+    Each element is a play z_i = clamp(z_{i-1}, x_i - r, x_i + r) whose stop x - z (in [-r, r]) is the
+    stress of a spring in series with a slider; the output is the mean of the stops / r, in [-1, 1]:
+    +1 after turning up by more than the span, -1 after turning down. Returns (the states after each
+    sample (N, 2, K), the output (N, 2)); the last state continues the trajectory in the next chunk,
+    so one trajectory in chunks gives the same output as in one piece. Rate-independent.
+    """
+    x = np.atleast_2d(np.asarray(x, float))
+    n = x.shape[0]
+    radii = _play_radii(span)
+    states = np.empty((n, 2, HYST_ELEMENTS))
+    for c in range(2):
+        xs = x[:, c].tolist()
+        for k, r in enumerate(radii):
+            z = float(state[c, k])
+            col = [0.0] * n
+            for i, xi in enumerate(xs):  # sequential by nature (each step clamps the previous)
+                lo = xi - r
+                if z < lo:
+                    z = lo
+                else:
+                    hi = xi + r
+                    if z > hi:
+                        z = hi
+                col[i] = z
+            states[:, c, k] = col
+    out = np.mean((x[:, :, None] - states) / np.asarray(radii), axis=-1)
+    return states, out
 
 
 # --- the model --------------------------------------------------------------------------------------
@@ -342,6 +421,13 @@ class RigModel:
         self.Q_leak = np.asarray(p.leak_quadratic, float)
         d = np.asarray(p.cable_direction, float)
         self._cable_dir = d / np.linalg.norm(d)
+        # the hysteresis loads per unit operator output (rows: roll, tilt): half the loop width
+        self._hyst_d = _wrench(0.5 * p.hysteresis_force * _unit_rows(_HYST_DIR_D), np.asarray(p.cable_exit))
+        self._hyst_w = _wrench(0.5 * p.hysteresis_holder * _unit_rows(_HYST_DIR_W),
+                               self.R_wrist.T @ np.asarray(p.holder_position, float))
+        self._anchor = np.asarray(p.cable_anchor, float)
+        self._holder_e = np.asarray(p.holder_position, float)
+        self._anchor_d0 = float(np.linalg.norm(self._anchor - self._holder_e))  # at home: E at 0, R = I
 
     def rng(self, tag: str) -> np.random.Generator:
         """A generator determined by (seed, tag): the same seed reproduces every random draw."""
@@ -393,12 +479,65 @@ class RigModel:
         f = (p.holder_cable_mass * share)[:, None] * self.gravity("wrist", roll, tilt, R)
         return _wrench(f, self.R_wrist.T @ np.asarray(p.holder_position))
 
+    def hysteresis(self, roll: np.ndarray, tilt: np.ndarray,
+                   state: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The hysteresis operator along a trajectory of robot orientations (in time order), from
+        `state` (default: relaxed at the first sample). Returns (output (N, 2) in [-1, 1] for roll and
+        tilt, the state after the last sample, to continue with). Feed the output to `loads` /
+        `true_tool_weight` as `hysteresis=`; see `hysteresis_run` for the operator."""
+        x = np.stack([np.atleast_1d(np.asarray(roll, float)), np.atleast_1d(np.asarray(tilt, float))], -1)
+        if state is None:
+            state = hysteresis_relaxed(x[0, 0], x[0, 1])
+        states, out = hysteresis_run(x, state, self.params.hysteresis_span)
+        return out, states[-1].copy()
+
+    def hysteresis_wrench(self, sensor: str, h: np.ndarray) -> np.ndarray:
+        """The hysteresis load for operator outputs h (N, 2) (`hysteresis`), zeros unless
+        `params.hysteresis`. drill: the whole loop on the drill sensor (force ±hysteresis_force/2 per
+        joint, at the cable exit); drill-external: its cable share (1 - hysteresis_internal), the part
+        the wrist also carries; holder: the holder cable's loop on the wrist (±hysteresis_holder/2)."""
+        p = self.params
+        h = np.atleast_2d(np.asarray(h, float))
+        if not p.hysteresis:
+            return np.zeros((h.shape[0], 6))
+        if sensor == "holder":
+            return h @ self._hyst_w
+        w = h @ self._hyst_d
+        if sensor == "drill":
+            return w
+        if sensor == "drill-external":
+            return (1.0 - p.hysteresis_internal) * w
+        raise ValueError(f"unknown hysteresis load {sensor!r}")
+
+    def cable_position_pull(self, pos: np.ndarray, R: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
+        """The change of the hanging cable's pull with the holder's distance d from `cable_anchor`:
+        gain·(d − d_home) towards the anchor (world axes, (N,3)), on the drill-side cable exit; the
+        holder carries the same times holder_cable_mass / cable_mass. Returns (drill-sensor wrench,
+        holder wrench on the wrist), zeros unless `params.cable_position`. R: R(roll, tilt) (N,3,3)."""
+        p = self.params
+        pos = np.atleast_2d(np.asarray(pos, float))
+        n = pos.shape[0]
+        if not p.cable_position:
+            return np.zeros((n, 6)), np.zeros((n, 6))
+        to_anchor = self._anchor - (pos + _rotate(R, np.broadcast_to(self._holder_e, (n, 3))))
+        d = np.linalg.norm(to_anchor, axis=1, keepdims=True)
+        pull = p.cable_position_gain * (d - self._anchor_d0) * to_anchor / np.maximum(d, 1e-9)
+        f_e = _rotate_t(R, pull)                              # E axes
+        drill = _wrench(f_e @ self.R_drill, np.asarray(p.cable_exit))
+        share = p.holder_cable_mass / p.cable_mass if p.cable_mass > 0 else 1.0
+        holder = _wrench(share * f_e @ self.R_wrist, self.R_wrist.T @ self._holder_e)
+        return drill, holder
+
     def true_tool_weight(self, sensor: str, roll: np.ndarray, tilt: np.ndarray,
-                         mounted: np.ndarray | bool = True, R: np.ndarray | None = None) -> np.ndarray:
+                         mounted: np.ndarray | bool = True, R: np.ndarray | None = None,
+                         pos: np.ndarray | None = None, hysteresis: np.ndarray | None = None) -> np.ndarray:
         """The true orientation-dependent load of sensor drill|wrist|phantom, (N,6), no bias.
 
         drill: drill weight + drill-side cables; wrist: that, moved to W, + sleeve + holder cable;
         phantom: the specimen's weight (constant). `mounted` False = drill taken off (freehand).
+        pos: end-effector positions (N,3), for the position-dependent cable pull (`cable_position`;
+        without pos, the pull is that of the home distance). hysteresis: the operator's output (N,2)
+        along the trajectory (`hysteresis`; without it, the loop's middle).
         """
         roll = np.atleast_1d(np.asarray(roll, float))
         tilt = np.atleast_1d(np.asarray(tilt, float))
@@ -410,13 +549,25 @@ class RigModel:
         if R is None:
             R = rotation_batch(roll, tilt, self.params.roll_tilt_convention)
         drill = (self.rigid_tool_weight(roll, tilt, R) + self.cable_wrench(roll, tilt, R)) * m
+        external = drill  # what the wrist carries of the drill side (the printed parts' loop is internal)
+        holder_extra = None
+        if pos is not None and self.params.cable_position:
+            d_pull, holder_extra = self.cable_position_pull(pos, R)
+            drill = drill + d_pull * m
+            external = drill
+        if hysteresis is not None and self.params.hysteresis:
+            external = external + self.hysteresis_wrench("drill-external", hysteresis) * m
+            drill = drill + self.hysteresis_wrench("drill", hysteresis) * m
+            h_holder = self.hysteresis_wrench("holder", hysteresis)
+            holder_extra = h_holder if holder_extra is None else holder_extra + h_holder
         if sensor == "drill":
             return drill
         if sensor != "wrist":
             raise ValueError(f"unknown sensor {sensor!r}")
         p = self.params
         sleeve = _wrench(p.sleeve_mass * self.gravity("wrist", roll, tilt, R), self.R_wrist.T @ np.asarray(p.sleeve_com))
-        return drill @ self.Ad_wd.T + sleeve + self.holder_cable_wrench(roll, tilt, R)
+        wrist = external @ self.Ad_wd.T + sleeve + self.holder_cable_wrench(roll, tilt, R)
+        return wrist if holder_extra is None else wrist + holder_extra
 
     # --- hand, leakage, tip -----------------------------------------------------------------------
 
@@ -499,11 +650,14 @@ class RigModel:
     # --- everything at once -----------------------------------------------------------------------
 
     def loads(self, roll: np.ndarray, tilt: np.ndarray, hand_w: np.ndarray, f_tip_world: np.ndarray,
-              tip_world: np.ndarray, mounted: np.ndarray, acc_world: np.ndarray | None = None) -> Loads:
+              tip_world: np.ndarray, mounted: np.ndarray, acc_world: np.ndarray | None = None,
+              pos: np.ndarray | None = None, hysteresis: np.ndarray | None = None) -> Loads:
         """True loads for N instants. f_tip_world: force ON the burr (N,3), world axes.
 
         acc_world: end-effector linear acceleration (N,3); with `params.inertia` the d'Alembert
-        forces -m·a of the drill and the sleeve are added (rotational inertia is neglected)."""
+        forces -m·a of the drill and the sleeve are added (rotational inertia is neglected).
+        pos (N,3) and hysteresis (N,2): the end-effector position and the hysteresis operator's output
+        along the trajectory (`true_tool_weight`); both are part of the tool weight, the truth."""
         roll = np.atleast_1d(np.asarray(roll, float))
         tilt = np.atleast_1d(np.asarray(tilt, float))
         mounted = np.broadcast_to(np.asarray(mounted, bool), roll.shape)
@@ -512,10 +666,10 @@ class RigModel:
         Rd = self.drill_to_world(roll, tilt, R)
         f_tip_d = _rotate_t(Rd, np.atleast_2d(f_tip_world))
         tip_w = self.tip_wrench(f_tip_d) * m
-        tw = self.true_tool_weight("drill", roll, tilt, mounted, R)
+        tw = self.true_tool_weight("drill", roll, tilt, mounted, R, pos, hysteresis)
         leak = self.leakage(hand_w) * m
         drill = tw + leak + tip_w
-        wrist = hand_w + self.true_tool_weight("wrist", roll, tilt, mounted, R) + tip_w @ self.Ad_wd.T
+        wrist = hand_w + self.true_tool_weight("wrist", roll, tilt, mounted, R, pos, hysteresis) + tip_w @ self.Ad_wd.T
         inertia = None
         if self.params.inertia and acc_world is not None:
             p = self.params

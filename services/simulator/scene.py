@@ -10,7 +10,7 @@ from __future__ import annotations
 
 import threading
 import time
-from collections.abc import Callable, Mapping
+from collections.abc import Callable, Iterator, Mapping
 from dataclasses import dataclass
 from typing import Any
 
@@ -18,7 +18,13 @@ import numpy as np
 
 from fsd_common.messages import SimTruth
 from fsd_common.robot_udp import JOINT_NAMES
-from services.simulator.physics import RigModel
+from services.simulator.physics import (
+    HYST_ELEMENTS,
+    RigModel,
+    hysteresis_relaxed,
+    hysteresis_run,
+    hysteresis_step,
+)
 from services.simulator.scenarios import HOME, Plan, build_plan
 
 Wrench = tuple[float, float, float, float, float, float]
@@ -61,6 +67,16 @@ def _unit_hash(t_ns: int, seed: int) -> float:
 
 TICK_HZ = 7000   # physics is evaluated on the boxes' internal 7 kHz sample clock
 BLOCK = 1024     # ticks evaluated at once (vectorised) and cached (146 ms)
+HYST_CHECKPOINTS = 256  # hysteresis states kept at block starts (37 s of history to re-evaluate from)
+
+
+def _tick_of(t_ns: np.ndarray) -> np.ndarray:
+    """The last 7 kHz tick at or before t_ns (int64 arrays; no overflow at today's epoch times)."""
+    return (t_ns // 1_000_000_000) * TICK_HZ + (t_ns % 1_000_000_000) * TICK_HZ // 1_000_000_000
+
+
+def _tick_time(ticks: np.ndarray) -> np.ndarray:
+    return (ticks // TICK_HZ) * 1_000_000_000 + (ticks % TICK_HZ) * 1_000_000_000 // TICK_HZ
 
 
 @dataclass
@@ -137,6 +153,12 @@ class RigScene:
         self._changed = threading.Condition(self._lock)
         self.truth_count = 0
         self._start_pose = np.asarray(start_pose, float)
+        # hysteresis (RigParams.hysteresis): the operator runs along the 7 kHz tick grid from the
+        # epoch, relaxed there; its state at block starts is kept, so any block (re)evaluates the same
+        self._hyst_epoch_block = int(_tick_of(np.array([self.epoch_ns]))[0]) // BLOCK
+        self._hyst_ckpt: dict[int, np.ndarray] = {}
+        self._hyst_cache: dict[int, np.ndarray] = {}
+        self._hyst_pruned = 0  # checkpoints of blocks below this were dropped (the chain is broken there)
         self.start(scenario, t_ns=self.epoch_ns)
 
     # --- the timeline -------------------------------------------------------------------------------
@@ -172,6 +194,10 @@ class RigScene:
             self._next_run += 1
             self._runs = keep[-8:] + [run]
             self._cache.clear()
+            self._hyst_cache.clear()
+            # a block's start state depends on the ticks before it: those before t are unchanged
+            for b in [b for b in self._hyst_ckpt if int(_tick_time(np.array([b * BLOCK - 1]))[0]) >= t]:
+                del self._hyst_ckpt[b]
             self._changed.notify_all()
             return run
 
@@ -217,6 +243,22 @@ class RigScene:
 
     # --- evaluation ---------------------------------------------------------------------------------
 
+    @staticmethod
+    def _by_run(t_ns: np.ndarray, runs: list[Run]) -> Iterator[tuple[Run, np.ndarray]]:
+        """(run, selection) covering t_ns, newest run first; times older than the kept timeline go to
+        the oldest run (clamped)."""
+        todo = np.ones(t_ns.size, bool)
+        for r in reversed(runs):
+            sel = todo & (t_ns >= r.start_ns) & (t_ns < r.end_ns)
+            if r is runs[0]:
+                sel = todo.copy()
+            if not sel.any():
+                continue
+            todo &= ~sel
+            yield r, sel
+            if not todo.any():
+                break
+
     def sample(self, t_ns: np.ndarray) -> Sample:
         """The scene at arbitrary times (vectorised, no cache); extends the idle loop as needed."""
         t_ns = np.atleast_1d(np.asarray(t_ns, dtype=np.int64))
@@ -225,6 +267,7 @@ class RigScene:
         with self._lock:
             self._extend(int(t_ns.max()))
             runs = list(self._runs)
+            hyst = self._hysteresis(t_ns, runs) if m.params.hysteresis else None
         out = {k: np.zeros((n, w)) for k, w in (("pose", 5), ("vel", 5), ("drill", 6), ("wrist", 6), ("phantom", 6),
                                                  ("tool_weight", 6), ("leakage", 6), ("tip_force", 3), ("hand", 6))}
         enabled = np.ones(n, bool)
@@ -232,18 +275,12 @@ class RigScene:
         step = np.zeros(n, np.int64)
         run_no = np.zeros(n, np.int64)
         names: dict[int, str] = {}
-        todo = np.ones(n, bool)
-        for r in reversed(runs):
-            sel = todo & (t_ns >= r.start_ns) & (t_ns < r.end_ns)
-            if r is runs[0]:
-                sel = todo.copy()  # anything older than the kept timeline: the oldest run, clamped
-            if not sel.any():
-                continue
-            todo &= ~sel
+        for r, sel in self._by_run(t_ns, runs):
             tt = t_ns[sel]
             x = r.plan.inputs((tt - r.start_ns) / 1e9, (tt - self.epoch_ns) / 1e9)
             loads = m.loads(x.pose[:, 3], x.pose[:, 4], x.hand_w, x.f_tip_world, x.tip_world, x.mounted,
-                            acc_world=x.acc[:, :3] if x.acc is not None else None)
+                            acc_world=x.acc[:, :3] if x.acc is not None else None, pos=x.pose[:, :3],
+                            hysteresis=hyst[sel] if hyst is not None else None)
             ts = (tt - self.epoch_ns) / 1e9
             out["pose"][sel] = x.pose
             out["vel"][sel] = x.vel
@@ -262,9 +299,66 @@ class RigScene:
             step[sel] = x.step
             run_no[sel] = r.run
             names[r.run] = r.name
-            if not todo.any():
-                break
         return Sample(t_ns=t_ns, enabled=enabled, contact=contact, step=step, run=run_no, names=names, **out)
+
+    # --- hysteresis along the timeline (lock held) ------------------------------------------------
+
+    def _robot_rt(self, t_ns: np.ndarray, runs: list[Run]) -> np.ndarray:
+        """The robot's true (roll, tilt) at t_ns, (N, 2)."""
+        out = np.zeros((t_ns.size, 2))
+        for r, sel in self._by_run(t_ns, runs):
+            out[sel] = r.plan.robot_pose((t_ns[sel] - r.start_ns) / 1e9)[:, 3:5]
+        return out
+
+    def _hyst_block(self, block: int, runs: list[Run]) -> np.ndarray:
+        """The operator's state after each tick of `block`, (BLOCK, 2, K). It starts relaxed at the
+        epoch's first block and is carried from block to block through checkpoints at block starts,
+        so a block gives the same whatever order blocks are asked for, and again after the sample
+        cache forgot it. A block before the epoch, or older than the kept checkpoints, starts relaxed."""
+        states = self._hyst_cache.get(block)
+        if states is not None:
+            return states
+        span = self.model.params.hysteresis_span
+        epoch = self._hyst_epoch_block
+        earlier = [b for b in self._hyst_ckpt if b <= block]
+        if block >= epoch and not earlier and self._hyst_pruned <= epoch:  # the chain starts here
+            earlier = [epoch]
+        chain = bool(earlier)
+        b = max(earlier) if chain else block
+        while True:
+            ticks = np.arange(b * BLOCK, (b + 1) * BLOCK, dtype=np.int64)
+            x = self._robot_rt(_tick_time(ticks), runs)
+            state = self._hyst_ckpt.get(b) if chain else None
+            if state is None:  # no history: relaxed at the block's first tick
+                state = hysteresis_relaxed(x[0, 0], x[0, 1])
+                if chain:
+                    self._hyst_ckpt[b] = state
+            states, _ = hysteresis_run(x, state, span)
+            if chain:
+                self._hyst_ckpt[b + 1] = states[-1].copy()
+            if b == block:
+                break
+            b += 1
+        if len(self._hyst_ckpt) > HYST_CHECKPOINTS:
+            for k in sorted(self._hyst_ckpt)[:-HYST_CHECKPOINTS]:
+                del self._hyst_ckpt[k]
+                self._hyst_pruned = max(self._hyst_pruned, k + 1)
+        if len(self._hyst_cache) > 16:
+            for k in sorted(self._hyst_cache)[:-8]:
+                del self._hyst_cache[k]
+        self._hyst_cache[block] = states
+        return states
+
+    def _hysteresis(self, t_ns: np.ndarray, runs: list[Run]) -> np.ndarray:
+        """The operator's output (N, 2) at arbitrary times: the state after the last tick at or before
+        each time, stepped once more with the pose at that time (on a tick: the tick's own output)."""
+        ticks = _tick_of(t_ns)
+        blocks = ticks // BLOCK
+        state = np.empty((t_ns.size, 2, HYST_ELEMENTS))
+        for b in np.unique(blocks):
+            sel = blocks == b
+            state[sel] = self._hyst_block(int(b), runs)[ticks[sel] - b * BLOCK]
+        return hysteresis_step(self._robot_rt(t_ns, runs), state, self.model.params.hysteresis_span)
 
     def _row(self, t_ns: int) -> tuple[Sample, int]:
         tick = t_ns * TICK_HZ // 1_000_000_000
@@ -273,8 +367,7 @@ class RigScene:
             s = self._cache.get(block)
             if s is None:
                 ticks = np.arange(block * BLOCK, (block + 1) * BLOCK, dtype=np.int64)
-                # (ticks * 1e9 would overflow int64 at today's epoch times)
-                s = self.sample((ticks // TICK_HZ) * 1_000_000_000 + (ticks % TICK_HZ) * 1_000_000_000 // TICK_HZ)
+                s = self.sample(_tick_time(ticks))  # (ticks * 1e9 would overflow int64 at epoch times)
                 if len(self._cache) > 16:
                     for k in sorted(self._cache)[:-8]:
                         del self._cache[k]
