@@ -46,8 +46,11 @@ def simulate(scenario: str, *, seed: int = 1, run: int = 0, physics: dict[str, A
     for sensor, hz in (("drill", drill_hz), ("wrist", wrist_hz)):
         t = np.arange(0.0, plan.duration, 1.0 / hz)
         inp = plan.inputs(t)
+        # the hysteresis operator runs along this sensor's own samples, relaxed at the start (it is
+        # rate-independent, so the drill's and the wrist's differ only at reversals between samples)
+        hyst = m.hysteresis(inp.pose[:, 3], inp.pose[:, 4])[0] if m.params.hysteresis else None
         loads = m.loads(inp.drill_rt[:, 0], inp.drill_rt[:, 1], inp.hand_w, inp.f_tip_world, inp.tip_world,
-                        inp.mounted)
+                        inp.mounted, pos=inp.pose[:, :3], hysteresis=hyst)
         load = loads.drill if sensor == "drill" else loads.wrist
         rng = m.rng(f"calib-sim:{scenario}:{run}:{sensor}")
         reading = m.measure(sensor, load, t, rng)
