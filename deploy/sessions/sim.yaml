@@ -28,7 +28,7 @@ robot:
 
 simulator:
   seed: 1
-  profile: ideal                 # ideal | realistic: inertia, drift, burr radius, motor vibration, pose latency (docs/simulator.md)
+  profile: ideal                 # ideal | realistic: inertia, drift, burr radius, motor vibration, pose latency, hysteresis, position-dependent cable (docs/simulator.md)
   scenario: idle                 # at start: tool-weight-sweep | hand-force | egg-point | egg-path | phantom | freehand | idle
   robot_rate_hz: 200
   boxes:                         # noise, resolution and range of each transducer come from the rig model

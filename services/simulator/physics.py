@@ -25,6 +25,9 @@ compliance of the printed parts), so the wrist sees the hand wrench once, not ha
 
 Everything here is deterministic and takes numpy arrays of shape (N,) / (N, 3) / (N, 6); noise
 and quantisation live in `SensorSpec.transduce` (used by the simulated boxes and by `RigModel.measure`).
+The one history-dependent load, the hysteresis of the cables and printed parts (`RigParams.hysteresis`),
+takes its state explicitly: `RigModel.hysteresis(roll, tilt, state)` runs the operator along a
+trajectory and returns the state to continue from; the scene carries it along its timeline.
 """
 
 from __future__ import annotations
