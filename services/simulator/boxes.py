@@ -390,7 +390,9 @@ class SimRobotController:
                 time.sleep(0.005)
                 continue
             if now >= next_due:
-                t = self.scene.now_ns()
+                # the state of the instant it was due (a controller samples on its own clock): after a
+                # stall the catch-up states are the ones it missed, not copies of the present
+                t = self.scene.now_ns() - int((now - next_due) * 1e9)
                 enabled, pos, vel = self.scene.robot_state(t)
                 self._seq += 1
                 msg = robot_udp.encode_state(robot_udp.RobotState(self._seq, t, enabled, tuple(pos), tuple(vel)))

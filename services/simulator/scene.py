@@ -8,6 +8,7 @@ clock (wall time live, a virtual clock in `fsd sim record`).
 
 from __future__ import annotations
 
+import logging
 import threading
 import time
 from collections.abc import Callable, Iterator, Mapping
@@ -66,6 +67,8 @@ def _unit_hash(t_ns: int, seed: int) -> float:
 # --- the rig scene ------------------------------------------------------------------------------------
 
 TICK_HZ = 7000   # physics is evaluated on the boxes' internal 7 kHz sample clock
+log = logging.getLogger(__name__)
+
 BLOCK = 1024     # ticks evaluated at once (vectorised) and cached (146 ms)
 HYST_CHECKPOINTS = 256  # hysteresis states kept at block starts (37 s of history to re-evaluate from)
 
@@ -150,6 +153,11 @@ class RigScene:
         self._runs: list[Run] = []
         self._next_run = 1
         self._cache: dict[int, Sample] = {}
+        # the next block is computed ahead, outside the lock, so the boxes and the robot controller
+        # do not all wait ~20 ms (a stall every 146 ms, in every stream) when a block runs out;
+        # `_gen` changes with the timeline, and a block computed for an older one is dropped
+        self._gen = 0
+        self._prefetching = False
         self._changed = threading.Condition(self._lock)
         self.truth_count = 0
         self._start_pose = np.asarray(start_pose, float)
@@ -193,6 +201,7 @@ class RigScene:
             run = Run(self._next_run, name, plan, t, t + int(round(plan.duration * 1e9)), requested)
             self._next_run += 1
             self._runs = keep[-8:] + [run]
+            self._gen += 1
             self._cache.clear()
             self._hyst_cache.clear()
             # a block's start state depends on the ticks before it: those before t are unchanged
@@ -363,16 +372,42 @@ class RigScene:
     def _row(self, t_ns: int) -> tuple[Sample, int]:
         tick = t_ns * TICK_HZ // 1_000_000_000
         block = tick // BLOCK
+        ahead = False
         with self._lock:
             s = self._cache.get(block)
             if s is None:
-                ticks = np.arange(block * BLOCK, (block + 1) * BLOCK, dtype=np.int64)
-                s = self.sample(_tick_time(ticks))  # (ticks * 1e9 would overflow int64 at epoch times)
-                if len(self._cache) > 16:
-                    for k in sorted(self._cache)[:-8]:
-                        del self._cache[k]
-                self._cache[block] = s
+                s = self._block(block)
+                self._keep(block, s)
+            # only inside the planned timeline: extending the idle loop is left to the on-demand path,
+            # so the timeline (run numbers, plans) never depends on a thread's timing
+            if (tick - block * BLOCK >= BLOCK // 4 and block + 1 not in self._cache and not self._prefetching
+                    and self._runs and self._runs[-1].end_ns > int(_tick_time(np.array([(block + 2) * BLOCK]))[0])):
+                self._prefetching = ahead = True
+                gen = self._gen
+        if ahead:
+            threading.Thread(target=self._prefetch, args=(block + 1, gen), name="scene-prefetch", daemon=True).start()
         return s, int(tick - block * BLOCK)
+
+    def _block(self, block: int) -> Sample:
+        ticks = np.arange(block * BLOCK, (block + 1) * BLOCK, dtype=np.int64)
+        return self.sample(_tick_time(ticks))  # (ticks * 1e9 would overflow int64 at epoch times)
+
+    def _keep(self, block: int, s: Sample) -> None:
+        if len(self._cache) > 16:
+            for k in sorted(self._cache)[:-8]:
+                del self._cache[k]
+        self._cache[block] = s
+
+    def _prefetch(self, block: int, gen: int) -> None:
+        try:
+            s = self._block(block)  # takes the lock only for the timeline and hysteresis parts
+            with self._lock:
+                if self._gen == gen and block not in self._cache:
+                    self._keep(block, s)
+        except Exception:  # a block it could not compute is computed on demand (and fails there, loudly)
+            log.exception("scene: computing block %d ahead failed", block)
+        finally:
+            self._prefetching = False
 
     # --- the Scene protocol ---------------------------------------------------------------------------
 
