@@ -437,8 +437,10 @@ def test_acceleration_from_velocities_survives_jitter_and_a_stall():
         p.add(recv, NAMES, (*(0.5 * ai * (t_true * 1e-9) ** 2 for ai in a), 0.0, 0.0), (*v, 0.0, 0.0))
         if k >= 10:
             got = p.at(recv).acc
-            # during the burst the 60 ms delay is inside the period's averaging span: a little low
-            assert got == pytest.approx(a, rel=0.2 if 100 <= k < 112 else 0.0, abs=0.05), (k, got)
+            if 100 <= k < 116:  # the late state looks like a hole until the rest arrive: no guess, or near a
+                assert got == (0.0, 0.0, 0.0) or got == pytest.approx(a, rel=0.2), (k, got)
+            else:
+                assert got == pytest.approx(a, abs=0.05), (k, got)
 
 
 # --- inertia ------------------------------------------------------------------------------------------
@@ -484,3 +486,16 @@ def test_inertia_is_removed_with_the_tool_weight_and_batch_equals_single():
         assert np.asarray(with_acc.tool_weight) == pytest.approx(np.asarray(plain.tool_weight) + load, abs=1e-12)
         assert np.asarray(with_acc.wrench) == pytest.approx(np.asarray(plain.wrench) - load, abs=1e-12)
         assert many[i].wrench == pytest.approx(with_acc.wrench, abs=1e-12)
+
+
+def test_no_acceleration_is_guessed_across_lost_states():
+    """States lost for 60 ms (not delayed: nothing arrives late): the index would count the hole as
+    one period and read twelve times the acceleration; no estimate is made over it instead."""
+    p = PoseTrack(stale_after_ns=50 * MS, moving_rad_s=0.05, moving_m_s=0.005)
+    a = 0.5
+    for k in list(range(0, 100)) + list(range(112, 140)):
+        t = k * 5 * MS
+        p.add(t, NAMES, (0.0, 0.0, 0.5 * a * (t * 1e-9) ** 2, 0.0, 0.0), (0.0, 0.0, a * t * 1e-9, 0.0, 0.0))
+        got = p.at(t).acc[2]
+        assert got <= a + 0.05, (k, got)
+    assert p.at(139 * 5 * MS).acc[2] == pytest.approx(a, abs=0.05)  # and back once the window is whole

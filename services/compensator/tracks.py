@@ -171,10 +171,13 @@ class PoseTrack(_Track):
         v = self._lin_v[-n:]
         xm = (n - 1) / 2
         den = sum((i - xm) ** 2 for i in range(n)) * period
-        acc = []
-        for k in range(3):
-            a = sum((i - xm) * row[k] for i, row in enumerate(v)) / den
-            acc.append(max(-ACC_MAX_M_S2, min(ACC_MAX_M_S2, a)))
+        acc = [0.0, 0.0, 0.0]
+        # a hole in the window (states lost, not just late) and the index no longer counts time: no
+        # estimate (zero: the inertial load goes unremoved rather than guessed)
+        if s[-1] - s[-n] <= 2 * (n - 1) * period * 1e9:
+            for k in range(3):
+                a = sum((i - xm) * row[k] for i, row in enumerate(v)) / den
+                acc[k] = max(-ACC_MAX_M_S2, min(ACC_MAX_M_S2, a))
         t_mid = self._stamps[-1] - int(xm * period * 1e9)
         if self._acc_t and t_mid <= self._acc_t[-1]:
             return
