@@ -11,6 +11,7 @@ import sys
 import time
 from pathlib import Path
 
+import numpy as np
 import pytest
 
 pytestmark = pytest.mark.timeout(280)
@@ -81,22 +82,35 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
     # (a plausibility check, not the accuracy target: benchmarks/accuracy.py measures that; on a
     # loaded machine the quick demo's calibration has given 3.4x on egg-path)
     assert all(0.5 < float(x) < 6.0 for _, x in ratios), ratios
-    # no false force on the approach: without contact (the simulator's truth) no tip sample of the
-    # pushed calibration is near the 1.6-2 N the fast approaches used to read. On the realistic
-    # profile (inertia, pose latency, drift) 0.2-0.3 N is left, up to 0.4 N with the suite loading
-    # both cores (the live compensator pairs poses on receive stamps); issue 15 aims at 50 mN.
+    # no false force on the approach: over each drilling scenario's approach (its start to its first
+    # contact, by the simulator's truth) and over every sample without contact, the pushed
+    # calibration's tip force is far from the 1.6-2 N the fast approaches used to read. Issue 15
+    # aims at 50 mN on the approach; offline (benchmarks/approach.py) egg-point and egg-path get
+    # there, live on 2 loaded cores the robot's late and bursty states leave more, so this is a
+    # regression guard, printed for the record. The hand-force model must also cover the drilling
+    # poses: before its scenario spread them, every drilling sample was outside its domain.
     from fsd_common.trialfile import read_trial
 
     for label in ("egg-point", "egg-path", "phantom"):
         t = read_trial(sorted((data / "demo").glob(f"*/{label}-001.mcap"))[0])
         tip, truth, drill = (t.arrays(x, times=False) for x in ("/tip/measured_cf", "/sim/truth", "/drill/measured_cf"))
         rdt = dict(zip(drill["seq"].tolist(), drill["rdt_seq"].tolist(), strict=True))
-        contact = dict(zip(truth["rdt_seq"].tolist(), truth["contact"].tolist(), strict=True))
+        at = {r: i for i, r in enumerate(truth["rdt_seq"].tolist())}
         final = str(tip["calibration"][-1])
-        free = [m for s, m, c in zip(tip["seq"].tolist(), tip["magnitude"].tolist(), tip["calibration"], strict=True)
-                if str(c) == final and contact.get(rdt.get(s, -1)) is False]
-        print(f"{label}: largest tip force without contact {max(free) * 1e3:.0f} mN over {len(free)} samples")
-        assert len(free) > 50 and max(free) < 0.8, (label, max(free))
+        rows = [(j, at[rdt[s]]) for j, s in enumerate(tip["seq"].tolist())
+                if str(tip["calibration"][j]) == final and rdt.get(s, -1) in at]
+        mag = np.array([float(tip["magnitude"][j]) for j, _ in rows])
+        contact = np.array([bool(truth["contact"][i]) for _, i in rows])
+        inside = np.array([str(truth["scenario"][i]) == label for _, i in rows])
+        start, first = int(np.argmax(inside)), int(np.argmax(inside & contact))
+        outside = np.array(["hand-outside-domain" in list(tip["flags"][j]) for j, _ in rows])
+        free = mag[~contact]
+        print(f"{label}: largest tip force on the approach {mag[start:first].max() * 1e3:.0f} mN over "
+              f"{first - start} samples, without contact {free.max() * 1e3:.0f} mN over {free.size}; "
+              f"hand outside the domain in {outside[inside].mean():.0%} of the scenario")
+        assert first - start > 50 and free.size > 50
+        assert mag[start:first].max() < 0.8 and free.max() < 0.8, (label, mag[start:first].max(), free.max())
+        assert outside[inside].mean() < 0.5, (label, outside[inside].mean())
     # `fsd info` on a demo trial: the configured rates within 1 % and the trial's true duration
     egg = sorted((data / "demo").glob("*/egg-point-001.mcap"))[0]
     info_run = subprocess.run([sys.executable, "-m", "fsd_common.cli", "info", str(egg), "--json"],
