@@ -14,7 +14,7 @@ from scipy.spatial.transform import Rotation
 from fsd_common.messages import SimTruth, TipForce, WrenchSample
 from fsd_common.trialfile import TrialWriter
 from services.analysis.registration import fit_registration
-from services.analysis.trials import analyze_trial, contact_pairs
+from services.analysis.trials import AnalysisOptions, analyze_trial, contact_pairs
 
 T0 = 1_800_000_000_000_000_000
 R_TRUE = Rotation.from_euler("xyz", [5.0, -8.0, 120.0], degrees=True).as_matrix()
@@ -68,7 +68,7 @@ def write_trial(path: Path, *, label: str = "egg-point", events: int = 9, lag_s:
 
 def test_analyze_synthetic_egg_points(tmp_path: Path) -> None:
     p = write_trial(tmp_path / "egg-point-001.mcap")
-    r = analyze_trial(p)
+    r = analyze_trial(p, options=AnalysisOptions(correct_lag=True))  # the 20 ms lag written in, removed
     assert r.events == 9
     assert r.label == "egg-point"
     assert r.clock_offsets["netft-bridge/phantom"] == pytest.approx(3_000_000)
@@ -141,3 +141,12 @@ def test_fsd_analyze_cli_json_report_and_catalog(tmp_path: Path, capsys: pytest.
     rc = main(["analyze", "egg-point-001", "--out", str(out), "--data-dir", str(ddir)])
     assert rc == 0
     assert "41.7 ± 12.2" in capsys.readouterr().out
+
+
+def test_the_lag_is_reported_but_not_fitted_away_by_default(tmp_path: Path) -> None:
+    """A lag fitted on the trial it scores flatters the score: by default it is measured and
+    reported, and the tip stream is scored where it is; --lag-correction is the opt-in."""
+    p = write_trial(tmp_path / "egg-point-001.mcap")
+    plain, corrected = analyze_trial(p), analyze_trial(p, options=AnalysisOptions(correct_lag=True))
+    assert plain.lag_s == pytest.approx(0.02, abs=0.003)
+    assert plain.rmse > 1.5 * corrected.rmse, (plain.rmse, corrected.rmse)

@@ -33,8 +33,11 @@ def register(subparsers: Any) -> None:
     a.add_argument("--json", action="store_true", help="print the per-trial results as JSON on stdout")
     a.add_argument("--config", "-c", default=None, help="session YAML (for catalog ids and the catalog)")
     a.add_argument("--data-dir", default=None, help="data directory holding the catalog (instead of --config)")
+    a.add_argument("--lag-correction", action="store_true",
+                   help="shift the tip stream by the residual lag fitted on the trial it scores (flatters the "
+                        "score; default: report the lag, do not apply it)")
     a.add_argument("--no-lag-correction", action="store_true",
-                   help="report the residual lag but do not shift the tip stream by it")
+                   help="the default (kept for scripts written when correction was): report the lag, do not apply it")
     a.add_argument("--no-catalog", action="store_true", help="do not write the metrics into the catalog")
     a.set_defaults(func=cmd_analyze)
 
@@ -137,7 +140,7 @@ def _load_artifact(path: str | None) -> Any:
 # --- fsd analyze ----------------------------------------------------------------------------------
 
 
-def analyze_paths(paths: list[Path], *, artifact: Any = None, out_dir: Path, correct_lag: bool = True,
+def analyze_paths(paths: list[Path], *, artifact: Any = None, out_dir: Path, correct_lag: bool = False,
                   log: Any = None, registration: Any = None) -> tuple[list[Any], list[Any], dict[str, Path], list[str]]:
     """Analyse trial files and write the report; returns (results, tool-weight residuals, files, skipped)."""
     from fsd_common.trialfile import read_trial
@@ -190,7 +193,7 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     out_dir = Path(args.out or DEFAULT_OUT)
     err = sys.stderr
     results, residuals, files, skipped = analyze_paths(paths, artifact=artifact, out_dir=out_dir,
-                                                       correct_lag=not args.no_lag_correction,
+                                                       correct_lag=bool(args.lag_correction) and not args.no_lag_correction,
                                                        registration=_load_artifact(args.registration))
     for s in skipped:
         print(f"fsd analyze: skipped {s}", file=err)

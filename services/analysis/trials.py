@@ -59,7 +59,8 @@ class AnalysisError(Exception):
 class AnalysisOptions:
     segment: SegmentParams = field(default_factory=SegmentParams)
     max_lag_s: float = 0.25
-    correct_lag: bool = True
+    # a lag fitted on the trial it scores flatters the score: reported, applied only when asked
+    correct_lag: bool = False
     top_n: int = 100
 
 
