@@ -86,6 +86,13 @@ def test_hand_force_with_given_heldout_trials(trials, tmp_path, capsys) -> None:
     rep = json.loads(capsys.readouterr().out)["report"]
     assert rep["heldout_choice"] == "given" and len(rep["heldout_trials"]) == 1 and len(rep["train_trials"]) == 2
     assert load_artifact(hf).meta["hand_force"]["model"]["kind"] == "linear"
+    assert rep["grid"] == "quick"
+    # the demo's reduced grid runs, and the report says which grid ran
+    assert main(["calibrate", "hand-force", *map(str, trials["hf"][:2]), "--test", str(trials["hf"][2]),
+                 "--tool-weight", str(tw), "-o", str(hf), "--grid", "reduced", "-q", "--json", "--models", "linear",
+                 "--no-figures"]) == 0
+    rep = json.loads(capsys.readouterr().out)["report"]
+    assert rep["grid"] == "reduced"
 
 
 def test_show_refuses_a_bad_file_with_the_reason(tmp_path, capsys) -> None:

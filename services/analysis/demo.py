@@ -430,10 +430,12 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
         for i in range(step.count):
             demo.record(step, i)
     if artifact is not None and demo.need("calibrate hand-force", "no hand-force fit; tool weight only"):
-        demo.say("fitting the hand-force models (linear, forest, MLP; one candidate each, grouped CV)")
+        grid = "quick" if demo.quick else "reduced"
+        demo.say("fitting the hand-force models (linear, forest, MLP; "
+                 + ("one candidate each" if demo.quick else "two candidates each, the reduced grid") + ", grouped CV)")
         extra = ["--no-figures"] if demo.quick else []
         if _fit(demo, "calibrate", "hand-force", *map(str, demo.trials["calib-hand-force"]), "--tool-weight",
-                str(tw), "-o", str(hf), "--quick", *extra):
+                str(tw), "-o", str(hf), "--grid", grid, *extra):
             demo.say(f"  -> {hf.relative_to(demo.data_dir)}")
             artifact = hf
     if artifact is not None and demo.need("calibrate push", "the compensator keeps running uncalibrated"):

@@ -79,7 +79,10 @@ def register(subparsers: Any) -> None:
     h.add_argument("--drill-in-wrist-rpy", default=None, metavar="R,P,Y",
                    help="drill sensor axes in the wrist frame, deg, Rz·Ry·Rx (default: rig metadata, else "
                         "estimated from the two physics fits)")
-    h.add_argument("--quick", action="store_true", help="one candidate per model (tests, smoke runs)")
+    h.add_argument("--quick", action="store_true", help="one candidate per model (tests, smoke runs); = --grid quick")
+    h.add_argument("--grid", choices=("full", "reduced", "quick"), default=None,
+                   help="hyper-parameter search: full (default; 16 candidates), reduced (two per model, what "
+                        "fsd demo uses), quick (one per model)")
     h.add_argument("--no-rotation", action="store_true",
                    help="skip the rotated Table 1 (each trial held out once, tuning redone; default with 3+ trials)")
     h.add_argument("--jobs", type=int, default=1, help="parallel fits (the lab PC has 2 cores)")
@@ -290,6 +293,7 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
     from services.calibration.handfit import (
         GRIDS,
         QUICK_GRIDS,
+        REDUCED_GRIDS,
         fit_hand_force,
         hand_trial,
         rotated_table1,
@@ -357,13 +361,16 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
         geometry["position"] = f"{list(map(float, xyz))} m"
     geometry["matrix"] = R.tolist()
     Ad = adjoint(R, xyz)
-    fit, report = fit_hand_force(hts, drill_to_wrist=Ad, models=models, grids=QUICK_GRIDS if args.quick else GRIDS,
+    grids = {"full": GRIDS, "reduced": REDUCED_GRIDS, "quick": QUICK_GRIDS}[
+        args.grid or ("quick" if args.quick else "full")]
+    fit, report = fit_hand_force(hts, drill_to_wrist=Ad, models=models, grids=grids,
                                  test=test, criterion=criterion, select_variant=args.variant,
                                  max_samples=args.max_samples, n_jobs=max(1, min(args.jobs, 2)), progress=progress)
     report["drill_to_wrist"] = geometry
+    report["grid"] = args.grid or ("quick" if args.quick else "full")
     if len(hts) >= 3 and not args.no_rotation:
         report["table1_rotated"] = rotated_table1(
-            hts, drill_to_wrist=Ad, models=models, grids=QUICK_GRIDS if args.quick else GRIDS, criterion=criterion,
+            hts, drill_to_wrist=Ad, models=models, grids=grids, criterion=criterion,
             select_variant=args.variant, max_samples=args.max_samples, n_jobs=max(1, min(args.jobs, 2)),
             random_state=0, variants=("wrist-change", "wrist-minus-drill"), progress=progress)
     report["fit_seconds"] = round(time.perf_counter() - t0, 2)

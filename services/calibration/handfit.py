@@ -44,6 +44,14 @@ GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
     "mlp": MappingProxyType({"hidden_layer_sizes": ((16,), (32, 32)), "alpha": (1e-2,), "residual": (False, True),
                              "max_iter": (300,), "exclude_trailing": (0, 2)}),
 })
+# two candidates per model, for `fsd demo` (a real search that fits its five minutes): the
+# regularisation of the linear model, the forest's depth, the MLP's size
+REDUCED_GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
+    "linear": MappingProxyType({"alpha": (1e-6, 1e-2)}),
+    "forest": MappingProxyType({"n_estimators": (30,), "max_depth": (8, 14), "exclude_trailing": (2,)}),
+    "mlp": MappingProxyType({"hidden_layer_sizes": ((16,), (32, 32)), "alpha": (1e-2,), "residual": (True,),
+                             "max_iter": (200,), "exclude_trailing": (2,)}),
+})
 QUICK_GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
     "linear": MappingProxyType({"alpha": (1e-6,)}),
     "forest": MappingProxyType({"n_estimators": (30,), "max_depth": (10,), "exclude_trailing": (2,)}),
