@@ -73,7 +73,7 @@ def build_scene(cfg: SessionConfig, *, clock: Any = None, truth_sink: Any = None
         raise ConfigError(cfg.path, "simulator.scenario", f"unknown scenario (known: {', '.join(SCENARIOS)})")
     kw = {"clock": clock} if clock is not None else {}
     return RigScene(build_model(cfg), scenario=scenario, options=sim.get("scenarios") or {},
-                    truth_sink=truth_sink, **kw)
+                    truth_sink=truth_sink, prefetch=clock is None, **kw)
 
 
 def build_boxes(cfg: SessionConfig, scene: ConstantScene | RigScene) -> list[SimNetFTBox]:

@@ -143,8 +143,10 @@ class RigScene:
 
     def __init__(self, model: RigModel, *, clock: Callable[[], int] = time.time_ns, scenario: str = "idle",
                  options: Mapping[str, Mapping[str, Any]] | None = None, start_pose: tuple[float, ...] = HOME,
-                 truth_sink: Callable[[SimTruth], None] | None = None, epoch_ns: int | None = None) -> None:
+                 truth_sink: Callable[[SimTruth], None] | None = None, epoch_ns: int | None = None,
+                 prefetch: bool = False) -> None:
         self.model = model
+        self.prefetch = prefetch  # compute the next block ahead (real time only: faster than real time it is duplicate work)
         self.options = {k: dict(v) for k, v in (options or {}).items()}
         self.truth_sink = truth_sink
         self._clock = clock
@@ -380,7 +382,8 @@ class RigScene:
                 self._keep(block, s)
             # only inside the planned timeline: extending the idle loop is left to the on-demand path,
             # so the timeline (run numbers, plans) never depends on a thread's timing
-            if (tick - block * BLOCK >= BLOCK // 4 and block + 1 not in self._cache and not self._prefetching
+            if (self.prefetch and tick - block * BLOCK >= BLOCK // 4 and block + 1 not in self._cache
+                    and not self._prefetching
                     and self._runs and self._runs[-1].end_ns > int(_tick_time(np.array([(block + 2) * BLOCK]))[0])):
                 self._prefetching = ahead = True
                 gen = self._gen
