@@ -42,6 +42,7 @@ from mcap.stream_reader import StreamReader
 from mcap.writer import CompressionType, Writer
 
 from fsd_common import __version__
+from fsd_common.catalogdb import CatalogDB
 from fsd_common.errors import FsdError
 from fsd_common.files import fsync_dir
 from fsd_common.messages import INT_MAX, INT_MIN, Message, all_message_types, schema_for
@@ -844,9 +845,7 @@ def resolve_trial(ref: str | Path, cfg_or_data_dir: Any = None) -> Path:
     if cfg_or_data_dir is None:
         raise TrialFileError(f"{ref}: no such file (and no catalog given to look it up)")
     data_dir = Path(getattr(cfg_or_data_dir, "data_dir", cfg_or_data_dir))
-    from fsd_common.catalog import Catalog
-
-    with Catalog(data_dir) as cat:
+    with CatalogDB(data_dir) as cat:
         row = cat.find(str(ref))
     if row is None:
         raise TrialFileError(f"{ref}: neither a file nor a trial in the catalog at {data_dir}")
