@@ -1,22 +1,20 @@
 """The `fsd` command: `fsd run SERVICE`, `fsd up`, and the subcommands each service package adds.
 
-A service package may provide `services/<pkg>/cli.py` with `register(subparsers)`; it is found
-here by name, so adding a command never means editing this file. Exit status: 0 ok, 1 a refused or
-failed operation, 2 a bad config or bad arguments, 130 interrupted.
+Which services `fsd run` knows and which modules add commands (`register(subparsers)`) come from a
+`Registry` (services/registry.py, passed in by `services.main`; `python -m fsd_common.cli` uses the
+installed one), so adding a command never means editing this file. Exit status: 0 ok, 1 a refused
+or failed operation, 2 a bad config or bad arguments, 130 interrupted.
 """
 
 from __future__ import annotations
 
 import argparse
-import importlib
 import logging
 import os
-import pkgutil
 import signal
 import sys
 import threading
 import time
-from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -24,21 +22,12 @@ from fsd_common import __version__
 from fsd_common.config import DEFAULT_SESSION_FILE, SessionConfig, load_config
 from fsd_common.errors import ConfigError, FsdError
 from fsd_common.keys import Keys
+from fsd_common.registry import Registry, installed
 
 log = logging.getLogger("fsd")
 
 # where a command without --config finds its session (fsd_common.config.default_session_file)
 CONFIG_HELP = f"session YAML (default: {DEFAULT_SESSION_FILE} here, else the simulated session installed with fsd)"
-
-# `fsd run NAME` -> package under services/ whose `run(cfg, name, stop)` runs it
-SERVICES = {
-    "router": "services.router",
-    "simulator": "services.simulator",
-    "netft-bridge": "services.netft_bridge",
-    "robot-bridge": "services.robot_bridge",
-    "compensator": "services.compensator",
-    "recorder": "services.recorder",
-}
 
 
 def setup_logging(level: str = "INFO") -> None:
@@ -86,7 +75,8 @@ def resolve_target(args: argparse.Namespace) -> Target:
         except ValueError as exc:
             raise ConfigError("<command line>", "--session", str(exc)) from None
         return Target(None, keys, args.connect, args.credentials)
-    cfg = load_config(args.config or DEFAULT_SESSION_FILE)
+    registry: Registry | None = getattr(args, "registry", None)  # None: a parser not built here
+    cfg = load_config(args.config or DEFAULT_SESSION_FILE, registry.sections if registry else None)
     session = args.session or cfg.session
     return Target(cfg, Keys(session), args.connect, args.credentials)
 
@@ -137,13 +127,14 @@ def watch_parent(stop: threading.Event) -> None:
 
 
 def cmd_run(args: argparse.Namespace) -> int:
-    cfg = load_config(args.config or DEFAULT_SESSION_FILE)
-    module = importlib.import_module(SERVICES[args.service])
+    registry: Registry = args.registry
+    cfg = load_config(args.config or DEFAULT_SESSION_FILE, registry.sections)
+    run = registry.run_function(args.service)
     stop = threading.Event()
     install_stop_handlers(stop)
     watch_parent(stop)
-    name = args.name or ("router" if args.service == "router" else args.service)
-    module.run(cfg, name, stop)
+    name = args.name or args.service
+    run(cfg, name, stop)
     return 0
 
 
@@ -155,15 +146,17 @@ def cmd_schemas(args: argparse.Namespace) -> int:
     return 0
 
 
-def build_parser() -> argparse.ArgumentParser:
+def build_parser(registry: Registry | None = None) -> argparse.ArgumentParser:
+    registry = registry or installed()
     p = argparse.ArgumentParser(prog="fsd", description="Force-sensing drill data acquisition and logging.")
     p.add_argument("--version", action="version", version=f"fsd {__version__}")
     p.add_argument("--log-level", default=os.environ.get("FSD_LOG_LEVEL", "INFO"),
                    help="DEBUG, INFO, WARNING or ERROR (default: $FSD_LOG_LEVEL, else INFO)")
+    p.set_defaults(registry=registry)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")
 
     r = sub.add_parser("run", help="run one service in the foreground (what `fsd up` and systemd use)")
-    r.add_argument("service", choices=sorted(SERVICES), help="the service to run")
+    r.add_argument("service", choices=sorted(registry.service_names()), help="the service to run")
     r.add_argument("--config", "-c", default=None, help=CONFIG_HELP)
     r.add_argument("--name", default=None, help="instance name (netft-bridge: the sensor, e.g. drill)")
     r.set_defaults(func=cmd_run)
@@ -172,32 +165,13 @@ def build_parser() -> argparse.ArgumentParser:
     s.add_argument("--out", default="schemas", help="directory to write them to (default: schemas)")
     s.set_defaults(func=cmd_schemas)
 
-    for register in _registrars():
+    for register in registry.registrars():
         register(sub)
     return p
 
 
-def _registrars() -> list[Callable[[Any], None]]:
-    import services
-
-    out = []
-    for mod in sorted(pkgutil.iter_modules(services.__path__), key=lambda m: m.name):
-        if not mod.ispkg:
-            continue
-        try:
-            cli = importlib.import_module(f"services.{mod.name}.cli")
-        except ModuleNotFoundError as exc:
-            if exc.name == f"services.{mod.name}.cli":
-                continue
-            raise
-        register = getattr(cli, "register", None)
-        if register is not None:
-            out.append(register)
-    return out
-
-
-def main(argv: list[str] | None = None) -> int:
-    parser = build_parser()
+def main(argv: list[str] | None = None, registry: Registry | None = None) -> int:
+    parser = build_parser(registry)
     args = parser.parse_args(argv)
     setup_logging(args.log_level)
     try:

@@ -3,15 +3,15 @@
 A bad file never half-starts a session: unknown keys, wrong types and bad values raise
 `ConfigError(file, key, reason)` and the CLI exits with status 2.
 
-The backbone sections (session, data_dir, zenoh, sensors, robot) are specified here. A later
-service validates its own section with a spec it declares as `SECTION` in
-`services/<name>/config.py`; the section key is the service name with '-' (e.g. `recorder`).
+The backbone sections (session, data_dir, zenoh, sensors, robot, rig) are specified here. The
+sections of services and tools (recorder, compensator, simulator, monitor, dashboard) are specified
+with them and handed in as `sections` (the table in services/registry.py); without it, the installed
+registry (`fsd_common.registry.installed()`) supplies them.
 """
 
 from __future__ import annotations
 
 import hashlib
-import importlib
 import importlib.util
 import math
 import os
@@ -336,18 +336,18 @@ BACKBONE = {
     "rig": RIG,
 }
 
-# service sections whose spec lives with the service (services/<module>/config.py: SECTION)
-SERVICE_SECTIONS = {"simulator": "simulator", "recorder": "recorder", "compensator": "compensator",
-                    "monitor": "monitor", "dashboard": "dashboard"}
 
+def session_spec(sections: Mapping[str, Section] | None = None) -> Section:
+    """The spec of a whole session file: the backbone plus the given service and tool sections
+    (default: those of the installed registry)."""
+    if sections is None:
+        from fsd_common.registry import installed
 
-def _section_spec(name: str) -> Section:
-    module = SERVICE_SECTIONS[name]
-    try:
-        mod = importlib.import_module(f"services.{module}.config")
-    except ModuleNotFoundError:
-        return Section(open=True)
-    return getattr(mod, "SECTION", Section(open=True))
+        sections = installed().sections
+    clash = sorted(set(sections) & set(BACKBONE))
+    if clash:
+        raise ValueError(f"service sections {clash} would replace backbone sections")
+    return Section({**BACKBONE, **sections})
 
 
 # --- the loaded config ----------------------------------------------------------------------------
@@ -408,8 +408,11 @@ class SessionConfig:
         return self.data_dir / self.session
 
 
-def load_config(path: str | os.PathLike[str]) -> SessionConfig:
-    """Load and check a session YAML; raises ConfigError naming file, key and problem."""
+def load_config(path: str | os.PathLike[str], sections: Mapping[str, Section] | None = None) -> SessionConfig:
+    """Load and check a session YAML; raises ConfigError naming file, key and problem.
+
+    `sections`: the specs of the service and tool sections (services.registry.REGISTRY.sections);
+    default: the installed registry's."""
     if str(path) == DEFAULT_SESSION_FILE:
         path = default_session_file()
     file = str(path)
@@ -417,7 +420,7 @@ def load_config(path: str | os.PathLike[str]) -> SessionConfig:
         text = Path(path).read_text()
     except OSError as exc:
         raise ConfigError(file, "", f"cannot read: {exc.strerror or exc}") from None
-    return parse_config(text, file)
+    return parse_config(text, file, sections)
 
 
 class _UniqueKeyLoader(yaml.SafeLoader):
@@ -439,7 +442,7 @@ def load_yaml(text: str) -> Any:
     return yaml.load(text, Loader=_UniqueKeyLoader)  # noqa: S506 - a SafeLoader subclass
 
 
-def parse_config(text: str, file: str = "<string>") -> SessionConfig:
+def parse_config(text: str, file: str = "<string>", sections: Mapping[str, Section] | None = None) -> SessionConfig:
     try:
         doc = load_yaml(text)
     except yaml.YAMLError as exc:
@@ -448,10 +451,9 @@ def parse_config(text: str, file: str = "<string>") -> SessionConfig:
         raise ConfigError(file, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
     if not isinstance(doc, dict):
         raise ConfigError(file, "", "expected a mapping at the top level")
-    fields: dict[str, Field | Section] = dict(BACKBONE)
-    for name in SERVICE_SECTIONS:
-        fields[name] = _section_spec(name)
-    raw = validate(Section(fields), doc, file, "")
+    spec = session_spec(sections)
+    fields = spec.fields
+    raw = validate(spec, doc, file, "")
     raw["_present"] = sorted(k for k in doc if k in fields)
     sensors = {}
     for name, s in raw.get("sensors", {}).items():

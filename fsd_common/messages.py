@@ -12,17 +12,15 @@ The field annotations are the contract: `schema_for(cls)` turns them into the JS
 fields. Supported field types: int, float, str, bool, bytes, tuple[float, float, float] (fixed
 length), list[float|int|str], dict[str, int|float|str] and dict[str, Any] (free-form, control only).
 
-Services may define their own message types in `services/<name>/messages.py` with `@message`; they
-are found by `all_message_types()`.
+Services may define their own message types in `services/<name>/messages.py` with `@message`; the
+registry lists them (services/registry.py) and `all_message_types(registry)` returns them with these.
 """
 
 from __future__ import annotations
 
 import base64
 import dataclasses
-import importlib
 import math
-import pkgutil
 import typing
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
@@ -31,6 +29,9 @@ import msgpack
 import msgspec
 
 from fsd_common.errors import CodecError
+
+if typing.TYPE_CHECKING:
+    from fsd_common.registry import Registry
 
 M = TypeVar("M", bound="Message")
 
@@ -328,18 +329,17 @@ def schema_for(cls: type[Message]) -> dict[str, Any]:
     }
 
 
-def all_message_types() -> dict[str, type[Message]]:
-    """Every registered message type, including those in services/<name>/messages.py."""
-    import services
+def all_message_types(registry: Registry | None = None) -> dict[str, type[Message]]:
+    """Every message type: these and the services' (`registry.messages`; default: the installed
+    registry's), by schema name."""
+    if registry is None:
+        from fsd_common.registry import installed
 
-    for mod in pkgutil.iter_modules(services.__path__):
-        if mod.ispkg:
-            try:
-                importlib.import_module(f"services.{mod.name}.messages")
-            except ModuleNotFoundError as exc:
-                if exc.name != f"services.{mod.name}.messages":
-                    raise
-    return dict(sorted(_REGISTRY.items()))
+        registry = installed()
+    out = {name: cls for name, cls in _REGISTRY.items() if cls.__module__ == __name__}
+    for cls in registry.messages:
+        out[cls.SCHEMA_NAME] = cls
+    return dict(sorted(out.items()))
 
 
 def doc(text: str) -> Any:

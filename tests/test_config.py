@@ -100,12 +100,10 @@ def _float_keys(spec: Section, path: tuple[str, ...] = ()) -> list[tuple[str, ..
 
 
 def _all_float_keys() -> list[tuple[str, ...]]:
-    from fsd_common.config import BACKBONE, SERVICE_SECTIONS, _section_spec
+    from fsd_common.config import session_spec
+    from services.registry import REGISTRY
 
-    fields = dict(BACKBONE)
-    for name in SERVICE_SECTIONS:
-        fields[name] = _section_spec(name)
-    return _float_keys(Section(fields))
+    return _float_keys(session_spec(REGISTRY.sections))
 
 
 @pytest.mark.parametrize("bad", [".inf", "-.inf", ".nan", "1.0e+300"])
@@ -140,3 +138,25 @@ def test_warn_above_limit_is_refused_at_load_so_fsd_up_starts_nothing(tmp_path):
     r = subprocess.run([sys.executable, "-m", "fsd_common.cli", "up", str(bad)], capture_output=True, text=True,
                        timeout=60)
     assert r.returncode == 2 and "compensator.limit_n" in r.stderr
+
+
+@pytest.mark.parametrize(("section", "command"), [("monitor", ["monitor", "--once"]), ("dashboard", ["dashboard"])])
+def test_a_typo_in_the_monitor_or_dashboard_section_is_refused_with_exit_2(tmp_path, section, command):
+    """These sections had no spec, so `monitor: {rate: 3}` passed silently and did nothing."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(MINIMAL + f"{section}:\n  rte_hz: 3\n")
+    with pytest.raises(ConfigError) as err:
+        parse_config(bad.read_text(), str(bad))
+    assert err.value.key == f"{section}.rte_hz" and "unknown key" in err.value.reason
+    r = subprocess.run([sys.executable, "-m", "services.main", *command, "--config", str(bad)],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and str(bad) in r.stderr and f"{section}.rte_hz" in r.stderr, r.stderr
+
+
+def test_the_monitor_and_dashboard_sections_give_their_commands_defaults():
+    cfg = parse_config(MINIMAL + "monitor:\n  rate_hz: 2\ndashboard:\n  port: 8099\n")
+    assert cfg.section("monitor") == {"rate_hz": 2.0, "wait_s": 2.0, "color": True}
+    assert cfg.section("dashboard") == {"host": "127.0.0.1", "port": 8099, "push_hz": 20.0}
+    with pytest.raises(ConfigError) as err:
+        parse_config(MINIMAL + "dashboard:\n  push_hz: 5\n", "x.yaml")
+    assert err.value.key == "dashboard.push_hz"

@@ -1,6 +1,6 @@
 """Session launcher (`fsd up`): every service of a session as its own OS process, supervised.
 
-Each service is started by exec (`python -m fsd_common.cli run SERVICE --config ... --name ...`), never
+Each service is started by exec (`python -m services.main run SERVICE --config ... --name ...`), never
 forked from a process that holds a Zenoh session. The launcher merges their logs with a
 `[service/name]` prefix, restarts a crashed service with exponential backoff, shows a compact status
 from the services' health messages, and on stop sends SIGTERM to every process group and SIGKILL to
@@ -32,6 +32,8 @@ from fsd_common.config import SessionConfig, load_config
 from fsd_common.errors import FsdError
 from fsd_common.keys import Keys
 from fsd_common.messages import Health
+from fsd_common.registry import Registry
+from services.registry import REGISTRY
 
 log = logging.getLogger(__name__)
 
@@ -67,24 +69,16 @@ class Child:
     quick_restarts: int = 0
 
 
-def plan(cfg: SessionConfig, *, router: bool = True) -> list[ProcSpec]:
-    """Which processes a session needs, in start order."""
-    out = [ProcSpec("router", "router")] if router else []
-    if cfg.section("simulator") is not None:
-        out.append(ProcSpec("simulator", "simulator"))
-    out += [ProcSpec("netft-bridge", name) for name in cfg.sensors]
-    if cfg.robot is not None:
-        out.append(ProcSpec("robot-bridge", "robot-bridge"))
-    for svc in ("compensator", "recorder"):
-        if cfg.section(svc) is not None:
-            out.append(ProcSpec(svc, svc))
-    return out
+def plan(cfg: SessionConfig, *, router: bool = True, registry: Registry = REGISTRY) -> list[ProcSpec]:
+    """Which processes a session needs, in start order (the registry's order of services)."""
+    return [ProcSpec(entry.name, name) for entry in registry.services
+            if router or entry.name != "router" for name in entry.instances(cfg)]
 
 
 class Launcher:
     def __init__(self, config_path: str | os.PathLike[str], *, router: bool = True, quiet: bool = False,
                  out: IO[str] | None = None, restart: bool = True, status_every_s: float = 0.0) -> None:
-        self.cfg = load_config(config_path)
+        self.cfg = load_config(config_path, REGISTRY.sections)
         self.config_path = self.cfg.path  # the file it came from (the default: where it was found)
         self.specs = plan(self.cfg, router=router)
         self.children = [Child(s) for s in self.specs]
@@ -238,7 +232,7 @@ class Launcher:
     # --- processes --------------------------------------------------------------------------------
 
     def command(self, spec: ProcSpec) -> list[str]:
-        return [sys.executable, "-m", "fsd_common.cli", "run", spec.service, "--config", self.config_path,
+        return [sys.executable, "-m", "services.main", "run", spec.service, "--config", self.config_path,
                 "--name", spec.name]
 
     def _spawn(self, child: Child) -> None:

@@ -12,6 +12,7 @@ from typing import Any
 from fsd_common.config import DEFAULT_SESSION_FILE
 from fsd_common.errors import FsdError
 from fsd_common.files import write_atomic
+from services.registry import REGISTRY
 
 DEFAULT_HELP = (f"session YAML (default: {DEFAULT_SESSION_FILE} when it exists here, as in the repository; "
                 "anywhere else the simulated session installed with fsd, data under ~/fsd-data)")
@@ -69,7 +70,7 @@ def _init(args: argparse.Namespace) -> int:
     out, notes = session_text(text, template, target, name)
     target.parent.mkdir(parents=True, exist_ok=True)
     _write(target, out, replace=args.force)
-    load_config(target)  # what `fsd up` will read: a ConfigError here is a bug of the template
+    load_config(target, REGISTRY.sections)  # what `fsd up` will read: a ConfigError here is a bug of the template
     print(f"wrote {target} (from the {name} session of fsd): edit it, then `fsd up {target}`")
     for note in notes:
         print(f"  {note}")

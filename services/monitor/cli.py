@@ -17,6 +17,8 @@ import time
 from typing import Any
 
 from fsd_common.cli import add_session_args, install_stop_handlers, resolve_target
+from fsd_common.config import Section, validate
+from services.monitor.config import DASHBOARD, MONITOR
 
 
 def register(subparsers: Any) -> None:
@@ -25,17 +27,21 @@ def register(subparsers: Any) -> None:
     m.add_argument("--once", action="store_true", help="print one snapshot and exit")
     m.add_argument("--json", action="store_true", help="JSON instead of text (with --once: one object; "
                    "without: one object per line at --rate)")
-    m.add_argument("--rate", type=float, default=5.0, help="redraws per second (default 5)")
-    m.add_argument("--wait", type=float, default=2.0,
-                   help="--once: seconds to gather before printing (health and status come at 1 Hz)")
-    m.add_argument("--no-color", action="store_true", help="no ANSI colours")
+    # defaults None: the session's `monitor:` section fills what the command line leaves out
+    m.add_argument("--rate", type=float, default=None, help="redraws per second (default: monitor.rate_hz, 5)")
+    m.add_argument("--wait", type=float, default=None,
+                   help="--once: seconds to gather before printing (health and status come at 1 Hz; "
+                   "default: monitor.wait_s, 2)")
+    m.add_argument("--no-color", action="store_true", default=None, help="no ANSI colours (monitor.color: false)")
     m.set_defaults(func=cmd_monitor)
 
     d = subparsers.add_parser("dashboard", help="read-only web dashboard with live plots (served by fsd, no CDN)")
     add_session_args(d)
-    d.add_argument("--port", type=int, default=8080, help="HTTP port (default 8080)")
-    d.add_argument("--host", default="127.0.0.1", help="address to bind (default 127.0.0.1; 0.0.0.0 = every interface)")
-    d.add_argument("--push-hz", type=float, default=20.0, help="plot updates per second pushed to browsers (>= 10)")
+    d.add_argument("--port", type=int, default=None, help="HTTP port (default: dashboard.port, 8080)")
+    d.add_argument("--host", default=None,
+                   help="address to bind (default: dashboard.host, 127.0.0.1; 0.0.0.0 = every interface)")
+    d.add_argument("--push-hz", type=float, default=None,
+                   help="plot updates per second pushed to browsers (>= 10; default: dashboard.push_hz, 20)")
     d.set_defaults(func=cmd_dashboard)
 
     f = subparsers.add_parser("foxglove", help="live bridge to the Foxglove app (same topics and schemas as trial files)")
@@ -45,6 +51,12 @@ def register(subparsers: Any) -> None:
     f.add_argument("--max-rate", type=float, default=0.0,
                    help="forward at most this many messages per second per topic (0 = all)")
     f.set_defaults(func=cmd_foxglove)
+
+
+def _settings(target: Any, name: str, spec: Section) -> dict[str, Any]:
+    """The session's `name:` section, or the spec's defaults when it has none (or no --config)."""
+    section = target.cfg.section(name) if target.cfg is not None else None
+    return section if section is not None else validate(spec, {}, "<defaults>", name)
 
 
 def _endpoint(target: Any) -> str:
@@ -59,15 +71,19 @@ def cmd_monitor(args: argparse.Namespace) -> int:
     from services.monitor.render import render
 
     target = resolve_target(args)
+    settings = _settings(target, "monitor", MONITOR)
+    rate = settings["rate_hz"] if args.rate is None else args.rate
+    wait = settings["wait_s"] if args.wait is None else args.wait
+    color = settings["color"] and not args.no_color
     stop = threading.Event()
     if not args.once:
         install_stop_handlers(stop)
-    period = 1.0 / max(0.5, min(args.rate, 60.0))
+    period = 1.0 / max(0.5, min(rate, 60.0))
     with target.open() as session:
         watch = SessionWatch(session, target.keys)
         try:
             if args.once:
-                deadline = time.monotonic() + max(0.0, args.wait)
+                deadline = time.monotonic() + max(0.0, wait)
                 while time.monotonic() < deadline:
                     watch.poll()
                     time.sleep(0.05)
@@ -82,7 +98,7 @@ def cmd_monitor(args: argparse.Namespace) -> int:
             if args.json:
                 _loop(stop, period, watch, lambda snap: print(json.dumps(snap, allow_nan=False), flush=True))
                 return 0
-            return _terminal(stop, period, watch, _endpoint(target), color=not args.no_color, render=render)
+            return _terminal(stop, period, watch, _endpoint(target), color=color, render=render)
         finally:
             watch.close()
 
@@ -166,9 +182,13 @@ def cmd_dashboard(args: argparse.Namespace) -> int:
     from services.monitor.dashboard import serve_dashboard
 
     target = resolve_target(args)
+    settings = _settings(target, "dashboard", DASHBOARD)
+    host = settings["host"] if args.host is None else args.host
+    port = settings["port"] if args.port is None else args.port
+    push_hz = settings["push_hz"] if args.push_hz is None else args.push_hz
     stop = threading.Event()
     install_stop_handlers(stop)
-    serve_dashboard(target, host=args.host, port=args.port, push_hz=max(10.0, args.push_hz), stop=stop)
+    serve_dashboard(target, host=host, port=port, push_hz=max(10.0, push_hz), stop=stop)
     return 0
 
 

@@ -12,6 +12,7 @@ from typing import Any
 from fsd_common.cli import add_session_args, resolve_target
 from fsd_common.config import DEFAULT_SESSION_FILE, load_config
 from fsd_common.errors import ControlError, FsdError
+from services.registry import REGISTRY
 
 
 def register(sub: Any) -> None:
@@ -98,7 +99,7 @@ def _add_data_args(p: argparse.ArgumentParser) -> None:
 def _data_dir(args: argparse.Namespace) -> Path:
     if args.data_dir:
         return Path(args.data_dir).expanduser()
-    return load_config(args.config or DEFAULT_SESSION_FILE).data_dir
+    return load_config(args.config or DEFAULT_SESSION_FILE, REGISTRY.sections).data_dir
 
 
 # --- trial control ---------------------------------------------------------------------------------
@@ -333,7 +334,7 @@ def cmd_replay(args: argparse.Namespace) -> int:
     from fsd_common.trialfile import read_trial
     from services.recorder.replay import replay
 
-    cfg = load_config(args.config or DEFAULT_SESSION_FILE)
+    cfg = load_config(args.config or DEFAULT_SESSION_FILE, REGISTRY.sections)
     path = _resolve(args)
     stop = threading.Event()
     install_stop_handlers(stop)

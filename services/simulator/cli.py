@@ -18,6 +18,7 @@ from fsd_common.cli import add_session_args, resolve_target
 from fsd_common.config import DEFAULT_SESSION_FILE, load_config
 from fsd_common.control import call
 from fsd_common.errors import FsdError
+from services.registry import REGISTRY
 from services.simulator.scenarios import SCENARIOS
 
 
@@ -57,7 +58,7 @@ def _simple(command: str) -> Any:
 def cmd_record(args: argparse.Namespace) -> int:
     from services.simulator.record import record_trial
 
-    cfg = load_config(args.config or DEFAULT_SESSION_FILE)
+    cfg = load_config(args.config or DEFAULT_SESSION_FILE, REGISTRY.sections)
     try:
         res = record_trial(cfg, args.scenario, args.output, seed=args.seed, options=_options(args),
                            label=args.label)
