@@ -9,12 +9,19 @@ A service's `run(config, name)` does:
 
 Leaving the `with` block closes everything in reverse order (the Zenoh exit-hang trap), so a
 service stops within its 2 s budget on SIGTERM.
+
+Control requests (`rt.control(handler)`, `rt.control_calls(handler)`) are served by `ControlServer`:
+the Zenoh callback only enqueues; one handler thread per service runs the handlers in arrival
+order; a deadline thread answers any request not answered by its deadline with an error reply, so
+a slow or stuck handler costs its caller a clear error, never silence, and never holds up a Zenoh
+thread.
 """
 
 from __future__ import annotations
 
 import contextlib
 import logging
+import queue
 import socket
 import threading
 import time
@@ -35,6 +42,8 @@ from fsd_common.zsession import MSGPACK, open_session
 log = logging.getLogger(__name__)
 
 HOST = socket.gethostname()
+
+CONTROL_DEADLINE_S = 5.0  # what a control request may take by default, from its arrival (fsd_common.control.call waits 5 s)
 
 
 @dataclass
@@ -89,6 +98,161 @@ class Publisher:
     def undeclare(self) -> None:
         with contextlib.suppress(zenoh.ZError):
             self._pub.undeclare()
+
+
+
+class ControlCall:
+    """One control request being served: the request (None until decoded) and its one answer.
+
+    Whoever answers first wins (the handler, a service thread answering a deferred request, or the
+    deadline); later answers are dropped and `answer` returns False, which tells a handler that
+    acted that nobody waits for the result any more (e.g. undo what it did)."""
+
+    def __init__(self, query: zenoh.Query, key: str, arrived: float, deadline: float | None) -> None:
+        self.query = query
+        self.key = key
+        self.arrived = arrived  # time.monotonic()
+        self.deadline = deadline  # monotonic; None: no deadline (the service answers it, e.g. at the end of a run)
+        self.request: ControlRequest | None = None
+        self._lock = threading.Lock()
+        self._answered = False
+
+    @property
+    def answered(self) -> bool:
+        return self._answered
+
+    def answer(self, reply: ControlReply) -> bool:
+        """Send `reply`; False when this call was already answered (and `reply` is dropped)."""
+        with self._lock:
+            if self._answered:
+                return False
+            self._answered = True
+        try:
+            self.query.reply(self.key, reply.encode(), encoding=MSGPACK)
+        except zenoh.ZError as exc:  # the asker is gone, or the session is closing
+            log.debug("control reply on %s: %s", self.key, exc)
+        finally:
+            self.query.drop()  # ends the reply stream now (Python would drop the query only at GC)
+        return True
+
+
+ControlDeadline = float | Callable[[ControlRequest], float | None]
+
+
+class ControlServer:
+    """Serves one `<name>/control` queryable off the Zenoh threads (see the module docstring).
+
+    `handler(call)` returns the reply, or None to answer later with `call.answer(...)`. `deadline_s`
+    is seconds from arrival, or a function of the request (None: no deadline); until a request is
+    decoded it has the default deadline, so a queue behind a stuck handler is answered too."""
+
+    def __init__(self, session: zenoh.Session, key: str, handler: Callable[[ControlCall], ControlReply | None],
+                 *, what: str, deadline_s: ControlDeadline = CONTROL_DEADLINE_S) -> None:
+        self.key = key
+        self.what = what  # the service named in error replies
+        self._handler = handler
+        self._deadline_s = deadline_s
+        self._queue: queue.SimpleQueue[ControlCall | None] = queue.SimpleQueue()
+        self._open: list[ControlCall] = []  # not yet answered, for the deadline thread
+        self._lock = threading.Lock()
+        self._wake = threading.Condition(self._lock)
+        self._closing = False
+        self.overrun = 0  # requests answered by their deadline: counters for health
+        self.bad = 0
+        self._threads = [threading.Thread(target=self._serve, name=f"control-{what}", daemon=True),
+                         threading.Thread(target=self._watch, name=f"control-deadline-{what}", daemon=True)]
+        for t in self._threads:
+            t.start()
+        self._queryable = session.declare_queryable(key, self._on_query)
+
+    # --- the Zenoh callback: enqueue, nothing else ----------------------------------------------
+
+    def _on_query(self, query: zenoh.Query) -> None:
+        now = time.monotonic()
+        default = self._deadline_s if isinstance(self._deadline_s, (int, float)) else CONTROL_DEADLINE_S
+        call = ControlCall(query, self.key, now, now + default)
+        with self._lock:
+            self._open.append(call)
+            self._wake.notify()
+        self._queue.put(call)
+
+    # --- the handler thread ---------------------------------------------------------------------
+
+    def _serve(self) -> None:
+        while True:
+            call = self._queue.get()
+            if call is None:
+                return
+            if call.answered:  # its deadline passed while it waited in the queue
+                continue
+            try:
+                payload = call.query.payload.to_bytes() if call.query.payload is not None else b""
+                call.request = ControlRequest.decode(payload)
+            except CodecError as exc:
+                self.bad += 1
+                call.answer(ControlReply(ok=False, error=f"bad request: {exc}", result={}))
+                continue
+            self._set_deadline(call, call.request)
+            try:
+                reply = self._handler(call)
+            except Exception as exc:  # a service never dies on a request
+                log.exception("%s: control %s failed", self.what, call.request.command)
+                reply = ControlReply(ok=False, error=f"{type(exc).__name__}: {exc}", result={})
+            if reply is not None and not call.answer(reply):
+                log.warning("%s: %r finished %.1f s after it arrived, past its deadline; its reply was dropped",
+                            self.what, call.request.command, time.monotonic() - call.arrived)
+
+    def _set_deadline(self, call: ControlCall, req: ControlRequest) -> None:
+        if isinstance(self._deadline_s, (int, float)):
+            return
+        try:
+            d = self._deadline_s(req)
+        except Exception as exc:
+            log.warning("%s: deadline of %r: %s (keeping the default)", self.what, req.command, exc)
+            return
+        with self._lock:
+            call.deadline = None if d is None else call.arrived + float(d)
+            self._wake.notify()
+
+    # --- the deadline thread --------------------------------------------------------------------
+
+    def _watch(self) -> None:
+        while True:
+            expired: list[ControlCall] = []
+            with self._lock:
+                if self._closing:
+                    return
+                now = time.monotonic()
+                self._open = [c for c in self._open if not c.answered]
+                for c in self._open:
+                    if c.deadline is not None and now >= c.deadline:
+                        expired.append(c)
+                waits = [c.deadline - now for c in self._open if c.deadline is not None and c not in expired]
+                if not expired:
+                    self._wake.wait(timeout=min([0.5, *waits]))
+                    continue
+            for c in expired:
+                command = c.request.command if c.request is not None else "request"
+                if c.answer(ControlReply(ok=False, result={}, error=(
+                        f"{self.what}: {command!r} not answered within {c.deadline - c.arrived:g} s "
+                        "(still busy with this or an earlier request: retry, or see the service's log)"))):
+                    self.overrun += 1
+
+    # --- closing --------------------------------------------------------------------------------
+
+    def close(self) -> None:
+        """No new requests; every open one is answered with an error rather than left to time out."""
+        with contextlib.suppress(zenoh.ZError):
+            self._queryable.undeclare()
+        self._queue.put(None)
+        with self._lock:
+            self._closing = True
+            self._wake.notify()
+            still_open = list(self._open)
+        for t in self._threads:
+            t.join(timeout=0.5)  # a handler stuck past this stays behind (daemon), answered below
+        for c in still_open:
+            c.answer(ControlReply(ok=False, error=f"{self.what} is stopping", result={}))
 
 
 class ServiceRuntime:
@@ -149,29 +313,21 @@ class ServiceRuntime:
         self._closers.append(pub.undeclare)
         return pub
 
-    def control(self, handler: Callable[[ControlRequest], ControlReply]) -> None:
-        """Serve `<service>/control` with `handler`; bad requests get a refusal, never a crash.
+    def control(self, handler: Callable[[ControlRequest], ControlReply], *, name: str | None = None,
+                deadline_s: ControlDeadline = CONTROL_DEADLINE_S) -> ControlServer:
+        """Serve `<name>/control` (default: the service's name) with `handler(request) -> reply` on
+        the runtime's control thread; a bad request gets a refusal, a handler past `deadline_s`
+        (seconds from arrival, or a function of the request) an error reply."""
+        return self.control_calls(lambda call: handler(call.request), name=name, deadline_s=deadline_s)  # type: ignore[arg-type]
 
-        The handler runs on a Zenoh thread: it must be quick (hand long work to the main loop).
-        """
-        key = self.keys.control(self.service)
-
-        def answer(query: zenoh.Query) -> None:
-            try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                req = ControlRequest.decode(payload)
-            except CodecError as exc:
-                reply = ControlReply(ok=False, error=f"bad request: {exc}", result={})
-            else:
-                try:
-                    reply = handler(req)
-                except Exception as exc:  # a service never dies on a request
-                    log.exception("control %s failed", req.command)
-                    reply = ControlReply(ok=False, error=f"{type(exc).__name__}: {exc}", result={})
-            query.reply(key, reply.encode(), encoding=MSGPACK)
-
-        q = self.session.declare_queryable(key, answer)
-        self._closers.append(q.undeclare)
+    def control_calls(self, handler: Callable[[ControlCall], ControlReply | None], *, name: str | None = None,
+                      deadline_s: ControlDeadline = CONTROL_DEADLINE_S) -> ControlServer:
+        """Like `control`, for a handler that may answer later: it gets the `ControlCall` and returns
+        its reply, or None and calls `call.answer(reply)` itself (from any thread) by the deadline."""
+        server = ControlServer(self.session, self.keys.control(name or self.service), handler,
+                               what=name or self.service, deadline_s=deadline_s)
+        self._closers.append(server.close)
+        return server
 
     def start_health(self, snapshot: Callable[[], HealthSnapshot], period_s: float = 1.0) -> None:
         """Publish health at 1 Hz and whenever the state changes (checked every 100 ms)."""

@@ -403,7 +403,9 @@ class Recorder:
                 miss = sub.sample_miss_listener(self._on_miss)
                 clock = threading.Thread(target=self._clock_loop, name="recorder-clock", daemon=True)
                 try:
-                    rt.control(self._on_control)
+                    # the handler waits for the main loop (CONTROL_WAIT_S) on the runtime's control
+                    # thread; the runtime's deadline only backs that wait up, so its own reply wins
+                    rt.control(self._on_control, deadline_s=CONTROL_WAIT_S + 1.0)
                     rt.start_health(self._health)
                     clock.start()
                     log.info("recording session %r into %s (pre-trigger %.1f s, post-roll %.1f s, reserve %.0f MB)",
@@ -687,7 +689,7 @@ class Recorder:
     # --- commands -------------------------------------------------------------------------------
 
     def _on_control(self, req: ControlRequest) -> ControlReply:
-        """Zenoh thread: hand the command to the main loop and wait (briefly) for its answer."""
+        """Control thread: hand the command to the main loop and wait (briefly) for its answer."""
         if req.command not in COMMAND_ARGS:
             return ControlReply(ok=False, error=f"unknown command {req.command!r} (start, stop, mark, status)",
                                 result={})

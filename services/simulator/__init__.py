@@ -15,7 +15,6 @@ on `sim/status`, and serves `sim/control`:
 
 from __future__ import annotations
 
-import contextlib
 import logging
 import queue
 import threading
@@ -27,10 +26,16 @@ import zenoh
 
 from fsd_common import netft
 from fsd_common.config import SessionConfig, parse_host_port
-from fsd_common.errors import CodecError, ConfigError
+from fsd_common.errors import ConfigError
 from fsd_common.messages import ControlReply, ControlRequest, SimTruth
-from fsd_common.service import HealthSnapshot, Publisher, ServiceRuntime
-from fsd_common.zsession import MSGPACK
+from fsd_common.service import (
+    CONTROL_DEADLINE_S,
+    ControlCall,
+    ControlServer,
+    HealthSnapshot,
+    Publisher,
+    ServiceRuntime,
+)
 from services.simulator.boxes import BoxFaults, SimNetFTBox, SimRobotController
 from services.simulator.messages import SimStatus
 from services.simulator.physics import RigModel, RigParams
@@ -103,8 +108,16 @@ def build_boxes(cfg: SessionConfig, scene: ConstantScene | RigScene) -> list[Sim
 
 @dataclass
 class _Waiter:
-    query: zenoh.Query
+    call: ControlCall
     run: Run
+
+
+def _deadline(req: ControlRequest) -> float | None:
+    """A waited-for scenario is answered when it ends (or when the simulator stops), however long
+    the scenario; everything else by the default deadline."""
+    if req.command == "scenario" and req.args.get("wait", True):
+        return None
+    return CONTROL_DEADLINE_S
 
 
 class RigService:
@@ -117,37 +130,32 @@ class RigService:
         self.truth_q = truth_q
         self.truth_pub: Publisher = rt.publisher(rt.keys.sim_truth, rate_hz=drill_rate_hz)
         self.status_pub: Publisher = rt.publisher(rt.keys.status(CONTROL))
-        self.key = rt.keys.control(CONTROL)
-        self.requests: queue.SimpleQueue[zenoh.Query | None] = queue.SimpleQueue()
-        self.waiters: list[_Waiter] = []
-        self.bad_requests = 0
+        self.waiters: list[_Waiter] = []  # the control thread adds, the control loop answers them
+        self._waiters_lock = threading.Lock()
+        self.control: ControlServer | None = None
         self.runs_done = 0
         self._wake = threading.Event()
         self._threads = [threading.Thread(target=f, name=f"sim-{f.__name__}", daemon=True)
                          for f in (self._truth_loop, self._control_loop)]
 
+    @property
+    def bad_requests(self) -> int:
+        return self.control.bad if self.control is not None else 0
+
     def start(self) -> None:
-        self._queryable = self.rt.session.declare_queryable(self.key, self._on_query)
+        self.control = self.rt.control_calls(self._command, name=CONTROL, deadline_s=_deadline)
         for t in self._threads:
             t.start()
 
     def close(self) -> None:
-        with contextlib.suppress(zenoh.ZError):
-            self._queryable.undeclare()
         self.truth_q.put(None)
-        self.requests.put(None)
         self._wake.set()
         for t in self._threads:
             t.join(timeout=1.5)
-        for w in self.waiters:  # answer every waiting script rather than leave it to time out
-            self._reply(w.query, ControlReply(ok=False, error="simulator stopped", result=self._run_result(w.run)))
-        self.waiters.clear()
-
-    # --- zenoh callback: hand off, never block ---------------------------------------------------------
-
-    def _on_query(self, query: zenoh.Query) -> None:
-        self.requests.put(query)
-        self._wake.set()
+        with self._waiters_lock:
+            waiters, self.waiters = self.waiters, []
+        for w in waiters:  # answer every waiting script rather than leave it to time out
+            w.call.answer(ControlReply(ok=False, error="simulator stopped", result=self._run_result(w.run)))
 
     # --- workers -----------------------------------------------------------------------------------------
 
@@ -165,21 +173,14 @@ class RigService:
         last: tuple[int, int] | None = None
         next_status = 0.0
         while not self.rt.stop.is_set():
-            while True:
-                try:
-                    query = self.requests.get_nowait()
-                except queue.Empty:
-                    break
-                if query is None:
-                    return
-                self._handle(query)
             try:
                 now = self.scene.now_ns()
-                for w in list(self.waiters):
-                    if w.run.aborted or now >= w.run.end_ns:
-                        self.waiters.remove(w)
-                        self.runs_done += 1
-                        self._reply(w.query, ControlReply(ok=True, error="", result=self._run_result(w.run)))
+                with self._waiters_lock:
+                    ended = [w for w in self.waiters if w.run.aborted or now >= w.run.end_ns]
+                    self.waiters = [w for w in self.waiters if w not in ended]
+                for w in ended:
+                    self.runs_done += 1
+                    w.call.answer(ControlReply(ok=True, error="", result=self._run_result(w.run)))
                 st = self.scene.status(now)
                 mono = time.monotonic()
                 if (st["run"], st["step"]) != last or mono >= next_status:
@@ -199,23 +200,11 @@ class RigService:
         except zenoh.ZError as exc:
             log.debug("status put: %s", exc)
 
-    def _handle(self, query: zenoh.Query) -> None:
-        try:
-            payload = query.payload.to_bytes() if query.payload is not None else b""
-            req = ControlRequest.decode(payload)
-        except CodecError as exc:
-            self.bad_requests += 1
-            self._reply(query, ControlReply(ok=False, error=f"bad request: {exc}", result={}))
-            return
-        try:
-            reply = self._command(query, req)
-        except Exception as exc:  # a service never dies on a request
-            log.exception("sim control %s failed", req.command)
-            reply = ControlReply(ok=False, error=f"{type(exc).__name__}: {exc}", result={})
-        if reply is not None:
-            self._reply(query, reply)
-
-    def _command(self, query: zenoh.Query, req: ControlRequest) -> ControlReply | None:
+    def _command(self, call: ControlCall) -> ControlReply | None:
+        """The runtime's control thread: answer now, or (a waited-for scenario) leave the call to the
+        control loop, which answers it when the run ends."""
+        req = call.request
+        assert req is not None  # decoded before any handler runs
         a = req.args
         if req.command == "status":
             return ControlReply(ok=True, error="", result=self.scene.status())
@@ -239,7 +228,9 @@ class RigService:
             return ControlReply(ok=False, error=str(exc), result={})
         log.info("scenario %s (run %d, %.1f s) started", name, run.run, run.plan.duration)
         if a.get("wait", True):
-            self.waiters.append(_Waiter(query, run))
+            with self._waiters_lock:
+                self.waiters.append(_Waiter(call, run))
+            self._wake.set()
             return None
         return ControlReply(ok=True, error="", result=self._run_result(run))
 
@@ -247,14 +238,6 @@ class RigService:
         return {"scenario": run.name, "run": run.run, "started_ns": run.start_ns, "ended_ns": run.end_ns,
                 "duration_s": (run.end_ns - run.start_ns) / 1e9, "aborted": run.aborted,
                 "completed": not run.aborted and self.scene.now_ns() >= run.end_ns, "seed": self.scene.model.seed}
-
-    def _reply(self, query: zenoh.Query, reply: ControlReply) -> None:
-        try:
-            query.reply(self.key, reply.encode(), encoding=MSGPACK)
-        except zenoh.ZError as exc:
-            log.debug("reply: %s", exc)
-        finally:
-            query.drop()  # sends the final response (Python does not drop it for us)
 
 
 def run(cfg: SessionConfig, name: str = "simulator", stop: threading.Event | None = None) -> None:
