@@ -1,0 +1,185 @@
+"""Stream registration: what the recorder knows about each key it hears (topic, message class,
+live counters), and the per-stream accounting inside one trial (the `trial_end` record)."""
+
+from __future__ import annotations
+
+from collections import deque
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from typing import Any
+
+from fsd_common.errors import CodecError
+from fsd_common.keys import Keys, topic_schema
+from fsd_common.messages import Message, all_message_types, schema_for
+from fsd_common.trialfile import json_encoder_for
+
+GAP_NS = 200_000_000        # consecutive stamps further apart than this are a gap in trial_end
+GAPS_KEPT = 50              # gaps listed per stream (all are counted)
+
+
+@dataclass
+class Stream:
+    """What the recorder knows about one key: its topic, message class and live counters."""
+
+    key: str
+    topic: str
+    cls: type[Message] | None
+    ignored: bool = False
+    fields: frozenset[str] = frozenset()
+    slow: bool = False  # class has bytes fields: encode through the dataclass
+    enc: Callable[[dict[str, Any]], bytes] | None = None
+    received: int = 0
+    first_recv_ns: int = 0
+    last_recv_ns: int = 0
+    snaps: deque[tuple[int, int]] = field(default_factory=lambda: deque(maxlen=6))  # (ns, received)
+    replay_skipped: int = 0
+    malformed: int = 0
+
+    def snapshot(self, now_ns: int) -> None:
+        self.snaps.append((now_ns, self.received))
+
+    def rate_hz(self, now_ns: int) -> float:
+        """Receive rate over the last ~1-2 s (from snapshots taken every 0.5 s, or since the first sample)."""
+        if self.received == 0 or now_ns - self.last_recv_ns > 1_000_000_000:
+            return 0.0
+        base = None
+        for t, n in self.snaps:
+            if now_ns - t <= 2_500_000_000 and now_ns - t >= 400_000_000:
+                base = (t, n)
+                break
+        if base is None:
+            span = (self.last_recv_ns - self.first_recv_ns) / 1e9
+            return (self.received - 1) / span if span > 0.05 else 0.0
+        return (self.received - base[1]) / ((now_ns - base[0]) / 1e9)
+
+    def set_class(self, cls: type[Message]) -> None:
+        self.cls = cls
+        self.fields = frozenset(n for n, _ in cls._fields)
+        self.slow = any(v.get("contentEncoding") == "base64" for v in schema_for(cls)["properties"].values())
+        self.enc = json_encoder_for(cls)
+
+
+def class_for_topic(topic: str, types: dict[str, type[Message]] | None = None) -> type[Message] | None:
+    """The message class of `topic` (fsd_common.keys.topic_schema), None for a topic fsd does not know."""
+    name = topic_schema(topic)
+    if name is None:
+        return None
+    return (types if types is not None else all_message_types()).get(name)
+
+
+class StreamTable:
+    """Every key heard so far -> its Stream; registration decides topic, class and whether the key
+    is ignored (`recorder.ignore`, the recorder's own status)."""
+
+    def __init__(self, keys: Keys, ignore: list[str], ignored_keys: tuple[str, ...] = ()) -> None:
+        self.keys = keys
+        self._ignore = list(ignore)
+        self._ignored_keys = ignored_keys
+        self._types: dict[str, type[Message]] = {}
+        self.by_key: dict[str, Stream] = {}
+
+    def _message_types(self) -> dict[str, type[Message]]:
+        if not self._types:
+            self._types = all_message_types()
+        return self._types
+
+    def get(self, key: str) -> Stream:
+        st = self.by_key.get(key)
+        if st is None:
+            st = self._register(key)
+        return st
+
+    def _register(self, key: str) -> Stream:
+        prefix = self.keys.prefix
+        topic = key[len(prefix):] if key.startswith(prefix + "/") else "/" + key
+        st = Stream(key=key, topic=topic, cls=None)
+        st.ignored = key in self._ignored_keys or any(
+            topic == p or (p.endswith("/") and topic.startswith(p)) for p in self._ignore)
+        cls = class_for_topic(topic, self._message_types())
+        if cls is not None:
+            st.set_class(cls)
+        self.by_key[key] = st
+        return st
+
+    def find(self, topic: str) -> Stream | None:
+        """The stream of a topic, None while nothing was heard on it."""
+        return self.by_key.get(self.keys.prefix + topic)
+
+    def infer(self, d: dict[str, Any]) -> type[Message] | None:
+        """The class a payload of an unknown topic is, from its field names (None: none fits)."""
+        keys = d.keys()
+        for cls in self._message_types().values():
+            if keys == {n for n, _ in cls._fields}:
+                try:
+                    cls.from_dict(d)
+                except CodecError:
+                    continue
+                return cls
+        return None
+
+    def snapshot(self, now_ns: int) -> None:
+        for st in self.by_key.values():
+            st.snapshot(now_ns)
+
+    def replay_skipped(self) -> int:
+        return sum(s.replay_skipped for s in self.by_key.values())
+
+    def live(self, now_ns: int) -> dict[str, dict[str, Any]]:
+        """Per recorded topic: rate, count and age (recorder status)."""
+        return {st.topic: {"rate_hz": round(st.rate_hz(now_ns), 1), "received": st.received,
+                           "age_s": round((now_ns - st.last_recv_ns) / 1e9, 2)}
+                for st in self.by_key.values() if not st.ignored}
+
+
+@dataclass
+class TrialStream:
+    """Per-stream accounting inside one trial (the `trial_end` record)."""
+
+    key: str
+    schema: str
+    count: int = 0
+    first_stamp: int = 0
+    last_stamp: int = 0
+    seq_min: int | None = None
+    seq_max: int | None = None
+    malformed: int = 0
+    replayed: int = 0
+    overflow0: int = 0
+    gaps: list[tuple[int, int]] = field(default_factory=list)  # (start ns, length ns) without data
+    gap_count: int = 0
+    implausible_stamp: int = 0  # samples stamped further than max_stamp_skew_s from their arrival
+
+    def stamped(self, stamp: int) -> None:
+        """Account one written message's acquisition stamp (span and gaps)."""
+        if self.count == 0:
+            self.first_stamp = self.last_stamp = stamp
+            return
+        if stamp - self.last_stamp > GAP_NS:
+            self.gap_count += 1
+            if len(self.gaps) < GAPS_KEPT:
+                self.gaps.append((self.last_stamp, stamp - self.last_stamp))
+        self.last_stamp = max(self.last_stamp, stamp)
+
+    def sequenced(self, seq: int) -> None:
+        if self.seq_min is None or seq < self.seq_min:
+            self.seq_min = seq
+        if self.seq_max is None or seq > self.seq_max:
+            self.seq_max = seq
+
+    def summary(self, overflow_now: int, source: dict[str, int] | None = None) -> dict[str, Any]:
+        """The stream's `trial_end` record: counts, its gaps and what its bridge lost before the wire
+        (`source_lost`, `source_dropped`: the bridge's own counters over the trial)."""
+        span = (self.last_stamp - self.first_stamp) / 1e9
+        rate = (self.count - 1) / span if self.count > 1 and span > 0 else 0.0
+        lost = 0
+        if self.seq_min is not None and self.seq_max is not None:
+            lost = max(0, self.seq_max - self.seq_min + 1 - self.count)
+        out = {"key": self.key, "schema": self.schema, "count": self.count, "first_stamp": self.first_stamp,
+               "last_stamp": self.last_stamp, "rate_hz": round(rate, 3), "lost": lost,
+               "malformed": self.malformed, "overflow": overflow_now - self.overflow0,
+               "replayed": self.replayed, "gap_count": self.gap_count, "implausible_stamp": self.implausible_stamp,
+               "gaps": [[start, round(length / 1e9, 3)] for start, length in self.gaps],
+               "gap_max_s": round(max((g for _, g in self.gaps), default=0) / 1e9, 3)}
+        if source is not None:
+            out.update(source)
+        return out

@@ -1,0 +1,265 @@
+"""One trial being recorded: its file, the accounting of each stream in it, and its summary.
+
+The recorder's main thread owns an `ActiveTrial` while a trial runs and calls it with each sample;
+file errors (OSError) go back to the caller, which stops the trial (`stopped-disk`)."""
+
+from __future__ import annotations
+
+import contextlib
+import json
+import socket
+import time
+from collections.abc import Callable
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any
+
+import msgpack
+
+from fsd_common import __version__
+from fsd_common.config import SessionConfig, redacted_text
+from fsd_common.errors import CodecError
+from fsd_common.keys import Topics
+from fsd_common.messages import Message, TrialEvent
+from fsd_common.rig import rig_metadata
+from fsd_common.trialfile import TrialWriter, encode_json
+from services.recorder.conventions import (
+    LOG_SCHEMA,
+    LOG_SCHEMA_NAME,
+    LOG_TOPIC,
+    channel_metadata,
+    foxglove_log,
+)
+from services.recorder.messages import ClockSample
+from services.recorder.streams import Stream, TrialStream
+
+HOST = socket.gethostname()
+REPLAY_MARK = b"fsd-replay"  # attachment of every sample `fsd replay` publishes
+OWN_MARK = b"fsd-recorder"  # attachment of the recorder's own trial events (written directly)
+
+# (receive ns, payload, attachment, zenoh timestamp, stream): one sample as the recorder keeps it
+Entry = tuple[int, bytes, "bytes | None", Any, Stream]
+
+
+@dataclass
+class Totals:
+    """Recorder-wide counters a trial adds to (status and health read them)."""
+
+    received: int = 0
+    written: int = 0
+    malformed: int = 0
+    implausible_stamp: int = 0
+
+
+@dataclass(frozen=True)
+class WriteRules:
+    """What decides whether and how a sample enters a file."""
+
+    cfg: SessionConfig  # for channel metadata (which clock each channel's stamps are on)
+    record_replayed: bool  # recorder.record_replayed
+    max_skew_ns: int  # recorder.max_stamp_skew_s
+    pre_ns: int  # recorder.pretrigger_s
+    infer: Callable[[dict[str, Any]], type[Message] | None]  # the class of a payload on an unknown topic
+
+
+def create_writer(cfg: SessionConfig, settings: dict[str, Any], path: Path, *, trial_id: str, label: str,
+                  seq: int, meta: dict[str, str], start_ns: int, calibration: str,
+                  artifact: tuple[str, bytes] | None, problems: list[str], forced: bool,
+                  include_replay: bool) -> TrialWriter:
+    """A new trial file with its `trial` (and `rig`) metadata and attachments: the session file
+    (credentials redacted) and the calibration artifact in force."""
+    writer = TrialWriter(path, session=cfg.session, chunk_size=int(settings["chunk_mb"] * 1e6),
+                         flush_interval_s=settings["flush_s"], fsync=settings["fsync"])
+    writer.add_metadata("trial", {
+        "label": label, "trial": trial_id, "seq": str(seq), "session": cfg.session,
+        "operator": meta["operator"], "specimen": meta["specimen"], "notes": meta["notes"],
+        "start_ns": str(start_ns), "pretrigger_s": str(settings["pretrigger_s"]),
+        "postroll_s": str(settings["postroll_s"]), "host": HOST, "fsd_version": __version__,
+        "config_hash": cfg.config_hash, "config_path": str(cfg.path), "calibration": calibration,
+        "forced": "true" if forced and problems else "false", "preflight": "; ".join(problems),
+        "replay": "true" if include_replay else "false",
+    })
+    rig = rig_metadata(cfg.rig)
+    if rig:  # the lab's geometry and conventions, for `fsd calibrate` (fsd_common/rig.py)
+        writer.add_metadata("rig", rig)
+    writer.add_attachment("session.yaml", "application/yaml", redacted_text(cfg).encode(), log_time_ns=start_ns)
+    if artifact is not None:
+        writer.add_attachment(artifact[0], "application/octet-stream", artifact[1], log_time_ns=start_ns)
+    return writer
+
+
+@dataclass
+class FinishedFile:
+    """What closing a trial's file gave: where it is, its final status and why."""
+
+    path: Path
+    complete_file: bool  # False: the file could not be finished (its .part is what there is)
+    status: str
+    reason: str
+    stop_ns: int
+    error: str = ""  # why finishing failed, "" when it did not
+
+
+@dataclass
+class ActiveTrial:
+    trial_id: str
+    label: str
+    seq: int
+    path: Path
+    writer: TrialWriter
+    start_ns: int
+    args: dict[str, Any]
+    include_replay: bool
+    rules: WriteRules
+    totals: Totals
+    state: str = "recording"  # recording | stopping
+    stop_ns: int = 0
+    stop_deadline_ns: int = 0
+    outcome: str = ""
+    streams: dict[str, TrialStream] = field(default_factory=dict)
+    malformed: int = 0
+    overflow0: int = 0
+    overflow_by_key0: dict[str, int] = field(default_factory=dict)
+    missed0: int = 0
+    bridge0: dict[str, dict[str, int]] = field(default_factory=dict)  # bridge loss counters at start
+    t0_mono: float = field(default_factory=time.monotonic)
+    pretrigger: list[Entry] = field(default_factory=list)
+    first_ns: int = 0  # receive time of the first sample written (the pre-trigger's true start)
+
+    @property
+    def messages(self) -> int:
+        return sum(s.count for s in self.streams.values())
+
+    # --- samples --------------------------------------------------------------------------------
+
+    def write(self, entry: Entry) -> None:
+        recv_ns, payload, att, ts, st = entry
+        if att is not None:
+            if att == OWN_MARK:
+                return
+            if att.startswith(REPLAY_MARK) and not (self.rules.record_replayed or self.include_replay):
+                st.replay_skipped += 1
+                return
+        pub_ns = ts.get_time_as_ntp64().as_nanos() if ts is not None else recv_ns
+        try:
+            d = msgpack.unpackb(payload)
+        except Exception:
+            self.count_malformed(st)
+            return
+        if type(d) is not dict:
+            self.count_malformed(st)
+            return
+        if st.cls is None or d.keys() != st.fields:
+            cls = st.cls or self.rules.infer(d)
+            if cls is None or st.cls is not None:
+                self.count_malformed(st)
+                return
+            st.set_class(cls)
+        cls = st.cls
+        assert cls is not None
+        try:  # both paths check the wire contract (types, finite numbers, int64) before anything is written
+            data = encode_json(cls.from_dict(d)) if st.slow else st.enc(d)  # type: ignore[misc]
+        except (ValueError, TypeError, CodecError):
+            self.count_malformed(st)
+            return
+        tst = self.streams.get(st.topic)
+        if tst is None:
+            tst = self.streams[st.topic] = TrialStream(st.key, cls.SCHEMA_NAME,
+                                                       overflow0=self.overflow_by_key0.get(st.key, 0))
+            self.writer.channel_id(st.topic, cls, channel_metadata(self.rules.cfg, st.topic, cls))
+        stamp = d.get("stamp")
+        if type(stamp) is int:
+            # a stamp a day off (a sender's wrong clock, a forged sample) would put the sample where
+            # no reader looks for it; replayed trials carry their old stamps on purpose
+            if abs(stamp - recv_ns) > self.rules.max_skew_ns and not (att is not None and att.startswith(REPLAY_MARK)):
+                tst.implausible_stamp += 1
+                self.totals.implausible_stamp += 1
+                return
+            tst.stamped(stamp)
+        seq = d.get("seq")
+        if type(seq) is int:
+            tst.sequenced(seq)
+        else:
+            seq = None
+        self.writer.write_json(st.topic, cls, data, recv_ns, pub_ns, seq)
+        tst.count += 1
+        self.totals.written += 1
+
+    def count_malformed(self, st: Stream) -> None:
+        st.malformed += 1
+        self.totals.malformed += 1
+        self.malformed += 1
+        tst = self.streams.get(st.topic)
+        if tst is None:
+            tst = self.streams[st.topic] = TrialStream(st.key, st.cls.SCHEMA_NAME if st.cls else "",
+                                                       overflow0=self.overflow_by_key0.get(st.key, 0))
+        tst.malformed += 1
+
+    def write_pretrigger(self, note_error: Callable[[str], None]) -> None:
+        """Write the ring's samples of the pre-trigger window (taken at the start). A file error
+        propagates; anything else is noted and the next sample is tried."""
+        for entry in self.pretrigger:
+            try:
+                self.write(entry)
+            except OSError:
+                raise
+            except Exception as exc:
+                note_error(f"pre-trigger: {exc}")
+        self.pretrigger = []
+
+    # --- the recorder's own records -------------------------------------------------------------
+
+    def write_event(self, ev: TrialEvent, key: str) -> None:
+        """A trial event into the file, with its foxglove.Log copy."""
+        topic = Topics.TRIAL_EVENT
+        if topic not in self.streams:
+            self.writer.channel_id(topic, TrialEvent, channel_metadata(self.rules.cfg, topic, TrialEvent))
+        self.writer.write(topic, ev, ev.stamp)
+        self.writer.write_foreign(LOG_TOPIC, LOG_SCHEMA_NAME, LOG_SCHEMA, foxglove_log(ev), ev.stamp)
+        self.streams.setdefault(topic, TrialStream(key, TrialEvent.SCHEMA_NAME))
+        tst = self.streams[topic]
+        tst.first_stamp = tst.first_stamp or ev.stamp
+        tst.last_stamp = ev.stamp
+        tst.count += 1
+
+    def write_clock(self, samples: list[ClockSample]) -> None:
+        # the last round may be up to clock_period_s old: log it no earlier than the pre-trigger
+        # window, so a file's first message lies inside it (the message keeps its true stamps)
+        floor = self.start_ns - self.rules.pre_ns
+        for cs in samples:
+            self.writer.write(Topics.RECORDER_CLOCK, cs, max(cs.t3, floor))
+
+    # --- the end --------------------------------------------------------------------------------
+
+    def finish(self, status: str, reason: str, *, overflow_by_key: dict[str, int], overflow: int, missed: int,
+               source: dict[str, dict[str, int]], clock_offsets: dict[str, Any],
+               gaps: Callable[[str, dict[str, dict[str, Any]], int], list[str]]) -> FinishedFile:
+        """Write the summary (`streams`, `trial_end`) and close the file. `gaps(label, summaries,
+        stop_ns)` names required streams with gaps: a complete trial with any is `gaps`."""
+        stop_ns = self.stop_ns or time.time_ns()
+        streams = {topic: tst.summary(overflow_by_key.get(tst.key, 0), source.get(topic))
+                   for topic, tst in sorted(self.streams.items())}
+        if status == "complete":
+            problems = gaps(self.label, streams, stop_ns)
+            if problems:
+                status, reason = "gaps", "required stream(s) with gaps: " + "; ".join(problems)
+        try:
+            self.writer.add_metadata("streams", {topic: json.dumps(s, sort_keys=True) for topic, s in streams.items()})
+            self.writer.add_metadata("trial_end", {
+                "trial": self.trial_id, "stop_ns": str(stop_ns), "end_ns": str(time.time_ns()),
+                "outcome": self.outcome, "status": status, "reason": reason,
+                "messages": str(self.messages), "overflow": str(overflow - self.overflow0),
+                "malformed": str(self.malformed), "zenoh_missed": str(missed - self.missed0),
+                "streams": json.dumps(streams, sort_keys=True),
+                "clock_offsets": json.dumps(clock_offsets, sort_keys=True),
+                # the configured pre-trigger is what was asked; this is what the ring held
+                "pretrigger_recorded_s": f"{max(0, self.start_ns - self.first_ns) / 1e9:.3f}" if self.first_ns else "0",
+            })
+            return FinishedFile(self.writer.finish(), True, status, reason, stop_ns)
+        except OSError as exc:
+            with contextlib.suppress(OSError):
+                self.writer.abort()
+            if status == "complete":
+                status = "incomplete"
+            return FinishedFile(self.writer.part, False, status, reason or f"could not finish the file: {exc}",
+                                stop_ns, error=f"{self.trial_id}: could not finish the file: {exc}")
