@@ -34,6 +34,10 @@ class Topics:
     RECORDER_CLOCK = "/recorder/clock"  # file only: the recorder's clock-offset exchanges
     TRIAL_LOG = "/trial/log"  # file only: foxglove.Log copy of TRIAL_EVENT
     SENSORS = tuple(f"/{s}/measured_cf" for s in SENSOR_NAMES)
+    # families, as topic prefixes
+    HEALTH = "/health/"
+    RECORDER = "/recorder/"  # the recorder's own topics
+    TRIAL = "/trial/"  # trial events and their log copy
 
     @staticmethod
     def measured_cf(sensor: str) -> str:
@@ -84,7 +88,7 @@ def topic_schema(topic: str) -> str | None:
         return "fsd.WrenchSample"
     if topic.endswith("/measured_js"):
         return "fsd.JointState"
-    if topic.startswith("/health/"):
+    if topic.startswith(Topics.HEALTH):
         return "fsd.Health"
     return None
 

@@ -182,3 +182,17 @@ def test_joint_state_payloads_the_fast_path_must_refuse(field, value):
     d[field] = value
     with pytest.raises(CodecError):
         JointState.decode(msgpack.packb(d))
+
+
+def test_every_topic_fsd_spells_has_a_known_message_class():
+    """fsd_common.keys.topic_schema names the type of each topic; a typo there would make the
+    recorder infer classes again (or count a stream malformed)."""
+    from fsd_common.keys import Topics, topic_schema
+
+    types = all_message_types()
+    topics = [Topics.TIP, Topics.TIP_ALARM, Topics.TRIAL_EVENT, Topics.SIM_TRUTH, Topics.RECORDER_CLOCK,
+              Topics.MEASURED_JS, *Topics.SENSORS, Topics.health("netft-bridge", "drill"),
+              *(Topics.status(s) for s in ("recorder", "compensator", "sim"))]
+    for topic in topics:
+        assert topic_schema(topic) in types, topic
+    assert topic_schema(Topics.TRIAL_LOG) == "foxglove.Log" and topic_schema("/nobody/knows") is None

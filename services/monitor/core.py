@@ -29,7 +29,7 @@ from typing import Any
 import msgpack
 import zenoh
 
-from fsd_common.keys import Keys
+from fsd_common.keys import Keys, Topics
 
 # fields of a WrenchSample / TipForce / JointState worth showing; anything else is left out
 _SHOW = ("force", "torque", "magnitude", "flags", "calibration", "position", "name", "status", "frame")
@@ -240,7 +240,7 @@ class SessionWatch:
         for topic, st in sorted(self.streams.items()):
             streams[topic] = {"rate_hz": round(st.rate_hz, 1), "age_s": round(now - st.last_rx, 3),
                               "received": st.received, "latest": st.latest}
-        tip_stream = self.streams.get("/tip/measured_cf")
+        tip_stream = self.streams.get(Topics.TIP)
         tip: dict[str, Any] = {"magnitude": None, "sparkline": [], "alarm": alarm}
         if tip_stream is not None:
             tip.update({"magnitude": tip_stream.latest.get("magnitude"), "force": tip_stream.latest.get("force"),

@@ -32,12 +32,13 @@ from importlib import resources
 from typing import Any
 
 from fsd_common.errors import FsdError
+from fsd_common.keys import Topics
 from services.monitor.core import SessionWatch
 
 log = logging.getLogger(__name__)
 
-SENSOR_TOPICS = ("/drill/measured_cf", "/wrist/measured_cf", "/phantom/measured_cf")
-TIP_TOPIC = "/tip/measured_cf"
+SENSOR_TOPICS = Topics.SENSORS
+TIP_TOPIC = Topics.TIP
 HISTORY_S = 30.0  # what a page load shows at once
 STALE_S = 1.0  # a stream whose newest sample is older than this is plotted as a gap, not a flat line
 EVENT_CLOCK_SKEW_S = 5.0  # an event stamped further than this from its receipt is marked at receipt

@@ -7,9 +7,10 @@ from __future__ import annotations
 from typing import Any
 
 from fsd_common.config import SessionConfig
+from fsd_common.keys import Topics
 from fsd_common.messages import JointState, Message, SimTruth, TipForce, TrialEvent, WrenchSample
 
-LOG_TOPIC = "/trial/log"
+LOG_TOPIC = Topics.TRIAL_LOG
 LOG_SCHEMA_NAME = "foxglove.Log"
 # foxglove.Log as Foxglove's JSON schema defines it (foxglove-sdk schemas/jsonschema/Log.json)
 LOG_SCHEMA: dict[str, Any] = {
@@ -54,9 +55,9 @@ def channel_metadata(cfg: SessionConfig, topic: str, cls: type[Message]) -> dict
         clock, what = "robot-bridge/robot-bridge", "acquisition time given by the robot bridge"
     elif cls is SimTruth:
         clock, what = "simulator/simulator", "simulated acquisition time"
-    elif topic.startswith("/health/") and len(parts) == 3:
+    elif topic.startswith(Topics.HEALTH) and len(parts) == 3:
         clock = f"{parts[1]}/{parts[2]}"
-    elif topic == "/tip/alarm":
+    elif topic == Topics.TIP_ALARM:
         clock, what = "compensator/compensator", "the compensator's time of the alarm state"
     elif len(parts) == 2 and parts[1] == "status":  # /<service>/status from that service's instance
         service = {"sim": "simulator"}.get(parts[0], parts[0])

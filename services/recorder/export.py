@@ -27,6 +27,7 @@ import numpy as np
 import pandas as pd
 
 from fsd_common.errors import FsdError
+from fsd_common.keys import Topics
 from fsd_common.trialfile import Trial
 
 FORMATS = ("csv", "parquet", "mat")
@@ -148,7 +149,8 @@ def resampled_frame(frames: dict[str, pd.DataFrame], base: str) -> pd.DataFrame:
 
 
 def _is_data_stream(topic: str) -> bool:
-    return not (topic.startswith(("/health/", "/recorder/", "/trial/")) or topic.endswith(("/status", "/alarm")))
+    return not (topic.startswith((Topics.HEALTH, Topics.RECORDER, Topics.TRIAL))
+                or topic.endswith(("/status", "/alarm")))
 
 
 def column_docs(trial: Trial, topic: str | None, frame: pd.DataFrame) -> dict[str, dict[str, str]]:
@@ -181,7 +183,7 @@ def column_docs(trial: Trial, topic: str | None, frame: pd.DataFrame) -> dict[st
     return docs
 
 
-def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = "/drill/measured_cf") -> list[Path]:
+def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = Topics.measured_cf("drill")) -> list[Path]:
     """Write the trial's tables into `out_dir`; returns the files written."""
     if fmt not in FORMATS:
         raise FsdError(f"--format must be one of {', '.join(FORMATS)}")

@@ -19,14 +19,14 @@ from typing import Any
 
 from fsd_common.config import SessionConfig
 from fsd_common.errors import FsdError
-from fsd_common.keys import Keys
+from fsd_common.keys import Keys, Topics
 from fsd_common.service import ServiceRuntime
 from fsd_common.trialfile import Trial
 
 log = logging.getLogger(__name__)
 
 REPLAY_MARK = b"fsd-replay"
-SKIP_BY_DEFAULT = ("/trial/event", "/recorder/")
+SKIP_BY_DEFAULT = (Topics.TRIAL_EVENT, Topics.RECORDER)
 
 
 @dataclass
@@ -39,7 +39,7 @@ class ReplayStats:
 
 def default_topics(trial: Trial) -> list[str]:
     return [t for t in trial.fsd_topics if not any(t == s or t.startswith(s) for s in SKIP_BY_DEFAULT)
-            and not t.startswith("/health/")]
+            and not t.startswith(Topics.HEALTH)]
 
 
 def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate: float = 1.0,
