@@ -37,6 +37,7 @@ M = TypeVar("M", bound="Message")
 
 _REGISTRY: dict[str, type[Message]] = {}
 _ENCODER = msgspec.msgpack.Encoder()
+_JSON_ENCODER = msgspec.json.Encoder()  # the one JSON codec of recorded messages (Message.encode_json)
 
 
 def _map_len(data: bytes) -> int:
@@ -130,6 +131,23 @@ class Message:
     def to_json_dict(self) -> dict[str, Any]:
         """The same fields as JSON-ready values (bytes become base64 text)."""
         return {name: _jsonable(getattr(self, name)) for name, _ in self._fields}
+
+    def encode_json(self) -> bytes:
+        """Compact JSON of the fields, in field order (bytes as base64, tuples as arrays), by
+        msgspec in C; a non-finite number is refused (CodecError): JSON has none, and msgspec would
+        write null, which Foxglove and the readers would take for data."""
+        self.check_finite()
+        return _JSON_ENCODER.encode(self)
+
+    def check_finite(self) -> None:
+        """CodecError naming the first field holding NaN or ±inf (maps are searched too)."""
+        for name in self._float_fields:
+            v = getattr(self, name)
+            # NaN and ±inf survive a sum, so one isfinite per field covers a whole vector
+            if not math.isfinite(sum(v) if type(v) in (tuple, list) else v):
+                raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
+        if self._check_nested:
+            _check_finite({name: getattr(self, name) for name, _ in self._fields}, type(self).__name__)
 
 
 def message(name: str) -> Callable[[type[M]], type[M]]:
@@ -327,6 +345,18 @@ def schema_for(cls: type[Message]) -> dict[str, Any]:
         "required": list(props),
         "additionalProperties": False,
     }
+
+
+def decode_fields(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """A payload's fields as a plain map, before its class is known (CodecError when it is not a
+    msgpack map with string keys)."""
+    try:
+        raw = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise CodecError(f"not msgpack: {exc}") from None
+    if type(raw) is not dict:
+        raise CodecError(f"expected a map, got {type(raw).__name__}")
+    return raw
 
 
 def all_message_types(registry: Registry | None = None) -> dict[str, type[Message]]:

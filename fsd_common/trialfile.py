@@ -34,6 +34,7 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
+import msgspec
 import numpy as np
 from mcap.records import Attachment as McapAttachment
 from mcap.records import Channel, Metadata, Schema
@@ -45,7 +46,7 @@ from fsd_common import __version__
 from fsd_common.catalogdb import CatalogDB
 from fsd_common.errors import FsdError
 from fsd_common.files import fsync_dir
-from fsd_common.messages import INT_MAX, INT_MIN, Message, all_message_types, schema_for
+from fsd_common.messages import Message, all_message_types, schema_for
 from fsd_common.timebase import (
     AcquisitionTime,
     ClockOffset,
@@ -82,7 +83,6 @@ def final_path(path: Path | str) -> Path:
 # time ("header stamp" timestamp method), as in ROS messages
 TIME_FIELD = "header"
 _NS = 1_000_000_000
-_JSON_ENC = json.JSONEncoder(separators=(",", ":"), allow_nan=False).encode
 
 
 @functools.cache
@@ -114,105 +114,16 @@ def file_schema_for(cls: type[Message]) -> dict[str, Any]:
     return schema
 
 
-def _with_time(d: dict[str, Any]) -> dict[str, Any]:
-    stamp = d["stamp"]
-    return {**d, TIME_FIELD: {"stamp": {"sec": stamp // _NS, "nsec": stamp % _NS}}}
-
-
 def encode_json(msg: Message) -> bytes:
-    """The MCAP json payload of a message (NaN refused: Foxglove's JSON.parse rejects it), with the
-    file-only `header.stamp` of stamped classes (`file_schema_for`)."""
-    d = msg.to_json_dict()
-    if has_time(type(msg)):
-        d = _with_time(d)
-    return _JSON_ENC(d).encode()
-
-
-def json_encoder_for(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
-    """A fast dict -> json bytes encoder for the msgpack-decoded fields of `cls` (the recorder's path).
-
-    For classes made of scalars and fixed-length tuples it is generated code (one % format), about
-    twice as fast as json.dumps, checking types, finiteness and the 64-bit integer range as it goes
-    (TypeError / ValueError on a bad value); other classes are checked by the class's own field
-    checks (CodecError) and written with json.dumps, allow_nan=False. The dict must have exactly the
-    class's fields (the caller checks the key set).
-    """
-    kinds = _field_kinds(cls)
-    stamp_var = ""
-    fmt: list[str] = []
-    lines: list[str] = []
-    args: list[str] = []
-    for i, (name, kind) in enumerate(kinds.items()):
-        key = json.dumps(name)
-        sep = "{" if i == 0 else ","
-        base, _, item = kind.partition(":")
-        if base == "tuple" and item in ("number", "integer"):
-            n = _tuple_len(cls, name)
-            names = [f"v{i}_{j}" for j in range(n)]
-            lines.append(f"    {', '.join(names)}, = d[{name!r}]")
-            for v in names:
-                lines.append(f"    if type({v}) is float:\n        if {v} - {v} != 0.0: raise ValueError('non-finite')"
-                             if item == "number" else
-                             f"    if type({v}) is not int or not _IMIN <= {v} <= _IMAX: "
-                             f"raise TypeError('{name}: expected 64-bit integers')")
-                if item == "number":
-                    lines.append(f"    elif type({v}) is not int: raise TypeError('{name}: expected numbers')")
-            fmt.append(f"{sep}{key}:[" + ",".join("%r" for _ in names) + "]")
-            args += names
-        elif base == "number" and not item:
-            v = f"v{i}"
-            lines.append(f"    {v} = d[{name!r}]")
-            lines.append(f"    if type({v}) is float:\n        if {v} - {v} != 0.0: raise ValueError('non-finite')")
-            lines.append(f"    elif type({v}) is not int: raise TypeError('{name}: expected a number')")
-            fmt.append(f"{sep}{key}:%r")
-            args.append(v)
-        elif base == "integer" and not item:
-            v = f"v{i}"
-            lines.append(f"    {v} = d[{name!r}]")
-            lines.append(f"    if type({v}) is not int or not _IMIN <= {v} <= _IMAX: "
-                         f"raise TypeError('{name}: expected a 64-bit integer')")
-            fmt.append(f"{sep}{key}:%r")
-            args.append(v)
-        elif base == "boolean" and not item:
-            v = f"v{i}"
-            lines.append(f"    {v} = d[{name!r}]")
-            lines.append(f"    if type({v}) is not bool: raise TypeError('{name}: expected a boolean')")
-            fmt.append(f"{sep}{key}:%s")
-            args.append(f"('true' if {v} else 'false')")
-        elif base == "string" and not item:
-            v = f"v{i}"
-            lines.append(f"    {v} = d[{name!r}]")
-            lines.append(f"    if type({v}) is not str: raise TypeError('{name}: expected a string')")
-            fmt.append(f"{sep}{key}:%s")
-            args.append(f"_dumps({v})")
-        else:
-            return _checked_json_encoder(cls)
-        if name == "stamp" and has_time(cls):
-            stamp_var = f"v{i}"
-    if has_time(cls):  # the Foxglove time, from the stamp checked above
-        fmt.append(f',"{TIME_FIELD}":{{"stamp":{{"sec":%d,"nsec":%d}}}}')
-        args += [f"{stamp_var} // {_NS}", f"{stamp_var} % {_NS}"]
-    template = "".join(fmt) + "}"
-    src = "def encode(d):\n" + "\n".join(lines) + f"\n    return (_FMT % ({', '.join(args)},)).encode()\n"
-    scope: dict[str, Any] = {"_FMT": template, "_dumps": json.dumps, "_IMIN": INT_MIN, "_IMAX": INT_MAX}
-    exec(compile(src, f"<json encoder {cls.SCHEMA_NAME}>", "exec"), scope)  # generated, like dataclasses
-    return scope["encode"]  # type: ignore[no-any-return]
-
-
-def _checked_json_encoder(cls: type[Message]) -> Callable[[dict[str, Any]], bytes]:
-    """json.dumps of the dict once the class's own field checks accept it (CodecError otherwise)."""
-    timed = has_time(cls)
-
-    def encode(d: dict[str, Any]) -> bytes:
-        cls.from_dict(d)
-        return _JSON_ENC(_with_time(d) if timed else d).encode()
-
-    return encode
-
-
-def _tuple_len(cls: type[Message], name: str) -> int:
-    s = schema_for(cls)["properties"][name]
-    return int(s["maxItems"])
+    """The MCAP json payload of a message: fsd's one JSON codec (`Message.encode_json`: msgspec,
+    non-finite numbers refused, as Foxglove's JSON.parse would), plus the file-only `header.stamp`
+    of stamped classes (`file_schema_for`)."""
+    data = msg.encode_json()
+    if not has_time(type(msg)):
+        return data
+    stamp = msg.stamp  # type: ignore[attr-defined]
+    # the payload is a JSON object ending in '}': the header goes in as its last member
+    return b"%s,\"%s\":{\"stamp\":{\"sec\":%d,\"nsec\":%d}}}" % (data[:-1], TIME_FIELD.encode(), stamp // _NS, stamp % _NS)
 
 
 def _compression(name: str) -> CompressionType:
@@ -265,7 +176,6 @@ class TrialWriter:
         self._channels: dict[str, int] = {}
         self._channel_schema: dict[str, str] = {}
         self._next_flush = time.monotonic() + flush_interval_s
-        self._encoders: dict[type[Message], Callable[[dict[str, Any]], bytes] | None] = {}
         self.counts: dict[str, int] = {}
         self.bytes_written = 0
         self.closed = False
@@ -302,13 +212,9 @@ class TrialWriter:
 
     def write(self, topic: str, msg: Message, log_time_ns: int, publish_time_ns: int | None = None) -> None:
         """Add one message (json) on `topic`; publish_time defaults to log_time."""
-        cls = type(msg)
-        enc = self._encoders.get(cls)
-        if enc is None:
-            enc = self._encoders[cls] = json_encoder_for(cls) if not _bytes_fields(cls) else None
-        data = enc(msg.to_dict()) if enc is not None else encode_json(msg)
         seq = getattr(msg, "seq", None)
-        self.write_json(topic, cls, data, log_time_ns, publish_time_ns, seq if type(seq) is int else None)
+        self.write_json(topic, type(msg), encode_json(msg), log_time_ns, publish_time_ns,
+                        seq if type(seq) is int else None)
 
     def write_json(self, topic: str, cls: type[Message], data: bytes, log_time_ns: int,
                    publish_time_ns: int | None = None, sequence: int | None = None) -> None:
@@ -330,7 +236,7 @@ class TrialWriter:
         if self.closed:
             raise TrialFileError(f"{self.path}: write after finish")
         cid = self._channel_id(topic, schema_name, lambda: schema)
-        self._append(topic, cid, _JSON_ENC(payload).encode(), log_time_ns, None, None)
+        self._append(topic, cid, msgspec.json.encode(payload), log_time_ns, None, None)
 
     def _append(self, topic: str, cid: int, data: bytes, log_time_ns: int, publish_time_ns: int | None,
                 sequence: int | None) -> None:
@@ -417,8 +323,11 @@ _MSG_HEAD = struct.Struct("<BQHIQQ")  # opcode, record length, channel id, seque
 
 def _fast_adder(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int, int], None] | None:
     """`Writer.add_message` in one struct.pack: the same bytes, statistics and message index, about
-    five times cheaper. It relies on mcap 1.6's Writer internals and is only used when they are
-    exactly as expected (else None: the caller uses add_message)."""
+    three times cheaper (3 vs 9.5 us per message with chunk compression; at 3 x 7 kHz the difference
+    is ~14 % of a core, more than the recorder's 1.1x budget: docs/benchmarks.md). It relies on mcap
+    1.6's Writer internals, so pyproject.toml pins mcap to 1.6.x, tests/test_recorder_files.py
+    compares its bytes with add_message's, and it is only used when the internals are there (else
+    None: the caller uses add_message)."""
     from mcap._chunk_builder import ChunkBuilder
     from mcap.records import MessageIndex
 

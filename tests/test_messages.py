@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import json
 import math
 from pathlib import Path
@@ -196,3 +197,32 @@ def test_every_topic_fsd_spells_has_a_known_message_class():
     for topic in topics:
         assert topic_schema(topic) in types, topic
     assert topic_schema(Topics.TRIAL_LOG) == "foxglove.Log" and topic_schema("/nobody/knows") is None
+
+
+@pytest.mark.parametrize("name", sorted(all_message_types()))
+def test_the_json_codec_writes_what_the_schema_and_the_readers_expect(name):
+    """One JSON codec for files and Foxglove (msgspec): the same values as `to_json_dict`, in field
+    order, plus `header.stamp` in files for stamped classes."""
+    from fsd_common.trialfile import TIME_FIELD, encode_json, has_time
+
+    cls = all_message_types()[name]
+    m = _instance(cls)
+    assert json.loads(m.encode_json()) == m.to_json_dict()
+    assert list(json.loads(m.encode_json())) == [f for f, _ in cls._fields]
+    doc = json.loads(encode_json(m))
+    if has_time(cls):
+        assert doc.pop(TIME_FIELD) == {"stamp": {"sec": m.stamp // 10**9, "nsec": m.stamp % 10**9}}
+    assert doc == m.to_json_dict()
+
+
+@pytest.mark.parametrize("bad", [float("nan"), float("inf"), -float("inf")])
+def test_the_json_codec_refuses_non_finite_numbers_instead_of_writing_null(bad):
+    """msgspec alone writes NaN as null; a file must never hold a null where a number belongs."""
+    from fsd_common.messages import Health
+    from fsd_common.trialfile import encode_json
+
+    with pytest.raises(CodecError, match="force"):
+        encode_json(dataclasses.replace(sample(), force=(0.0, bad, 0.0)))
+    h = Health(stamp=1, service="s", name="n", state="ok", rate_hz=1.0, counters={"x": 1}, last_error="")
+    with pytest.raises(CodecError, match="rate_hz"):
+        dataclasses.replace(h, rate_hz=bad).encode_json()

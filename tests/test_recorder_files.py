@@ -270,7 +270,10 @@ def test_export_round_trip(tmp_path, fmt, capsys):
     np.testing.assert_array_equal(seq, np.where(prev >= 0, robot["seq"][np.clip(prev, 0, None)], -1))
 
 
-def test_fast_message_path_is_byte_identical_to_mcap():
+@pytest.mark.parametrize("compression", ["ZSTD", "LZ4", "NONE"])
+def test_fast_message_path_is_byte_identical_to_mcap(compression):
+    """_fast_adder writes into mcap's Writer internals (5x cheaper than add_message: docs/benchmarks.md);
+    pyproject.toml pins mcap to the range this was checked on, and this says when a release differs."""
     import io
 
     from mcap.writer import CompressionType, Writer
@@ -279,14 +282,14 @@ def test_fast_message_path_is_byte_identical_to_mcap():
 
     def write(fast: bool) -> bytes:
         buf = io.BytesIO()
-        w = Writer(buf, compression=CompressionType.ZSTD, chunk_size=3000)
+        w = Writer(buf, compression=getattr(CompressionType, compression), chunk_size=3000)
         w.start("fsd", "test")
         sid = w.register_schema("s", "jsonschema", b"{}")
         chans = [w.register_channel(t, "json", sid) for t in ("/a", "/b")]
         add = _fast_adder(w, 3000) if fast else w.add_message
         assert add is not None, "mcap's Writer internals changed: the fast path is off"
         for i in range(5000):
-            add(chans[i % 2], 10_000 + 7 * i - i % 5, b'{"i":%d}' % i, 5 + i, 0)
+            add(chans[i % 2], 10_000 + 7 * i - i % 5, b'{"i":%d}' % i, 5 + i, (3 * i) & 0xFFFFFFFF)
             if i % 1500 == 0:
                 w.flush()
         w.finish()

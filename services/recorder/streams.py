@@ -4,14 +4,12 @@ live counters), and the per-stream accounting inside one trial (the `trial_end` 
 from __future__ import annotations
 
 from collections import deque
-from collections.abc import Callable
 from dataclasses import dataclass, field
 from typing import Any
 
 from fsd_common.errors import CodecError
 from fsd_common.keys import Keys, topic_schema
-from fsd_common.messages import Message, all_message_types, schema_for
-from fsd_common.trialfile import json_encoder_for
+from fsd_common.messages import Message, all_message_types
 
 GAP_NS = 200_000_000        # consecutive stamps further apart than this are a gap in trial_end
 GAPS_KEPT = 50              # gaps listed per stream (all are counted)
@@ -25,9 +23,6 @@ class Stream:
     topic: str
     cls: type[Message] | None
     ignored: bool = False
-    fields: frozenset[str] = frozenset()
-    slow: bool = False  # class has bytes fields: encode through the dataclass
-    enc: Callable[[dict[str, Any]], bytes] | None = None
     received: int = 0
     first_recv_ns: int = 0
     last_recv_ns: int = 0
@@ -54,9 +49,6 @@ class Stream:
 
     def set_class(self, cls: type[Message]) -> None:
         self.cls = cls
-        self.fields = frozenset(n for n, _ in cls._fields)
-        self.slow = any(v.get("contentEncoding") == "base64" for v in schema_for(cls)["properties"].values())
-        self.enc = json_encoder_for(cls)
 
 
 def class_for_topic(topic: str, types: dict[str, type[Message]] | None = None) -> type[Message] | None:

@@ -14,13 +14,11 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import Any
 
-import msgpack
-
 from fsd_common import __version__
 from fsd_common.config import SessionConfig, redacted_text
 from fsd_common.errors import CodecError
 from fsd_common.keys import Topics
-from fsd_common.messages import Message, TrialEvent
+from fsd_common.messages import Message, TrialEvent, decode_fields
 from fsd_common.rig import rig_metadata
 from fsd_common.trialfile import TrialWriter, encode_json
 from services.recorder.conventions import (
@@ -141,25 +139,21 @@ class ActiveTrial:
                 st.replay_skipped += 1
                 return
         pub_ns = ts.get_time_as_ntp64().as_nanos() if ts is not None else recv_ns
-        try:
-            d = msgpack.unpackb(payload)
-        except Exception:
-            self.count_malformed(st)
-            return
-        if type(d) is not dict:
-            self.count_malformed(st)
-            return
-        if st.cls is None or d.keys() != st.fields:
-            cls = st.cls or self.rules.infer(d)
-            if cls is None or st.cls is not None:
+        if st.cls is None:  # a topic fsd_common.keys does not name: the first payload tells its class
+            try:
+                cls = self.rules.infer(decode_fields(payload))
+            except CodecError:
+                cls = None
+            if cls is None:
                 self.count_malformed(st)
                 return
             st.set_class(cls)
         cls = st.cls
         assert cls is not None
-        try:  # both paths check the wire contract (types, finite numbers, int64) before anything is written
-            data = encode_json(cls.from_dict(d)) if st.slow else st.enc(d)  # type: ignore[misc]
-        except (ValueError, TypeError, CodecError):
+        try:  # the shared codec checks the wire contract (fields, types, finite numbers, int64)
+            msg = cls.decode(payload)
+            data = encode_json(msg)
+        except CodecError:
             self.count_malformed(st)
             return
         tst = self.streams.get(st.topic)
@@ -167,7 +161,7 @@ class ActiveTrial:
             tst = self.streams[st.topic] = TrialStream(st.key, cls.SCHEMA_NAME,
                                                        overflow0=self.overflow_by_key0.get(st.key, 0))
             self.writer.channel_id(st.topic, cls, channel_metadata(self.rules.cfg, st.topic, cls))
-        stamp = d.get("stamp")
+        stamp = getattr(msg, "stamp", None)
         if type(stamp) is int:
             # a stamp a day off (a sender's wrong clock, a forged sample) would put the sample where
             # no reader looks for it; replayed trials carry their old stamps on purpose
@@ -176,7 +170,7 @@ class ActiveTrial:
                 self.totals.implausible_stamp += 1
                 return
             tst.stamped(stamp)
-        seq = d.get("seq")
+        seq = getattr(msg, "seq", None)
         if type(seq) is int:
             tst.sequenced(seq)
         else:
