@@ -132,11 +132,13 @@ class Message:
         """The same fields as JSON-ready values (bytes become base64 text)."""
         return {name: _jsonable(getattr(self, name)) for name, _ in self._fields}
 
-    def encode_json(self) -> bytes:
+    def encode_json(self, *, checked: bool = False) -> bytes:
         """Compact JSON of the fields, in field order (bytes as base64, tuples as arrays), by
         msgspec in C; a non-finite number is refused (CodecError): JSON has none, and msgspec would
-        write null, which Foxglove and the readers would take for data."""
-        self.check_finite()
+        write null, which Foxglove and the readers would take for data. `checked=True` skips that
+        check for a message `decode` just made (it refuses non-finite numbers itself)."""
+        if not checked or self._check_nested:  # decode does not look inside free-form maps
+            self.check_finite()
         return _JSON_ENCODER.encode(self)
 
     def check_finite(self) -> None:

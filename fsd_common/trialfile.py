@@ -114,11 +114,12 @@ def file_schema_for(cls: type[Message]) -> dict[str, Any]:
     return schema
 
 
-def encode_json(msg: Message) -> bytes:
+def encode_json(msg: Message, *, checked: bool = False) -> bytes:
     """The MCAP json payload of a message: fsd's one JSON codec (`Message.encode_json`: msgspec,
-    non-finite numbers refused, as Foxglove's JSON.parse would), plus the file-only `header.stamp`
-    of stamped classes (`file_schema_for`)."""
-    data = msg.encode_json()
+    non-finite numbers refused, as Foxglove's JSON.parse would; `checked=True` for a message just
+    decoded, which was checked then), plus the file-only `header.stamp` of stamped classes
+    (`file_schema_for`)."""
+    data = msg.encode_json(checked=checked)
     if not has_time(type(msg)):
         return data
     stamp = msg.stamp  # type: ignore[attr-defined]

@@ -98,6 +98,7 @@ class Recorder:
         self.storage = Storage(cfg.data_dir, self.session_dir)
         self.bridges = BridgeLosses(self.keys.health("netft-bridge", ""))
         self.calibration = CalibrationInForce(class_for_topic(Topics.status("compensator")))
+        self._compensator_status = self.keys.status("compensator")
         self.totals = Totals()
         self.errors = ErrorNote()
         self.rules = WriteRules(cfg, bool(self.s["record_replayed"]), int(self.s["max_stamp_skew_s"] * 1e9),
@@ -238,7 +239,7 @@ class Recorder:
         st.last_recv_ns = recv_ns
         if st.ignored:
             return
-        if st.topic == Topics.status("compensator"):
+        if key == self._compensator_status:
             self.calibration.note(payload)
         elif key.startswith(self.bridges.prefix):
             self.bridges.note(key, payload)

@@ -152,7 +152,7 @@ class ActiveTrial:
         assert cls is not None
         try:  # the shared codec checks the wire contract (fields, types, finite numbers, int64)
             msg = cls.decode(payload)
-            data = encode_json(msg)
+            data = encode_json(msg, checked=True)  # decode refused non-finite numbers
         except CodecError:
             self.count_malformed(st)
             return
