@@ -100,15 +100,15 @@ def validate(spec: Section, value: Any, file: str, path: str) -> dict[str, Any]:
     if not isinstance(value, dict):
         raise ConfigError(file, path, f"expected a mapping, got {_describe(value)}")
     if spec.each is not None:
-        out = {}
+        each = {}
         for name, sub in value.items():
             key = f"{path}.{name}" if path else str(name)
             try:
                 check_name("section", str(name))
             except ValueError as exc:
                 raise ConfigError(file, key, str(exc)) from None
-            out[str(name)] = validate(spec.each, sub, file, key)
-        return out
+            each[str(name)] = validate(spec.each, sub, file, key)
+        return each
     out: dict[str, Any] = {}
     for name, sub in spec.fields.items():
         key = f"{path}.{name}" if path else name
@@ -327,7 +327,7 @@ RIG = Section(
     }
 )
 
-BACKBONE = {
+BACKBONE: dict[str, Field | Section] = {
     "session": Field(str, required=True, check=session_name),
     "data_dir": Field(str, default="./fsd-data"),
     "zenoh": ZENOH,
@@ -429,7 +429,7 @@ class _UniqueKeyLoader(yaml.SafeLoader):
     def construct_mapping(self, node: yaml.MappingNode, deep: bool = False) -> dict[Any, Any]:
         seen: dict[Any, int] = {}
         for key_node, _ in node.value:
-            key = self.construct_object(key_node, deep=True)  # type: ignore[no-untyped-call]
+            key = self.construct_object(key_node, deep=True)
             if key in seen:
                 raise yaml.constructor.ConstructorError(
                     None, None, f"key {key!r} given twice (first on line {seen[key] + 1})", key_node.start_mark)

@@ -152,17 +152,21 @@ class Message:
             _check_finite({name: getattr(self, name) for name, _ in self._fields}, type(self).__name__)
 
 
+# a type checker sees every @message class as the frozen dataclass it becomes (fields, constructor);
+# `doc(...)` is a field specifier that gives no default, so every field stays required
+@typing.dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field,))
 def message(name: str) -> Callable[[type[M]], type[M]]:
     """Class decorator: make a frozen slotted dataclass, compile its field checks, register it."""
 
     def wrap(cls: type[M]) -> type[M]:
         dc = dataclasses.dataclass(frozen=True, slots=True)(cls)
         hints = typing.get_type_hints(dc)
-        dc._fields = tuple((f.name, _checker(hints[f.name])) for f in dataclasses.fields(dc))
-        dc._float_fields = tuple(f.name for f in dataclasses.fields(dc) if _is_floaty(hints[f.name]))
-        dc._check_nested = any(typing.get_origin(hints[f.name]) is dict for f in dataclasses.fields(dc))
-        dc._list_fields = tuple(f.name for f in dataclasses.fields(dc) if typing.get_origin(hints[f.name]) is list)
-        dc._int_fields = tuple(f.name for f in dataclasses.fields(dc) if hints[f.name] is int)
+        fields = dataclasses.fields(dc)  # type: ignore[arg-type]  # a dataclass since the line above
+        dc._fields = tuple((f.name, _checker(hints[f.name])) for f in fields)
+        dc._float_fields = tuple(f.name for f in fields if _is_floaty(hints[f.name]))
+        dc._check_nested = any(typing.get_origin(hints[f.name]) is dict for f in fields)
+        dc._list_fields = tuple(f.name for f in fields if typing.get_origin(hints[f.name]) is list)
+        dc._int_fields = tuple(f.name for f in fields if hints[f.name] is int)
         dc._fast_decoder = None if dc._check_nested else msgspec.msgpack.Decoder(dc)
         dc.SCHEMA_NAME = name
         if name in _REGISTRY and _REGISTRY[name].__qualname__ != dc.__qualname__:
@@ -375,7 +379,7 @@ def all_message_types(registry: Registry | None = None) -> dict[str, type[Messag
 
 
 def doc(text: str) -> Any:
-    """A dataclass field that carries a description into the JSON Schema."""
+    """A dataclass field that carries a description into the JSON Schema (no default: required)."""
     return dataclasses.field(metadata={"doc": text})
 
 

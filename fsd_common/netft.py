@@ -105,7 +105,7 @@ def decode_records(data: bytes) -> list[RdtRecord]:
     out = []
     for off in range(0, n, RECORD.size):
         r, f, s, *c = RECORD.unpack_from(data, off)
-        out.append(RdtRecord(r, f, s, tuple(c)))  # type: ignore[arg-type]
+        out.append(RdtRecord(r, f, s, tuple(c)))
     return out
 
 
@@ -455,7 +455,7 @@ def decode_record(data: bytes | memoryview) -> RdtRecord:
     if len(data) != RECORD.size:
         raise ProtocolError(f"RDT datagram of {len(data)} bytes in real-time mode (one record is {RECORD.size})")
     r, f, s, *c = RECORD.unpack(data)
-    return RdtRecord(r, f, s, tuple(c))  # type: ignore[arg-type]
+    return RdtRecord(r, f, s, tuple(c))
 
 
 class RdtClient:

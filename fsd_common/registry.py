@@ -82,7 +82,8 @@ class Registry:
         """The `run(cfg, name, stop)` of service `name` (its module is imported only now: `fsd info`
         need not load zenoh services)."""
         module = importlib.import_module(self.service(name).module)
-        return module.run  # type: ignore[no-any-return]
+        run: Callable[..., Any] = module.run
+        return run
 
     def registrars(self) -> list[Callable[[Any], None]]:
         """Every command module's `register(subparsers)`, in the registry's order."""

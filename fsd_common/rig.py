@@ -45,7 +45,7 @@ def rig_metadata(section: dict[str, Any] | None) -> dict[str, str]:
     return out
 
 
-def gravity_in_ee(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
+def gravity_in_ee(roll: np.ndarray | float, tilt: np.ndarray | float, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
     """Gravity in the end-effector frame, Rᵀ·(0, 0, -G), shape (N, 3), m/s², for either convention.
 
     roll-tilt: G·(sin t·cos r, -sin r, -cos t·cos r); tilt-roll: G·(sin t, -sin r·cos t, -cos r·cos t).

@@ -63,7 +63,7 @@ def recovering_subscriber(session: zenoh.Session, key: str, handler: Any, *,
     of missing. `handler` is a callback or a channel; `.sample_miss_listener(cb)` reports what no
     cache could give back."""
     return zenoh.ext.declare_advanced_subscriber(session, key, handler, history=history,
-                                                 recovery=zenoh.ext.RecoveryConfig(heartbeat=True))
+                                                 recovery=zenoh.ext.RecoveryConfig(periodic_queries=None, heartbeat=True))
 
 
 class Publisher:
@@ -233,8 +233,9 @@ class ControlServer:
                     continue
             for c in expired:
                 command = c.request.command if c.request is not None else "request"
+                allowed = (c.deadline or c.arrived) - c.arrived
                 if c.answer(ControlReply(ok=False, result={}, error=(
-                        f"{self.what}: {command!r} not answered within {c.deadline - c.arrived:g} s "
+                        f"{self.what}: {command!r} not answered within {allowed:g} s "
                         "(still busy with this or an earlier request: retry, or see the service's log)"))):
                     self.overrun += 1
 

@@ -85,9 +85,14 @@ TIME_FIELD = "header"
 _NS = 1_000_000_000
 
 
-@functools.cache
 def has_time(cls: type[Message]) -> bool:
     """True when the files give `cls` a `header.stamp`: it has an integer `stamp` (and no own `header`)."""
+    # mypy checks a class object's hashability against its instances' __hash__ (dataclasses): a class is hashable
+    return _has_time(cls)  # type: ignore[arg-type]
+
+
+@functools.cache  # per class, asked for every recorded message
+def _has_time(cls: type[Message]) -> bool:
     kinds = _field_kinds(cls)
     return kinds.get("stamp") == "integer" and TIME_FIELD not in kinds
 

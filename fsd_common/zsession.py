@@ -215,7 +215,7 @@ def load_client_security(path: str, cfg: SessionConfig | None = None) -> ClientS
         if not isinstance(value, want):
             raise ConfigError(str(file), f"tls.{key}", f"expected {'a string' if want is str else 'true or false'}")
         if key in _TLS_FILES:
-            f = Path(value).expanduser()
+            f = Path(str(value)).expanduser()  # a string: checked against _TLS_KEYS above
             f = f if f.is_absolute() else file.parent / f
             if not f.is_file():
                 raise ConfigError(str(file), f"tls.{key}", f"file {f} does not exist")

@@ -198,7 +198,7 @@ def _array(name: str, spec: Any, blob: bytes) -> np.ndarray:
     a = np.frombuffer(blob, dtype=dtype, count=math.prod(shape), offset=offset).reshape(shape)
     if a.dtype.kind == "f" and not np.isfinite(a).all():
         raise CalibrationError(f"array {name!r}: non-finite values")
-    return a.astype(_DTYPES[dtype])  # native-endian copy, detached from the file bytes
+    return a.astype(_DTYPES[str(dtype)])  # native-endian copy, detached from the file bytes
 
 
 # --- manifest checks --------------------------------------------------------------------------------
@@ -280,7 +280,7 @@ def _regressor(arrays: Mapping[str, np.ndarray], spec: Any, where: str,
                     _arr(arrays, spec, "x_mean", where), _arr(arrays, spec, "x_scale", where),
                     _arr(arrays, spec, "y_mean", where), _arr(arrays, spec, "y_scale", where), linear=linear)
     elif kind == "forest":
-        m = ForestEval(*(_arr(arrays, spec, k, where) for k in
+        m = ForestEval(*(_arr(arrays, spec, k, where) for k in  # type: ignore[misc, arg-type]  # eight arrays
                          ("feature", "threshold", "left", "right", "value", "roots", "y_mean", "y_scale")),
                        n_features=n_features)
     else:
@@ -434,7 +434,7 @@ class Artifact:
         if not isinstance(fallback, LinearEval):
             raise CalibrationError("malformed manifest: hand_force.fallback must be linear")
         dspec = _get(spec, "domain", dict, where)
-        domain = Domain(*(_arr(self._arrays, dspec, k, where + ".domain") for k in ("lo", "hi", "mean", "precision")),
+        domain = Domain(*(_arr(self._arrays, dspec, k, where + ".domain") for k in ("lo", "hi", "mean", "precision")),  # type: ignore[misc, arg-type]  # four arrays
                         threshold=_num(dspec, "threshold", where + ".domain"))
         if domain.n_features != n:
             raise CalibrationError("malformed manifest: hand_force.domain has the wrong number of features")

@@ -359,7 +359,9 @@ class MLPEval:
             bs[-1] = bs[-1] + (bl - (self.x_mean * inv) @ Wl) * self.y_scale
         self._hidden = [(np.ascontiguousarray(w), b) for w, b in zip(ws[:-1], bs[:-1], strict=True)]
         self._wout, self._bout = np.ascontiguousarray(ws[-1]), bs[-1]
-        self._act = {"relu": _relu1, "tanh": np.tanh, "logistic": _logistic1, "identity": _ident}[activation]
+        acts: dict[str, Callable[[np.ndarray], np.ndarray]] = {
+            "relu": _relu1, "tanh": np.tanh, "logistic": _logistic1, "identity": _ident}
+        self._act = acts[activation]
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         h = x
