@@ -88,7 +88,6 @@ class Recorder:
         self.keys = Keys(cfg.session)
         self.session_dir = cfg.session_dir()
         self.pre_ns = int(self.s["pretrigger_s"] * 1e9)
-        self.post_ns = int(self.s["postroll_s"] * 1e9)
         self.reserve_bytes = int(self.s["reserve_mb"] * 1e6)
         self.intake = Intake(int(self.s["queue_max"]))
         self._ring: deque[Entry] = deque()  # raw samples of the last pre-trigger window (and a bit)
