@@ -171,7 +171,11 @@ def build_parser(registry: Registry | None = None) -> argparse.ArgumentParser:
 
 
 def main(argv: list[str] | None = None, registry: Registry | None = None) -> int:
-    parser = build_parser(registry)
+    try:
+        parser = build_parser(registry)
+    except FsdError as exc:  # no registry installed (an install from before the registry existed)
+        print(f"fsd: error: {exc}", file=sys.stderr)
+        return 1
     args = parser.parse_args(argv)
     setup_logging(args.log_level)
     try:
