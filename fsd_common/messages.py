@@ -12,17 +12,15 @@ The field annotations are the contract: `schema_for(cls)` turns them into the JS
 fields. Supported field types: int, float, str, bool, bytes, tuple[float, float, float] (fixed
 length), list[float|int|str], dict[str, int|float|str] and dict[str, Any] (free-form, control only).
 
-Services may define their own message types in `services/<name>/messages.py` with `@message`; they
-are found by `all_message_types()`.
+Services may define their own message types in `services/<name>/messages.py` with `@message`; the
+registry lists them (services/registry.py) and `all_message_types(registry)` returns them with these.
 """
 
 from __future__ import annotations
 
 import base64
 import dataclasses
-import importlib
 import math
-import pkgutil
 import typing
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
@@ -32,10 +30,14 @@ import msgspec
 
 from fsd_common.errors import CodecError
 
+if typing.TYPE_CHECKING:
+    from fsd_common.registry import Registry
+
 M = TypeVar("M", bound="Message")
 
 _REGISTRY: dict[str, type[Message]] = {}
 _ENCODER = msgspec.msgpack.Encoder()
+_JSON_ENCODER = msgspec.json.Encoder()  # the one JSON codec of recorded messages (Message.encode_json)
 
 
 def _map_len(data: bytes) -> int:
@@ -130,18 +132,41 @@ class Message:
         """The same fields as JSON-ready values (bytes become base64 text)."""
         return {name: _jsonable(getattr(self, name)) for name, _ in self._fields}
 
+    def encode_json(self, *, checked: bool = False) -> bytes:
+        """Compact JSON of the fields, in field order (bytes as base64, tuples as arrays), by
+        msgspec in C; a non-finite number is refused (CodecError): JSON has none, and msgspec would
+        write null, which Foxglove and the readers would take for data. `checked=True` skips that
+        check for a message `decode` just made (it refuses non-finite numbers itself)."""
+        if not checked or self._check_nested:  # decode does not look inside free-form maps
+            self.check_finite()
+        return _JSON_ENCODER.encode(self)
 
+    def check_finite(self) -> None:
+        """CodecError naming the first field holding NaN or ±inf (maps are searched too)."""
+        for name in self._float_fields:
+            v = getattr(self, name)
+            # NaN and ±inf survive a sum, so one isfinite per field covers a whole vector
+            if not math.isfinite(sum(v) if type(v) in (tuple, list) else v):
+                raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
+        if self._check_nested:
+            _check_finite({name: getattr(self, name) for name, _ in self._fields}, type(self).__name__)
+
+
+# a type checker sees every @message class as the frozen dataclass it becomes (fields, constructor);
+# `doc(...)` is a field specifier that gives no default, so every field stays required
+@typing.dataclass_transform(frozen_default=True, field_specifiers=(dataclasses.field,))
 def message(name: str) -> Callable[[type[M]], type[M]]:
     """Class decorator: make a frozen slotted dataclass, compile its field checks, register it."""
 
     def wrap(cls: type[M]) -> type[M]:
         dc = dataclasses.dataclass(frozen=True, slots=True)(cls)
         hints = typing.get_type_hints(dc)
-        dc._fields = tuple((f.name, _checker(hints[f.name])) for f in dataclasses.fields(dc))
-        dc._float_fields = tuple(f.name for f in dataclasses.fields(dc) if _is_floaty(hints[f.name]))
-        dc._check_nested = any(typing.get_origin(hints[f.name]) is dict for f in dataclasses.fields(dc))
-        dc._list_fields = tuple(f.name for f in dataclasses.fields(dc) if typing.get_origin(hints[f.name]) is list)
-        dc._int_fields = tuple(f.name for f in dataclasses.fields(dc) if hints[f.name] is int)
+        fields = dataclasses.fields(dc)  # type: ignore[arg-type]  # a dataclass since the line above
+        dc._fields = tuple((f.name, _checker(hints[f.name])) for f in fields)
+        dc._float_fields = tuple(f.name for f in fields if _is_floaty(hints[f.name]))
+        dc._check_nested = any(typing.get_origin(hints[f.name]) is dict for f in fields)
+        dc._list_fields = tuple(f.name for f in fields if typing.get_origin(hints[f.name]) is list)
+        dc._int_fields = tuple(f.name for f in fields if hints[f.name] is int)
         dc._fast_decoder = None if dc._check_nested else msgspec.msgpack.Decoder(dc)
         dc.SCHEMA_NAME = name
         if name in _REGISTRY and _REGISTRY[name].__qualname__ != dc.__qualname__:
@@ -328,22 +353,33 @@ def schema_for(cls: type[Message]) -> dict[str, Any]:
     }
 
 
-def all_message_types() -> dict[str, type[Message]]:
-    """Every registered message type, including those in services/<name>/messages.py."""
-    import services
+def decode_fields(payload: bytes | bytearray | memoryview) -> dict[str, Any]:
+    """A payload's fields as a plain map, before its class is known (CodecError when it is not a
+    msgpack map with string keys)."""
+    try:
+        raw = msgpack.unpackb(bytes(payload), raw=False, strict_map_key=True)
+    except Exception as exc:  # msgpack raises several unrelated types
+        raise CodecError(f"not msgpack: {exc}") from None
+    if type(raw) is not dict:
+        raise CodecError(f"expected a map, got {type(raw).__name__}")
+    return raw
 
-    for mod in pkgutil.iter_modules(services.__path__):
-        if mod.ispkg:
-            try:
-                importlib.import_module(f"services.{mod.name}.messages")
-            except ModuleNotFoundError as exc:
-                if exc.name != f"services.{mod.name}.messages":
-                    raise
-    return dict(sorted(_REGISTRY.items()))
+
+def all_message_types(registry: Registry | None = None) -> dict[str, type[Message]]:
+    """Every message type: these and the services' (`registry.messages`; default: the installed
+    registry's), by schema name."""
+    if registry is None:
+        from fsd_common.registry import installed
+
+        registry = installed()
+    out = {name: cls for name, cls in _REGISTRY.items() if cls.__module__ == __name__}
+    for cls in registry.messages:
+        out[cls.SCHEMA_NAME] = cls
+    return dict(sorted(out.items()))
 
 
 def doc(text: str) -> Any:
-    """A dataclass field that carries a description into the JSON Schema."""
+    """A dataclass field that carries a description into the JSON Schema (no default: required)."""
     return dataclasses.field(metadata={"doc": text})
 
 
