@@ -488,7 +488,8 @@ class Artifact:
             return None
         M, convention = spec
         x, y, z = world_to_ee(roll, tilt, acc, convention)
-        return tuple(-(r[0] * x + r[1] * y + r[2] * z) for r in M)  # type: ignore[return-value]
+        w = [-(r[0] * x + r[1] * y + r[2] * z) for r in M]
+        return (w[0], w[1], w[2], w[3], w[4], w[5])
 
     def inertial_load_many(self, sensor: str, roll: np.ndarray, tilt: np.ndarray, acc: np.ndarray) -> np.ndarray | None:
         """Batch form of `inertial_load`: (N, 6)."""
