@@ -84,8 +84,8 @@ def bench_artifact(seed: int, kind: str = "synthetic") -> Artifact:
 
 
 def per_sample_cost(art: Artifact, n: int = 20000) -> dict[str, np.ndarray]:
-    from services.compensator.pipeline import compensate
-    from services.compensator.tracks import PoseTrack, WristTrack
+    from fsd_common.compensation.pipeline import compensate
+    from fsd_common.compensation.tracks import PoseTrack, WristTrack
 
     poses = PoseTrack(50_000_000, 0.05, 0.005)
     wrists = WristTrack(20_000_000)
@@ -137,7 +137,7 @@ def batch_and_reload_cost(art: Artifact, n: int = 300) -> dict[str, np.ndarray]:
     """A backlog of 8 and 32 samples as one batch and one by one (the choice behind BATCH_MIN), and
     what a hot reload prepares (the load, the checks), each run whole in process."""
     from fsd_common.calibration.artifact import load_artifact
-    from services.compensator.pipeline import batch_consistent, check_artifact, compensate, compensate_many
+    from fsd_common.compensation.pipeline import batch_consistent, check_artifact, compensate, compensate_many
 
     rng = np.random.default_rng(0)
     wrist = (1.0, 2.0, 3.0, 0.1, 0.1, 0.1)
@@ -387,7 +387,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
 
 
 def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic", realtime: int = 0) -> int:
-    from services.compensator.pipeline import batch_consistent
+    from fsd_common.compensation.pipeline import batch_consistent
 
     arts = [bench_artifact(seed, kind) for seed in SEEDS]
     what = "Bernstein deg 4 + MLP 6-32-32-6" if kind == "synthetic" else "rigid-body tool weight + linear leakage"

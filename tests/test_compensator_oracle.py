@@ -17,8 +17,8 @@ from typing import Any
 import numpy as np
 import pytest
 
+from fsd_common.compensation.pipeline import compensate
 from services.compensator.oracle import SimOracle
-from services.compensator.pipeline import compensate
 
 
 def _rig(seed: int = 1) -> Any:

@@ -13,11 +13,7 @@ import pytest
 from hypothesis import given, settings
 from hypothesis import strategies as st
 
-from fsd_common.errors import CalibrationError
-from fsd_common.kinematics import gravity_in_frame
-from services.compensator.alarm import LIMIT, OK, STALE, WARN, ForceAlarm
-from services.compensator.oracle import LinearHand, Ranges, RigidTool, physics_artifact
-from services.compensator.pipeline import (
+from fsd_common.compensation.pipeline import (
     NANO43,
     ZERO6,
     Limits,
@@ -26,7 +22,11 @@ from services.compensator.pipeline import (
     compensate_many,
     tip_force,
 )
-from services.compensator.tracks import PoseTrack, WristTrack
+from fsd_common.compensation.tracks import PoseTrack, WristTrack
+from fsd_common.errors import CalibrationError
+from fsd_common.kinematics import gravity_in_frame
+from services.compensator.alarm import LIMIT, OK, STALE, WARN, ForceAlarm
+from services.compensator.oracle import LinearHand, Ranges, RigidTool, physics_artifact
 
 D = 0.12  # tip offset, m
 MASS, COM = 0.3, (0.002, -0.001, 0.05)
@@ -293,8 +293,8 @@ def test_alarm_hysteresis():
 
 @pytest.mark.parametrize("which", ["physics", "synthetic", "none"])
 def test_compensate_many_equals_compensate_per_sample(which, art):
+    from fsd_common.compensation.pipeline import batch_consistent, compensate_many
     from services.compensator.oracle import synthetic_artifact
-    from services.compensator.pipeline import batch_consistent, compensate_many
 
     a = {"physics": art, "synthetic": synthetic_artifact(3), "none": None}[which]
     batch = batch_consistent(a)  # the service's own guard: a backlog uses the batch evaluators only if True
@@ -328,9 +328,9 @@ def test_compensate_many_equals_compensate_per_sample(which, art):
 
 
 def test_batch_consistent_in_slices_gives_the_same_answer():
+    from fsd_common.compensation.pipeline import batch_consistent, batch_consistent_steps
     from fsd_common.steps import drive
     from services.compensator.oracle import synthetic_artifact
-    from services.compensator.pipeline import batch_consistent, batch_consistent_steps
     from tests.helpers import run_slices
 
     art = synthetic_artifact(1)
@@ -344,7 +344,7 @@ def test_tracks_survive_a_clock_step_or_a_future_stamp(history, step_s):
     """Seen on c0a5c7e: one robot state stamped +1 day made every later tip sample stale until a
     restart. After a step of the sender's clock, either way, the tracks follow within REBASE_AFTER
     samples (a single far-future stamp is a step forward and back)."""
-    from services.compensator.tracks import REBASE_AFTER
+    from fsd_common.compensation.tracks import REBASE_AFTER
 
     period = 5_000_000  # 200 Hz
     poses, wrists = PoseTrack(50_000_000, 0.05, 0.005), WristTrack(20_000_000)

@@ -18,6 +18,7 @@ import numpy as np
 import pytest
 
 from fsd_common.calibration.artifact import save_artifact
+from fsd_common.compensation.pipeline import compensate
 from fsd_common.control import call
 from fsd_common.errors import CalibrationError, ControlError
 from fsd_common.messages import JointState, TipAlarm, TipForce, TrialEvent, WrenchSample
@@ -26,7 +27,6 @@ from fsd_common.zsession import open_session
 from services import compensator
 from services.compensator.messages import CompensatorStatus
 from services.compensator.oracle import LinearHand, RigidTool, physics_artifact
-from services.compensator.pipeline import compensate
 from tests.helpers import ServiceThread, wait_until
 
 POSE = (0.1, -0.15)

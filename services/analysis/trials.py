@@ -4,7 +4,7 @@ Steps for a trial with a drill (egg-point, egg-path, phantom):
 
 1. Tip force: the recorded `/tip/measured_cf` stream, or, with an artifact, recomputed from the raw
    drill, wrist and robot streams through the compensator's own per-sample function
-   (`services.compensator.pipeline.compensate`), so an old trial can be re-scored with a new
+   (`fsd_common.compensation.pipeline.compensate`), so an old trial can be re-scored with a new
    calibration. Recomputation uses the whole robot track around each sample (not only the past, as
    live) and no re-zero offset.
 2. Clock offsets: the trial's `/recorder/clock` samples give each service's clock offset to the
@@ -161,11 +161,11 @@ def _compensator_section(trial: Trial) -> dict[str, Any]:
 
 def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
     """The tip stream recomputed from the raw drill, wrist and robot streams with `artifact`."""
+    from fsd_common.compensation.pipeline import Limits, compensate
+    from fsd_common.compensation.tracks import PoseTrack, WristTrack
     from fsd_common.config import validate
     from fsd_common.errors import ConfigError
     from services.compensator.config import SECTION
-    from services.compensator.pipeline import Limits, compensate
-    from services.compensator.tracks import PoseTrack, WristTrack
 
     for topic in (DRILL, ROBOT):
         if not trial.counts.get(topic):

@@ -137,8 +137,8 @@ def history_of(current: Path) -> list[Path]:
 
 def _check_like_the_compensator(art: Any, target: Target) -> None:
     """What the compensator checks before it swaps an artifact in, with this session's settings."""
+    from fsd_common.compensation.pipeline import Limits, check_artifact
     from services.compensator.config import Settings
-    from services.compensator.pipeline import Limits, check_artifact
 
     assert target.cfg is not None
     s = Settings.from_config(target.cfg)

@@ -44,6 +44,20 @@ from typing import Any
 import zenoh
 
 from fsd_common import realtime
+from fsd_common.compensation.pipeline import (
+    OUTSIDE_DOMAIN,
+    ZERO6,
+    ArtifactLike,
+    Limits,
+    TipResult,
+    Vec6,
+    batch_consistent_steps,
+    check_artifact_steps,
+    compensate,
+    compensate_many,
+    has_batch,
+)
+from fsd_common.compensation.tracks import Pose, PoseTrack, WristTrack
 from fsd_common.errors import CalibrationError, CodecError
 from fsd_common.files import write_atomic
 from fsd_common.messages import (
@@ -61,20 +75,6 @@ from fsd_common.zsession import MSGPACK
 from services.compensator.alarm import STALE, ForceAlarm
 from services.compensator.config import Settings
 from services.compensator.messages import CompensatorStatus
-from services.compensator.pipeline import (
-    OUTSIDE_DOMAIN,
-    ZERO6,
-    ArtifactLike,
-    Limits,
-    TipResult,
-    Vec6,
-    batch_consistent_steps,
-    check_artifact_steps,
-    compensate,
-    compensate_many,
-    has_batch,
-)
-from services.compensator.tracks import Pose, PoseTrack, WristTrack
 
 log = logging.getLogger(__name__)
 

@@ -155,7 +155,8 @@ def compensate(
         calibration = artifact.id
         d = artifact.tip_offset_m
         tw_raw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
-        t0, t1, t2, t3, t4, t5 = tw = tuple(_floats(tw_raw))
+        t0, t1, t2, t3, t4, t5 = _floats(tw_raw)
+        tw = (t0, t1, t2, t3, t4, t5)
         extrapolated = bool(ex)
         if acc is not None and (acc[0] or acc[1] or acc[2]) and hasattr(artifact, "inertial_load"):
             inertia = artifact.inertial_load(drill_sensor, roll, tilt, acc)
@@ -174,7 +175,8 @@ def compensate(
                 hf = ZERO6
             else:
                 hf_raw, ex = artifact.hand_force(wrist, (d0, d1, d2, d3, d4, d5), roll, tilt)
-                h0, h1, h2, h3, h4, h5 = hf = tuple(_floats(hf_raw))
+                h0, h1, h2, h3, h4, h5 = _floats(hf_raw)
+                hf = (h0, h1, h2, h3, h4, h5)
                 outside = bool(ex)
                 extrapolated = extrapolated or outside
                 d0 -= h0
@@ -368,7 +370,7 @@ def compensate_many(
         A3 = np.asarray(acc, dtype=np.float64).reshape(n, 3)
         moved = A3.any(axis=1)
         if moved.any():
-            inertia = artifact.inertial_load_many(drill_sensor, R[moved], T[moved], A3[moved])  # type: ignore[attr-defined]
+            inertia = artifact.inertial_load_many(drill_sensor, R[moved], T[moved], A3[moved])
             if inertia is not None:
                 TW = TW.copy()
                 TW[moved] += inertia
