@@ -9,7 +9,8 @@ Threads (no work inside a zenoh callback; every slow step runs on a thread of it
   and publishes. It holds `_lock` while it does: whatever else changes the state it computes with
   (a calibration swap, a re-zero request, an idle drain of wrist/robot) takes the same lock, so it
   lands between two samples and every sample sees one calibration.
-- control: serves compensator/control (push, rezero, reload, status). A pushed artifact is loaded
+- control: compensator/control (push, rezero, reload, status) on the runtime's control thread
+  (ServiceRuntime.control, with a reply deadline per request). A pushed artifact is loaded
   and validated as a `_Job`: a generator of 12-16 slices, most of 0.1-0.5 ms (decoding, each
   model, the probes, the batch check; fsd_common.steps). The worker runs a slice after a batch
   of samples that emptied its ring (at most one per `SLICE_EVERY_S`; at least one per
@@ -33,7 +34,6 @@ import contextlib
 import json
 import logging
 import os
-import queue
 import threading
 import time
 from collections import deque
@@ -71,7 +71,6 @@ from fsd_common.messages import (
 )
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime, recovering_subscriber
 from fsd_common.steps import drive
-from fsd_common.zsession import MSGPACK
 from services.compensator.alarm import STALE, ForceAlarm
 from services.compensator.config import Settings
 from services.compensator.messages import CompensatorStatus
@@ -215,7 +214,6 @@ class Compensator:
         self._last_seq = 0
         self._alarm_period_ns = int(1e9 / settings.alarm_rate_hz)
         self._last_alarm_ns = 0
-        self._controlq: queue.SimpleQueue[zenoh.Query] = queue.SimpleQueue()
         self._rezero: _Rezero | None = None
         self._pending_swap: _Swap | None = None  # set by install() (one at a time), taken by the worker
         self._last_tip_ns = 0
@@ -255,14 +253,15 @@ class Compensator:
             self._closers += [miss.undeclare, sub.undeclare]
         drill, wrist, robot = subs
         self._drill_rx, self._wrist_rx, self._robot_rx = drill.handler, wrist.handler, robot.handler
-        self._closers.append(s.declare_queryable(self.keys.control(SERVICE), self._controlq.put).undeclare)
+        # control requests on the runtime's control thread (fsd_common.service.ControlServer): a push
+        # or a re-zero waits there for the worker, never on a Zenoh callback thread
+        self.rt.control(self.handle, name=SERVICE, deadline_s=self._control_deadline)
         if self.s.send_tip:
             from services.compensator.tipsender import TipSender
 
             self.sender = TipSender(self.s, self.rt.stop)
             self.sender.start()
-        for target, name in ((self._work, "worker"), (self._serve_control, "control"),
-                             (self._watch, "watcher"), (self._tick, "ticker")):
+        for target, name in ((self._work, "worker"), (self._watch, "watcher"), (self._tick, "ticker")):
             t = threading.Thread(target=target, name=f"compensator-{name}", daemon=True)
             t.start()
             self._threads.append(t)
@@ -725,27 +724,14 @@ class Compensator:
 
     # --- control ---------------------------------------------------------------------------------
 
-    def _serve_control(self) -> None:
-        stop = self.rt.stop
-        key = self.keys.control(SERVICE)
-        while not stop.is_set():
-            try:
-                query = self._controlq.get(timeout=0.1)
-            except queue.Empty:
-                continue
-            try:
-                payload = query.payload.to_bytes() if query.payload is not None else b""
-                try:
-                    req = ControlRequest.decode(payload)
-                except CodecError as exc:
-                    reply = ControlReply(ok=False, error=f"bad request: {exc}", result={})
-                else:
-                    reply = self.handle(req)
-                query.reply(key, reply.encode(), encoding=MSGPACK)
-            except Exception as exc:  # never let one request stop the control thread
-                log.warning("compensator: control reply failed: %s", exc)
-            finally:
-                query.drop()
+    def _control_deadline(self, req: ControlRequest) -> float:
+        """A re-zero may take its timeout (the caller's or the session's), a push the load's 5 s; one
+        second more for the reply, after which the control server answers with an error."""
+        if req.command == "rezero":
+            t = req.args.get("timeout_s", self.s.rezero_timeout_s)
+            ok = isinstance(t, (int, float)) and not isinstance(t, bool) and 0 < t < 3600
+            return (float(t) if ok else self.s.rezero_timeout_s) + 1.0  # a bad one is refused at once anyway
+        return 6.0
 
     def handle(self, req: ControlRequest) -> ControlReply:
         try:
