@@ -16,9 +16,7 @@ PACKAGES = ("fsd_common", "services")
 
 # Cycles known and left for now, each as the set of its modules; the test fails when one is gone
 # too, so the entry is removed with the fix.
-KNOWN_CYCLES = [
-    {"services.analysis.cli", "services.analysis.demo"},  # to be broken with the analysis rework
-]
+KNOWN_CYCLES: list[set[str]] = []
 
 
 def _modules() -> dict[str, Path]:

@@ -93,42 +93,6 @@ def resolve_paths(refs: list[str], data_dir: Path | None) -> list[Path]:
     return [resolve_trial(ref, data_dir) for ref in refs]
 
 
-def _find_catalog_dir(path: Path, data_dir: Path | None) -> Path | None:
-    """The data_dir whose catalog indexes `path`: given, or <data_dir>/<session>/<date>/<file>."""
-    from fsd_common.catalog import CATALOG_NAME
-
-    if data_dir is not None:
-        return data_dir
-    for parent in list(path.resolve().parents)[:4]:
-        if (parent / CATALOG_NAME).exists():
-            return parent
-    return None
-
-
-def write_catalog(results: list[Any], data_dir: Path | None) -> int:
-    """Merge each trial's metrics into its catalog row; returns how many rows were written."""
-    from fsd_common.catalog import Catalog, row_from_file
-
-    n = 0
-    for r in results:
-        ddir = _find_catalog_dir(Path(r.path), data_dir)
-        if ddir is None:
-            continue
-        with Catalog(ddir) as cat:
-            row = cat.find(r.trial) or cat.find(str(r.path))
-            if row is None:
-                cat.upsert(row_from_file(r.path))
-                row = cat.find(str(r.path))
-            if row is None:
-                continue
-            js = r.to_json()
-            cat.set_metrics(row["id"], {"analysis": {k: js[k] for k in (
-                "rmse", "max_error", "mean_force", "top100_mean", "top100_samples", "top100_rate_hz", "lag_s",
-                "events", "contact_samples", "comparison", "source", "calibration", "rmse_truth")}})
-            n += 1
-    return n
-
-
 def _load_artifact(path: str | None) -> Any:
     if path is None:
         return None
@@ -140,50 +104,8 @@ def _load_artifact(path: str | None) -> Any:
 # --- fsd analyze ----------------------------------------------------------------------------------
 
 
-def analyze_paths(paths: list[Path], *, artifact: Any = None, out_dir: Path, correct_lag: bool = False,
-                  log: Any = None, registration: Any = None) -> tuple[list[Any], list[Any], dict[str, Path], list[str]]:
-    """Analyse trial files and write the report; returns (results, tool-weight residuals, files, skipped)."""
-    from fsd_common.trialfile import read_trial
-    from services.analysis.report import write_report
-    from services.analysis.trials import (
-        PHANTOM,
-        AnalysisError,
-        AnalysisOptions,
-        analyze_trial,
-        tool_weight_residual,
-        trial_label,
-    )
-
-    opt = AnalysisOptions(correct_lag=correct_lag)
-    results, residuals, skipped = [], [], []
-    for p in paths:
-        trial = read_trial(p)
-        label = trial_label(trial)
-        try:
-            if label == "calib-tool-weight":
-                tw = tool_weight_residual(p, artifact=artifact, trial=trial)
-                if tw is None:
-                    skipped.append(f"{p.name}: tool-weight trial recorded without a calibration "
-                                   "(pass --calibration to see its residual)")
-                else:
-                    residuals.append(tw)
-            elif label.startswith("calib-"):
-                skipped.append(f"{p.name}: {label} is a calibration trial, not a drilling trial "
-                               "(see its report from fsd calibrate)")
-            elif trial.counts.get(PHANTOM):
-                results.append(analyze_trial(p, artifact=artifact, options=opt, trial=trial,
-                                             registration=registration))
-            else:
-                skipped.append(f"{p.name}: label {label!r} has no phantom stream to score against")
-        except AnalysisError as exc:
-            skipped.append(str(exc))
-        if log is not None:
-            log(f"analysed {p.name}")
-    files = write_report(results, out_dir, tool_weight=residuals)
-    return results, residuals, files, skipped
-
-
 def cmd_analyze(args: argparse.Namespace) -> int:
+    from services.analysis.batch import analyze_paths, write_catalog
     from services.analysis.report import json_safe, plain_table
     from services.analysis.results import summarize_labels
 

@@ -476,7 +476,7 @@ def _fit(demo: Demo, *argv: str) -> bool:
 
 
 def _finish(demo: Demo) -> int:
-    from services.analysis.cli import analyze_paths, write_catalog
+    from services.analysis.batch import analyze_paths, write_catalog
     from services.analysis.report import plain_table
     from services.analysis.results import summarize_labels
 
