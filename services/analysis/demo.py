@@ -30,6 +30,8 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from fsd_common.keys import Topics
+
 SESSION = "demo"
 
 
@@ -271,7 +273,7 @@ class Demo:
         """Until the recorder sees every sensor and the robot at rate (its pre-flight would refuse)."""
         import json
 
-        want = {"/drill/measured_cf", "/wrist/measured_cf", "/phantom/measured_cf", "/robot/measured_js"}
+        want = {*(Topics.measured_cf(s) for s in ("drill", "wrist", "phantom")), Topics.MEASURED_JS}
         deadline = time.monotonic() + timeout_s
         last: dict[str, Any] = {}
         while time.monotonic() < deadline:

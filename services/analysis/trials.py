@@ -33,6 +33,7 @@ from typing import Any
 
 import numpy as np
 
+from fsd_common.keys import Topics
 from fsd_common.timebase import Dejitter, drill_record_times
 from fsd_common.trialfile import Trial, read_trial
 from services.analysis.metrics import distribution, max_error, mean_force, rmse, top_n_mean
@@ -42,13 +43,14 @@ from services.analysis.results import FREEHAND_LABEL, TrialResult, TrialSeries
 from services.analysis.segment import Segmentation, SegmentParams, segment_contacts
 from services.analysis.timeline import estimate_lag, in_intervals, interp_rows, median_period
 
-DRILL = "/drill/measured_cf"
-WRIST = "/wrist/measured_cf"
-PHANTOM = "/phantom/measured_cf"
-ROBOT = "/robot/measured_js"
-TIP = "/tip/measured_cf"
-TRUTH = "/sim/truth"
-CLOCK = "/recorder/clock"
+# the topics analysis reads, as fsd_common.keys spells them
+DRILL = Topics.measured_cf("drill")
+WRIST = Topics.measured_cf("wrist")
+PHANTOM = Topics.measured_cf("phantom")
+ROBOT = Topics.MEASURED_JS
+TIP = Topics.TIP
+TRUTH = Topics.SIM_TRUTH
+CLOCK = Topics.RECORDER_CLOCK
 
 
 class AnalysisError(Exception):

@@ -15,6 +15,7 @@ from typing import Any
 import numpy as np
 
 from fsd_common.errors import FsdError
+from fsd_common.keys import Topics
 
 
 class CalibrationInputError(FsdError):
@@ -142,9 +143,9 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
     trial_id = str(t.trial_id or Path(p).name.split(".")[0])
     label = str(t.label)
     topics = set(t.topics)
-    if "/robot/measured_js" not in topics:
+    if Topics.MEASURED_JS not in topics:
         raise CalibrationInputError(f"{p}: no /robot/measured_js stream (the orientation is needed)")
-    js = t.arrays("/robot/measured_js")
+    js = t.arrays(Topics.MEASURED_JS)
     names = [str(n) for n in (js["name"][0] if len(js["name"]) else [])]
     if "roll" not in names or "tilt" not in names:
         raise CalibrationInputError(f"{p}: joint state has no roll/tilt joints (names {names})")
@@ -156,7 +157,7 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
     window = _scenario_window(meta)
     truth: np.ndarray | None = None
     for s in sensors:
-        topic = f"/{s}/measured_cf"
+        topic = Topics.measured_cf(s)
         if topic not in topics:
             raise CalibrationInputError(f"{p}: no {topic} stream")
         a = t.arrays(topic)
@@ -171,8 +172,8 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
         if not inside.any():
             raise CalibrationInputError(f"{p}: {topic} does not overlap the robot track in time")
         out[s] = PoseWrench(trial_id, s, stamp[inside], roll[inside], tilt[inside], wrench[inside], still[inside])
-        if s == "drill" and "/sim/truth" in topics and "rdt_seq" in a:
-            truth = _truth_leakage(t.arrays("/sim/truth"), np.asarray(a["rdt_seq"])[inside])
+        if s == "drill" and Topics.SIM_TRUTH in topics and "rdt_seq" in a:
+            truth = _truth_leakage(t.arrays(Topics.SIM_TRUTH), np.asarray(a["rdt_seq"])[inside])
         info[s] = {"frame": str(a["frame"][0]) if "frame" in a and len(a["frame"]) else s}
     rig = _rig_metadata(meta)
     for s, extra in _sensor_metadata(meta).items():
