@@ -41,8 +41,8 @@ def test_calibrate_registration_cli_stores_it_and_analysis_compares_components(
     import argparse
 
     from fsd_common.calibration.artifact import load_artifact, save_artifact
-    from services.analysis.cli import add_registration_parser
     from services.analysis.trials import analyze_trial
+    from services.calibration.registration import add_registration_parser
     from services.calibration.synthetic import toy_artifact
     from tests.test_analysis_trials import R_TRUE, write_trial
 

@@ -17,7 +17,7 @@ from fsd_common.keys import Keys
 from fsd_common.service import ServiceRuntime
 from fsd_common.zsession import open_session
 from services import compensator
-from services.compensator.cli import history_of, install_artifact
+from services.calibration.push import history_of, install_artifact
 from tests.helpers import ServiceThread, wait_until
 from tests.test_compensator_service import Feeder, make_art, reading
 

@@ -3,6 +3,7 @@
 
 from __future__ import annotations
 
+import argparse
 from pathlib import Path
 from typing import Any
 
@@ -85,3 +86,28 @@ def analyze_paths(paths: list[Path], *, artifact: Any = None, out_dir: Path, cor
             log(f"analysed {p.name}")
     files = write_report(results, out_dir, tool_weight=residuals)
     return results, residuals, files, skipped
+
+
+def data_dir_of(args: argparse.Namespace) -> Path | None:
+    """The data directory a command's --data-dir or --config names (None: neither)."""
+    if getattr(args, "data_dir", None):
+        return Path(args.data_dir)
+    if getattr(args, "config", None):
+        from fsd_common.config import load_config
+
+        return Path(load_config(args.config).data_dir)
+    return None
+
+
+def resolve_paths(refs: list[str], data_dir: Path | None) -> list[Path]:
+    from fsd_common.trialfile import resolve_trial
+
+    return [resolve_trial(ref, data_dir) for ref in refs]
+
+
+def load_artifact_or_none(path: str | None) -> Any:
+    if path is None:
+        return None
+    from fsd_common.calibration.artifact import load_artifact
+
+    return load_artifact(path)

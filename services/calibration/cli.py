@@ -95,20 +95,12 @@ def register(subparsers: Any) -> None:
     s.add_argument("--json", action="store_true", help="print the manifest and reports as JSON")
     s.set_defaults(func=cmd_show)
 
-    try:
-        from services.compensator.cli import add_push_parser
+    from services.calibration.push import add_current_parser, add_push_parser
+    from services.calibration.registration import add_registration_parser
 
-        if "push" not in calsub.choices:
-            add_push_parser(calsub)
-    except ImportError:
-        pass
-    try:
-        from services.analysis.cli import add_registration_parser
-
-        if "registration" not in calsub.choices:
-            add_registration_parser(calsub)
-    except ImportError:
-        pass
+    add_push_parser(calsub)
+    add_current_parser(calsub)
+    add_registration_parser(calsub)
 
 
 def _common(p: argparse.ArgumentParser) -> None:
