@@ -160,16 +160,16 @@ def test_without_the_compensator_push_installs_nothing_unless_install_only(live,
 def test_replacing_the_file_with_the_artifact_in_use_changes_nothing(live, tmp_path, capsys, monkeypatch):
     """What the compensator's watcher sees after each push: a new file with the artifact it already
     uses. It must keep it as it is: no swap, so the re-zero offset stays and no reload is counted."""
-    from services.compensator.service import Compensator
+    from services.compensator.reload import Reloader
 
     loads: list[str] = []
-    install = Compensator.install
+    install = Reloader.install
 
     def spy(self, data, source, *args, **kwargs):
         loads.append(source)
         return install(self, data, source, *args, **kwargs)
 
-    monkeypatch.setattr(Compensator, "install", spy)
+    monkeypatch.setattr(Reloader, "install", spy)
     a = make_art(0.3, 0.12)
     drift = (0.05, -0.04, 0.03, 0.002, -0.001, 0.0005)
     live.feeder.drill = reading(a, (0.0, 0.0, 0.0), drift=drift)

@@ -491,20 +491,24 @@ def test_a_push_under_a_slow_stream_is_finished_by_whoever_is_free(rig):
     assert last.calibration == b.id and last.force == pytest.approx((0.0, 0.0, 0.2), abs=1e-9)
 
 
-def _bare_compensator(published: int = 0):
-    """What `_run_slice` and `_load` touch of a Compensator, without a session (their logic alone)."""
-    from types import SimpleNamespace
+def _bare_reloader(published: int = 0):
+    """The compensator's reloader without a session (its slicing and loading logic alone)."""
+    from pathlib import Path
 
-    from services.compensator.service import Compensator, Counters
+    from fsd_common.compensation.pipeline import NANO43
+    from services.compensator.reload import Reloader
+    from services.compensator.state import Counters
 
-    fake = SimpleNamespace(counters=Counters(published=published), _job=None,
-                           rt=SimpleNamespace(stop=threading.Event()))
-    fake._run_slice = lambda job, on_worker: Compensator._run_slice(fake, job, on_worker)
-    return fake, Compensator
+    def never(*_args: object) -> None:
+        raise AssertionError("not reached here")
+
+    return Reloader(artifact_path=Path("/nonexistent/current.fsdcal"), drill_sensor="drill", limits=NANO43,
+                    loader=None, stop=threading.Event(), counters=Counters(published=published),
+                    current_id=lambda: "", hand_over=never, swap_now=never, announce=never, refused_status=never)
 
 
 def test_two_threads_take_turns_on_one_job_and_errors_refuse_it():
-    from services.compensator.service import _Job
+    from services.compensator.reload import _Job
 
     inside, release = threading.Event(), threading.Event()
 
@@ -514,12 +518,12 @@ def test_two_threads_take_turns_on_one_job_and_errors_refuse_it():
         yield
         raise CalibrationError("bad in a late slice")
 
-    fake, comp = _bare_compensator()
+    rl = _bare_reloader()
     job = _Job(steps())
-    first = threading.Thread(target=comp._run_slice, args=(fake, job, True))
+    first = threading.Thread(target=rl.run_slice, args=(job, True))
     first.start()
     assert inside.wait(5)
-    second = threading.Thread(target=comp._run_slice, args=(fake, job, False))
+    second = threading.Thread(target=rl.run_slice, args=(job, False))
     second.start()
     second.join(0.2)
     assert second.is_alive()  # waits for the slice in progress instead of entering the generator
@@ -527,40 +531,38 @@ def test_two_threads_take_turns_on_one_job_and_errors_refuse_it():
     first.join(5)
     second.join(5)
     assert job.done.is_set() and isinstance(job.error, CalibrationError) and "late slice" in str(job.error)
-    assert fake.counters.reload_slices == 1  # the worker's slice; the other ran on the installing thread
-    comp._run_slice(fake, job, True)  # a finished job: nothing more happens
-    assert fake.counters.reload_slices == 1
+    assert rl.counters.reload_slices == 1  # the worker's slice; the other ran on the installing thread
+    rl.run_slice(job, True)  # a finished job: nothing more happens
+    assert rl.counters.reload_slices == 1
 
 
 def test_a_load_that_never_finishes_times_out_and_clears_the_job():
-    from services.compensator.service import Compensator
-
     def forever():
         while True:
             yield
 
-    fake, comp = _bare_compensator()
-    fake._steps_for = lambda data: forever()
+    rl = _bare_reloader()
+    rl.steps_for = lambda data: forever()  # type: ignore[method-assign]
     # tips keep coming (the counter moves), so the slices are left to a worker that never runs one
     ticker = threading.Event()
 
     def publish():
         while not ticker.is_set():
-            fake.counters.published += 1
+            rl.counters.published += 1
             time.sleep(0.002)
 
     t = threading.Thread(target=publish, daemon=True)
     t.start()
     try:
         with pytest.raises(CalibrationError, match="longer than 0.2 s"):
-            Compensator._load(fake, b"x", timeout_s=0.2)
+            rl.load(b"x", timeout_s=0.2)
     finally:
         ticker.set()
         t.join()
-    assert fake._job is None
-    fake.rt.stop.set()
+    assert rl.job is None
+    rl.stop.set()
     with pytest.raises(CalibrationError, match="stopping"):
-        Compensator._load(fake, b"x", timeout_s=5)
+        rl.load(b"x", timeout_s=5)
 
 
 def test_a_hand_wrench_outside_the_domain_is_flagged_counted_and_never_a_limit(rig):

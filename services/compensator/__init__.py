@@ -41,7 +41,7 @@ def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | N
             log.warning("compensator: compensator.realtime_priority: %s", scheduling)
     with ServiceRuntime(cfg, SERVICE, name, stop) as rt:
         comp = Compensator(rt, settings, loader)
-        comp.scheduling = scheduling
+        comp.report.scheduling = scheduling
         comp.start()
         log.info("compensator: %s + %s + robot -> %s (artifact %s)", rt.keys.measured_cf(settings.drill_sensor),
                  rt.keys.measured_cf(settings.wrist_sensor), rt.keys.tip, settings.artifact)

@@ -1,0 +1,119 @@
+"""The compensator's inputs: drill payloads decoded and stamp-checked, the wrist and robot rings
+drained into their histories. Malformed input is counted and dropped (a service never dies on its
+input), and the last problem is kept for status and health."""
+
+from __future__ import annotations
+
+import logging
+import time
+from typing import Any
+
+import zenoh
+
+from fsd_common.compensation.tracks import PoseTrack, WristTrack
+from fsd_common.errors import CodecError
+from fsd_common.messages import JointState, WrenchSample
+from services.compensator.state import Counters
+
+log = logging.getLogger(__name__)
+
+RECENT_ERROR_NS = 5_000_000_000  # a problem this recent makes the status degraded
+
+
+class Intake:
+    """Runs on the worker (and on the ticker while no drill sample comes), under the worker's lock."""
+
+    def __init__(self, counters: Counters, poses: PoseTrack, wrists: WristTrack, max_stamp_skew_s: float) -> None:
+        self.counters = counters
+        self.poses = poses
+        self.wrists = wrists
+        self._max_skew_ns = int(max_stamp_skew_s * 1e9)
+        self.wrist_rx: Any = None  # the wrist and robot subscriptions' ring channels (set at start)
+        self.robot_rx: Any = None
+        self._last_seq = 0
+        self._last_error = ""
+        self._last_error_ns = 0
+
+    def drills(self, payloads: list[bytes]) -> list[WrenchSample]:
+        """The batch's drill samples that decode and are plausibly stamped, in arrival order."""
+        drills: list[WrenchSample] = []
+        now_ns = time.time_ns()  # one clock read per batch: the samples arrived within microseconds
+        for payload in payloads:
+            try:
+                w = WrenchSample.decode(payload)
+            except Exception as exc:  # a service never dies on input
+                self.dropped(exc)
+                continue
+            if self.plausible(w.stamp, now_ns, "drill sample"):
+                drills.append(w)
+        if drills:
+            self._count_gaps(drills)
+        return drills
+
+    def drain_aux(self) -> None:
+        """Everything the wrist and robot rings hold, into their histories."""
+        for rx, on in ((self.wrist_rx, self._on_wrist), (self.robot_rx, self._on_robot)):
+            if rx is None:
+                continue
+            try:
+                while (smp := rx.try_recv()) is not None:
+                    try:
+                        on(smp.payload.to_bytes())
+                    except Exception as exc:  # a service never dies on input
+                        self.dropped(exc)
+            except zenoh.ZError:  # closed: stopping
+                return
+
+    def _count_gaps(self, drills: list[WrenchSample]) -> None:
+        """Drill samples that never reached the worker (the ring overflowed while it fell more than
+        `queue_max` behind, or the transport lost them) show as gaps in the bridge's `seq`."""
+        last = self._last_seq
+        for w in drills:
+            if last and w.seq > last + 1:
+                self.counters.overflow += w.seq - last - 1
+            last = w.seq  # a smaller seq is a restarted bridge: start counting from it
+        self._last_seq = last
+
+    def dropped(self, exc: Exception) -> None:
+        if isinstance(exc, (CodecError, ValueError)):  # malformed input: count it and drop it
+            self.counters.malformed += 1
+            self.error(str(exc))
+            return
+        self.counters.errors += 1
+        self.error(f"{type(exc).__name__}: {exc}")
+        if self.counters.errors <= 3:
+            log.exception("compensator: input dropped")
+
+    def error(self, text: str) -> None:
+        self._last_error = text
+        self._last_error_ns = time.time_ns()
+
+    def recent_error(self) -> str:
+        return self._last_error if time.time_ns() - self._last_error_ns < RECENT_ERROR_NS else ""
+
+    def on_miss(self, miss: Any) -> None:
+        """Samples a publisher's cache could no longer give back (zenoh thread): counted, never hidden."""
+        self.counters.missed += int(miss.nb)
+
+    def plausible(self, stamp: int, now_ns: int, what: str) -> bool:
+        """A stamp far from this host's clock (a day ahead, a sender whose clock is wrong) would
+        stale every later sample or pair it with the wrong pose: count it and drop it."""
+        skew = stamp - now_ns
+        if -self._max_skew_ns <= skew <= self._max_skew_ns:
+            return True
+        self.counters.implausible_stamp += 1
+        self.error(f"{what} stamped {skew / 1e9:+.3f} s from this host's clock (limit "
+                   f"±{self._max_skew_ns / 1e9:g} s): dropped")
+        return False
+
+    def _on_robot(self, payload: bytes) -> None:
+        js = JointState.decode(payload)
+        self.counters.robot += 1
+        if self.plausible(js.stamp, time.time_ns(), "robot state"):
+            self.poses.add(js.stamp, js.name, js.position, js.velocity)
+
+    def _on_wrist(self, payload: bytes) -> None:
+        w = WrenchSample.decode(payload)
+        self.counters.wrist += 1
+        if self.plausible(w.stamp, time.time_ns(), "wrist sample"):
+            self.wrists.add(w.stamp, w.force + w.torque)
