@@ -165,3 +165,35 @@ def test_robot_controller_streams_the_scene_pose():
     enabled, pos, vel = scene.robot_state(t[0])
     assert st.enabled == enabled and st.position == pytest.approx(pos) and st.stamp == t[0]
     assert len(st.position) == len(robot_udp.JOINT_NAMES)
+
+
+class _StallingScene:
+    """A scene whose robot state takes 60 ms once (a stalled controller) and otherwise reports the
+    instant it is asked for: the state's time is its position."""
+
+    def __init__(self) -> None:
+        self.calls = 0
+
+    def now_ns(self) -> int:
+        return time.time_ns()
+
+    def robot_state(self, t_ns: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
+        self.calls += 1
+        if self.calls == 5:
+            time.sleep(0.06)
+        return True, (t_ns * 1e-9, 0.0, 0.0, 0.0, 0.0), (0.0,) * 5
+
+
+def test_a_stalled_robot_controller_catches_up_with_the_states_it_missed():
+    """After a stall the controller sends the states of the instants they were due (a controller
+    samples on its own clock), not several copies of the present: those differentiate into a huge
+    acceleration and a false inertial force of newtons downstream."""
+    scene = _StallingScene()
+    with SimRobotController(scene, rate_hz=200) as ctl, socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(1.0)
+        sock.sendto(robot_udp.encode_request(robot_udp.CMD_START), ("127.0.0.1", ctl.port))
+        states = [robot_udp.decode_state(sock.recv(2048)) for _ in range(30)]
+    t = np.array([st.position[0] for st in states])
+    steps = np.diff(t) * 1e3  # ms between the instants the states describe
+    assert np.all(steps > 2.0), steps  # never two states of (nearly) the same instant
+    assert np.median(steps) == pytest.approx(5.0, abs=0.5)

@@ -379,6 +379,8 @@ class SimRobotController:
                 except ProtocolError:
                     continue
                 if cmd == robot_udp.CMD_START:
+                    if self._client is None:  # a new stream starts now, not when the loop last looked
+                        next_due = time.monotonic()
                     self._client, self._last_keepalive = addr, time.monotonic()
                 elif addr == self._client:
                     self._client = None
@@ -392,7 +394,8 @@ class SimRobotController:
             if now >= next_due:
                 # the state of the instant it was due (a controller samples on its own clock): after a
                 # stall the catch-up states are the ones it missed, not copies of the present
-                t = self.scene.now_ns() - int((now - next_due) * 1e9)
+                late = now - next_due
+                t = self.scene.now_ns() - (int(late * 1e9) if late > period / 2 else 0)
                 enabled, pos, vel = self.scene.robot_state(t)
                 self._seq += 1
                 msg = robot_udp.encode_state(robot_udp.RobotState(self._seq, t, enabled, tuple(pos), tuple(vel)))
