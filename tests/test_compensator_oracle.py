@@ -144,3 +144,20 @@ def test_fitted_calibration_within_1_5x_of_the_oracle(comparison):
     for scenario, v in comparison.items():
         f, o = v["fitted"]["contact"], v["oracle"]["contact"]
         assert f <= 1.5 * o, f"{scenario}: fitted {f * 1e3:.1f} mN vs oracle {o * 1e3:.1f} mN"
+
+
+def test_the_oracles_inertial_load_is_the_simulators():
+    """The oracle's short form of the inertial load equals what RigModel.loads adds with inertia on,
+    and is absent on a rig simulated without inertia."""
+    from services.simulator.physics import RigModel, RigParams
+
+    rng = np.random.default_rng(4)
+    real = RigModel(RigParams.from_config({}, "realistic"), seed=2)
+    oracle = SimOracle(real)
+    for _ in range(5):
+        roll, tilt = rng.uniform(-0.5, 0.5, 2)
+        acc = rng.normal(0.0, 0.8, 3)
+        loads = real.loads(np.array([roll]), np.array([tilt]), np.zeros((1, 6)), np.zeros((1, 3)), np.zeros((1, 3)),
+                           np.array([True]), acc_world=acc[None, :])
+        assert np.asarray(oracle.inertial_load("drill", roll, tilt, tuple(acc))) == pytest.approx(loads.inertia[0], abs=1e-12)
+    assert SimOracle(RigModel(RigParams.from_config({}, "ideal"))).inertial_load("drill", 0.1, 0.2, (1.0, 0, 0)) is None

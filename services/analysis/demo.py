@@ -58,7 +58,7 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
         }
     return {
         "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 6, "speed": 2})],
-        "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 8, "speed": 1.5})],
+        "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 8, "speed": 2})],
         "drilling": [Step("egg-point", "egg-point", 3, {"speed": 1.5}),
                      Step("egg-path", "egg-path", 3, {"path_s": 8}),
                      Step("phantom", "phantom", 2, {"strokes": 6, "speed": 1.5}),
@@ -437,7 +437,7 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
                  + ("one candidate each" if demo.quick else "two candidates each, the reduced grid") + ", grouped CV)")
         extra = ["--no-figures"] if demo.quick else []
         if _fit(demo, "calibrate", "hand-force", *map(str, demo.trials["calib-hand-force"]), "--tool-weight",
-                str(tw), "-o", str(hf), "--grid", grid, *extra):
+                str(tw), "-o", str(hf), "--grid", grid, "--jobs", "2", *extra):  # the lab PC's two cores
             demo.say(f"  -> {hf.relative_to(demo.data_dir)}")
             artifact = hf
     if artifact is not None and demo.need("calibrate push", "the compensator keeps running uncalibrated"):

@@ -181,9 +181,12 @@ class SimOracle:
         m = self.model
         if sensor != "drill" or not m.params.inertia:
             return None
-        w = m.loads(np.array([roll]), np.array([tilt]), np.zeros((1, 6)), np.zeros((1, 3)), np.zeros((1, 3)),
-                    np.array([True]), acc_world=np.asarray(acc, dtype=float).reshape(1, 3)).inertia
-        return None if w is None else tuple(float(x) for x in w[0])
+        # what RigModel.loads adds with params.inertia: -m·R_dᵀa at the drill's centre of mass (the
+        # full loads() costs ~1.7 ms a sample, this ~20 µs)
+        Rd = m.drill_to_world(np.array([roll]), np.array([tilt]))[0]
+        f = -m.params.drill_mass * (Rd.T @ np.asarray(acc, dtype=float).reshape(3))
+        tau = np.cross(np.asarray(m.params.drill_com, dtype=float), f)
+        return tuple(float(x) for x in (*f, *tau))
 
     def hand_force(self, wrist_raw6: Any, drill_minus_tool6: Any, roll: float, tilt: float) -> tuple[np.ndarray, bool]:
         m = self.model
