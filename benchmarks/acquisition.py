@@ -21,6 +21,7 @@ import tempfile
 import threading
 import time
 from pathlib import Path
+from typing import Any
 
 import numpy as np
 
@@ -65,7 +66,8 @@ def pct(a: np.ndarray) -> str:
     return f"p50 {np.percentile(a, 50) / 1e3:7.1f} µs  p99 {np.percentile(a, 99) / 1e3:7.1f} µs  max {a.max() / 1e3:8.1f} µs"
 
 
-def main(rate: float, seconds: float) -> int:
+def measure(rate: float, seconds: float) -> dict[str, Any]:
+    """One run: the fsd path and the bare zenoh baseline at `rate` (what `main` prints)."""
     tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-"))
     udp, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
     cfg_path = tmp / "bench.yaml"
@@ -121,8 +123,17 @@ def main(rate: float, seconds: float) -> int:
                     bare_lat.append(time.time_ns() - stamp)
 
             s.declare_subscriber("bench/bare", on_bare)
-            bare = subprocess.run([sys.executable, "-c", BARE, str(cfg_path), str(rate), str(seconds)], env=env,
-                                  timeout=seconds + 30)
+            bare_proc = subprocess.Popen([sys.executable, "-c", BARE, str(cfg_path), str(rate), str(seconds)], env=env)
+            time.sleep(0.6)  # its session is open and its publisher declared (BARE waits 0.5 s)
+            bare_cpu0 = cpu_seconds(bare_proc.pid)
+            bare_cpu = bare_cpu0
+            while bare_proc.poll() is None:
+                try:
+                    bare_cpu = cpu_seconds(bare_proc.pid)
+                except (FileNotFoundError, ProcessLookupError, IndexError):
+                    break
+                time.sleep(0.05)
+            bare_proc.wait(timeout=seconds + 30)
             done.wait(5)
             bare_arr = np.array(bare_lat, dtype=np.int64)
     finally:
@@ -131,7 +142,15 @@ def main(rate: float, seconds: float) -> int:
         for p in procs:
             p.wait(timeout=5)
         box.close()
-    assert bare.returncode == 0
+    assert bare_proc.returncode == 0
+    return {"sent": sent, "received": received, "window": window, "bridge_cpu_s": cpu, "fsd_lat": fsd_lat,
+            "bare_lat": bare_arr, "bare_cpu_s": bare_cpu - bare_cpu0}
+
+
+def main(rate: float, seconds: float) -> int:
+    r = measure(rate, seconds)
+    fsd_lat, bare_arr, window, cpu = r["fsd_lat"], r["bare_lat"], r["window"], r["bridge_cpu_s"]
+    sent, received = r["sent"], r["received"]
     print()
     print(f"records sent by the box      {sent}")
     print(f"records at the subscriber    {received}   lost {sent - received}")
