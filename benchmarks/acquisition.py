@@ -13,7 +13,6 @@ Measures, in one run on this machine:
 from __future__ import annotations
 
 import argparse
-import os
 import socket
 import subprocess
 import sys
@@ -27,7 +26,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import cpu_seconds, free_port  # noqa: E402
+from benchmarks.common import child_env, cpu_seconds, free_port  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.messages import WrenchSample  # noqa: E402
 from fsd_common.zsession import open_session  # noqa: E402
@@ -39,18 +38,12 @@ import sys, time, zenoh, msgpack
 from fsd_common.config import load_config
 from fsd_common.zsession import open_session
 cfg = load_config(sys.argv[1]); rate = float(sys.argv[2]); seconds = float(sys.argv[3])
+from benchmarks.common import paced
 with open_session(cfg) as s:
     pub = s.declare_publisher("bench/bare", congestion_control=zenoh.CongestionControl.BLOCK)
     time.sleep(0.5)
-    t0 = time.monotonic(); n = 0; pad = b"x" * 80
-    while True:
-        now = time.monotonic()
-        if now - t0 >= seconds: break
-        owed = int((now - t0) * rate) + 1 - n
-        for _ in range(owed):
-            n += 1
-            pub.put(msgpack.packb([time.time_ns(), n, pad]))
-        time.sleep(max(0.0, t0 + n / rate - time.monotonic()))
+    pad = b"x" * 80
+    paced(rate, seconds, lambda n: pub.put(msgpack.packb([time.time_ns(), n, pad])))
     pub.put(msgpack.packb([0, -1, b""]))
     time.sleep(0.3)
 """
@@ -76,7 +69,7 @@ def measure(rate: float, seconds: float) -> dict[str, Any]:
         f"sensors:\n  drill:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
     )
     cfg = load_config(cfg_path)
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    env = child_env()
     run = [sys.executable, "-m", "fsd_common.cli", "--log-level", "WARNING", "run"]
     procs = [subprocess.Popen([*run, "router", "--config", str(cfg_path)], env=env)]
     time.sleep(0.8)

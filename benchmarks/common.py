@@ -4,7 +4,11 @@ from __future__ import annotations
 
 import os
 import socket
+import time
+from collections.abc import Callable
 from pathlib import Path
+
+ROOT = Path(__file__).resolve().parent.parent
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
@@ -12,6 +16,27 @@ def free_port(kind: int = socket.SOCK_STREAM) -> int:
     with socket.socket(socket.AF_INET, kind) as s:
         s.bind(("127.0.0.1", 0))
         return s.getsockname()[1]
+
+
+def paced(rate: float, seconds: float, send: Callable[[int], None]) -> int:
+    """Call `send(n)` for n = 1, 2, ... at `rate` per second for `seconds` (catching up in a burst
+    after a late wake-up, as a sender with its own clock does); returns how many were sent. The
+    senders of the benchmarks' child processes use it (run with PYTHONPATH at the repository)."""
+    t0 = time.monotonic()
+    n = 0
+    while True:
+        now = time.monotonic()
+        if now - t0 >= seconds:
+            return n
+        for _ in range(int((now - t0) * rate) + 1 - n):
+            n += 1
+            send(n)
+        time.sleep(max(0.0, t0 + n / rate - time.monotonic()))
+
+
+def child_env() -> dict[str, str]:
+    """The environment of a benchmark's child process: unbuffered, with the repository importable."""
+    return dict(os.environ, PYTHONUNBUFFERED="1", PYTHONPATH=str(ROOT))
 
 
 def cpu_seconds(pid: int) -> float:

@@ -29,7 +29,7 @@ import numpy as np
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.acquisition import measure  # noqa: E402
-from benchmarks.common import cpu_seconds  # noqa: E402
+from benchmarks.common import child_env, cpu_seconds  # noqa: E402
 from fsd_common.table import format_table  # noqa: E402
 
 OUTLET = r"""
@@ -42,15 +42,8 @@ while not out.have_consumers() and time.monotonic() < deadline:
     time.sleep(0.01)
 time.sleep(0.3)
 print("ready", flush=True)
-t0 = time.monotonic(); n = 0
-while True:
-    now = time.monotonic()
-    if now - t0 >= seconds: break
-    owed = int((now - t0) * rate) + 1 - n
-    for _ in range(owed):
-        n += 1
-        out.push_sample([time.time_ns() * 1e-9, 0.1, 0.2, 0.3, 0.001, 0.002, float(n)])
-    time.sleep(max(0.0, t0 + n / rate - time.monotonic()))
+from benchmarks.common import paced
+paced(rate, seconds, lambda n: out.push_sample([time.time_ns() * 1e-9, 0.1, 0.2, 0.3, 0.001, 0.002, float(n)]))
 out.push_sample([0.0] * 6 + [-1.0])
 time.sleep(0.5)
 """
@@ -64,7 +57,7 @@ def lsl(rate: float, seconds: float) -> dict[str, Any] | str:
         return f"pylsl not installed ({exc})"
     name = f"fsd-peers-{rate:g}-{time.time_ns()}"
     proc = subprocess.Popen([sys.executable, "-c", OUTLET, str(rate), str(seconds), name], stdout=subprocess.PIPE,
-                            text=True)
+                            text=True, env=child_env())
     try:
         streams = pylsl.resolve_byprop("source_id", name, timeout=10)
         if not streams:

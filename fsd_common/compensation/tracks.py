@@ -29,6 +29,9 @@ ZERO3 = (0.0, 0.0, 0.0)
 # samples on its own clock, and a stall that delivers five states within a millisecond would
 # otherwise read as a huge acceleration (and a false force of newtons).
 ACC_STATES = 5
+# least-squares slope weights over ACC_STATES equally spaced states: slope = Σ w_i v_i / period
+_ACC_MID = (ACC_STATES - 1) / 2
+_ACC_WEIGHTS = tuple((i - _ACC_MID) / sum((k - _ACC_MID) ** 2 for k in range(ACC_STATES)) for i in range(ACC_STATES))
 ACC_MAX_M_S2 = 5.0  # beyond what a cooperatively guided tool does: an estimate this large is an error
 
 
@@ -85,9 +88,10 @@ class PoseTrack(_Track):
 
     def __init__(self, stale_after_ns: int, moving_rad_s: float, moving_m_s: float,
                  roll_joint: str = "roll", tilt_joint: str = "tilt", keep: int = 4000,
-                 latency_ns: int = 0) -> None:
+                 latency_ns: int = 0, acceleration: bool = True) -> None:
         self.stale_after_ns = stale_after_ns
         self.latency_ns = latency_ns
+        self.acceleration = acceleration  # False: no acceleration estimates (inertia compensation off)
         self.moving_rad_s = moving_rad_s
         self.moving_m_s = moving_m_s
         self.roll_joint = roll_joint
@@ -147,7 +151,7 @@ class PoseTrack(_Track):
         self._rate.append((vr, vt))
         self._lin_v.append(lin_v)
         self._moving.append(max(abs(vr), abs(vt)) > self.moving_rad_s or vl > self.moving_m_s)
-        if len(lin) == 3:
+        if self.acceleration and len(lin) == 3:
             self._add_acc()
         if len(self._stamps) > 2 * self.keep:
             for lst in (self._stamps, self._roll, self._tilt, self._moving, self._rate, self._lin_v):
@@ -169,16 +173,14 @@ class PoseTrack(_Track):
         if period <= 0.0:
             return
         v = self._lin_v[-n:]
-        xm = (n - 1) / 2
-        den = sum((i - xm) ** 2 for i in range(n)) * period
         acc = [0.0, 0.0, 0.0]
         # a hole in the window (states lost, not just late) and the index no longer counts time: no
         # estimate (zero: the inertial load goes unremoved rather than guessed)
         if s[-1] - s[-n] <= 2 * (n - 1) * period * 1e9:
             for k in range(3):
-                a = sum((i - xm) * row[k] for i, row in enumerate(v)) / den
+                a = sum(w * row[k] for w, row in zip(_ACC_WEIGHTS, v, strict=True)) / period
                 acc[k] = max(-ACC_MAX_M_S2, min(ACC_MAX_M_S2, a))
-        t_mid = self._stamps[-1] - int(xm * period * 1e9)
+        t_mid = s[-1] - int(_ACC_MID * period * 1e9)
         if self._acc_t and t_mid <= self._acc_t[-1]:
             return
         self._acc_t.append(t_mid)
@@ -224,6 +226,14 @@ class PoseTrack(_Track):
         k0, k1 = self._tilt[i - 1], self._tilt[i]
         return Pose(r0 + a * (r1 - r0), k0 + a * (k1 - k0), t1 - t0 > self.stale_after_ns,
                     self._moving[i - 1] or self._moving[i], acc)
+
+
+def pose_latency_ns(configured_s: float | None, artifact: object) -> int:
+    """The robot-state latency the pose lookups use: the session's `pose_latency_s` when set, else
+    the artifact's (estimated on its tool-weight sweeps), else none."""
+    if configured_s is not None:
+        return int(configured_s * 1e9)
+    return int(float(getattr(artifact, "pose_latency_s", 0.0) or 0.0) * 1e9)
 
 
 class WristTrack(_Track):

@@ -150,7 +150,7 @@ def _compensator_section(trial: Trial) -> dict[str, Any]:
     recomputed tip force is produced as the live one was (inertia on or off, pose latency)."""
     import yaml
 
-    raw = trial.attachments.get("session.yaml") if hasattr(trial, "attachments") else None
+    raw = trial.attachments.get("session.yaml")
     if not raw:
         return {}
     try:
@@ -164,7 +164,7 @@ def _compensator_section(trial: Trial) -> dict[str, Any]:
 def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
     """The tip stream recomputed from the raw drill, wrist and robot streams with `artifact`."""
     from fsd_common.compensation.pipeline import Limits, compensate
-    from fsd_common.compensation.tracks import PoseTrack, WristTrack
+    from fsd_common.compensation.tracks import PoseTrack, WristTrack, pose_latency_ns
     from fsd_common.config import validate
     from fsd_common.errors import ConfigError
     from services.compensator.config import SECTION
@@ -180,11 +180,9 @@ def recompute_tip(trial: Trial, artifact: Any) -> TipStream:
     r = trial.arrays(ROBOT)
     # every stream on its acquisition time (fsd_common.timebase): poses and wrist samples pair with
     # the drill sample they were taken with, not with what the host's receive path made of them
-    latency = s.get("pose_latency_s")
-    if latency is None:
-        latency = float(getattr(artifact, "pose_latency_s", 0.0) or 0.0)
     poses = PoseTrack(int(s["stale_after_s"] * 1e9), s["moving_rad_s"], s["moving_m_s"],
-                      keep=int(r["stamp"].size) + 1, latency_ns=int(latency * 1e9))
+                      keep=int(r["stamp"].size) + 1, latency_ns=pose_latency_ns(s.get("pose_latency_s"), artifact),
+                      acceleration=s["inertia"])
     order = np.argsort(r["acq_time"], kind="stable")
     for i in order:
         poses.add(int(r["acq_time"][i]), list(r["name"][i]), list(r["position"][i]), list(r["velocity"][i]))

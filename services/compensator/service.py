@@ -48,7 +48,7 @@ from fsd_common.compensation.pipeline import (
     compensate,
     compensate_many,
 )
-from fsd_common.compensation.tracks import Pose, PoseTrack, WristTrack
+from fsd_common.compensation.tracks import Pose, PoseTrack, WristTrack, pose_latency_ns
 from fsd_common.errors import CalibrationError, CodecError
 from fsd_common.messages import (
     ControlReply,
@@ -85,7 +85,7 @@ class Compensator:
         self.active = Active(None)
         self.limits = Limits(settings.overload_force_n, settings.overload_torque_nm, settings.overload_fraction)
         self.poses = PoseTrack(settings.stale_after_ns, settings.moving_rad_s, settings.moving_m_s,
-                               settings.roll_joint, settings.tilt_joint)
+                               settings.roll_joint, settings.tilt_joint, acceleration=settings.inertia)
         self.wrists = WristTrack(settings.wrist_skew_ns)
         self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s)
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
@@ -144,7 +144,7 @@ class Compensator:
         if loaded is not None:
             art, batch, source, path = loaded
             self.active = Active(art, source=source, loaded_at=time.time_ns(), path=path, batch=batch)
-            self.poses.latency_ns = pose_latency_ns(self.s, art)
+            self.poses.latency_ns = pose_latency_ns(self.s.pose_latency_s, art)
             self.counters.reloads += 1
 
     def run_until_stopped(self) -> None:
@@ -279,7 +279,7 @@ class Compensator:
         old = self.active
         sw.old_id, sw.offset_cleared = old.id, bool(old.rezero_stamp)
         self.active = Active(sw.artifact, source=sw.source, loaded_at=time.time_ns(), path=sw.path, batch=sw.batch)
-        self.poses.latency_ns = pose_latency_ns(self.s, sw.artifact)
+        self.poses.latency_ns = pose_latency_ns(self.s.pose_latency_s, sw.artifact)
         self.counters.reloads += 1
         self.rezero.cancel("the calibration changed during the re-zero")
         sw.done.set()
@@ -289,13 +289,6 @@ class Compensator:
         cleared = "; re-zero offset cleared" if sw.offset_cleared else ""
         self.report.event("calibration", f"loaded {sw.artifact.id} from {sw.source} (was {sw.old_id or 'none'}){cleared}")
         self.report.publish_status()
-
-    def install(self, data: bytes, source: str, timeout_s: float = 5.0) -> ArtifactLike:
-        """Validate, then swap in between two samples; refuse with CalibrationError (old one stays)."""
-        return self.reload.install(data, source, timeout_s)
-
-    def check_file(self) -> bool:
-        return self.reload.check_file()
 
     def _in_force(self) -> tuple[str, float, Vec6]:
         act = self.active
@@ -324,7 +317,7 @@ class Compensator:
             if req.command == "push":
                 if not req.data:
                     return ControlReply(ok=False, error="push needs the artifact bytes in data", result={})
-                art = self.install(req.data, "push")
+                art = self.reload.install(req.data, "push")
                 return ControlReply(ok=True, error="", result={"calibration": art.id, **self.report.info(art)})
             if req.command == "rezero":
                 return self.rezero.request(req.args)
@@ -343,14 +336,6 @@ class Compensator:
         """The ticker's, while no drill sample wakes the worker: histories (and counters) kept current."""
         with self._lock:
             self.intake.drain_aux()
-
-
-def pose_latency_ns(s: Settings, artifact: ArtifactLike | None) -> int:
-    """The robot-state latency the pose lookups use: the session's `pose_latency_s`, else the
-    artifact's (estimated on its tool-weight sweeps), else none."""
-    if s.pose_latency_s is not None:
-        return int(s.pose_latency_s * 1e9)
-    return int(float(getattr(artifact, "pose_latency_s", 0.0) or 0.0) * 1e9)
 
 
 def settings_rate(rt: ServiceRuntime, sensor: str) -> float:
