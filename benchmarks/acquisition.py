@@ -7,7 +7,11 @@ Measures, in one run on this machine:
   - the same latency for a bare zenoh-python put/subscribe loop over the same router hop, at the
     same rate (baseline), and the ratio
 
-    python benchmarks/acquisition.py [--rate 7000] [--seconds 10]
+    python benchmarks/acquisition.py [--rate 7000] [--seconds 10] [--buffer K]
+
+--buffer K runs the box and the bridge in RDT buffered mode, K records per datagram (the box's
+"RDT buffer size"); the latency then starts at each record's own time, so it includes the up to
+K-1 periods a record waits in the box for its datagram to fill.
 """
 
 from __future__ import annotations
@@ -59,7 +63,7 @@ def pct(a: np.ndarray) -> str:
     return f"p50 {np.percentile(a, 50) / 1e3:7.1f} µs  p99 {np.percentile(a, 99) / 1e3:7.1f} µs  max {a.max() / 1e3:8.1f} µs"
 
 
-def measure(rate: float, seconds: float) -> dict[str, Any]:
+def measure(rate: float, seconds: float, buffer: int = 1) -> dict[str, Any]:
     """One run: the fsd path and the bare zenoh baseline at `rate` (what `main` prints)."""
     tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-"))
     udp, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
@@ -67,6 +71,7 @@ def measure(rate: float, seconds: float) -> dict[str, Any]:
     cfg_path.write_text(
         f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\n"
         f"sensors:\n  drill:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
+        f"    rdt_buffer_size: {buffer}\n"
     )
     cfg = load_config(cfg_path)
     env = child_env()
@@ -74,16 +79,17 @@ def measure(rate: float, seconds: float) -> dict[str, Any]:
     procs = [subprocess.Popen([*run, "router", "--config", str(cfg_path)], env=env)]
     time.sleep(0.8)
     box = SimNetFTBox("drill", ConstantScene({"drill": (0.1, 0.2, 0.3, 0.001, 0.002, 0.003)}),
-                      port=udp, http_port=http, rate_hz=rate).start()
+                      port=udp, http_port=http, rate_hz=rate, rdt_buffer_size=buffer).start()
     lat: list[int] = []
     got = [0]
     done = threading.Event()
     try:
         with open_session(cfg, timeout_s=5) as s:
             def on_sample(sample) -> None:  # cheap: decode + one subtraction
-                m = WrenchSample.decode(sample.payload.to_bytes())
-                lat.append(time.time_ns() - m.stamp)
-                got[0] += 1
+                now = time.time_ns()
+                for m in WrenchSample.decode_many(sample.payload.to_bytes()):  # a batch in buffered mode
+                    lat.append(now - m.stamp)
+                    got[0] += 1
 
             s.declare_subscriber("fsd/bench/drill/measured_cf", on_sample)
             bridge = subprocess.Popen([*run, "netft-bridge", "--config", str(cfg_path), "--name", "drill"], env=env)
@@ -140,8 +146,8 @@ def measure(rate: float, seconds: float) -> dict[str, Any]:
             "bare_lat": bare_arr, "bare_cpu_s": bare_cpu - bare_cpu0}
 
 
-def main(rate: float, seconds: float) -> int:
-    r = measure(rate, seconds)
+def main(rate: float, seconds: float, buffer: int) -> int:
+    r = measure(rate, seconds, buffer)
     fsd_lat, bare_arr, window, cpu = r["fsd_lat"], r["bare_lat"], r["window"], r["bridge_cpu_s"]
     sent, received = r["sent"], r["received"]
     print()
@@ -160,5 +166,6 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rate", type=float, default=7000.0)
     ap.add_argument("--seconds", type=float, default=10.0)
+    ap.add_argument("--buffer", type=int, default=1, help="RDT buffer size: records per datagram (1 = real-time mode)")
     a = ap.parse_args()
-    sys.exit(main(a.rate, a.seconds))
+    sys.exit(main(a.rate, a.seconds, a.buffer))

@@ -56,7 +56,7 @@ class FsdRunner:
 
     def __init__(self, box: SimNetFTBox, on: Callable[[], None]) -> None:
         cal, _ = netft.fetch_calibration("127.0.0.1", box.http_port)
-        self.client = netft.RdtClient("127.0.0.1", box.port, cal, lambda *a: on())
+        self.client = netft.RdtClient("127.0.0.1", box.port, cal, lambda batch: [on() for _ in batch])
         self.thread = threading.Thread(target=self.client.run, daemon=True)
 
     def __enter__(self) -> FsdRunner:

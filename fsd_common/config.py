@@ -233,6 +233,9 @@ SENSOR = Section(
         "counts_per_torque": Field(float, check=in_range(1e-3, 1e12), doc="counts per N·m"),
         "rate_hz": Field(float, default=100.0, check=in_range(1, 7000),
                          doc="the box's RDT rate (1..7000 Hz), for health and the plausibility window"),
+        "rdt_buffer_size": Field(int, default=1, check=in_range(1, 40),
+                                 doc="1: RDT real-time mode (a datagram per record); k > 1: buffered mode, "
+                                     "k records per datagram (set the same on the box's web page)"),
         "frame": Field(str, doc="sensor frame name (default: the sensor name)"),
         "stall_timeout_s": Field(float, default=0.25, check=in_range(0.01, 60.0),
                                  doc="silence after which the bridge re-sends the start request"),
@@ -365,6 +368,7 @@ class SensorConfig:
     frame: str
     stall_timeout_s: float
     rated_range: tuple[float, ...] | None = None
+    rdt_buffer_size: int = 1
 
 
 @dataclass(frozen=True)
@@ -465,6 +469,7 @@ def parse_config(text: str, file: str = "<string>", sections: Mapping[str, Secti
             counts_per_force=s.get("counts_per_force"), counts_per_torque=s.get("counts_per_torque"),
             rate_hz=s["rate_hz"], frame=s.get("frame", name), stall_timeout_s=s["stall_timeout_s"],
             rated_range=tuple(float(x) for x in s["rated_range"]) if "rated_range" in s else None,
+            rdt_buffer_size=s["rdt_buffer_size"],
         )
     if "robot" in doc and raw["robot"]["adapter"] == "udp" and "address" not in raw["robot"]:
         raise ConfigError(file, "robot.address", "required for adapter udp")

@@ -54,6 +54,48 @@ def _map_len(data: bytes) -> int:
     return -1
 
 
+def _array_len(data: bytes) -> int:
+    """Items of the msgpack array `data` starts with (-1 when it does not start with an array)."""
+    if not data:
+        return -1
+    b = data[0]
+    if 0x90 <= b <= 0x9F:
+        return b & 0x0F
+    if b == 0xDC and len(data) >= 3:
+        return int.from_bytes(data[1:3], "big")
+    if b == 0xDD and len(data) >= 5:
+        return int.from_bytes(data[1:5], "big")
+    return -1
+
+
+def batch_len(payload: bytes) -> int:
+    """Messages in a payload without decoding it: an array's length, else 1 (a map, or junk that
+    decoding will refuse)."""
+    n = _array_len(payload)
+    return n if n > 0 else 1
+
+
+def pack_batch(encoded: list[bytes]) -> bytes:
+    """One payload holding several encoded messages of one topic, oldest first: a msgpack array
+    of their maps (read back with `decode_many`; any msgpack reader gets a list of maps)."""
+    n = len(encoded)
+    if n < 16:
+        head = bytes((0x90 | n,))
+    elif n < 1 << 16:
+        head = b"\xdc" + n.to_bytes(2, "big")
+    else:
+        head = b"\xdd" + n.to_bytes(4, "big")
+    return head + b"".join(encoded)
+
+
+def _finite(v: Any) -> bool:
+    """A float, or every float of a vector, is finite. NaN and ±inf survive a sum, so one isfinite
+    covers a whole vector; only a sum that overflows (finite values near 1e308) is looked at item by item."""
+    if type(v) in (tuple, list):
+        return math.isfinite(sum(v)) or all(map(math.isfinite, v))
+    return math.isfinite(v)
+
+
 class Message:
     """Base of every wire message; subclasses are frozen slotted dataclasses made with @message."""
 
@@ -73,8 +115,7 @@ class Message:
         """msgpack bytes for the wire; refuses non-finite floats (JSON and Foxglove reject them)."""
         for name in self._float_fields:
             v = getattr(self, name)
-            # NaN and ±inf survive a sum, so one isfinite per field covers a whole vector
-            if not math.isfinite(sum(v) if type(v) is tuple else v):
+            if not _finite(v):
                 raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
         if self._check_nested:
             d = {name: getattr(self, name) for name, _ in self._fields}  # msgpack packs tuples as arrays
@@ -95,8 +136,7 @@ class Message:
             except (msgspec.ValidationError, msgspec.DecodeError):
                 pass
             else:
-                if all(math.isfinite(sum(v) if type(v) in (tuple, list) else v)
-                       for v in map(obj.__getattribute__, cls._float_fields)) and all(
+                if all(map(_finite, map(obj.__getattribute__, cls._float_fields))) and all(
                         INT_MIN <= v <= INT_MAX for v in map(obj.__getattribute__, cls._int_fields)):
                     for name in cls._list_fields:  # our arrays are tuples (frozen, hashable)
                         object.__setattr__(obj, name, tuple(getattr(obj, name)))
@@ -106,6 +146,22 @@ class Message:
         except Exception as exc:  # msgpack raises several unrelated types
             raise CodecError(f"{cls.__name__}: not msgpack: {exc}") from None
         return cls.from_dict(raw)
+
+    @classmethod
+    def decode_many(cls: type[M], payload: bytes | bytearray | memoryview) -> list[M]:
+        """The messages of one payload: a map is one message (`decode`); an array of maps is a batch
+        (`pack_batch`: what a Net F/T bridge in buffered mode sends per datagram), oldest first.
+        CodecError for anything else, or when any message of the batch is bad."""
+        data = bytes(payload)
+        if _array_len(data) < 0:
+            return [cls.decode(data)]
+        try:
+            raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
+        except Exception as exc:  # msgpack raises several unrelated types
+            raise CodecError(f"{cls.__name__}: not msgpack: {exc}") from None
+        if not raw:
+            raise CodecError(f"{cls.__name__}: an empty batch")
+        return [cls.from_dict(d) for d in raw]
 
     @classmethod
     def from_dict(cls: type[M], raw: Any) -> M:
@@ -145,8 +201,7 @@ class Message:
         """CodecError naming the first field holding NaN or ±inf (maps are searched too)."""
         for name in self._float_fields:
             v = getattr(self, name)
-            # NaN and ±inf survive a sum, so one isfinite per field covers a whole vector
-            if not math.isfinite(sum(v) if type(v) in (tuple, list) else v):
+            if not _finite(v):
                 raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
         if self._check_nested:
             _check_finite({name: getattr(self, name) for name, _ in self._fields}, type(self).__name__)
@@ -175,6 +230,16 @@ def message(name: str) -> Callable[[type[M]], type[M]]:
         return dc
 
     return wrap
+
+
+def packer(cls: type[Message]) -> Callable[..., bytes]:
+    """`pack(*values)`: the bytes of `cls(*values).encode()` without building the checked object,
+    for a publisher that makes thousands a second (the Net F/T bridge). A msgspec Struct with the
+    same fields in the same order encodes to the same map (tests/test_messages.py); the caller
+    vouches for the types and that the floats are finite."""
+    wire = msgspec.defstruct(f"{cls.__name__}Wire", [(name, Any) for name, _ in cls._fields])
+    encode = _ENCODER.encode
+    return lambda *values: encode(wire(*values))
 
 
 # --- field checks -------------------------------------------------------------------------------

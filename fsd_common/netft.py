@@ -13,6 +13,7 @@ from __future__ import annotations
 
 import logging
 import math
+import select
 import socket
 import struct
 import threading
@@ -21,6 +22,7 @@ import urllib.request
 import xml.etree.ElementTree as ET
 from collections.abc import Callable
 from dataclasses import dataclass, field
+from typing import NamedTuple
 
 from fsd_common.errors import ProtocolError
 
@@ -71,12 +73,13 @@ def torque_unit_si(name: str) -> float:
 # --- RDT codec ------------------------------------------------------------------------------------
 
 
-@dataclass(frozen=True, slots=True)
-class RdtRecord:
+class RdtRecord(NamedTuple):
+    """One RDT record (a tuple: the bridge makes up to 7000 a second per box)."""
+
     rdt_sequence: int
     ft_sequence: int
     status: int
-    counts: tuple[int, int, int, int, int, int]
+    counts: tuple[int, ...]  # Fx, Fy, Fz, Tx, Ty, Tz in counts
 
 
 def encode_request(command: int, sample_count: int = 0) -> bytes:
@@ -97,16 +100,16 @@ def encode_record(rdt_sequence: int, ft_sequence: int, status: int, counts: tupl
     return RECORD.pack(rdt_sequence & 0xFFFFFFFF, ft_sequence & 0xFFFFFFFF, status & 0xFFFFFFFF, *counts)
 
 
-def decode_records(data: bytes) -> list[RdtRecord]:
-    """Records of one datagram: 36 bytes each (k of them in buffered mode); ProtocolError otherwise."""
+MAX_BUFFER = 40  # records per datagram a box may be set to in buffered mode (comrdtbsiz 1..40)
+
+
+def decode_records(data: bytes | memoryview, max_records: int = MAX_BUFFER) -> list[RdtRecord]:
+    """Records of one datagram: 36 bytes each, 1..max_records of them (k in buffered mode);
+    ProtocolError otherwise."""
     n = len(data)
-    if n == 0 or n % RECORD.size:
-        raise ProtocolError(f"RDT datagram of {n} bytes is not a multiple of {RECORD.size}")
-    out = []
-    for off in range(0, n, RECORD.size):
-        r, f, s, *c = RECORD.unpack_from(data, off)
-        out.append(RdtRecord(r, f, s, tuple(c)))
-    return out
+    if n == 0 or n % RECORD.size or n > max_records * RECORD.size:
+        raise ProtocolError(f"RDT datagram of {n} bytes is not 1..{max_records} records of {RECORD.size}")
+    return [RdtRecord(t[0], t[1], t[2], t[3:]) for t in RECORD.iter_unpack(data)]
 
 
 @dataclass(frozen=True, slots=True)
@@ -145,7 +148,7 @@ def si_to_counts(cal: Calibration, force: tuple[float, ...], torque: tuple[float
 # --- netftapi2.xml --------------------------------------------------------------------------------
 
 
-def netftapi2_xml(product: str, cal: Calibration, rate_hz: int, *, serial: str = "") -> str:
+def netftapi2_xml(product: str, cal: Calibration, rate_hz: int, *, serial: str = "", buffer_size: int = 1) -> str:
     """The calibration page as a box serves it (the subset fsd reads, plus a few neighbours)."""
     mr = ""
     if cal.rated is not None:  # cfgmr is in the configured units, like the counts
@@ -157,7 +160,7 @@ def netftapi2_xml(product: str, cal: Calibration, rate_hz: int, *, serial: str =
         f"<serial>{serial}</serial>"
         f"<cfgcpf>{cal.counts_per_force:g}</cfgcpf><cfgcpt>{cal.counts_per_torque:g}</cfgcpt>"
         f"<scfgfu>{cal.force_unit}</scfgfu><scfgtu>{cal.torque_unit}</scfgtu>{mr}"
-        f"<comrdtrate>{rate_hz}</comrdtrate><comrdtbsiz>1</comrdtbsiz><runstat>0</runstat>"
+        f"<comrdtrate>{rate_hz}</comrdtrate><comrdtbsiz>{buffer_size}</comrdtbsiz><runstat>0</runstat>"
         "</netft>"
     )
 
@@ -232,6 +235,7 @@ CONFIRM = 3            # records of one consistent run that make a far jump the 
 _CHAIN_TTL = 16        # arrivals a candidate run may go without growing before it is dropped
 _MAX_CHAINS = 4
 _MAX_CHAIN = 64        # records one refused run may hold
+_WINDOW_MASK = (1 << REORDER_WINDOW) - 1
 
 
 def limit_counts(calibration: Calibration, rated: tuple[float, ...]) -> tuple[float, ...]:
@@ -307,8 +311,15 @@ class StreamGuard:
     def feed(self, rec: RdtRecord, recv_ns: int) -> list[tuple[RdtRecord, int]]:
         """The records this one releases for delivery, oldest first (often [rec], sometimes [])."""
         c = self.counters
-        if self.base is not None:
-            d = _signed(rec.rdt_sequence - self.base.rdt_sequence)
+        base = self.base
+        if base is not None:
+            d = _signed(rec.rdt_sequence - base.rdt_sequence)
+            if d == 1 and not self._chains and self._ft_agrees(1, rec.ft_sequence - base.ft_sequence):
+                # the common case, kept cheap (up to 7000 a second): the next record, nothing held
+                self._seen = (self._seen << 1 | 1) & _WINDOW_MASK
+                self.base = rec
+                self._last_accept_ns = recv_ns
+                return [(rec, recv_ns)] if self._release(rec) else []
             if d == 0 or (-REORDER_WINDOW <= d < 0 and self._seen >> (-d - 1) & 1):
                 if self._ft_agrees(d, rec.ft_sequence - self.base.ft_sequence):
                     c.duplicates += 1
@@ -324,7 +335,11 @@ class StreamGuard:
 
     def _within_limit(self, rec: RdtRecord) -> bool:
         lim = self.limit_counts
-        return lim is None or all(-m <= v <= m for v, m in zip(rec.counts, lim, strict=True))
+        if lim is None:
+            return True
+        c = rec.counts  # unrolled: this runs for every record
+        return (-lim[0] <= c[0] <= lim[0] and -lim[1] <= c[1] <= lim[1] and -lim[2] <= c[2] <= lim[2]
+                and -lim[3] <= c[3] <= lim[3] and -lim[4] <= c[4] <= lim[4] and -lim[5] <= c[5] <= lim[5])
 
     def _ft_agrees(self, d: int, dft: int) -> bool:
         if self.ft_step < 0.5:  # a box whose ft_sequence does not count: rdt_sequence alone decides
@@ -342,7 +357,7 @@ class StreamGuard:
         c = self.counters
         if d > 0:
             c.lost += d - 1
-            self._seen = ((self._seen << 1 | 1) << (d - 1)) & ((1 << REORDER_WINDOW) - 1)
+            self._seen = ((self._seen << 1 | 1) << (d - 1)) & _WINDOW_MASK
         else:  # late: it was counted lost when the record after it arrived
             c.lost -= 1
             c.out_of_order += 1
@@ -436,7 +451,7 @@ class StreamGuard:
         # deliverable any more (it was never counted lost, so it must not be given back)
         self.base = last
         self._last_accept_ns = chain.records[-1][1]
-        self._seen = (1 << REORDER_WINDOW) - 1
+        self._seen = _WINDOW_MASK
         for (a, _), (b, _) in zip(chain.records, chain.records[1:], strict=False):
             for k in range(1, _signed(b.rdt_sequence - a.rdt_sequence)):
                 back = _signed(last.rdt_sequence - a.rdt_sequence - k)
@@ -454,19 +469,28 @@ def decode_record(data: bytes | memoryview) -> RdtRecord:
     """The one record of a real-time-mode datagram: exactly 36 bytes; ProtocolError otherwise."""
     if len(data) != RECORD.size:
         raise ProtocolError(f"RDT datagram of {len(data)} bytes in real-time mode (one record is {RECORD.size})")
-    r, f, s, *c = RECORD.unpack(data)
-    return RdtRecord(r, f, s, tuple(c))
+    t = RECORD.unpack(data)
+    return RdtRecord(t[0], t[1], t[2], t[3:])
+
+
+Batch = list[tuple[RdtRecord, int]]  # genuine records with their receive stamps, oldest first
+DRAIN = 64  # datagrams read per wake-up at most (what the kernel queued while we worked)
 
 
 class RdtClient:
     """Owns one box's RDT stream: start, receive, account, restart on silence, stop on exit.
 
-    It requests real-time mode, so a datagram that is not exactly one record is `malformed`.
-    `StreamGuard` decides which records are genuine. No genuine record for `stall_timeout_s` (a
-    silent box, or one that only sends what the guard refuses) re-sends the start request.
+    `buffer_size` 1 requests real-time mode, where a datagram that is not exactly one record is
+    `malformed`; k > 1 requests buffered mode (the box's "RDT buffer size", set on its web page, says
+    how many records it packs), where a datagram of 1..40 whole records is accepted and record i of
+    n is stamped (n-1-i) periods before the datagram's arrival. `StreamGuard` decides which records
+    are genuine. No genuine record for `stall_timeout_s` (a silent box, or one that only sends what
+    the guard refuses) re-sends the start request.
 
-    `on_record(record, recv_ns, force_si, torque_si)` runs on the receive thread for every genuine
-    record; it must not block for long (the kernel buffer absorbs short stalls).
+    Each wake-up reads every datagram the kernel has queued (up to DRAIN), so a slow moment costs one
+    call, not one per datagram: `on_records(batch)` runs on the receive thread with the genuine
+    records of that read, oldest first; it must not block for long (the kernel buffer absorbs
+    short stalls).
     """
 
     def __init__(
@@ -474,15 +498,20 @@ class RdtClient:
         host: str,
         port: int,
         calibration: Calibration,
-        on_record: Callable[[RdtRecord, int, tuple[float, float, float], tuple[float, float, float]], None],
+        on_records: Callable[[Batch], None],
         *,
         rate_hz: float = 100.0,
+        buffer_size: int = 1,
         stall_timeout_s: float = 0.25,
         recv_buffer: int = 4 << 20,
     ) -> None:
+        if not 1 <= buffer_size <= MAX_BUFFER:
+            raise ValueError(f"RDT buffer size must be 1..{MAX_BUFFER}, got {buffer_size}")
         self.host, self.port = host, port
         self.calibration = calibration
-        self.on_record = on_record
+        self.on_records = on_records
+        self.buffer_size = buffer_size
+        self.period_ns = round(1e9 / rate_hz)
         self.stall_timeout_s = stall_timeout_s
         self.counters = RdtCounters()
         limits = limit_counts(calibration, calibration.rated) if calibration.rated is not None else None
@@ -495,7 +524,12 @@ class RdtClient:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, recv_buffer)
         self._sock.connect((host, port))
-        self._sock.settimeout(min(0.05, stall_timeout_s / 2))
+        # non-blocking, waited on with poll: a socket timeout would make every recv wait first,
+        # even one meant only to drain what the kernel has already queued
+        self._sock.setblocking(False)
+        self._poll = select.poll()
+        self._poll.register(self._sock, select.POLLIN)
+        self._wait_ms = min(50, stall_timeout_s * 500)
 
     def _error(self, text: str) -> None:
         self.last_error, self.last_error_ns = text, time.time_ns()
@@ -507,43 +541,40 @@ class RdtClient:
             self._error(f"send to {self.host}:{self.port}: {exc.strerror or exc}")
 
     def start(self) -> None:
-        self._send(CMD_START_REALTIME)
+        self._send(CMD_START_REALTIME if self.buffer_size == 1 else CMD_START_BUFFERED)
 
     def stop(self) -> None:
         self._stop.set()
 
     def run(self) -> None:
         """Receive until stop(); then send the stop command and close the socket."""
-        buf = bytearray(65536)
+        buf = bytearray(RECORD.size * MAX_BUFFER + 1)  # +1: a longer datagram shows as too long
         view = memoryview(buf)
+        sock = self._sock
         self.start()
         last_ok = time.monotonic()  # last genuine record
         last_start = last_ok
         in_outage = False
         try:
             while not self._stop.is_set():
-                try:
-                    n = self._sock.recv_into(buf)
-                except TimeoutError:
-                    n = -1
-                except ConnectionRefusedError:
-                    self._error(f"{self.host}:{self.port} refused (box down or wrong address)")
-                    n = -1
-                    time.sleep(0.01)
+                batch: Batch = []
+                if self._poll.poll(self._wait_ms):
+                    for _ in range(DRAIN):
+                        try:
+                            n = sock.recv_into(buf)
+                        except (BlockingIOError, InterruptedError):
+                            break
+                        except ConnectionRefusedError:
+                            self._error(f"{self.host}:{self.port} refused (box down or wrong address)")
+                            time.sleep(0.01)
+                            break
+                        self._take(view[:n], time.time_ns(), batch)
                 now = time.monotonic()
-                if n >= 0:
-                    recv_ns = time.time_ns()
-                    try:
-                        rec = decode_record(view[:n])
-                    except ProtocolError as exc:
-                        self.counters.malformed += 1
-                        self._error(str(exc))
-                    else:
-                        released = self.guard.feed(rec, recv_ns)
-                        if released:
-                            last_ok, in_outage = now, False
-                            for r, t in released:
-                                self._deliver(r, t)
+                if batch:
+                    last_ok, in_outage = now, False
+                    rec, t = batch[-1]
+                    self.last_status, self.last_record_ns = rec.status, t
+                    self.on_records(batch)
                 if now - last_ok > self.stall_timeout_s and now - last_start > self.stall_timeout_s:
                     if not in_outage:
                         self.counters.reconnects += 1
@@ -556,8 +587,15 @@ class RdtClient:
             self._send(CMD_STOP)
             self._sock.close()
 
-    def _deliver(self, rec: RdtRecord, recv_ns: int) -> None:
-        self.last_status = rec.status
-        self.last_record_ns = recv_ns
-        force, torque = self.calibration.to_si(rec.counts)
-        self.on_record(rec, recv_ns, force, torque)
+    def _take(self, data: memoryview, recv_ns: int, batch: Batch) -> None:
+        """Decode one datagram and add the records the guard releases to `batch`."""
+        try:
+            records = [decode_record(data)] if self.buffer_size == 1 else decode_records(data)
+        except ProtocolError as exc:
+            self.counters.malformed += 1
+            self._error(str(exc))
+            return
+        last = len(records) - 1
+        feed = self.guard.feed
+        for i, rec in enumerate(records):
+            batch.extend(feed(rec, recv_ns - (last - i) * self.period_ns))

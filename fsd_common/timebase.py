@@ -265,7 +265,10 @@ def acquisition_times(trial: Trial, topic: str) -> AcquisitionTime:
     a = trial.arrays(topic, times=False)
     stamp = a["stamp"].astype(np.int64)
     if "ft_seq" in fields:
-        order = np.argsort(stamp, kind="stable")
+        # the records in the order the box made them: as they arrived when their counter says so
+        # (back-dated buffered-mode stamps may step back a little between two datagrams), else by stamp
+        ft = a["ft_seq"]
+        order = np.arange(stamp.size) if np.all(np.diff(ft) > 0) else np.argsort(stamp, kind="stable")
         fixed, dj = dejitter(stamp[order], a["ft_seq"][order])
         if dj.applied:
             out = np.empty_like(stamp)

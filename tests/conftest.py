@@ -18,7 +18,7 @@ def make_session(tmp_path: Path) -> Callable[..., SessionConfig]:
     """Write a session YAML (router on a free port, given extra YAML) and load it."""
 
     def make(extra: str = "", *, name: str = "t", sensors: tuple[str, ...] = (), robot: bool = False,
-             rates: dict[str, float] | None = None) -> SessionConfig:
+             rates: dict[str, float] | None = None, sensor_keys: dict[str, object] | None = None) -> SessionConfig:
         rates = rates or {}
         lines = [f"session: {name}", f"data_dir: {tmp_path / 'data'}",
                  "zenoh:", f"  router: tcp/127.0.0.1:{free_port()}", "  lease_ms: 1000"]
@@ -27,6 +27,7 @@ def make_session(tmp_path: Path) -> Callable[..., SessionConfig]:
             for s in sensors:
                 lines += [f"  {s}:", f"    address: 127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
                           f"    http_port: {free_port()}", f"    rate_hz: {rates.get(s, 100)}"]
+                lines += [f"    {k}: {v}" for k, v in (sensor_keys or {}).items()]
         if robot:
             lines += ["robot:", "  adapter: udp", f"  address: 127.0.0.1:{free_port(socket.SOCK_DGRAM)}",
                       f"  rate_hz: {rates.get('robot', 200)}"]

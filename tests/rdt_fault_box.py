@@ -7,7 +7,8 @@ sends its script, one datagram per item, and records every command it received.
 
 Script items: `bytes` (a datagram, sent as is), `Pause(s)` (send nothing for s seconds), or
 `AWAIT_START` (wait until a start request has come in since the last datagram sent, e.g. a bridge
-re-requesting after silence).
+re-requesting after silence). A buffered-mode start (0x0003) is a start too: the script's datagrams
+then carry as many records as the test packs into them.
 """
 
 from __future__ import annotations
@@ -21,6 +22,7 @@ from dataclasses import dataclass
 REQUEST = struct.Struct(">HHI")
 RECORD = struct.Struct(">III6i")
 START_REALTIME = 0x0002
+START_BUFFERED = 0x0003  # k records per datagram; the script's datagrams say how many
 STOP = 0x0000
 
 
@@ -78,7 +80,7 @@ class ScriptedBox:
             if header != 0x1234:
                 continue
             self.commands.append(command)
-            if command == START_REALTIME:
+            if command in (START_REALTIME, START_BUFFERED):
                 with self._starts:
                     self._client = addr
                     self.start_requests += 1

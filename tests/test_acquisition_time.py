@@ -12,6 +12,7 @@ import sys
 import time
 
 import numpy as np
+import pytest
 
 from fsd_common.control import call
 from fsd_common.errors import ControlError
@@ -38,8 +39,11 @@ def _status(s, keys):
         return None
 
 
-def test_exported_acquisition_times_match_the_simulators_truth_under_load(make_session, router, tmp_path):
-    cfg = make_session(SESSION, sensors=("drill",), rates={"drill": 500})
+@pytest.mark.parametrize("buffer", [1, 10], ids=["realtime", "buffered"])
+def test_exported_acquisition_times_match_the_simulators_truth_under_load(make_session, router, tmp_path, buffer):
+    """Also in RDT buffered mode (10 records a datagram, published as one batch payload): the file
+    holds every record as its own message, and each gets its own acquisition time."""
+    cfg = make_session(SESSION, sensors=("drill",), rates={"drill": 500}, sensor_keys={"rdt_buffer_size": buffer})
     router(cfg)
     services = [ServiceThread(simulator.run, cfg, "simulator").start(),
                 ServiceThread(netft_bridge.run, cfg, "drill").start(),
@@ -69,6 +73,7 @@ def test_exported_acquisition_times_match_the_simulators_truth_under_load(make_s
     drill = read_export(files["drill_measured_cf"])
     truth = read_export(files["sim_truth"])
     true_ns = dict(zip(truth["ft_seq"].tolist(), truth["stamp"].tolist(), strict=False))
+    assert (np.diff(drill["seq"].to_numpy()) == 1).all(), "every record its own message, none lost"
     rows = drill[drill["ft_seq"].isin(true_ns)]
     assert len(rows) > 0.9 * len(drill) > 1000
     truth_ns = rows["ft_seq"].map(true_ns).to_numpy(np.int64)

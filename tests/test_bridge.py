@@ -33,9 +33,9 @@ class Capture:
         self.session.declare_subscriber(f"fsd/{cfg.session}/health/netft-bridge/{sensor}", self._on_health)
 
     def _on_sample(self, s) -> None:
-        m = WrenchSample.decode(s.payload.to_bytes())
+        m = WrenchSample.decode_many(s.payload.to_bytes())
         with self._lock:
-            self.samples.append(m)
+            self.samples.extend(m)
 
     def _on_health(self, s) -> None:
         self.health = Health.decode(s.payload.to_bytes())
@@ -50,13 +50,14 @@ class Capture:
 
 @contextmanager
 def rig(make_session, router, *, rate: float = 500, calibration: netft.Calibration | None = None,
-        faults: BoxFaults | None = None, stall: float = 0.25) -> Iterator[tuple[SimNetFTBox, Capture, ServiceThread]]:
-    cfg = make_session(sensors=("drill",), rates={"drill": rate})
+        faults: BoxFaults | None = None, stall: float = 0.25,
+        buffer: int = 1) -> Iterator[tuple[SimNetFTBox, Capture, ServiceThread]]:
+    cfg = make_session(sensors=("drill",), rates={"drill": rate}, sensor_keys={"rdt_buffer_size": buffer})
     s = cfg.sensors["drill"]
     router(cfg)
     scene = ConstantScene({"drill": WRENCH})
     box = SimNetFTBox("drill", scene, host=s.host, port=s.port, http_port=s.http_port, rate_hz=rate,
-                      calibration=calibration, faults=faults, seed=3).start()
+                      calibration=calibration, faults=faults, seed=3, rdt_buffer_size=buffer).start()
     cap = Capture(cfg)
     bridge = ServiceThread(netft_bridge.run, cfg, "drill").start()
     try:
@@ -76,13 +77,16 @@ def quiesce(box: SimNetFTBox, cap: Capture) -> None:
     box.silence(3600)
 
 
-def test_exact_accounting_with_loss_and_junk(make_session, router):
-    with rig(make_session, router, rate=1000, faults=BoxFaults(loss=0.03, junk_hz=40)) as (box, cap, _):
+@pytest.mark.parametrize("buffer", [1, 7], ids=["realtime", "buffered"])
+def test_exact_accounting_with_loss_and_junk(make_session, router, buffer):
+    with rig(make_session, router, rate=1000, faults=BoxFaults(loss=0.03, junk_hz=40),
+             buffer=buffer) as (box, cap, _):
         wait_until(lambda: cap.count() >= 1500, timeout=10, what="1500 samples")
         quiesce(box, cap)
-        generated = box.counters.generated
+        # in buffered mode the records of a part-filled datagram are never sent (counted `unsent`)
         wait_until(lambda: cap.health is not None and cap.health.counters["samples"] + cap.health.counters["lost"]
-                   == generated, timeout=5, what="bridge counters to settle")
+                   == box.counters.generated - box.counters.unsent, timeout=5, what="bridge counters to settle")
+        generated = box.counters.generated - box.counters.unsent
         h = cap.health.counters
         wait_until(lambda: cap.count() == h["samples"], timeout=3, what="every published sample to arrive")
         assert box.counters.dropped > 10, "the test must actually lose records"
@@ -91,6 +95,21 @@ def test_exact_accounting_with_loss_and_junk(make_session, router):
         assert h["malformed"] == box.counters.junk > 0
         seqs = [m.seq for m in cap.samples]
         assert seqs == list(range(1, len(seqs) + 1)), "seq is +1 per published record"
+
+
+def test_buffered_mode_stamps_each_record_at_its_own_time(make_session, router):
+    """In buffered mode the box packs 10 records a datagram: the bridge asks for that mode, publishes
+    every record, and stamps record i of 10 (9 - i) periods before the datagram's arrival, so a
+    stream's stamps advance by the box's period, not in steps of 10 (what a receive stamp gives)."""
+    with rig(make_session, router, rate=1000, buffer=10) as (box, cap, _):
+        wait_until(lambda: cap.count() >= 500, timeout=10, what="500 samples")
+        assert box.counters.commands[0] == (netft.CMD_START_BUFFERED, 0)
+        got = list(cap.samples)
+    rdt = [m.rdt_seq for m in got]
+    assert rdt == list(range(1, len(got) + 1)), "every record, once, in order"
+    steps = [b.stamp - a.stamp for a, b in zip(got, got[1:], strict=False)]
+    assert sum(s == 1_000_000 for s in steps) >= 0.85 * len(steps), "one 1 kHz period between records"
+    assert all(m.force == pytest.approx(WRENCH[:3], abs=1e-3) for m in got)
 
 
 def test_values_are_si_from_box_units(make_session, router):

@@ -13,7 +13,7 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fsd_common.errors import CodecError
-from fsd_common.messages import JointState, WrenchSample, all_message_types, schema_for
+from fsd_common.messages import JointState, WrenchSample, all_message_types, pack_batch, packer, schema_for
 from fsd_common.schemagen import schema_text
 
 SCHEMAS = Path(__file__).resolve().parent.parent / "schemas"
@@ -226,3 +226,46 @@ def test_the_json_codec_refuses_non_finite_numbers_instead_of_writing_null(bad):
     h = Health(stamp=1, service="s", name="n", state="ok", rate_hz=1.0, counters={"x": 1}, last_error="")
     with pytest.raises(CodecError, match="rate_hz"):
         dataclasses.replace(h, rate_hz=bad).encode_json()
+
+
+_u32 = st.integers(0, 2**32 - 1)
+_finite = st.floats(allow_nan=False, allow_infinity=False)
+
+
+@settings(max_examples=200)
+@given(stamp=st.integers(0, 2**63 - 1), seq=st.integers(0, 2**63 - 1), rdt=_u32, ft=_u32, status=_u32,
+       force=st.tuples(_finite, _finite, _finite), torque=st.tuples(_finite, _finite, _finite),
+       frame=st.text(max_size=20))
+def test_the_bridge_packer_gives_the_bytes_of_the_checked_message(stamp, seq, rdt, ft, status, force, torque, frame):
+    """The bridge encodes without building WrenchSample objects; what it sends must be the message's
+    own encoding, so every reader (and msgpack itself) sees the same thing."""
+    pack = packer(WrenchSample)
+    msg = WrenchSample(stamp=stamp, seq=seq, rdt_seq=rdt, ft_seq=ft, status=status, force=force,
+                       torque=torque, frame=frame)
+    data = pack(stamp, seq, rdt, ft, status, force, torque, frame)
+    assert data == msg.encode()
+    assert WrenchSample.decode(data) == msg
+    assert msgpack.unpackb(data) == {**msg.to_dict(), "force": list(force), "torque": list(torque)}
+
+
+@settings(max_examples=50)
+@given(n=st.integers(1, 70), stamp=st.integers(0, 2**62))
+def test_a_batch_payload_is_its_messages_oldest_first(n, stamp):
+    """pack_batch/decode_many: a bridge in buffered mode sends one datagram's records as one payload;
+    any msgpack reader sees a list of the same maps, and a single message stays a plain map."""
+    msgs = [WrenchSample(stamp=stamp + i, seq=i + 1, rdt_seq=i, ft_seq=7 * i, status=0,
+                         force=(0.1 * i, 0.0, -1.0), torque=(0.0, 0.001, 0.0), frame="drill") for i in range(n)]
+    data = pack_batch([m.encode() for m in msgs])
+    assert WrenchSample.decode_many(data) == msgs
+    assert msgpack.unpackb(data) == [msgpack.unpackb(m.encode()) for m in msgs]
+    assert WrenchSample.decode_many(msgs[0].encode()) == [msgs[0]]
+
+
+@pytest.mark.parametrize("payload", [b"\x90", b"\x92\x80\x80", b"\x91\xc0", b"\x93" + b"\x01" * 3,
+                                     b"\xdc\x00", b"\x92" + WrenchSample(stamp=1, seq=1, rdt_seq=1, ft_seq=1, status=0,
+                                     force=(0.0, 0.0, 0.0), torque=(0.0, 0.0, 0.0), frame="d").encode()])
+def test_a_bad_batch_is_a_codec_error(payload):
+    """Empty, truncated, or holding anything but whole messages: refused as a whole (counted and
+    dropped by the reader), never half-taken."""
+    with pytest.raises(CodecError):
+        WrenchSample.decode_many(payload)

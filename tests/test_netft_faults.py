@@ -111,9 +111,9 @@ class Received:
         self.records: list[tuple[int, tuple[int, ...], int]] = []  # (rdt, counts, status)
         self.lock = threading.Lock()
 
-    def __call__(self, rec: netft.RdtRecord, recv_ns: int, force: object, torque: object) -> None:
+    def __call__(self, batch: netft.Batch) -> None:
         with self.lock:
-            self.records.append((rec.rdt_sequence, rec.counts, rec.status))
+            self.records.extend((rec.rdt_sequence, rec.counts, rec.status) for rec, _ in batch)
 
 
 COUNTED = ("samples", "lost", "malformed", "duplicates", "out_of_order", "suspect", "implausible",
@@ -156,6 +156,79 @@ def test_every_genuine_record_once_nothing_injected_exact_counters(ops, inserts,
     counters = client.counters.as_dict()
     assert {k: counters[k] for k in COUNTED} == {k: sc.expect[k] for k in COUNTED}
     assert sum(1 for *_, s in got.records if s) == sc.expect["status_errors"]
+
+
+class Stamped:
+    """on_records collector keeping each record's stamp."""
+
+    def __init__(self) -> None:
+        self.records: list[tuple[int, int]] = []  # (rdt, stamp)
+        self.lock = threading.Lock()
+
+    def __call__(self, batch: netft.Batch) -> None:
+        with self.lock:
+            self.records.extend((rec.rdt_sequence, t) for rec, t in batch)
+
+
+@settings(max_examples=20, deadline=None, suppress_health_check=[HealthCheck.too_slow])
+@given(sizes=st.lists(st.integers(1, netft.MAX_BUFFER), min_size=3, max_size=40),
+       fates=st.lists(st.sampled_from(["sent"] * 6 + ["dropped", "torn", "junk", "junk_records"]), max_size=40),
+       start_rdt=st.sampled_from([1, 2**32 - 60, 123_456]),
+       ft0=st.integers(0, 2**32 - 1),
+       rng=st.randoms(use_true_random=False))
+def test_buffered_datagrams_every_record_once_at_its_own_time(sizes, fates, start_rdt, ft0, rng):
+    """Buffered mode: datagrams of 1..40 records, some lost whole, some torn (not whole records),
+    random datagrams between them. Every record of an intact datagram comes out once, stamped one
+    box period after the one before it in its datagram; the counters say exactly what happened."""
+    noise = random.Random(rng.getrandbits(64))
+    sizes = [4] + sizes + [40]  # clean at both ends, so every fault in between is settled
+    fates = ["sent"] + fates[: len(sizes) - 2] + ["sent"] * (len(sizes) - 1 - len(fates[: len(sizes) - 2]))
+    script: list[object] = []
+    groups: list[list[int]] = []  # rdt of the records of each intact datagram
+    expect = Counter[str]()
+    k = 0
+    for size, fate in zip(sizes, fates, strict=True):
+        recs = [record(start_rdt + k + j, ft0 + FT_STEP * (k + j), (j, 1, 2, 3, 4, 5)) for j in range(size)]
+        rdts = [(start_rdt + k + j) & 0xFFFFFFFF for j in range(size)]
+        k += size
+        if fate == "junk":  # a random datagram that is not whole records, before this one
+            script.append(noise.randbytes(noise.choice([0, 1, 35, 37, 100, 36 * 41])))
+            expect["malformed"] += 1
+        elif fate == "junk_records":  # random bytes that do split into two records: never published
+            script.append(noise.randbytes(72))
+            expect["suspect"] += 2
+        if fate == "dropped":
+            expect["lost"] += size
+        elif fate == "torn":
+            script.append(b"".join(recs)[: 36 * size - noise.randint(1, 35)])
+            expect["malformed"] += 1
+            expect["lost"] += size
+        else:
+            script.append(b"".join(recs))
+            groups.append(rdts)
+    got = Stamped()
+    t0 = time.time_ns()
+    with ScriptedBox(script) as box:
+        client = netft.RdtClient("127.0.0.1", box.port, CAL, got, rate_hz=RATE_HZ, buffer_size=10,
+                                 stall_timeout_s=5.0)
+        t = threading.Thread(target=client.run, daemon=True)
+        t.start()
+        try:
+            assert box.done.wait(5)
+            wait_until(lambda: len(got.records) == sum(map(len, groups)), timeout=3, what="every record")
+            time.sleep(0.1)
+        finally:
+            client.stop()
+            t.join(2)
+    assert box.commands[0] == netft.CMD_START_BUFFERED
+    assert [r for r, _ in got.records] == [r for g in groups for r in g], "every intact record once, in order"
+    stamp = dict(got.records)
+    for g in groups:
+        assert [stamp[b] - stamp[a] for a, b in zip(g, g[1:], strict=False)] == [1_000_000] * (len(g) - 1)
+        assert t0 - 40_000_000 < stamp[g[0]] and stamp[g[-1]] <= time.time_ns()
+    counters = client.counters.as_dict()
+    expect["samples"] = len(got.records)
+    assert {k: counters[k] for k in COUNTED} == {k: expect[k] for k in COUNTED}
 
 
 def clean(n: int, start: int, ft0: int, *, first_index: int = 0) -> list[bytes]:

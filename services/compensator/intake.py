@@ -40,12 +40,11 @@ class Intake:
         now_ns = time.time_ns()  # one clock read per batch: the samples arrived within microseconds
         for payload in payloads:
             try:
-                w = WrenchSample.decode(payload)
+                batch = WrenchSample.decode_many(payload)  # one sample, or a buffered-mode batch
             except Exception as exc:  # a service never dies on input
                 self.dropped(exc)
                 continue
-            if self.plausible(w.stamp, now_ns, "drill sample"):
-                drills.append(w)
+            drills += [w for w in batch if self.plausible(w.stamp, now_ns, "drill sample")]
         if drills:
             self._count_gaps(drills)
         return drills
@@ -113,7 +112,8 @@ class Intake:
             self.poses.add(js.stamp, js.name, js.position, js.velocity)
 
     def _on_wrist(self, payload: bytes) -> None:
-        w = WrenchSample.decode(payload)
-        self.counters.wrist += 1
-        if self.plausible(w.stamp, time.time_ns(), "wrist sample"):
-            self.wrists.add(w.stamp, w.force + w.torque)
+        now_ns = time.time_ns()
+        for w in WrenchSample.decode_many(payload):
+            self.counters.wrist += 1
+            if self.plausible(w.stamp, now_ns, "wrist sample"):
+                self.wrists.add(w.stamp, w.force + w.torque)

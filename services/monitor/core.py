@@ -37,10 +37,13 @@ LOSS_WORDS = ("lost", "drop", "miss", "overflow", "malformed", "gap", "stale", "
 
 
 def _decode_map(payload: bytes) -> dict[str, Any] | None:
+    """The payload's map; of a batch (an array of maps, oldest first), the newest."""
     try:
         v = msgpack.unpackb(payload, raw=False, strict_map_key=False)
     except Exception:
         return None
+    if isinstance(v, list) and v:
+        v = v[-1]
     return v if isinstance(v, dict) else None
 
 

@@ -90,6 +90,13 @@ class FoxgloveBridge:
         except Exception:
             self.counts["undecodable"] += 1
             return
+        if isinstance(raw, list) and raw:  # a batch (a bridge in RDT buffered mode): its messages in order
+            for item in raw:
+                self._log(key, item)
+            return
+        self._log(key, raw)
+
+    def _log(self, key: str, raw: Any) -> None:
         if not isinstance(raw, dict):
             self.counts["undecodable"] += 1
             return

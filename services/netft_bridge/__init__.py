@@ -1,7 +1,8 @@
 """`netft-bridge` service: one ATI Net F/T box -> `fsd/<session>/<sensor>/measured_cf`.
 
 Owns the box's RDT stream (one owner per box: a second start request would steal it), publishes every
-record it receives, raw (no tare) in SI units, with BLOCK congestion control, flags a nonzero status
+record it receives, raw (no tare) in SI units, with BLOCK congestion control (in RDT buffered mode,
+`rdt_buffer_size` > 1, the records of one read as one batch payload: `Message.decode_many`), flags a nonzero status
 in the message and in health, restarts the stream within `stall_timeout_s` of silence, never sends
 the bias command (it restarts the RDT sequence and silently changes the data), and stops the stream
 on exit.
@@ -17,7 +18,7 @@ import time
 from fsd_common import netft
 from fsd_common.config import SensorConfig, SessionConfig
 from fsd_common.errors import ConfigError, FsdError, ProtocolError
-from fsd_common.messages import WrenchSample
+from fsd_common.messages import WrenchSample, pack_batch, packer
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
 
 log = logging.getLogger(__name__)
@@ -66,19 +67,35 @@ class Bridge:
                  box_rate_hz: float) -> None:
         self.rt = rt
         self.sensor = sensor
+        self.calibration = calibration
         self.pub = rt.publisher(rt.keys.measured_cf(sensor.name), rate_hz=sensor.rate_hz)
-        self.client = netft.RdtClient(sensor.host, sensor.port, calibration, self._on_record,
-                                      rate_hz=box_rate_hz,
+        self.client = netft.RdtClient(sensor.host, sensor.port, calibration, self._on_records,
+                                      rate_hz=box_rate_hz, buffer_size=sensor.rdt_buffer_size,
                                       stall_timeout_s=sensor.stall_timeout_s)
         self.seq = 0
         self.rate = RateMeter()
         self._history: list[tuple[float, dict[str, int]]] = []  # (monotonic, counters) over RECENT_S
+        self._pack = packer(WrenchSample)
 
-    def _on_record(self, rec: netft.RdtRecord, recv_ns: int, force: tuple[float, float, float],
-                   torque: tuple[float, float, float]) -> None:
-        self.seq += 1
-        self.pub.put(WrenchSample(stamp=recv_ns, seq=self.seq, rdt_seq=rec.rdt_sequence, ft_seq=rec.ft_sequence,
-                                  status=rec.status, force=force, torque=torque, frame=self.sensor.frame))
+    def _on_records(self, batch: netft.Batch) -> None:
+        # up to 7000 records a second: no message objects, one encode per record. In buffered mode
+        # the records of one read go out as one payload (pack_batch): a zenoh put costs more CPU
+        # than all the rest of a record's work (docs/benchmarks.md)
+        f, t = self.calibration.force_si, self.calibration.torque_si
+        pack, frame = self._pack, self.sensor.frame
+        seq = self.seq
+        encoded = []
+        for rec, stamp in batch:
+            c = rec.counts  # int32 counts times a finite scale: finite, as encode() demands
+            seq += 1
+            encoded.append(pack(stamp, seq, rec.rdt_sequence, rec.ft_sequence, rec.status,
+                                (c[0] * f, c[1] * f, c[2] * f), (c[3] * t, c[4] * t, c[5] * t), frame))
+        self.seq = seq
+        if self.sensor.rdt_buffer_size > 1:
+            self.pub.put(pack_batch(encoded))
+        else:
+            for data in encoded:
+                self.pub.put(data)
 
     def health(self) -> HealthSnapshot:
         """State and the reason as of now: silence is `error`; recent loss, dropped records, a

@@ -34,7 +34,7 @@ import zenoh.ext
 
 from fsd_common.config import SessionConfig, validate
 from fsd_common.keys import Keys, Topics
-from fsd_common.messages import Message, TrialEvent
+from fsd_common.messages import Message, TrialEvent, batch_len
 from fsd_common.service import HealthSnapshot, Publisher, RateMeter, ServiceRuntime, recovering_subscriber
 from services.recorder.clock import ClockMeter
 from services.recorder.commands import (
@@ -230,9 +230,10 @@ class Recorder:
         return n
 
     def _ingest(self, recv_ns: int, key: str, payload: bytes, att: bytes | None, ts: Any) -> None:
-        self.totals.received += 1
+        n = batch_len(payload)  # messages, not payloads: a buffered-mode bridge sends batches
+        self.totals.received += n
         st = self.streams.by_key.get(key) or self.streams.get(key)
-        st.received += 1
+        st.received += n
         if st.first_recv_ns == 0:
             st.first_recv_ns = recv_ns
         st.last_recv_ns = recv_ns

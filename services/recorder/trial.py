@@ -151,11 +151,16 @@ class ActiveTrial:
         cls = st.cls
         assert cls is not None
         try:  # the shared codec checks the wire contract (fields, types, finite numbers, int64)
-            msg = cls.decode(payload)
-            data = encode_json(msg, checked=True)  # decode refused non-finite numbers
+            msgs = cls.decode_many(payload)  # one message, or a batch (RDT buffered mode)
         except CodecError:
             self.count_malformed(st)
             return
+        for msg in msgs:  # each its own MCAP message: files never hold batches
+            self._write_one(st, cls, msg, recv_ns, pub_ns, att)
+
+    def _write_one(self, st: Stream, cls: type[Message], msg: Message, recv_ns: int, pub_ns: int,
+                   att: bytes | None) -> None:
+        data = encode_json(msg, checked=True)  # decode refused non-finite numbers
         tst = self.streams.get(st.topic)
         if tst is None:
             tst = self.streams[st.topic] = TrialStream(st.key, cls.SCHEMA_NAME,

@@ -101,7 +101,7 @@ def build_boxes(cfg: SessionConfig, scene: ConstantScene | RigScene) -> list[Sim
             noise_counts=b.get("noise_counts", 0.0), seed=sim.get("seed", 1),
             faults=BoxFaults(loss=b.get("loss", 0.0), junk_hz=b.get("junk_hz", 0.0),
                              status_error=b.get("status_error", 0.0)),
-            spec=spec,
+            spec=spec, rdt_buffer_size=sensor.rdt_buffer_size,
         ))
     return boxes
 

@@ -57,6 +57,7 @@ class BoxCounters:
     sent: int = 0
     dropped: int = 0
     junk: int = 0
+    unsent: int = 0  # records of a part-filled buffered datagram that a start or stop request discarded
     status_errors: int = 0
     commands: list[tuple[int, int]] = field(default_factory=list)  # (command, sample_count) received
 
@@ -82,12 +83,19 @@ class SimNetFTBox:
         seed: int = 0,
         faults: BoxFaults | None = None,
         spec: SensorSpec | None = None,
+        rdt_buffer_size: int = 1,
     ) -> None:
         """`spec` (optional): the transducer behind the box (rig simulator): Gaussian noise in N/N·m,
         quantisation to its resolution and saturation at its range (status word flags it), before the
-        conversion to counts; `noise_counts` adds count noise on top."""
+        conversion to counts; `noise_counts` adds count noise on top. `rdt_buffer_size`: records per
+        datagram after a buffered-mode start request (the box's "RDT buffer size", comrdtbsiz)."""
         if not 1 <= rate_hz <= 7000:
             raise ValueError(f"Net F/T output rate must be 1..7000 Hz, got {rate_hz}")
+        if not 1 <= rdt_buffer_size <= netft.MAX_BUFFER:
+            raise ValueError(f"RDT buffer size must be 1..{netft.MAX_BUFFER}, got {rdt_buffer_size}")
+        self.rdt_buffer_size = rdt_buffer_size
+        self._per_datagram = 1  # records per datagram of the current stream (k in buffered mode)
+        self._pending: list[bytes] = []  # records of the datagram being filled
         self.sensor = sensor
         self.scene = scene
         self.host = host
@@ -212,14 +220,21 @@ class SimNetFTBox:
             with self._lock:
                 if command in (netft.CMD_START_REALTIME, netft.CMD_START_BUFFERED, netft.CMD_START_MULTI):
                     self._client = addr
+                    self._per_datagram = self.rdt_buffer_size if command == netft.CMD_START_BUFFERED else 1
+                    self._discard_pending()
                     self._rdt_seq = 0  # restarts at 1 on every start request
                     self._remaining = count if count > 0 else -1
                     self._next_due = time.monotonic()
                 elif command == netft.CMD_STOP:
                     self._client = None
+                    self._discard_pending()
                 elif command == netft.CMD_SET_BIAS:
                     # a real box re-tares and restarts the sequence; fsd must never send this
                     self._rdt_seq = 0
+
+    def _discard_pending(self) -> None:
+        self.counters.unsent += len(self._pending)
+        self._pending = []
 
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
@@ -259,11 +274,15 @@ class SimNetFTBox:
         rec = self.next_record(self.scene.now_ns() - int(max(0.0, lag) * 1e9))
         if rec is None:
             return
+        self._pending.append(netft.encode_record(*rec))
+        if len(self._pending) < self._per_datagram:
+            return
+        records, self._pending = self._pending, []
         try:
-            self._sock.sendto(netft.encode_record(*rec), client)
-            self.counters.sent += 1
+            self._sock.sendto(b"".join(records), client)
+            self.counters.sent += len(records)
         except OSError:
-            self.counters.dropped += 1
+            self.counters.dropped += len(records)
 
     def next_record(self, t_ns: int) -> tuple[int, int, int, tuple[int, ...]] | None:
         """Make the box's next record at scene time t_ns: (rdt_seq, ft_seq, status, counts), or None
@@ -296,7 +315,8 @@ class SimNetFTBox:
         return rdt_seq, ft_seq & 0xFFFFFFFF, status, tuple(counts)
 
     def xml(self) -> str:
-        return netft.netftapi2_xml(self.product, self.calibration, int(self.rate_hz), serial=f"SIM-{self.sensor}")
+        return netft.netftapi2_xml(self.product, self.calibration, int(self.rate_hz), serial=f"SIM-{self.sensor}",
+                                   buffer_size=self.rdt_buffer_size)
 
 
 def _transduce(spec: SensorSpec, w: tuple[float, ...], rng: random.Random) -> tuple[tuple[float, ...], bool]:
