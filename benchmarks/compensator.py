@@ -18,6 +18,11 @@ sample" pairs each tip with the relay's copy of the same drill sample: what the 
 with the noise both paths share (the bridge, the router, this process) cancelled.
 
     python benchmarks/compensator.py [--rates 1000 7000] [--seconds 5] [--reload-every 0.5] [--realtime 10]
+                                     [--buffer K] [--sensors 3]
+
+`--buffer K` runs the boxes and bridges in RDT buffered mode (K records a datagram, one batch payload
+each: the compensator then compensates and publishes a batch at a time, and the relay relays the
+batch); `--sensors 3` streams the wrist and phantom boxes at the drill's rate too.
 
 `--realtime N` runs the compensator with `compensator.realtime_priority: N` (SCHED_FIFO) and the
 relay with the same policy, so the baseline is scheduled as the process it is compared with.
@@ -230,8 +235,9 @@ def role_reloader(cfg_path: str, seconds: float, reload_every: float, kind: str,
             k += 1
 
 
-def role_aux(cfg_path: str) -> None:
-    """Wrist wrench and robot state at 200 Hz (what the compensator needs besides the drill)."""
+def role_aux(cfg_path: str, wrist: bool = True) -> None:
+    """Robot state and (unless a wrist box streams) the wrist wrench at 200 Hz (what the compensator
+    needs besides the drill)."""
     import signal
 
     from fsd_common.messages import JointState
@@ -247,8 +253,9 @@ def role_aux(cfg_path: str) -> None:
         while not stop.is_set():
             n += 1
             now = time.time_ns()
-            wp.put(WrenchSample(stamp=now, seq=n, rdt_seq=n, ft_seq=n, status=0, force=(1.0, 2.0, 3.0),
-                                torque=(0.1, 0.1, 0.1), frame="wrist"))
+            if wrist:
+                wp.put(WrenchSample(stamp=now, seq=n, rdt_seq=n, ft_seq=n, status=0, force=(1.0, 2.0, 3.0),
+                                    torque=(0.1, 0.1, 0.1), frame="wrist"))
             rp.put(JointState(stamp=now, seq=n, name=NAMES, position=(0.0, 0.0, 0.0, 0.1, -0.1),
                               velocity=(0.0,) * 5, enabled=True))
             stop.wait(max(0.0, t0 + n / 200.0 - time.monotonic()))
@@ -277,19 +284,21 @@ def stats(a: np.ndarray, unit: float = 1e3, name: str = "µs") -> str:
 
 
 def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: Path,
-             realtime: int = 0) -> dict[str, Any]:
+             realtime: int = 0, buffer: int = 1, sensors: int = 1) -> dict[str, Any]:
     from services.simulator.boxes import SimNetFTBox
     from services.simulator.scene import ConstantScene
 
-    udp, http = free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)
+    names = ("drill", "wrist", "phantom")[:sensors]
+    ports = {n: (free_port(socket.SOCK_DGRAM), free_port(socket.SOCK_STREAM)) for n in names}
     art_path = tmp / f"current-{int(rate)}.fsdcal"
     save_artifact(bench_artifact(SEEDS[0], kind), art_path)
     cfg_path = tmp / f"bench-{int(rate)}.yaml"
     cfg_path.write_text(
-        f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\n"
-        f"sensors:\n  drill:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
-        f"    counts_per_force: 1000000\n    counts_per_torque: 1000\n"
-        f"compensator:\n  artifact: {art_path}\n  watch_period_s: 0.1\n"
+        f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\nsensors:\n"
+        + "".join(f"  {n}:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
+                  f"    counts_per_force: 1000000\n    counts_per_torque: 1000\n    rdt_buffer_size: {buffer}\n"
+                  for n, (udp, http) in ports.items())
+        + f"compensator:\n  artifact: {art_path}\n  watch_period_s: 0.1\n"
         + (f"  realtime_priority: {realtime}\n" if realtime else ""))
     cfg = load_config(cfg_path)
     keys = Keys(cfg.session)
@@ -298,8 +307,10 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
     me = [sys.executable, str(Path(__file__).resolve())]
     procs: list[subprocess.Popen[bytes]] = [subprocess.Popen([*run, "router", "--config", str(cfg_path)], env=env)]
     time.sleep(0.8)
-    box = SimNetFTBox("drill", ConstantScene({"drill": (0.5, -1.0, -2.5, 0.01, 0.02, 0.0)}), port=udp,
-                      http_port=http, rate_hz=rate).start()
+    scene = ConstantScene({"drill": (0.5, -1.0, -2.5, 0.01, 0.02, 0.0), "wrist": (1.0, 2.0, 3.0, 0.1, 0.1, 0.1),
+                           "phantom": (0.0, 0.0, 1.0, 0.0, 0.0, 0.0)})
+    boxes = [SimNetFTBox(n, scene, port=udp, http_port=http, rate_hz=rate, rdt_buffer_size=buffer).start()
+             for n, (udp, http) in ports.items()]
     tips: list[tuple[int, bytes]] = []
     relays: list[tuple[int, bytes]] = []
     reloads: list[int] = []
@@ -311,9 +322,11 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
                                  lambda x: relays.append((time.time_ns(), x.payload.to_bytes())))
             comp = subprocess.Popen([*run, "compensator", "--config", str(cfg_path)], env=env)
             relay = subprocess.Popen([*me, "--role", "relay", "--config", str(cfg_path)], env=env)
-            aux = subprocess.Popen([*me, "--role", "aux", "--config", str(cfg_path)], env=env)
-            bridge = subprocess.Popen([*run, "netft-bridge", "--config", str(cfg_path), "--name", "drill"], env=env)
-            procs += [comp, relay, aux, bridge]
+            aux = subprocess.Popen([*me, "--role", "aux", "--config", str(cfg_path),
+                                    *(["--no-wrist"] if "wrist" in names else [])], env=env)
+            bridges = [subprocess.Popen([*run, "netft-bridge", "--config", str(cfg_path), "--name", n], env=env)
+                       for n in names]
+            procs += [comp, relay, aux, *bridges]
             # the reloads come from a process of their own (pushing 18 kB from this one would stall the
             # subscriber callbacks that take the receive stamps); it builds its artifacts first, then
             # waits for "go"
@@ -348,19 +361,23 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
                     print(f"  push failed: {value}", flush=True)
             elapsed = time.monotonic() - t_start
             cpu = {p.pid: cpu_seconds(p.pid) - cpu0[p.pid] for p in (comp, relay)}
-            box.silence(3600)
+            for box in boxes:
+                box.silence(3600)
             time.sleep(0.5)
-            n_tip, n_relay = len(tips), len(relays)
             tip_lat, tip_pub, tip_stamp, seqs, ids = [], [], [], [], []
-            for recv, b in tips[:n_tip]:
-                m = TipForce.decode(b)
-                tip_lat.append(recv - m.stamp)
-                tip_pub.append(m.latency_ns)
-                tip_stamp.append(m.stamp)
-                seqs.append(m.seq)
-                ids.append(m.calibration)
-            relay_stamp = [WrenchSample.decode(b).stamp for _, b in relays[:n_relay]]
-            relay_lat = [recv - st for (recv, _), st in zip(relays[:n_relay], relay_stamp, strict=True)]
+            for recv, b in list(tips):
+                for m in TipForce.decode_many(b):  # batches when the drill comes in batches (--buffer)
+                    tip_lat.append(recv - m.stamp)
+                    tip_pub.append(m.latency_ns)
+                    tip_stamp.append(m.stamp)
+                    seqs.append(m.seq)
+                    ids.append(m.calibration)
+            relay_stamp, relay_lat = [], []
+            for recv, b in list(relays):
+                for w in WrenchSample.decode_many(b):
+                    relay_stamp.append(w.stamp)
+                    relay_lat.append(recv - w.stamp)
+            n_tip, n_relay = len(tip_lat), len(relay_lat)
     finally:
         for p in reversed(procs):
             p.terminate()
@@ -369,7 +386,8 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
                 p.wait(timeout=5)
             except subprocess.TimeoutExpired:
                 p.kill()
-        box.close()
+        for box in boxes:
+            box.close()
     tl, rl, ts = np.array(tip_lat), np.array(relay_lat), np.array(tip_stamp)
     rs = np.array(relay_stamp)
     near, near_relay = _after_reloads(ts, reloads), _after_reloads(rs, reloads)
@@ -386,7 +404,8 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6}
 
 
-def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic", realtime: int = 0) -> int:
+def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic", realtime: int = 0,
+         buffer: int = 1, sensors: int = 1) -> int:
     from fsd_common.compensation.pipeline import batch_consistent
 
     arts = [bench_artifact(seed, kind) for seed in SEEDS]
@@ -398,8 +417,9 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
     tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-comp-"))
     ok = True
     for rate in rates:
-        r = run_rate(rate, seconds, reload_every, kind, tmp, realtime)
-        print(f"\n{rate:g} Hz drill stream, {r['elapsed']:.1f} s, {r['reloads']} hot reloads, {r['failed']} failed "
+        r = run_rate(rate, seconds, reload_every, kind, tmp, realtime, buffer, sensors)
+        print(f"\n{rate:g} Hz drill stream ({sensors} sensor{'s' if sensors > 1 else ''} at this rate, "
+              f"{buffer} record{'s' if buffer > 1 else ''} per datagram), {r['elapsed']:.1f} s, {r['reloads']} hot reloads, {r['failed']} failed "
               f"({r['ids']} artifacts seen); scheduling compensator {r['sched']['compensator']}, "
               f"relay {r['sched']['relay']}:")
         print(f"  throughput  tip {r['n_tip'] / r['elapsed']:8.0f} /s   relay {r['n_relay'] / r['elapsed']:8.0f} /s   "
@@ -497,6 +517,11 @@ if __name__ == "__main__":
     ap.add_argument("--realtime", type=int, default=0, metavar="PRIORITY",
                     help="run the compensator (compensator.realtime_priority) and, for a fair baseline, the relay "
                          "with SCHED_FIFO at this priority (needs root or LimitRTPRIO)")
+    ap.add_argument("--buffer", type=int, default=1, metavar="K",
+                    help="RDT buffered mode: K records per datagram, published as one batch (default 1: real-time mode)")
+    ap.add_argument("--sensors", type=int, choices=[1, 3], default=1,
+                    help="3: the wrist and phantom boxes stream at the drill's rate too, through their own bridges")
+    ap.add_argument("--no-wrist", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--oracle", action="store_true", help="the fitted-vs-oracle RMSE report over trial files")
     ap.add_argument("--quick", action="store_true", help="--oracle: quick hand-force grid")
     ap.add_argument("--role", choices=["relay", "aux", "reloader"], help=argparse.SUPPRESS)
@@ -507,10 +532,10 @@ if __name__ == "__main__":
     if a.role == "relay":
         role_relay(a.config)
     elif a.role == "aux":
-        role_aux(a.config)
+        role_aux(a.config, wrist=not a.no_wrist)
     elif a.role == "reloader":
         role_reloader(a.config, a.seconds, a.reload_every, a.artifact, [int(x) for x in a.seeds.split(",")], a.file)
     elif a.oracle:
         sys.exit(oracle_report(a.quick))
     else:
-        sys.exit(main(a.rates, a.seconds, a.reload_every, a.artifact, a.realtime))
+        sys.exit(main(a.rates, a.seconds, a.reload_every, a.artifact, a.realtime, a.buffer, a.sensors))

@@ -37,6 +37,7 @@ M = TypeVar("M", bound="Message")
 
 _REGISTRY: dict[str, type[Message]] = {}
 _ENCODER = msgspec.msgpack.Encoder()
+_RAW_ITEMS = msgspec.msgpack.Decoder(list[msgspec.Raw])  # a batch payload's items, undecoded
 _JSON_ENCODER = msgspec.json.Encoder()  # the one JSON codec of recorded messages (Message.encode_json)
 
 
@@ -94,6 +95,12 @@ def _finite(v: Any) -> bool:
     if type(v) in (tuple, list):
         return math.isfinite(sum(v)) or all(map(math.isfinite, v))
     return math.isfinite(v)
+
+
+def finite(*values: Any) -> bool:
+    """Every float (or vector of floats) given is finite: the check `encode` makes, for a caller
+    that encodes with `packer`."""
+    return all(map(_finite, values))
 
 
 class Message:
@@ -155,13 +162,13 @@ class Message:
         data = bytes(payload)
         if _array_len(data) < 0:
             return [cls.decode(data)]
-        try:
-            raw = msgpack.unpackb(data, raw=False, strict_map_key=True)
-        except Exception as exc:  # msgpack raises several unrelated types
-            raise CodecError(f"{cls.__name__}: not msgpack: {exc}") from None
-        if not raw:
+        try:  # the items' bytes (msgspec.Raw: no decoding yet), each then checked as one message
+            items = _RAW_ITEMS.decode(data)
+        except (msgspec.ValidationError, msgspec.DecodeError) as exc:
+            raise CodecError(f"{cls.__name__}: not a msgpack array: {exc}") from None
+        if not items:
             raise CodecError(f"{cls.__name__}: an empty batch")
-        return [cls.from_dict(d) for d in raw]
+        return [cls.decode(bytes(r)) for r in items]
 
     @classmethod
     def from_dict(cls: type[M], raw: Any) -> M:

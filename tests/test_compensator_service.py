@@ -18,10 +18,19 @@ import numpy as np
 import pytest
 
 from fsd_common.calibration.artifact import save_artifact
-from fsd_common.compensation.pipeline import compensate
+from fsd_common.compensation.pipeline import TipResult, compensate
 from fsd_common.control import call
 from fsd_common.errors import CalibrationError, ControlError
-from fsd_common.messages import JointState, TipAlarm, TipForce, TrialEvent, WrenchSample
+from fsd_common.messages import (
+    JointState,
+    TipAlarm,
+    TipForce,
+    TrialEvent,
+    WrenchSample,
+    batch_len,
+    pack_batch,
+    packer,
+)
 from fsd_common.service import ServiceRuntime
 from fsd_common.zsession import open_session
 from services import compensator
@@ -119,7 +128,7 @@ class Rig:
     def tips(self) -> list[TipForce]:
         with self.lock:
             data = list(self.raw["tip"])
-        return [TipForce.decode(b) for b in data]
+        return [t for b in data for t in TipForce.decode_many(b)]
 
     def alarms(self) -> list[TipAlarm]:
         with self.lock:
@@ -421,6 +430,53 @@ def test_a_backlog_is_compensated_in_batches_with_the_per_sample_results(rig):
         one = compensate(d, *POSE, wrist, a)
         assert t.force == pytest.approx(one.force, abs=1e-9) and t.calibration == a.id
         assert t.force == pytest.approx(f, abs=1e-6)
+
+
+def test_a_batch_payload_gives_one_batch_of_tips_with_the_per_sample_results(rig):
+    """A drill bridge in RDT buffered mode sends 10 records as one payload: the compensator answers
+    with one payload of their 10 tips, in order, each what compensate gives for its sample."""
+    a = make_art(0.3, 0.12, hand=True)
+    r = rig(artifact=a)
+    wrist_base, _ = a.tool_weight("wrist", *POSE)
+    hand = np.array([1.0, -2.0, 0.5, 0.05, 0.0, 0.02])
+    wrist = tuple((wrist_base + hand).tolist())
+    r.feeder.wrist = wrist
+    r.wait_tips(20)  # the feeder's drill goes on (and with it the wrist): its tips may share our batches
+    rng = np.random.default_rng(6)
+    sent = {}
+    for b in range(30):
+        now = time.time_ns()
+        batch = []
+        for i in range(10):
+            f = tuple(rng.normal(0.0, 0.3, 3).tolist())
+            d = tuple((np.asarray(reading(a, f)) + 0.02 * hand).tolist())
+            seq = 20_000_000 + 10 * b + i
+            sent[seq] = (d, f)
+            batch.append(WrenchSample(stamp=now, seq=seq, rdt_seq=seq, ft_seq=seq, status=0, force=d[:3],
+                                      torque=d[3:], frame="drill").encode())
+        r.feeder.drill_pub.put(pack_batch(batch))
+        time.sleep(0.002)
+    wait_until(lambda: sum(1 for t in r.tips() if t.seq >= 20_000_000) >= 300, what="the batches' tips")
+    with r.lock:
+        raw = list(r.raw["tip"])
+    batches = [TipForce.decode_many(p) for p in raw if batch_len(p) > 1]
+    ours = [[t.seq for t in tb if t.seq >= 20_000_000] for tb in batches]
+    assert all(seqs == sorted(seqs) for seqs in ours), "in order"
+    assert sorted(q for seqs in ours for q in seqs) == sorted(sent), "every sample's tip came in a batch"
+    for t in (t for t in r.tips() if t.seq >= 20_000_000):
+        d, f = sent[t.seq]
+        one = compensate(d, *POSE, wrist, a)
+        assert t.force == pytest.approx(one.force, abs=1e-9) and t.calibration == a.id
+        assert t.force == pytest.approx(f, abs=1e-6)
+
+
+def test_tip_results_carry_the_tip_message_fields_in_order():
+    """The compensator encodes TipResult's fields straight into TipForce's (messages.packer)."""
+    names = [n for n, _ in TipForce._fields]
+    assert list(TipResult._fields) == names[2:-1]
+    res = compensate((0.5, -1.0, -2.5, 0.01, 0.02, 0.0), 0.1, -0.1, None, make_art(0.3, 0.12))
+    msg = TipForce(1, 2, *res, 3)
+    assert packer(TipForce)(1, 2, *res, 3) == msg.encode()
 
 
 def test_drill_samples_missing_at_the_input_are_counted_as_overflow(rig):

@@ -12,7 +12,7 @@ import zenoh
 
 from fsd_common.compensation.tracks import PoseTrack, WristTrack
 from fsd_common.errors import CodecError
-from fsd_common.messages import JointState, WrenchSample
+from fsd_common.messages import JointState, WrenchSample, batch_len
 from services.compensator.state import Counters
 
 log = logging.getLogger(__name__)
@@ -31,6 +31,7 @@ class Intake:
         self.wrist_rx: Any = None  # the wrist and robot subscriptions' ring channels (set at start)
         self.robot_rx: Any = None
         self._last_seq = 0
+        self.batched = False  # the last drill payloads held batches (a bridge in RDT buffered mode)
         self._last_error = ""
         self._last_error_ns = 0
 
@@ -38,7 +39,9 @@ class Intake:
         """The batch's drill samples that decode and are plausibly stamped, in arrival order."""
         drills: list[WrenchSample] = []
         now_ns = time.time_ns()  # one clock read per batch: the samples arrived within microseconds
+        self.batched = False
         for payload in payloads:
+            self.batched = self.batched or batch_len(payload) > 1
             try:
                 batch = WrenchSample.decode_many(payload)  # one sample, or a buffered-mode batch
             except Exception as exc:  # a service never dies on input

@@ -49,12 +49,15 @@ from fsd_common.compensation.pipeline import (
     compensate_many,
 )
 from fsd_common.compensation.tracks import Pose, PoseTrack, WristTrack, pose_latency_ns
-from fsd_common.errors import CalibrationError, CodecError
+from fsd_common.errors import CalibrationError
 from fsd_common.messages import (
     ControlReply,
     ControlRequest,
     TipForce,
     WrenchSample,
+    finite,
+    pack_batch,
+    packer,
 )
 from fsd_common.service import ServiceRuntime, recovering_subscriber
 from services.compensator.config import Settings
@@ -92,6 +95,7 @@ class Compensator:
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
         drill_rate = settings_rate(rt, settings.drill_sensor)
         self.tip_pub = rt.publisher(self.keys.tip, rate_hz=drill_rate)
+        self._pack_tip = packer(TipForce)  # no checked message object per tip (up to 7000 a second)
         self.reload = Reloader(artifact_path=settings.artifact, drill_sensor=settings.drill_sensor, limits=self.limits,
                                loader=loader, stop=rt.stop, counters=self.counters, current_id=lambda: self.active.id,
                                hand_over=self._hand_over, swap_now=self._swap_now, announce=self._announce,
@@ -231,8 +235,16 @@ class Compensator:
                                       drill_sensor=s.drill_sensor, limits=self.limits,
                                       fallback_tip_offset_m=s.fallback_tip_offset_m, batch=True,
                                       acc=[p.acc for p in poses] if s.inertia else None)
-        for w, pose, res in zip(ws, poses, results, strict=True):
-            self._publish_tip(w, pose, res, art is None)
+        encoded = [self._tip(w, pose, res, art is None) for w, pose, res in zip(ws, poses, results, strict=True)]
+        tips = [e for e in encoded if e is not None]
+        if not tips:
+            return
+        if self.intake.batched:  # the drill came in batches (RDT buffered mode): so do the tips
+            self.tip_pub.put(pack_batch(tips))
+        else:
+            for data in tips:
+                self.tip_pub.put(data)
+        self.counters.published += len(tips)
 
     def _one(self, w: WrenchSample, pose: Pose, wrist: Vec6 | None, art: ArtifactLike | None,
              offset: Vec6, stale: bool) -> TipResult:
@@ -241,19 +253,17 @@ class Compensator:
                           moving=pose.moving, drill_sensor=s.drill_sensor, limits=self.limits,
                           fallback_tip_offset_m=s.fallback_tip_offset_m, acc=pose.acc if s.inertia else None)
 
-    def _publish_tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> None:
+    def _tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> bytes | None:
+        """The tip message of one drill sample, encoded (None: not publishable), and its accounting."""
         stamp = w.stamp
         now = time.time_ns()
-        msg = TipForce(stamp=stamp, seq=w.seq, force=res.force, magnitude=res.magnitude, wrench=res.wrench,
-                       tool_weight=res.tool_weight, hand_force=res.hand_force, calibration=res.calibration,
-                       flags=res.flags, latency_ns=now - stamp)
-        try:
-            self.tip_pub.put(msg)
-        except CodecError as exc:  # a non-finite model output: counted, never published
+        if not finite(res.force, res.magnitude, res.wrench, res.tool_weight, res.hand_force):
+            # a non-finite model output: counted, never published
             self.counters.nonfinite += 1
-            self.intake.error(str(exc))
-            return
-        self.counters.published += 1
+            self.intake.error("TipForce: non-finite number in the compensated wrench")
+            return None
+        # TipResult holds TipForce's fields from force to flags, in order (tests/test_compensator_service.py)
+        data = self._pack_tip(stamp, w.seq, *res, now - stamp)
         if uncalibrated:
             self.counters.no_calibration += 1
         self.report.note_tip(now, res.magnitude, res.flags, OUTSIDE_DOMAIN in res.flags)
@@ -261,6 +271,7 @@ class Compensator:
             self.sender.latest = (stamp, res.force)
         if self.rezero.running is not None:
             self.rezero.accumulate(res.wrench, pose.roll, pose.tilt, res.flags)
+        return data
 
     def _hand_over(self, sw: _Swap) -> None:
         self._pending_swap = sw  # the worker takes it before its next batch of samples
