@@ -249,6 +249,43 @@ def test_stale_and_moving_flags_and_alarm_stale(rig):
     wait_until(lambda: r.tips()[-1].flags == () and r.alarms()[-1].state == "ok", what="recovery")
 
 
+def test_pose_wait_compensates_each_sample_with_the_states_around_it(rig):
+    """pose_wait_s: a drill sample waits for the robot states after it and is compensated with the
+    pose interpolated between them. The robot here turns at 0.5 rad/s but reports no velocity, so a
+    causal lookup (extrapolating the newest state) would be off by up to 2.5 ms of turning. When the
+    states stop, the samples still held come out once their wait is over (counted)."""
+    art = make_art(0.3, 0.12)
+    r = rig("  pose_wait_s: 0.1\n  stale_after_s: 0.2\n", artifact=art)
+    fd = r.feeder
+    fd.robot_on.clear()
+    fd.drill_on.clear()
+    time.sleep(0.05)
+    t0 = time.time_ns()
+
+    def tilt(t: int) -> float:
+        return POSE[1] + 0.5 * (t - t0) / 1e9
+
+    sent: dict[int, int] = {}
+    drill = reading(art, (0.0, 0.0, 0.2))
+    for k in range(60):  # states at 200 Hz, a drill sample half-way between each two
+        now = time.time_ns()
+        fd.robot_pub.put(JointState(stamp=now, seq=10**6 + k, name=NAMES, position=(0.0, 0.0, 0.0, POSE[0], tilt(now)),
+                                    velocity=(0.0,) * 5, enabled=True))
+        time.sleep(0.0025)
+        now = time.time_ns()
+        seq = 10**7 + k
+        sent[seq] = now
+        fd.drill_pub.put(WrenchSample(stamp=now, seq=seq, rdt_seq=seq, ft_seq=seq, status=0, force=drill[:3],
+                                      torque=drill[3:], frame="drill"))
+        time.sleep(0.0025)
+    wait_until(lambda: sum(1 for t in r.tips() if t.seq >= 10**7) == 60, timeout=3, what="every sample's tip")
+    tips = {t.seq: t for t in r.tips() if t.seq >= 10**7}
+    for seq in sorted(sent)[:-3]:  # the last ones have no states after them: they waited in vain
+        tw, _ = art.tool_weight("drill", POSE[0], tilt(sent[seq]))
+        assert tips[seq].tool_weight == pytest.approx(tuple(tw), abs=1e-9), seq
+    assert 1 <= r.status().counters["pose_wait_expired"] <= 3
+
+
 def test_a_robot_state_stamped_a_day_ahead_is_dropped_and_stales_nothing(rig):
     """Seen on c0a5c7e: one robot state stamped +1 day made every later tip sample `stale` and kept
     tip/alarm stale until a restart."""

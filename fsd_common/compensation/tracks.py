@@ -186,6 +186,14 @@ class PoseTrack(_Track):
         self._acc_t.append(t_mid)
         self._acc.append((acc[0], acc[1], acc[2]))
 
+    def covers(self, stamp: int) -> bool:
+        """The states around a drill `stamp` have arrived: its pose is interpolated, not extrapolated,
+        and (with acceleration) the acceleration estimate centred after it exists."""
+        t = stamp + self.latency_ns
+        if self._acc_t:
+            return self._acc_t[-1] >= t
+        return bool(self._stamps) and self._stamps[-1] >= t
+
     def acc_at(self, stamp: int) -> tuple[float, float, float]:
         """Linear acceleration at `stamp` (a state-clock stamp): interpolated between estimates, the
         newest held after them, zero before them."""

@@ -38,6 +38,10 @@ SECTION = Section(
         "pose_latency_s": Field(float, default=None, check=in_range(-0.2, 0.2),
                                 doc="how late robot states arrive, s; unset = the artifact's pose_latency_s "
                                     "(estimated on the tool-weight sweeps)"),
+        "pose_wait_s": Field(float, default=0.0, check=in_range(0.0, 0.5),
+                             doc="hold each drill sample up to this long for the robot states around it "
+                                 "(pose interpolated, acceleration centred, not extrapolated); the tip comes "
+                                 "that much later at most. 0 = causal: compensate at once"),
         "max_stamp_skew_s": Field(float, default=5.0, check=in_range(0.01, 3600),
                                   doc="inputs stamped further than this from this host's clock are dropped "
                                       "(counted implausible_stamp)"),
@@ -93,6 +97,7 @@ class Settings:
     moving_m_s: float
     inertia: bool
     pose_latency_s: float | None
+    pose_wait_ns: int
     warn_n: float
     limit_n: float
     max_stamp_skew_s: float
@@ -137,6 +142,7 @@ class Settings:
             moving_m_s=sec["moving_m_s"],
             inertia=bool(sec["inertia"]),
             pose_latency_s=sec.get("pose_latency_s"),
+            pose_wait_ns=int(sec["pose_wait_s"] * 1e9),
             warn_n=sec["warn_n"],
             max_stamp_skew_s=sec["max_stamp_skew_s"],
             limit_n=sec["limit_n"],

@@ -33,6 +33,7 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
@@ -93,6 +94,7 @@ class Compensator:
         self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s)
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
+        self._held: deque[WrenchSample] = deque()  # drill samples waiting for their robot states (pose_wait_s)
         drill_rate = settings_rate(rt, settings.drill_sensor)
         self.tip_pub = rt.publisher(self.keys.tip, rate_hz=drill_rate)
         self._pack_tip = packer(TipForce)  # no checked message object per tip (up to 7000 a second)
@@ -201,11 +203,32 @@ class Compensator:
         if sw is not None:  # between two samples, never behind a backlog of samples
             self._on_swap(sw)
         self.intake.drain_aux()
-        drills = self.intake.drills(payloads)
+        drills = self._release(self.intake.drills(payloads))
         try:
             self._drills(drills)
         except Exception as exc:
             self.intake.dropped(exc)
+
+    def _release(self, new: list[WrenchSample]) -> list[WrenchSample]:
+        """The drill samples to compensate now, oldest first: all of them (pose_wait_s 0), else those
+        whose robot states have arrived (PoseTrack.covers) or that waited pose_wait_s; the rest are
+        held for the next batch or the ticker."""
+        wait = self.s.pose_wait_ns
+        if not wait:
+            return new
+        held = self._held
+        held.extend(new)
+        out: list[WrenchSample] = []
+        now = time.time_ns()
+        covers = self.poses.covers
+        while held:
+            stamp = held[0].stamp
+            if not covers(stamp):
+                if now - stamp < wait:
+                    break
+                self.counters.pose_wait_expired += 1  # compensated with extrapolated states after all
+            out.append(held.popleft())
+        return out
 
     def _drills(self, ws: list[WrenchSample]) -> None:
         if not ws:
@@ -344,9 +367,15 @@ class Compensator:
                             result={})
 
     def _idle_drain(self) -> None:
-        """The ticker's, while no drill sample wakes the worker: histories (and counters) kept current."""
+        """The ticker's, while no drill sample wakes the worker: histories (and counters) kept current,
+        and held drill samples (pose_wait_s) released once their states came or their wait is over."""
         with self._lock:
             self.intake.drain_aux()
+            if self._held:
+                try:
+                    self._drills(self._release([]))
+                except Exception as exc:
+                    self.intake.dropped(exc)
 
 
 def settings_rate(rt: ServiceRuntime, sensor: str) -> float:

@@ -28,6 +28,7 @@ class Counters:
     wrist_held: int = 0  # drill samples with no wrist sample within wrist_skew_s: the newest one held
     hand_outside_domain: int = 0  # tip samples whose hand wrench was outside the model's training domain
     reload_slices: int = 0  # slices of hot-reload work the worker ran between samples
+    pose_wait_expired: int = 0  # drill samples pose_wait_s held in vain: compensated with extrapolated states
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
