@@ -41,32 +41,29 @@ _RAW_ITEMS = msgspec.msgpack.Decoder(list[msgspec.Raw])  # a batch payload's ite
 _JSON_ENCODER = msgspec.json.Encoder()  # the one JSON codec of recorded messages (Message.encode_json)
 
 
-def _map_len(data: bytes) -> int:
-    """Entries of the msgpack map `data` starts with (-1 when it does not start with a map)."""
+def _header_len(data: bytes, fix: int, b16: int, b32: int) -> int:
+    """Entries of the msgpack map or array `data` starts with (fixmap/fixarray tag `fix`, 16- and
+    32-bit tags `b16`, `b32`); -1 when it does not start with one."""
     if not data:
         return -1
     b = data[0]
-    if 0x80 <= b <= 0x8F:
+    if fix <= b <= fix + 0x0F:
         return b & 0x0F
-    if b == 0xDE and len(data) >= 3:
+    if b == b16 and len(data) >= 3:
         return int.from_bytes(data[1:3], "big")
-    if b == 0xDF and len(data) >= 5:
+    if b == b32 and len(data) >= 5:
         return int.from_bytes(data[1:5], "big")
     return -1
+
+
+def _map_len(data: bytes) -> int:
+    """Entries of the msgpack map `data` starts with (-1 when it does not start with a map)."""
+    return _header_len(data, 0x80, 0xDE, 0xDF)
 
 
 def _array_len(data: bytes) -> int:
     """Items of the msgpack array `data` starts with (-1 when it does not start with an array)."""
-    if not data:
-        return -1
-    b = data[0]
-    if 0x90 <= b <= 0x9F:
-        return b & 0x0F
-    if b == 0xDC and len(data) >= 3:
-        return int.from_bytes(data[1:3], "big")
-    if b == 0xDD and len(data) >= 5:
-        return int.from_bytes(data[1:5], "big")
-    return -1
+    return _header_len(data, 0x90, 0xDC, 0xDD)
 
 
 def batch_len(payload: bytes) -> int:
