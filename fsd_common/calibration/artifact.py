@@ -363,6 +363,8 @@ class HandForceEval:
         """Batch form: (N, 6) leakage and (N,) extrapolated flags."""
         X, outside = self.features_many(wrist, drill_minus_tool, roll, tilt)
         inside = self.domain.contains_many(X) & ~outside
+        if inside.all():  # the usual batch: the model everywhere, no fallback to evaluate
+            return self.model.predict(X), ~inside
         y = self.fallback.predict(X)
         if inside.any():
             y[inside] = self.model.predict(X[inside])

@@ -409,11 +409,15 @@ def compensate_many(
     cal = artifact.id
     hfs = [ZERO6] * n if HF is None else list(map(tuple, HF.tolist()))
     out = []
-    for w, tw, hf, e, o, s, m, u in zip(Wc.tolist(), TW.tolist(), hfs, ext.tolist(), over.tolist(), st, mv,
-                                        outside.tolist(), strict=True):
+    if not (any(st) or any(mv) or ext.any() or over.any()):  # the usual batch: no flag on any sample
+        flags: list[tuple[str, ...]] = [()] * n
+    else:
+        flags = [_flags(s, m, e, False, o, u)
+                 for e, o, s, m, u in zip(ext.tolist(), over.tolist(), st, mv, outside.tolist(), strict=True)]
+    sqrt = math.sqrt
+    for w, tw, hf, fl in zip(Wc.tolist(), TW.tolist(), hfs, flags, strict=True):
         fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
-        out.append(TipResult((fx, fy, fz), math.sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), hf, cal,
-                             _flags(s, m, e, False, o, u)))
+        out.append(TipResult((fx, fy, fz), sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), hf, cal, fl))
     return out
 
 
