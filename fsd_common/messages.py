@@ -96,8 +96,12 @@ def _finite(v: Any) -> bool:
 
 def finite(*values: Any) -> bool:
     """Every float (or vector of floats) given is finite: the check `encode` makes, for a caller
-    that encodes with `packer`."""
-    return all(map(_finite, values))
+    that encodes with `packer`. One sum of everything (NaN and ±inf survive it); only when that is
+    not finite is each value looked at (an overflowing sum of finite values)."""
+    total = 0.0
+    for v in values:
+        total += sum(v) if type(v) in (tuple, list) else v
+    return math.isfinite(total) or all(map(_finite, values))
 
 
 class Message:
@@ -140,7 +144,7 @@ class Message:
             except (msgspec.ValidationError, msgspec.DecodeError):
                 pass
             else:
-                if all(map(_finite, map(obj.__getattribute__, cls._float_fields))) and all(
+                if finite(*map(obj.__getattribute__, cls._float_fields)) and all(
                         INT_MIN <= v <= INT_MAX for v in map(obj.__getattribute__, cls._int_fields)):
                     for name in cls._list_fields:  # our arrays are tuples (frozen, hashable)
                         object.__setattr__(obj, name, tuple(getattr(obj, name)))
