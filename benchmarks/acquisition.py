@@ -154,7 +154,8 @@ def main(rate: float, seconds: float, buffer: int) -> int:
     print(f"records sent by the box      {sent}")
     print(f"records at the subscriber    {received}   lost {sent - received}")
     print(f"bridge CPU per record        {cpu / max(window, 1) * 1e6:.1f} µs  ({cpu / seconds * 100:.0f} % of one core)")
-    print(f"latency UDP rx -> subscriber {pct(fsd_lat)}")
+    # in buffered mode a record's stamp is when the box made it (back-dated from the datagram's arrival)
+    print(f"latency {'UDP rx' if buffer == 1 else 'record'} -> subscriber {pct(fsd_lat)}")
     print(f"bare zenoh put -> subscriber {pct(bare_arr)}  ({bare_arr.size} messages)")
     if fsd_lat.size and bare_arr.size:
         print(f"ratio fsd / bare             p50 {np.percentile(fsd_lat, 50) / np.percentile(bare_arr, 50):.2f}  "
