@@ -109,7 +109,8 @@ def decode_records(data: bytes | memoryview, max_records: int = MAX_BUFFER) -> l
     n = len(data)
     if n == 0 or n % RECORD.size or n > max_records * RECORD.size:
         raise ProtocolError(f"RDT datagram of {n} bytes is not 1..{max_records} records of {RECORD.size}")
-    return [RdtRecord(t[0], t[1], t[2], t[3:]) for t in RECORD.iter_unpack(data)]
+    new = tuple.__new__  # RdtRecord's own __new__ is Python code: this is the same tuple, made in C
+    return [new(RdtRecord, (t[0], t[1], t[2], t[3:])) for t in RECORD.iter_unpack(data)]
 
 
 @dataclass(frozen=True, slots=True)
@@ -310,16 +311,13 @@ class StreamGuard:
 
     def feed(self, rec: RdtRecord, recv_ns: int) -> list[tuple[RdtRecord, int]]:
         """The records this one releases for delivery, oldest first (often [rec], sometimes [])."""
+        fast = self.feed_next(rec, recv_ns)
+        if fast >= 0:
+            return [(rec, recv_ns)] if fast else []
         c = self.counters
         base = self.base
         if base is not None:
             d = _signed(rec.rdt_sequence - base.rdt_sequence)
-            if d == 1 and not self._chains and self._ft_agrees(1, rec.ft_sequence - base.ft_sequence):
-                # the common case, kept cheap (up to 7000 a second): the next record, nothing held
-                self._seen = (self._seen << 1 | 1) & _WINDOW_MASK
-                self.base = rec
-                self._last_accept_ns = recv_ns
-                return [(rec, recv_ns)] if self._release(rec) else []
             if d == 0 or (-REORDER_WINDOW <= d < 0 and self._seen >> (-d - 1) & 1):
                 if self._ft_agrees(d, rec.ft_sequence - self.base.ft_sequence):
                     c.duplicates += 1
@@ -332,6 +330,25 @@ class StreamGuard:
                 self._last_accept_ns = recv_ns
                 return [(rec, recv_ns)] if self._release(rec) else []
         return self._candidate(rec, recv_ns)
+
+    def feed_next(self, rec: RdtRecord, recv_ns: int) -> int:
+        """`feed` for the common case, kept cheap (up to 7000 records a second): the record right
+        after the baseline, its box clock one step on, nothing held. 1: deliver it; 0: counted, not
+        delivered (beyond the range); -1: not that case, `feed` decides."""
+        base = self.base
+        if base is None or self._chains or (rec[0] - base[0]) & 0xFFFFFFFF != 1:
+            return -1
+        step = self.ft_step
+        if step >= 0.5:  # else a box whose ft_sequence does not count: rdt_sequence alone decides
+            dft = (rec[1] - base[1]) & 0xFFFFFFFF
+            if dft >= 1 << 31:
+                dft -= 1 << 32
+            if abs(dft - step) > 2.25 * step + 2:  # _ft_close for one record
+                return -1
+        self._seen = (self._seen << 1 | 1) & _WINDOW_MASK
+        self.base = rec
+        self._last_accept_ns = recv_ns
+        return 1 if self._release(rec) else 0
 
     def _within_limit(self, rec: RdtRecord) -> bool:
         lim = self.limit_counts
@@ -551,6 +568,7 @@ class RdtClient:
         buf = bytearray(RECORD.size * MAX_BUFFER + 1)  # +1: a longer datagram shows as too long
         view = memoryview(buf)
         sock = self._sock
+        poll = self._poll.poll
         self.start()
         last_ok = time.monotonic()  # last genuine record
         last_start = last_ok
@@ -558,17 +576,21 @@ class RdtClient:
         try:
             while not self._stop.is_set():
                 batch: Batch = []
-                if self._poll.poll(self._wait_ms):
-                    for _ in range(DRAIN):
-                        try:
-                            n = sock.recv_into(buf)
-                        except (BlockingIOError, InterruptedError):
-                            break
-                        except ConnectionRefusedError:
-                            self._error(f"{self.host}:{self.port} refused (box down or wrong address)")
-                            time.sleep(0.01)
-                            break
-                        self._take(view[:n], time.time_ns(), batch)
+                wait = self._wait_ms
+                for _ in range(DRAIN):
+                    # poll, not a failing recv, says when the queue is empty (an exception costs more)
+                    if not poll(wait):
+                        break
+                    wait = 0
+                    try:
+                        n = sock.recv_into(buf)
+                    except (BlockingIOError, InterruptedError):
+                        break
+                    except ConnectionRefusedError:
+                        self._error(f"{self.host}:{self.port} refused (box down or wrong address)")
+                        time.sleep(0.01)
+                        break
+                    self._take(view[:n], time.time_ns(), batch)
                 now = time.monotonic()
                 if batch:
                     last_ok, in_outage = now, False
@@ -595,7 +617,13 @@ class RdtClient:
             self.counters.malformed += 1
             self._error(str(exc))
             return
-        last = len(records) - 1
-        feed = self.guard.feed
-        for i, rec in enumerate(records):
-            batch.extend(feed(rec, recv_ns - (last - i) * self.period_ns))
+        t = recv_ns - (len(records) - 1) * self.period_ns  # record i of n: n-1-i periods before arrival
+        period = self.period_ns
+        guard = self.guard
+        for rec in records:
+            fast = guard.feed_next(rec, t)
+            if fast > 0:
+                batch.append((rec, t))
+            elif fast < 0:
+                batch.extend(guard.feed(rec, t))
+            t += period
