@@ -20,7 +20,9 @@ from __future__ import annotations
 
 import base64
 import dataclasses
+import itertools
 import math
+import operator
 import typing
 from collections.abc import Callable
 from typing import Any, ClassVar, TypeVar
@@ -115,6 +117,7 @@ class Message:
     _list_fields: ClassVar[tuple[str, ...]]   # list[...] fields (decoded to tuples)
     _int_fields: ClassVar[tuple[str, ...]]    # int fields, range-checked after msgspec (which allows uint64)
     _fast_decoder: ClassVar[Any]              # msgspec decoder of the class (None for classes with maps)
+    _values_ok: ClassVar[Callable[[Any], bool]]  # finite floats and int64 ints, for the fast decode path
 
     def to_dict(self) -> dict[str, Any]:
         return {name: _plain(getattr(self, name)) for name, _ in self._fields}
@@ -144,8 +147,7 @@ class Message:
             except (msgspec.ValidationError, msgspec.DecodeError):
                 pass
             else:
-                if finite(*map(obj.__getattribute__, cls._float_fields)) and all(
-                        INT_MIN <= v <= INT_MAX for v in map(obj.__getattribute__, cls._int_fields)):
+                if cls._values_ok(obj):
                     for name in cls._list_fields:  # our arrays are tuples (frozen, hashable)
                         object.__setattr__(obj, name, tuple(getattr(obj, name)))
                     return obj
@@ -231,6 +233,9 @@ def message(name: str) -> Callable[[type[M]], type[M]]:
         dc._list_fields = tuple(f.name for f in fields if typing.get_origin(hints[f.name]) is list)
         dc._int_fields = tuple(f.name for f in fields if hints[f.name] is int)
         dc._fast_decoder = None if dc._check_nested else msgspec.msgpack.Decoder(dc)
+        dc._values_ok = staticmethod(_values_check(
+            [f.name for f in fields if _is_floaty(hints[f.name]) and hints[f.name] is not float],
+            [f.name for f in fields if hints[f.name] is float], list(dc._int_fields)))
         dc.SCHEMA_NAME = name
         if name in _REGISTRY and _REGISTRY[name].__qualname__ != dc.__qualname__:
             raise TypeError(f"message name {name!r} registered twice")
@@ -348,6 +353,32 @@ def _checker(tp: Any) -> Callable[[Any], Any]:
 
         return check_map
     raise TypeError(f"unsupported message field type {tp!r}")
+
+
+def _getter(names: list[str]) -> Callable[[Any], tuple[Any, ...]]:
+    """obj -> the tuple of its `names` attributes (attrgetter, in C; a tuple even for one name)."""
+    if not names:
+        return lambda obj: ()
+    get = operator.attrgetter(*names)
+    return (lambda obj: (get(obj),)) if len(names) == 1 else get
+
+
+def _values_check(vectors: list[str], scalars: list[str], ints: list[str]) -> Callable[[Any], bool]:
+    """The fast decode path's value check, compiled per class: every float finite (one sum over
+    all of them, NaN and ±inf survive it; item by item only when that sum is not finite) and every
+    integer within int64. A few C calls per message instead of a generator per field."""
+    get_v, get_s, get_i = _getter(vectors), _getter(scalars), _getter(ints)
+    chain = itertools.chain.from_iterable
+
+    def ok(obj: Any) -> bool:
+        vs, ss = get_v(obj), get_s(obj)
+        if not math.isfinite(sum(chain(vs)) + sum(ss)) and not (
+                all(map(_finite, vs)) and all(map(math.isfinite, ss))):
+            return False
+        iv = get_i(obj)
+        return not iv or (min(iv) >= INT_MIN and max(iv) <= INT_MAX)
+
+    return ok
 
 
 def _is_floaty(tp: Any) -> bool:

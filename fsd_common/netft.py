@@ -319,10 +319,10 @@ class StreamGuard:
         if base is not None:
             d = _signed(rec.rdt_sequence - base.rdt_sequence)
             if d == 0 or (-REORDER_WINDOW <= d < 0 and self._seen >> (-d - 1) & 1):
-                if self._ft_agrees(d, rec.ft_sequence - self.base.ft_sequence):
+                if self._ft_agrees(d, rec.ft_sequence - base.ft_sequence):
                     c.duplicates += 1
                     return []
-            elif -REORDER_WINDOW <= d <= self.max_jump and self._ft_agrees(d, rec.ft_sequence - self.base.ft_sequence):
+            elif -REORDER_WINDOW <= d <= self.max_jump and self._ft_agrees(d, rec.ft_sequence - base.ft_sequence):
                 self._age_chains()
                 self._advance(d)
                 if d > 0:

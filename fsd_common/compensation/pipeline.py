@@ -415,9 +415,12 @@ def compensate_many(
         flags = [_flags(s, m, e, False, o, u)
                  for e, o, s, m, u in zip(ext.tolist(), over.tolist(), st, mv, outside.tolist(), strict=True)]
     sqrt = math.sqrt
-    for w, tw, hf, fl in zip(Wc.tolist(), TW.tolist(), hfs, flags, strict=True):
+    rows: list[list[float]] = Wc.tolist()
+    tws: list[list[float]] = TW.tolist()
+    for w, tw, hf, fl in zip(rows, tws, hfs, flags, strict=True):
         fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
-        out.append(TipResult((fx, fy, fz), sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), hf, cal, fl))
+        out.append(TipResult((fx, fy, fz), sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), hf,  # type: ignore[arg-type]
+                             cal, fl))
     return out
 
 
