@@ -82,7 +82,13 @@ def test_exported_acquisition_times_match_the_simulators_truth_under_load(make_s
     print(f"acquisition-time error max {np.abs(acq_err_ms).max():.3f} ms; receive stamps p99 "
           f"{np.percentile(stamp_err_ms, 99):.2f} ms, max {stamp_err_ms.max():.2f} ms")
     # the counter's 7 kHz tick (0.14 ms) and loopback's least delay are all that is left
-    assert np.abs(acq_err_ms).max() < 1.0, (np.abs(acq_err_ms).max(), np.percentile(stamp_err_ms, 99))
+    worst = int(np.argmax(np.abs(acq_err_ms)))
+    assert np.abs(acq_err_ms).max() < 1.0, (  # what a failure needs for a diagnosis, seen once in CI
+        np.abs(acq_err_ms).max(), np.percentile(stamp_err_ms, 99), int((np.abs(acq_err_ms) > 1.0).sum()),
+        f"worst row {worst} of {len(rows)}: ft_seq {int(rows['ft_seq'].iloc[worst])}, rdt_seq "
+        f"{int(rows['rdt_seq'].iloc[worst])}, stamp error {stamp_err_ms[worst]:.3f} ms; truth rows with that "
+        f"ft_seq: {int((truth['ft_seq'] == rows['ft_seq'].iloc[worst]).sum())}; "
+        f"method {trial.acquisition_time('/drill/measured_cf').method}")
     assert np.percentile(stamp_err_ms, 99) > np.percentile(np.abs(acq_err_ms), 99)
     # seconds since the start, on the same clock
     np.testing.assert_allclose(rows["t"].to_numpy(), (rows["acq_time"].to_numpy(np.int64) - trial.start_ns) / 1e9)
