@@ -20,6 +20,8 @@ sensors:
     address: 192.168.1.21:49152
     http_port: 80                 # netftapi2.xml gives counts per unit and units
     rate_hz: 100
+    # rdt_buffer_size: 10         # kHz rates: RDT buffered mode, 10 records a datagram (set the same
+    #                             # "RDT buffer size" on the box's page; docs/netft.md)
   wrist:                          # the REMS wrist sensor (surgeon's hand force)
     address: 192.168.1.22:49152
     rate_hz: 200
@@ -31,6 +33,8 @@ compensator:                      # tip force from drill + wrist + robot (docs/c
   # every thread SCHED_FIFO at this priority, so the tip stream does not wait behind other work on
   # a busy PC (0 = normal scheduling); the unit's drop-in allows it: deploy/systemd/fsd@compensator.service.d
   realtime_priority: 10
+  # pose_wait_s: 0.05             # each tip waits (~20 ms) for the robot states around its drill sample:
+  #                               # no extrapolated poses on fast moves (docs/compensator.md)
 
 robot:
   adapter: rosbridge              # REMS publishes CRTK topics on ROS 1 (docs/robot.md)
