@@ -12,10 +12,10 @@ ROOT = Path(__file__).resolve().parent.parent
 
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    """A loopback port nobody is using right now."""
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    """A loopback port nobody is using right now (fsd_common/ports.py: below the ephemeral range)."""
+    from fsd_common.ports import free_port as pick
+
+    return pick(kind)
 
 
 def paced(rate: float, seconds: float, send: Callable[[int], None]) -> int:

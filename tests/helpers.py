@@ -8,11 +8,11 @@ import time
 from collections.abc import Callable
 from typing import Any
 
+from fsd_common import ports
+
 
 def free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return s.getsockname()[1]
+    return ports.free_port(kind)  # below the ephemeral range (fsd_common/ports.py)
 
 
 def wait_until(pred: Callable[[], Any], timeout: float = 5.0, interval: float = 0.01, what: str = "") -> Any:

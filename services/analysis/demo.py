@@ -31,6 +31,7 @@ from pathlib import Path
 from typing import IO, Any
 
 from fsd_common.keys import Topics
+from fsd_common.ports import free_port
 
 SESSION = "demo"
 
@@ -70,9 +71,7 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
 
 
 def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    with socket.socket(socket.AF_INET, kind) as s:
-        s.bind(("127.0.0.1", 0))
-        return int(s.getsockname()[1])
+    return free_port(kind)  # below the ephemeral range: not taken again before the service binds it
 
 
 def session_yaml(data_dir: Path, seed: int) -> str:
