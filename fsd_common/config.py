@@ -370,6 +370,11 @@ class SensorConfig:
     rated_range: tuple[float, ...] | None = None
     rdt_buffer_size: int = 1
 
+    @property
+    def payload_rate_hz(self) -> float:
+        """Payloads a second on this sensor's stream: one per record, one per datagram in buffered mode."""
+        return self.rate_hz / self.rdt_buffer_size
+
 
 @dataclass(frozen=True)
 class SessionConfig:

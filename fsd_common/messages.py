@@ -171,7 +171,7 @@ class Message:
             raise CodecError(f"{cls.__name__}: not a msgpack array: {exc}") from None
         if not items:
             raise CodecError(f"{cls.__name__}: an empty batch")
-        return [cls.decode(bytes(r)) for r in items]
+        return [cls.decode(r) for r in items]  # decode copies each item's bytes once
 
     @classmethod
     def from_dict(cls: type[M], raw: Any) -> M:

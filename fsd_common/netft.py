@@ -109,8 +109,12 @@ def decode_records(data: bytes | memoryview, max_records: int = MAX_BUFFER) -> l
     n = len(data)
     if n == 0 or n % RECORD.size or n > max_records * RECORD.size:
         raise ProtocolError(f"RDT datagram of {n} bytes is not 1..{max_records} records of {RECORD.size}")
-    new = tuple.__new__  # RdtRecord's own __new__ is Python code: this is the same tuple, made in C
-    return [new(RdtRecord, (t[0], t[1], t[2], t[3:])) for t in RECORD.iter_unpack(data)]
+    return [_record(t) for t in RECORD.iter_unpack(data)]
+
+
+def _record(t: tuple[int, ...]) -> RdtRecord:
+    """An unpacked `>III6i` as an RdtRecord, made in C (RdtRecord's own __new__ is Python code)."""
+    return tuple.__new__(RdtRecord, (t[0], t[1], t[2], t[3:]))
 
 
 @dataclass(frozen=True, slots=True)
@@ -486,8 +490,7 @@ def decode_record(data: bytes | memoryview) -> RdtRecord:
     """The one record of a real-time-mode datagram: exactly 36 bytes; ProtocolError otherwise."""
     if len(data) != RECORD.size:
         raise ProtocolError(f"RDT datagram of {len(data)} bytes in real-time mode (one record is {RECORD.size})")
-    t = RECORD.unpack(data)
-    return RdtRecord(t[0], t[1], t[2], t[3:])
+    return _record(RECORD.unpack(data))
 
 
 Batch = list[tuple[RdtRecord, int]]  # genuine records with their receive stamps, oldest first
@@ -617,8 +620,8 @@ class RdtClient:
             self.counters.malformed += 1
             self._error(str(exc))
             return
-        t = recv_ns - (len(records) - 1) * self.period_ns  # record i of n: n-1-i periods before arrival
         period = self.period_ns
+        t = recv_ns - (len(records) - 1) * period  # record i of n: n-1-i periods before arrival
         guard = self.guard
         for rec in records:
             fast = guard.feed_next(rec, t)

@@ -269,7 +269,7 @@ def acquisition_times(trial: Trial, topic: str) -> AcquisitionTime:
         # (back-dated buffered-mode stamps may step back a little between two datagrams), else by stamp
         ft = a["ft_seq"]
         order = np.arange(stamp.size) if np.all(np.diff(ft) > 0) else np.argsort(stamp, kind="stable")
-        fixed, dj = dejitter(stamp[order], a["ft_seq"][order])
+        fixed, dj = dejitter(stamp[order], ft[order])
         if dj.applied:
             out = np.empty_like(stamp)
             out[order] = fixed

@@ -12,7 +12,7 @@ import zenoh
 
 from fsd_common.compensation.tracks import PoseTrack, WristTrack
 from fsd_common.errors import CodecError
-from fsd_common.messages import JointState, WrenchSample, batch_len
+from fsd_common.messages import JointState, WrenchSample
 from services.compensator.state import Counters
 
 log = logging.getLogger(__name__)
@@ -41,12 +41,12 @@ class Intake:
         now_ns = time.time_ns()  # one clock read per batch: the samples arrived within microseconds
         self.batched = False
         for payload in payloads:
-            self.batched = self.batched or batch_len(payload) > 1
             try:
                 batch = WrenchSample.decode_many(payload)  # one sample, or a buffered-mode batch
             except Exception as exc:  # a service never dies on input
                 self.dropped(exc)
                 continue
+            self.batched = self.batched or len(batch) > 1
             drills += [w for w in batch if self.plausible(w.stamp, now_ns, "drill sample")]
         if drills:
             self._count_gaps(drills)

@@ -95,10 +95,8 @@ class Compensator:
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
         self._held: deque[WrenchSample] = deque()  # drill samples waiting for their robot states (pose_wait_s)
-        drill_rate = settings_rate(rt, settings.drill_sensor)
         # its cache holds payloads: with the drill in buffered mode, a batch of tips per drill datagram
-        drill_cfg = rt.cfg.sensors.get(settings.drill_sensor)
-        self.tip_pub = rt.publisher(self.keys.tip, rate_hz=drill_rate / (drill_cfg.rdt_buffer_size if drill_cfg else 1))
+        self.tip_pub = rt.publisher(self.keys.tip, rate_hz=payload_rate(rt, settings.drill_sensor))
         self._pack_tip = packer(TipForce)  # no checked message object per tip (up to 7000 a second)
         self.reload = Reloader(artifact_path=settings.artifact, drill_sensor=settings.drill_sensor, limits=self.limits,
                                loader=loader, stop=rt.stop, counters=self.counters, current_id=lambda: self.active.id,
@@ -380,6 +378,6 @@ class Compensator:
                     self.intake.dropped(exc)
 
 
-def settings_rate(rt: ServiceRuntime, sensor: str) -> float:
+def payload_rate(rt: ServiceRuntime, sensor: str) -> float:
     sc = rt.cfg.sensors.get(sensor)
-    return sc.rate_hz if sc is not None else 1000.0
+    return sc.payload_rate_hz if sc is not None else 1000.0

@@ -69,7 +69,7 @@ class Bridge:
         self.sensor = sensor
         self.calibration = calibration
         # the cache holds payloads: in buffered mode one per datagram, not one per record
-        self.pub = rt.publisher(rt.keys.measured_cf(sensor.name), rate_hz=sensor.rate_hz / sensor.rdt_buffer_size)
+        self.pub = rt.publisher(rt.keys.measured_cf(sensor.name), rate_hz=sensor.payload_rate_hz)
         self.client = netft.RdtClient(sensor.host, sensor.port, calibration, self._on_records,
                                       rate_hz=box_rate_hz, buffer_size=sensor.rdt_buffer_size,
                                       stall_timeout_s=sensor.stall_timeout_s)
