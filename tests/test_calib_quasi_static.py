@@ -139,3 +139,20 @@ def test_fsd_calibrate_stores_the_robots_pose_latency_in_the_artifact(tmp_path):
     assert main(["calibrate", "tool-weight", *files, "-o", str(given), "--no-figures", "--degrees", "2-4",
                  "--pose-latency", "0.012"]) == 0
     assert load_artifact(given.read_bytes()).pose_latency_s == pytest.approx(0.012)
+
+
+def test_a_sweep_too_brief_to_dwell_is_reported_as_all_samples(tmp_path, sweeps):
+    """A sweep whose dwells are shorter than the settle time gives too few dwell samples; the fit
+    then uses all of that trial's samples, and the report must say so (and name the trial) rather
+    than claim the samples were taken while the robot dwelt."""
+    fast = tmp_path / "fast.mcap"
+    assert main(["sim", "record", "tool-weight-sweep", "-o", str(fast), "--seed", "3", "-c", str(SIM),
+                 "--set", "grid=4", "--set", "dwell=0.1"]) == 0
+    out = tmp_path / "tw.fsdcal"
+    assert main(["calibrate", "tool-weight", str(sweeps[0]), str(fast), "-o", str(out), "-q", "--no-figures"]) == 0
+    report = out.with_suffix(".md").read_text()
+    section = report.split("### drill sensor", 1)[1].split("###", 1)[0]
+    fast_id = read_trial(fast).trial_id or fast.stem
+    assert "dwelt too briefly" in section and str(fast_id) in section, section[:600]
+    m = re.search(r"only (\d+) dwell samples", section)
+    assert m and int(m.group(1)) < 100

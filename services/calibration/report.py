@@ -8,7 +8,7 @@ from typing import Any
 
 import numpy as np
 
-from services.calibration.toolweight import AXES, SensorFit
+from services.calibration.toolweight import AXES, SensorFit, quasi_static_summary
 
 _SCALE = np.array([1e3] * 3 + [1e3] * 3)  # N -> mN, N·m -> N·mm
 _UNIT = ["mN"] * 3 + ["N·mm"] * 3
@@ -31,8 +31,7 @@ def tool_weight_markdown(reports: dict[str, Any]) -> str:
         ph, bp = r["physics"], r["bernstein"]
         rg = r["range"]
         qs = r.get("quasi_static") or {}
-        kept = (f" ({qs['kept']} of {qs['of']} taken while the robot dwelt)" if qs and not qs.get("disabled")
-                else " (all samples, the robot's motion included)" if qs else "")
+        kept = f" ({quasi_static_summary(qs)})" if qs else ""
         lines += [
             f"### {sensor} sensor",
             f"{r['samples']} samples{kept} from {len(r['trials'])} trial(s); held-out errors from {r['folds']}-fold CV "

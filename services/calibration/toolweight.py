@@ -113,8 +113,24 @@ def select_quasi_static(series: Sequence[PoseWrench]) -> tuple[list[PoseWrench],
             out.append(s)
             why = "robot motion unknown" if s.still is None else f"only {n_still} dwell samples"
             per_trial[s.trial] = {"kept": len(s), "of": len(s), "used": f"all samples ({why})"}
+    fell_back = sorted(t for t, v in per_trial.items() if v["used"].startswith("all"))
     return out, {"kept": sum(v["kept"] for v in per_trial.values()), "of": sum(v["of"] for v in per_trial.values()),
-                 "speed_rad_s": DWELL_SPEED_RAD_S, "settle_s": SETTLE_S, "per_trial": per_trial}
+                 "speed_rad_s": DWELL_SPEED_RAD_S, "settle_s": SETTLE_S, "per_trial": per_trial,
+                 "all_samples_trials": fell_back}
+
+
+def quasi_static_summary(qs: dict[str, Any]) -> str:
+    """What the fit used, in words: the dwell samples, or where a trial dwelt too briefly, all of its
+    samples (the moving ones carry inertia and pose-pairing error: the fix is slower sweeps)."""
+    if qs.get("disabled"):
+        return "all samples, the robot's motion included (--all-samples)"
+    fell = qs.get("all_samples_trials") or []
+    if not fell:
+        return f"{qs['kept']} of {qs['of']} taken while the robot dwelt"
+    why = "; ".join(f"{t}: {qs['per_trial'][t]['used']}" for t in fell)
+    return (f"{qs['kept']} samples; {len(fell)} of {len(qs['per_trial'])} trial(s) dwelt too briefly and gave "
+            f"all their samples, moving ones included ({why}): record sweeps with longer dwells "
+            f"(a trial needs {MIN_STILL} samples taken {SETTLE_S:.2f} s or more after the robot stopped)")
 
 
 def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES, max_samples: int = 6000,
@@ -131,8 +147,7 @@ def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES
     else:
         n = sum(len(s) for s in series)
         qs = {"kept": n, "of": n, "per_trial": {}, "disabled": True}
-    progress(f"  {sensor}: {qs['kept']} of {qs['of']} samples "
-             + ("(all: --all-samples)" if not quasi_static else "taken while the robot dwelt"))
+    progress(f"  {sensor}: {quasi_static_summary(qs)}")
     per_trial = max(200, max_samples // len(series))
     parts = [s.decimate(per_trial) for s in series]
     X = np.concatenate([p.X for p in parts])
