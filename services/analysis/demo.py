@@ -50,7 +50,7 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
     """The trials of the demo, grouped by phase. Quick: enough for every figure, in CI time."""
     if quick:
         return {
-            "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 4, "speed": 3})],
+            "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 4, "speed": 1.5})],
             "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 5, "speed": 2})],
             "drilling": [Step("egg-point", "egg-point", 1, {"points": 9, "speed": 2}),
                          Step("egg-path", "egg-path", 1, {"path_s": 6, "speed": 1.5}),
