@@ -187,7 +187,7 @@ def test_recorded_trial_carries_the_hysteresis_of_the_whole_trajectory(make_sess
     model = build_model(cfg)
     assert model.params.hysteresis and model.params.cable_position
     scene = RigScene(model, clock=lambda: start, scenario="idle", epoch_ns=start)
-    scene.start("egg-point", {"points": 2}, t_ns=info["scenario_start_ns"])
+    scene.start("egg-point", {"points": 2}, t_ns=info["requested_ns"])
     s = scene.sample(_tick_time(_tick_of(stamps)))
     np.testing.assert_allclose(tw, s.tool_weight, rtol=0, atol=1e-12)
     plain = model.true_tool_weight("drill", s.pose[:, 3], s.pose[:, 4], pos=s.pose[:, :3])

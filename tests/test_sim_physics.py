@@ -330,12 +330,35 @@ def test_cached_rows_match_direct_sampling_at_todays_epoch() -> None:
     clock = [t0]
     scene = RigScene(RigModel(seed=2), clock=lambda: clock[0], scenario="idle")
     run = scene.start("egg-point", {"points": 1}, t_ns=t0 + 100_000_000)
-    ts = [t0 + 101_000_000 + k * 9_999_991 for k in range(300)]
+    ts = [run.start_ns + 1_000_000 + k * 9_999_991 for k in range(300)]
     direct = scene.sample(np.array([t * 7000 // 1_000_000_000 * 1_000_000_000 // 7000 for t in ts]))
     for i, t in enumerate(ts[::37]):
         np.testing.assert_allclose(scene.wrench("drill", t), direct.drill[i * 37], atol=1e-9)
         assert scene.truth(1, 1, t).scenario == "egg-point"
-    assert scene.current(t0 + 100_000_000).run == run.run
+    assert scene.current(run.start_ns).run == run.run
+
+
+@pytest.mark.parametrize("at_s", [0.7, 2.2, 4.1])
+def test_a_scenario_started_while_the_robot_moves_starts_from_rest_without_a_jolt(at_s: float) -> None:
+    """Idle keeps the robot moving; a scenario requested mid-move must not stop it in one tick
+    (a velocity step reads as a jolt of newtons to any acceleration estimate): the robot is braked
+    to rest first, with pose, velocity and acceleration continuous, and the scenario starts then."""
+    t0 = 1_800_000_000_000_000_000
+    scene = RigScene(RigModel(seed=4), clock=lambda: t0, scenario="idle", epoch_ns=t0)
+    t = t0 + int(at_s * 1e9)
+    before = scene.sample(np.array([t - 1_000_000, t]))
+    assert np.abs(before.vel[1]).max() > 1e-3  # idle is moving there
+    run = scene.start("egg-point", {"points": 1}, t_ns=t)
+    assert t < run.start_ns <= t + 0.5e9
+    ts = np.arange(t - 50_000_000, run.start_ns + 50_000_000, 1_000_000)  # 1 ms steps across both switches
+    s = scene.sample(ts)
+    np.testing.assert_allclose(s.pose[ts < t][-1], before.pose[0], atol=1e-9)  # the past is unchanged
+    dv = np.abs(np.diff(s.vel, axis=0)).max(axis=0)
+    assert dv.max() < 0.02 * np.abs(before.vel[1]).max() + 1e-4, dv  # no step: velocity continuous at 1 ms
+    assert np.abs(s.vel[np.searchsorted(ts, run.start_ns)]).max() < 1e-6  # at rest when the scenario starts
+    acc = np.diff(s.vel, axis=0) / 1e-3
+    assert np.abs(acc).max() < 20.0  # m/s², rad/s²: a brake, not a collision
+    assert scene.current(run.start_ns).name == "egg-point" and scene.current(t).name == "idle"
 
 
 def test_inertia_is_off_by_default_and_minus_m_a_when_on() -> None:

@@ -76,7 +76,8 @@ def simulate(cfg: SessionConfig, scenario: str, *, seed: int | None = None,
     for b in boxes:
         b._rng.seed(f"{model.seed}:{b.sensor}")
     clock.t = epoch
-    run = scene.start(scenario, options, t_ns=epoch + int(pre_s * 1e9))
+    requested = epoch + int(pre_s * 1e9)
+    run = scene.start(scenario, options, t_ns=requested)  # begins later if the idle robot must stop first
     end = run.end_ns + int(post_s * 1e9)
     jit = random.Random(f"{model.seed}:host")
     keys = Keys(cfg.session)
@@ -137,7 +138,7 @@ def simulate(cfg: SessionConfig, scenario: str, *, seed: int | None = None,
                 ends_ns=st["ends_ns"], requested=st["requested"], contact=st["contact"], enabled=st["enabled"],
                 seed=st["seed"])))
     out.sort(key=lambda x: x[0])
-    info = {"epoch_ns": epoch, "scenario_start_ns": run.start_ns, "scenario_end_ns": run.end_ns, "end_ns": end,
+    info = {"epoch_ns": epoch, "requested_ns": requested, "scenario_start_ns": run.start_ns, "scenario_end_ns": run.end_ns, "end_ns": end,
             "seed": model.seed, "duration_s": run.plan.duration, "run": run.run,
             "params": dataclasses.asdict(model.params)}
     return out, info

@@ -530,6 +530,29 @@ def _idle(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str
     return Plan("idle", model, duration, path, guided=True, tremor=p.tremor)
 
 
+BRAKE_S = 0.3  # how long a hand on a moving tool takes to bring it to rest before a new scenario
+
+
+def brake_plan(model: RigModel, q0: np.ndarray, v0: np.ndarray, a0: np.ndarray, duration: float = BRAKE_S) -> Plan:
+    """The robot brought to rest from pose q0, velocity v0 and acceleration a0 (joint space, per s)
+    over `duration`, guided like idle: a quartic with the start's pose, velocity and acceleration
+    and zero velocity and acceleration at the end. A scenario that supersedes a moving one starts
+    after it; before, the velocity stepped to zero in one tick, which no robot does and which a
+    compensator's acceleration estimate reads as a jolt of newtons."""
+    T = float(duration)
+    c4 = (v0 + a0 * T / 2) / (2 * T**3)
+    c3 = -(2 * a0 / 3 + v0 / T) / T
+
+    lead = 0.01  # the polynomial from 10 ms before the start, so derivatives taken at the start are whole
+
+    def fn(s: np.ndarray) -> np.ndarray:
+        tau = (s * (T + lead) - lead)[:, None]
+        return q0 + v0 * tau + a0 * tau**2 / 2 + c3 * tau**3 + c4 * tau**4
+
+    path = Path(np.asarray(q0, float), [(-lead, T, fn)])
+    return Plan("idle", model, T, path, guided=True, tremor=model.params.tremor)
+
+
 _BUILDERS: dict[str, Callable[[RigModel, np.ndarray, np.random.Generator, dict[str, Any], float], Plan]] = {
     "tool-weight-sweep": _sweep,
     "hand-force": _hand_force,

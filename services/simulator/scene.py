@@ -26,7 +26,7 @@ from services.simulator.physics import (
     hysteresis_run,
     hysteresis_step,
 )
-from services.simulator.scenarios import HOME, Plan, build_plan
+from services.simulator.scenarios import HOME, Plan, brake_plan, build_plan
 
 Wrench = tuple[float, float, float, float, float, float]
 
@@ -184,6 +184,7 @@ class RigScene:
         with self._lock:
             pose = self._start_pose
             keep: list[Run] = []
+            brake: Plan | None = None
             if self._runs:
                 self._extend(t)
                 covered = False
@@ -194,11 +195,17 @@ class RigScene:
                         continue
                     if r.end_ns > t:
                         pose, covered = self._plan_pose(r, t), True
+                        brake = self._brake(r, t, pose)
                         r.aborted = r.aborted or (r.requested and t < r.planned_end_ns)
                         r.end_ns = t
                     keep.append(r)
                 if not covered and keep:
                     pose = self._plan_pose(keep[-1], keep[-1].end_ns)
+            if brake is not None:  # the robot was moving: brought to rest first, then the scenario
+                t_brake = t + int(round(brake.duration * 1e9))
+                keep.append(Run(self._next_run, "idle", brake, t, t_brake, False))
+                self._next_run += 1
+                pose, t = brake.end_pose(), t_brake
             plan = build_plan(name, self.model, pose, options=opts, run=self._next_run)
             run = Run(self._next_run, name, plan, t, t + int(round(plan.duration * 1e9)), requested)
             self._next_run += 1
@@ -215,6 +222,16 @@ class RigScene:
     def stop(self, t_ns: int | None = None) -> Run:
         """End the current run now; the idle loop takes over."""
         return self.start("idle", t_ns=t_ns, requested=False)
+
+    def _brake(self, r: Run, t_ns: int, pose: np.ndarray) -> Plan | None:
+        """A brake from run r's motion at t_ns, or None when the robot is (nearly) at rest there."""
+        h = 1e-3
+        tr = (t_ns - r.start_ns) / 1e9
+        q = r.plan.robot_pose(np.array([tr - h, tr, tr + h]))
+        v, a = (q[2] - q[0]) / (2 * h), (q[2] - 2 * q[1] + q[0]) / (h * h)
+        if np.abs(v).max() < 1e-4 and np.abs(a).max() < 1e-3:
+            return None
+        return brake_plan(self.model, pose, v, a)
 
     def _plan_pose(self, r: Run, t_ns: int) -> np.ndarray:
         return r.plan.robot_pose(np.array([(t_ns - r.start_ns) / 1e9]))[0]
