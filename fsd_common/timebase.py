@@ -32,6 +32,7 @@ that one is used. A remote stamp goes onto the local (recorder's) timeline as `t
 from __future__ import annotations
 
 import math
+from collections import deque
 from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
@@ -172,6 +173,43 @@ METHODS = {
     "stamp": "the sender's stamp, on the recorder's clock",
     "receive": "the recorder's receive time (log_time)",
 }
+
+
+
+
+class ClockPin:
+    """A sender's own sample stamps moved onto the host clock as they arrive, one at a time.
+
+    The offset is the smallest (receive time - sender stamp) over the last `window_s`: the least
+    delayed message pins the clock, as `dejitter` does for the box counters. So states the sender
+    sampled on time but the host read late (a stalled process catching up on a burst) keep their
+    true spacing instead of all taking the burst's receive time. A sender clock that steps forward
+    is followed at once (a smaller offset); one that steps back makes pinned times too early, and is
+    followed once the old offset leaves the window, or at once when a pinned time falls more than
+    `max_behind_s` behind its receipt, which no queue on a working host delays it by."""
+
+    def __init__(self, window_s: float = 10.0, max_behind_s: float = 0.5) -> None:
+        self.window_ns = int(window_s * 1e9)
+        self.max_behind_ns = int(max_behind_s * 1e9)
+        self._mins: deque[tuple[int, int]] = deque()  # (receive time, offset), offsets increasing
+        self.resets = 0
+
+    def __call__(self, sender_ns: int, receive_ns: int) -> int:
+        """The host time at which the sender stamped `sender_ns`, given when it arrived."""
+        off = receive_ns - sender_ns
+        q = self._mins
+        while q and q[-1][1] >= off:
+            q.pop()
+        q.append((receive_ns, off))
+        while q[0][0] < receive_ns - self.window_ns:
+            q.popleft()
+        t = sender_ns + q[0][1]
+        if receive_ns - t > self.max_behind_ns:  # the sender's clock stepped: start over from here
+            q.clear()
+            q.append((receive_ns, off))
+            self.resets += 1
+            t = receive_ns
+        return t
 
 
 @dataclass(frozen=True)

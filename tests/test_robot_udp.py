@@ -75,3 +75,50 @@ def test_udp_adapter_counts_junk_and_recovers_after_a_controller_restart(make_se
                 assert list(w.js[-1].position) == [POSE[j] for j in robot_udp.JOINT_NAMES]
         finally:
             bridge.stop()
+
+
+def test_a_burst_after_a_controller_stall_keeps_the_controllers_spacing(make_session, router):
+    """A controller (any implementation of the protocol) samples every 5 ms on its own clock; the
+    host reads 20 of its states late, in one burst. measured_js must keep the controller's spacing
+    on the host clock: stamped on receipt, the burst's states would share one time and every drill
+    sample in the gap would pair with the wrong pose."""
+    import time
+
+    cfg = make_session(robot=True)
+    router(cfg)
+    host, port = parse_host_port(cfg.robot["address"])
+    skew = -3_600_000_000_000  # the controller's clock is an hour behind the host's
+    with open_session(cfg) as s:
+        w = RobotWatch(s, Keys(cfg.session))
+        bridge = ServiceThread(robot_bridge.run, cfg, "robot-bridge").start()
+        try:
+            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ctl:
+                ctl.bind((host, port))
+                ctl.settimeout(10.0)
+                data, client = ctl.recvfrom(64)
+                assert robot_udp.decode_request(data) == robot_udp.CMD_START
+                period = 5_000_000
+                t0 = time.time_ns()
+                sent = []
+                held = []
+                for k in range(120):
+                    due = t0 + k * period
+                    st = robot_udp.RobotState(k + 1, due + skew, True, (0.0, 0.0, 0.0, 0.001 * k, 0.0), (0.0,) * 5)
+                    sent.append(due)
+                    if 40 <= k < 60:  # sampled on time, but held back and sent with state 60
+                        held.append(st)
+                        continue
+                    time.sleep(max(0.0, (due - time.time_ns()) / 1e9))
+                    for h in [*held, st]:
+                        ctl.sendto(robot_udp.encode_state(h), client)
+                    held = []
+                wait_until(lambda: w.count() >= 120, what="120 robot states")
+        finally:
+            bridge.stop()
+    js = sorted(w.js[:120], key=lambda j: j.position[3])
+    stamps = [j.stamp for j in js]
+    gaps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+    # every step is the controller's 5 ms (the pin may tighten by a few hundred µs once, early on)
+    assert all(period - 1_000_000 <= g <= period + 1_000_000 for g in gaps[30:]), [(i, g) for i, g in enumerate(gaps) if abs(g - period) > 1_000_000]
+    # and on the host clock: within a few ms of when the controller sampled (its clock is an hour off)
+    assert all(abs(st - due) < 5_000_000 for st, due in zip(stamps[30:], sent[30:], strict=True))

@@ -11,6 +11,7 @@ from typing import Any
 from fsd_common import robot_udp
 from fsd_common.config import parse_host_port
 from fsd_common.errors import ProtocolError
+from fsd_common.timebase import ClockPin
 
 
 class Adapter:
@@ -32,6 +33,7 @@ class Adapter:
         last_start = 0.0
         last_rx = time.monotonic()
         outage = False
+        pin = ClockPin()
         try:
             while not self.stop.is_set():
                 now = time.monotonic()
@@ -62,7 +64,9 @@ class Adapter:
                 last_rx, outage = time.monotonic(), False
                 c.last_error = ""
                 names = robot_udp.JOINT_NAMES[: len(st.position)]
-                self.sink(names, st.position, st.velocity, st.enabled)
+                # the controller's own sample time on the host clock: after a host stall the burst of
+                # states keeps its spacing (receive times would bunch it, and poses pair wrongly)
+                self.sink(names, st.position, st.velocity, st.enabled, stamp=pin(st.stamp, time.time_ns()))
         finally:
             with contextlib.suppress(OSError):
                 sock.send(robot_udp.encode_request(robot_udp.CMD_STOP))
