@@ -84,9 +84,74 @@ def test_quasi_static_marks_only_settled_samples():
     roll = np.where(t < 1_000_000_000, t * 0.2e-9, 0.2)             # moves for 1 s, then dwells
     tilt = np.zeros_like(roll, dtype=float)
     s = np.arange(0, 3_000_000_000, 10_000_000)                     # sensor at 100 Hz
-    still = quasi_static(t, roll.astype(float), tilt, s, speed_rad_s=0.01, settle_s=0.15)
+    still = quasi_static(t, roll.astype(float), tilt, s, speed_rad_s=0.01, settle_s=0.15, after_s=0.0)
     assert not still[s < 1_150_000_000].any()                       # moving, or not yet settled
     assert still[(s > 1_160_000_000) & (s < 2_990_000_000)].all()
+
+
+def test_quasi_static_looks_ahead_for_the_late_pose():
+    """A robot reporting its pose ~10 ms late: the first samples of a move are taken before any
+    state says it moves. Those within after_s before the move starts are not still."""
+    t = np.arange(0, 3_000_000_000, 5_000_000)
+    roll = np.where(t < 2_000_000_000, 0.0, (t - 2_000_000_000) * 0.2e-9)  # dwells 2 s, then turns
+    s = np.arange(0, 3_000_000_000, 10_000_000)
+    still = quasi_static(t, roll, np.zeros_like(roll), s, settle_s=0.15, after_s=0.05)
+    assert still[(s > 160_000_000) & (s < 1_940_000_000)].all()
+    assert not still[s >= 1_960_000_000].any()  # within 50 ms of the move, or in it
+
+
+INERTIA_SIM = """
+  profile: ideal
+  physics:
+    inertia: true
+    pose_latency_s: 0.008
+    cable_mass: 0.08
+"""
+
+
+def test_the_inertial_mass_is_identified_on_shuttling_sweeps(tmp_path):
+    """The static fit weighs the drill with the cable's pull on it; only the drill is accelerated
+    with the robot. Sweeps that shuttle the tool between poses give the inertial/static mass ratio,
+    stored as the artifact's inertia_scale; its d'Alembert load then matches the simulator's truth
+    (the drill's own mass). Sweeps that only turn leave the static mass, and say why."""
+    import yaml
+
+    from fsd_common.calibration.artifact import load_artifact
+    from services.simulator.physics import RigParams
+
+    doc = yaml.safe_load(SIM.read_text())
+    sim = doc.setdefault("simulator", {})
+    sim.update(yaml.safe_load("x:" + INERTIA_SIM)["x"])
+    cfg = tmp_path / "inertia.yaml"
+    cfg.write_text(yaml.safe_dump(doc))
+    params = RigParams.from_config(sim["physics"], "ideal")
+    out = {}
+    for shuttle in (0.004, 0.0):
+        files = []
+        for seed in (1, 2):
+            p = tmp_path / f"tw{seed}-{shuttle}.mcap"
+            assert main(["sim", "record", "tool-weight-sweep", "-o", str(p), "--seed", str(seed), "-c", str(cfg),
+                         "--set", "grid=5", "--set", f"shuttle={shuttle}"]) == 0
+            files.append(str(p))
+        o = tmp_path / f"tw-{shuttle}.fsdcal"
+        assert main(["calibrate", "tool-weight", *files, "-o", str(o), "-q", "--no-figures", "--degrees", "2-4"]) == 0
+        out[shuttle] = load_artifact(o.read_bytes())
+    art = out[0.004]
+    rep = art.reports["tool_weight"]
+    static_mass = rep["drill"]["physics"]["mass_kg"]
+    assert static_mass > params.drill_mass * 1.1  # the cable makes the static mass the wrong inertia
+    lat = rep["pose_latency"]
+    assert lat["inertia_used"] is True
+    assert lat["inertia_scale"] == pytest.approx(params.drill_mass / static_mass, rel=0.08), lat
+    assert art.meta["tool_weight"]["drill"]["inertia_scale"] == lat["inertia_scale"]
+    acc = np.array([[0.0, 0.0, 1.0]])
+    loaded = art.inertial_load_many("drill", np.zeros(1), np.zeros(1), acc)
+    plain = out[0.0].inertial_load_many("drill", np.zeros(1), np.zeros(1), acc)
+    assert np.linalg.norm(loaded[0, :3]) == pytest.approx(params.drill_mass, rel=0.08)  # m·|a|, |a| = 1
+    assert np.linalg.norm(plain[0, :3]) == pytest.approx(static_mass, rel=0.02)
+    flat = out[0.0].reports["tool_weight"]["pose_latency"]
+    assert flat["inertia_used"] is False and "did not shuttle" in flat["inertia_reason"]
+    assert "inertia_scale" not in out[0.0].meta["tool_weight"]["drill"]
 
 
 def _art(fit) -> object:

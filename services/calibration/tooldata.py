@@ -33,10 +33,11 @@ class PoseWrench:
     tilt: np.ndarray
     wrench: np.ndarray
     still: np.ndarray | None = None  # (N,) bool: the robot had dwelt (quasi_static) at the sample, None = unknown
+    acc: np.ndarray | None = None    # (N, 3) end-effector linear acceleration, world axes, m/s²; None = unknown
 
     def __post_init__(self) -> None:
         n = len(self.stamp)
-        if self.still is not None and self.still.shape != (n,):
+        if (self.still is not None and self.still.shape != (n,)) or (self.acc is not None and self.acc.shape != (n, 3)):
             raise CalibrationInputError(f"{self.trial}/{self.sensor}: inconsistent array shapes")
         if self.roll.shape != (n,) or self.tilt.shape != (n,) or self.wrench.shape != (n, 6):
             raise CalibrationInputError(f"{self.trial}/{self.sensor}: inconsistent array shapes")
@@ -54,7 +55,7 @@ class PoseWrench:
 
     def take(self, idx: np.ndarray) -> PoseWrench:
         return PoseWrench(self.trial, self.sensor, self.stamp[idx], self.roll[idx], self.tilt[idx], self.wrench[idx],
-                          None if self.still is None else self.still[idx])
+                          None if self.still is None else self.still[idx], None if self.acc is None else self.acc[idx])
 
     def decimate(self, max_samples: int) -> PoseWrench:
         if len(self) <= max_samples:
@@ -87,14 +88,18 @@ def interp_pose(js_stamp: np.ndarray, js_roll: np.ndarray, js_tilt: np.ndarray,
 
 DWELL_SPEED_RAD_S = 0.01  # roll/tilt slower than this counts as still
 SETTLE_S = 0.15           # ... for this long before a sample: the tool has stopped swinging
+AFTER_S = 0.05            # ... and this long after it: a robot reports its pose late (REMS ~10 ms)
 
 
 def quasi_static(js_stamp: np.ndarray, js_roll: np.ndarray, js_tilt: np.ndarray, stamp: np.ndarray, *,
-                 speed_rad_s: float = DWELL_SPEED_RAD_S, settle_s: float = SETTLE_S) -> np.ndarray:
+                 speed_rad_s: float = DWELL_SPEED_RAD_S, settle_s: float = SETTLE_S,
+                 after_s: float = AFTER_S) -> np.ndarray:
     """True for the samples at `stamp` (ns) where the robot has dwelt: its roll and tilt rates stayed
-    below `speed_rad_s` over the `settle_s` before the sample (acquisition times, one clock). Samples
-    taken while the robot moves carry inertia, cable swing and pose-pairing error: a tool-weight fit
-    on them models the motion, not the weight."""
+    below `speed_rad_s` over the `settle_s` before the sample and the `after_s` after it
+    (acquisition times, one clock). Samples taken while the robot moves carry inertia, cable swing
+    and pose-pairing error: a tool-weight fit on them models the motion, not the weight. The look
+    ahead is for the pose latency: the first samples of a move are taken before any state says the
+    robot moves (with a sweep that also shuttles the tool, each gave up to 0.5 N of inertia)."""
     order = np.argsort(js_stamp, kind="stable")
     t = js_stamp[order].astype(np.float64) * 1e-9
     if t.size < 2:
@@ -104,11 +109,44 @@ def quasi_static(js_stamp: np.ndarray, js_roll: np.ndarray, js_tilt: np.ndarray,
     moving = np.concatenate([[True], rate > speed_rad_s])  # moving[k]: the step that ends at robot sample k
     ends = np.cumsum(moving)
     ts = stamp.astype(np.float64) * 1e-9
-    hi = np.searchsorted(t, ts, side="right")                # robot samples up to the sample
+    hi = np.searchsorted(t, ts + after_s, side="right")      # robot samples up to after_s after the sample
     lo = np.searchsorted(t, ts - settle_s, side="left")      # ... since settle_s before it
     n_moving = ends[np.clip(hi - 1, 0, None)] - np.where(lo > 0, ends[np.clip(lo - 1, 0, None)], 0)
     # still: the window has robot samples, none of them ends a moving step, and the window is covered
-    return (hi - lo >= 2) & (n_moving == 0) & (ts - settle_s >= t[0]) & (ts <= t[-1])
+    return (hi - lo >= 2) & (n_moving == 0) & (ts - settle_s >= t[0]) & (ts + after_s <= t[-1])
+
+
+ACC_WINDOW_S = 0.025  # the acceleration is the slope of the x/y/z velocities over this window (as the compensator's)
+
+
+def ee_acceleration(js_stamp: np.ndarray, xyz: np.ndarray, vel: np.ndarray | None, stamp: np.ndarray) -> np.ndarray:
+    """(N, 3) end-effector linear acceleration (world axes, m/s²) at `stamp` (ns) from the robot's
+    x/y/z joints: the least-squares slope of their velocity over ACC_WINDOW_S centred on each state
+    (velocities from the positions when the robot reports none), interpolated at the stamps."""
+    order = np.argsort(js_stamp, kind="stable")
+    t = js_stamp[order].astype(np.float64) * 1e-9
+    if t.size < 5:
+        return np.zeros((len(stamp), 3))
+    p = np.asarray(xyz, dtype=np.float64)[order]
+    v = np.asarray(vel, dtype=np.float64)[order] if vel is not None and len(vel) else np.gradient(p, t, axis=0)
+    # a centred window of states: sums over [lo, hi) by cumulative sums, one pass for all states
+    lo = np.searchsorted(t, t - ACC_WINDOW_S / 2, side="left")
+    hi = np.searchsorted(t, t + ACC_WINDOW_S / 2, side="right")
+    tc = t - t[0]  # small numbers: the sums below lose nothing
+
+    def wsum(x: np.ndarray) -> np.ndarray:
+        c = np.concatenate([np.zeros((1, *x.shape[1:])), np.cumsum(x, axis=0)])
+        return c[hi] - c[lo]
+
+    n = (hi - lo).astype(np.float64)
+    st, stt = wsum(tc), wsum(tc * tc)
+    sv, stv = wsum(v), wsum(tc[:, None] * v)
+    den = n * stt - st * st
+    ok = (n >= 3) & (den > 1e-12)
+    a = np.zeros_like(v)
+    a[ok] = (n[ok, None] * stv[ok] - st[ok, None] * sv[ok]) / den[ok, None]
+    ts = stamp.astype(np.float64) * 1e-9
+    return np.column_stack([np.interp(ts, t, a[:, k]) for k in range(3)])
 
 
 def interp_wrench(src_stamp: np.ndarray, src: np.ndarray, stamp: np.ndarray,
@@ -152,6 +190,10 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
     pos = np.asarray(js["position"], dtype=np.float64)
     js_roll, js_tilt = pos[:, names.index("roll")], pos[:, names.index("tilt")]
     js_stamp = np.asarray(js["acq_time"], dtype=np.int64)  # acquisition times (fsd_common.timebase)
+    xyz_idx = [names.index(j) for j in ("x", "y", "z")] if all(j in names for j in ("x", "y", "z")) else None
+    js_vel = None
+    if xyz_idx is not None and "velocity" in js and all(len(v) == len(names) for v in js["velocity"]):
+        js_vel = np.asarray([list(v) for v in js["velocity"]], dtype=np.float64)[:, xyz_idx]
     out: dict[str, PoseWrench] = {}
     info: dict[str, dict[str, str]] = {}
     window = _scenario_window(meta)
@@ -165,13 +207,15 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
         wrench = np.column_stack([np.asarray(a["force"], dtype=np.float64), np.asarray(a["torque"], dtype=np.float64)])
         roll, tilt, inside = interp_pose(js_stamp, js_roll, js_tilt, stamp)
         still = quasi_static(js_stamp, js_roll, js_tilt, stamp)
+        acc = None if xyz_idx is None else ee_acceleration(js_stamp, pos[:, xyz_idx], js_vel, stamp)
         if "status" in a:
             inside &= np.asarray(a["status"]) == 0
         if window is not None:  # a simulated trial: only the scenario itself (not the idle lead-in/out)
             inside &= (stamp >= window[0]) & (stamp <= window[1])
         if not inside.any():
             raise CalibrationInputError(f"{p}: {topic} does not overlap the robot track in time")
-        out[s] = PoseWrench(trial_id, s, stamp[inside], roll[inside], tilt[inside], wrench[inside], still[inside])
+        out[s] = PoseWrench(trial_id, s, stamp[inside], roll[inside], tilt[inside], wrench[inside], still[inside],
+                            None if acc is None else acc[inside])
         if s == "drill" and Topics.SIM_TRUTH in topics and "rdt_seq" in a:
             truth = _truth_leakage(t.arrays(Topics.SIM_TRUTH), np.asarray(a["rdt_seq"])[inside])
         info[s] = {"frame": str(a["frame"][0]) if "frame" in a and len(a["frame"]) else s}
