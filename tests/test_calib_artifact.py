@@ -175,6 +175,18 @@ def test_refuses_malformed_manifests(toy: tuple[Artifact, dict]) -> None:
     refused(lambda d: d["hand_force"]["fallback"].update(kind="mlp"), "fallback|missing")
     refused(lambda d: d.pop("arrays"), "arrays table")
     refused(lambda d: d["tool_weight"].pop("wrist"), "wrist tool-weight baseline")
+    refused(lambda d: d["tool_weight"]["drill"].update(inertia_scale=0.0), "inertia_scale")
+    refused(lambda d: d["tool_weight"]["drill"].update(inertia_scale=40.0), "inertia_scale")
+    refused(lambda d: d["tool_weight"]["drill"].update(inertia_scale="heavy"), "wrong type|inertia_scale")
+    # a valid one scales the d'Alembert load, and nothing else
+    mm = json.loads(json.dumps(m))
+    mm["tool_weight"]["drill"]["inertia_scale"] = 0.8
+    scaled = load_artifact(_with_manifest(raw, mm))
+    acc = (0.3, -1.0, 2.0)
+    a, b = scaled.inertial_load("drill", 0.1, -0.2, acc), toy[0].inertial_load("drill", 0.1, -0.2, acc)
+    assert a is not None and b is not None and np.linalg.norm(b) > 0
+    np.testing.assert_allclose(a, 0.8 * np.asarray(b), rtol=1e-12)
+    np.testing.assert_array_equal(scaled.tool_weight("drill", 0.1, -0.2)[0], toy[0].tool_weight("drill", 0.1, -0.2)[0])
     # not JSON at all / not an object
     text = b"[1, 2]"
     with pytest.raises(CalibrationError, match="not a JSON object"):

@@ -25,6 +25,10 @@ Manifest keys::
     pose_latency_s (optional, default 0: how late the robot's pose reaches the PC, estimated on the
     tool-weight sweeps; the compensator pairs poses on stamp minus it)
 
+    A tool-weight model may carry inertia_scale (optional, default 1, in (0, 3]): the tool's inertial
+    mass over the static fit's, identified on the sweeps' moving samples; the d'Alembert load is the
+    rigid-body model's times it.
+
 Model entries (values that are strings are array names)::
 
     tool weight, bernstein: {kind, degree, coef ((n+1)^2, 6), lo [r, t], hi [r, t],
@@ -72,6 +76,7 @@ MAGIC = b"FSDCAL\n"
 FORMAT_VERSION = 1
 # a pose later than this is not latency but a broken link (the compensator marks it stale at 50 ms)
 POSE_LATENCY_MAX_S = 0.2
+INERTIA_SCALE_MAX = 3.0  # inertial over static mass: above this the file is not a tool we know
 SUFFIX = ".fsdcal"
 HAND_VARIANTS = ("wrist-change", "wrist-minus-drill")
 _HEAD = struct.Struct("<7sHQ32s")
@@ -262,6 +267,15 @@ def _tool_weight(arrays: Mapping[str, np.ndarray], spec: Any, where: str) -> Too
     raise CalibrationError(f"malformed manifest: {where}.kind {kind!r} unknown")
 
 
+def _inertia_scale(spec: Any, where: str) -> float:
+    if "inertia_scale" not in spec:
+        return 1.0  # written before the scale was identified: the static mass
+    v = _num(spec, "inertia_scale", where)
+    if not 0.0 < v <= INERTIA_SCALE_MAX:
+        raise CalibrationError(f"malformed manifest: {where}.inertia_scale {v} not in (0, {INERTIA_SCALE_MAX}]")
+    return v
+
+
 def _regressor(arrays: Mapping[str, np.ndarray], spec: Any, where: str,
                n_features: int) -> LinearEval | MLPEval | ForestEval:
     kind = _get(spec, "kind", str, where)
@@ -418,7 +432,9 @@ class Artifact:
                 self.registration = R
             self._tool_fn = {s: m.fn for s, m in self._tool.items()}
             # the rigid-body part of each tool-weight model, for the inertial load: [A; [c]x A] (6, 3)
-            self._inertia = {s: (m.physics_eval._M.tolist(), m.physics_eval.convention)
+            # times the inertial/static mass identified on the sweeps (tool_weight.<sensor>.inertia_scale)
+            self._inertia = {s: ((m.physics_eval._M * _inertia_scale(tw[s], f"tool_weight.{s}")).tolist(),
+                                 m.physics_eval.convention)
                              for s, m in self._tool.items() if m.physics_eval is not None}
             yield
             self._self_test()

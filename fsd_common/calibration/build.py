@@ -13,11 +13,12 @@ the new artifact records the old id in `derived_from`.
 
 from __future__ import annotations
 
+import math
 from typing import Any
 
 import numpy as np
 
-from fsd_common.calibration.artifact import HAND_VARIANTS, Artifact, build_artifact
+from fsd_common.calibration.artifact import HAND_VARIANTS, INERTIA_SCALE_MAX, Artifact, build_artifact
 from fsd_common.calibration.handforce import domain_spec, feature_names
 from fsd_common.calibration.runtime import Domain, PhysicsEval
 from fsd_common.errors import CalibrationError
@@ -67,6 +68,15 @@ class ArtifactBuilder:
             spec |= {"kind": "bernstein", "degree": int(degree), "coef": p + "coef",
                      "axis_degrees": [int(d) for d in axis_degrees]}
         self._tool[sensor] = spec
+
+    def set_inertia_scale(self, sensor: str, scale: float) -> None:
+        """The tool's inertial mass over its static one (identified on the sweeps' moving samples):
+        the compensator's d'Alembert load is the rigid-body model's times this."""
+        if sensor not in self._tool:
+            raise CalibrationError(f"no tool-weight model for sensor {sensor!r} to scale the inertia of")
+        if not (math.isfinite(scale) and 0.0 < scale <= INERTIA_SCALE_MAX):
+            raise CalibrationError(f"inertia scale {scale!r} of sensor {sensor!r} is not in (0, {INERTIA_SCALE_MAX}]")
+        self._tool[sensor] = dict(self._tool[sensor]) | {"inertia_scale": float(scale)}
 
     def set_hand_force(self, *, variant: str, orientation: bool, drill_to_wrist: np.ndarray, model: Any,
                        fallback: Any, domain: Domain) -> None:

@@ -252,8 +252,11 @@ def _tool_weight(args: argparse.Namespace) -> int:
     else:
         progress("pose latency: the lag between the robot's pose and the drill sensor while the robot turns")
         latency = estimate_pose_latency([t.sensors["drill"] for t in trials],
-                                        lambda r, t: art.tool_weight_many("drill", r, t)[0], float(tip))
+                                        lambda r, t: art.tool_weight_many("drill", r, t)[0], float(tip),
+                                        inertial=lambda r, t, a: _inertial(art, r, t, a))
     b.pose_latency_s = latency["latency_s"]
+    if latency.get("inertia_used"):
+        b.set_inertia_scale("drill", latency["inertia_scale"])
     reports["pose_latency"] = latency
     reports["fit_seconds"] = round(time.perf_counter() - t0, 2)
     b.reports["tool_weight"] = reports
@@ -262,6 +265,12 @@ def _tool_weight(args: argparse.Namespace) -> int:
     text = f"# Calibration {art.id}\n\n" + tool_weight_markdown(reports)
     return _finish(args, art, out, text, reports,
                    lambda: tool_weight_figure(fits, out.with_suffix(".tool-weight.png")))
+
+
+def _inertial(art: Any, roll: np.ndarray, tilt: np.ndarray, acc: np.ndarray) -> np.ndarray:
+    """The drill's d'Alembert load under `acc` with the static fit's mass (zeros without a rigid body)."""
+    w = art.inertial_load_many("drill", roll, tilt, acc)
+    return np.zeros((len(roll), 6)) if w is None else w
 
 
 def _finish(args: argparse.Namespace, art: Any, out: Path, text: str, report: dict[str, Any],

@@ -25,6 +25,11 @@ def tool_weight_markdown(reports: dict[str, Any]) -> str:
                       "pairs each drill sample with the pose stamped this much later.", ""]
         else:
             lines += [f"Robot pose latency: not estimated ({lat.get('reason', '')}); 0 is stored.", ""]
+        if lat.get("inertia_used"):
+            lines += [f"Inertial mass {lat['inertia_scale']:.3f} × the drill's static fit ({lat['inertia_reason']}): "
+                      "the compensator's d'Alembert load uses it; the static fit also weighs the cable's pull.", ""]
+        elif "inertia_reason" in lat:
+            lines += [f"Inertial mass: the static fit's ({lat['inertia_reason']}).", ""]
     for sensor, r in reports.items():
         if not isinstance(r, dict) or "physics" not in r:
             continue

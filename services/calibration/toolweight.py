@@ -305,17 +305,32 @@ LATENCY_MIN_MOVING = 200  # moving samples needed before a latency is claimed
 LATENCY_SPEED_RAD_S = 0.05  # samples turning faster than this carry the lag's signature
 
 
+InertialFn = Callable[[np.ndarray, np.ndarray, np.ndarray], np.ndarray]
+INERTIA_MIN_SAMPLES = 50     # moving samples with a linear acceleration above INERTIA_MIN_ACC ...
+INERTIA_MIN_ACC = 0.5        # m/s²: ... for the inertial mass to be told from the sweeps
+INERTIA_SCALE_RANGE = (0.3, 2.0)  # inertial / static mass outside this: something else is wrong
+
+
 def estimate_pose_latency(series: Sequence[PoseWrench], predict: Callable[[np.ndarray, np.ndarray], np.ndarray],
-                          tip_offset_m: float) -> dict[str, Any]:
+                          tip_offset_m: float, inertial: InertialFn | None = None) -> dict[str, Any]:
     """How late the robot's pose reaches the PC, from the tool-weight sweeps: while the robot turns,
     the drill sensor feels gravity at the true pose and the recorded pose lags it. The latency is the
     shift L that makes the fitted model (`predict(roll, tilt)` -> (N, 6), fitted on dwell samples)
     best explain the moving samples when each drill sample takes the pose stamped L later.
 
-    Returns {latency_s, moving_samples, rmse_at_zero_mN, rmse_at_latency_mN, used, reason}; latency_s
-    is 0 when it cannot be told (too few moving samples, or the best shift at the search's edge)."""
+    With `inertial(roll, tilt, acc)` -> (N, 6) (the d'Alembert load of the static fit's rigid body,
+    -[A; [c]x A]·Rᵀa) and samples carrying `acc`, each shift also fits the scale s of that load:
+    the inertial mass over the static one. The static fit weighs everything the drill carries,
+    the cable's pull included, but only the tool itself is accelerated with the robot; a sweep
+    that shuttles the tool while it turns (the simulator's does) tells them apart.
+
+    Returns {latency_s, moving_samples, rmse_at_zero_mN, rmse_at_latency_mN, used, reason,
+    inertia_scale, inertia_samples, inertia_used, inertia_reason}; latency_s is 0 when it cannot be
+    told (too few moving samples, or the best shift at the search's edge), inertia_scale 1 when the
+    sweeps did not accelerate the tool enough or the scale is implausible."""
     scale = np.array([1.0, 1.0, 1.0, 1.0 / tip_offset_m, 1.0 / tip_offset_m, 1.0 / tip_offset_m])  # N·m -> N at the tip
-    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray]] = []
+    parts: list[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]] = []
+    n_acc = 0
     for s in series:
         if len(s) < 10:
             continue
@@ -324,20 +339,48 @@ def estimate_pose_latency(series: Sequence[PoseWrench], predict: Callable[[np.nd
         edge = (t > t[0] + LATENCY_GRID_S[-1]) & (t < t[-1] - LATENCY_GRID_S[-1])  # np.interp clamps at the ends
         sel = np.flatnonzero((rate > LATENCY_SPEED_RAD_S) & edge)
         if sel.size:
-            parts.append((t, s.roll, s.tilt, t[sel], s.wrench[sel]))
+            acc = s.acc if inertial is not None else None
+            if acc is not None:
+                n_acc += int((np.linalg.norm(acc[sel], axis=1) > INERTIA_MIN_ACC).sum())
+            parts.append((t, s.roll, s.tilt, t[sel], s.wrench[sel], acc))
     n = sum(p[3].size for p in parts)
-    out: dict[str, Any] = {"latency_s": 0.0, "moving_samples": int(n), "used": False}
+    out: dict[str, Any] = {"latency_s": 0.0, "moving_samples": int(n), "used": False, "inertia_scale": 1.0,
+                           "inertia_samples": n_acc, "inertia_used": False}
+    with_inertia = inertial is not None and n_acc >= INERTIA_MIN_SAMPLES
+    if not with_inertia:
+        out["inertia_reason"] = ("not asked" if inertial is None else
+                                 f"only {n_acc} moving samples with a linear acceleration above {INERTIA_MIN_ACC} m/s² "
+                                 f"(need {INERTIA_MIN_SAMPLES}): the sweeps did not shuttle the tool")
     if n < LATENCY_MIN_MOVING:
         return out | {"reason": f"only {n} samples while the robot turned (need {LATENCY_MIN_MOVING})"}
     cost = np.zeros(LATENCY_GRID_S.size)
+    gain = np.ones(LATENCY_GRID_S.size)
     for k, lag in enumerate(LATENCY_GRID_S):
-        for t, roll, tilt, tq, w in parts:
-            r = w - predict(np.interp(tq + lag, t, roll), np.interp(tq + lag, t, tilt))
-            cost[k] += float(((r * scale) ** 2).sum())
+        rr, pp, rp = 0.0, 0.0, 0.0
+        for t, roll, tilt, tq, w, acc in parts:
+            r_q, t_q = np.interp(tq + lag, t, roll), np.interp(tq + lag, t, tilt)
+            r = (w - predict(r_q, t_q)) * scale
+            rr += float((r * r).sum())
+            if with_inertia and acc is not None and inertial is not None:
+                a_q = np.column_stack([np.interp(tq + lag, t, acc[:, j]) for j in range(3)])
+                phi = inertial(r_q, t_q, a_q) * scale
+                pp += float((phi * phi).sum())
+                rp += float((r * phi).sum())
+        gain[k] = rp / pp if pp > 0 else 0.0
+        cost[k] = rr - (rp * rp / pp if pp > 0 else 0.0)  # the residual after the best scale at this shift
     best = int(np.argmin(cost))
-    rmse = np.sqrt(cost / n) * 1e3
+    rmse = np.sqrt(np.maximum(cost, 0.0) / n) * 1e3
     zero = int(np.argmin(np.abs(LATENCY_GRID_S)))
     out |= {"rmse_at_zero_mN": round(float(rmse[zero]), 2), "rmse_at_latency_mN": round(float(rmse[best]), 2)}
+    if with_inertia:
+        s_best = float(gain[best])
+        lo, hi = INERTIA_SCALE_RANGE
+        if lo <= s_best <= hi:
+            out |= {"inertia_scale": round(s_best, 4), "inertia_used": True,
+                    "inertia_reason": f"from {n_acc} moving samples with a linear acceleration"}
+        else:
+            out["inertia_reason"] = (f"fitted inertial/static mass {s_best:.2f} is outside {lo}..{hi}: the static "
+                                     f"mass is kept (check the sweep, the pose latency and the sensor frame)")
     if best in (0, LATENCY_GRID_S.size - 1):
         return out | {"reason": f"best shift {LATENCY_GRID_S[best] * 1e3:+.1f} ms is at the search's edge"}
     # a parabola through the minimum and its neighbours: sub-grid resolution

@@ -281,8 +281,8 @@ def build_plan(name: str, model: RigModel, start_pose: np.ndarray | tuple[float,
                options: Mapping[str, Any] | None = None, run: int = 0) -> Plan:
     """The plan of scenario `name` starting at `start_pose`; `run` numbers repeated runs of one seed.
 
-    Options (all optional): speed (time scale, 2 = twice as fast), and per scenario: grid, dwell, move
-    (tool-weight-sweep); trials, pushes, poses (hand-force); points (egg-point, freehand); path_s
+    Options (all optional): speed (time scale, 2 = twice as fast), and per scenario: grid, dwell, move,
+    jitter, shuttle (tool-weight-sweep); trials, pushes, poses (hand-force); points (egg-point, freehand); path_s
     (egg-path); strokes (phantom); duration (idle).
     """
     if name not in _BUILDERS:
@@ -300,11 +300,17 @@ def build_plan(name: str, model: RigModel, start_pose: np.ndarray | tuple[float,
 def _sweep(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[str, Any], k: float) -> Plan:
     """Serpentine over an n × n roll/tilt grid, dwelling at each pose. Interior poses are jittered by up
     to `jitter` of a grid step (seeded per run), so repeated sweeps visit different poses and a fit
-    over several sweeps is checked between the grid lines of any one of them; the range edges stay."""
+    over several sweeps is checked between the grid lines of any one of them; the range edges stay.
+
+    Each move between poses also shuttles the tool `shuttle` m (default 4 mm) out and back along x, y
+    or z in turn, so the sweep's moving samples carry a linear acceleration: the tool's inertial mass
+    is identified from them (`fsd calibrate tool-weight`), which the dwell samples cannot give (the
+    cable's weight on the drill is not inertial mass). The dwell poses are where they were."""
     p = model.params
     n = int(o.get("grid", 6))
     dwell, move = float(o.get("dwell", 0.5)) * k, float(o.get("move", 0.3)) * k
     jitter = float(o.get("jitter", 0.35))
+    shuttle = float(o.get("shuttle", 0.004))
     rolls = np.linspace(*p.roll_range, n)
     tilts = np.linspace(*p.tilt_range, n)
     step_r = (p.roll_range[1] - p.roll_range[0]) / max(n - 1, 1)
@@ -317,7 +323,15 @@ def _sweep(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[st
         for j in (range(n) if i % 2 == 0 else range(n - 1, -1, -1)):
             roll = rolls[j] + (rng.uniform(-jitter, jitter) * step_r if 0 < j < n - 1 else 0.0)
             tilt = tilts[i] + (rng.uniform(-jitter, jitter) * step_t if 0 < i < n - 1 else 0.0)
-            path.move(np.array([q0[0], q0[1], q0[2], roll, tilt]), 1.0 * k if first else move)
+            to = np.array([q0[0], q0[1], q0[2], roll, tilt])
+            if first or shuttle == 0:
+                path.move(to, 1.0 * k if first else move)
+            else:
+                out = np.zeros(5)
+                out[len(steps) % 3] = shuttle * (1 if len(steps) % 2 else -1)
+                here = path.last().copy()
+                path.add(lambda s, a=here, b=to, d=out: a + (b - a) * _mj(s)[:, None]
+                         + d * np.sin(np.pi * s)[:, None] ** 2, move)
             first = False
             steps.append((path.end_time, len(steps)))
             poses.append((float(roll), float(tilt)))
