@@ -51,7 +51,7 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
     if quick:
         return {
             "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 4, "speed": 1.5})],
-            "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 5, "speed": 2})],
+            "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 8, "speed": 2})],
             "drilling": [Step("egg-point", "egg-point", 1, {"points": 9, "speed": 2}),
                          Step("egg-path", "egg-path", 1, {"path_s": 6, "speed": 1.5}),
                          Step("phantom", "phantom", 1, {"strokes": 4, "speed": 1.5}),
@@ -451,7 +451,9 @@ def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
         time.sleep(1.5)  # let the recorder's pre-trigger buffer fill with tip samples of the new artifact
         demo.say("validation sweep: tool-weight residual of the live, calibrated tip stream vs orientation")
         check = steps["tool-weight"][0]
-        demo.record(Step(check.label, check.scenario, 1, {"grid": 4, "speed": 3}), 0, key="validation")
+        # no shuttle: this sweep checks the tool weight at rest; at speed 3 the shuttle's 8 m/s² moves
+        # would put a newton of inertia into the next trial's pre-trigger
+        demo.record(Step(check.label, check.scenario, 1, {"grid": 4, "speed": 3, "shuttle": 0}), 0, key="validation")
 
 
 def _tip_offset_m(config: Path) -> float:
