@@ -2,7 +2,9 @@
 
 from __future__ import annotations
 
+import contextlib
 import socket
+from collections.abc import Iterator
 
 from fsd_common import robot_udp
 from fsd_common.config import parse_host_port
@@ -14,6 +16,17 @@ from services.simulator.scene import ConstantScene
 from tests.helpers import RobotWatch, ServiceThread, wait_until
 
 POSE = {"x": 0.01, "y": -0.02, "z": 0.3, "roll": 0.25, "tilt": -0.4}
+
+
+@contextlib.contextmanager
+def _scripted_controller(host: str, port: int) -> Iterator[tuple[socket.socket, tuple[str, int]]]:
+    """A controller socket on the session's robot address, once the bridge has asked it to start."""
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ctl:
+        ctl.bind((host, port))
+        ctl.settimeout(10.0)
+        data, client = ctl.recvfrom(64)
+        assert robot_udp.decode_request(data) == robot_udp.CMD_START
+        yield ctl, client
 
 
 
@@ -50,11 +63,7 @@ def test_udp_adapter_counts_junk_and_recovers_after_a_controller_restart(make_se
         bridge = ServiceThread(robot_bridge.run, cfg, "robot-bridge").start()
         try:
             # a controller that answers the start request with junk and one good state
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ctl:
-                ctl.bind((host, port))
-                ctl.settimeout(10.0)
-                data, client = ctl.recvfrom(64)
-                assert robot_udp.decode_request(data) == robot_udp.CMD_START
+            with _scripted_controller(host, port) as (ctl, client):
                 good = robot_udp.encode_state(robot_udp.RobotState(1, 0, True, (0.0,) * 5, (0.0,) * 5))
                 for junk in (b"", b"FSDJ", b"hello robot", good[:-1], good.replace(b"FSDJ", b"XXXX"),
                              robot_udp.encode_state(robot_udp.RobotState(2, 0, True, (float("nan"),) * 5, (0.0,) * 5))):
@@ -92,11 +101,7 @@ def test_a_burst_after_a_controller_stall_keeps_the_controllers_spacing(make_ses
         w = RobotWatch(s, Keys(cfg.session))
         bridge = ServiceThread(robot_bridge.run, cfg, "robot-bridge").start()
         try:
-            with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as ctl:
-                ctl.bind((host, port))
-                ctl.settimeout(10.0)
-                data, client = ctl.recvfrom(64)
-                assert robot_udp.decode_request(data) == robot_udp.CMD_START
+            with _scripted_controller(host, port) as (ctl, client):
                 period = 5_000_000
                 t0 = time.time_ns()
                 sent = []
