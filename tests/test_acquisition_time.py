@@ -88,7 +88,9 @@ def test_exported_acquisition_times_match_the_simulators_truth_under_load(make_s
         f"worst row {worst} of {len(rows)}: ft_seq {int(rows['ft_seq'].iloc[worst])}, rdt_seq "
         f"{int(rows['rdt_seq'].iloc[worst])}, stamp error {stamp_err_ms[worst]:.3f} ms; truth rows with that "
         f"ft_seq: {int((truth['ft_seq'] == rows['ft_seq'].iloc[worst]).sum())}; "
-        f"method {trial.acquisition_time('/drill/measured_cf').method}")
+        f"method {trial.acquisition_time('/drill/measured_cf').method} "
+        f"({getattr(trial.acquisition_time('/drill/measured_cf').dejitter, 'reason', '')}); ft_seq steps not "
+        f"increasing in file order: {int((np.diff(drill['ft_seq'].to_numpy()) <= 0).sum())}")
     assert np.percentile(stamp_err_ms, 99) > np.percentile(np.abs(acq_err_ms), 99)
     # seconds since the start, on the same clock
     np.testing.assert_allclose(rows["t"].to_numpy(), (rows["acq_time"].to_numpy(np.int64) - trial.start_ns) / 1e9)
