@@ -22,7 +22,7 @@ from services import netft_bridge, simulator
 from services.simulator.boxes import SimNetFTBox, SimRobotController
 from services.simulator.messages import SimStatus
 from services.simulator.physics import RigModel
-from services.simulator.scene import RigScene
+from services.simulator.scene import ConstantScene, RigScene
 from tests.helpers import ServiceThread, wait_until
 
 EXTRA = """
@@ -153,6 +153,33 @@ def test_rig_box_streams_7000_records_a_second_with_consecutive_sequence():
     assert np.median(np.diff(ft)) == 1
     assert len(recs) > 0.4 * 7000, len(recs)
     assert len(recs) > 0.5 * (ft[-1] - ft[0])
+
+
+def test_the_box_counter_never_steps_back_when_its_thread_is_preempted():
+    """The box dates a record from two clocks read one after the other. A thread preempted between
+    them (tens of ms on a loaded host) must still give a counter that only goes forward, as every
+    Net F/T box's does: one step back and the recorder's acquisition times fall back to receive
+    stamps. The preemption is made explicit: every 40th read of the scene's clock comes 15 ms late."""
+    reads = [0]
+
+    def late_clock() -> int:
+        reads[0] += 1
+        if reads[0] % 40 == 0:
+            time.sleep(0.015)
+        return time.time_ns()
+
+    scene = ConstantScene(clock=late_clock)
+    with SimNetFTBox("drill", scene, rate_hz=500, http_port=None) as box, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(5.0)
+        sock.sendto(netft.encode_request(netft.CMD_START_REALTIME), ("127.0.0.1", box.port))
+        recs: list[netft.RdtRecord] = []
+        while len(recs) < 300:
+            recs += netft.decode_records(sock.recv(2048))
+        sock.sendto(netft.encode_request(netft.CMD_STOP), ("127.0.0.1", box.port))
+    ft = np.array([r.ft_sequence for r in recs])
+    assert (np.diff(ft) > 0).all(), np.flatnonzero(np.diff(ft) <= 0)[:5]
+    assert np.median(np.diff(ft)) == 14  # 7000 / 500 ticks a record
 
 
 def test_robot_controller_streams_the_scene_pose():

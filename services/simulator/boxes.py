@@ -20,6 +20,8 @@ from fsd_common import netft, robot_udp
 from fsd_common.errors import ProtocolError
 from services.simulator.physics import SensorSpec
 
+TICK_NS = -(-1_000_000_000 // netft.FT_RATE_HZ)  # one tick of the box's 7 kHz counter, rounded up
+
 log = logging.getLogger(__name__)
 
 
@@ -115,6 +117,7 @@ class SimNetFTBox:
         self._remaining = 0  # records left for a finite sample_count; -1 = until stopped
         self._rdt_seq = 0
         self._power_on_ns = scene.now_ns()
+        self._last_t_ns = 0  # the newest record's time: records never go back in time (see _emit)
         self._down_until = 0.0
         self._silent_until = 0.0
         self._threads: list[threading.Thread] = []
@@ -271,7 +274,12 @@ class SimNetFTBox:
         # the record's time is when it was due on the box's own clock, not when a late loop sends it,
         # so records sent in a catch-up burst still advance ft_sequence one 7 kHz tick at a time
         lag = time.monotonic() - due_monotonic
-        rec = self.next_record(self.scene.now_ns() - int(max(0.0, lag) * 1e9))
+        # two clocks read one after the other: a thread preempted between them (tens of ms under
+        # load) dated one record late and the next one earlier, so ft_sequence stepped back, which
+        # a box's counter never does (and acquisition times then fell back to receive stamps)
+        t_ns = max(self.scene.now_ns() - int(max(0.0, lag) * 1e9), self._last_t_ns + TICK_NS)
+        self._last_t_ns = t_ns
+        rec = self.next_record(t_ns)
         if rec is None:
             return
         self._pending.append(netft.encode_record(*rec))
@@ -388,6 +396,7 @@ class SimRobotController:
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
         next_due = time.monotonic()
+        last_t = 0
         while not self._stop.is_set():
             while True:
                 try:
@@ -416,6 +425,7 @@ class SimRobotController:
                 # stall the catch-up states are the ones it missed, not copies of the present
                 late = now - next_due
                 t = self.scene.now_ns() - (int(late * 1e9) if late > period / 2 else 0)
+                t = last_t = max(t, last_t + 1)  # as the box's: two clocks, one preemption between them
                 enabled, pos, vel = self.scene.robot_state(t)
                 self._seq += 1
                 msg = robot_udp.encode_state(robot_udp.RobotState(self._seq, t, enabled, tuple(pos), tuple(vel)))
