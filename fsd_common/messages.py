@@ -245,14 +245,28 @@ def message(name: str) -> Callable[[type[M]], type[M]]:
     return wrap
 
 
+_WIRES: dict[str, type[msgspec.Struct]] = {}
+
+
+def wire(cls: type[Message]) -> type[msgspec.Struct]:
+    """A msgspec Struct with `cls`'s fields in its order: encoded (`encode_wire`) it gives the bytes
+    of `cls(...).encode()`, and a list of them the bytes of `pack_batch` of their encodings, without
+    building checked objects (tests/test_messages.py). The caller vouches for the types and that the
+    floats are finite."""
+    key = cls.__qualname__ + "@" + cls.__module__
+    if key not in _WIRES:
+        _WIRES[key] = msgspec.defstruct(f"{cls.__name__}Wire", [(name, Any) for name, _ in cls._fields])
+    return _WIRES[key]
+
+
+encode_wire = _ENCODER.encode  # a wire struct, or a list of them (one batch payload)
+
+
 def packer(cls: type[Message]) -> Callable[..., bytes]:
     """`pack(*values)`: the bytes of `cls(*values).encode()` without building the checked object,
-    for a publisher that makes thousands a second (the Net F/T bridge). A msgspec Struct with the
-    same fields in the same order encodes to the same map (tests/test_messages.py); the caller
-    vouches for the types and that the floats are finite."""
-    wire = msgspec.defstruct(f"{cls.__name__}Wire", [(name, Any) for name, _ in cls._fields])
-    encode = _ENCODER.encode
-    return lambda *values: encode(wire(*values))
+    for a publisher that makes thousands a second (the Net F/T bridge, the compensator)."""
+    w = wire(cls)
+    return lambda *values: encode_wire(w(*values))
 
 
 # --- field checks -------------------------------------------------------------------------------

@@ -13,7 +13,16 @@ from hypothesis import given, settings
 from hypothesis import strategies as st
 
 from fsd_common.errors import CodecError
-from fsd_common.messages import JointState, WrenchSample, all_message_types, pack_batch, packer, schema_for
+from fsd_common.messages import (
+    JointState,
+    WrenchSample,
+    all_message_types,
+    encode_wire,
+    pack_batch,
+    packer,
+    schema_for,
+    wire,
+)
 from fsd_common.schemagen import schema_text
 
 SCHEMAS = Path(__file__).resolve().parent.parent / "schemas"
@@ -257,6 +266,9 @@ def test_a_batch_payload_is_its_messages_oldest_first(n, stamp):
                          force=(0.1 * i, 0.0, -1.0), torque=(0.0, 0.001, 0.0), frame="drill") for i in range(n)]
     data = pack_batch([m.encode() for m in msgs])
     assert WrenchSample.decode_many(data) == msgs
+    # the bridge's one-encode form of the same batch: the same bytes
+    w = wire(WrenchSample)
+    assert encode_wire([w(*(getattr(m, f) for f, _ in WrenchSample._fields)) for m in msgs]) == data
     assert msgpack.unpackb(data) == [msgpack.unpackb(m.encode()) for m in msgs]
     assert WrenchSample.decode_many(msgs[0].encode()) == [msgs[0]]
 

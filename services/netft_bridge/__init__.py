@@ -18,7 +18,7 @@ import time
 from fsd_common import netft
 from fsd_common.config import SensorConfig, SessionConfig
 from fsd_common.errors import ConfigError, FsdError, ProtocolError
-from fsd_common.messages import WrenchSample, pack_batch, packer
+from fsd_common.messages import WrenchSample, encode_wire, wire
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
 
 log = logging.getLogger(__name__)
@@ -76,27 +76,27 @@ class Bridge:
         self.seq = 0
         self.rate = RateMeter()
         self._history: list[tuple[float, dict[str, int]]] = []  # (monotonic, counters) over RECENT_S
-        self._pack = packer(WrenchSample)
+        self._wire = wire(WrenchSample)
 
     def _on_records(self, batch: netft.Batch) -> None:
         # up to 7000 records a second: no message objects, one encode per record. In buffered mode
         # the records of one read go out as one payload (pack_batch): a zenoh put costs more CPU
         # than all the rest of a record's work (docs/benchmarks.md)
         f, t = self.calibration.force_si, self.calibration.torque_si
-        pack, frame = self._pack, self.sensor.frame
+        wire, frame = self._wire, self.sensor.frame
         seq = self.seq
-        encoded = []
+        items = []
         for rec, stamp in batch:
             c = rec.counts  # int32 counts times a finite scale: finite, as encode() demands
             seq += 1
-            encoded.append(pack(stamp, seq, rec.rdt_sequence, rec.ft_sequence, rec.status,
-                                (c[0] * f, c[1] * f, c[2] * f), (c[3] * t, c[4] * t, c[5] * t), frame))
+            items.append(wire(stamp, seq, rec.rdt_sequence, rec.ft_sequence, rec.status,
+                              (c[0] * f, c[1] * f, c[2] * f), (c[3] * t, c[4] * t, c[5] * t), frame))
         self.seq = seq
         if self.sensor.rdt_buffer_size > 1:
-            self.pub.put(pack_batch(encoded))
+            self.pub.put(encode_wire(items))  # one encode for the batch: pack_batch's bytes
         else:
-            for data in encoded:
-                self.pub.put(data)
+            for item in items:
+                self.pub.put(encode_wire(item))
 
     def health(self) -> HealthSnapshot:
         """State and the reason as of now: silence is `error`; recent loss, dropped records, a
