@@ -97,6 +97,17 @@ def test_a_deferred_answer_and_a_bad_request(make_session, router):
 
     with ServiceRuntime(cfg, "svc", "svc") as rt, open_session(cfg) as client:
         server = rt.control_calls(handler, name="other", deadline_s=lambda req: None if req.command == "later" else 1.0)
+
+        def routed() -> bool:
+            # a query sent before the router knows the new queryable gets no answer at all (seen
+            # once in CI on a loaded machine): wait until a plain request is answered
+            try:
+                call(client, rt.keys, "other", "nope", timeout_s=1.0)
+            except ControlError as exc:
+                return "no such command" in str(exc)
+            return False
+
+        wait_until(routed, timeout=10.0, what="the control queryable reachable through the router")
         result: list[dict] = []
         t = threading.Thread(target=lambda: result.append(call(client, rt.keys, "other", "later", timeout_s=8.0)))
         t.start()
