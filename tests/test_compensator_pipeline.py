@@ -488,6 +488,42 @@ def test_inertia_is_removed_with_the_tool_weight_and_batch_equals_single():
         assert many[i].wrench == pytest.approx(with_acc.wrench, abs=1e-12)
 
 
+def test_the_wrists_inertial_load_is_not_taken_for_the_hand():
+    """The wrist carries the sleeve and the drill: as the robot accelerates it reads their
+    d'Alembert load on top of the hand's wrench. That is no hand force, so the leakage estimated
+    (and the tip force) of a moving robot must be those at rest, in the per-sample and the batch
+    path alike."""
+    art = physics_artifact(RigidTool.of(MASS, COM, BIAS, mount=_mount()), tip_offset_m=D,
+                           wrist=RigidTool.of(WRIST_MASS, WRIST_COM, WRIST_BIAS),
+                           hand=LinearHand(W=W_LEAK, lo=(-20,) * 3 + (-2,) * 3, hi=(20,) * 3 + (2,) * 3,
+                                           fallback_W=W_LEAK * 0.5),
+                           ranges=Ranges((-0.5, -0.5), (0.5, 0.5), (-0.5, -0.5), (0.5, 0.5)))
+    rng = np.random.default_rng(11)
+    n = 30
+    roll, tilt = rng.uniform(-0.4, 0.4, n), rng.uniform(-0.4, 0.4, n)
+    acc = [tuple(x) for x in rng.normal(0.0, 1.0, (n, 3)).tolist()]
+    hands = rng.normal(0.0, 1.0, (n, 6)) * [2, 2, 2, 0.2, 0.2, 0.2]
+    drills, wrists = [], []
+    for i in range(n):
+        at_rest_wrist = np.asarray(art.tool_weight("wrist", roll[i], tilt[i])[0]) + hands[i]
+        wrists.append(tuple(at_rest_wrist + np.asarray(art.inertial_load("wrist", roll[i], tilt[i], acc[i]))))
+        drills.append(tuple(np.asarray(art.tool_weight("drill", roll[i], tilt[i])[0])
+                            + np.asarray(art.inertial_load("drill", roll[i], tilt[i], acc[i])) + W_LEAK @ hands[i]))
+    many = compensate_many(drills, roll, tilt, wrists, art, acc=acc)
+    for i in range(n):
+        res = compensate(drills[i], roll[i], tilt[i], wrists[i], art, acc=acc[i])
+        assert res.hand_force == pytest.approx(tuple(W_LEAK @ hands[i]), abs=1e-9)
+        assert res.force == pytest.approx((0.0, 0.0, 0.0), abs=1e-9)
+        assert many[i].hand_force == pytest.approx(res.hand_force, abs=1e-12)
+        assert many[i].wrench == pytest.approx(res.wrench, abs=1e-12)
+    # a missing wrist sample in the batch keeps the others' removal aligned
+    gappy = list(wrists)
+    gappy[3] = None
+    part = compensate_many(drills, roll, tilt, gappy, art, acc=acc)
+    for i in (0, 4, n - 1):
+        assert part[i].hand_force == pytest.approx(many[i].hand_force, abs=1e-12)
+
+
 def test_no_acceleration_is_guessed_across_lost_states():
     """States lost for 60 ms (not delayed: nothing arrives late): the index would count the hole as
     one period and read twelve times the acceleration; no estimate is made over it instead."""

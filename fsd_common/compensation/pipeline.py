@@ -67,6 +67,9 @@ class ArtifactLike(Protocol):
     def hand_force(self, wrist_raw6: Any, drill_minus_tool6: Any, roll: float, tilt: float) -> tuple[Any, bool]: ...
 
 
+WRIST_SENSOR = "wrist"  # the artifact's wrist tool-weight model: the hand-force features' baseline
+
+
 @dataclass(frozen=True, slots=True)
 class Limits:
     """Overload detection on the raw drill reading: per axis, `fraction` of the sensor's range."""
@@ -163,6 +166,12 @@ def compensate(
             if inertia is not None:
                 i0, i1, i2, i3, i4, i5 = inertia
                 t0, t1, t2, t3, t4, t5 = tw = (t0 + i0, t1 + i1, t2 + i2, t3 + i3, t4 + i4, t5 + i5)
+            if wrist is not None and artifact.has_hand_force:
+                # the wrist also carries what it holds as the robot accelerates: not the hand's
+                # wrench, so out of the hand-force features as the tool weight is (its baseline)
+                w_in = artifact.inertial_load(WRIST_SENSOR, roll, tilt, acc)
+                if w_in is not None:
+                    wrist = [a - b for a, b in zip(wrist, w_in, strict=True)]
         d0 -= t0 + o0
         d1 -= t1 + o1
         d2 -= t2 + o2
@@ -366,6 +375,7 @@ def compensate_many(
     T = np.asarray(tilt, dtype=np.float64).reshape(n)
     TW, ex = artifact.tool_weight_many(drill_sensor, R, T)  # type: ignore[attr-defined]
     TW = np.asarray(TW, dtype=np.float64).reshape(n, 6)
+    wrist_inertia = None  # (N, 6): the wrist's inertial load, out of the hand-force features
     if acc is not None and hasattr(artifact, "inertial_load_many"):
         A3 = np.asarray(acc, dtype=np.float64).reshape(n, 3)
         moved = A3.any(axis=1)
@@ -374,6 +384,11 @@ def compensate_many(
             if inertia is not None:
                 TW = TW.copy()
                 TW[moved] += inertia
+            if artifact.has_hand_force:
+                w_in = artifact.inertial_load_many(WRIST_SENSOR, R[moved], T[moved], A3[moved])
+                if w_in is not None:
+                    wrist_inertia = np.zeros((n, 6))
+                    wrist_inertia[moved] = w_in
     ext = np.asarray(ex, dtype=bool).reshape(n)
     outside = np.zeros(n, dtype=bool)
     # D - (TW + offset), in the order `compensate` subtracts them
@@ -382,8 +397,10 @@ def compensate_many(
     if artifact.has_hand_force:
         missing = [i for i, w in enumerate(wrist) if w is None]
         if not missing:  # the usual case: every sample has its wrist sample, no masks needed
-            hf, hex_ = artifact.hand_force_many(np.asarray(wrist, dtype=np.float64).reshape(n, 6), Wc, R,  # type: ignore[attr-defined]
-                                                T)
+            Wa = np.asarray(wrist, dtype=np.float64).reshape(n, 6)
+            if wrist_inertia is not None:
+                Wa = Wa - wrist_inertia
+            hf, hex_ = artifact.hand_force_many(Wa, Wc, R, T)  # type: ignore[attr-defined]
             HF = np.asarray(hf, dtype=np.float64).reshape(n, 6)
             outside = np.asarray(hex_, dtype=bool).reshape(n)
             ext = ext | outside
@@ -396,6 +413,8 @@ def compensate_many(
             have[missing] = False
             if have.any():
                 Wr = np.array([w for w in wrist if w is not None], dtype=np.float64).reshape(-1, 6)
+                if wrist_inertia is not None:
+                    Wr = Wr - wrist_inertia[have]
                 hf, hex_ = artifact.hand_force_many(Wr, Wc[have], R[have], T[have])  # type: ignore[attr-defined]
                 HF[have] = hf
                 ext = ext.copy()
