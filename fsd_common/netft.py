@@ -318,6 +318,10 @@ class StreamGuard:
         fast = self.feed_next(rec, recv_ns)
         if fast >= 0:
             return [(rec, recv_ns)] if fast else []
+        return self.feed_other(rec, recv_ns)
+
+    def feed_other(self, rec: RdtRecord, recv_ns: int) -> list[tuple[RdtRecord, int]]:
+        """`feed` for a record `feed_next` declined (-1): duplicates, reorders, jumps, restarts."""
         c = self.counters
         base = self.base
         if base is not None:
@@ -628,5 +632,5 @@ class RdtClient:
             if fast > 0:
                 batch.append((rec, t))
             elif fast < 0:
-                batch.extend(guard.feed(rec, t))
+                batch.extend(guard.feed_other(rec, t))  # feed_next has declined it already
             t += period

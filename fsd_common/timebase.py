@@ -175,8 +175,6 @@ METHODS = {
 }
 
 
-
-
 class ClockPin:
     """A sender's own sample stamps moved onto the host clock as they arrive, one at a time.
 

@@ -70,10 +70,6 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
 # --- the session ------------------------------------------------------------------------------------
 
 
-def _free_port(kind: int = socket.SOCK_STREAM) -> int:
-    return free_port(kind)  # below the ephemeral range: not taken again before the service binds it
-
-
 def session_yaml(data_dir: Path, seed: int) -> str:
     """The demo session: the simulated rig on loopback, every port free, recorder and compensator on."""
     udp = socket.SOCK_DGRAM
@@ -84,26 +80,26 @@ session: {SESSION}
 data_dir: {data_dir}
 
 zenoh:
-  router: tcp/127.0.0.1:{_free_port()}
+  router: tcp/127.0.0.1:{free_port()}
   lease_ms: 3000
 
 sensors:
   drill:
-    address: 127.0.0.1:{_free_port(udp)}
-    http_port: {_free_port()}
+    address: 127.0.0.1:{free_port(udp)}
+    http_port: {free_port()}
     rate_hz: 100
   wrist:
-    address: 127.0.0.1:{_free_port(udp)}
-    http_port: {_free_port()}
+    address: 127.0.0.1:{free_port(udp)}
+    http_port: {free_port()}
     rate_hz: 200
   phantom:
-    address: 127.0.0.1:{_free_port(udp)}
-    http_port: {_free_port()}
+    address: 127.0.0.1:{free_port(udp)}
+    http_port: {free_port()}
     rate_hz: 100
 
 robot:
   adapter: udp
-  address: 127.0.0.1:{_free_port(udp)}
+  address: 127.0.0.1:{free_port(udp)}
   rate_hz: 200
 
 simulator:

@@ -8,6 +8,7 @@ fitting code (`toolweight.py`, `handfit.py`) only sees these arrays, so it is te
 from __future__ import annotations
 
 import json
+from collections.abc import Callable
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -116,37 +117,20 @@ def quasi_static(js_stamp: np.ndarray, js_roll: np.ndarray, js_tilt: np.ndarray,
     return (hi - lo >= 2) & (n_moving == 0) & (ts - settle_s >= t[0]) & (ts + after_s <= t[-1])
 
 
-ACC_WINDOW_S = 0.025  # the acceleration is the slope of the x/y/z velocities over this window (as the compensator's)
+def ee_acceleration(js_stamp: np.ndarray, names: list[str], position: np.ndarray,
+                    velocity: np.ndarray | None) -> Callable[[np.ndarray], np.ndarray]:
+    """stamps (ns) -> (N, 3) end-effector linear acceleration (world axes, m/s²) there: the live
+    compensator's own estimate (`PoseTrack`: the slope of the x/y/z velocities over a few states,
+    velocities from the positions when the robot reports none), so the inertial mass is identified
+    with the acceleration it will be multiplied by. The states are read once, for every sensor."""
+    from fsd_common.compensation.tracks import PoseTrack
 
-
-def ee_acceleration(js_stamp: np.ndarray, xyz: np.ndarray, vel: np.ndarray | None, stamp: np.ndarray) -> np.ndarray:
-    """(N, 3) end-effector linear acceleration (world axes, m/s²) at `stamp` (ns) from the robot's
-    x/y/z joints: the least-squares slope of their velocity over ACC_WINDOW_S centred on each state
-    (velocities from the positions when the robot reports none), interpolated at the stamps."""
     order = np.argsort(js_stamp, kind="stable")
-    t = js_stamp[order].astype(np.float64) * 1e-9
-    if t.size < 5:
-        return np.zeros((len(stamp), 3))
-    p = np.asarray(xyz, dtype=np.float64)[order]
-    v = np.asarray(vel, dtype=np.float64)[order] if vel is not None and len(vel) else np.gradient(p, t, axis=0)
-    # a centred window of states: sums over [lo, hi) by cumulative sums, one pass for all states
-    lo = np.searchsorted(t, t - ACC_WINDOW_S / 2, side="left")
-    hi = np.searchsorted(t, t + ACC_WINDOW_S / 2, side="right")
-    tc = t - t[0]  # small numbers: the sums below lose nothing
-
-    def wsum(x: np.ndarray) -> np.ndarray:
-        c = np.concatenate([np.zeros((1, *x.shape[1:])), np.cumsum(x, axis=0)])
-        return c[hi] - c[lo]
-
-    n = (hi - lo).astype(np.float64)
-    st, stt = wsum(tc), wsum(tc * tc)
-    sv, stv = wsum(v), wsum(tc[:, None] * v)
-    den = n * stt - st * st
-    ok = (n >= 3) & (den > 1e-12)
-    a = np.zeros_like(v)
-    a[ok] = (n[ok, None] * stv[ok] - st[ok, None] * sv[ok]) / den[ok, None]
-    ts = stamp.astype(np.float64) * 1e-9
-    return np.column_stack([np.interp(ts, t, a[:, k]) for k in range(3)])
+    track = PoseTrack(stale_after_ns=1 << 62, moving_rad_s=0.0, moving_m_s=0.0, keep=len(order) + 1)
+    no_vel: tuple[float, ...] = ()
+    for i in order:
+        track.add(int(js_stamp[i]), names, position[i].tolist(), no_vel if velocity is None else velocity[i].tolist())
+    return lambda stamp: np.array([track.acc_at(int(t)) for t in stamp], dtype=np.float64).reshape(len(stamp), 3)
 
 
 def interp_wrench(src_stamp: np.ndarray, src: np.ndarray, stamp: np.ndarray,
@@ -190,10 +174,12 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
     pos = np.asarray(js["position"], dtype=np.float64)
     js_roll, js_tilt = pos[:, names.index("roll")], pos[:, names.index("tilt")]
     js_stamp = np.asarray(js["acq_time"], dtype=np.int64)  # acquisition times (fsd_common.timebase)
-    xyz_idx = [names.index(j) for j in ("x", "y", "z")] if all(j in names for j in ("x", "y", "z")) else None
-    js_vel = None
-    if xyz_idx is not None and "velocity" in js and all(len(v) == len(names) for v in js["velocity"]):
-        js_vel = np.asarray([list(v) for v in js["velocity"]], dtype=np.float64)[:, xyz_idx]
+    acc_at = None  # the end effector's acceleration, when the robot reports x/y/z
+    if all(j in names for j in ("x", "y", "z")):
+        js_vel = None
+        if "velocity" in js and all(len(v) == len(names) for v in js["velocity"]):
+            js_vel = np.asarray([list(v) for v in js["velocity"]], dtype=np.float64)
+        acc_at = ee_acceleration(js_stamp, names, pos, js_vel)
     out: dict[str, PoseWrench] = {}
     info: dict[str, dict[str, str]] = {}
     window = _scenario_window(meta)
@@ -207,7 +193,7 @@ def from_trial(path: str | Path, sensors: tuple[str, ...] = ("drill", "wrist"),
         wrench = np.column_stack([np.asarray(a["force"], dtype=np.float64), np.asarray(a["torque"], dtype=np.float64)])
         roll, tilt, inside = interp_pose(js_stamp, js_roll, js_tilt, stamp)
         still = quasi_static(js_stamp, js_roll, js_tilt, stamp)
-        acc = None if xyz_idx is None else ee_acceleration(js_stamp, pos[:, xyz_idx], js_vel, stamp)
+        acc = None if acc_at is None else acc_at(stamp)
         if "status" in a:
             inside &= np.asarray(a["status"]) == 0
         if window is not None:  # a simulated trial: only the scenario itself (not the idle lead-in/out)

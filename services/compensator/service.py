@@ -37,6 +37,7 @@ from collections import deque
 from collections.abc import Callable
 from typing import Any
 
+import msgspec
 import zenoh
 
 from fsd_common import realtime
@@ -56,9 +57,9 @@ from fsd_common.messages import (
     ControlRequest,
     TipForce,
     WrenchSample,
+    encode_wire,
     finite,
-    pack_batch,
-    packer,
+    wire,
 )
 from fsd_common.service import ServiceRuntime, recovering_subscriber
 from services.compensator.config import Settings
@@ -97,7 +98,7 @@ class Compensator:
         self._held: deque[WrenchSample] = deque()  # drill samples waiting for their robot states (pose_wait_s)
         # its cache holds payloads: with the drill in buffered mode, a batch of tips per drill datagram
         self.tip_pub = rt.publisher(self.keys.tip, rate_hz=payload_rate(rt, settings.drill_sensor))
-        self._pack_tip = packer(TipForce)  # no checked message object per tip (up to 7000 a second)
+        self._tip_wire = wire(TipForce)  # no checked message object per tip (up to 7000 a second)
         self.reload = Reloader(artifact_path=settings.artifact, drill_sensor=settings.drill_sensor, limits=self.limits,
                                loader=loader, stop=rt.stop, counters=self.counters, current_id=lambda: self.active.id,
                                hand_over=self._hand_over, swap_now=self._swap_now, announce=self._announce,
@@ -263,10 +264,10 @@ class Compensator:
         if not tips:
             return
         if self.intake.batched:  # the drill came in batches (RDT buffered mode): so do the tips
-            self.tip_pub.put(pack_batch(tips))
+            self.tip_pub.put(encode_wire(tips))  # one encode: pack_batch's bytes, as the bridge's
         else:
-            for data in tips:
-                self.tip_pub.put(data)
+            for tip in tips:
+                self.tip_pub.put(encode_wire(tip))
         self.counters.published += len(tips)
 
     def _one(self, w: WrenchSample, pose: Pose, wrist: Vec6 | None, art: ArtifactLike | None,
@@ -276,8 +277,9 @@ class Compensator:
                           moving=pose.moving, drill_sensor=s.drill_sensor, limits=self.limits,
                           fallback_tip_offset_m=s.fallback_tip_offset_m, acc=pose.acc if s.inertia else None)
 
-    def _tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> bytes | None:
-        """The tip message of one drill sample, encoded (None: not publishable), and its accounting."""
+    def _tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> msgspec.Struct | None:
+        """The tip message of one drill sample as its wire struct (None: not publishable), and its
+        accounting."""
         stamp = w.stamp
         now = time.time_ns()
         if not finite(res.force, res.magnitude, res.wrench, res.tool_weight, res.hand_force):
@@ -286,7 +288,7 @@ class Compensator:
             self.intake.error("TipForce: non-finite number in the compensated wrench")
             return None
         # TipResult holds TipForce's fields from force to flags, in order (tests/test_compensator_service.py)
-        data = self._pack_tip(stamp, w.seq, *res, now - stamp)
+        data = self._tip_wire(stamp, w.seq, *res, now - stamp)
         if uncalibrated:
             self.counters.no_calibration += 1
         self.report.note_tip(now, res.magnitude, res.flags, OUTSIDE_DOMAIN in res.flags)
