@@ -335,19 +335,6 @@ def _check6(v: Any, what: str, bound: tuple[float, ...] | None = None) -> None:
                                f"can read ({IMPOSSIBLE:g} x its range, {bound[0]:g} N / {bound[3]:g} N·m)")
 
 
-class TipArrays(NamedTuple):
-    """`TipResult` of N drill samples as arrays (compensate_arrays)."""
-
-    force: Any  # (N, 3) N
-    magnitude: Any  # (N,) N
-    wrench: Any  # (N, 6) compensated drill wrench
-    tool_weight: Any  # (N, 6) removed tool weight
-    hand_force: Any  # (N, 6) removed hand-force leakage
-    calibration: str
-    flags: list[tuple[str, ...]]  # per sample, in FLAGS order
-    outside: Any  # (N,) bool: the hand wrench was outside the hand-force model's domain
-
-
 def compensate_many(
     drill: Any,
     roll: Any,
@@ -367,9 +354,9 @@ def compensate_many(
     """`compensate` for N samples at once, with the same result per sample (tested to 1e-12).
 
     drill (N, 6), roll and tilt (N,), wrist: N wrenches or None. Uses the artifact's batch
-    evaluators (`tool_weight_many`, `hand_force_many`) when it has them (`compensate_arrays`);
-    otherwise (or with batch=False, e.g. when `batch_consistent(artifact)` is False) it calls
-    `compensate` per sample.
+    evaluators (`tool_weight_many`, `hand_force_many`) when it has them, which is what lets the
+    live service catch up with a backlog at 7 kHz; otherwise (or with batch=False, e.g. when
+    `batch_consistent(artifact)` is False) it calls `compensate` per sample.
     """
     n = len(wrist)
     st = [False] * n if stale is None else [bool(x) for x in stale]
@@ -383,51 +370,9 @@ def compensate_many(
                 for i in range(n)]
     import numpy as np
 
-    have = np.array([w is not None for w in wrist], dtype=bool)
-    wr = np.zeros((n, 6))
-    if have.any():
-        wr[have] = np.array([w for w in wrist if w is not None], dtype=np.float64).reshape(-1, 6)
-    res = compensate_arrays(drill, roll, tilt, wr, have, artifact, offset, stale=st, moving=mv,
-                            drill_sensor=drill_sensor, limits=limits, acc=acc)
-    return tip_results(res)
-
-
-def tip_results(res: TipArrays) -> list[TipResult]:
-    """The per-sample results of a batch (plain floats in tuples, as `compensate` gives them)."""
-    cal = res.calibration
-    return [TipResult(tuple(f), m, tuple(w), tuple(tw), tuple(hf), cal, fl)
-            for f, m, w, tw, hf, fl in zip(res.force.tolist(), res.magnitude.tolist(), res.wrench.tolist(),
-                                            res.tool_weight.tolist(), res.hand_force.tolist(), res.flags, strict=True)]
-
-
-def compensate_arrays(
-    drill: Any,
-    roll: Any,
-    tilt: Any,
-    wrist: Any,
-    have_wrist: Any,
-    artifact: ArtifactLike,
-    offset: Sequence[float] = ZERO6,
-    *,
-    stale: Any = None,
-    moving: Any = None,
-    drill_sensor: str = "drill",
-    limits: Limits = NANO43,
-    acc: Any = None,
-) -> TipArrays:
-    """`compensate` for N samples as arrays in and out, for an artifact with batch evaluators
-    (`has_batch`): drill and wrist (N, 6), have_wrist (N,) bool (rows without a wrist sample are
-    flagged stale and have no leakage removed), roll, tilt, stale, moving (N,), acc (N, 3) or None.
-    The same numbers as `compensate` per sample (tests/test_compensator_pipeline.py)."""
-    import numpy as np
-
-    D = np.asarray(drill, dtype=np.float64)
-    n = D.shape[0]
-    D = D.reshape(n, 6)
+    D = np.asarray(drill, dtype=np.float64).reshape(n, 6)
     R = np.asarray(roll, dtype=np.float64).reshape(n)
     T = np.asarray(tilt, dtype=np.float64).reshape(n)
-    st = np.zeros(n, dtype=bool) if stale is None else np.array(stale, dtype=bool).reshape(n)
-    mv = np.zeros(n, dtype=bool) if moving is None else np.asarray(moving, dtype=bool).reshape(n)
     TW, ex = artifact.tool_weight_many(drill_sensor, R, T)  # type: ignore[attr-defined]
     TW = np.asarray(TW, dtype=np.float64).reshape(n, 6)
     wrist_inertia = None  # (N, 6): the wrist's inertial load, out of the hand-force features
@@ -448,41 +393,54 @@ def compensate_arrays(
     outside = np.zeros(n, dtype=bool)
     # D - (TW + offset), in the order `compensate` subtracts them
     Wc = D - (TW + np.asarray(offset, dtype=np.float64)) if any(offset) else D - TW
-    HF = np.zeros((n, 6))
+    HF = None
     if artifact.has_hand_force:
-        have = np.ones(n, dtype=bool) if have_wrist is None else np.asarray(have_wrist, dtype=bool).reshape(n)
-        Wa = np.asarray(wrist, dtype=np.float64).reshape(n, 6)
-        if wrist_inertia is not None:
-            Wa = Wa - wrist_inertia
-        if have.all():  # the usual case: every sample has its wrist sample, no masks needed
+        missing = [i for i, w in enumerate(wrist) if w is None]
+        if not missing:  # the usual case: every sample has its wrist sample, no masks needed
+            Wa = np.asarray(wrist, dtype=np.float64).reshape(n, 6)
+            if wrist_inertia is not None:
+                Wa = Wa - wrist_inertia
             hf, hex_ = artifact.hand_force_many(Wa, Wc, R, T)  # type: ignore[attr-defined]
             HF = np.asarray(hf, dtype=np.float64).reshape(n, 6)
             outside = np.asarray(hex_, dtype=bool).reshape(n)
             ext = ext | outside
             Wc = Wc - HF
         else:
-            st = st | ~have
+            for i in missing:
+                st[i] = True
+            HF = np.zeros((n, 6))
+            have = np.ones(n, dtype=bool)
+            have[missing] = False
             if have.any():
-                hf, hex_ = artifact.hand_force_many(Wa[have], Wc[have], R[have], T[have])  # type: ignore[attr-defined]
+                Wr = np.array([w for w in wrist if w is not None], dtype=np.float64).reshape(-1, 6)
+                if wrist_inertia is not None:
+                    Wr = Wr - wrist_inertia[have]
+                hf, hex_ = artifact.hand_force_many(Wr, Wc[have], R[have], T[have])  # type: ignore[attr-defined]
                 HF[have] = hf
+                ext = ext.copy()
                 outside[have] = np.asarray(hex_, dtype=bool).reshape(-1)
-                ext = ext | outside
+                ext[have] |= outside[have]
                 Wc = Wc - HF
     d = artifact.tip_offset_m
     fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
     A = np.abs(D)
     over = (A[:, :3].max(axis=1) > fm) | (A[:, 3:].max(axis=1) > tm)
-    if not (st.any() or mv.any() or ext.any() or over.any()):  # the usual batch: no flag on any sample
+    cal = artifact.id
+    hfs = [ZERO6] * n if HF is None else list(map(tuple, HF.tolist()))
+    out = []
+    if not (any(st) or any(mv) or ext.any() or over.any()):  # the usual batch: no flag on any sample
         flags: list[tuple[str, ...]] = [()] * n
     else:
-        flags = [_flags(s, m, e, False, o, u) for e, o, s, m, u in
-                 zip(ext.tolist(), over.tolist(), st.tolist(), mv.tolist(), outside.tolist(), strict=True)]
-    F = np.empty((n, 3))
-    F[:, 0] = Wc[:, 4] / d  # as `compensate` does it: the same bits
-    F[:, 1] = -Wc[:, 3] / d
-    F[:, 2] = Wc[:, 2]
-    mag = np.sqrt(F[:, 0] * F[:, 0] + F[:, 1] * F[:, 1] + F[:, 2] * F[:, 2])
-    return TipArrays(F, mag, Wc, TW, HF, artifact.id, flags, outside)
+        flags = [_flags(s, m, e, False, o, u)
+                 for e, o, s, m, u in zip(ext.tolist(), over.tolist(), st, mv, outside.tolist(), strict=True)]
+    sqrt = math.sqrt
+    rows: list[list[float]] = Wc.tolist()
+    tws: list[list[float]] = TW.tolist()
+    for w, tw, hf, fl in zip(rows, tws, hfs, flags, strict=True):
+        fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
+        out.append(TipResult((fx, fy, fz), sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), hf,  # type: ignore[arg-type]
+                             cal, fl))
+    return out
 
 
 def has_batch(artifact: ArtifactLike) -> bool:

@@ -16,8 +16,6 @@ from bisect import bisect_right
 from collections.abc import Sequence
 from typing import NamedTuple
 
-import numpy as np
-
 LINEAR_JOINTS = ("x", "y", "z")
 # this many samples in a row older than the newest kept one: the sender's clock stepped back (or
 # the newest was stamped in the future): forget the history and start again from them
@@ -34,11 +32,7 @@ ACC_STATES = 5
 # least-squares slope weights over ACC_STATES equally spaced states: slope = Σ w_i v_i / period
 _ACC_MID = (ACC_STATES - 1) / 2
 _ACC_WEIGHTS = tuple((i - _ACC_MID) / sum((k - _ACC_MID) ** 2 for k in range(ACC_STATES)) for i in range(ACC_STATES))
-ACC_MAX_M_S2 = 5.0
-# from this many stamps on, `at_many` computes on arrays: below it numpy's cost per call (1-3 µs on
-# the 2-core VM, a dozen calls a lookup) is more than the scalar lookups' (1.5 µs a pose, 0.6 µs a
-# wrist sample); at 160 stamps the arrays take half the time (issue 17)
-MANY = 64  # beyond what a cooperatively guided tool does: an estimate this large is an error
+ACC_MAX_M_S2 = 5.0  # beyond what a cooperatively guided tool does: an estimate this large is an error
 
 
 class Pose(NamedTuple):
@@ -50,38 +44,6 @@ class Pose(NamedTuple):
 
 
 NO_POSE = Pose(0.0, 0.0, True, False)
-
-
-class PoseArrays(NamedTuple):
-    """`Pose` of N stamps as arrays (PoseTrack.at_many)."""
-
-    roll: np.ndarray  # (N,)
-    tilt: np.ndarray  # (N,)
-    stale: np.ndarray  # (N,) bool
-    moving: np.ndarray  # (N,) bool
-    acc: np.ndarray  # (N, 3)
-
-
-def _window(stamps: list[int], lo_stamp: int, hi_stamp: int) -> tuple[int, int]:
-    """The slice of the sorted `stamps` that holds, for every stamp in [lo_stamp, hi_stamp], its
-    neighbours on both sides: bisect_right's answer i for each of them and the entries i - 1, i
-    (at least two entries, so there is always a pair to interpolate between)."""
-    n = len(stamps)
-    lo = max(bisect_right(stamps, lo_stamp) - 1, 0)
-    hi = min(bisect_right(stamps, hi_stamp) + 1, n)
-    if hi - lo < 2:
-        lo, hi = max(min(lo, hi - 2), 0), min(max(hi, lo + 2), n)
-    return lo, hi
-
-
-def _interp_many(t: np.ndarray, s: np.ndarray, v: np.ndarray, j: np.ndarray) -> np.ndarray:
-    """v between s[j - 1] and s[j] at t, as the scalar lookups compute it (the same bits)."""
-    t0, t1 = s[j - 1], s[j]
-    a = (t - t0) / (t1 - t0)
-    v0, v1 = v[j - 1], v[j]
-    if v.ndim == 2:
-        a = a[:, None]
-    return v0 + a * (v1 - v0)
 
 
 class _Track:
@@ -232,12 +194,6 @@ class PoseTrack(_Track):
             return self._acc_t[-1] >= t
         return bool(self._stamps) and self._stamps[-1] >= t
 
-    def covered_until(self) -> int | None:
-        """The newest drill stamp `covers` is true for (every older one too), None when none is."""
-        if self._acc_t:
-            return self._acc_t[-1] - self.latency_ns
-        return self._stamps[-1] - self.latency_ns if self._stamps else None
-
     def acc_at(self, stamp: int) -> tuple[float, float, float]:
         """Linear acceleration at `stamp` (a state-clock stamp): interpolated between estimates, the
         newest held after them, zero before them."""
@@ -278,63 +234,6 @@ class PoseTrack(_Track):
         k0, k1 = self._tilt[i - 1], self._tilt[i]
         return Pose(r0 + a * (r1 - r0), k0 + a * (k1 - k0), t1 - t0 > self.stale_after_ns,
                     self._moving[i - 1] or self._moving[i], acc)
-
-    def at_many(self, stamps: np.ndarray) -> PoseArrays:
-        """`at` for each of N drill stamps (int64 array, any order), vectorised over the few states
-        around them: the same values as `at` per stamp (tests/test_tracks_many.py)."""
-        x = np.asarray(stamps, dtype=np.int64) + self.latency_ns
-        n = len(x)
-        s = self._stamps
-        if len(s) < 2 or n < MANY:  # few stamps, or nothing to interpolate between: the scalar lookups
-            poses = [self.at(t) for t in np.asarray(stamps, dtype=np.int64).tolist()]
-            return PoseArrays(np.array([p.roll for p in poses], dtype=np.float64).reshape(n),
-                              np.array([p.tilt for p in poses], dtype=np.float64).reshape(n),
-                              np.array([p.stale for p in poses], dtype=bool).reshape(n),
-                              np.array([p.moving for p in poses], dtype=bool).reshape(n),
-                              np.array([p.acc for p in poses], dtype=np.float64).reshape(n, 3))
-        lo, hi = _window(s, int(x.min()), int(x.max()))
-        st = np.array(s[lo:hi], dtype=np.int64)
-        roll = np.array(self._roll[lo:hi])
-        tilt = np.array(self._tilt[lo:hi])
-        mov = np.array(self._moving[lo:hi], dtype=bool)
-        m = hi - lo
-        i = np.searchsorted(st, x, side="right")  # bisect_right, in the window
-        j = np.clip(i, 1, m - 1)
-        out_roll = _interp_many(x, st, roll, j)
-        out_tilt = _interp_many(x, st, tilt, j)
-        stale = (st[j] - st[j - 1]) > self.stale_after_ns
-        moving = mov[j - 1] | mov[j]
-        first = (i == 0) & (lo == 0)  # older than every state kept
-        if first.any():
-            out_roll[first], out_tilt[first] = roll[0], tilt[0]
-            stale[first] = (st[0] - x[first]) > self.stale_after_ns
-            moving[first] = mov[0]
-        ahead = (i == m) & (hi == len(s))  # newer than every state: extrapolated with the newest velocity
-        if ahead.any():
-            past = x[ahead] - st[-1]
-            vr, vt = self._rate[-1]
-            dt = np.minimum(past, self.stale_after_ns) * 1e-9
-            out_roll[ahead] = roll[-1] + vr * dt
-            out_tilt[ahead] = tilt[-1] + vt * dt
-            stale[ahead] = past > self.stale_after_ns
-            moving[ahead] = mov[-1]
-        return PoseArrays(out_roll, out_tilt, stale, moving, self._acc_many(x) if self._acc else np.zeros((n, 3)))
-
-    def _acc_many(self, x: np.ndarray) -> np.ndarray:
-        """`acc_at` for N state-clock stamps."""
-        s = self._acc_t
-        n = len(x)
-        if len(s) < 2:
-            return np.array([self.acc_at(int(t)) for t in x.tolist()], dtype=np.float64).reshape(n, 3)
-        lo, hi = _window(s, int(x.min()), int(x.max()))
-        st = np.array(s[lo:hi], dtype=np.int64)
-        acc = np.array(self._acc[lo:hi], dtype=np.float64)
-        m = hi - lo
-        i = np.searchsorted(st, x, side="right")
-        out = _interp_many(x, st, acc, np.clip(i, 1, m - 1))
-        out[(i == m) & (hi == len(s))] = self._acc[-1]
-        out[(i == 0) & (lo == 0)] = 0.0
-        return out
 
 
 def pose_latency_ns(configured_s: float | None, artifact: object) -> int:
@@ -390,48 +289,6 @@ class WristTrack(_Track):
         if after:
             return self._w[i]
         return None
-
-    def add_many(self, stamps: Sequence[int], wrenches: Sequence[tuple[float, ...]]) -> None:
-        for stamp, w in zip(stamps, wrenches, strict=True):
-            self.add(stamp, w)
-
-    def at_many(self, stamps: np.ndarray) -> tuple[np.ndarray, np.ndarray]:
-        """`at` for each of N stamps (int64 array, any order): the (N, 6) wrenches and which of them
-        were found (rows not found are zero), the same values as `at` per stamp."""
-        x = np.asarray(stamps, dtype=np.int64)
-        n = len(x)
-        s = self._stamps
-        out = np.zeros((n, 6))
-        if n == 0 or not s:
-            return out, np.zeros(n, dtype=bool)
-        lo, hi = _window(s, int(x.min()), int(x.max()))
-        try:
-            if n < MANY:
-                raise ValueError("few stamps")
-            w = np.array(self._w[lo:hi], dtype=np.float64).reshape(hi - lo, 6)
-        except ValueError:  # few stamps, or not 6-vectors: the scalar lookups
-            found = [self.at(t) for t in x.tolist()]
-            have = np.array([f is not None for f in found], dtype=bool)
-            if have.all():
-                return np.array(found, dtype=np.float64).reshape(n, 6), have
-            for k, f in enumerate(found):
-                if f is not None:
-                    out[k] = f
-            return out, have
-        st = np.array(s[lo:hi], dtype=np.int64)
-        m = hi - lo
-        i = np.searchsorted(st, x, side="right")
-        skew = self.skew_ns
-        ib = np.maximum(i - 1, 0)
-        ia = np.minimum(i, m - 1)
-        before = (i > 0) & (x - st[ib] <= skew)  # i is 0 only where the window starts at the first sample
-        after = (i < m) & (st[ia] - x <= skew)
-        both = before & after
-        out[before] = w[ib[before]]
-        out[after & ~before] = w[ia[after & ~before]]
-        if both.any():
-            out[both] = _interp_many(x[both], st, w, i[both])
-        return out, before | after
 
     def held(self, stamp: int, hold_ns: int) -> tuple[float, ...] | None:
         """The newest sample at or before `stamp` when it is at most `hold_ns` old (for a drill

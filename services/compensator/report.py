@@ -1,7 +1,7 @@
 """What the compensator says about itself: tip/alarm (periodic: silence means failure), trial
 events, compensator/status and health.
 
-The worker tells it about each published tip sample (`note_tips`: the alarm and the in-domain
+The worker tells it about each published tip sample (`note_tip`: the alarm and the in-domain
 share); the ticker thread (`tick`) sends the alarm when the worker has not, status at 1 Hz, and
 drains the wrist and robot rings while no drill sample wakes the worker.
 """
@@ -60,26 +60,19 @@ class Reporter:
 
     # --- from the worker, per tip sample -------------------------------------------------------------
 
-    def note_tips(self, now_ns: int, magnitudes: list[float], flags: list[tuple[str, ...]],
-                  outside: list[bool]) -> None:
-        """Published tip samples, in order (one, or a batch published at `now_ns`)."""
-        n_out = sum(outside)
-        if n_out:
-            self.counters.hand_outside_domain += n_out
-            self._outside_recent += n_out
-        domain = self._domain
-        domain.extend(outside)
-        while len(domain) > DOMAIN_WINDOW:
-            self._outside_recent -= domain.popleft()
+    def note_tip(self, now_ns: int, magnitude: float, flags: tuple[str, ...], outside: bool) -> None:
+        self._domain.append(outside)
+        if outside:
+            self.counters.hand_outside_domain += 1
+            self._outside_recent += 1
+        if len(self._domain) > DOMAIN_WINDOW:
+            self._outside_recent -= self._domain.popleft()
         self.last_tip_ns = now_ns
-        alarm = self.alarm
-        for magnitude, fl in zip(magnitudes, flags, strict=True):
-            before = alarm.state
-            # on a change at once (each one: a limit inside a batch is never hidden); otherwise once
-            # per alarm period, from here while samples come (this thread is awake anyway; the
-            # ticker only covers silence)
-            if alarm.update(magnitude, fl) != before or now_ns - self._last_alarm_ns >= self._alarm_period_ns:
-                self.publish_alarm(now_ns)
+        before = self.alarm.state
+        # on a change at once; otherwise once per alarm period, from here while samples come (this
+        # thread is awake anyway; the ticker only covers silence)
+        if self.alarm.update(magnitude, flags) != before or now_ns - self._last_alarm_ns >= self._alarm_period_ns:
+            self.publish_alarm(now_ns)
 
     # --- the ticker --------------------------------------------------------------------------------
 

@@ -33,37 +33,37 @@ from __future__ import annotations
 import logging
 import threading
 import time
+from collections import deque
 from collections.abc import Callable
 from typing import Any
 
 import msgspec
-import numpy as np
 import zenoh
 
 from fsd_common import realtime
-from fsd_common.columns import finite_rows
 from fsd_common.compensation.pipeline import (
     OUTSIDE_DOMAIN,
+    ArtifactLike,
     Limits,
-    TipArrays,
     TipResult,
     Vec6,
     compensate,
-    compensate_arrays,
+    compensate_many,
 )
-from fsd_common.compensation.tracks import PoseArrays, PoseTrack, WristTrack, pose_latency_ns
+from fsd_common.compensation.tracks import Pose, PoseTrack, WristTrack, pose_latency_ns
 from fsd_common.errors import CalibrationError
 from fsd_common.messages import (
     ControlReply,
     ControlRequest,
     TipForce,
+    WrenchSample,
     encode_wire,
     finite,
     wire,
 )
 from fsd_common.service import ServiceRuntime, recovering_subscriber
 from services.compensator.config import Settings
-from services.compensator.intake import NO_DRILLS, DrillBatch, Intake, join
+from services.compensator.intake import Intake
 from services.compensator.reload import Loader, Reloader, _Swap
 from services.compensator.report import Reporter
 from services.compensator.rezero import Rezeroer
@@ -95,7 +95,7 @@ class Compensator:
         self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s)
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
-        self._held = NO_DRILLS  # drill samples waiting for their robot states (pose_wait_s)
+        self._held: deque[WrenchSample] = deque()  # drill samples waiting for their robot states (pose_wait_s)
         # its cache holds payloads: with the drill in buffered mode, a batch of tips per drill datagram
         self.tip_pub = rt.publisher(self.keys.tip, rate_hz=payload_rate(rt, settings.drill_sensor))
         self._tip_wire = wire(TipForce)  # no checked message object per tip (up to 7000 a second)
@@ -210,115 +210,57 @@ class Compensator:
         except Exception as exc:
             self.intake.dropped(exc)
 
-    def _release(self, new: DrillBatch) -> DrillBatch:
+    def _release(self, new: list[WrenchSample]) -> list[WrenchSample]:
         """The drill samples to compensate now, oldest first: all of them (pose_wait_s 0), else those
         whose robot states have arrived (PoseTrack.covers) or that waited pose_wait_s; the rest are
         held for the next batch or the ticker."""
         wait = self.s.pose_wait_ns
         if not wait:
             return new
-        held = join([self._held, new]) if len(self._held) else new
-        if not len(held):
-            return held
-        until = self.poses.covered_until()
-        covered = held.stamp <= until if until is not None else np.zeros(len(held), dtype=bool)
-        ready = covered | (time.time_ns() - held.stamp >= wait)
-        k = len(held) if ready.all() else int(np.argmin(ready))  # the first that must wait, and all after it
-        self.counters.pose_wait_expired += int((~covered[:k]).sum())  # compensated with extrapolated states after all
-        self._held = held.take(slice(k, None))
-        return held.take(slice(0, k))
+        held = self._held
+        held.extend(new)
+        out: list[WrenchSample] = []
+        now = time.time_ns()
+        covers = self.poses.covers
+        while held:
+            stamp = held[0].stamp
+            if not covers(stamp):
+                if now - stamp < wait:
+                    break
+                self.counters.pose_wait_expired += 1  # compensated with extrapolated states after all
+            out.append(held.popleft())
+        return out
 
-    def _drills(self, ws: DrillBatch) -> None:
-        n = len(ws)
-        if not n:
+    def _drills(self, ws: list[WrenchSample]) -> None:
+        if not ws:
             return
-        self.counters.drill += n
+        self.counters.drill += len(ws)
         act = self.active
         art = act.artifact
         s = self.s
-        poses = self.poses.at_many(ws.stamp)
-        wrists, have = self.wrists.at_many(ws.stamp)
-        stale = poses.stale
-        if not have.all():
-            stale = stale.copy()
-            for i in np.flatnonzero(~have).tolist():
-                # late or lost wrist samples: hold the newest (flagged stale), not remove nothing
-                x = self.wrists.held(int(ws.stamp[i]), s.wrist_hold_ns)
+        poses = [self.poses.at(w.stamp) for w in ws]
+        wrists = [self.wrists.at(w.stamp) for w in ws]
+        stale = [p.stale for p in poses]
+        for i, x in enumerate(wrists):
+            if x is None:  # late or lost wrist samples: hold the newest (flagged stale), not remove nothing
+                x = self.wrists.held(ws[i].stamp, s.wrist_hold_ns)
                 if x is not None:
                     wrists[i] = x
-                    have[i] = stale[i] = True
+                    stale[i] = True
                     self.counters.wrist_held += 1
-        if n >= BATCH_MIN and act.batch and art is not None:
-            self.counters.batched += n
-            self._publish_batch(ws, poses, compensate_arrays(
-                ws.wrench, poses.roll, poses.tilt, wrists, have, art, act.offset, stale=stale, moving=poses.moving,
-                drill_sensor=s.drill_sensor, limits=self.limits, acc=poses.acc if s.inertia else None))
-            return
-        tips = []
-        acc = poses.acc.tolist() if s.inertia else [None] * n
-        for stamp, seq, w, roll, tilt, wr, ok, st, mv, a in zip(
-                ws.stamp.tolist(), ws.seq.tolist(), ws.wrench.tolist(), poses.roll.tolist(), poses.tilt.tolist(),
-                wrists.tolist(), have.tolist(), stale.tolist(), poses.moving.tolist(), acc, strict=True):
-            res = compensate(w, roll, tilt, wr if ok else None, art, act.offset, stale=st, moving=mv,
-                             drill_sensor=s.drill_sensor, limits=self.limits,
-                             fallback_tip_offset_m=s.fallback_tip_offset_m, acc=a)
-            tip = self._tip(stamp, seq, roll, tilt, res, art is None)
-            if tip is not None:
-                tips.append(tip)
-        self._put(tips)
-
-    def _tip(self, stamp: int, seq: int, roll: float, tilt: float, res: TipResult,
-             uncalibrated: bool) -> msgspec.Struct | None:
-        """The tip message of one drill sample as its wire struct (None: not publishable), and its
-        accounting."""
-        now = time.time_ns()
-        if not finite(res.force, res.magnitude, res.wrench, res.tool_weight, res.hand_force):
-            # a non-finite model output: counted, never published
-            self.counters.nonfinite += 1
-            self.intake.error("TipForce: non-finite number in the compensated wrench")
-            return None
-        # TipResult holds TipForce's fields from force to flags, in order (tests/test_compensator_service.py)
-        data = self._tip_wire(stamp, seq, *res, now - stamp)
-        if uncalibrated:
-            self.counters.no_calibration += 1
-        self.report.note_tips(now, [res.magnitude], [res.flags], [OUTSIDE_DOMAIN in res.flags])
-        if self.sender is not None:
-            self.sender.latest = (stamp, res.force)
-        if self.rezero.running is not None:
-            self.rezero.accumulate(res.wrench, roll, tilt, res.flags)
-        return data
-
-    def _publish_batch(self, ws: DrillBatch, poses: PoseArrays, res: TipArrays) -> None:
-        """A batch's tips from the arrays, with the accounting `_tip` does per sample: one payload
-        when the drill came in batches, else one per sample. msgspec encodes the wire structs
-        (~0.5 µs a tip), cheaper than any numpy encoding below a few hundred samples."""
-        now = time.time_ns()
-        ok = finite_rows(res.force, res.magnitude, res.wrench, res.tool_weight, res.hand_force)
-        rows: Any = slice(None)
-        flags = res.flags
-        if not ok.all():  # non-finite model outputs: counted, never published
-            self.counters.nonfinite += int((~ok).sum())
-            self.intake.error("TipForce: non-finite number in the compensated wrench")
-            if not ok.any():
-                return
-            rows = ok
-            flags = [f for f, keep in zip(flags, ok.tolist(), strict=True) if keep]
-        stamps = ws.stamp[rows].tolist()
-        force, mags, wrench = res.force[rows].tolist(), res.magnitude[rows].tolist(), res.wrench[rows].tolist()
-        make, cal = self._tip_wire, res.calibration
-        tips = [make(stamp, seq, f, m, w, tw, hf, cal, fl, now - stamp) for stamp, seq, f, m, w, tw, hf, fl in zip(
-            stamps, ws.seq[rows].tolist(), force, mags, wrench, res.tool_weight[rows].tolist(),
-            res.hand_force[rows].tolist(), flags, strict=True)]
-        self._put(tips)
-        self.report.note_tips(now, mags, flags, res.outside[rows].tolist())
-        if self.sender is not None:
-            self.sender.latest = (stamps[-1], tuple(force[-1]))
-        if self.rezero.running is not None:
-            for w, roll, tilt, fl in zip(wrench, poses.roll[rows].tolist(), poses.tilt[rows].tolist(), flags,
-                                         strict=True):
-                self.rezero.accumulate(tuple(w), roll, tilt, fl)
-
-    def _put(self, tips: list[msgspec.Struct]) -> None:
+        if len(ws) < BATCH_MIN or not act.batch:
+            results = [self._one(w, pose, wrist, art, act.offset, st)
+                       for w, pose, wrist, st in zip(ws, poses, wrists, stale, strict=True)]
+        else:
+            self.counters.batched += len(ws)
+            results = compensate_many([w.force + w.torque for w in ws], [p.roll for p in poses],
+                                      [p.tilt for p in poses], wrists, art, act.offset,
+                                      stale=stale, moving=[p.moving for p in poses],
+                                      drill_sensor=s.drill_sensor, limits=self.limits,
+                                      fallback_tip_offset_m=s.fallback_tip_offset_m, batch=True,
+                                      acc=[p.acc for p in poses] if s.inertia else None)
+        encoded = [self._tip(w, pose, res, art is None) for w, pose, res in zip(ws, poses, results, strict=True)]
+        tips = [e for e in encoded if e is not None]
         if not tips:
             return
         if self.intake.batched:  # the drill came in batches (RDT buffered mode): so do the tips
@@ -327,6 +269,34 @@ class Compensator:
             for tip in tips:
                 self.tip_pub.put(encode_wire(tip))
         self.counters.published += len(tips)
+
+    def _one(self, w: WrenchSample, pose: Pose, wrist: Vec6 | None, art: ArtifactLike | None,
+             offset: Vec6, stale: bool) -> TipResult:
+        s = self.s
+        return compensate(w.force + w.torque, pose.roll, pose.tilt, wrist, art, offset, stale=stale,
+                          moving=pose.moving, drill_sensor=s.drill_sensor, limits=self.limits,
+                          fallback_tip_offset_m=s.fallback_tip_offset_m, acc=pose.acc if s.inertia else None)
+
+    def _tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> msgspec.Struct | None:
+        """The tip message of one drill sample as its wire struct (None: not publishable), and its
+        accounting."""
+        stamp = w.stamp
+        now = time.time_ns()
+        if not finite(res.force, res.magnitude, res.wrench, res.tool_weight, res.hand_force):
+            # a non-finite model output: counted, never published
+            self.counters.nonfinite += 1
+            self.intake.error("TipForce: non-finite number in the compensated wrench")
+            return None
+        # TipResult holds TipForce's fields from force to flags, in order (tests/test_compensator_service.py)
+        data = self._tip_wire(stamp, w.seq, *res, now - stamp)
+        if uncalibrated:
+            self.counters.no_calibration += 1
+        self.report.note_tip(now, res.magnitude, res.flags, OUTSIDE_DOMAIN in res.flags)
+        if self.sender is not None:
+            self.sender.latest = (stamp, res.force)
+        if self.rezero.running is not None:
+            self.rezero.accumulate(res.wrench, pose.roll, pose.tilt, res.flags)
+        return data
 
     def _hand_over(self, sw: _Swap) -> None:
         self._pending_swap = sw  # the worker takes it before its next batch of samples
@@ -403,9 +373,9 @@ class Compensator:
         and held drill samples (pose_wait_s) released once their states came or their wait is over."""
         with self._lock:
             self.intake.drain_aux()
-            if len(self._held):
+            if self._held:
                 try:
-                    self._drills(self._release(NO_DRILLS))
+                    self._drills(self._release([]))
                 except Exception as exc:
                     self.intake.dropped(exc)
 
