@@ -7,7 +7,7 @@ import numpy as np
 import pytest
 
 from fsd_common.calibration.build import ArtifactBuilder
-from fsd_common.calibration.handforce import AXES
+from fsd_common.calibration.handforce import AXES, MODELS, StiffeningLeakageRegressor, signed_squares
 from services.calibration.handfit import (
     QUICK_GRIDS,
     fit_hand_force,
@@ -53,7 +53,7 @@ def test_table1_for_both_variants_and_every_model(fitted) -> None:
     _, fit, rep = fitted
     assert set(rep["table1"]) == {"wrist-change", "wrist-minus-drill"}
     for rows in rep["table1"].values():
-        assert set(rows) == {"linear", "forest", "mlp"}
+        assert set(rows) == set(MODELS)
         for r in rows.values():
             assert len(r["improvement_pct"]) == 6 and len(r["deployed_improvement_pct"]) == 6
             assert 0.0 <= r["heldout_inside_fraction"] <= 1.0
@@ -132,3 +132,78 @@ def test_wrist_minus_drill_keeps_tip_force_out_of_the_features(rig, tool, fitted
         preds[variant] = np.abs(y1 - y0).max()
     assert preds["wrist-minus-drill"] < 1e-9
     assert preds["wrist-change"] > 1e-3
+
+
+def test_the_command_line_offers_every_model() -> None:
+    from services.calibration.cli import HAND_MODELS
+
+    assert HAND_MODELS == MODELS
+
+
+def test_the_stiffening_model_recovers_a_stiffening_leakage_the_linear_one_cannot(rig, fitted) -> None:
+    """The simulator's leakage is K h_D + q ⊙ h_D ⊙ |h_D| (printed parts stiffening, in the drill
+    frame). On held-out trials against that true leakage the stiffening model is much closer than
+    the linear one on the axes the tip force is made of, and it is what the CV selects."""
+    _, fit, rep = fitted
+    rows = rep["table1"]["wrist-minus-drill"]
+    lin, stiff = rows["linear"], rows["stiffening"]
+    assert stiff["cv_criterion_pct"] > lin["cv_criterion_pct"] + 5.0
+    for a in ("fz", "tx", "ty"):
+        i = AXES.index(a)
+        assert stiff["improvement_pct"][i] > lin["improvement_pct"][i], (a, stiff, lin)
+    assert fit.kind == "stiffening"
+    assert not np.any(fit.domain.precision)  # its domain is the box alone (BOX_ONLY)
+    # the fallback outside the domain stays the plain linear model
+    assert not hasattr(fit.fallback, "squares_coef_")
+
+
+def test_stiffening_exports_what_it_predicts_and_reads_only_the_wrench(rig) -> None:
+    rng = np.random.default_rng(4)
+    X = np.column_stack([rng.normal(0, [3, 3, 3, 0.3, 0.3, 0.3], (600, 6)), rng.uniform(-0.5, 0.5, (600, 2))])
+    Z = np.linalg.inv(rig.Ad_wd)
+    y = X[:, :6] @ rng.normal(0, 0.05, (6, 6)) + signed_squares(X[:, :6], Z) @ rng.normal(0, 0.01, (6, 6)) + 0.01
+    est = StiffeningLeakageRegressor(exclude_trailing=2, drill_from_wrist=Z).fit(X, y)
+    np.testing.assert_allclose(est.predict(X), y, atol=1e-8)  # the form is exact: it is recovered exactly
+    ev = est.to_eval()
+    np.testing.assert_allclose(ev.predict(X), est.predict(X), atol=1e-12)
+    for i in range(0, 600, 113):
+        np.testing.assert_allclose(ev(X[i]), est.predict(X[i:i + 1])[0], atol=1e-12)
+    X2 = X.copy()
+    X2[:, 6:] += 1.0  # roll and tilt are not among its inputs
+    np.testing.assert_allclose(ev.predict(X2), ev.predict(X), atol=1e-12)
+
+
+def test_the_stiffening_domain_is_the_box_the_flexible_models_keep_the_distance(fitted) -> None:
+    """Inside every feature's training range but in a combination no push had: still inside the
+    domain for a model linear in its parameters (its error there is bounded), outside for the MLP."""
+    from services.calibration.handfit import model_domain
+
+    hts, _, _ = fitted
+    X = np.concatenate([t.dw for t in hts])
+    X = np.column_stack([X, np.zeros((len(X), 2))])
+    box, full = model_domain(X, 2, box_only=True), model_domain(X, 2)
+    odd = X.mean(axis=0)
+    odd[:6] = np.where(np.arange(6) % 2 == 0, 0.9 * X[:, :6].max(axis=0), 0.9 * X[:, :6].min(axis=0))
+    assert box.contains(odd) and not full.contains(odd)
+    assert not box.contains(np.concatenate([X[:, :6].max(axis=0) * 1.5, [0.0, 0.0]]))
+
+
+def test_an_artifact_with_a_squared_fallback_is_refused(rig, tool, fitted) -> None:
+    """Outside its domain the artifact answers with its fallback, which must extrapolate benignly:
+    a fallback with squares is refused at load, as a model with a bad squares array is."""
+    from fsd_common.calibration.artifact import load_artifact
+    from fsd_common.errors import CalibrationError
+
+    _, fit, _ = fitted
+    assert fit.kind == "stiffening"
+    b = ArtifactBuilder.from_artifact(tool)
+    b.set_hand_force(variant=fit.variant, orientation=True, drill_to_wrist=rig.Ad_wd, model=fit.model,
+                     fallback=fit.model, domain=fit.domain)
+    with pytest.raises(CalibrationError, match="fallback must be linear"):
+        b.build()
+    b = ArtifactBuilder.from_artifact(tool)
+    b.set_hand_force(variant=fit.variant, orientation=True, drill_to_wrist=rig.Ad_wd, model=fit.model,
+                     fallback=fit.fallback, domain=fit.domain)
+    art = load_artifact(b.build().raw)  # the squares survive the file
+    assert art.info()["models"]["hand_force"]["model"] == "stiffening"
+    assert art.hand.model.squares is not None

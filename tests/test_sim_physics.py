@@ -254,6 +254,11 @@ def test_hand_force_pushes_with_actuators_disabled() -> None:
     assert np.all(x.vel[~x.enabled] == 0)
     assert np.linalg.norm(x.hand_w[:, :3], axis=1).max() > 1.5
     assert len({int(s) for s in x.step}) == 8
+    # the pushes come in mirrored pairs: each second one is the one before it reversed, so every
+    # axis of the hand wrench is trained with both signs (docs/calibration.md, what range to cover)
+    for a, b in zip(plan.pushes[0::2], plan.pushes[1::2], strict=True):
+        np.testing.assert_allclose(b.force, -a.force)
+        np.testing.assert_allclose(b.torque, -a.torque)
     # the pushes happen at orientations spread over the range (a Latin hypercube per trial), so the
     # drilling poses are inside the hand-force model's domain: each trial's 3 poses fall in
     # different thirds of the roll range and of the tilt range

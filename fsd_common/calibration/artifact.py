@@ -280,7 +280,11 @@ def _regressor(arrays: Mapping[str, np.ndarray], spec: Any, where: str,
                n_features: int) -> LinearEval | MLPEval | ForestEval:
     kind = _get(spec, "kind", str, where)
     if kind == "linear":
-        m: LinearEval | MLPEval | ForestEval = LinearEval(_arr(arrays, spec, "W", where), _arr(arrays, spec, "b", where))
+        squares = None
+        if "squares_frame" in spec or "squares_W" in spec:  # the stiffening model
+            squares = (_arr(arrays, spec, "squares_frame", where), _arr(arrays, spec, "squares_W", where))
+        m: LinearEval | MLPEval | ForestEval = LinearEval(_arr(arrays, spec, "W", where), _arr(arrays, spec, "b", where),
+                                                          squares)
     elif kind == "mlp":
         names_w = _get(spec, "weights", list, where)
         names_b = _get(spec, "biases", list, where)
@@ -460,8 +464,9 @@ class Artifact:
             raise CalibrationError("malformed manifest: hand_force.drill_to_wrist must be 6x6")
         model = _regressor(self._arrays, _get(spec, "model", dict, where), where + ".model", n)
         fallback = _regressor(self._arrays, _get(spec, "fallback", dict, where), where + ".fallback", n)
-        if not isinstance(fallback, LinearEval):
-            raise CalibrationError("malformed manifest: hand_force.fallback must be linear")
+        if not isinstance(fallback, LinearEval) or fallback.squares is not None:
+            # outside the domain only a linear map extrapolates benignly
+            raise CalibrationError("malformed manifest: hand_force.fallback must be linear (without squares)")
         dspec = _get(spec, "domain", dict, where)
         domain = Domain(*(_arr(self._arrays, dspec, k, where + ".domain") for k in ("lo", "hi", "mean", "precision")),  # type: ignore[misc, arg-type]  # four arrays
                         threshold=_num(dspec, "threshold", where + ".domain"))
@@ -572,7 +577,8 @@ class Artifact:
         hf = None
         if self._hand is not None:
             spec = self._meta["hand_force"]
-            hf = {"variant": self._hand.variant, "model": spec["model"]["kind"],
+            kind = "stiffening" if "squares_W" in spec["model"] else spec["model"]["kind"]
+            hf = {"variant": self._hand.variant, "model": kind,
                   "orientation_features": self._hand.orientation, "fallback": "linear"}
         return {
             "id": self.id, "format_version": FORMAT_VERSION, "created": self.created,

@@ -170,6 +170,70 @@ class LinearLeakageRegressor(_StandardisedRegressor):
         return {"kind": "linear", "W": prefix + "W", "b": prefix + "b"}, {prefix + "W": self.coef_, prefix + "b": self.intercept_}
 
 
+def signed_squares(X6: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """z ⊙ |z| with z = frame · x for each row x of the (N, 6) wrench features."""
+    Z = np.asarray(X6, dtype=np.float64) @ np.asarray(frame, dtype=np.float64).T
+    return Z * np.abs(Z)
+
+
+class StiffeningLeakageRegressor(LinearLeakageRegressor):
+    """The linear map plus a signed square per axis of the hand wrench in the drill sensor's frame:
+    y = W x + b + S (z ⊙ |z|), z = drill_from_wrist · x[:6], ridge-regularised.
+
+    Why this form: the leakage is the part of the hand wrench that the printed sleeve and clamp route
+    through the drill sensor, so it is a function of the hand wrench in the drill sensor's frame; as
+    the parts are loaded they stiffen, the same way pushed or pulled, which makes the leakage odd in
+    each axis and steeper than linear (z|z| is the lowest such term). A linear model fitted to such
+    a leakage errs most at the largest guiding wrenches: a fast approach (docs/calibration.md). It is
+    one candidate among the others, chosen by the same grouped cross-validation only when it wins;
+    the fallback outside the training domain stays linear (a square extrapolates steeply).
+
+    Parameters
+    ----------
+    alpha : float, default=1e-6
+    exclude_trailing : int, default=0
+    drill_from_wrist : ndarray of shape (6, 6) or None
+        The adjoint taking a wrist-frame wrench to the drill sensor's frame (the inverse of the
+        artifact's drill_to_wrist); None: the identity (the features' own frame).
+
+    Attributes
+    ----------
+    coef_ : ndarray of shape (6, n_features)
+    squares_coef_ : ndarray of shape (6, 6)
+    intercept_ : ndarray of shape (6,)
+    """
+
+    def __init__(self, *, alpha: float = 1e-6, exclude_trailing: int = 0,
+                 drill_from_wrist: np.ndarray | None = None) -> None:
+        super().__init__(alpha=alpha, exclude_trailing=exclude_trailing)
+        self.drill_from_wrist = drill_from_wrist
+
+    def _frame(self) -> np.ndarray:
+        return np.eye(6) if self.drill_from_wrist is None else np.asarray(self.drill_from_wrist, dtype=np.float64)
+
+    def _used(self, X: np.ndarray) -> np.ndarray:
+        return np.hstack([super()._used(X), signed_squares(X[:, :6], self._frame())])
+
+    def fit(self, X: Any, y: Any) -> StiffeningLeakageRegressor:
+        _StandardisedRegressor.fit(self, X, y)
+        coef = np.asarray(self.estimator_.coef_).reshape(len(self.y_scale_), -1) * self.y_scale_[:, None]
+        n_lin = coef.shape[1] - 6
+        self.coef_ = np.hstack([coef[:, :n_lin], np.zeros((coef.shape[0], int(self.exclude_trailing)))])
+        self.squares_coef_ = coef[:, n_lin:]
+        self.intercept_ = np.asarray(self.estimator_.intercept_).reshape(-1) * self.y_scale_ + self.y_mean_
+        return self
+
+    def to_eval(self) -> LinearEval:
+        check_is_fitted(self)
+        return LinearEval(self.coef_, self.intercept_, (self._frame(), self.squares_coef_))
+
+    def to_spec(self, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
+        spec, arrays = super().to_spec(prefix)
+        spec |= {"squares_frame": prefix + "squares_frame", "squares_W": prefix + "squares_W"}
+        arrays |= {prefix + "squares_frame": self._frame(), prefix + "squares_W": self.squares_coef_}
+        return spec, arrays
+
+
 class ForestLeakageRegressor(_StandardisedRegressor):
     """Random forest on the raw features, standardised multi-output target.
 
@@ -356,8 +420,10 @@ class MLPLeakageRegressor(_StandardisedRegressor):
 
 
 ESTIMATORS: Mapping[str, type[_StandardisedRegressor]] = MappingProxyType({
-    "linear": LinearLeakageRegressor, "forest": ForestLeakageRegressor, "mlp": MLPLeakageRegressor,
+    "linear": LinearLeakageRegressor, "stiffening": StiffeningLeakageRegressor, "forest": ForestLeakageRegressor,
+    "mlp": MLPLeakageRegressor,
 })
+MODELS = tuple(ESTIMATORS)  # the candidates `fsd calibrate hand-force` tries by default
 
 
 def fit_domain(X: np.ndarray, *, quantile: float = 0.999, margin: float = 1.05) -> Domain:

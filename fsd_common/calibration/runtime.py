@@ -284,23 +284,39 @@ class ToolWeightEval:
 
 
 class LinearEval:
-    """y = W x + b; W (6, F), b (6,)."""
+    """y = W x + b; W (6, F), b (6,). With `squares` (Z, S), both (6, 6): y += S (z ⊙ |z|), z = Z x[:6]
+    (the stiffening model: the wrench features taken into the frame where the parts stiffen, the
+    drill sensor's, and a signed square per axis there; handforce.StiffeningLeakageRegressor)."""
 
     kind = "linear"
 
-    def __init__(self, W: np.ndarray, b: np.ndarray) -> None:
+    def __init__(self, W: np.ndarray, b: np.ndarray, squares: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         W = _finite("W", np.asarray(W, dtype=np.float64))
         if W.ndim != 2 or W.shape[0] != 6:
             raise ValueError(f"W: shape {W.shape}, expected (6, F)")
         self.W = W
         self.b = _shape("b", b, (6,))
         self.n_features = W.shape[1]
+        self.squares: tuple[np.ndarray, np.ndarray] | None = None
+        if squares is not None:
+            if self.n_features < 6:
+                raise ValueError(f"squares need the 6 wrench features, W takes {self.n_features}")
+            self.squares = (_shape("squares_frame", squares[0], (6, 6)), _shape("squares_W", squares[1], (6, 6)))
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
-        return self.W @ x + self.b
+        if self.squares is None:
+            return self.W @ x + self.b
+        Z, S = self.squares
+        z = Z @ x[:6]
+        return self.W @ x + self.b + S @ (z * np.abs(z))
 
     def predict(self, X: np.ndarray) -> np.ndarray:
-        return np.asarray(X, dtype=np.float64) @ self.W.T + self.b
+        X = np.asarray(X, dtype=np.float64)
+        if self.squares is None:
+            return X @ self.W.T + self.b
+        Z, S = self.squares
+        z = X[:, :6] @ Z.T
+        return X @ self.W.T + self.b + (z * np.abs(z)) @ S.T
 
 
 _ACTIVATIONS = ("identity", "relu", "tanh", "logistic")

@@ -27,6 +27,10 @@ import numpy as np
 from fsd_common.errors import CalibrationError, ConfigError
 from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
 
+# fsd_common.calibration.handforce.MODELS, without importing scikit-learn to parse a command line
+# (tests/test_calib_handforce.py keeps them equal)
+HAND_MODELS = ("linear", "stiffening", "forest", "mlp")
+
 
 def register(subparsers: Any) -> None:
     cal = subparsers.choices.get("calibrate")
@@ -72,7 +76,7 @@ def register(subparsers: Any) -> None:
                    help="held-out trials (default: the trials least covered by the others)")
     h.add_argument("--variant", choices=("auto", "wrist-change", "wrist-minus-drill"), default="auto",
                    help="hand-force features: the wrist change, or wrist minus drill (auto: the better on held-out trials)")
-    h.add_argument("--models", default="linear,forest,mlp", help="comma-separated subset of linear,forest,mlp")
+    h.add_argument("--models", default=",".join(HAND_MODELS), help=f"comma-separated subset of {','.join(HAND_MODELS)}")
     h.add_argument("--criterion", default="fz,tx,ty", help="axes the selection maximises (default: the tip-force axes)")
     h.add_argument("--drill-in-wrist", default=None, metavar="X,Y,Z",
                    help="drill sensor origin in the wrist frame, m (default: rig metadata, else 0,0,0)")
@@ -311,8 +315,8 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
     if not (tool.has_tool_weight("drill") and tool.has_tool_weight("wrist")):
         raise CalibrationError(f"{args.tool_weight}: needs tool-weight models of both the drill and the wrist sensor")
     models = tuple(m.strip() for m in args.models.split(",") if m.strip())
-    if not models or any(m not in ("linear", "forest", "mlp") for m in models):
-        raise ConfigError("<command line>", "--models", f"a subset of linear,forest,mlp, got {args.models!r}")
+    if not models or any(m not in HAND_MODELS for m in models):
+        raise ConfigError("<command line>", "--models", f"a subset of {','.join(HAND_MODELS)}, got {args.models!r}")
     criterion = tuple(a.strip() for a in args.criterion.split(","))
     if any(a not in ("fx", "fy", "fz", "tx", "ty", "tz") for a in criterion):
         raise ConfigError("<command line>", "--criterion", f"axes among fx,fy,fz,tx,ty,tz, got {args.criterion!r}")

@@ -25,6 +25,7 @@ from sklearn.model_selection import GridSearchCV, GroupKFold
 from fsd_common.calibration.handforce import (
     AXES,
     ESTIMATORS,
+    MODELS,
     LinearLeakageRegressor,
     fit_domain,
     hand_features,
@@ -39,6 +40,7 @@ CRITERION_AXES = ("fz", "tx", "ty")
 # Read-only (module constants, not state): pass your own mapping to fit_hand_force to change them.
 GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
     "linear": MappingProxyType({"alpha": (1e-6, 1e-2), "exclude_trailing": (0, 2)}),
+    "stiffening": MappingProxyType({"alpha": (1e-6, 1e-2), "exclude_trailing": (2,)}),
     "forest": MappingProxyType({"n_estimators": (60,), "max_depth": (8, 14), "min_samples_leaf": (5,),
                                 "exclude_trailing": (0, 2)}),
     "mlp": MappingProxyType({"hidden_layer_sizes": ((16,), (32, 32)), "alpha": (1e-2,), "residual": (False, True),
@@ -48,12 +50,14 @@ GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
 # regularisation of the linear model, the forest's depth, the MLP's size
 REDUCED_GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
     "linear": MappingProxyType({"alpha": (1e-6, 1e-2)}),
+    "stiffening": MappingProxyType({"alpha": (1e-6, 1e-2), "exclude_trailing": (2,)}),
     "forest": MappingProxyType({"n_estimators": (30,), "max_depth": (8, 14), "exclude_trailing": (2,)}),
     "mlp": MappingProxyType({"hidden_layer_sizes": ((16,), (32, 32)), "alpha": (1e-2,), "residual": (True,),
                              "max_iter": (200,), "exclude_trailing": (2,)}),
 })
 QUICK_GRIDS: Mapping[str, Mapping[str, tuple[Any, ...]]] = MappingProxyType({
     "linear": MappingProxyType({"alpha": (1e-6,)}),
+    "stiffening": MappingProxyType({"alpha": (1e-6,), "exclude_trailing": (2,)}),
     "forest": MappingProxyType({"n_estimators": (30,), "max_depth": (10,), "exclude_trailing": (2,)}),
     "mlp": MappingProxyType({"hidden_layer_sizes": ((16,),), "alpha": (1e-2,), "residual": (True,),
                              "max_iter": (200,), "exclude_trailing": (2,)}),
@@ -133,7 +137,7 @@ class HandFit:
 
 
 def fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, variants: Sequence[str] = ("wrist-change", "wrist-minus-drill"),
-                   models: Sequence[str] = ("linear", "forest", "mlp"), grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None,
+                   models: Sequence[str] = MODELS, grids: Mapping[str, Mapping[str, Sequence[Any]]] | None = None,
                    test: Sequence[int] | None = None, criterion: Sequence[str] = CRITERION_AXES, select_variant: str = "auto",
                    max_samples: int = 2000, n_jobs: int = 1, random_state: int = 0,
                    progress: Progress = lambda s: None) -> tuple[HandFit, dict[str, Any]]:
@@ -190,11 +194,14 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
             base = ESTIMATORS[kind]()
             if "random_state" in base.get_params():
                 base.set_params(random_state=random_state)
+            if "drill_from_wrist" in base.get_params():  # the stiffening model's squares: in the drill frame
+                base.set_params(drill_from_wrist=np.linalg.inv(drill_to_wrist))
             gs = GridSearchCV(base, grid, scoring=scorer, cv=GroupKFold(n_splits=n_splits), n_jobs=n_jobs,
                               refit=True, error_score="raise")
             gs.fit(X, Y, groups=groups)
             fitted[(variant, kind)] = gs.best_estimator_
-            domains[(variant, kind)] = model_domain(X, int(gs.best_estimator_.get_params().get("exclude_trailing", 0)))
+            domains[(variant, kind)] = model_domain(X, int(gs.best_estimator_.get_params().get("exclude_trailing", 0)),
+                                                    box_only=kind in BOX_ONLY)
             results.setdefault(variant, {})[kind] = {
                 "best_params": _jsonable(gs.best_params_), "cv_score": float(gs.best_score_),
                 # the same scale as Table 1 (percent RMSE improvement over the criterion axes), but
@@ -250,7 +257,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
     best_score = max(table[v][k]["cv_criterion_pct"] for v, k in cands)
     # the variants score alike on no-contact trials; within 1 point prefer wrist-minus-drill (it keeps
     # tip force out of the features), then the best model of that variant (ties of 0.1 point: simpler)
-    simple = {"linear": 0, "mlp": 1, "forest": 2}
+    simple = {"linear": 0, "stiffening": 1, "mlp": 2, "forest": 3}
     near = [(v, k) for v, k in cands if table[v][k]["cv_criterion_pct"] >= best_score - 1.0]
     variant = "wrist-minus-drill" if any(v == "wrist-minus-drill" for v, _ in near) else near[0][0]
     top = max(table[variant][k]["cv_criterion_pct"] for v, k in cands if v == variant)
@@ -275,7 +282,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
         "criterion": {"axes": list(criterion), "rule": "highest mean percent RMSE improvement over these axes in "
                       "the grouped cross-validation on the training trials (cv_criterion_pct; the held-out trials "
                       "of Table 1 play no part); within 1 point prefer the wrist-minus-drill variant; within 0.1 "
-                      "point the simpler model (linear < mlp < forest)"},
+                      "point the simpler model (linear < stiffening < mlp < forest)"},
         "selected": {"variant": variant, "model": kind},
         "heldout_rmse_before": before,
         "table1": table, "axes": list(AXES),
@@ -332,16 +339,25 @@ def rotated_table1_markdown(rot: dict[str, Any]) -> str:
     return "\n".join(lines) + "\n"
 
 
-def model_domain(X: np.ndarray, exclude_trailing: int = 0) -> Domain:
+# models linear in their parameters: within the per-feature ranges of their training data their error
+# is bounded by their coefficients' error times the features (squared, for the stiffening terms), with
+# no combination of features where they can do something else; a forest or an MLP has such regions
+# off the training distribution, which the Mahalanobis distance is there to catch
+BOX_ONLY = frozenset({"stiffening"})
+
+
+def model_domain(X: np.ndarray, exclude_trailing: int = 0, *, box_only: bool = False) -> Domain:
     """The training domain over the features a model uses; ignored trailing features (roll, tilt)
-    get wide bounds and no weight in the distance, so they never flag a sample."""
+    get wide bounds and no weight in the distance, so they never flag a sample. `box_only`: the
+    per-feature ranges alone (no weight in the distance for any feature; see BOX_ONLY)."""
     k = int(exclude_trailing)
-    if k == 0:
-        return fit_domain(X)
-    d = fit_domain(X[:, : X.shape[1] - k])
     f = X.shape[1]
+    d = fit_domain(X[:, : f - k]) if k else fit_domain(X)
     P = np.zeros((f, f))
-    P[: f - k, : f - k] = d.precision
+    if not box_only:
+        P[: f - k, : f - k] = d.precision
+    if k == 0:
+        return Domain(d.lo, d.hi, d.mean, P, d.threshold)
     wide = np.full(k, 1e6)
     return Domain(np.concatenate([d.lo, -wide]), np.concatenate([d.hi, wide]),
                   np.concatenate([d.mean, X[:, f - k:].mean(axis=0)]), P, d.threshold)

@@ -377,8 +377,10 @@ def _hand_force(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: di
     plan_pushes: list[Push] = []
     disabled: list[tuple[float, float]] = []
     steps: list[tuple[float, int]] = []
+    pairs = 0  # mirrored pairs of pushes so far (below)
     for _ in range(trials):
         poses = hand_force_poses(p, rng, n_poses)
+        in_trial = 0  # pushes so far in this trial: every second one mirrors the one before
         for j, (roll, tilt) in enumerate(poses):
             # the trial's pushes shared over its poses (the first ones get the remainder)
             at_pose = pushes // n_poses + (1 if j < pushes % n_poses else 0)
@@ -389,17 +391,35 @@ def _hand_force(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: di
             turn = float(np.max(np.abs(target[3:] - path.last()[3:])))
             path.move(target, max(1.2 * k, 1.875 * turn / HAND_POSE_RAD_S)).hold(0.3 * k)
             t_dis = path.end_time
-            for i in range(at_pose):
+            for _ in range(at_pose):
                 t0 = path.end_time
-                d = rng.normal(size=3)
-                d /= np.linalg.norm(d)
-                e = rng.normal(size=3)
-                e /= np.linalg.norm(e)
-                # every other push also twists the sleeve the way reorienting the tool does (a surgeon
-                # swinging it into place applies N·m, not tenths): the model must have seen that range,
-                # or every approach reads as tip force (docs/calibration.md, "what range to cover")
-                twist = rng.uniform(0.0, 0.25) if (len(plan_pushes) + i) % 2 == 0 else rng.uniform(0.5, TWIST_MAX_NM)
-                plan_pushes.append(Push(t0, t0 + 1.4 * k, d * rng.uniform(1.5, 7.0), e * twist, 0.45 * k))
+                in_trial += 1
+                if in_trial % 2 == 1:
+                    d = rng.normal(size=3)
+                    d /= np.linalg.norm(d)
+                    e = rng.normal(size=3)
+                    force = rng.uniform(1.5, 7.0)
+                    # every other pair also twists the sleeve the way reorienting the tool does (a
+                    # surgeon swinging it into place applies N·m, not tenths): the model must have seen
+                    # that range, or every approach reads as tip force (docs/calibration.md, "what
+                    # range to cover"). Those twists turn about each axis in turn (x, y, z, with a
+                    # random tilt off it): random axes alone left one axis short of what an
+                    # approach applies (0.41 trained against 0.51 N·m needed)
+                    pairs += 1
+                    if pairs % 2 == 1:
+                        twist = rng.uniform(0.0, 0.25)
+                    else:
+                        twist = rng.uniform(0.5, TWIST_MAX_NM)
+                        e = 0.5 * e / np.linalg.norm(e)
+                        e[(pairs // 2 - 1) % 3] += 1.0
+                    e /= np.linalg.norm(e)
+                else:
+                    # the mirror of the push before (the same pose, unless that one's pushes ran
+                    # out): guiding wrenches go both ways, and the model's domain is a box per
+                    # feature, so random directions alone left one sign of an axis short (a wrist
+                    # torque of -0.47 N·m on an approach against -0.21 trained)
+                    d, e = -d, -e
+                plan_pushes.append(Push(t0, t0 + 1.4 * k, d * force, e * twist, 0.45 * k))
                 steps.append((t0, len(steps)))
                 path.hold(1.6 * k)
             disabled.append((t_dis, path.end_time))
