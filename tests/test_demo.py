@@ -82,13 +82,12 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
     # (a plausibility check, not the accuracy target: benchmarks/accuracy.py measures that; on a
     # loaded machine the quick demo's calibration has given 3.4x on egg-path)
     assert all(0.5 < float(x) < 6.0 for _, x in ratios), ratios
-    # no false force on the approach: over each drilling scenario's approach (its start to its first
-    # contact, by the simulator's truth) and over every sample without contact, the pushed
-    # calibration's tip force is far from the 1.6-2 N the fast approaches used to read. Issue 15
-    # aims at 50 mN on the approach; offline (benchmarks/approach.py) egg-point and egg-path get
-    # there, live on 2 loaded cores the robot's late and bursty states leave more, so this is a
-    # regression guard, printed for the record. The hand-force model must also cover the drilling
-    # poses: before its scenario spread them, every drilling sample was outside its domain.
+    # no false force on the approach (issue 15): over each drilling scenario's approach (its start
+    # to its first contact, by the simulator's truth) no tip sample above 50 mN (the fast approaches
+    # used to read 1.6-2 N, then 60-170 mN while the hand-force model was linear); over every sample
+    # without contact, far from that 1.6 N. The hand-force model must also cover the drilling
+    # wrenches and poses: before the scenario spread its poses every drilling sample was outside
+    # its domain, and before the mirrored, axis-cycling pushes 22-76 % of a phantom approach.
     from fsd_common.trialfile import read_trial
 
     for label in ("egg-point", "egg-path", "phantom"):
@@ -109,11 +108,9 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
               f"{first - start} samples, without contact {free.max() * 1e3:.0f} mN over {free.size}; "
               f"hand outside the domain in {outside[inside].mean():.0%} of the scenario")
         assert first - start > 50 and free.size > 50
-        assert mag[start:first].max() < 0.8 and free.max() < 0.8, (label, mag[start:first].max(), free.max())
-        # (every sample was outside before the hand-force poses were spread; the quick demo's 24
-        # pushes leave the phantom's drilling wrench outside in 6-82 % of its samples, run to run:
-        # 6-15 % over four seeds offline, 82 % once live)
-        assert outside[inside].mean() < 0.95, (label, outside[inside].mean())
+        assert mag[start:first].max() <= 0.050, (label, mag[start:first].max())
+        assert free.max() < 0.8, (label, free.max())
+        assert outside[inside].mean() < 0.5, (label, outside[inside].mean())
     # `fsd info` on a demo trial: the configured rates within 1 % and the trial's true duration
     egg = sorted((data / "demo").glob("*/egg-point-001.mcap"))[0]
     info_run = subprocess.run([sys.executable, "-m", "fsd_common.cli", "info", str(egg), "--json"],
