@@ -54,7 +54,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import cpu_seconds, free_port  # noqa: E402
+from benchmarks.common import cpu_seconds, free_port, machine_busy, thread_cpu_seconds  # noqa: E402
 from fsd_common.calibration.artifact import Artifact, save_artifact  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.control import call  # noqa: E402
@@ -347,7 +347,14 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             tips.clear()
             relays.clear()
             sched = {name: describe(p.pid) for name, p in (("compensator", comp), ("relay", relay))}
+            # where the machine's CPU goes during the run: every process of the setup (this one runs
+            # the simulated boxes and the subscriber), the compensator's threads, the whole machine
+            roles = {"this process (boxes, subscriber)": os.getpid(), "compensator": comp.pid, "router": procs[0].pid,
+                     "relay": relay.pid, "aux": aux.pid, **{f"bridge {n}": b.pid for n, b in zip(names, bridges, strict=True)}}
             cpu0 = {p.pid: cpu_seconds(p.pid) for p in (comp, relay)}
+            role0 = {k: cpu_seconds(pid) for k, pid in roles.items()}
+            threads0 = thread_cpu_seconds(comp.pid)
+            busy0 = machine_busy()
             t_start = time.monotonic()
             reloader.stdin.write("go\n")  # type: ignore[union-attr]
             reloader.stdin.flush()  # type: ignore[union-attr]
@@ -361,6 +368,11 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
                     print(f"  push failed: {value}", flush=True)
             elapsed = time.monotonic() - t_start
             cpu = {p.pid: cpu_seconds(p.pid) - cpu0[p.pid] for p in (comp, relay)}
+            busy1 = machine_busy()
+            role_cores = {k: (cpu_seconds(pid) - role0[k]) / elapsed for k, pid in roles.items()}
+            threads1 = thread_cpu_seconds(comp.pid)
+            thread_cores = {k: (v - threads0.get(k, 0.0)) / elapsed for k, v in threads1.items()}
+            machine = (busy1[0] - busy0[0]) / max(busy1[1] - busy0[1], 1e-9)
             for box in boxes:
                 box.silence(3600)
             time.sleep(0.5)
@@ -401,7 +413,8 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             "relay": rl, "tip_reload": tl[near], "relay_reload": rl[near_relay],
             "added": added, "added_reload": added[near_both], "n_tip": n_tip,
             "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
-            "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6}
+            "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6,
+            "role_cores": role_cores, "thread_cores": thread_cores, "machine_busy": machine}
 
 
 def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic", realtime: int = 0,
@@ -425,6 +438,10 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
         print(f"  throughput  tip {r['n_tip'] / r['elapsed']:8.0f} /s   relay {r['n_relay'] / r['elapsed']:8.0f} /s   "
               f"seq gaps in tip {r['gaps']}")
         print(f"  CPU per sample  compensator {r['cpu_comp_us']:.1f} µs   relay {r['cpu_relay_us']:.1f} µs")
+        print(f"  machine {r['machine_busy']:.0%} busy; cores used: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["role_cores"].items(), key=lambda kv: -kv[1])))
+        print("  compensator threads, cores: "
+              + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["thread_cores"].items(), key=lambda kv: -kv[1]) if v >= 0.005))
         print(f"  latency bridge rx -> tip at subscriber    {stats(r['tip'])}")
         print(f"    of which bridge rx -> tip published     {stats(r['tip_pub'])}")
         print(f"  latency bridge rx -> relay at subscriber  {stats(r['relay'])}")

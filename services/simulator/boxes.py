@@ -118,6 +118,8 @@ class SimNetFTBox:
         self._rdt_seq = 0
         self._power_on_ns = scene.now_ns()
         self._last_t_ns = 0  # the newest record's time: records never go back in time (see _emit)
+        self._last_wrench: tuple[float, ...] = ()  # the last wrench converted to counts, and its counts
+        self._last_counts: tuple[int, ...] = ()
         self._down_until = 0.0
         self._silent_until = 0.0
         self._threads: list[threading.Thread] = []
@@ -260,7 +262,12 @@ class SimNetFTBox:
             if self.faults.junk_hz > 0 and now >= next_junk:
                 self.send_junk(bytes(self._rng.randrange(256) for _ in range(self._rng.choice((7, 20, 35, 37)))))
                 next_junk = now + 1.0 / self.faults.junk_hz
-            sleep = self._next_due - time.monotonic()
+            # asleep until the record that completes the datagram is due: in buffered mode one
+            # wake-up per datagram, not per record (each record still carries its own due time). A
+            # wake-up per 7 kHz record in each box thread cost the process running three boxes more
+            # CPU than the records themselves (docs/benchmarks.md, issue 17)
+            due = self._next_due + max(0, self._per_datagram - 1 - len(self._pending)) * period
+            sleep = due - time.monotonic()
             if sleep > 0:
                 time.sleep(min(sleep, 0.002))
 
@@ -308,9 +315,11 @@ class SimNetFTBox:
             w, saturated = _transduce(self.spec, w, self._rng)
             if saturated:
                 status = netft.STATUS_ERROR_SUMMARY | netft.STATUS_SATURATION
-        counts = list(netft.si_to_counts(self.calibration, w[:3], w[3:]))
+        if w != self._last_wrench:  # a constant scene's wrench converts once (the conversion is ~7 µs)
+            self._last_wrench, self._last_counts = w, tuple(netft.si_to_counts(self.calibration, w[:3], w[3:]))
+        counts = self._last_counts
         if self.noise_counts > 0:
-            counts = [c + round(self._rng.gauss(0.0, self.noise_counts)) for c in counts]
+            counts = tuple(c + round(self._rng.gauss(0.0, self.noise_counts)) for c in counts)
         f = self.faults
         if f.status_error > 0 and self._rng.random() < f.status_error:
             status = f.status_word
@@ -320,7 +329,7 @@ class SimNetFTBox:
         if f.loss > 0 and self._rng.random() < f.loss:
             self.counters.dropped += 1
             return None
-        return rdt_seq, ft_seq & 0xFFFFFFFF, status, tuple(counts)
+        return rdt_seq, ft_seq & 0xFFFFFFFF, status, counts
 
     def xml(self) -> str:
         return netft.netftapi2_xml(self.product, self.calibration, int(self.rate_hz), serial=f"SIM-{self.sensor}",
