@@ -17,6 +17,7 @@ from fsd_common.calibration.handforce import (
     ForestLeakageRegressor,
     LinearLeakageRegressor,
     MLPLeakageRegressor,
+    StiffeningLeakageRegressor,
 )
 from fsd_common.calibration.physics import GravityWrenchRegressor
 from fsd_common.calibration.runtime import BernsteinEval, elevate, tensor_design
@@ -47,7 +48,7 @@ def _expected(est: object) -> dict[str, str]:
 
 
 @parametrize_with_checks(
-    [LinearLeakageRegressor(), ForestLeakageRegressor(n_estimators=4, max_depth=4),
+    [LinearLeakageRegressor(), StiffeningLeakageRegressor(), ForestLeakageRegressor(n_estimators=4, max_depth=4),
      MLPLeakageRegressor(hidden_layer_sizes=(4,), max_iter=20),
      MLPLeakageRegressor(hidden_layer_sizes=(4,), max_iter=20, residual=True), BernsteinRegressor(degree=3),
      GravityWrenchRegressor()],
@@ -67,12 +68,13 @@ def leak_data() -> tuple[np.ndarray, np.ndarray]:
 
 @pytest.mark.parametrize("est", [
     LinearLeakageRegressor(), LinearLeakageRegressor(exclude_trailing=2),
+    StiffeningLeakageRegressor(exclude_trailing=2), StiffeningLeakageRegressor(),
     MLPLeakageRegressor(hidden_layer_sizes=(16, 16), max_iter=100),
     MLPLeakageRegressor(hidden_layer_sizes=(8,), activation="relu", max_iter=100, exclude_trailing=2),
     MLPLeakageRegressor(hidden_layer_sizes=(8,), max_iter=100, exclude_trailing=2, residual=True),
     ForestLeakageRegressor(n_estimators=20, max_depth=10),
     ForestLeakageRegressor(n_estimators=10, max_depth=None, min_samples_leaf=1, exclude_trailing=2),
-], ids=["linear", "linear-noorient", "mlp-tanh", "mlp-relu-noorient", "mlp-residual-noorient", "forest",
+], ids=["linear", "linear-noorient", "stiffening-noorient", "stiffening", "mlp-tanh", "mlp-relu-noorient", "mlp-residual-noorient", "forest",
      "forest-deep-noorient"])
 def test_numpy_evaluator_matches_sklearn(est, leak_data) -> None:
     X, y = leak_data

@@ -209,15 +209,18 @@ class StiffeningLeakageRegressor(LinearLeakageRegressor):
         self.drill_from_wrist = drill_from_wrist
 
     def _frame(self) -> np.ndarray:
-        return np.eye(6) if self.drill_from_wrist is None else np.asarray(self.drill_from_wrist, dtype=np.float64)
+        if self.drill_from_wrist is not None:
+            return np.asarray(self.drill_from_wrist, dtype=np.float64)
+        return np.eye(min(6, int(self.n_features_in_)))  # the features' own frame (fewer than 6: scikit-learn's checks)
 
     def _used(self, X: np.ndarray) -> np.ndarray:
-        return np.hstack([super()._used(X), signed_squares(X[:, :6], self._frame())])
+        frame = self._frame()
+        return np.hstack([super()._used(X), signed_squares(X[:, : frame.shape[0]], frame)])
 
     def fit(self, X: Any, y: Any) -> StiffeningLeakageRegressor:
         _StandardisedRegressor.fit(self, X, y)
         coef = np.asarray(self.estimator_.coef_).reshape(len(self.y_scale_), -1) * self.y_scale_[:, None]
-        n_lin = coef.shape[1] - 6
+        n_lin = coef.shape[1] - self._frame().shape[0]
         self.coef_ = np.hstack([coef[:, :n_lin], np.zeros((coef.shape[0], int(self.exclude_trailing)))])
         self.squares_coef_ = coef[:, n_lin:]
         self.intercept_ = np.asarray(self.estimator_.intercept_).reshape(-1) * self.y_scale_ + self.y_mean_
