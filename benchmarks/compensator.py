@@ -351,7 +351,6 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             # the simulated boxes and the subscriber), the compensator's threads, the whole machine
             roles = {"this process (boxes, subscriber)": os.getpid(), "compensator": comp.pid, "router": procs[0].pid,
                      "relay": relay.pid, "aux": aux.pid, **{f"bridge {n}": b.pid for n, b in zip(names, bridges, strict=True)}}
-            cpu0 = {p.pid: cpu_seconds(p.pid) for p in (comp, relay)}
             role0 = {k: cpu_seconds(pid) for k, pid in roles.items()}
             threads0 = thread_cpu_seconds(comp.pid)
             busy0 = machine_busy()
@@ -367,9 +366,9 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
                     failed += 1
                     print(f"  push failed: {value}", flush=True)
             elapsed = time.monotonic() - t_start
-            cpu = {p.pid: cpu_seconds(p.pid) - cpu0[p.pid] for p in (comp, relay)}
             busy1 = machine_busy()
-            role_cores = {k: (cpu_seconds(pid) - role0[k]) / elapsed for k, pid in roles.items()}
+            role_cpu = {k: cpu_seconds(pid) - role0[k] for k, pid in roles.items()}
+            role_cores = {k: v / elapsed for k, v in role_cpu.items()}
             threads1 = thread_cpu_seconds(comp.pid)
             thread_cores = {k: (v - threads0.get(k, 0.0)) / elapsed for k, v in threads1.items()}
             machine = (busy1[0] - busy0[0]) / max(busy1[1] - busy0[1], 1e-9)
@@ -413,7 +412,8 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             "relay": rl, "tip_reload": tl[near], "relay_reload": rl[near_relay],
             "added": added, "added_reload": added[near_both], "n_tip": n_tip,
             "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
-            "cpu_comp_us": cpu[comp.pid] / max(n_tip, 1) * 1e6, "cpu_relay_us": cpu[relay.pid] / max(n_relay, 1) * 1e6,
+            "cpu_comp_us": role_cpu["compensator"] / max(n_tip, 1) * 1e6,
+            "cpu_relay_us": role_cpu["relay"] / max(n_relay, 1) * 1e6,
             "role_cores": role_cores, "thread_cores": thread_cores, "machine_busy": machine}
 
 

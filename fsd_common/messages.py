@@ -263,8 +263,8 @@ encode_wire = _ENCODER.encode  # a wire struct, or a list of them (one batch pay
 
 
 def packer(cls: type[Message]) -> Callable[..., bytes]:
-    """`pack(*values)`: the bytes of `cls(*values).encode()` without building the checked object,
-    for a publisher that makes thousands a second (the Net F/T bridge, the compensator)."""
+    """`pack(*values)`: the bytes of `cls(*values).encode()` without building the checked object: one
+    `wire` struct encoded (the bridge and the compensator use `wire` itself, to encode a batch once)."""
     w = wire(cls)
     return lambda *values: encode_wire(w(*values))
 

@@ -576,9 +576,7 @@ class Artifact:
               for s, spec in self._meta["tool_weight"].items()}
         hf = None
         if self._hand is not None:
-            spec = self._meta["hand_force"]
-            kind = "stiffening" if "squares_W" in spec["model"] else spec["model"]["kind"]
-            hf = {"variant": self._hand.variant, "model": kind,
+            hf = {"variant": self._hand.variant, "model": self._hand.model.kind,
                   "orientation_features": self._hand.orientation, "fallback": "linear"}
         return {
             "id": self.id, "format_version": FORMAT_VERSION, "created": self.created,

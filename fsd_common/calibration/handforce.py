@@ -31,7 +31,7 @@ from sklearn.linear_model import Ridge
 from sklearn.neural_network import MLPRegressor
 from sklearn.utils.validation import check_is_fitted, validate_data
 
-from fsd_common.calibration.runtime import Domain, ForestEval, LinearEval, MLPEval
+from fsd_common.calibration.runtime import Domain, ForestEval, LinearEval, MLPEval, signed_squares
 
 WRENCH_FEATURES = ("dFx", "dFy", "dFz", "dTx", "dTy", "dTz")
 AXES = ("fx", "fy", "fz", "tx", "ty", "tz")
@@ -168,12 +168,6 @@ class LinearLeakageRegressor(_StandardisedRegressor):
     def to_spec(self, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
         check_is_fitted(self)
         return {"kind": "linear", "W": prefix + "W", "b": prefix + "b"}, {prefix + "W": self.coef_, prefix + "b": self.intercept_}
-
-
-def signed_squares(X6: np.ndarray, frame: np.ndarray) -> np.ndarray:
-    """z ⊙ |z| with z = frame · x for each row x of the (N, 6) wrench features."""
-    Z = np.asarray(X6, dtype=np.float64) @ np.asarray(frame, dtype=np.float64).T
-    return Z * np.abs(Z)
 
 
 class StiffeningLeakageRegressor(LinearLeakageRegressor):

@@ -283,12 +283,18 @@ class ToolWeightEval:
 # --- hand-force regressors -------------------------------------------------------------------------
 
 
+def signed_squares(X6: np.ndarray, frame: np.ndarray) -> np.ndarray:
+    """z ⊙ |z| with z = frame · x for each row x of the (N, k) wrench features (frame (k, k))."""
+    Z = np.asarray(X6, dtype=np.float64) @ np.asarray(frame, dtype=np.float64).T
+    return Z * np.abs(Z)
+
+
 class LinearEval:
     """y = W x + b; W (6, F), b (6,). With `squares` (Z, S), both (6, 6): y += S (z ⊙ |z|), z = Z x[:6]
     (the stiffening model: the wrench features taken into the frame where the parts stiffen, the
     drill sensor's, and a signed square per axis there; handforce.StiffeningLeakageRegressor)."""
 
-    kind = "linear"
+    kind = "linear"  # "stiffening" with squares
 
     def __init__(self, W: np.ndarray, b: np.ndarray, squares: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         W = _finite("W", np.asarray(W, dtype=np.float64))
@@ -302,6 +308,7 @@ class LinearEval:
             if self.n_features < 6:
                 raise ValueError(f"squares need the 6 wrench features, W takes {self.n_features}")
             self.squares = (_shape("squares_frame", squares[0], (6, 6)), _shape("squares_W", squares[1], (6, 6)))
+            self.kind = "stiffening"
 
     def __call__(self, x: np.ndarray) -> np.ndarray:
         if self.squares is None:
@@ -315,8 +322,7 @@ class LinearEval:
         if self.squares is None:
             return X @ self.W.T + self.b
         Z, S = self.squares
-        z = X[:, :6] @ Z.T
-        return X @ self.W.T + self.b + (z * np.abs(z)) @ S.T
+        return X @ self.W.T + self.b + signed_squares(X[:, :6], Z) @ S.T
 
 
 _ACTIVATIONS = ("identity", "relu", "tanh", "logistic")
