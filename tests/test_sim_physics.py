@@ -392,3 +392,12 @@ def test_plans_are_pure_functions_of_time(name: str) -> None:
     a, b = plan.inputs(t), plan.inputs(t[perm])
     for field in ("pose", "hand_w", "f_tip_world", "contact", "step", "enabled"):
         np.testing.assert_allclose(getattr(b, field), getattr(a, field)[perm], atol=1e-12, err_msg=field)
+
+
+def test_hand_force_large_twists_turn_about_each_axis_in_turn() -> None:
+    """The large twists (0.5 N·m and up) turn about x, y, z in turn, so every axis of the sleeve's
+    torque is trained to the range an approach applies (random axes had left one short)."""
+    _, plan, _ = _run("hand-force", trials=2, pushes=8)
+    large = [p for p in plan.pushes if np.linalg.norm(p.torque) >= 0.5]
+    axes = [int(np.argmax(np.abs(p.torque))) for p in large[0::2]]  # one per mirrored pair
+    assert len(axes) == 4 and axes == [0, 1, 2, 0], axes
