@@ -257,9 +257,14 @@ def test_pose_wait_compensates_each_sample_with_the_states_around_it(rig):
     art = make_art(0.3, 0.12)
     r = rig("  pose_wait_s: 0.1\n  stale_after_s: 0.2\n", artifact=art)
     fd = r.feeder
-    fd.robot_on.clear()
+    # The feeder's drill stops first and its robot states go on until its last samples are covered
+    # (none of them expires), then its states stop and this test's take over at once: a pause in the
+    # states would lengthen the robot period the track measures (the mean interval) and with it how
+    # long each sample waits for its acceleration estimate.
     fd.drill_on.clear()
-    time.sleep(0.05)
+    time.sleep(0.15)
+    expired_before = r.status().counters["pose_wait_expired"]
+    fd.robot_on.clear()
     t0 = time.time_ns()
 
     def tilt(t: int) -> float:
@@ -283,7 +288,7 @@ def test_pose_wait_compensates_each_sample_with_the_states_around_it(rig):
     for seq in sorted(sent)[:-3]:  # the last ones have no states after them: they waited in vain
         tw, _ = art.tool_weight("drill", POSE[0], tilt(sent[seq]))
         assert tips[seq].tool_weight == pytest.approx(tuple(tw), abs=1e-9), seq
-    assert 1 <= r.status().counters["pose_wait_expired"] <= 3
+    assert 1 <= r.status().counters["pose_wait_expired"] - expired_before <= 3
 
 
 def test_a_robot_state_stamped_a_day_ahead_is_dropped_and_stales_nothing(rig):
