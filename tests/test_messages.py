@@ -158,10 +158,9 @@ _values = st.one_of(_scalars, st.lists(_scalars, max_size=4), st.dictionaries(st
                     st.sampled_from([math.nan, math.inf, [0.0, math.nan, 0.0], [1, 2, 3], [0.5, -math.inf]]))
 
 
-@settings(max_examples=300, deadline=None)
-@given(cls=st.sampled_from([WrenchSample, JointState]), data=st.data())
-def test_fast_decode_accepts_and_refuses_exactly_what_the_reference_does(cls, data):
-    """Start from a valid payload, then drop, replace or add fields with arbitrary msgpack values."""
+def _mutated(cls, data) -> tuple[bytes, list[str]]:
+    """A valid payload of `cls` with up to three fields dropped, replaced or added (arbitrary msgpack
+    values), and the class's field names."""
     base = msgpack.unpackb((sample() if cls is WrenchSample else JointState(
         stamp=1, seq=2, name=("roll", "tilt"), position=(0.1, 0.2), velocity=(0.0, 0.0), enabled=True)).encode())
     names = sorted(base)
@@ -173,7 +172,14 @@ def test_fast_decode_accepts_and_refuses_exactly_what_the_reference_does(cls, da
             base[data.draw(st.sampled_from(names))] = data.draw(_values)
         else:
             base[data.draw(st.text(min_size=1, max_size=3))] = data.draw(_values)
-    payload = msgpack.packb(base, use_bin_type=True)
+    return msgpack.packb(base, use_bin_type=True), names
+
+
+@settings(max_examples=300, deadline=None)
+@given(cls=st.sampled_from([WrenchSample, JointState]), data=st.data())
+def test_fast_decode_accepts_and_refuses_exactly_what_the_reference_does(cls, data):
+    """Start from a valid payload, then drop, replace or add fields with arbitrary msgpack values."""
+    payload, names = _mutated(cls, data)
     want = _reference(cls, payload)
     if want is CodecError:
         with pytest.raises(CodecError):
@@ -181,6 +187,30 @@ def test_fast_decode_accepts_and_refuses_exactly_what_the_reference_does(cls, da
     else:
         got = cls.decode(payload)
         assert got == want and [type(getattr(got, f)) for f in names] == [type(getattr(want, f)) for f in names]
+
+
+@settings(max_examples=200, deadline=None)
+@given(cls=st.sampled_from([WrenchSample, JointState]), data=st.data())
+def test_a_batch_decodes_to_what_the_reference_gives_each_of_its_messages(cls, data):
+    """decode_many checks a whole batch in one call: it must take a batch exactly when the reference
+    takes every message of it, and give what the reference gives; one bad message refuses it all."""
+    n = data.draw(st.integers(1, 5))
+    items = [_mutated(cls, data)[0] if data.draw(st.booleans()) else _valid(cls) for _ in range(n)]
+    wants = [_reference(cls, p) for p in items]
+    payload = pack_batch(items)
+    if any(w is CodecError for w in wants):
+        with pytest.raises(CodecError):
+            cls.decode_many(payload)
+    else:
+        got = cls.decode_many(payload)
+        assert got == wants
+        assert [[type(getattr(g, f)) for f, _ in cls._fields] for g in got] == \
+            [[type(getattr(w, f)) for f, _ in cls._fields] for w in wants]
+
+
+def _valid(cls) -> bytes:
+    return (sample() if cls is WrenchSample else JointState(
+        stamp=1, seq=2, name=("roll", "tilt"), position=(0.1, 0.2), velocity=(0.0, 0.0), enabled=True)).encode()
 
 
 @pytest.mark.parametrize("field, value", [("position", [0.1, math.nan]), ("velocity", [math.inf, 0.0]),
