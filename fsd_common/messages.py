@@ -244,8 +244,9 @@ def message(name: str) -> Callable[[type[M]], type[M]]:
             dc._fast_decoder = dc._fast_many = dc._strict = dc._strict_many = None
         else:
             strict = _strict_struct(dc.__name__, [(f.name, hints[f.name]) for f in fields])
-            dc._fast_decoder, dc._fast_many = msgspec.msgpack.Decoder(dc), msgspec.msgpack.Decoder(list[dc])
-            dc._strict, dc._strict_many = msgspec.msgpack.Decoder(strict), msgspec.msgpack.Decoder(list[strict])
+            many: Any = list  # list[cls] of a class made at run time (mypy takes dc and strict for variables)
+            dc._fast_decoder, dc._fast_many = msgspec.msgpack.Decoder(dc), msgspec.msgpack.Decoder(many[dc])
+            dc._strict, dc._strict_many = msgspec.msgpack.Decoder(strict), msgspec.msgpack.Decoder(many[strict])
         dc.SCHEMA_NAME = name
         if name in _REGISTRY and _REGISTRY[name].__qualname__ != dc.__qualname__:
             raise TypeError(f"message name {name!r} registered twice")

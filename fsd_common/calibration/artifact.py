@@ -58,6 +58,7 @@ from typing import Any
 
 import numpy as np
 
+from fsd_common.calibration.fused import FusedBatch
 from fsd_common.calibration.runtime import (
     BernsteinEval,
     Domain,
@@ -440,6 +441,8 @@ class Artifact:
             self._inertia = {s: ((m.physics_eval._M * _inertia_scale(tw[s], f"tool_weight.{s}")).tolist(),
                                  m.physics_eval.convention)
                              for s, m in self._tool.items() if m.physics_eval is not None}
+            # the compensator's usual batch in a few numpy calls (None where the models are not covered)
+            self._fused = {s: FusedBatch.of(self, s) for s in self._tool}
             yield
             self._self_test()
         except ValueError as exc:
@@ -556,6 +559,11 @@ class Artifact:
     @property
     def hand(self) -> HandForceEval | None:
         return self._hand
+
+    def fused(self, sensor: str) -> FusedBatch | None:
+        """The fused batch path of this artifact's models for `sensor` (None: not covered;
+        fsd_common.calibration.fused)."""
+        return self._fused.get(sensor)
 
     def tool_range(self, sensor: str) -> tuple[np.ndarray, np.ndarray]:
         m = self._tool[sensor]

@@ -370,6 +370,17 @@ def compensate_many(
                 for i in range(n)]
     import numpy as np
 
+    fused = artifact.fused(drill_sensor) if hasattr(artifact, "fused") else None
+    if (fused is not None and (acc is None or not any(map(any, acc)))
+            and (not artifact.has_hand_force or not any(w is None for w in wrist))):
+        # the usual batch, in a few dozen numpy calls (fsd_common.calibration.fused)
+        got = fused(drill, wrist, roll, tilt, offset)
+        if got is not None:
+            D, Wc, TW, HF, out_domain = got
+            if out_domain is None:
+                return _results(D, Wc, TW, HF, None, None, st, mv, artifact, limits)
+            ext = out_domain.tolist()
+            return _results(D, Wc, TW, HF, ext, ext, st, mv, artifact, limits)
     D = np.asarray(drill, dtype=np.float64).reshape(n, 6)
     R = np.asarray(roll, dtype=np.float64).reshape(n)
     T = np.asarray(tilt, dtype=np.float64).reshape(n)
@@ -421,18 +432,32 @@ def compensate_many(
                 outside[have] = np.asarray(hex_, dtype=bool).reshape(-1)
                 ext[have] |= outside[have]
                 Wc = Wc - HF
+    return _results(D, Wc, TW, HF, ext.tolist() if ext.any() else None,
+                    outside.tolist() if outside.any() else None, st, mv, artifact, limits)
+
+
+def _results(D: Any, Wc: Any, TW: Any, HF: Any | None, ext: list[bool] | None, outside: list[bool] | None,
+             st: list[bool], mv: list[bool], artifact: ArtifactLike, limits: Limits) -> list[TipResult]:
+    """compensate_many's TipResults from its (N, 6) arrays: the drill wrench (for the overload
+    flag), the compensated wrench, tool weight and hand force (None: no model), and per sample
+    extrapolated / outside the hand-force domain (None: none is)."""
+    n = len(st)
     d = artifact.tip_offset_m
     fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
-    A = np.abs(D)
-    over = (A[:, :3].max(axis=1) > fm) | (A[:, 3:].max(axis=1) > tm)
+    over: list[bool] | None = None
+    peak = abs(D).max(axis=0).tolist()  # per axis over the batch: the per-sample test only near the range
+    if max(peak[:3]) > fm or max(peak[3:]) > tm:
+        A = abs(D)
+        over = ((A[:, :3].max(axis=1) > fm) | (A[:, 3:].max(axis=1) > tm)).tolist()
     cal = artifact.id
     hfs = [ZERO6] * n if HF is None else list(map(tuple, HF.tolist()))
     out = []
-    if not (any(st) or any(mv) or ext.any() or over.any()):  # the usual batch: no flag on any sample
+    if not (any(st) or any(mv) or ext or over):  # the usual batch: no flag on any sample
         flags: list[tuple[str, ...]] = [()] * n
     else:
+        no = [False] * n
         flags = [_flags(s, m, e, False, o, u)
-                 for e, o, s, m, u in zip(ext.tolist(), over.tolist(), st, mv, outside.tolist(), strict=True)]
+                 for e, o, s, m, u in zip(ext or no, over or no, st, mv, outside or no, strict=True)]
     sqrt = math.sqrt
     rows: list[list[float]] = Wc.tolist()
     tws: list[list[float]] = TW.tolist()
@@ -475,16 +500,22 @@ def batch_consistent_steps(artifact: ArtifactLike | None, drill_sensor: str = "d
     offset = tuple(rng.normal(0.0, 0.01, 6).tolist())
     accs = [tuple(x) for x in rng.normal(0.0, 0.5, (4, 3)).tolist()]
     accs[2] = (0.0, 0.0, 0.0)
-    probes = ((list(range(n)), wrist, ZERO6, None), ([0, 1, 2, 3], [wrist[0], None, wrist[2], wrist[3]], offset, accs))
+    probes = [(list(range(n)), wrist, ZERO6, None), ([0, 1, 2, 3], [wrist[0], None, wrist[2], wrist[3]], offset, accs)]
+    poses = [(roll, tilt), (roll, tilt)]
     try:
-        for rows, wr, off, acc in probes:
+        if hasattr(artifact, "tool_range"):  # and the usual batch, inside the calibrated range (the fused path)
+            lo, hi = artifact.tool_range(drill_sensor)
+            inside = lo + (hi - lo) * rng.uniform(0.2, 0.8, (n, 2))
+            probes.append((list(range(n)), wrist, ZERO6, None))
+            poses.append((inside[:, 0], inside[:, 1]))
+        for (rows, wr, off, acc), (rolls, tilts) in zip(probes, poses, strict=True):
             yield
-            many = compensate_many(drill[rows], roll[rows], tilt[rows], wr, artifact, off, drill_sensor=drill_sensor,
+            many = compensate_many(drill[rows], rolls[rows], tilts[rows], wr, artifact, off, drill_sensor=drill_sensor,
                                    acc=acc)
             for k, (i, got) in enumerate(zip(rows, many, strict=True)):
                 if k % 2 == 0:
                     yield
-                one = compensate(tuple(drill[i].tolist()), float(roll[i]), float(tilt[i]), wr[k], artifact, off,
+                one = compensate(tuple(drill[i].tolist()), float(rolls[i]), float(tilts[i]), wr[k], artifact, off,
                                  drill_sensor=drill_sensor, acc=None if acc is None else acc[k])
                 if got.flags != one.flags or max(abs(a - b) for a, b in zip(got.wrench, one.wrench, strict=True)) > tol:
                     return False
