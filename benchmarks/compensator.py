@@ -47,6 +47,7 @@ import sys
 import tempfile
 import threading
 import time
+from collections import Counter
 from pathlib import Path
 from typing import Any
 
@@ -295,8 +296,9 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
     cfg_path = tmp / f"bench-{int(rate)}.yaml"
     cfg_path.write_text(
         f"session: bench\nzenoh:\n  router: tcp/127.0.0.1:{free_port(socket.SOCK_STREAM)}\nsensors:\n"
+        # the simulated boxes' calibration (1e6 counts per N, 1e3 per N·mm): the bridge takes counts per N·m
         + "".join(f"  {n}:\n    address: 127.0.0.1:{udp}\n    http_port: {http}\n    rate_hz: {rate}\n"
-                  f"    counts_per_force: 1000000\n    counts_per_torque: 1000\n    rdt_buffer_size: {buffer}\n"
+                  f"    counts_per_force: 1000000\n    counts_per_torque: 1000000\n    rdt_buffer_size: {buffer}\n"
                   for n, (udp, http) in ports.items())
         + f"compensator:\n  artifact: {art_path}\n  watch_period_s: 0.1\n"
         + (f"  realtime_priority: {realtime}\n" if realtime else ""))
@@ -376,8 +378,10 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
                 box.silence(3600)
             time.sleep(0.5)
             tip_lat, tip_pub, tip_stamp, seqs, ids = [], [], [], [], []
+            flags: Counter[tuple[str, ...]] = Counter()
             for recv, b in list(tips):
                 for m in TipForce.decode_many(b):  # batches when the drill comes in batches (--buffer)
+                    flags[m.flags] += 1
                     tip_lat.append(recv - m.stamp)
                     tip_pub.append(m.latency_ns)
                     tip_stamp.append(m.stamp)
@@ -414,7 +418,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
             "cpu_comp_us": role_cpu["compensator"] / max(n_tip, 1) * 1e6,
             "cpu_relay_us": role_cpu["relay"] / max(n_relay, 1) * 1e6,
-            "role_cores": role_cores, "thread_cores": thread_cores, "machine_busy": machine}
+            "role_cores": role_cores, "thread_cores": thread_cores, "machine_busy": machine, "flags": flags}
 
 
 def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic", realtime: int = 0,
@@ -437,6 +441,12 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
               f"relay {r['sched']['relay']}:")
         print(f"  throughput  tip {r['n_tip'] / r['elapsed']:8.0f} /s   relay {r['n_relay'] / r['elapsed']:8.0f} /s   "
               f"seq gaps in tip {r['gaps']}")
+        # the boxes stream a constant, modest wrench at a calibrated pose: a flag on most tips means the
+        # setup is wrong (e.g. a counts-per-torque mismatch reads overload), and the figures are of the
+        # fallback path, not of the usual one
+        total = sum(r["flags"].values())
+        print("  tip flags  " + ", ".join(f"{'+'.join(k) or 'none'} {v / max(total, 1):.1%}"
+                                          for k, v in r["flags"].most_common()))
         print(f"  CPU per sample  compensator {r['cpu_comp_us']:.1f} µs   relay {r['cpu_relay_us']:.1f} µs")
         print(f"  machine {r['machine_busy']:.0%} busy; cores used: "
               + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["role_cores"].items(), key=lambda kv: -kv[1])))
