@@ -19,6 +19,7 @@ import pytest
 
 from fsd_common.calibration.artifact import save_artifact
 from fsd_common.compensation.pipeline import TipResult, compensate
+from fsd_common.compensation.tracks import PoseTrack, WristTrack
 from fsd_common.control import call
 from fsd_common.errors import CalibrationError, ControlError
 from fsd_common.messages import (
@@ -34,6 +35,7 @@ from fsd_common.messages import (
 from fsd_common.service import ServiceRuntime
 from fsd_common.zsession import open_session
 from services import compensator
+from services.compensator.config import Settings
 from services.compensator.messages import CompensatorStatus
 from services.compensator.oracle import LinearHand, RigidTool, physics_artifact
 from tests.helpers import ServiceThread, wait_until
@@ -469,9 +471,16 @@ def test_a_backlog_is_compensated_in_batches_with_the_per_sample_results(rig):
     assert st.counters["batched"] > batched0  # the burst did go through compensate_many
     for t in burst:
         d, f = sent[t.seq]
-        one = compensate(d, *POSE, wrist, a)
-        assert t.force == pytest.approx(one.force, abs=1e-9) and t.calibration == a.id
-        assert t.force == pytest.approx(f, abs=1e-6)
+        assert_tip_is(t, compensate(d, *POSE, wrist, a))
+        assert t.calibration == a.id and t.force == pytest.approx(f, abs=1e-6)
+
+
+def assert_tip_is(t: TipForce, one: TipResult) -> None:
+    """Every field the pipeline gives, as compensate gives it for that one sample."""
+    for name in ("force", "wrench", "tool_weight", "hand_force"):
+        assert getattr(t, name) == pytest.approx(getattr(one, name), abs=1e-9), (t.seq, name)
+    assert t.magnitude == pytest.approx(one.magnitude, abs=1e-9)
+    assert (t.flags, t.calibration) == (one.flags, one.calibration), t.seq
 
 
 def test_a_batch_payload_gives_one_batch_of_tips_with_the_per_sample_results(rig):
@@ -507,9 +516,8 @@ def test_a_batch_payload_gives_one_batch_of_tips_with_the_per_sample_results(rig
     assert sorted(q for seqs in ours for q in seqs) == sorted(sent), "every sample's tip came in a batch"
     for t in (t for t in r.tips() if t.seq >= 20_000_000):
         d, f = sent[t.seq]
-        one = compensate(d, *POSE, wrist, a)
-        assert t.force == pytest.approx(one.force, abs=1e-9) and t.calibration == a.id
-        assert t.force == pytest.approx(f, abs=1e-6)
+        assert_tip_is(t, compensate(d, *POSE, wrist, a))
+        assert t.calibration == a.id and t.force == pytest.approx(f, abs=1e-6)
 
 
 def test_tip_results_carry_the_tip_message_fields_in_order():
@@ -681,3 +689,65 @@ def test_a_hand_wrench_outside_the_domain_is_flagged_counted_and_never_a_limit(r
     assert r.status().counters["hand_outside_domain"] > 0
     r.feeder.wrist = tuple(wrist_base.tolist())
     wait_until(lambda: r.alarms()[-1].state == "limit", what="a real force above the limit is a limit")
+
+
+def test_a_batch_moves_the_alarm_as_its_samples_one_by_one_would(make_session, router, monkeypatch):
+    """Reporter.note_tips (the batch path's one update per batch) against note_tip per sample: the
+    same alarm messages (state, magnitude, flags, when), state and domain counters, over random
+    magnitudes around the warn and limit levels with random flags, cut into random batches. The
+    cases the shortcut must get right are counted, so the inputs cannot miss them."""
+    from services.compensator.report import Reporter
+    from services.compensator.state import Active, Counters
+
+    monkeypatch.setattr("services.compensator.report.DOMAIN_WINDOW", 16)  # a window the samples overflow
+    cfg = make_session("compensator:\n  warn_n: 1.0\n  limit_n: 2.0\n  hysteresis_n: 0.2\n  alarm_rate_hz: 100\n")
+    router(cfg)
+    settings_ = Settings.from_config(cfg)
+
+    def reporter(rt: ServiceRuntime) -> tuple[Reporter, list[tuple]]:
+        rep = Reporter(rt, "compensator", settings_, Counters(), lambda: Active(None), None, None,  # type: ignore[arg-type]
+                       PoseTrack(50_000_000, 0.05, 0.005), WristTrack(20_000_000))
+        sent: list[tuple] = []
+        # what would go on the wire, not the wire itself: both reporters share one session
+        rep.publish_alarm = lambda now: (sent.append((now, rep.alarm.state, rep.alarm.magnitude, rep.alarm.flags)),  # type: ignore[method-assign]
+                                         setattr(rep, "_last_alarm_ns", now))
+        return rep, sent
+
+    flag_sets = [("moving",), ("stale",), ("overload",), ("hand-outside-domain",), ("extrapolated", "hand-outside-domain")]
+    near = [0.1, 0.79, 0.81, 0.99, 1.0, 1.01, 1.79, 1.81, 1.99, 2.0, 2.5]  # both sides of each level (less hysteresis)
+    rng = np.random.default_rng(11)
+    seen = {"shortcut published a batch of several": 0, "warn held below warn, within the hysteresis": 0,
+            "shortcut pushed an outside sample out of the window": 0}
+    with ServiceRuntime(cfg, "compensator", "compensator") as rt:
+        for _ in range(300):
+            one, sent_one = reporter(rt)
+            many, sent_many = reporter(rt)
+            now = 1_000_000_000
+            for _ in range(int(rng.integers(1, 15))):
+                kind = rng.random()
+                quiet = kind < 0.5  # a batch the shortcut takes; one that must not take it though unflagged
+                hover = 0.5 <= kind < 0.65  # and below warn (warn stays warn within the hysteresis); any other
+                k = int(rng.integers(1, 12))
+                if quiet:
+                    batch = [(float(rng.uniform(0.0, 0.79)), ()) for _ in range(k)]
+                elif hover:
+                    batch = [(float(rng.uniform(0.8, 0.99)), ()) for _ in range(k)]
+                else:
+                    batch = [(float(rng.choice(near)) if rng.random() < 0.5 else float(rng.uniform(0.0, 3.0)),
+                              flag_sets[rng.integers(len(flag_sets))] if rng.random() < 0.4 else ()) for _ in range(k)]
+                now += int(rng.choice([1, 5, 20])) * 1_000_000
+                before = (len(sent_one), one.alarm.state, list(one._domain))
+                for m, fl in batch:
+                    one.note_tip(now, m, fl, "hand-outside-domain" in fl)
+                many.note_tips(now, [m for m, _ in batch], [fl for _, fl in batch])
+                assert (many.alarm.state, many.alarm.magnitude, many.alarm.flags) == \
+                    (one.alarm.state, one.alarm.magnitude, one.alarm.flags)
+                assert sent_many == sent_one
+                assert many._outside_recent == one._outside_recent and list(many._domain) == list(one._domain)
+                assert many.counters.hand_outside_domain == one.counters.hand_outside_domain
+                seen["warn held below warn, within the hysteresis"] += hover and before[1] == "warn"
+                if quiet:
+                    seen["shortcut published a batch of several"] += k > 1 and len(sent_one) > before[0]
+                    dropped = before[2][:max(0, len(before[2]) + k - 16)]
+                    seen["shortcut pushed an outside sample out of the window"] += any(dropped)
+    assert all(seen.values()), seen

@@ -359,15 +359,59 @@ def compensate_many(
     `batch_consistent(artifact)` is False) it calls `compensate` per sample.
     """
     n = len(wrist)
-    st = [False] * n if stale is None else [bool(x) for x in stale]
-    mv = [False] * n if moving is None else [bool(x) for x in moving]
     if n == 0:
         return []
     if not batch or artifact is None or not has_batch(artifact):
+        st = [False] * n if stale is None else [bool(x) for x in stale]
+        mv = [False] * n if moving is None else [bool(x) for x in moving]
         return [compensate(tuple(float(x) for x in drill[i]), float(roll[i]), float(tilt[i]), wrist[i], artifact, offset,
                            stale=st[i], moving=mv[i], drill_sensor=drill_sensor, limits=limits,
                            fallback_tip_offset_m=fallback_tip_offset_m, acc=None if acc is None else acc[i])
                 for i in range(n)]
+    r = compensate_rows(drill, roll, tilt, wrist, artifact, offset, stale=stale, moving=moving,
+                        drill_sensor=drill_sensor, limits=limits, acc=acc)
+    d, cal = r.tip_offset_m, r.calibration
+    out = []
+    sqrt = math.sqrt
+    for w, tw, hf, fl in zip(r.wrench, r.tool_weight, r.hand_force, r.flags, strict=True):
+        fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
+        out.append(TipResult((fx, fy, fz), sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), tuple(hf),  # type: ignore[arg-type]
+                             cal, fl))
+    return out
+
+
+class Rows(NamedTuple):
+    """`compensate_rows`' results as columns, one row per sample: what a TipResult holds but the
+    tip force and its magnitude (the caller makes them from the wrench, as `compensate_many` does).
+    Rows are lists of floats: the compensator builds its tip messages from them without a
+    TipResult per sample."""
+
+    tip_offset_m: float
+    calibration: str
+    wrench: list[list[float]]
+    tool_weight: list[list[float]]
+    hand_force: list[Sequence[float]]
+    flags: list[tuple[str, ...]]
+
+
+def compensate_rows(
+    drill: Any,
+    roll: Any,
+    tilt: Any,
+    wrist: Sequence[Sequence[float] | None],
+    artifact: ArtifactLike,
+    offset: Sequence[float] = ZERO6,
+    *,
+    stale: Sequence[bool] | None = None,
+    moving: Sequence[bool] | None = None,
+    drill_sensor: str = "drill",
+    limits: Limits = NANO43,
+    acc: Sequence[tuple[float, float, float]] | None = None,
+) -> Rows:
+    """`compensate_many` with the artifact's batch evaluators (`has_batch(artifact)`), as columns."""
+    n = len(wrist)
+    st = [False] * n if stale is None else [bool(x) for x in stale]
+    mv = [False] * n if moving is None else [bool(x) for x in moving]
     import numpy as np
 
     fused = artifact.fused(drill_sensor) if hasattr(artifact, "fused") else None
@@ -378,9 +422,9 @@ def compensate_many(
         if got is not None:
             D, Wc, TW, HF, out_domain = got
             if out_domain is None:
-                return _results(D, Wc, TW, HF, None, None, st, mv, artifact, limits)
+                return _rows(D, Wc, TW, HF, None, None, st, mv, artifact, limits)
             ext = out_domain.tolist()
-            return _results(D, Wc, TW, HF, ext, ext, st, mv, artifact, limits)
+            return _rows(D, Wc, TW, HF, ext, ext, st, mv, artifact, limits)
     D = np.asarray(drill, dtype=np.float64).reshape(n, 6)
     R = np.asarray(roll, dtype=np.float64).reshape(n)
     T = np.asarray(tilt, dtype=np.float64).reshape(n)
@@ -432,40 +476,30 @@ def compensate_many(
                 outside[have] = np.asarray(hex_, dtype=bool).reshape(-1)
                 ext[have] |= outside[have]
                 Wc = Wc - HF
-    return _results(D, Wc, TW, HF, ext.tolist() if ext.any() else None,
+    return _rows(D, Wc, TW, HF, ext.tolist() if ext.any() else None,
                     outside.tolist() if outside.any() else None, st, mv, artifact, limits)
 
 
-def _results(D: Any, Wc: Any, TW: Any, HF: Any | None, ext: list[bool] | None, outside: list[bool] | None,
-             st: list[bool], mv: list[bool], artifact: ArtifactLike, limits: Limits) -> list[TipResult]:
-    """compensate_many's TipResults from its (N, 6) arrays: the drill wrench (for the overload
-    flag), the compensated wrench, tool weight and hand force (None: no model), and per sample
-    extrapolated / outside the hand-force domain (None: none is)."""
+def _rows(D: Any, Wc: Any, TW: Any, HF: Any | None, ext: list[bool] | None, outside: list[bool] | None,
+          st: list[bool], mv: list[bool], artifact: ArtifactLike, limits: Limits) -> Rows:
+    """compensate_rows' Rows from its (N, 6) arrays: the drill wrench (for the overload flag), the
+    compensated wrench, tool weight and hand force (None: no model), and per sample extrapolated /
+    outside the hand-force domain (None: none is)."""
     n = len(st)
-    d = artifact.tip_offset_m
     fm, tm = limits.force_n * limits.fraction, limits.torque_nm * limits.fraction
     over: list[bool] | None = None
     peak = abs(D).max(axis=0).tolist()  # per axis over the batch: the per-sample test only near the range
     if max(peak[:3]) > fm or max(peak[3:]) > tm:
         A = abs(D)
         over = ((A[:, :3].max(axis=1) > fm) | (A[:, 3:].max(axis=1) > tm)).tolist()
-    cal = artifact.id
-    hfs = [ZERO6] * n if HF is None else list(map(tuple, HF.tolist()))
-    out = []
+    hfs: list[Sequence[float]] = [ZERO6] * n if HF is None else HF.tolist()
     if not (any(st) or any(mv) or ext or over):  # the usual batch: no flag on any sample
         flags: list[tuple[str, ...]] = [()] * n
     else:
         no = [False] * n
         flags = [_flags(s, m, e, False, o, u)
                  for e, o, s, m, u in zip(ext or no, over or no, st, mv, outside or no, strict=True)]
-    sqrt = math.sqrt
-    rows: list[list[float]] = Wc.tolist()
-    tws: list[list[float]] = TW.tolist()
-    for w, tw, hf, fl in zip(rows, tws, hfs, flags, strict=True):
-        fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
-        out.append(TipResult((fx, fy, fz), sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), hf,  # type: ignore[arg-type]
-                             cal, fl))
-    return out
+    return Rows(artifact.tip_offset_m, artifact.id, Wc.tolist(), TW.tolist(), hfs, flags)
 
 
 def has_batch(artifact: ArtifactLike) -> bool:

@@ -213,27 +213,52 @@ class PoseTrack(_Track):
 
     def at(self, stamp: int) -> Pose:
         """The pose at a drill sample's (acquisition) `stamp`."""
-        stamp += self.latency_ns
+        rolls, tilts, stale, moving, acc = self.at_many((stamp,))
+        return Pose(rolls[0], tilts[0], stale[0], moving[0], acc[0])
+
+    def at_many(self, stamps: Sequence[int]) -> tuple[list[float], list[float], list[bool], list[bool],
+                                                       list[tuple[float, float, float]]]:
+        """`at` for each stamp of a batch, as columns (roll, tilt, stale, moving, acc): no Pose per
+        sample, one lookup of the attributes per batch (the compensator's batch path)."""
+        k = len(stamps)
         s = self._stamps
         n = len(s)
         if n == 0:
-            return NO_POSE
-        acc = self.acc_at(stamp) if self._acc else ZERO3
-        i = bisect_right(s, stamp)
-        if i >= n:  # newer than every state: the newest, extrapolated with its velocity; stale once too old
-            ahead = stamp - s[-1]
-            vr, vt = self._rate[-1]
-            dt = min(ahead, self.stale_after_ns) * 1e-9
-            roll, tilt = self._roll[-1] + vr * dt, self._tilt[-1] + vt * dt
-            return Pose(roll, tilt, ahead > self.stale_after_ns, self._moving[-1], acc)
-        if i == 0:  # older than every state kept
-            return Pose(self._roll[0], self._tilt[0], s[0] - stamp > self.stale_after_ns, self._moving[0], acc)
-        t0, t1 = s[i - 1], s[i]
-        a = (stamp - t0) / (t1 - t0)
-        r0, r1 = self._roll[i - 1], self._roll[i]
-        k0, k1 = self._tilt[i - 1], self._tilt[i]
-        return Pose(r0 + a * (r1 - r0), k0 + a * (k1 - k0), t1 - t0 > self.stale_after_ns,
-                    self._moving[i - 1] or self._moving[i], acc)
+            return [0.0] * k, [0.0] * k, [True] * k, [False] * k, [ZERO3] * k
+        lat, stale_ns = self.latency_ns, self.stale_after_ns
+        roll, tilt, moving = self._roll, self._tilt, self._moving
+        acc_at = self.acc_at if self._acc else None
+        rolls: list[float] = []
+        tilts: list[float] = []
+        stale: list[bool] = []
+        mov: list[bool] = []
+        accs: list[tuple[float, float, float]] = []
+        for stamp in stamps:
+            stamp += lat
+            accs.append(acc_at(stamp) if acc_at is not None else ZERO3)
+            i = bisect_right(s, stamp)
+            if i >= n:  # newer than every state: the newest, extrapolated with its velocity; stale once too old
+                ahead = stamp - s[-1]
+                vr, vt = self._rate[-1]
+                dt = min(ahead, stale_ns) * 1e-9
+                rolls.append(roll[-1] + vr * dt)
+                tilts.append(tilt[-1] + vt * dt)
+                stale.append(ahead > stale_ns)
+                mov.append(moving[-1])
+            elif i == 0:  # older than every state kept
+                rolls.append(roll[0])
+                tilts.append(tilt[0])
+                stale.append(s[0] - stamp > stale_ns)
+                mov.append(moving[0])
+            else:
+                t0, t1 = s[i - 1], s[i]
+                a = (stamp - t0) / (t1 - t0)
+                r0, k0 = roll[i - 1], tilt[i - 1]
+                rolls.append(r0 + a * (roll[i] - r0))
+                tilts.append(k0 + a * (tilt[i] - k0))
+                stale.append(t1 - t0 > stale_ns)
+                mov.append(moving[i - 1] or moving[i])
+        return rolls, tilts, stale, mov, accs
 
 
 def pose_latency_ns(configured_s: float | None, artifact: object) -> int:
@@ -266,29 +291,38 @@ class WristTrack(_Track):
             del self._w[: self.keep]
 
     def at(self, stamp: int) -> tuple[float, ...] | None:
+        return self.at_many((stamp,))[0]
+
+    def at_many(self, stamps: Sequence[int]) -> list[tuple[float, ...] | None]:
+        """`at` for each stamp of a batch (one lookup of the attributes per batch)."""
         s = self._stamps
         n = len(s)
         if n == 0:
-            return None
-        i = bisect_right(s, stamp)
-        skew = self.skew_ns
-        before = i > 0 and stamp - s[i - 1] <= skew
-        after = i < n and s[i] - stamp <= skew
-        if before and after:
-            t0, t1 = s[i - 1], s[i]
-            a = (stamp - t0) / (t1 - t0)
-            w0, w1 = self._w[i - 1], self._w[i]
-            if len(w0) == 6 == len(w1):  # a wrench, unrolled (a generator costs more than the arithmetic)
-                a0, a1, a2, a3, a4, a5 = w0
-                b0, b1, b2, b3, b4, b5 = w1
-                return (a0 + a * (b0 - a0), a1 + a * (b1 - a1), a2 + a * (b2 - a2),
-                        a3 + a * (b3 - a3), a4 + a * (b4 - a4), a5 + a * (b5 - a5))
-            return tuple(x0 + a * (x1 - x0) for x0, x1 in zip(w0, w1, strict=True))
-        if before:
-            return self._w[i - 1]
-        if after:
-            return self._w[i]
-        return None
+            return [None] * len(stamps)
+        skew, ws = self.skew_ns, self._w
+        out: list[tuple[float, ...] | None] = []
+        for stamp in stamps:
+            i = bisect_right(s, stamp)
+            before = i > 0 and stamp - s[i - 1] <= skew
+            after = i < n and s[i] - stamp <= skew
+            if before and after:
+                t0, t1 = s[i - 1], s[i]
+                a = (stamp - t0) / (t1 - t0)
+                w0, w1 = ws[i - 1], ws[i]
+                if len(w0) == 6 == len(w1):  # a wrench, unrolled (a generator costs more than the arithmetic)
+                    a0, a1, a2, a3, a4, a5 = w0
+                    b0, b1, b2, b3, b4, b5 = w1
+                    out.append((a0 + a * (b0 - a0), a1 + a * (b1 - a1), a2 + a * (b2 - a2),
+                                a3 + a * (b3 - a3), a4 + a * (b4 - a4), a5 + a * (b5 - a5)))
+                else:
+                    out.append(tuple(x0 + a * (x1 - x0) for x0, x1 in zip(w0, w1, strict=True)))
+            elif before:
+                out.append(ws[i - 1])
+            elif after:
+                out.append(ws[i])
+            else:
+                out.append(None)
+        return out
 
     def held(self, stamp: int, hold_ns: int) -> tuple[float, ...] | None:
         """The newest sample at or before `stamp` when it is at most `hold_ns` old (for a drill

@@ -31,6 +31,7 @@ the worker, twice per drill sample and once per wrist or robot sample.
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections import deque
@@ -45,10 +46,11 @@ from fsd_common.compensation.pipeline import (
     OUTSIDE_DOMAIN,
     ArtifactLike,
     Limits,
+    Rows,
     TipResult,
     Vec6,
     compensate,
-    compensate_many,
+    compensate_rows,
 )
 from fsd_common.compensation.tracks import Pose, PoseTrack, WristTrack, pose_latency_ns
 from fsd_common.errors import CalibrationError
@@ -238,29 +240,30 @@ class Compensator:
         act = self.active
         art = act.artifact
         s = self.s
-        poses = [self.poses.at(w.stamp) for w in ws]
-        wrists = [self.wrists.at(w.stamp) for w in ws]
-        stale = [p.stale for p in poses]
+        stamps = [w.stamp for w in ws]
+        rolls, tilts, stale, moving, accs = self.poses.at_many(stamps)
+        wrists = self.wrists.at_many(stamps)
         for i, x in enumerate(wrists):
             if x is None:  # late or lost wrist samples: hold the newest (flagged stale), not remove nothing
-                x = self.wrists.held(ws[i].stamp, s.wrist_hold_ns)
+                x = self.wrists.held(stamps[i], s.wrist_hold_ns)
                 if x is not None:
                     wrists[i] = x
                     stale[i] = True
                     self.counters.wrist_held += 1
         if len(ws) < BATCH_MIN or not act.batch:
-            results = [self._one(w, pose, wrist, art, act.offset, st)
-                       for w, pose, wrist, st in zip(ws, poses, wrists, stale, strict=True)]
+            tips = []
+            for w, roll, tilt, st, mv, acc, wrist in zip(ws, rolls, tilts, stale, moving, accs, wrists, strict=True):
+                pose = Pose(roll, tilt, st, mv, acc)
+                tip = self._tip(w, pose, self._one(w, pose, wrist, art, act.offset, st), art is None)
+                if tip is not None:
+                    tips.append(tip)
         else:
+            assert art is not None  # act.batch is False without an artifact (batch_consistent)
             self.counters.batched += len(ws)
-            results = compensate_many([w.force + w.torque for w in ws], [p.roll for p in poses],
-                                      [p.tilt for p in poses], wrists, art, act.offset,
-                                      stale=stale, moving=[p.moving for p in poses],
-                                      drill_sensor=s.drill_sensor, limits=self.limits,
-                                      fallback_tip_offset_m=s.fallback_tip_offset_m, batch=True,
-                                      acc=[p.acc for p in poses] if s.inertia else None)
-        encoded = [self._tip(w, pose, res, art is None) for w, pose, res in zip(ws, poses, results, strict=True)]
-        tips = [e for e in encoded if e is not None]
+            rows = compensate_rows([w.force + w.torque for w in ws], rolls, tilts, wrists, art, act.offset,
+                                   stale=stale, moving=moving, drill_sensor=s.drill_sensor, limits=self.limits,
+                                   acc=accs if s.inertia else None)
+            tips = self._batch_tips(ws, rows, rolls, tilts)
         if not tips:
             return
         if self.intake.batched:  # the drill came in batches (RDT buffered mode): so do the tips
@@ -269,6 +272,40 @@ class Compensator:
             for tip in tips:
                 self.tip_pub.put(encode_wire(tip))
         self.counters.published += len(tips)
+
+    def _batch_tips(self, ws: list[WrenchSample], rows: Rows, rolls: list[float],
+                    tilts: list[float]) -> list[msgspec.Struct]:
+        """The tip messages of a batch from compensate_rows' columns, with `_tip`'s accounting done
+        once per batch: no TipResult per sample, one finiteness check, one alarm update."""
+        now = time.time_ns()
+        d, cal, wrench = rows.tip_offset_m, rows.calibration, rows.wrench
+        make, sqrt = self._tip_wire, math.sqrt
+        tips: list[msgspec.Struct] = []
+        mags: list[float] = []
+        for w, r, tw, hf, fl in zip(ws, wrench, rows.tool_weight, rows.hand_force, rows.flags, strict=True):
+            fx, fy, fz = r[4] / d, -r[3] / d, r[2]  # as `compensate` does it: the same bits
+            m = sqrt(fx * fx + fy * fy + fz * fz)
+            mags.append(m)
+            tips.append(make(w.stamp, w.seq, (fx, fy, fz), m, r, tw, hf, cal, fl, now - w.stamp))
+        # NaN and ±inf survive a sum: one check for the batch, sample by sample (`_tip`) only if it fails
+        if not math.isfinite(sum(mags) + sum(map(sum, wrench)) + sum(map(sum, rows.tool_weight))
+                             + sum(map(sum, rows.hand_force))):
+            out = []
+            for w, r, tw, hf, fl, m, roll, tilt in zip(ws, wrench, rows.tool_weight, rows.hand_force, rows.flags,
+                                                       mags, rolls, tilts, strict=True):
+                res = TipResult((r[4] / d, -r[3] / d, r[2]), m, tuple(r), tuple(tw), tuple(hf), cal, fl)
+                tip = self._tip(w, Pose(roll, tilt, False, False), res, False)
+                if tip is not None:
+                    out.append(tip)
+            return out
+        self.report.note_tips(now, mags, rows.flags)
+        if self.sender is not None:
+            r = wrench[-1]
+            self.sender.latest = (ws[-1].stamp, (r[4] / d, -r[3] / d, r[2]))
+        if self.rezero.running is not None:
+            for r, roll, tilt, fl in zip(wrench, rolls, tilts, rows.flags, strict=True):
+                self.rezero.accumulate(tuple(r), roll, tilt, fl)  # type: ignore[arg-type]
+        return tips
 
     def _one(self, w: WrenchSample, pose: Pose, wrist: Vec6 | None, art: ArtifactLike | None,
              offset: Vec6, stale: bool) -> TipResult:
