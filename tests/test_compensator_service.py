@@ -716,7 +716,8 @@ def test_a_batch_moves_the_alarm_as_its_samples_one_by_one_would(make_session, r
     flag_sets = [("moving",), ("stale",), ("overload",), ("hand-outside-domain",), ("extrapolated", "hand-outside-domain")]
     near = [0.1, 0.79, 0.81, 0.99, 1.0, 1.01, 1.79, 1.81, 1.99, 2.0, 2.5]  # both sides of each level (less hysteresis)
     rng = np.random.default_rng(11)
-    seen = {"shortcut published a batch of several": 0, "warn held below warn, within the hysteresis": 0,
+    seen = {"limit held by the shortcut": 0, "limit left for ok by the shortcut": 0,
+            "shortcut published a batch of several": 0, "warn held below warn, within the hysteresis": 0,
             "shortcut pushed an outside sample out of the window": 0}
     with ServiceRuntime(cfg, "compensator", "compensator") as rt:
         for _ in range(300):
@@ -725,11 +726,14 @@ def test_a_batch_moves_the_alarm_as_its_samples_one_by_one_would(make_session, r
             now = 1_000_000_000
             for _ in range(int(rng.integers(1, 15))):
                 kind = rng.random()
-                quiet = kind < 0.5  # a batch the shortcut takes; one that must not take it though unflagged
-                hover = 0.5 <= kind < 0.65  # and below warn (warn stays warn within the hysteresis); any other
-                k = int(rng.integers(1, 12))
+                quiet = kind < 0.4  # batches the shortcut takes (ok, limit); one that must not take it
+                loud = 0.4 <= kind < 0.55
+                hover = 0.55 <= kind < 0.7  # though unflagged and below warn (warn stays warn within the
+                k = int(rng.integers(1, 12))  # hysteresis); any other
                 if quiet:
                     batch = [(float(rng.uniform(0.0, 0.79)), ()) for _ in range(k)]
+                elif loud:
+                    batch = [(float(rng.uniform(2.0, 3.0)), ()) for _ in range(k)]
                 elif hover:
                     batch = [(float(rng.uniform(0.8, 0.99)), ()) for _ in range(k)]
                 else:
@@ -746,7 +750,9 @@ def test_a_batch_moves_the_alarm_as_its_samples_one_by_one_would(make_session, r
                 assert many._outside_recent == one._outside_recent and list(many._domain) == list(one._domain)
                 assert many.counters.hand_outside_domain == one.counters.hand_outside_domain
                 seen["warn held below warn, within the hysteresis"] += hover and before[1] == "warn"
-                if quiet:
+                seen["limit held by the shortcut"] += loud and before[1] == "limit" and len(sent_one) > before[0]
+                seen["limit left for ok by the shortcut"] += quiet and before[1] == "limit"
+                if quiet or loud:
                     seen["shortcut published a batch of several"] += k > 1 and len(sent_one) > before[0]
                     dropped = before[2][:max(0, len(before[2]) + k - 16)]
                     seen["shortcut pushed an outside sample out of the window"] += any(dropped)

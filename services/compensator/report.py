@@ -19,7 +19,7 @@ from fsd_common.compensation.pipeline import OUTSIDE_DOMAIN, ArtifactLike
 from fsd_common.compensation.tracks import PoseTrack, WristTrack
 from fsd_common.messages import TipAlarm, TrialEvent
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
-from services.compensator.alarm import OK, STALE, ForceAlarm
+from services.compensator.alarm import LIMIT, OK, STALE, ForceAlarm
 from services.compensator.config import Settings
 from services.compensator.intake import Intake
 from services.compensator.messages import CompensatorStatus
@@ -75,11 +75,18 @@ class Reporter:
             self.publish_alarm(now_ns)
 
     def note_tips(self, now_ns: int, magnitudes: list[float], flags: list[tuple[str, ...]]) -> None:
-        """`note_tip` for each sample of a batch, all at `now_ns`. The usual batch (no flag on any
-        sample, every magnitude below warn less the hysteresis) leaves the alarm ok whatever its state
-        was, so it is done once: the same state, counters and alarm messages as sample by sample."""
+        """`note_tip` for each sample of a batch, all at `now_ns`. A batch with no flag whose every
+        magnitude is below warn less the hysteresis (ok) or at or above the limit (limit) puts the
+        alarm in that state whatever it was, so it is done once: the same state, counters and alarm
+        messages as sample by sample."""
         a = self.alarm
-        if any(flags) or max(magnitudes) >= a.warn_n - a.hysteresis_n:
+        state = None
+        if not any(flags):
+            if max(magnitudes) < a.warn_n - a.hysteresis_n:
+                state = OK
+            elif min(magnitudes) >= a.limit_n:
+                state = LIMIT
+        if state is None:
             for m, fl in zip(magnitudes, flags, strict=True):
                 self.note_tip(now_ns, m, fl, OUTSIDE_DOMAIN in fl)
             return
@@ -89,10 +96,10 @@ class Reporter:
             self._outside_recent -= dom.popleft()
         self.last_tip_ns = now_ns
         before = a.state
-        # the first sample sets ok (and publishes as note_tip would: on a change or when the period is
-        # over, the same for every sample at one now_ns); the others leave it as it is
-        a.state, a.magnitude, a.flags = OK, magnitudes[0], ()
-        if before != OK or now_ns - self._last_alarm_ns >= self._alarm_period_ns:
+        # the first sample sets the state (and publishes as note_tip would: on a change or when the
+        # period is over, the same for every sample at one now_ns); the others leave it as it is
+        a.state, a.magnitude, a.flags = state, magnitudes[0], ()
+        if before != state or now_ns - self._last_alarm_ns >= self._alarm_period_ns:
             self.publish_alarm(now_ns)
         a.magnitude = magnitudes[-1]
 
