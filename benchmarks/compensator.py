@@ -221,7 +221,9 @@ def role_reloader(cfg_path: str, seconds: float, reload_every: float, kind: str,
         sys.stdin.readline()
         t_start = time.monotonic()
         k, filed = 1, False
-        while time.monotonic() - t_start < seconds:
+        if reload_every <= 0:  # the steady stream, no reload to prepare
+            time.sleep(seconds)
+        while reload_every > 0 and time.monotonic() - t_start < seconds:
             time.sleep(reload_every)
             art = arts[k % len(arts)]
             print(f"reload {time.time_ns()}", flush=True)
@@ -538,7 +540,8 @@ if __name__ == "__main__":
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
     ap.add_argument("--rates", type=float, nargs="+", default=[1000.0, 7000.0])
     ap.add_argument("--seconds", type=float, default=5.0)
-    ap.add_argument("--reload-every", type=float, default=0.5)
+    ap.add_argument("--reload-every", type=float, default=0.5, metavar="S",
+                    help="seconds between hot reloads during the run (0: none, the steady stream)")
     ap.add_argument("--artifact", choices=["synthetic", "physics"], default="synthetic",
                     help="models of the pushed artifacts (default: Bernstein + MLP, the realistic cost)")
     ap.add_argument("--realtime", type=int, default=0, metavar="PRIORITY",
