@@ -22,7 +22,7 @@ from fsd_common.compensation.pipeline import (
     compensate_many,
     tip_force,
 )
-from fsd_common.compensation.tracks import PoseTrack, WristTrack
+from fsd_common.compensation.tracks import ZERO3, PoseTrack, WristTrack
 from fsd_common.errors import CalibrationError
 from fsd_common.kinematics import gravity_in_frame
 from services.compensator.alarm import LIMIT, OK, STALE, WARN, ForceAlarm
@@ -535,3 +535,42 @@ def test_no_acceleration_is_guessed_across_lost_states():
         got = p.at(t).acc[2]
         assert got <= a + 0.05, (k, got)
     assert p.at(139 * 5 * MS).acc[2] == pytest.approx(a, abs=0.05)  # and back once the window is whole
+
+
+@settings(max_examples=200, deadline=None)
+@given(batches=st.lists(st.lists(st.integers(-5, 40), min_size=1, max_size=12), min_size=1, max_size=12),
+       keep=st.integers(3, 30))
+def test_a_wrist_batch_lands_in_the_track_as_its_samples_one_by_one_would(batches, keep):
+    """WristTrack.add_many (the intake's batch append) against add per sample: in order, late,
+    repeated and stepped-back stamps (rebases) alike, and the trimming of the kept history."""
+    one, many = WristTrack(20 * MS, keep=keep), WristTrack(20 * MS, keep=keep)
+    base = 1_000 * MS
+    for b in batches:
+        stamps = [base + x * MS for x in b]
+        wrenches = [(float(x),) * 6 for x in b]
+        for t, w in zip(stamps, wrenches, strict=True):
+            one.add(t, w)
+        many.add_many(stamps, wrenches)
+        assert (many._stamps, many._w, many.out_of_order, many.rebased) == \
+            (one._stamps, one._w, one.out_of_order, one.rebased)
+        base += 10 * MS
+
+
+@settings(max_examples=100, deadline=None)
+@given(offsets=st.lists(st.integers(-60, 60), min_size=1, max_size=20), latency=st.integers(-5, 5))
+def test_a_batch_of_pose_lookups_is_the_lookups_one_by_one(offsets, latency):
+    """PoseTrack.at_many against acc_at per stamp and the interpolation written out, around and past
+    the newest state and acceleration estimate (its shortcut), with a pose latency."""
+    p = PoseTrack(50 * MS, 0.05, 0.005, latency_ns=latency * MS)
+    for k in range(40):  # x moving with a changing velocity: acceleration estimates that differ
+        v = 0.01 * math.sin(k / 5)
+        p.add(1_000 * MS + 5 * MS * k, ("x", "y", "z", "roll", "tilt"), (0.0, 0.0, 0.0, 0.01 * k, -0.02 * k),
+              (v, 0.0, 0.0, 0.1, -0.2))
+    newest = 1_000 * MS + 5 * MS * 39
+    stamps = [newest + o * MS for o in offsets]
+    rolls, tilts, stale, moving, accs = p.at_many(stamps)
+    for i, t in enumerate(stamps):
+        assert accs[i] == p.acc_at(t + latency * MS)
+        one = p.at(t)
+        assert (rolls[i], tilts[i], stale[i], moving[i]) == (one.roll, one.tilt, one.stale, one.moving)
+    assert any(a != ZERO3 for a in accs) or not p._acc_t

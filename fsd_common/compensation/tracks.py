@@ -12,6 +12,7 @@ reported velocity while it has not arrived yet. The latency is estimated on the 
 
 from __future__ import annotations
 
+import operator
 from bisect import bisect_right
 from collections.abc import Sequence
 from typing import NamedTuple
@@ -227,15 +228,19 @@ class PoseTrack(_Track):
             return [0.0] * k, [0.0] * k, [True] * k, [False] * k, [ZERO3] * k
         lat, stale_ns = self.latency_ns, self.stale_after_ns
         roll, tilt, moving = self._roll, self._tilt, self._moving
-        acc_at = self.acc_at if self._acc else None
+        acc_t = self._acc_t
+        if not acc_t:
+            accs = [ZERO3] * k
+        elif min(stamps) + lat >= acc_t[-1]:  # the usual batch: past the newest estimate, which holds
+            accs = [self._acc[-1]] * k
+        else:
+            accs = [self.acc_at(stamp + lat) for stamp in stamps]
         rolls: list[float] = []
         tilts: list[float] = []
         stale: list[bool] = []
         mov: list[bool] = []
-        accs: list[tuple[float, float, float]] = []
         for stamp in stamps:
             stamp += lat
-            accs.append(acc_at(stamp) if acc_at is not None else ZERO3)
             i = bisect_right(s, stamp)
             if i >= n:  # newer than every state: the newest, extrapolated with its velocity; stale once too old
                 ahead = stamp - s[-1]
@@ -289,6 +294,23 @@ class WristTrack(_Track):
         if len(self._stamps) > 2 * self.keep:
             del self._stamps[: self.keep]
             del self._w[: self.keep]
+
+    def add_many(self, stamps: Sequence[int], wrenches: Sequence[tuple[float, ...]]) -> None:
+        """`add` for each sample of a batch, oldest first: appended at once when the batch is newer
+        than the history and in order (a bridge's batch is), else one by one."""
+        s = self._stamps
+        if (not s or stamps[0] > s[-1]) and all(map(operator.lt, stamps, stamps[1:])):
+            if not s:
+                self._w.clear()
+            s.extend(stamps)
+            self._w.extend(wrenches)
+            self._behind = 0
+            if len(s) > 2 * self.keep:
+                del s[: self.keep]
+                del self._w[: self.keep]
+            return
+        for stamp, wrench in zip(stamps, wrenches, strict=True):
+            self.add(stamp, wrench)
 
     def at(self, stamp: int) -> tuple[float, ...] | None:
         return self.at_many((stamp,))[0]

@@ -116,7 +116,13 @@ class Intake:
 
     def _on_wrist(self, payload: bytes) -> None:
         now_ns = time.time_ns()
-        for w in WrenchSample.decode_many(payload):
-            self.counters.wrist += 1
+        batch = WrenchSample.decode_many(payload)
+        self.counters.wrist += len(batch)
+        stamps = [w.stamp for w in batch]
+        skew = self._max_skew_ns
+        if -skew <= min(stamps) - now_ns and max(stamps) - now_ns <= skew:  # every stamp plausible
+            self.wrists.add_many(stamps, [w.force + w.torque for w in batch])
+            return
+        for w in batch:
             if self.plausible(w.stamp, now_ns, "wrist sample"):
                 self.wrists.add(w.stamp, w.force + w.torque)
