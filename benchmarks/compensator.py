@@ -18,11 +18,13 @@ sample" pairs each tip with the relay's copy of the same drill sample: what the 
 with the noise both paths share (the bridge, the router, this process) cancelled.
 
     python benchmarks/compensator.py [--rates 1000 7000] [--seconds 5] [--reload-every 0.5] [--realtime 10]
-                                     [--buffer K] [--sensors 3]
+                                     [--buffer K] [--sensors 1|3]
 
 `--buffer K` runs the boxes and bridges in RDT buffered mode (K records a datagram, one batch payload
 each: the compensator then compensates and publishes a batch at a time, and the relay relays the
-batch); `--sensors 3` streams the wrist and phantom boxes at the drill's rate too.
+batch); by default K is what docs/compensator.md tells a lab to set, per rate: 1 (real-time mode)
+up to 1 kHz, 40 above. The wrist and phantom boxes stream at the drill's rate too, as in the lab
+(`--sensors 1`: the drill box alone, the wrist from the aux process at 200 Hz).
 
 `--realtime N` runs the compensator with `compensator.realtime_priority: N` (SCHED_FIFO) and the
 relay with the same policy, so the baseline is scheduled as the process it is compared with.
@@ -423,8 +425,14 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             "role_cores": role_cores, "thread_cores": thread_cores, "machine_busy": machine, "flags": flags}
 
 
+def buffer_for(rate: float) -> int:
+    """The RDT buffer size docs/compensator.md recommends at `rate`: real-time mode up to 1 kHz, 40
+    records a datagram above (what keeps the bridge and the compensator within their CPU at 7 kHz)."""
+    return 1 if rate <= 1000 else 40
+
+
 def main(rates: list[float], seconds: float, reload_every: float, kind: str = "synthetic", realtime: int = 0,
-         buffer: int = 1, sensors: int = 1) -> int:
+         buffer: int | None = None, sensors: int = 3) -> int:
     from fsd_common.compensation.pipeline import batch_consistent
 
     arts = [bench_artifact(seed, kind) for seed in SEEDS]
@@ -436,9 +444,10 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
     tmp = Path(tempfile.mkdtemp(prefix="fsd-bench-comp-"))
     ok = True
     for rate in rates:
-        r = run_rate(rate, seconds, reload_every, kind, tmp, realtime, buffer, sensors)
+        k = buffer if buffer is not None else buffer_for(rate)
+        r = run_rate(rate, seconds, reload_every, kind, tmp, realtime, k, sensors)
         print(f"\n{rate:g} Hz drill stream ({sensors} sensor{'s' if sensors > 1 else ''} at this rate, "
-              f"{buffer} record{'s' if buffer > 1 else ''} per datagram), {r['elapsed']:.1f} s, {r['reloads']} hot reloads, {r['failed']} failed "
+              f"{k} record{'s' if k > 1 else ''} per datagram), {r['elapsed']:.1f} s, {r['reloads']} hot reloads, {r['failed']} failed "
               f"({r['ids']} artifacts seen); scheduling compensator {r['sched']['compensator']}, "
               f"relay {r['sched']['relay']}:")
         print(f"  throughput  tip {r['n_tip'] / r['elapsed']:8.0f} /s   relay {r['n_relay'] / r['elapsed']:8.0f} /s   "
@@ -547,10 +556,12 @@ if __name__ == "__main__":
     ap.add_argument("--realtime", type=int, default=0, metavar="PRIORITY",
                     help="run the compensator (compensator.realtime_priority) and, for a fair baseline, the relay "
                          "with SCHED_FIFO at this priority (needs root or LimitRTPRIO)")
-    ap.add_argument("--buffer", type=int, default=1, metavar="K",
-                    help="RDT buffered mode: K records per datagram, published as one batch (default 1: real-time mode)")
-    ap.add_argument("--sensors", type=int, choices=[1, 3], default=1,
-                    help="3: the wrist and phantom boxes stream at the drill's rate too, through their own bridges")
+    ap.add_argument("--buffer", type=int, default=None, metavar="K",
+                    help="RDT buffered mode: K records per datagram, published as one batch (default: "
+                         "buffer_for(rate), 1 up to 1 kHz, 40 above)")
+    ap.add_argument("--sensors", type=int, choices=[1, 3], default=3,
+                    help="3 (default): the wrist and phantom boxes stream at the drill's rate too, through their "
+                         "own bridges; 1: the drill box alone")
     ap.add_argument("--no-wrist", action="store_true", help=argparse.SUPPRESS)
     ap.add_argument("--oracle", action="store_true", help="the fitted-vs-oracle RMSE report over trial files")
     ap.add_argument("--quick", action="store_true", help="--oracle: quick hand-force grid")
