@@ -154,3 +154,35 @@ def test_demo_interrupted_leaves_no_process_and_no_partial_file(tmp_path: Path, 
     assert "interrupted" in out
     assert not _processes_using(data / "demo-session.yaml"), out
     assert not _leftovers(data), out
+
+
+def test_an_interrupt_lost_in_a_finalizer_still_stops_the_demo(tmp_path: Path, monkeypatch) -> None:
+    """Seen once in a full test run: Ctrl-C 1.5 s into a trial and the demo recorded on. Python drops
+    a KeyboardInterrupt raised while it runs a finalizer (reported as unraisable); the handler also
+    sets the demo's flag, which its loops look at."""
+    import gc
+    import os
+
+    from services.analysis.demo import Demo, _signals_as_interrupt
+
+    demo = Demo(tmp_path, quick=True, seed=1, out=sys.stdout)
+    previous = _signals_as_interrupt(demo.interrupted)
+    try:
+        class Finalized:
+            def __del__(self) -> None:
+                os.kill(os.getpid(), signal.SIGINT)  # the handler runs here, inside the finalizer
+                time.sleep(0.01)
+
+        dropped: list[type] = []
+        monkeypatch.setattr(sys, "unraisablehook", lambda u: dropped.append(u.exc_type))
+        x = Finalized()
+        x.self = x  # collected by the GC, not by refcounting  # type: ignore[attr-defined]
+        del x
+        gc.collect()
+        assert dropped == [KeyboardInterrupt]  # Python did drop it: what the flag is there for
+        assert demo.interrupted.is_set()
+        with pytest.raises(KeyboardInterrupt):
+            demo.check_interrupt()
+    finally:
+        for sig, handler in previous.items():
+            signal.signal(sig, handler)

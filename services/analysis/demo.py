@@ -164,6 +164,14 @@ class Demo:
         self.recording: str | None = None
         self.missing: list[str] = []
         self.trials: dict[str, list[Path]] = {}
+        # set by the Ctrl-C/SIGTERM handler as well as raising KeyboardInterrupt: an interrupt raised
+        # while Python runs a finalizer is reported and dropped, not propagated (seen once in a full
+        # test run: the demo recorded on), so the loops also look at the flag (`check_interrupt`)
+        self.interrupted = threading.Event()
+
+    def check_interrupt(self) -> None:
+        if self.interrupted.is_set():
+            raise KeyboardInterrupt
 
     # output
     def say(self, text: str) -> None:
@@ -197,6 +205,7 @@ class Demo:
     # trials
     def record(self, step: Step, i: int, key: str | None = None) -> Path | None:
         cfg = str(self.config)
+        self.check_interrupt()
         self.say(f"recording {step.label} {i + 1}/{step.count} (scenario {step.scenario})")
         before = self._files(step.label)
         self.start_trial(step.label)
@@ -252,9 +261,11 @@ class Demo:
                          {"name": step.scenario, "options": dict(step.options), "wait": False}, timeout_s=10.0)
                 run, end_ns = int(r["run"]), int(r["ended_ns"])
                 while time.time_ns() < end_ns:
+                    self.check_interrupt()
                     time.sleep(min(0.2, max(0.0, (end_ns - time.time_ns()) / 1e9)))
                 deadline = time.monotonic() + 10.0
                 while True:
+                    self.check_interrupt()
                     st = call(s, keys, "sim", "status", timeout_s=5.0)
                     if int(st.get("run", -1)) != run or st.get("elapsed_s", 0.0) >= st.get("duration_s", 0.0):
                         break
@@ -273,6 +284,7 @@ class Demo:
         deadline = time.monotonic() + timeout_s
         last: dict[str, Any] = {}
         while time.monotonic() < deadline:
+            self.check_interrupt()
             try:
                 st = json.loads(self.fsd("trial", "status", "--json", "--config", str(self.config)))
             except (StepFailed, ValueError):
@@ -318,7 +330,7 @@ def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str]
     demo.config.write_text(session_yaml(demo.data_dir, seed))
     demo.say(f"fsd demo{' --quick' if quick else ''}: simulated rig, data under {demo.data_dir}")
     demo.say(f"session {demo.config} (free ports; router {_router_of(demo.config)})")
-    previous = _sigterm_as_interrupt()
+    previous = _signals_as_interrupt(demo.interrupted)
     try:
         return _run(demo)
     except StepFailed as exc:
@@ -331,20 +343,22 @@ def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str]
         removed = demo.cleanup_partial()
         if removed:
             demo.say("removed half-written file(s): " + ", ".join(str(p.relative_to(demo.data_dir)) for p in removed))
-        if previous[0]:
-            signal.signal(signal.SIGTERM, previous[1] if previous[1] is not None else signal.SIG_DFL)
+        for sig, handler in previous.items():
+            signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
 
 
-def _sigterm_as_interrupt() -> tuple[bool, Any]:
-    """SIGTERM (a CI timeout, `kill`) cleans up like Ctrl-C: the services run in their own process
-    groups and would otherwise outlive the demo. Returns (installed, previous handler)."""
+def _signals_as_interrupt(interrupted: threading.Event) -> dict[int, Any]:
+    """Ctrl-C and SIGTERM (a CI timeout, `kill`) set `interrupted` and raise KeyboardInterrupt, so
+    both clean up alike: the services run in their own process groups and would otherwise outlive
+    the demo. Returns the previous handlers (none off the main thread, where none can be set)."""
     if threading.current_thread() is not threading.main_thread():
-        return False, None
+        return {}
 
     def handler(signum: int, frame: Any) -> None:
+        interrupted.set()
         raise KeyboardInterrupt
 
-    return True, signal.signal(signal.SIGTERM, handler)
+    return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}
 
 
 def _router_of(config: Path) -> str:
