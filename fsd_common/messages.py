@@ -182,6 +182,26 @@ class Message:
         return [cls.decode(r) for r in items]  # decode copies each item's bytes once
 
     @classmethod
+    def decode_views(cls, payload: bytes | bytearray | memoryview) -> list[Any]:
+        """`decode_many`'s check, the messages as read-only msgspec Structs with the same fields
+        (the strict mirror, `_strict_struct`) instead of dataclasses: for a hot path that only reads
+        fields (the compensator's intake), one C call per payload and no dataclass per message. What
+        the mirror refuses goes through `decode_many`: its CodecError, or the dataclasses where the
+        field checks accept what msgspec is stricter on."""
+        if cls._strict_many is not None:
+            data = bytes(payload)
+            try:
+                if _array_len(data) < 0:
+                    return [cls._strict.decode(data)]
+                views = cls._strict_many.decode(data)
+            except (msgspec.ValidationError, msgspec.DecodeError):
+                pass
+            else:
+                if views:
+                    return views
+        return cls.decode_many(payload)
+
+    @classmethod
     def from_dict(cls: type[M], raw: Any) -> M:
         if type(raw) is not dict:
             raise CodecError(f"{cls.__name__}: expected a map, got {type(raw).__name__}")
@@ -395,8 +415,8 @@ def _strict_type(tp: Any) -> Any:
     origin, args = typing.get_origin(tp), typing.get_args(tp)
     if origin is tuple and args and Ellipsis not in args:
         return tuple[tuple(_strict_type(a) for a in args)]  # type: ignore[misc]  # built at run time
-    if origin is list:
-        return list[_strict_type(args[0])]  # type: ignore[misc]
+    if origin is list:  # decoded as a tuple, as the messages hold their arrays (frozen, hashable)
+        return tuple[_strict_type(args[0]), ...]  # type: ignore[misc]
     raise TypeError(f"no strict msgspec type for message field type {tp!r}")
 
 
@@ -406,7 +426,7 @@ def _strict_struct(name: str, fields: list[tuple[str, Any]]) -> type[msgspec.Str
     (msgspec decoding the dataclass itself ignores unknown keys and lets NaN through). Decoding
     with it first is a check only; it is ~7x cheaper than checking the decoded objects in Python."""
     return msgspec.defstruct(f"{name}Strict", [(n, _strict_type(tp)) for n, tp in fields],
-                             forbid_unknown_fields=True, gc=False)
+                             forbid_unknown_fields=True, frozen=True, gc=False)
 
 
 def _is_floaty(tp: Any) -> bool:

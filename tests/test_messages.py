@@ -198,14 +198,21 @@ def test_a_batch_decodes_to_what_the_reference_gives_each_of_its_messages(cls, d
     items = [_mutated(cls, data)[0] if data.draw(st.booleans()) else _valid(cls) for _ in range(n)]
     wants = [_reference(cls, p) for p in items]
     payload = pack_batch(items)
+    one = items[0] if n == 1 else None  # and a single message, not as a batch
     if any(w is CodecError for w in wants):
         with pytest.raises(CodecError):
             cls.decode_many(payload)
+        with pytest.raises(CodecError):
+            cls.decode_views(payload)
     else:
         got = cls.decode_many(payload)
         assert got == wants
         assert [[type(getattr(g, f)) for f, _ in cls._fields] for g in got] == \
             [[type(getattr(w, f)) for f, _ in cls._fields] for w in wants]
+        # the read-only views: the same fields, values and types as the checked messages
+        for views in (cls.decode_views(payload), *([cls.decode_views(one)] if one is not None else [])):
+            assert [[(getattr(v, f), type(getattr(v, f))) for f, _ in cls._fields] for v in views] == \
+                [[(getattr(w, f), type(getattr(w, f))) for f, _ in cls._fields] for w in wants[:len(views)]]
 
 
 def _valid(cls) -> bytes:

@@ -6,7 +6,7 @@ from __future__ import annotations
 
 import logging
 import time
-from typing import Any
+from typing import Any, Protocol
 
 import zenoh
 
@@ -18,6 +18,20 @@ from services.compensator.state import Counters
 log = logging.getLogger(__name__)
 
 RECENT_ERROR_NS = 5_000_000_000  # a problem this recent makes the status degraded
+
+
+class WrenchLike(Protocol):
+    """What the compensator reads of a drill or wrist sample: a WrenchSample, or the read-only view
+    `WrenchSample.decode_views` gives (the same fields, checked the same way)."""
+
+    @property
+    def stamp(self) -> int: ...
+    @property
+    def seq(self) -> int: ...
+    @property
+    def force(self) -> tuple[float, float, float]: ...
+    @property
+    def torque(self) -> tuple[float, float, float]: ...
 
 
 class Intake:
@@ -35,22 +49,32 @@ class Intake:
         self._last_error = ""
         self._last_error_ns = 0
 
-    def drills(self, payloads: list[bytes]) -> list[WrenchSample]:
-        """The batch's drill samples that decode and are plausibly stamped, in arrival order."""
-        drills: list[WrenchSample] = []
+    def drills(self, payloads: list[bytes]) -> list[WrenchLike]:
+        """The batch's drill samples that decode and are plausibly stamped, in arrival order (as
+        read-only views: `WrenchSample.decode_views`)."""
+        drills: list[WrenchLike] = []
         now_ns = time.time_ns()  # one clock read per batch: the samples arrived within microseconds
         self.batched = False
         for payload in payloads:
             try:
-                batch = WrenchSample.decode_many(payload)  # one sample, or a buffered-mode batch
+                batch = WrenchSample.decode_views(payload)  # one sample, or a buffered-mode batch
             except Exception as exc:  # a service never dies on input
                 self.dropped(exc)
                 continue
             self.batched = self.batched or len(batch) > 1
-            drills += [w for w in batch if self.plausible(w.stamp, now_ns, "drill sample")]
+            if self._all_plausible(batch, now_ns):
+                drills += batch
+            else:
+                drills += [w for w in batch if self.plausible(w.stamp, now_ns, "drill sample")]
         if drills:
             self._count_gaps(drills)
         return drills
+
+    def _all_plausible(self, batch: list[WrenchLike], now_ns: int) -> bool:
+        """Every stamp of the batch within the skew of `now_ns`: told by the extremes."""
+        stamps = [w.stamp for w in batch]
+        skew = self._max_skew_ns
+        return -skew <= min(stamps) - now_ns and max(stamps) - now_ns <= skew
 
     def drain_aux(self) -> None:
         """Everything the wrist and robot rings hold, into their histories."""
@@ -66,7 +90,7 @@ class Intake:
             except zenoh.ZError:  # closed: stopping
                 return
 
-    def _count_gaps(self, drills: list[WrenchSample]) -> None:
+    def _count_gaps(self, drills: list[WrenchLike]) -> None:
         """Drill samples that never reached the worker (the ring overflowed while it fell more than
         `queue_max` behind, or the transport lost them) show as gaps in the bridge's `seq`."""
         last = self._last_seq
@@ -116,12 +140,10 @@ class Intake:
 
     def _on_wrist(self, payload: bytes) -> None:
         now_ns = time.time_ns()
-        batch = WrenchSample.decode_many(payload)
+        batch = WrenchSample.decode_views(payload)
         self.counters.wrist += len(batch)
-        stamps = [w.stamp for w in batch]
-        skew = self._max_skew_ns
-        if -skew <= min(stamps) - now_ns and max(stamps) - now_ns <= skew:  # every stamp plausible
-            self.wrists.add_many(stamps, [w.force + w.torque for w in batch])
+        if self._all_plausible(batch, now_ns):
+            self.wrists.add_many([w.stamp for w in batch], [w.force + w.torque for w in batch])
             return
         for w in batch:
             if self.plausible(w.stamp, now_ns, "wrist sample"):

@@ -58,14 +58,13 @@ from fsd_common.messages import (
     ControlReply,
     ControlRequest,
     TipForce,
-    WrenchSample,
     encode_wire,
     finite,
     wire,
 )
 from fsd_common.service import ServiceRuntime, recovering_subscriber
 from services.compensator.config import Settings
-from services.compensator.intake import Intake
+from services.compensator.intake import Intake, WrenchLike
 from services.compensator.reload import Loader, Reloader, _Swap
 from services.compensator.report import Reporter
 from services.compensator.rezero import Rezeroer
@@ -97,7 +96,7 @@ class Compensator:
         self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s)
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
-        self._held: deque[WrenchSample] = deque()  # drill samples waiting for their robot states (pose_wait_s)
+        self._held: deque[WrenchLike] = deque()  # drill samples waiting for their robot states (pose_wait_s)
         # its cache holds payloads: with the drill in buffered mode, a batch of tips per drill datagram
         self.tip_pub = rt.publisher(self.keys.tip, rate_hz=payload_rate(rt, settings.drill_sensor))
         self._tip_wire = wire(TipForce)  # no checked message object per tip (up to 7000 a second)
@@ -212,7 +211,7 @@ class Compensator:
         except Exception as exc:
             self.intake.dropped(exc)
 
-    def _release(self, new: list[WrenchSample]) -> list[WrenchSample]:
+    def _release(self, new: list[WrenchLike]) -> list[WrenchLike]:
         """The drill samples to compensate now, oldest first: all of them (pose_wait_s 0), else those
         whose robot states have arrived (PoseTrack.covers) or that waited pose_wait_s; the rest are
         held for the next batch or the ticker."""
@@ -221,7 +220,7 @@ class Compensator:
             return new
         held = self._held
         held.extend(new)
-        out: list[WrenchSample] = []
+        out: list[WrenchLike] = []
         now = time.time_ns()
         covers = self.poses.covers
         while held:
@@ -233,7 +232,7 @@ class Compensator:
             out.append(held.popleft())
         return out
 
-    def _drills(self, ws: list[WrenchSample]) -> None:
+    def _drills(self, ws: list[WrenchLike]) -> None:
         if not ws:
             return
         self.counters.drill += len(ws)
@@ -273,7 +272,7 @@ class Compensator:
                 self.tip_pub.put(encode_wire(tip))
         self.counters.published += len(tips)
 
-    def _batch_tips(self, ws: list[WrenchSample], rows: Rows, rolls: list[float],
+    def _batch_tips(self, ws: list[WrenchLike], rows: Rows, rolls: list[float],
                     tilts: list[float]) -> list[msgspec.Struct]:
         """The tip messages of a batch from compensate_rows' columns, with `_tip`'s accounting done
         once per batch: no TipResult per sample, one finiteness check, one alarm update."""
@@ -307,14 +306,14 @@ class Compensator:
                 self.rezero.accumulate(tuple(r), roll, tilt, fl)  # type: ignore[arg-type]
         return tips
 
-    def _one(self, w: WrenchSample, pose: Pose, wrist: Vec6 | None, art: ArtifactLike | None,
+    def _one(self, w: WrenchLike, pose: Pose, wrist: Vec6 | None, art: ArtifactLike | None,
              offset: Vec6, stale: bool) -> TipResult:
         s = self.s
         return compensate(w.force + w.torque, pose.roll, pose.tilt, wrist, art, offset, stale=stale,
                           moving=pose.moving, drill_sensor=s.drill_sensor, limits=self.limits,
                           fallback_tip_offset_m=s.fallback_tip_offset_m, acc=pose.acc if s.inertia else None)
 
-    def _tip(self, w: WrenchSample, pose: Pose, res: TipResult, uncalibrated: bool) -> msgspec.Struct | None:
+    def _tip(self, w: WrenchLike, pose: Pose, res: TipResult, uncalibrated: bool) -> msgspec.Struct | None:
         """The tip message of one drill sample as its wire struct (None: not publishable), and its
         accounting."""
         stamp = w.stamp
