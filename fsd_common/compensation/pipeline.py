@@ -368,16 +368,8 @@ def compensate_many(
                            stale=st[i], moving=mv[i], drill_sensor=drill_sensor, limits=limits,
                            fallback_tip_offset_m=fallback_tip_offset_m, acc=None if acc is None else acc[i])
                 for i in range(n)]
-    r = compensate_rows(drill, roll, tilt, wrist, artifact, offset, stale=stale, moving=moving,
-                        drill_sensor=drill_sensor, limits=limits, acc=acc)
-    d, cal = r.tip_offset_m, r.calibration
-    out = []
-    sqrt = math.sqrt
-    for w, tw, hf, fl in zip(r.wrench, r.tool_weight, r.hand_force, r.flags, strict=True):
-        fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
-        out.append(TipResult((fx, fy, fz), sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw), tuple(hf),  # type: ignore[arg-type]
-                             cal, fl))
-    return out
+    return compensate_rows(drill, roll, tilt, wrist, artifact, offset, stale=stale, moving=moving,
+                           drill_sensor=drill_sensor, limits=limits, acc=acc).tip_results()
 
 
 class Rows(NamedTuple):
@@ -392,6 +384,17 @@ class Rows(NamedTuple):
     tool_weight: list[list[float]]
     hand_force: list[Sequence[float]]
     flags: list[tuple[str, ...]]
+
+    def tip_results(self) -> list[TipResult]:
+        """One TipResult per row, the tip force from the wrench as `compensate` makes it."""
+        d, cal = self.tip_offset_m, self.calibration
+        out = []
+        sqrt = math.sqrt
+        for w, tw, hf, fl in zip(self.wrench, self.tool_weight, self.hand_force, self.flags, strict=True):
+            fx, fy, fz = w[4] / d, -w[3] / d, w[2]  # as `compensate` does it: the same bits
+            out.append(TipResult((fx, fy, fz), sqrt(fx * fx + fy * fy + fz * fz), tuple(w), tuple(tw),  # type: ignore[arg-type]
+                                 tuple(hf), cal, fl))  # type: ignore[arg-type]
+        return out
 
 
 def compensate_rows(
@@ -534,15 +537,14 @@ def batch_consistent_steps(artifact: ArtifactLike | None, drill_sensor: str = "d
     offset = tuple(rng.normal(0.0, 0.01, 6).tolist())
     accs = [tuple(x) for x in rng.normal(0.0, 0.5, (4, 3)).tolist()]
     accs[2] = (0.0, 0.0, 0.0)
-    probes = [(list(range(n)), wrist, ZERO6, None), ([0, 1, 2, 3], [wrist[0], None, wrist[2], wrist[3]], offset, accs)]
-    poses = [(roll, tilt), (roll, tilt)]
+    probes = [(list(range(n)), wrist, ZERO6, None, roll, tilt),
+              ([0, 1, 2, 3], [wrist[0], None, wrist[2], wrist[3]], offset, accs, roll, tilt)]
     try:
         if hasattr(artifact, "tool_range"):  # and the usual batch, inside the calibrated range (the fused path)
             lo, hi = artifact.tool_range(drill_sensor)
             inside = lo + (hi - lo) * rng.uniform(0.2, 0.8, (n, 2))
-            probes.append((list(range(n)), wrist, ZERO6, None))
-            poses.append((inside[:, 0], inside[:, 1]))
-        for (rows, wr, off, acc), (rolls, tilts) in zip(probes, poses, strict=True):
+            probes.append((list(range(n)), wrist, ZERO6, None, inside[:, 0], inside[:, 1]))
+        for rows, wr, off, acc, rolls, tilts in probes:
             yield
             many = compensate_many(drill[rows], rolls[rows], tilts[rows], wr, artifact, off, drill_sensor=drill_sensor,
                                    acc=acc)

@@ -290,9 +290,7 @@ class Compensator:
         if not math.isfinite(sum(mags) + sum(map(sum, wrench)) + sum(map(sum, rows.tool_weight))
                              + sum(map(sum, rows.hand_force))):
             out = []
-            for w, r, tw, hf, fl, m, roll, tilt in zip(ws, wrench, rows.tool_weight, rows.hand_force, rows.flags,
-                                                       mags, rolls, tilts, strict=True):
-                res = TipResult((r[4] / d, -r[3] / d, r[2]), m, tuple(r), tuple(tw), tuple(hf), cal, fl)
+            for w, res, roll, tilt in zip(ws, rows.tip_results(), rolls, tilts, strict=True):
                 tip = self._tip(w, Pose(roll, tilt, False, False), res, False)
                 if tip is not None:
                     out.append(tip)
