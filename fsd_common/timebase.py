@@ -33,7 +33,7 @@ from __future__ import annotations
 
 import math
 from collections import deque
-from collections.abc import Iterable
+from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
 from typing import TYPE_CHECKING
 
@@ -208,6 +208,99 @@ class ClockPin:
             self.resets += 1
             t = receive_ns
         return t
+
+
+MONOTONIC_NS = 50_000_000
+
+
+class CounterClock:
+    """A Net F/T record's acquisition time live, one record at a time: `dejitter`'s rule for a file
+    (the box's 7000 Hz `ft_seq` pinned to the host clock by the least-delayed records, `ClockPin`).
+
+    The compensator pairs a drill sample with the robot pose at this time, not at the receive
+    stamp: a bridge that stalls delivers its backlog in a burst, and receive stamps up to 40 ms late
+    put a moving tool at the wrong pose (seen as 40-120 mN of false tip force on a loaded 2-core
+    host, issue 15).
+
+    The counter is trusted only once it has shown that it counts host time: the pinned offset may
+    move by at most `max_drift` of the host time between two checkpoints `window_s` apart (a real
+    box's crystal: ppm). Until then, and for a counter that does not (a replay at another rate, an
+    emulator with its own counter), the receive stamp is returned. A counter that stands still or
+    steps back (the box restarted) starts the proof again; a 32-bit wrap is unwrapped."""
+
+    def __init__(self, window_s: float = 2.0, tick_hz: int = FT_RATE_HZ, max_drift: float = 0.01,
+                 max_behind_s: float = 0.5) -> None:
+        self.window_ns = int(window_s * 1e9)
+        self.max_behind_ns = int(max_behind_s * 1e9)
+        self.tick_hz = tick_hz
+        self.max_drift = max_drift
+        self.restarts = 0  # the counter stood still or stepped back: proof started again
+        self.untrusted = 0  # records given their receive stamp (counter not proven, or disproved)
+        self.trusted = False
+        self._mins: deque[tuple[int, int]] = deque()  # ClockPin's: (receive ns, offset), offsets increasing
+        self._raw = -1  # the last ft_seq as sent (32 bits); -1: none yet
+        self._ticks = 0  # unwrapped ticks since `_base`, the first record's receive time
+        self._base = 0
+        self._check: tuple[int, int] | None = None  # (receive ns, pinned offset) at the last checkpoint
+        self._last = 0  # the last time returned
+
+    def __call__(self, ft_seq: int, receive_ns: int) -> int:
+        """The acquisition time (host clock, ns) of a record with this ft_seq received at receive_ns."""
+        return self.many((ft_seq,), (receive_ns,))[0]
+
+    def many(self, ft_seqs: Sequence[int], receive_ns: Sequence[int]) -> list[int]:
+        """The acquisition times of a batch of records, oldest first (ClockPin's arithmetic inlined:
+        up to 14 000 records a second reach the compensator)."""
+        q = self._mins
+        window, behind, tick, drift = self.window_ns, self.max_behind_ns, self.tick_hz, self.max_drift
+        raw0, ticks, base, check, last, trusted = self._raw, self._ticks, self._base, self._check, self._last, self.trusted
+        untrusted = 0
+        out: list[int] = []
+        for ft, recv in zip(ft_seqs, receive_ns, strict=True):
+            raw = ft & 0xFFFFFFFF
+            d = (raw - raw0) & 0xFFFFFFFF
+            if raw0 < 0 or d == 0 or d >= 1 << 31:  # the first record, or one that stood still or stepped back
+                if raw0 >= 0:
+                    self.restarts += 1
+                q.clear()
+                ticks, base, check, trusted = 0, recv, None, False
+            else:
+                ticks += d
+            raw0 = raw
+            x = base + ticks * 1_000_000_000 // tick
+            off = recv - x  # receive delay, plus the counter's offset and drift against the host clock
+            while q and q[-1][1] >= off:
+                q.pop()
+            q.append((recv, off))
+            while q[0][0] < recv - window:
+                q.popleft()
+            pin = q[0][1]  # the least-delayed record of the window
+            if off - pin > behind:  # pinned more than max_behind before its receipt: the counter stepped
+                q.clear()
+                q.append((recv, off))
+                pin = off
+            if check is None:
+                check = (recv, pin)
+            elif recv - check[0] >= window:
+                # the pin's drift per ns of host time: ~0 for a box's crystal, 1 for a counter that stopped
+                trusted = abs(pin - check[1]) <= drift * (recv - check[0])
+                check = (recv, pin)
+            if trusted:
+                t = x + pin
+            else:
+                untrusted += 1
+                t = recv
+            # never a step back of less than MONOTONIC_NS (the switch from receive stamps to the
+            # counter, a quicker record lowering the pin): histories drop a sample not newer than
+            # their newest, and a run of them reads as a clock step. A larger step is one (the
+            # host's clock), kept.
+            if last - MONOTONIC_NS < t <= last:
+                t = last + 1
+            last = t
+            out.append(t)
+        self._raw, self._ticks, self._base, self._check, self._last, self.trusted = raw0, ticks, base, check, last, trusted
+        self.untrusted += untrusted
+        return out
 
 
 @dataclass(frozen=True)
