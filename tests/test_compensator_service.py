@@ -7,6 +7,7 @@ so a sample from a half-loaded artifact (offset of one, tool model of the other)
 
 from __future__ import annotations
 
+import math
 import threading
 import time
 from collections.abc import Callable, Iterator
@@ -291,6 +292,65 @@ def test_pose_wait_compensates_each_sample_with_the_states_around_it(rig):
         tw, _ = art.tool_weight("drill", POSE[0], tilt(sent[seq]))
         assert tips[seq].tool_weight == pytest.approx(tuple(tw), abs=1e-9), seq
     assert 1 <= r.status().counters["pose_wait_expired"] - expired_before <= 3
+
+
+def test_a_stalled_bridges_burst_is_paired_on_the_box_counter_not_on_its_receive_stamps(rig):
+    """Seen in the demo on a loaded 2-core host (issue 15): the drill bridge stalled for 30-40 ms,
+    then delivered the backlog in a burst, every record stamped with the burst's receive time. Paired
+    on those stamps, a moving tool read the pose 30 ms ahead: 40-120 mN of false tip force during an
+    approach. Here the box's counter (ft_seq, 7000 Hz) says when each record was sampled; the robot
+    states come on time. Every 0.5 s the drill stream stalls for 40 ms and bursts; once the counter
+    has proved itself (4 s), each tip's removed tool weight is the one at its sampling time's pose."""
+    art = make_art(0.3, 0.12)
+    r = rig("  pose_wait_s: 0.1\n  stale_after_s: 0.2\n", artifact=art)
+    fd = r.feeder
+    fd.drill_on.clear()
+    time.sleep(0.15)
+    fd.robot_on.clear()
+    base = time.time_ns()
+
+    def tilt(t: int) -> tuple[float, float]:  # position and velocity: a 0.5 Hz swing of ±0.2 rad
+        w = 2 * math.pi * 0.5
+        x = (t - base) / 1e9
+        return POSE[1] + 0.2 * math.sin(w * x), 0.2 * w * math.cos(w * x)
+
+    drill = reading(art, (0.0, 0.0, 0.0))
+    sampled: dict[int, int] = {}  # seq -> when the box sampled it
+    late: dict[int, int] = {}  # seq -> how late its receive stamp was
+    backlog: list[tuple[int, int]] = []
+    period = 5_000_000
+    for k in range(1300):  # 6.5 s at 200 Hz: robot state and drill sample each period
+        due = base + k * period
+        while time.time_ns() < due:
+            time.sleep(0.0002)
+        pos, vel = tilt(due)
+        fd.robot_pub.put(JointState(stamp=due, seq=10**6 + k, name=NAMES, position=(0.0, 0.0, 0.0, POSE[0], pos),
+                                    velocity=(0.0, 0.0, 0.0, 0.0, vel), enabled=True))
+        seq = 10**7 + k
+        sampled[seq] = due
+        backlog.append((seq, (due - base) * 7000 // 10**9))
+        if k % 100 < 92 or k % 100 == 99:  # stalled for 8 periods of every 100, then the burst
+            for q, ft in backlog:
+                now = time.time_ns()
+                late[q] = now - sampled[q]
+                fd.drill_pub.put(WrenchSample(stamp=now, seq=q, rdt_seq=q, ft_seq=ft, status=0, force=drill[:3],
+                                              torque=drill[3:], frame="drill"))
+            backlog.clear()
+    wait_until(lambda: r.tips()[-1].seq >= 10**7 + 1290, timeout=3, what="the tips of the last samples")
+    tips = {t.seq: t for t in r.tips() if t.seq >= 10**7}
+    checked = bursts = 0
+    for seq, t_ns in sampled.items():
+        if t_ns - base < 4.5e9 or seq not in tips or seq > 10**7 + 1290:
+            continue
+        tw, _ = art.tool_weight("drill", POSE[0], tilt(t_ns)[0])
+        assert tips[seq].tool_weight == pytest.approx(tuple(tw), abs=2e-3), (seq, late[seq] / 1e6)
+        checked += 1
+        bursts += late[seq] > 20e6
+    assert checked > 300 and bursts >= 6  # the stalls happened, and their samples were checked
+    # paired on receive stamps while each counter proved itself: the feeder's (a record count, never
+    # proven) and this test's, which started again from 0 (a restarted box)
+    c = r.status().counters
+    assert c["receive_stamped"] > 0 and c["counter_restarts"] >= 1
 
 
 def test_a_robot_state_stamped_a_day_ahead_is_dropped_and_stales_nothing(rig):

@@ -110,7 +110,7 @@ simulator:
 
 compensator:
   artifact: {art}
-  pose_wait_s: 0.05              # each tip waits (~15 ms) for the robot states around it: no extrapolated approach spike
+  pose_wait_s: 0.05              # each tip waits (~30 ms) for the robot states around it: no extrapolated approach spike
 
 recorder:
   pretrigger_s: 1.0

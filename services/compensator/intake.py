@@ -13,6 +13,7 @@ import zenoh
 from fsd_common.compensation.tracks import PoseTrack, WristTrack
 from fsd_common.errors import CodecError
 from fsd_common.messages import JointState, WrenchSample
+from fsd_common.timebase import CounterClock
 from services.compensator.state import Counters
 
 log = logging.getLogger(__name__)
@@ -29,13 +30,19 @@ class WrenchLike(Protocol):
     @property
     def seq(self) -> int: ...
     @property
+    def ft_seq(self) -> int: ...
+    @property
     def force(self) -> tuple[float, float, float]: ...
     @property
     def torque(self) -> tuple[float, float, float]: ...
 
 
 class Intake:
-    """Runs on the worker (and on the ticker while no drill sample comes), under the worker's lock."""
+    """Runs on the worker (and on the ticker while no drill sample comes), under the worker's lock.
+
+    Drill and wrist samples are paired with poses and with each other on their acquisition time
+    (`CounterClock`: the box's 7000 Hz counter pinned by the least-delayed records), not on their
+    receive stamp, which a stalled bridge makes tens of ms late for a whole burst."""
 
     def __init__(self, counters: Counters, poses: PoseTrack, wrists: WristTrack, max_stamp_skew_s: float) -> None:
         self.counters = counters
@@ -48,10 +55,12 @@ class Intake:
         self.batched = False  # the last drill payloads held batches (a bridge in RDT buffered mode)
         self._last_error = ""
         self._last_error_ns = 0
+        self.drill_clock = CounterClock()
+        self.wrist_clock = CounterClock()
 
-    def drills(self, payloads: list[bytes]) -> list[WrenchLike]:
+    def drills(self, payloads: list[bytes]) -> tuple[list[WrenchLike], list[int]]:
         """The batch's drill samples that decode and are plausibly stamped, in arrival order (as
-        read-only views: `WrenchSample.decode_views`)."""
+        read-only views: `WrenchSample.decode_views`), and their acquisition times."""
         drills: list[WrenchLike] = []
         now_ns = time.time_ns()  # one clock read per batch: the samples arrived within microseconds
         self.batched = False
@@ -66,9 +75,14 @@ class Intake:
                 drills += batch
             else:
                 drills += [w for w in batch if self.plausible(w.stamp, now_ns, "drill sample")]
-        if drills:
-            self._count_gaps(drills)
-        return drills
+        if not drills:
+            return drills, []
+        self._count_gaps(drills)
+        clock = self.drill_clock
+        acq = clock.many([w.ft_seq for w in drills], [w.stamp for w in drills])
+        self.counters.receive_stamped = clock.untrusted
+        self.counters.counter_restarts = clock.restarts + self.wrist_clock.restarts
+        return drills, acq
 
     def _all_plausible(self, batch: list[WrenchLike], now_ns: int) -> bool:
         """Every stamp of the batch within the skew of `now_ns`: told by the extremes."""
@@ -142,9 +156,10 @@ class Intake:
         now_ns = time.time_ns()
         batch = WrenchSample.decode_views(payload)
         self.counters.wrist += len(batch)
-        if self._all_plausible(batch, now_ns):
-            self.wrists.add_many([w.stamp for w in batch], [w.force + w.torque for w in batch])
-            return
-        for w in batch:
-            if self.plausible(w.stamp, now_ns, "wrist sample"):
-                self.wrists.add(w.stamp, w.force + w.torque)
+        if not self._all_plausible(batch, now_ns):
+            batch = [w for w in batch if self.plausible(w.stamp, now_ns, "wrist sample")]
+        if batch:
+            clock = self.wrist_clock
+            self.wrists.add_many(clock.many([w.ft_seq for w in batch], [w.stamp for w in batch]),
+                                 [w.force + w.torque for w in batch])
+            self.counters.wrist_receive_stamped = clock.untrusted

@@ -96,7 +96,8 @@ class Compensator:
         self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s)
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
-        self._held: deque[WrenchLike] = deque()  # drill samples waiting for their robot states (pose_wait_s)
+        # drill samples waiting for their robot states (pose_wait_s), with their acquisition times
+        self._held: deque[tuple[int, WrenchLike]] = deque()
         # its cache holds payloads: with the drill in buffered mode, a batch of tips per drill datagram
         self.tip_pub = rt.publisher(self.keys.tip, rate_hz=payload_rate(rt, settings.drill_sensor))
         self._tip_wire = wire(TipForce)  # no checked message object per tip (up to 7000 a second)
@@ -205,41 +206,45 @@ class Compensator:
         if sw is not None:  # between two samples, never behind a backlog of samples
             self._on_swap(sw)
         self.intake.drain_aux()
-        drills = self._release(self.intake.drills(payloads))
+        drills, acq = self._release(*self.intake.drills(payloads))
         try:
-            self._drills(drills)
+            self._drills(drills, acq)
         except Exception as exc:
             self.intake.dropped(exc)
 
-    def _release(self, new: list[WrenchLike]) -> list[WrenchLike]:
-        """The drill samples to compensate now, oldest first: all of them (pose_wait_s 0), else those
-        whose robot states have arrived (PoseTrack.covers) or that waited pose_wait_s; the rest are
-        held for the next batch or the ticker."""
+    def _release(self, new: list[WrenchLike], acq: list[int]) -> tuple[list[WrenchLike], list[int]]:
+        """The drill samples to compensate now, oldest first, with their acquisition times: all of
+        them (pose_wait_s 0), else those whose robot states have arrived (PoseTrack.covers) or that
+        waited pose_wait_s; the rest are held for the next batch or the ticker."""
         wait = self.s.pose_wait_ns
         if not wait:
-            return new
+            return new, acq
         held = self._held
-        held.extend(new)
+        held.extend(zip(acq, new, strict=True))
         out: list[WrenchLike] = []
+        times: list[int] = []
         now = time.time_ns()
         covers = self.poses.covers
         while held:
-            stamp = held[0].stamp
+            stamp, w = held[0]
             if not covers(stamp):
                 if now - stamp < wait:
                     break
                 self.counters.pose_wait_expired += 1  # compensated with extrapolated states after all
-            out.append(held.popleft())
-        return out
+            held.popleft()
+            out.append(w)
+            times.append(stamp)
+        return out, times
 
-    def _drills(self, ws: list[WrenchLike]) -> None:
+    def _drills(self, ws: list[WrenchLike], stamps: list[int]) -> None:
+        """Compensate drill samples `ws`, paired with poses and wrist samples at `stamps` (their
+        acquisition times), and publish their tips."""
         if not ws:
             return
         self.counters.drill += len(ws)
         act = self.active
         art = act.artifact
         s = self.s
-        stamps = [w.stamp for w in ws]
         rolls, tilts, stale, moving, accs = self.poses.at_many(stamps)
         wrists = self.wrists.at_many(stamps)
         for i, x in enumerate(wrists):
@@ -409,7 +414,7 @@ class Compensator:
             self.intake.drain_aux()
             if self._held:
                 try:
-                    self._drills(self._release([]))
+                    self._drills(*self._release([], []))
                 except Exception as exc:
                     self.intake.dropped(exc)
 
