@@ -127,3 +127,50 @@ def test_a_burst_after_a_controller_stall_keeps_the_controllers_spacing(make_ses
     assert all(period - 1_000_000 <= g <= period + 1_000_000 for g in gaps[30:]), [(i, g) for i, g in enumerate(gaps) if abs(g - period) > 1_000_000]
     # and on the host clock: within a few ms of when the controller sampled (its clock is an hour off)
     assert all(abs(st - due) < 5_000_000 for st, due in zip(stamps[30:], sent[30:], strict=True))
+
+
+class _RampScene:
+    """A scene whose roll is its clock: each state says when it was sampled."""
+
+    def now_ns(self) -> int:
+        import time
+
+        return time.time_ns()
+
+    def robot_state(self, t_ns: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
+        return True, (0.0, 0.0, 0.0, (t_ns % 10**12) * 1e-9, 0.0), (0.0,) * 5
+
+
+def test_the_simulated_controller_samples_on_its_period_on_a_loaded_host():
+    """A controller samples on its own clock, every period. The simulated one used to read the scene
+    clock at each wake-up of its loop: on a loaded 2-core host the states' spacing varied by
+    ±2.5 ms (the acceleration estimates, which take the period as the spacing, grew noisier and the
+    demo's approach with them). Two CPU hogs here; every spacing is the period, every state is the
+    scene's at its stamp, and the stamps keep to the scene clock."""
+    import subprocess
+    import sys
+    import time
+
+    hogs = [subprocess.Popen([sys.executable, "-c", "while True: pass"]) for _ in range(2)]
+    try:
+        with SimRobotController(_RampScene(), host="127.0.0.1", port=0, rate_hz=200) as ctl, \
+                socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+            sock.settimeout(2.0)
+            sock.connect(("127.0.0.1", ctl.port))
+            sock.send(robot_udp.encode_request(robot_udp.CMD_START))
+            states = []
+            t_end = time.monotonic() + 2.0
+            while time.monotonic() < t_end:
+                states.append(robot_udp.decode_state(sock.recv(2048)))
+            received_last = time.time_ns()
+            sock.send(robot_udp.encode_request(robot_udp.CMD_STOP))
+    finally:
+        for h in hogs:
+            h.kill()
+            h.wait()
+    assert len(states) > 300
+    stamps = [st.stamp for st in states]
+    gaps = [b - a for a, b in zip(stamps, stamps[1:], strict=False)]
+    assert all(abs(g - 5_000_000) <= 1000 for g in gaps), sorted(gaps)[:3] + sorted(gaps)[-3:]
+    assert all(abs(st.position[3] - (st.stamp % 10**12) * 1e-9) < 1e-9 for st in states)
+    assert 0 <= received_last - stamps[-1] < 300_000_000  # on the scene's clock, not drifting off it

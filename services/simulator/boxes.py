@@ -405,6 +405,7 @@ class SimRobotController:
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
         next_due = time.monotonic()
+        anchor: tuple[float, int] | None = None  # (monotonic s, scene ns) read together when a stream starts
         last_t = 0
         while not self._stop.is_set():
             while True:
@@ -426,15 +427,21 @@ class SimRobotController:
             if self._client is not None and now - self._last_keepalive > robot_udp.KEEPALIVE_TIMEOUT_S:
                 self._client = None
             if self._client is None:
-                next_due = now
+                next_due, anchor = now, None
                 time.sleep(0.005)
                 continue
+            if anchor is None:  # a new stream: its first state is the present
+                next_due = time.monotonic()
+                anchor = (next_due, self.scene.now_ns())
             if now >= next_due:
-                # the state of the instant it was due (a controller samples on its own clock): after a
-                # stall the catch-up states are the ones it missed, not copies of the present
-                late = now - next_due
-                t = self.scene.now_ns() - (int(late * 1e9) if late > period / 2 else 0)
-                t = last_t = max(t, last_t + 1)  # as the box's: two clocks, one preemption between them
+                # the state of the instant it was due: a controller samples on its own clock, every
+                # period. After a stall the catch-up states are the ones it missed, not copies of the
+                # present, and a loop woken a little late still samples on the period. (It used to
+                # read the scene clock at each wake-up, and sample there when less than half a period
+                # late: on a loaded host the states' spacing varied by ±2.5 ms, and the acceleration
+                # estimates, which take the period as the spacing, were noisier than the lab's.)
+                t = anchor[1] + round((next_due - anchor[0]) * 1e9)
+                t = last_t = max(t, last_t + 1)
                 enabled, pos, vel = self.scene.robot_state(t)
                 self._seq += 1
                 msg = robot_udp.encode_state(robot_udp.RobotState(self._seq, t, enabled, tuple(pos), tuple(vel)))
@@ -444,6 +451,6 @@ class SimRobotController:
                 except OSError:
                     pass
                 next_due += period
-                if now - next_due > 0.2:
-                    next_due = now
+                if now - next_due > 0.2:  # fell far behind (a long stall): on from the present
+                    anchor = None
             time.sleep(max(0.0, min(next_due - time.monotonic(), 0.002)))
