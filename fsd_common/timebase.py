@@ -32,6 +32,7 @@ that one is used. A remote stamp goes onto the local (recorder's) timeline as `t
 from __future__ import annotations
 
 import math
+import operator
 from collections import deque
 from collections.abc import Iterable, Sequence
 from dataclasses import dataclass
@@ -249,8 +250,63 @@ class CounterClock:
         return self.many((ft_seq,), (receive_ns,))[0]
 
     def many(self, ft_seqs: Sequence[int], receive_ns: Sequence[int]) -> list[int]:
-        """The acquisition times of a batch of records, oldest first (ClockPin's arithmetic inlined:
-        up to 14 000 records a second reach the compensator)."""
+        """The acquisition times of a batch of records, oldest first. Up to 14 000 records a second
+        reach the compensator, so the usual batch (the counter advancing in order, no step) is
+        pinned once, by its least-delayed record, with no Python loop per record beyond list
+        building; any other batch takes `_each`, record by record."""
+        raw0 = self._raw
+        n = len(ft_seqs)
+        if n == 0 or raw0 < 0 or not raw0 < ft_seqs[0] <= ft_seqs[-1] <= 0xFFFFFFFF or \
+                (n > 1 and not all(map(operator.lt, ft_seqs, ft_seqs[1:]))):
+            return self._each(ft_seqs, receive_ns)
+        q, window, tick = self._mins, self.window_ns, self.tick_hz
+        base, first = self._base, self._ticks - raw0  # ticks since `_base` = first + ft_seq
+        xs = [base + (first + f) * 1_000_000_000 // tick for f in ft_seqs]
+        offs = list(map(operator.sub, receive_ns, xs))
+        low = min(offs)
+        recv = receive_ns[-1]
+        while q and q[0][0] < recv - window:
+            q.popleft()
+        pin = min(q[0][1], low) if q else low
+        if max(offs) - pin > self.max_behind_ns:  # a record pinned far before its receipt: `_each` decides
+            return self._each(ft_seqs, receive_ns)
+        while q and q[-1][1] >= low:
+            q.pop()
+        q.append((recv, low))
+        check = self._check
+        if check is None:
+            self._check = (recv, pin)
+        elif recv - check[0] >= window:
+            self.trusted = abs(pin - check[1]) <= self.max_drift * (recv - check[0])
+            self._check = (recv, pin)
+        if self.trusted:
+            out = [x + pin for x in xs]
+        else:
+            self.untrusted += n
+            out = list(receive_ns)
+        last = self._last
+        if out[0] <= last or (n > 1 and not all(map(operator.lt, out, out[1:]))):
+            out = self._monotonic(out)
+        else:
+            self._last = out[-1]
+        self._raw, self._ticks = ft_seqs[-1], first + ft_seqs[-1]
+        return out
+
+    def _monotonic(self, times: list[int]) -> list[int]:
+        """Never a step back of less than MONOTONIC_NS (see `_each`)."""
+        last = self._last
+        out = []
+        for t in times:
+            if last - MONOTONIC_NS < t <= last:
+                t = last + 1
+            last = t
+            out.append(t)
+        self._last = last
+        return out
+
+    def _each(self, ft_seqs: Sequence[int], receive_ns: Sequence[int]) -> list[int]:
+        """`many`, record by record (ClockPin's arithmetic inlined): the first record, a counter
+        that stood still, stepped back or wrapped, a record far behind its pin."""
         q = self._mins
         window, behind, tick, drift = self.window_ns, self.max_behind_ns, self.tick_hz, self.max_drift
         raw0, ticks, base, check, last, trusted = self._raw, self._ticks, self._base, self._check, self._last, self.trusted

@@ -35,16 +35,21 @@ def _stream(n: int, rate_hz: int, delays: list[int], *, ft0: int = 0, ppm: float
 @settings(max_examples=60, deadline=None)
 @given(delays=st.lists(st.integers(50_000, 3_000_000), min_size=20, max_size=200),
        ppm=st.floats(-100, 100), ft0=st.integers(0, 0xFFFFFFFF),
-       stall_ns=st.integers(0, 60_000_000), rate=st.sampled_from([100, 200, 1000]))
-def test_acquisition_times_are_true_to_a_ms_through_stalls_and_a_counter_wrap(delays, ppm, ft0, stall_ns, rate):
+       stall_ns=st.integers(0, 60_000_000), rate=st.sampled_from([100, 200, 1000]), batch=st.integers(1, 40))
+def test_acquisition_times_are_true_to_a_ms_through_stalls_and_a_counter_wrap(delays, ppm, ft0, stall_ns, rate,
+                                                                              batch):
     """Once the counter has proved itself (two checkpoints, 4 s), every record's time is within 1 ms
     of when the box sampled it, even those a stall delivered up to 60 ms late in a burst; the
-    counter may start anywhere, so it wraps in some examples."""
+    counter may start anywhere, so it wraps in some examples. Records come `batch` at a time, as
+    the compensator takes them (RDT buffered mode, a backlog)."""
     clock = CounterClock()
     recs = _stream(12 * rate, rate, delays, ft0=ft0, ppm=ppm, stall_every=rate // 2 + 7, stall_ns=stall_ns)
+    times: list[int] = []
+    for i in range(0, len(recs), batch):
+        chunk = recs[i:i + batch]
+        times += clock.many([ft for _, ft, _ in chunk], [recv for _, _, recv in chunk])
     worst_receive = 0
-    for true, ft, recv in recs:
-        t = clock(ft, recv)
+    for (true, _, recv), t in zip(recs, times, strict=True):
         if recv - T0 > 5 * SEC:
             assert clock.trusted
             assert abs(t - true) <= 1_000_000, (t - true, recv - true)
@@ -92,6 +97,9 @@ def test_times_never_step_back_when_the_counter_takes_over_from_receive_stamps(d
     the pin, would step times back by up to the receive delay: at 7 kHz that is a run of samples
     a history drops (and five in a row read as a clock step)."""
     clock = CounterClock()
-    times = [clock(ft, recv) for _, ft, recv in _stream(6 * rate, rate, delays)]
+    recs = _stream(6 * rate, rate, delays)
+    times = [clock(ft, recv) for _, ft, recv in recs[: 3 * rate]]
+    for i in range(3 * rate, len(recs), 7):
+        times += clock.many([ft for _, ft, _ in recs[i:i + 7]], [recv for _, _, recv in recs[i:i + 7]])
     assert clock.trusted
     assert all(b > a for a, b in zip(times, times[1:], strict=False))

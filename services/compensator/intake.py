@@ -62,6 +62,7 @@ class Intake:
         """The batch's drill samples that decode and are plausibly stamped, in arrival order (as
         read-only views: `WrenchSample.decode_views`), and their acquisition times."""
         drills: list[WrenchLike] = []
+        stamps: list[int] = []
         now_ns = time.time_ns()  # one clock read per batch: the samples arrived within microseconds
         self.batched = False
         for payload in payloads:
@@ -71,24 +72,27 @@ class Intake:
                 self.dropped(exc)
                 continue
             self.batched = self.batched or len(batch) > 1
-            if self._all_plausible(batch, now_ns):
-                drills += batch
-            else:
-                drills += [w for w in batch if self.plausible(w.stamp, now_ns, "drill sample")]
+            batch, st = self._plausible(batch, now_ns, "drill sample")
+            drills += batch
+            stamps += st
         if not drills:
             return drills, []
         self._count_gaps(drills)
         clock = self.drill_clock
-        acq = clock.many([w.ft_seq for w in drills], [w.stamp for w in drills])
+        acq = clock.many([w.ft_seq for w in drills], stamps)
         self.counters.receive_stamped = clock.untrusted
         self.counters.counter_restarts = clock.restarts + self.wrist_clock.restarts
         return drills, acq
 
-    def _all_plausible(self, batch: list[WrenchLike], now_ns: int) -> bool:
-        """Every stamp of the batch within the skew of `now_ns`: told by the extremes."""
+    def _plausible(self, batch: list[WrenchLike], now_ns: int, what: str) -> tuple[list[WrenchLike], list[int]]:
+        """The samples of a batch that are `plausible`ly stamped, and their stamps: the usual batch,
+        every stamp within the skew, is told by its extremes."""
         stamps = [w.stamp for w in batch]
         skew = self._max_skew_ns
-        return -skew <= min(stamps) - now_ns and max(stamps) - now_ns <= skew
+        if stamps and -skew <= min(stamps) - now_ns and max(stamps) - now_ns <= skew:
+            return batch, stamps
+        kept = [w for w in batch if self.plausible(w.stamp, now_ns, what)]
+        return kept, [w.stamp for w in kept]
 
     def drain_aux(self) -> None:
         """Everything the wrist and robot rings hold, into their histories."""
@@ -156,10 +160,8 @@ class Intake:
         now_ns = time.time_ns()
         batch = WrenchSample.decode_views(payload)
         self.counters.wrist += len(batch)
-        if not self._all_plausible(batch, now_ns):
-            batch = [w for w in batch if self.plausible(w.stamp, now_ns, "wrist sample")]
+        batch, stamps = self._plausible(batch, now_ns, "wrist sample")
         if batch:
             clock = self.wrist_clock
-            self.wrists.add_many(clock.many([w.ft_seq for w in batch], [w.stamp for w in batch]),
-                                 [w.force + w.torque for w in batch])
+            self.wrists.add_many(clock.many([w.ft_seq for w in batch], stamps), [w.force + w.torque for w in batch])
             self.counters.wrist_receive_stamped = clock.untrusted
