@@ -195,20 +195,33 @@ class ClockPin:
 
     def __call__(self, sender_ns: int, receive_ns: int) -> int:
         """The host time at which the sender stamped `sender_ns`, given when it arrived."""
-        off = receive_ns - sender_ns
+        return sender_ns + self.offset(receive_ns, receive_ns - sender_ns)
+
+    def offset(self, receive_ns: int, off: int) -> int:
+        """Add a message whose offset (receive - sender time) is `off`; the pinned offset after it."""
         q = self._mins
         while q and q[-1][1] >= off:
             q.pop()
         q.append((receive_ns, off))
         while q[0][0] < receive_ns - self.window_ns:
             q.popleft()
-        t = sender_ns + q[0][1]
-        if receive_ns - t > self.max_behind_ns:  # the sender's clock stepped: start over from here
+        pin = q[0][1]
+        if off - pin > self.max_behind_ns:  # the sender's clock stepped: start over from here
             q.clear()
             q.append((receive_ns, off))
             self.resets += 1
-            t = receive_ns
-        return t
+            pin = off
+        return pin
+
+    def current(self, receive_ns: int) -> int | None:
+        """The pinned offset of the window ending at `receive_ns`, adding nothing (None: empty)."""
+        q = self._mins
+        while q and q[0][0] < receive_ns - self.window_ns:
+            q.popleft()
+        return q[0][1] if q else None
+
+    def clear(self) -> None:
+        self._mins.clear()
 
 
 MONOTONIC_NS = 50_000_000
@@ -238,7 +251,7 @@ class CounterClock:
         self.restarts = 0  # the counter stood still or stepped back: proof started again
         self.untrusted = 0  # records given their receive stamp (counter not proven, or disproved)
         self.trusted = False
-        self._mins: deque[tuple[int, int]] = deque()  # ClockPin's: (receive ns, offset), offsets increasing
+        self._pin = ClockPin(window_s, max_behind_s)  # offsets: receive time - counter time
         self._raw = -1  # the last ft_seq as sent (32 bits); -1: none yet
         self._ticks = 0  # unwrapped ticks since `_base`, the first record's receive time
         self._base = 0
@@ -259,41 +272,44 @@ class CounterClock:
         if n == 0 or raw0 < 0 or not raw0 < ft_seqs[0] <= ft_seqs[-1] <= 0xFFFFFFFF or \
                 (n > 1 and not all(map(operator.lt, ft_seqs, ft_seqs[1:]))):
             return self._each(ft_seqs, receive_ns)
-        q, window, tick = self._mins, self.window_ns, self.tick_hz
         base, first = self._base, self._ticks - raw0  # ticks since `_base` = first + ft_seq
-        xs = [base + (first + f) * 1_000_000_000 // tick for f in ft_seqs]
+        xs = [base + (first + f) * 1_000_000_000 // self.tick_hz for f in ft_seqs]
         offs = list(map(operator.sub, receive_ns, xs))
         low = min(offs)
         recv = receive_ns[-1]
-        while q and q[0][0] < recv - window:
-            q.popleft()
-        pin = min(q[0][1], low) if q else low
+        current = self._pin.current(recv)
+        pin = low if current is None else min(current, low)
         if max(offs) - pin > self.max_behind_ns:  # a record pinned far before its receipt: `_each` decides
             return self._each(ft_seqs, receive_ns)
-        while q and q[-1][1] >= low:
-            q.pop()
-        q.append((recv, low))
-        check = self._check
-        if check is None:
-            self._check = (recv, pin)
-        elif recv - check[0] >= window:
-            self.trusted = abs(pin - check[1]) <= self.max_drift * (recv - check[0])
-            self._check = (recv, pin)
+        self._pin.offset(recv, low)  # the batch's least-delayed record stands for it in the window
+        self._check, self.trusted = self._proof(self._check, self.trusted, recv, pin)
         if self.trusted:
             out = [x + pin for x in xs]
         else:
             self.untrusted += n
             out = list(receive_ns)
-        last = self._last
-        if out[0] <= last or (n > 1 and not all(map(operator.lt, out, out[1:]))):
-            out = self._monotonic(out)
-        else:
-            self._last = out[-1]
         self._raw, self._ticks = ft_seqs[-1], first + ft_seqs[-1]
+        if out[0] <= self._last or (n > 1 and not all(map(operator.lt, out, out[1:]))):
+            return self._monotonic(out)
+        self._last = out[-1]
         return out
 
+    def _proof(self, check: tuple[int, int] | None, trusted: bool, recv: int,
+               pin: int) -> tuple[tuple[int, int] | None, bool]:
+        """The checkpoint and trust after a record received at `recv` with pinned offset `pin`: at
+        a checkpoint `window_s` after the last, trusted when the pin drifted by at most `max_drift`
+        of the host time between them (~0 for a box's crystal, 1 for a counter that stopped)."""
+        if check is None:
+            return (recv, pin), trusted
+        if recv - check[0] >= self.window_ns:
+            return (recv, pin), abs(pin - check[1]) <= self.max_drift * (recv - check[0])
+        return check, trusted
+
     def _monotonic(self, times: list[int]) -> list[int]:
-        """Never a step back of less than MONOTONIC_NS (see `_each`)."""
+        """Never a step back of less than MONOTONIC_NS (the switch from receive stamps to the
+        counter, a quicker record lowering the pin): histories drop a sample not newer than their
+        newest, and a run of them reads as a clock step. A larger step is one (the host's clock),
+        kept."""
         last = self._last
         out = []
         for t in times:
@@ -305,12 +321,10 @@ class CounterClock:
         return out
 
     def _each(self, ft_seqs: Sequence[int], receive_ns: Sequence[int]) -> list[int]:
-        """`many`, record by record (ClockPin's arithmetic inlined): the first record, a counter
-        that stood still, stepped back or wrapped, a record far behind its pin."""
-        q = self._mins
-        window, behind, tick, drift = self.window_ns, self.max_behind_ns, self.tick_hz, self.max_drift
-        raw0, ticks, base, check, last, trusted = self._raw, self._ticks, self._base, self._check, self._last, self.trusted
-        untrusted = 0
+        """`many`, record by record: the first record, a counter that stood still, stepped back or
+        wrapped, a record far behind its pin."""
+        tick, pin_of = self.tick_hz, self._pin.offset
+        raw0, ticks, base, check, trusted = self._raw, self._ticks, self._base, self._check, self.trusted
         out: list[int] = []
         for ft, recv in zip(ft_seqs, receive_ns, strict=True):
             raw = ft & 0xFFFFFFFF
@@ -318,45 +332,21 @@ class CounterClock:
             if raw0 < 0 or d == 0 or d >= 1 << 31:  # the first record, or one that stood still or stepped back
                 if raw0 >= 0:
                     self.restarts += 1
-                q.clear()
+                self._pin.clear()
                 ticks, base, check, trusted = 0, recv, None, False
             else:
                 ticks += d
             raw0 = raw
             x = base + ticks * 1_000_000_000 // tick
-            off = recv - x  # receive delay, plus the counter's offset and drift against the host clock
-            while q and q[-1][1] >= off:
-                q.pop()
-            q.append((recv, off))
-            while q[0][0] < recv - window:
-                q.popleft()
-            pin = q[0][1]  # the least-delayed record of the window
-            if off - pin > behind:  # pinned more than max_behind before its receipt: the counter stepped
-                q.clear()
-                q.append((recv, off))
-                pin = off
-            if check is None:
-                check = (recv, pin)
-            elif recv - check[0] >= window:
-                # the pin's drift per ns of host time: ~0 for a box's crystal, 1 for a counter that stopped
-                trusted = abs(pin - check[1]) <= drift * (recv - check[0])
-                check = (recv, pin)
+            pin = pin_of(recv, recv - x)  # receive delay, plus the counter's offset and drift
+            check, trusted = self._proof(check, trusted, recv, pin)
             if trusted:
-                t = x + pin
+                out.append(x + pin)
             else:
-                untrusted += 1
-                t = recv
-            # never a step back of less than MONOTONIC_NS (the switch from receive stamps to the
-            # counter, a quicker record lowering the pin): histories drop a sample not newer than
-            # their newest, and a run of them reads as a clock step. A larger step is one (the
-            # host's clock), kept.
-            if last - MONOTONIC_NS < t <= last:
-                t = last + 1
-            last = t
-            out.append(t)
-        self._raw, self._ticks, self._base, self._check, self._last, self.trusted = raw0, ticks, base, check, last, trusted
-        self.untrusted += untrusted
-        return out
+                self.untrusted += 1
+                out.append(recv)
+        self._raw, self._ticks, self._base, self._check, self.trusted = raw0, ticks, base, check, trusted
+        return self._monotonic(out)
 
 
 @dataclass(frozen=True)

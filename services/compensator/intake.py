@@ -78,11 +78,15 @@ class Intake:
         if not drills:
             return drills, []
         self._count_gaps(drills)
-        clock = self.drill_clock
-        acq = clock.many([w.ft_seq for w in drills], stamps)
-        self.counters.receive_stamped = clock.untrusted
-        self.counters.counter_restarts = clock.restarts + self.wrist_clock.restarts
-        return drills, acq
+        return drills, self.drill_clock.many([w.ft_seq for w in drills], stamps)
+
+    def clock_counters(self) -> dict[str, int]:
+        """For status and health: samples paired on their receive stamp, not the box counter's
+        acquisition time (the counter has not yet shown that it counts host time, the first ~4 s of
+        a stream, or it does not), and counters that stood still or stepped back (a restarted box)."""
+        d, w = self.drill_clock, self.wrist_clock
+        return {"receive_stamped": d.untrusted, "wrist_receive_stamped": w.untrusted,
+                "counter_restarts": d.restarts + w.restarts}
 
     def _plausible(self, batch: list[WrenchLike], now_ns: int, what: str) -> tuple[list[WrenchLike], list[int]]:
         """The samples of a batch that are `plausible`ly stamped, and their stamps: the usual batch,
@@ -162,6 +166,5 @@ class Intake:
         self.counters.wrist += len(batch)
         batch, stamps = self._plausible(batch, now_ns, "wrist sample")
         if batch:
-            clock = self.wrist_clock
-            self.wrists.add_many(clock.many([w.ft_seq for w in batch], stamps), [w.force + w.torque for w in batch])
-            self.counters.wrist_receive_stamped = clock.untrusted
+            self.wrists.add_many(self.wrist_clock.many([w.ft_seq for w in batch], stamps),
+                                 [w.force + w.torque for w in batch])

@@ -167,7 +167,7 @@ class Reporter:
             offset=act.offset, rezero_stamp=act.rezero_stamp, rezero_pose=act.rezero_pose,
             last_refusal=self._reload.last_refusal, refused_at=self._reload.refused_at, send_tip=self.s.send_tip,
             scheduling=self.scheduling,
-            counters=self.counters.as_dict(),
+            counters=self.counters.as_dict() | self._intake.clock_counters(),
             in_domain=self.in_domain_share(),
         )
 
@@ -191,8 +191,8 @@ class Reporter:
         err = self._intake.recent_error() or ("no calibration loaded" if act.artifact is None else "")
         if silent and not err:
             err = "no drill samples"
-        counters = c.as_dict() | {"pose_out_of_order": self._poses.out_of_order,
-                                  "wrist_out_of_order": self._wrists.out_of_order}
+        counters = c.as_dict() | self._intake.clock_counters() | {
+            "pose_out_of_order": self._poses.out_of_order, "wrist_out_of_order": self._wrists.out_of_order}
         if self.sender is not None:
             counters |= self.sender.counters()
         return HealthSnapshot(state=state, rate_hz=rate, counters=counters, last_error=err)

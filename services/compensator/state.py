@@ -29,11 +29,6 @@ class Counters:
     hand_outside_domain: int = 0  # tip samples whose hand wrench was outside the model's training domain
     reload_slices: int = 0  # slices of hot-reload work the worker ran between samples
     pose_wait_expired: int = 0  # drill samples pose_wait_s held in vain: compensated with extrapolated states
-    # paired on their receive stamp, not the box counter's acquisition time (fsd_common.timebase.CounterClock):
-    # the counter has not yet shown it counts host time (the first ~4 s of a stream), or it does not
-    receive_stamped: int = 0
-    wrist_receive_stamped: int = 0
-    counter_restarts: int = 0  # a box's counter stood still or stepped back (a restarted box)
 
     def as_dict(self) -> dict[str, int]:
         return dict(self.__dict__)
