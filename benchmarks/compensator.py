@@ -378,6 +378,9 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             threads1 = thread_cpu_seconds(comp.pid)
             thread_cores = {k: (v - threads0.get(k, 0.0)) / elapsed for k, v in threads1.items()}
             machine = (busy1[0] - busy0[0]) / max(busy1[1] - busy0[1], 1e-9)
+            # the collector's pauses in the compensator (its status counters, fsd_common.gcwatch)
+            status = call(s, keys, "compensator", "status")["counters"]
+            gc_counts = {k: v for k, v in status.items() if k.startswith("gc_")}
             for box in boxes:
                 box.silence(3600)
             time.sleep(0.5)
@@ -422,7 +425,8 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             "n_relay": n_relay, "gaps": gaps, "reloads": len(reloads), "ids": len(set(ids)),
             "cpu_comp_us": role_cpu["compensator"] / max(n_tip, 1) * 1e6,
             "cpu_relay_us": role_cpu["relay"] / max(n_relay, 1) * 1e6,
-            "role_cores": role_cores, "thread_cores": thread_cores, "machine_busy": machine, "flags": flags}
+            "role_cores": role_cores, "thread_cores": thread_cores, "machine_busy": machine, "flags": flags,
+            "gc": gc_counts}
 
 
 def buffer_for(rate: float) -> int:
@@ -459,6 +463,10 @@ def main(rates: list[float], seconds: float, reload_every: float, kind: str = "s
         print("  tip flags  " + ", ".join(f"{'+'.join(k) or 'none'} {v / max(total, 1):.1%}"
                                           for k, v in r["flags"].most_common()))
         print(f"  CPU per sample  compensator {r['cpu_comp_us']:.1f} µs   relay {r['cpu_relay_us']:.1f} µs")
+        gcc = r["gc"]
+        if gcc:
+            print(f"  compensator garbage collections {gcc['gc_collections']} ({gcc['gc_full_collections']} full), "
+                  f"longest {gcc['gc_pause_max_us']} µs, all {gcc['gc_pause_total_us']} µs since its start")
         print(f"  machine {r['machine_busy']:.0%} busy; cores used: "
               + ", ".join(f"{k} {v:.2f}" for k, v in sorted(r["role_cores"].items(), key=lambda kv: -kv[1])))
         print("  compensator threads, cores: "

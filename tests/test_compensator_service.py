@@ -235,6 +235,8 @@ def test_tip_force_end_to_end_names_the_artifact(rig):
     assert 0 < t.latency_ns < 1_000_000_000
     st = r.status()
     assert st.calibration == art.id and st.state == "ok" and st.source.startswith("file:")
+    # the collector's pauses are in the status (fsd_common.gcwatch): a full one stalls every tip
+    assert {"gc_collections", "gc_full_collections", "gc_pause_max_us", "gc_pause_total_us"} <= set(st.counters)
 
 
 def test_stale_and_moving_flags_and_alarm_stale(rig):

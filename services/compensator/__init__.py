@@ -14,6 +14,7 @@ import threading
 
 from fsd_common import realtime
 from fsd_common.config import SessionConfig
+from fsd_common.gcwatch import GcWatch
 from fsd_common.service import ServiceRuntime
 from services.compensator.config import Settings
 from services.compensator.service import SERVICE, Compensator, Loader
@@ -46,6 +47,7 @@ def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | N
         log.info("compensator: %s + %s + robot -> %s (artifact %s)", rt.keys.measured_cf(settings.drill_sensor),
                  rt.keys.measured_cf(settings.wrist_sensor), rt.keys.tip, settings.artifact)
         try:
-            comp.run_until_stopped()
+            with GcWatch() as comp.report.gc:  # start-up done: its objects frozen (fsd_common.gcwatch)
+                comp.run_until_stopped()
         finally:
             sys.setswitchinterval(switch)

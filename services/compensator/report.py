@@ -17,6 +17,7 @@ from typing import Any
 
 from fsd_common.compensation.pipeline import OUTSIDE_DOMAIN, ArtifactLike
 from fsd_common.compensation.tracks import PoseTrack, WristTrack
+from fsd_common.gcwatch import GcWatch
 from fsd_common.messages import TipAlarm, TrialEvent
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
 from services.compensator.alarm import LIMIT, OK, STALE, ForceAlarm
@@ -56,6 +57,7 @@ class Reporter:
         self._outside_recent = 0
         self.rate = RateMeter()
         self.scheduling = "other"  # set by run() (compensator.realtime_priority)
+        self.gc: GcWatch | None = None  # set by run(): the garbage collector's pauses
         self.sender: Any = None  # the robot tip sender (robot.send_tip), for its counters
 
     # --- from the worker, per tip sample -------------------------------------------------------------
@@ -167,9 +169,12 @@ class Reporter:
             offset=act.offset, rezero_stamp=act.rezero_stamp, rezero_pose=act.rezero_pose,
             last_refusal=self._reload.last_refusal, refused_at=self._reload.refused_at, send_tip=self.s.send_tip,
             scheduling=self.scheduling,
-            counters=self.counters.as_dict() | self._intake.clock_counters(),
+            counters=self.counters.as_dict() | self._intake.clock_counters() | self._gc_counters(),
             in_domain=self.in_domain_share(),
         )
+
+    def _gc_counters(self) -> dict[str, int]:
+        return self.gc.counters() if self.gc is not None else {}
 
     def in_domain_share(self) -> float:
         """Share of the last DOMAIN_WINDOW tip samples whose hand wrench lay inside the hand-force
@@ -191,7 +196,7 @@ class Reporter:
         err = self._intake.recent_error() or ("no calibration loaded" if act.artifact is None else "")
         if silent and not err:
             err = "no drill samples"
-        counters = c.as_dict() | self._intake.clock_counters() | {
+        counters = c.as_dict() | self._intake.clock_counters() | self._gc_counters() | {
             "pose_out_of_order": self._poses.out_of_order, "wrist_out_of_order": self._wrists.out_of_order}
         if self.sender is not None:
             counters |= self.sender.counters()
