@@ -276,41 +276,55 @@ def pose_latency_ns(configured_s: float | None, artifact: object) -> int:
 
 class WristTrack(_Track):
     """Wrist wrenches by stamp: the value at a drill stamp from the nearest samples within `skew_ns`
-    (linear interpolation when samples on both sides are within it, else the nearest one, else None)."""
+    (linear interpolation when samples on both sides are within it, else the nearest one, else None).
+
+    The wrenches are kept as one flat list of floats, six a sample: floats are not tracked by the
+    garbage collector, and a tuple per sample was (at 7 kHz, 7000 survivors a second, and so a young
+    collection every 0.1 s in the compensator: fsd_common.gcwatch)."""
 
     def __init__(self, skew_ns: int, keep: int = 8000) -> None:
         self.skew_ns = skew_ns
         self.keep = keep
         super().__init__()
-        self._w: list[tuple[float, ...]] = []
+        self._w: list[float] = []  # sample i's wrench is _w[6 * i : 6 * i + 6]
 
-    def add(self, stamp: int, wrench: tuple[float, ...]) -> None:
+    def add(self, stamp: int, wrench: Sequence[float]) -> None:
+        if len(wrench) != 6:
+            raise ValueError(f"a wrist wrench is 6 numbers, got {len(wrench)}")
         if not self._admit(stamp):
             return
         if not self._stamps:
             self._w.clear()
         self._stamps.append(stamp)
-        self._w.append(wrench)
-        if len(self._stamps) > 2 * self.keep:
-            del self._stamps[: self.keep]
-            del self._w[: self.keep]
+        self._w.extend(wrench)
+        self._trim()
 
-    def add_many(self, stamps: Sequence[int], wrenches: Sequence[tuple[float, ...]]) -> None:
+    def add_many(self, stamps: Sequence[int], wrenches: Sequence[Sequence[float]]) -> None:
         """`add` for each sample of a batch, oldest first: appended at once when the batch is newer
         than the history and in order (a bridge's batch is), else one by one."""
         s = self._stamps
         if (not s or stamps[0] > s[-1]) and all(map(operator.lt, stamps, stamps[1:])):
             if not s:
                 self._w.clear()
+            ws = self._w
+            had = len(ws)
+            extend = ws.extend
+            for w in wrenches:  # faster than chain.from_iterable for batches of tens
+                extend(w)
+            if len(ws) - had != 6 * len(stamps):  # one count for the batch: a wrench that is not 6 numbers
+                del ws[had:]
+                raise ValueError("a wrist wrench is 6 numbers")
             s.extend(stamps)
-            self._w.extend(wrenches)
             self._behind = 0
-            if len(s) > 2 * self.keep:
-                del s[: self.keep]
-                del self._w[: self.keep]
+            self._trim()
             return
         for stamp, wrench in zip(stamps, wrenches, strict=True):
             self.add(stamp, wrench)
+
+    def _trim(self) -> None:
+        if len(self._stamps) > 2 * self.keep:
+            del self._stamps[: self.keep]
+            del self._w[: 6 * self.keep]
 
     def at(self, stamp: int) -> tuple[float, ...] | None:
         return self.at_many((stamp,))[0]
@@ -330,18 +344,14 @@ class WristTrack(_Track):
             if before and after:
                 t0, t1 = s[i - 1], s[i]
                 a = (stamp - t0) / (t1 - t0)
-                w0, w1 = ws[i - 1], ws[i]
-                if len(w0) == 6 == len(w1):  # a wrench, unrolled (a generator costs more than the arithmetic)
-                    a0, a1, a2, a3, a4, a5 = w0
-                    b0, b1, b2, b3, b4, b5 = w1
-                    out.append((a0 + a * (b0 - a0), a1 + a * (b1 - a1), a2 + a * (b2 - a2),
-                                a3 + a * (b3 - a3), a4 + a * (b4 - a4), a5 + a * (b5 - a5)))
-                else:
-                    out.append(tuple(x0 + a * (x1 - x0) for x0, x1 in zip(w0, w1, strict=True)))
+                j = 6 * i
+                a0, a1, a2, a3, a4, a5, b0, b1, b2, b3, b4, b5 = ws[j - 6:j + 6]  # unrolled: a generator costs more
+                out.append((a0 + a * (b0 - a0), a1 + a * (b1 - a1), a2 + a * (b2 - a2),
+                            a3 + a * (b3 - a3), a4 + a * (b4 - a4), a5 + a * (b5 - a5)))
             elif before:
-                out.append(ws[i - 1])
+                out.append(tuple(ws[6 * i - 6:6 * i]))
             elif after:
-                out.append(ws[i])
+                out.append(tuple(ws[6 * i:6 * i + 6]))
             else:
                 out.append(None)
         return out
@@ -352,5 +362,5 @@ class WristTrack(_Track):
         s = self._stamps
         i = bisect_right(s, stamp)
         if i > 0 and stamp - s[i - 1] <= hold_ns:
-            return self._w[i - 1]
+            return tuple(self._w[6 * i - 6:6 * i])
         return None
