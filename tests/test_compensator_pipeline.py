@@ -264,6 +264,18 @@ def test_wrist_nearest_within_skew():
     assert w.held(99 * MS, 50 * MS) is None
 
 
+def test_a_wrist_wrench_that_is_not_six_numbers_is_refused_and_the_history_stays_as_it_was():
+    w = WristTrack(skew_ns=10 * MS)
+    w.add(100 * MS, (1.0,) * 6)
+    with pytest.raises(ValueError, match="6 numbers"):
+        w.add(101 * MS, (1.0,) * 5)
+    with pytest.raises(ValueError, match="6 numbers"):
+        w.add_many([102 * MS, 103 * MS], [(2.0,) * 6, (2.0,) * 3])
+    assert len(w) == 1 and w.at(104 * MS) == (1.0,) * 6  # nothing of the refused batch was kept
+    w.add_many([105 * MS, 106 * MS], [(3.0,) * 6, (4.0,) * 6])
+    assert w.at(105 * MS) == (3.0,) * 6 and w.at(106 * MS) == (4.0,) * 6
+
+
 # --- alarm ------------------------------------------------------------------------------------------
 
 
