@@ -124,11 +124,22 @@ class Message:
             v = getattr(self, name)
             if not _finite(v):
                 raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
-        if self._check_nested:
-            d = {name: getattr(self, name) for name, _ in self._fields}  # msgpack packs tuples as arrays
-            _check_finite(d, type(self).__name__)
-            return msgpack.packb(d, use_bin_type=True)
-        return _ENCODER.encode(self)  # the same bytes as packb(d) (tests/test_messages.py), ~7x faster
+        try:
+            if self._check_nested:
+                d = {name: getattr(self, name) for name, _ in self._fields}  # msgpack packs tuples as arrays
+                _check_finite(d, type(self).__name__)
+                return msgpack.packb(d, use_bin_type=True)
+            return _ENCODER.encode(self)  # the same bytes as packb(d) (tests/test_messages.py), ~7x faster
+        except TypeError as exc:  # a value no msgpack writer takes (a numpy scalar, an object): which field
+            raise self._type_error(exc) from None
+
+    def _type_error(self, exc: TypeError) -> CodecError:
+        for name, check in self._fields:
+            try:
+                check(getattr(self, name))
+            except CodecError as bad:
+                return CodecError(f"{type(self).__name__}.{name}: {bad} (a numpy value: convert it with float(), int() or str())")
+        return CodecError(f"{type(self).__name__}: cannot be encoded: {exc}")
 
     @classmethod
     def decode(cls: type[M], payload: bytes | bytearray | memoryview) -> M:

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 from fsd_common.errors import CodecError
 from fsd_common.messages import (
     JointState,
+    TipAlarm,
     WrenchSample,
     all_message_types,
     encode_wire,
@@ -318,3 +319,14 @@ def test_a_bad_batch_is_a_codec_error(payload):
     dropped by the reader), never half-taken."""
     with pytest.raises(CodecError):
         WrenchSample.decode_many(payload)
+
+
+@pytest.mark.parametrize("field, value", [("magnitude", "float64"), ("warn_level", "float32"), ("stamp", "int64")])
+def test_a_numpy_value_in_a_field_is_a_codec_error_naming_the_field(field, value):
+    """msgspec refuses numpy scalars with a TypeError; encode says which field holds one and what to do."""
+    import numpy as np
+
+    fields = dict(stamp=1, state="ok", magnitude=0.5, warn_level=1.0, limit_level=2.0, flags=())
+    fields[field] = getattr(np, value)(1)
+    with pytest.raises(CodecError, match=rf"TipAlarm\.{field}: .*{value}.*convert it"):
+        TipAlarm(**fields).encode()
