@@ -7,6 +7,7 @@ so a sample from a half-loaded artifact (offset of one, tool model of the other)
 
 from __future__ import annotations
 
+import gc
 import math
 import threading
 import time
@@ -235,8 +236,13 @@ def test_tip_force_end_to_end_names_the_artifact(rig):
     assert 0 < t.latency_ns < 1_000_000_000
     st = r.status()
     assert st.calibration == art.id and st.state == "ok" and st.source.startswith("file:")
-    # the collector's pauses are in the status (fsd_common.gcwatch): a full one stalls every tip
-    assert {"gc_collections", "gc_full_collections", "gc_pause_max_us", "gc_pause_total_us"} <= set(st.counters)
+    # the collector's pauses are in the status (fsd_common.gcwatch): a full one stalls every tip. The
+    # compensator runs in this process here, so a collection made here is one it counts
+    before = st.counters["gc_full_collections"]
+    gc.collect()
+    after = r.status().counters
+    assert after["gc_full_collections"] > before and after["gc_collections"] > before
+    assert after["gc_pause_total_us"] >= after["gc_pause_max_us"] >= 0
 
 
 def test_stale_and_moving_flags_and_alarm_stale(rig):

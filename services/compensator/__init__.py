@@ -47,7 +47,7 @@ def run(cfg: SessionConfig, name: str = "compensator", stop: threading.Event | N
         log.info("compensator: %s + %s + robot -> %s (artifact %s)", rt.keys.measured_cf(settings.drill_sensor),
                  rt.keys.measured_cf(settings.wrist_sensor), rt.keys.tip, settings.artifact)
         try:
-            with GcWatch() as comp.report.gc:  # start-up done: its objects frozen (fsd_common.gcwatch)
+            with GcWatch() as comp.report.gc:  # started: what exists now is frozen (fsd_common.gcwatch)
                 comp.run_until_stopped()
         finally:
             sys.setswitchinterval(switch)
