@@ -271,9 +271,67 @@ def test_a_wrist_wrench_that_is_not_six_numbers_is_refused_and_the_history_stays
         w.add(101 * MS, (1.0,) * 5)
     with pytest.raises(ValueError, match="6 numbers"):
         w.add_many([102 * MS, 103 * MS], [(2.0,) * 6, (2.0,) * 3])
-    assert len(w) == 1 and w.at(104 * MS) == (1.0,) * 6  # nothing of the refused batch was kept
+    with pytest.raises(ValueError, match="6 numbers"):
+        w.add_many([102 * MS, 103 * MS], [(2.0,) * 5, (2.0,) * 7])  # twelve numbers, not two wrenches
+    with pytest.raises(TypeError):
+        w.add_many([102 * MS, 103 * MS], [(2.0,) * 6, None])  # type: ignore[list-item]
+    assert len(w) == 1 and w.at(104 * MS) == (1.0,) * 6  # nothing of the refused batches was kept
     w.add_many([105 * MS, 106 * MS], [(3.0,) * 6, (4.0,) * 6])
     assert w.at(105 * MS) == (3.0,) * 6 and w.at(106 * MS) == (4.0,) * 6
+
+
+class TupleWrists:
+    """The wrist history as it is specified, one tuple per sample, for WristTrack to be held to."""
+
+    def __init__(self, skew_ns: int) -> None:
+        self.skew, self.samples = skew_ns, []
+
+    def add(self, stamp: int, wrench: tuple[float, ...]) -> None:
+        self.samples.append((stamp, wrench))
+
+    def at(self, stamp: int) -> tuple[float, ...] | None:
+        before = [(t, w) for t, w in self.samples if t <= stamp and stamp - t <= self.skew]
+        after = [(t, w) for t, w in self.samples if t > stamp and t - stamp <= self.skew]
+        if before and after:
+            (t0, w0), (t1, w1) = before[-1], after[0]
+            a = (stamp - t0) / (t1 - t0)
+            return tuple(x0 + a * (x1 - x0) for x0, x1 in zip(w0, w1, strict=True))
+        if before:
+            return before[-1][1]
+        return after[0][1] if after else None
+
+
+@settings(max_examples=150, deadline=None)
+@given(steps=st.lists(st.integers(1, 9), min_size=1, max_size=60), batch=st.integers(1, 8),
+       keep=st.integers(2, 12), probes=st.lists(st.integers(-15, 600), min_size=1, max_size=20))
+def test_wrist_lookups_are_those_of_one_tuple_per_sample(steps, batch, keep, probes):
+    """Each wrench component distinct, so a shifted or swapped float in the flat history shows;
+    added in batches and trimmed, looked up and held at stamps around and between the samples."""
+    w, ref = WristTrack(12 * MS, keep=keep), TupleWrists(12 * MS)
+    stamps, wrenches = _all_added(steps)
+    for i in range(0, len(stamps), batch):
+        w.add_many(stamps[i:i + batch], wrenches[i:i + batch])
+    kept = w._stamps[0]
+    for stamp, wrench in zip(stamps, wrenches, strict=True):
+        if stamp >= kept:  # what trimming left
+            ref.add(stamp, wrench)
+    for p in probes:
+        stamp = kept + p * MS // 3
+        got, want = w.at(stamp), ref.at(stamp)
+        assert (got is None) == (want is None), stamp
+        if want is not None:
+            assert got == pytest.approx(want, abs=1e-12), stamp
+        held = [x for x in ref.samples if x[0] <= stamp and stamp - x[0] <= 5 * MS]
+        assert w.held(stamp, 5 * MS) == (held[-1][1] if held else None)
+
+
+def _all_added(steps: list[int]) -> tuple[list[int], list[tuple[float, ...]]]:
+    t, out_t, out_w = 0, [], []
+    for k, step in enumerate(steps, start=1):
+        t += step * MS
+        out_t.append(t)
+        out_w.append(tuple(float(10 * k + j) for j in range(6)))
+    return out_t, out_w
 
 
 # --- alarm ------------------------------------------------------------------------------------------

@@ -279,8 +279,9 @@ class WristTrack(_Track):
     (linear interpolation when samples on both sides are within it, else the nearest one, else None).
 
     The wrenches are kept as one flat list of floats, six a sample: floats are not tracked by the
-    garbage collector, and a tuple per sample was (at 7 kHz, 7000 survivors a second, and so a young
-    collection every 0.1 s in the compensator: fsd_common.gcwatch)."""
+    garbage collector, and a new tuple per sample was (at 7 kHz, 7000 a second that counted towards
+    the next collection, so the compensator's worker ran a young one every 0.1 s and the older
+    generations' in turn: fsd_common.gcwatch)."""
 
     def __init__(self, skew_ns: int, keep: int = 8000) -> None:
         self.skew_ns = skew_ns
@@ -309,11 +310,14 @@ class WristTrack(_Track):
             ws = self._w
             had = len(ws)
             extend = ws.extend
-            for w in wrenches:  # faster than chain.from_iterable for batches of tens
-                extend(w)
-            if len(ws) - had != 6 * len(stamps):  # one count for the batch: a wrench that is not 6 numbers
+            try:
+                for w in wrenches:  # faster than chain.from_iterable for batches of tens
+                    if len(w) != 6:
+                        raise ValueError(f"a wrist wrench is 6 numbers, got {len(w)}")
+                    extend(w)
+            except BaseException:  # nothing of a refused batch stays: stamps and wrenches stay aligned
                 del ws[had:]
-                raise ValueError("a wrist wrench is 6 numbers")
+                raise
             s.extend(stamps)
             self._behind = 0
             self._trim()
