@@ -90,6 +90,13 @@ def _finite(v: Any) -> bool:
     return math.isfinite(v)
 
 
+def _holds_numpy(v: Any) -> bool:
+    """A numpy value, or a tuple or list holding one."""
+    if type(v) in (tuple, list):
+        return any(map(_holds_numpy, v))
+    return type(v).__module__ == "numpy"
+
+
 def finite(*values: Any) -> bool:
     """Every float (or vector of floats) given is finite: the check `encode` makes, for a caller
     that encodes with `packer`. One sum of everything (NaN and ±inf survive it); only when that is
@@ -119,26 +126,38 @@ class Message:
         return {name: _plain(getattr(self, name)) for name, _ in self._fields}
 
     def encode(self) -> bytes:
-        """msgpack bytes for the wire; refuses non-finite floats (JSON and Foxglove reject them)."""
-        for name in self._float_fields:
-            v = getattr(self, name)
-            if not _finite(v):
-                raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
+        """msgpack bytes for the wire; refuses non-finite floats (JSON and Foxglove reject them), and
+        a value no msgpack writer takes, naming its field (CodecError either way)."""
         try:
+            for name in self._float_fields:
+                v = getattr(self, name)
+                if not _finite(v):
+                    raise CodecError(f"{type(self).__name__}.{name}: non-finite number")
             if self._check_nested:
                 d = {name: getattr(self, name) for name, _ in self._fields}  # msgpack packs tuples as arrays
                 _check_finite(d, type(self).__name__)
                 return msgpack.packb(d, use_bin_type=True)
             return _ENCODER.encode(self)  # the same bytes as packb(d) (tests/test_messages.py), ~7x faster
-        except TypeError as exc:  # a value no msgpack writer takes (a numpy scalar, an object): which field
-            raise self._type_error(exc) from None
+        except (TypeError, OverflowError) as exc:  # a numpy scalar, an object, an int beyond 64 bits
+            raise self._unwritable(exc) from None
 
-    def _type_error(self, exc: TypeError) -> CodecError:
+    def _unwritable(self, exc: Exception) -> CodecError:
+        """The CodecError for a message msgspec or msgpack refused: the field whose value fails its
+        check, a numpy value first (msgspec takes no numpy scalar, not even a float64)."""
+        bad: list[tuple[str, Any, str]] = []
         for name, check in self._fields:
+            v = getattr(self, name)
             try:
-                check(getattr(self, name))
-            except CodecError as bad:
-                return CodecError(f"{type(self).__name__}.{name}: {bad} (a numpy value: convert it with float(), int() or str())")
+                check(v)
+            except CodecError as refused:
+                bad.append((name, v, str(refused)))
+        for name, v, why in bad:
+            if _holds_numpy(v):
+                return CodecError(f"{type(self).__name__}.{name}: {why} (a numpy value: convert it with float(), "
+                                  "int() or str())")
+        if bad:
+            name, _, why = bad[0]
+            return CodecError(f"{type(self).__name__}.{name}: {why}")
         return CodecError(f"{type(self).__name__}: cannot be encoded: {exc}")
 
     @classmethod

@@ -330,3 +330,13 @@ def test_a_numpy_value_in_a_field_is_a_codec_error_naming_the_field(field, value
     fields[field] = getattr(np, value)(1)
     with pytest.raises(CodecError, match=rf"TipAlarm\.{field}: .*{value}.*convert it"):
         TipAlarm(**fields).encode()
+
+
+@pytest.mark.parametrize("field, value, says", [("magnitude", None, "NoneType"), ("magnitude", "0.5", "str"),
+                                                ("stamp", 2**70, "64 bits"), ("flags", (object(),), "object")])
+def test_any_value_no_msgpack_writer_takes_is_a_codec_error_naming_its_field(field, value, says):
+    fields = dict(stamp=1, state="ok", magnitude=0.5, warn_level=1.0, limit_level=2.0, flags=())
+    fields[field] = value
+    with pytest.raises(CodecError, match=rf"TipAlarm\.{field}: .*{says}") as err:
+        TipAlarm(**fields).encode()
+    assert "numpy" not in str(err.value)  # the numpy hint only where a numpy value is
