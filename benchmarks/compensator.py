@@ -379,7 +379,11 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
             thread_cores = {k: (v - threads0.get(k, 0.0)) / elapsed for k, v in threads1.items()}
             machine = (busy1[0] - busy0[0]) / max(busy1[1] - busy0[1], 1e-9)
             # the collector's pauses in the compensator (its status counters, fsd_common.gcwatch)
-            status = call(s, keys, "compensator", "status")["counters"]
+            try:
+                status = call(s, keys, "compensator", "status")["counters"]
+            except ControlError as exc:  # a figure less, not a run less
+                print(f"  compensator status: {exc}", flush=True)
+                status = {}
             gc_counts = {k: v for k, v in status.items() if k.startswith("gc_")}
             for box in boxes:
                 box.silence(3600)
