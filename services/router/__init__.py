@@ -39,10 +39,11 @@ COUNT_ENV = "FSD_ROUTER_COUNT_DENIED"
 
 _DECISION = re.compile(
     rb"ThreadId\((?P<thread>\d+)\).*?access_control: (?P<cached>Using cached result: )?(?P<zid>[0-9a-f]+)"
-    rb"(?: on \S*?Username\((?P<user>[^)]*)\)\S*)? is unauthorized to (?P<what>[A-Za-z/ ]+?)"
+    rb"(?: on \S*?Username\((?P<user>[^)]*)\)\S*)? is (?P<denied>un)?authorized to (?P<what>[A-Za-z/ ]+?)"
     rb" \((?P<flow>ingress|egress)\) on (?P<key>\S+)"
 )
-_CACHING = re.compile(rb"ThreadId\((?P<thread>\d+)\).*?caching permissions for `(?P<key>[^`]+)`")
+_CACHING = re.compile(rb"ThreadId\((?P<thread>\d+)\).*?(?:ACL \((?P<flow>ingress|egress)\): )?"
+                      rb"caching permissions for `(?P<key>[^`]+)`")
 _USER = re.compile(rb"access_control: (?P<zid>[0-9a-f]+) on \S*?Username\((?P<user>[^)]*)\)")
 _ANSI = re.compile(rb"\x1b\[[0-9;]*m")
 
@@ -58,7 +59,9 @@ class DenialCounter:
     def __init__(self, passthrough: IO[bytes] | None = None) -> None:
         self.counts: Counter[str] = Counter()
         self._seen: set[tuple[str, str, str]] = set()
-        self._filling: dict[bytes, bytes] = {}  # thread id -> key whose permission cache it fills
+        # thread id -> the permission-cache fill it is logging: key, flow (None: not said), the zid it
+        # is for (None until its first line), the message kinds it has logged
+        self._filling: dict[bytes, tuple[bytes, bytes | None, bytes | None, frozenset[bytes]]] = {}
         self._users: dict[bytes, bytes] = {}  # zid -> user name
         self._lock = threading.Lock()
         self._passthrough = passthrough
@@ -102,8 +105,9 @@ class DenialCounter:
             if not end:
                 continue
             data, buf = buf[:end], buf[end:]
-            # fast path: a run of allowed-message lines (the bulk at high rates) needs no parsing
-            if (b"unauthorized" not in data and b"caching permissions" not in data
+            # fast path: a run of allowed-message lines (the bulk at high rates) needs no parsing,
+            # unless a permission-cache fill is being logged (its allowed lines end or extend it)
+            if (not self._filling and b"unauthorized" not in data and b"caching permissions" not in data
                     and data.count(b"\n") == data.count(target)):
                 continue
             self.feed_chunk(data[:-1].split(b"\n"))
@@ -119,8 +123,13 @@ class DenialCounter:
         Zenoh logs two kinds of "unauthorized" lines: real decisions (one per denied message:
         `<zid> on ...Username(u)... is unauthorized to Put (ingress) on K`, or, for a declared
         key, `Using cached result: <zid> is unauthorized ...`), and the evaluation of every
-        message kind when it fills its per-key cache (after `caching permissions for `K``, same
-        thread, same key). Only the first kind is counted.
+        message kind when it fills its per-key cache (after `ACL (flow): caching permissions for
+        `K``: the same thread, flow, key and zid, each message kind once). Only the first kind is
+        counted. A fill ends at the first line of that thread that is not one of it: another key,
+        flow or zid, a cached result, or a message kind it has logged already (a message of that
+        zid's own). Without
+        that end, a fill for one session's subscriber hid every later denied put of another
+        session on the same thread and key.
         """
         if target not in line:
             if self._passthrough is not None and line.strip():
@@ -129,21 +138,28 @@ class DenialCounter:
         if b"unauthorized" not in line and b"caching permissions" not in line:
             if b"Username(" in line:
                 self._learn_user(line)
-            return
+            if not self._filling:  # an allowed message: nothing to count, no fill to extend or end
+                return
         line = _ANSI.sub(b"", line)
         m = _CACHING.search(line)
         if m is not None:
-            self._filling[m.group("thread")] = m.group("key")
+            self._filling[m.group("thread")] = (m.group("key"), m.group("flow"), None, frozenset())
             return
         m = _DECISION.search(line)
         if m is None:
             return
-        thread, key = m.group("thread"), m.group("key")
+        thread, key, zid = m.group("thread"), m.group("key"), m.group("zid")
         if m.group("user") is not None:
-            self._users[m.group("zid")] = m.group("user")
-        if m.group("cached") is None and self._filling.get(thread) == key:
-            return  # cache fill, not a message
-        self._filling.pop(thread, None)
+            self._users[zid] = m.group("user")
+        fill = self._filling.pop(thread, None)
+        if fill is not None and m.group("cached") is None:
+            fill_key, fill_flow, fill_zid, logged = fill
+            what_b, flow_b = m.group("what"), m.group("flow")
+            if key == fill_key and fill_flow in (None, flow_b) and fill_zid in (None, zid) and what_b not in logged:
+                self._filling[thread] = (key, fill_flow, zid, logged | {what_b})
+                return  # a line of the fill, not a message
+        if m.group("denied") is None:
+            return
         what = m.group("what").decode(errors="replace").strip().lower()
         flow = m.group("flow").decode()
         kind = "other" if flow != "ingress" else "put" if what == "put" else "query" if what == "query" else "other"
