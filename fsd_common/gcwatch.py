@@ -27,7 +27,7 @@ _freeze_depth = 0
 
 class GcWatch:
     """`with GcWatch() as watch:` around a service's run, entered once it has started: the objects
-    that exist then collected once and frozen, every later collection counted."""
+    that exist then frozen, every later collection counted."""
 
     def __init__(self) -> None:
         self.collections = [0, 0, 0]  # per generation
@@ -40,7 +40,10 @@ class GcWatch:
         global _freeze_depth
         with _freeze_lock:
             if _freeze_depth == 0:
-                gc.collect()  # what is garbage now is freed, not frozen for the process's lifetime
+                # No collection first: in the compensator at this point one finds nothing to free (0
+                # unreachable of ~116 000 objects, 54 ms), and in a process that runs several services
+                # (the tests) it would stop them all while it walks the whole heap (a 1 kHz test's
+                # tips then came from a backlog). The freeze itself only moves a list.
                 gc.freeze()
             _freeze_depth += 1
         self.frozen = gc.get_freeze_count()
