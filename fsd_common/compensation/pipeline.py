@@ -56,9 +56,15 @@ class ArtifactLike(Protocol):
     """What the pipeline needs from a calibration artifact (fsd_common.calibration.artifact.Artifact,
     or the oracle built from the simulator's true parameters)."""
 
-    id: str
-    tip_offset_m: float
-    has_hand_force: bool
+    # read-only: an artifact may expose these as frozen fields or properties
+    @property
+    def id(self) -> str: ...
+
+    @property
+    def tip_offset_m(self) -> float: ...
+
+    @property
+    def has_hand_force(self) -> bool: ...
 
     def tool_weight(self, sensor: str, roll: float, tilt: float) -> tuple[Any, bool]: ...
 

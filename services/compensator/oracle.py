@@ -87,10 +87,10 @@ def physics_artifact(drill: RigidTool, *, tip_offset_m: float, wrist: RigidTool 
         arrays["hf_fW"] = np.asarray(hand.W if hand.fallback_W is None else hand.fallback_W, dtype=float)
         arrays["hf_fb"] = np.asarray(hand.b if hand.fallback_b is None else hand.fallback_b, dtype=float)
         arrays["hf_adj"] = np.eye(6) if hand.drill_to_wrist is None else np.asarray(hand.drill_to_wrist, dtype=float)
-        lo, hi = np.asarray(hand.lo, dtype=float), np.asarray(hand.hi, dtype=float)
-        arrays["hf_lo"], arrays["hf_hi"] = lo, hi
-        arrays["hf_mean"] = (lo + hi) / 2
-        arrays["hf_prec"] = np.diag(1.0 / np.maximum((hi - lo) / 2, 1e-9) ** 2)
+        hand_lo, hand_hi = np.asarray(hand.lo, dtype=float), np.asarray(hand.hi, dtype=float)
+        arrays["hf_lo"], arrays["hf_hi"] = hand_lo, hand_hi
+        arrays["hf_mean"] = (hand_lo + hand_hi) / 2
+        arrays["hf_prec"] = np.diag(1.0 / np.maximum((hand_hi - hand_lo) / 2, 1e-9) ** 2)
         hand_spec = {
             "variant": hand.variant, "orientation_features": False, "features": list(FEATURES),
             "drill_to_wrist": "hf_adj", "model": {"kind": "linear", "W": "hf_W", "b": "hf_b"},

@@ -137,7 +137,7 @@ class Reporter:
     def publish_alarm(self, now_ns: int) -> None:
         a = self.alarm
         msg = TipAlarm(stamp=now_ns, state=self.alarm_state(now_ns), magnitude=a.magnitude,
-                       warn_level=a.warn_n, limit_level=a.limit_n, flags=a.flags)
+                       warn_level=a.warn_n, limit_level=a.limit_n, flags=list(a.flags))
         self._last_alarm_ns = now_ns
         with self._pub_lock:
             self.alarm_pub.put(msg)
