@@ -32,7 +32,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.common import child_env, cpu_seconds, free_port  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
-from fsd_common.messages import WrenchSample  # noqa: E402
+from fsd_common.messages import Health, WrenchSample  # noqa: E402
 from fsd_common.zsession import open_session  # noqa: E402
 from services.simulator.boxes import SimNetFTBox  # noqa: E402
 from services.simulator.scene import ConstantScene  # noqa: E402
@@ -92,6 +92,12 @@ def measure(rate: float, seconds: float, buffer: int = 1) -> dict[str, Any]:
                     got[0] += 1
 
             s.declare_subscriber("fsd/bench/drill/measured_cf", on_sample)
+            health: list[dict[str, int]] = [{}]  # the bridge's latest health counters
+
+            def on_health(sample) -> None:
+                health[0] = Health.decode(sample.payload.to_bytes()).counters
+
+            s.declare_subscriber("fsd/bench/health/netft-bridge/drill", on_health)
             bridge = subprocess.Popen([*run, "netft-bridge", "--config", str(cfg_path), "--name", "drill"], env=env)
             procs.append(bridge)
             deadline = time.monotonic() + 10
@@ -143,7 +149,8 @@ def measure(rate: float, seconds: float, buffer: int = 1) -> dict[str, Any]:
         box.close()
     assert bare_proc.returncode == 0
     return {"sent": sent, "received": received, "window": window, "bridge_cpu_s": cpu, "fsd_lat": fsd_lat,
-            "bare_lat": bare_arr, "bare_cpu_s": bare_cpu - bare_cpu0}
+            "bare_lat": bare_arr, "bare_cpu_s": bare_cpu - bare_cpu0,
+            "gc": {k: v for k, v in health[0].items() if k.startswith("gc_")}}
 
 
 def main(rate: float, seconds: float, buffer: int) -> int:
@@ -160,6 +167,10 @@ def main(rate: float, seconds: float, buffer: int) -> int:
     if fsd_lat.size and bare_arr.size:
         print(f"ratio fsd / bare             p50 {np.percentile(fsd_lat, 50) / np.percentile(bare_arr, 50):.2f}  "
               f"p99 {np.percentile(fsd_lat, 99) / np.percentile(bare_arr, 99):.2f}")
+    if r["gc"]:
+        g = r["gc"]
+        print(f"bridge garbage collections   {g['gc_collections']} ({g['gc_full_collections']} full), "
+              f"longest {g['gc_pause_max_us']} µs, all {g['gc_pause_total_us']} µs since its start")
     return 0 if sent == received else 1
 
 

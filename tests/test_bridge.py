@@ -165,3 +165,21 @@ def test_health_degrades_on_silence(make_session, router):
         box.silence(3.0)
         wait_until(lambda: cap.health.state == "error", timeout=4, what="error health")
         assert "no records" in cap.health.last_error or cap.health.last_error
+
+
+def test_health_counts_the_collectors_pauses(make_session, router):
+    """A collection stops the receive thread, and every record read after it is stamped that much
+    late: the bridge's health says how many there were and the longest (fsd_common.gcwatch). The
+    bridge runs in this process here, so a collection made here is one it counts."""
+    import gc
+
+    with rig(make_session, router, rate=200) as (_, cap, _b):
+        wait_until(lambda: cap.health and "gc_full_collections" in cap.health.counters, timeout=5,
+                   what="health with the collector's counters")
+        before = cap.health.counters["gc_full_collections"]
+        gc.collect()
+        wait_until(lambda: cap.health.counters["gc_full_collections"] > before, timeout=5,
+                   what="the full collection counted")
+        h = cap.health.counters
+        assert h["gc_collections"] >= h["gc_full_collections"] > before
+        assert h["gc_pause_total_us"] >= h["gc_pause_max_us"] >= 0

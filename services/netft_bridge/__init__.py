@@ -18,6 +18,7 @@ import time
 from fsd_common import netft
 from fsd_common.config import SensorConfig, SessionConfig
 from fsd_common.errors import ConfigError, FsdError, ProtocolError
+from fsd_common.gcwatch import GcWatch
 from fsd_common.messages import WrenchSample, encode_wire, wire
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
 
@@ -77,6 +78,7 @@ class Bridge:
         self.rate = RateMeter()
         self._history: list[tuple[float, dict[str, int]]] = []  # (monotonic, counters) over RECENT_S
         self._wire = wire(WrenchSample)
+        self.gc: GcWatch | None = None  # set by run(): the garbage collector's pauses delay receive stamps
 
     def _on_records(self, batch: netft.Batch) -> None:
         # up to 7000 records a second: no message objects, one encode per record. In buffered mode
@@ -102,6 +104,8 @@ class Bridge:
         """State and the reason as of now: silence is `error`; recent loss, dropped records, a
         nonzero status word or a low rate are `degraded`; a reason that is over is not repeated."""
         counters = self.client.counters.as_dict()
+        if self.gc is not None:
+            counters |= self.gc.counters()
         rate = self.rate.update(counters["samples"])
         now = time.monotonic()
         self._history = [(t, c) for t, c in self._history if now - t <= RECENT_S] + [(now, counters)]
@@ -140,6 +144,9 @@ def run(cfg: SessionConfig, name: str, stop: threading.Event | None = None) -> N
         receiver = threading.Thread(target=bridge.client.run, name=f"rdt-{name}", daemon=True)
         receiver.start()
         log.info("%s: streaming from %s:%d to %s", name, sensor.host, sensor.port, rt.keys.measured_cf(name))
-        stop.wait()
+        # started: what exists now is frozen out of later collections (fsd_common.gcwatch); a pause
+        # stops the receiver, and every record read after it is stamped that much late
+        with GcWatch() as bridge.gc:
+            stop.wait()
         bridge.client.stop()
         receiver.join(timeout=1.0)
