@@ -572,7 +572,8 @@ def doc(text: str) -> Any:
 class WrenchSample(Message):
     """One Net F/T record, raw (no tare applied), in SI units, on <sensor>/measured_cf."""
 
-    stamp: int = doc("host receive time, ns since the Unix epoch (CLOCK_REALTIME)")
+    stamp: int = doc("host receive time (the kernel's, where it stamps datagrams), ns since the Unix epoch "
+                     "(CLOCK_REALTIME)")
     seq: int = doc("the bridge's own counter, +1 per published record")
     rdt_seq: int = doc("the box's RDT sequence (restarts at 1 per start request)")
     ft_seq: int = doc("the box's 7000 Hz internal sample counter since power-up")

@@ -13,9 +13,11 @@ from __future__ import annotations
 
 import logging
 import math
+import platform
 import select
 import socket
 import struct
+import sys
 import threading
 import time
 import urllib.request
@@ -500,6 +502,37 @@ def decode_record(data: bytes | memoryview) -> RdtRecord:
 Batch = list[tuple[RdtRecord, int]]  # genuine records with their receive stamps, oldest first
 DRAIN = 64  # datagrams read per wake-up at most (what the kernel queued while we worked)
 
+# The kernel's receive time of each datagram (Linux SO_TIMESTAMPNS, CLOCK_REALTIME, like
+# time.time_ns()): a datagram that waited in the socket while the receive thread was descheduled,
+# paused by the garbage collector or draining a backlog keeps the time it arrived. Python's socket
+# module does not name the option; 35 is its value in Linux's asm-generic and x86 headers (other
+# architectures differ), with a 64-bit timespec on these 64-bit machines.
+_SO_TIMESTAMPNS = 35 if sys.platform == "linux" and platform.machine() in ("x86_64", "aarch64") else None
+_TIMESPEC = struct.Struct("=qq")
+_ANCILLARY = socket.CMSG_SPACE(_TIMESPEC.size) if _SO_TIMESTAMPNS is not None else 0
+
+
+def enable_kernel_stamps(sock: socket.socket) -> bool:
+    """Ask the kernel to stamp every datagram `sock` receives; False where it cannot (the receive
+    loop then stamps when it reads)."""
+    if _SO_TIMESTAMPNS is None:
+        return False
+    try:
+        sock.setsockopt(socket.SOL_SOCKET, _SO_TIMESTAMPNS, 1)
+    except OSError:
+        return False
+    return True
+
+
+def kernel_stamp(ancdata: list[tuple[int, int, bytes]]) -> int:
+    """The kernel's receive stamp (ns since the Unix epoch) in a recvmsg's ancillary data; 0 if
+    there is none."""
+    for level, kind, data in ancdata:
+        if level == socket.SOL_SOCKET and kind == _SO_TIMESTAMPNS and len(data) >= _TIMESPEC.size:
+            sec, nsec = _TIMESPEC.unpack_from(data)
+            return sec * 1_000_000_000 + nsec
+    return 0
+
 
 class RdtClient:
     """Owns one box's RDT stream: start, receive, account, restart on silence, stop on exit.
@@ -507,7 +540,8 @@ class RdtClient:
     `buffer_size` 1 requests real-time mode, where a datagram that is not exactly one record is
     `malformed`; k > 1 requests buffered mode (the box's "RDT buffer size", set on its web page, says
     how many records it packs), where a datagram of 1..40 whole records is accepted and record i of
-    n is stamped (n-1-i) periods before the datagram's arrival. `StreamGuard` decides which records
+    n is stamped (n-1-i) periods before the datagram's arrival. Arrival is the kernel's receive time
+    where it stamps datagrams (`kernel_stamps`; Linux), else the time the loop read it. `StreamGuard` decides which records
     are genuine. No genuine record for `stall_timeout_s` (a silent box, or one that only sends what
     the guard refuses) re-sends the start request.
 
@@ -547,6 +581,7 @@ class RdtClient:
         self._stop = threading.Event()
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
         self._sock.setsockopt(socket.SOL_SOCKET, socket.SO_RCVBUF, recv_buffer)
+        self.kernel_stamps = enable_kernel_stamps(self._sock)
         self._sock.connect((host, port))
         # non-blocking, waited on with poll: a socket timeout would make every recv wait first,
         # even one meant only to drain what the kernel has already queued
@@ -573,7 +608,9 @@ class RdtClient:
     def run(self) -> None:
         """Receive until stop(); then send the stop command and close the socket."""
         buf = bytearray(RECORD.size * MAX_BUFFER + 1)  # +1: a longer datagram shows as too long
+        bufs = [buf]
         view = memoryview(buf)
+        kernel_stamps = self.kernel_stamps
         sock = self._sock
         poll = self._poll.poll
         self.start()
@@ -590,14 +627,18 @@ class RdtClient:
                         break
                     wait = 0
                     try:
-                        n = sock.recv_into(buf)
+                        if kernel_stamps:
+                            n, ancdata, _, _ = sock.recvmsg_into(bufs, _ANCILLARY)
+                            recv_ns = kernel_stamp(ancdata) or time.time_ns()
+                        else:
+                            n, recv_ns = sock.recv_into(buf), time.time_ns()
                     except (BlockingIOError, InterruptedError):
                         break
                     except ConnectionRefusedError:
                         self._error(f"{self.host}:{self.port} refused (box down or wrong address)")
                         time.sleep(0.01)
                         break
-                    self._take(view[:n], time.time_ns(), batch)
+                    self._take(view[:n], recv_ns, batch)
                 now = time.monotonic()
                 if batch:
                     last_ok, in_outage = now, False

@@ -43,6 +43,7 @@ class ScriptedBox:
         self.script = script
         self.burst = burst  # datagrams between short sleeps, so a reader is never flooded past its buffer
         self.commands: list[int] = []
+        self.sent_ns: list[tuple[int, int]] = []  # per datagram sent: time.time_ns() before and after
         self.done = threading.Event()
         self._starts = threading.Condition()
         self.start_requests = 0
@@ -103,7 +104,9 @@ class ScriptedBox:
                 time.sleep(item.seconds)
             else:
                 assert self._client is not None
+                before = time.time_ns()
                 self._sock.sendto(item, self._client)  # type: ignore[arg-type]
+                self.sent_ns.append((before, time.time_ns()))
                 starts_at_last_send = self.start_requests
                 sent += 1
                 if sent % self.burst == 0:

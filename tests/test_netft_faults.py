@@ -6,6 +6,7 @@ must say exactly what was injected."""
 from __future__ import annotations
 
 import random
+import socket
 import threading
 import time
 from collections import Counter
@@ -370,3 +371,56 @@ def test_injected_values_never_reach_the_bus(make_session, router):
     c = health[-1].counters
     assert c["lost"] == 3000 // 50
     assert (c["malformed"], c["suspect"], c["out_of_order"]) == (junk[72], junk[36], 0)
+
+
+class StallingReceiver:
+    """Keeps (rdt, stamp) of every record, and holds the receive thread for `stall_s` on the first
+    batch: what a garbage-collector pause, a descheduled thread or a slow publish does to it."""
+
+    def __init__(self, stall_s: float) -> None:
+        self.stall_s = stall_s
+        self.stamps: list[tuple[int, int]] = []
+
+    def __call__(self, batch: netft.Batch) -> None:
+        first = not self.stamps
+        self.stamps.extend((rec.rdt_sequence, t) for rec, t in batch)
+        if first:
+            time.sleep(self.stall_s)
+
+
+def _kernel_stamps_here() -> bool:
+    with socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as s:
+        return netft.enable_kernel_stamps(s)
+
+
+@pytest.mark.skipif(not _kernel_stamps_here(),
+                    reason="no kernel receive stamps on this platform (the loop stamps when it reads)")
+def test_a_record_that_waited_in_the_socket_keeps_the_time_it_arrived():
+    """Records that came in while the receive thread was held are stamped when the kernel received
+    them, not when the loop got round to reading them: each stamp lies within its datagram's send
+    (loopback delivers inside the sender's call). A loop that stamps on reading gives every record
+    of the stall the time of the read, up to 0.3 s late."""
+    n = 400
+    script: list[object] = [Pause(0.05)]  # the kernel's stamping is switched on asynchronously
+    for k, dgram in enumerate(clean(n, 1, 100)):
+        script += [dgram, Pause(0.001)] if k % 2 else [dgram]
+    got = StallingReceiver(stall_s=0.3)
+    with ScriptedBox(script, burst=10**9) as box:
+        client = netft.RdtClient("127.0.0.1", box.port, CAL, got, rate_hz=RATE_HZ, stall_timeout_s=5.0)
+        t = threading.Thread(target=client.run, daemon=True)
+        t.start()
+        try:
+            assert box.done.wait(10), f"the box did not finish its script (commands {box.commands})"
+            wait_until(lambda: len(got.stamps) == n, timeout=5, what="every record")
+        finally:
+            client.stop()
+            t.join(2)
+    assert client.kernel_stamps
+    assert [r for r, _ in got.stamps] == list(range(1, n + 1))
+    # the stall covered most of the script (about 0.2 s of sending): those records were read late
+    first_read_done = box.sent_ns[0][1] + int(0.3e9)
+    held = [k for k, (before, _) in enumerate(box.sent_ns) if before < first_read_done and k > 0]
+    assert len(held) > n / 4, "the test must hold records in the socket"
+    late = [(k + 1, stamp - box.sent_ns[k][1]) for k, (_, stamp) in enumerate(got.stamps)
+            if not box.sent_ns[k][0] <= stamp <= box.sent_ns[k][1] + 1_000_000]
+    assert not late, f"records stamped outside their send (rdt, ns after it): {late[:5]}"
