@@ -15,7 +15,11 @@ process, which would then refuse roslibpy's Twisted transport). What it does, li
   optionally `measured_js` (sensor_msgs/JointState) and `operating_state` (crtk_msgs/OperatingState
   or the older crtk_msgs/operating_state) under a namespace, at `rate_hz`;
 - `stop()` closes every connection and the listening socket; `start()` again binds the same port
-  (reconnect tests); `inject()` sends one raw frame (malformed-message tests).
+  (reconnect tests); `inject()` sends one raw frame (malformed-message tests);
+- time: `header.stamp` is the robot's clock, `clock_offset_s` away from the host's (`header_stamps=False`:
+  zero, as publishers that never fill it send); `hold(s)` keeps the messages it makes for `s` seconds and
+  then sends them at once (a stalled network or rosbridge); `ramp_mm` moves x by that much per message,
+  so a test can tell which message a state came from; `made_ns[seq]` is the host time each was made.
 
 Usage:  with FakeRosbridge(rate_hz=100) as fake: ... fake.port ...; fake.set_pose(...)
 Standalone:  python -m tests.fake_rosbridge --port 9090
@@ -59,12 +63,19 @@ class FakeRosbridge:
 
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, namespace: str = "/REMS/Research",
                  rate_hz: float = 100.0, pose_type: str = POSE_STAMPED, joint_names: tuple[str, ...] | None = None,
-                 state_type: str | None = OPERATING_STATE, rosapi: bool = True, frame_id: str = "base") -> None:
+                 state_type: str | None = OPERATING_STATE, rosapi: bool = True, frame_id: str = "base",
+                 clock_offset_s: float = 0.0, header_stamps: bool = True, ramp_mm: float = 0.0) -> None:
         self.host, self.port = host, port
         self.ns = namespace.rstrip("/")
         self.rate_hz = rate_hz
         self.rosapi = rosapi
         self.frame_id = frame_id
+        self.clock_offset_ns = round(clock_offset_s * 1e9)
+        self.header_stamps = header_stamps
+        self.ramp_mm = ramp_mm
+        self._hold_until = 0.0  # time.monotonic() until which made messages are kept back
+        self._held: list[tuple[str, Any]] = []
+        self.made_ns: dict[int, int] = {}  # seq -> host time.time_ns() when the message was made
         self.topics: dict[str, str] = {self.topic("measured_cp"): pose_type}
         if joint_names is not None:
             self.topics[self.topic("measured_js")] = JOINT_STATE
@@ -113,6 +124,11 @@ class FakeRosbridge:
         """Pause/resume the robot's topics while keeping connections open (staleness without a close)."""
         with self._lock:
             self._streaming = on
+
+    def hold(self, seconds: float) -> None:
+        """Keep back every message made in the next `seconds`, then send them together."""
+        with self._lock:
+            self._hold_until = time.monotonic() + seconds
 
     def inject(self, frame: str | dict[str, Any]) -> None:
         """Send one raw frame (text, or a dict to JSON-encode) to every connected client."""
@@ -251,7 +267,11 @@ class FakeRosbridge:
                 self._seq += 1
                 pos, quat, joints, state = self._position_mm, self._quat, self._joints, self._state
                 seq = self._seq
+                holding = time.monotonic() < self._hold_until
+            if self.ramp_mm:
+                pos = (pos[0] + self.ramp_mm * seq, pos[1], pos[2])
             header = self._header(seq)
+            batch: list[tuple[str, Any]] = []
             for topic, typ in self.topics.items():
                 if topic.endswith("/measured_cp"):
                     msg = self._pose_msg(typ, header, pos, quat)
@@ -260,10 +280,18 @@ class FakeRosbridge:
                            "velocity": [], "effort": []}
                 else:
                     msg = {"header": header, "state": state, "is_homed": True, "is_busy": False}
+                batch.append((topic, msg))
+            if holding:
+                self._held += batch
+                continue
+            batch, self._held = self._held + batch, []
+            for topic, msg in batch:
                 self._send_topic(topic, msg)
 
     def _header(self, seq: int) -> dict[str, Any]:
         ns = time.time_ns()
+        self.made_ns[seq] = ns
+        ns = ns + self.clock_offset_ns if self.header_stamps else 0
         return {"seq": seq, "stamp": {"secs": ns // 1_000_000_000, "nsecs": ns % 1_000_000_000},
                 "frame_id": self.frame_id}
 

@@ -18,11 +18,14 @@ from collections.abc import Iterator
 from pathlib import Path
 
 import pytest
+from hypothesis import given
+from hypothesis import strategies as st
 
 from fsd_common.config import SessionConfig
 from fsd_common.keys import Keys
 from fsd_common.messages import JointState
 from fsd_common.zsession import open_session
+from services.robot_bridge.rosbridge import header_ns
 from tests.fake_rosbridge import OPERATING_STATE_OLD, TRANSFORM_STAMPED, FakeRosbridge
 from tests.helpers import RobotWatch, free_port, wait_until
 
@@ -219,3 +222,91 @@ def test_wrong_topic_type_is_reported(make_session, router, tmp_path):
             wait_until(lambda: w.health_where(lambda h: "lost" in h.last_error), timeout=8, what="connection lost")
     finally:
         fake.stop()
+
+
+RAMP_M = 1e-5  # the fake moves x by 0.01 mm a message: a state's x says which message it came from
+
+
+def _stamp_errors_ms(w: RobotWatch, fake: FakeRosbridge, after_seq: int) -> dict[int, float]:
+    """Per message (by seq) after `after_seq`: its state's stamp minus the host time it was made, ms."""
+    with w.lock:
+        js = list(w.js)
+    errors = {}
+    for j in js:
+        seq = round(j.position[0] / RAMP_M)
+        if seq > after_seq and seq in fake.made_ns:
+            errors[seq] = (j.stamp - fake.made_ns[seq]) / 1e6
+    return errors
+
+
+def test_a_held_burst_keeps_the_robots_spacing_on_the_host_clock(make_session, router, tmp_path):
+    """rosbridge (or the network) holds the robot's poses for 0.2 s and delivers them at once. Their
+    stamps are the poses' header.stamp, on a robot clock an hour off the host's, moved onto the host
+    clock: each lies within a few ms of when the robot made it. Stamped on receipt, the burst would
+    share one time, up to 0.2 s late, and a moving tool would pair with stale poses."""
+    fake = FakeRosbridge(port=free_port(), rate_hz=100, clock_offset_s=-3600.0, ramp_mm=RAMP_M * 1e3).start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port)
+        router(cfg)
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            w = RobotWatch(s, Keys(cfg.session))
+            wait_until(lambda: w.count() >= 100, timeout=STARTUP_S, what="100 states")
+            settled = max(fake.made_ns)  # the pin has seen a second of states by now
+            hold_start = time.time_ns()
+            fake.hold(0.2)
+            time.sleep(0.2)
+            n = w.count()
+            wait_until(lambda: w.count() >= n + 50, timeout=10, what="states after the hold")
+            h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= n + 50), timeout=5,
+                           what="health after the hold")
+        errors = _stamp_errors_ms(w, fake, settled)
+    finally:
+        fake.stop()
+    held = [q for q, t in fake.made_ns.items() if hold_start <= t <= hold_start + 150_000_000]
+    assert len(held) >= 10 and all(q in errors for q in held), "the test must hold poses back"
+    worst = max(errors.items(), key=lambda kv: abs(kv[1]))
+    assert all(-1.0 <= e <= 10.0 for e in errors.values()), f"stamp minus made, worst (seq, ms): {worst}"
+    assert h.counters["unstamped"] == 0 and h.counters["clock_resets"] == 0
+
+
+def test_poses_without_a_header_stamp_are_stamped_on_receipt_and_counted(make_session, router, tmp_path):
+    """Publishers that never fill header.stamp send zero: such a pose takes the time it arrived."""
+    fake = FakeRosbridge(port=free_port(), rate_hz=100, header_stamps=False, ramp_mm=RAMP_M * 1e3).start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port)
+        router(cfg)
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            w = RobotWatch(s, Keys(cfg.session))
+            wait_until(lambda: w.count() >= 50, timeout=STARTUP_S, what="50 states")
+            h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= 50), timeout=5,
+                           what="health")
+        errors = _stamp_errors_ms(w, fake, 0)
+    finally:
+        fake.stop()
+    assert h.counters["unstamped"] == h.counters["samples"] >= 50
+    # on the host clock, after the pose was made (never the zero header's 1970)
+    assert len(errors) >= 50 and all(0 <= e < 1000 for e in errors.values())
+
+
+@given(st.one_of(st.none(), st.booleans(), st.integers(), st.floats(), st.text(max_size=5),
+                 st.lists(st.integers(), max_size=3),
+                 st.dictionaries(st.sampled_from(["secs", "nsecs", "sec", "nanosec", "x"]),
+                                 st.one_of(st.integers(-2, 2**63), st.floats(), st.text(max_size=3), st.booleans(),
+                                           st.none()),
+                                 max_size=4)))
+def test_header_stamp_is_a_time_or_zero_never_an_error(stamp):
+    """Whatever a robot puts in header.stamp, the adapter reads a time only from whole, non-negative
+    seconds and nanoseconds below one second (ROS 1 or ROS 2 names); anything else is 0."""
+    ns = header_ns({"header": {"stamp": stamp}})
+    ok = None
+    if isinstance(stamp, dict):
+        pair = (stamp.get("secs"), stamp.get("nsecs")) if "secs" in stamp else (stamp.get("sec"), stamp.get("nanosec"))
+        if all(type(v) is int for v in pair) and pair[0] >= 0 and 0 <= pair[1] < 10**9:
+            ok = pair[0] * 10**9 + pair[1]
+    assert ns == (ok or 0)
+
+
+def test_header_stamp_of_ros1_and_ros2_messages():
+    assert header_ns({"header": {"stamp": {"secs": 3, "nsecs": 5}}}) == 3_000_000_005
+    assert header_ns({"header": {"stamp": {"sec": 3, "nanosec": 5}}}) == 3_000_000_005
+    assert header_ns({"header": {}}) == header_ns({}) == header_ns("junk") == 0

@@ -7,7 +7,11 @@ crtk_msgs/operating_state before CRTK 1.1). Every valid `measured_cp` gives one 
 x, y, z (m), roll, tilt (rad) in the convention of fsd_common/kinematics.py: from `measured_js` when it
 carries roll and tilt and is fresh, otherwise from the pose's quaternion (quat -> matrix -> roll_tilt).
 `enabled` is `operating_state.state == "ENABLED"` (True when `operating_state` is configured as '').
-The stamp is the host receive time, taken in the roslibpy callback.
+The stamp is the pose's `header.stamp` moved onto the host clock by the least-delayed message of the
+last 10 s (`timebase.ClockPin`, as the `udp` adapter does): a burst that a stalled network, rosbridge or
+reactor delivers at once keeps the robot's spacing. Only the robot clock's rate is trusted, not its
+setting. A pose without a usable header stamp (zero, missing, not numbers) is stamped with its
+receive time, taken in the roslibpy callback, and counted `unstamped`.
 
 roslibpy (Twisted transport) has one reactor per process that cannot be restarted: run one adapter per
 process (`fsd run robot-bridge`), and it calls `terminate()` once at exit. Callbacks run on the single
@@ -31,6 +35,7 @@ from typing import Any
 from fsd_common import kinematics
 from fsd_common.errors import ConfigError
 from fsd_common.robot_udp import JOINT_NAMES
+from fsd_common.timebase import ClockPin
 
 log = logging.getLogger(__name__)
 
@@ -103,9 +108,11 @@ class Adapter:
         self._stale = False
         self._own_error = ""
         self._warned_convention = False
+        self._pin = ClockPin()  # header.stamp (the robot's clock) -> host clock
         extra = sink.counters.extra
         for k in ("connects", "disconnects", "stale_events", "type_lookup_failures", "wrong_type",
-                  "off_convention", "js_samples", "js_without_roll_tilt", "state_samples"):
+                  "off_convention", "js_samples", "js_without_roll_tilt", "state_samples", "unstamped",
+                  "clock_resets"):
             extra.setdefault(k, 0)
 
     # --- the adapter thread ----------------------------------------------------------------------
@@ -267,7 +274,7 @@ class Adapter:
                 self._js = (time.monotonic_ns(), roll, tilt)
         cp = self.streams["measured_cp"]
         while cp.queue:
-            stamp, msg = cp.queue.popleft()
+            received_ns, msg = cp.queue.popleft()
             try:
                 position, orientation = _pose(msg)
                 xyz = tuple(_num(position[k]) * self.scale for k in "xyz")
@@ -287,6 +294,13 @@ class Adapter:
             else:
                 roll, tilt = kinematics.roll_tilt(R)
             self._last_cp = time.monotonic()
+            robot_ns = header_ns(msg)
+            if robot_ns:
+                stamp = self._pin(robot_ns, received_ns)
+                c.extra["clock_resets"] = self._pin.resets
+            else:
+                stamp = received_ns
+                c.extra["unstamped"] += 1
             self.sink(JOINT_NAMES, (*xyz, roll, tilt), (), self._enabled, stamp=stamp)
 
     def _malformed(self, s: _Stream, exc: BaseException) -> None:
@@ -341,6 +355,19 @@ def _num(v: Any) -> float:
     if not math.isfinite(f):
         raise ValueError(f"non-finite number {v!r}")
     return f
+
+
+def header_ns(msg: Any) -> int:
+    """`header.stamp` in ns (ROS 1 `secs`/`nsecs`, ROS 2 `sec`/`nanosec`); 0 when it is missing, zero
+    or not a time: the caller then stamps on receipt."""
+    try:
+        st = msg["header"]["stamp"]
+        secs, nsecs = (st["secs"], st["nsecs"]) if "secs" in st else (st["sec"], st["nanosec"])
+    except (KeyError, TypeError):
+        return 0
+    if not all(type(v) is int for v in (secs, nsecs)) or secs < 0 or not 0 <= nsecs < 1_000_000_000:
+        return 0
+    return secs * 1_000_000_000 + nsecs
 
 
 def _pose(msg: Any) -> tuple[Any, Any]:
