@@ -239,29 +239,37 @@ def _stamp_errors_ms(w: RobotWatch, fake: FakeRosbridge, after_seq: int) -> dict
     return errors
 
 
+@contextlib.contextmanager
+def watched_bridge(fake: FakeRosbridge, make_session: object, router: object, tmp_path: Path) -> Iterator[RobotWatch]:
+    """`fake` started, a session on it with its router, the bridge subprocess, and a watch of what it
+    publishes; the fake stopped after."""
+    fake.start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port)
+        router(cfg)  # type: ignore[operator]
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            yield RobotWatch(s, Keys(cfg.session))
+    finally:
+        fake.stop()
+
+
 def test_a_held_burst_keeps_the_robots_spacing_on_the_host_clock(make_session, router, tmp_path):
     """rosbridge (or the network) holds the robot's poses for 0.2 s and delivers them at once. Their
     stamps are the poses' header.stamp, on a robot clock an hour off the host's, moved onto the host
     clock: each lies within a few ms of when the robot made it. Stamped on receipt, the burst would
     share one time, up to 0.2 s late, and a moving tool would pair with stale poses."""
-    fake = FakeRosbridge(port=free_port(), rate_hz=100, clock_offset_s=-3600.0, ramp_mm=RAMP_M * 1e3).start()
-    try:
-        cfg = rosbridge_session(make_session, fake.port)
-        router(cfg)
-        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
-            w = RobotWatch(s, Keys(cfg.session))
-            wait_until(lambda: w.count() >= 100, timeout=STARTUP_S, what="100 states")
-            settled = max(fake.made_ns)  # the pin has seen a second of states by now
-            hold_start = time.time_ns()
-            fake.hold(0.2)
-            time.sleep(0.2)
-            n = w.count()
-            wait_until(lambda: w.count() >= n + 50, timeout=10, what="states after the hold")
-            h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= n + 50), timeout=5,
-                           what="health after the hold")
-        errors = _stamp_errors_ms(w, fake, settled)
-    finally:
-        fake.stop()
+    fake = FakeRosbridge(port=free_port(), rate_hz=100, clock_offset_s=-3600.0, ramp_mm=RAMP_M * 1e3)
+    with watched_bridge(fake, make_session, router, tmp_path) as w:
+        wait_until(lambda: w.count() >= 100, timeout=STARTUP_S, what="100 states")
+        settled = max(fake.made_ns)  # the pin has seen a second of states by now
+        hold_start = time.time_ns()
+        fake.hold(0.2)
+        time.sleep(0.2)
+        n = w.count()
+        wait_until(lambda: w.count() >= n + 50, timeout=10, what="states after the hold")
+        h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= n + 50), timeout=5,
+                       what="health after the hold")
+    errors = _stamp_errors_ms(w, fake, settled)
     held = [q for q, t in fake.made_ns.items() if hold_start <= t <= hold_start + 150_000_000]
     assert len(held) >= 10 and all(q in errors for q in held), "the test must hold poses back"
     worst = max(errors.items(), key=lambda kv: abs(kv[1]))
@@ -271,18 +279,11 @@ def test_a_held_burst_keeps_the_robots_spacing_on_the_host_clock(make_session, r
 
 def test_poses_without_a_header_stamp_are_stamped_on_receipt_and_counted(make_session, router, tmp_path):
     """Publishers that never fill header.stamp send zero: such a pose takes the time it arrived."""
-    fake = FakeRosbridge(port=free_port(), rate_hz=100, header_stamps=False, ramp_mm=RAMP_M * 1e3).start()
-    try:
-        cfg = rosbridge_session(make_session, fake.port)
-        router(cfg)
-        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
-            w = RobotWatch(s, Keys(cfg.session))
-            wait_until(lambda: w.count() >= 50, timeout=STARTUP_S, what="50 states")
-            h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= 50), timeout=5,
-                           what="health")
-        errors = _stamp_errors_ms(w, fake, 0)
-    finally:
-        fake.stop()
+    fake = FakeRosbridge(port=free_port(), rate_hz=100, header_stamps=False, ramp_mm=RAMP_M * 1e3)
+    with watched_bridge(fake, make_session, router, tmp_path) as w:
+        wait_until(lambda: w.count() >= 50, timeout=STARTUP_S, what="50 states")
+        h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= 50), timeout=5, what="health")
+    errors = _stamp_errors_ms(w, fake, 0)
     assert h.counters["unstamped"] == h.counters["samples"] >= 50
     # on the host clock, after the pose was made (never the zero header's 1970)
     assert len(errors) >= 50 and all(0 <= e < 1000 for e in errors.values())
