@@ -488,12 +488,25 @@ def test_malformed_input_is_counted_and_dropped(rig):
     a = make_art(0.3, 0.12)
     r = rig(artifact=a)
     k = _keys(r.cfg)
-    for key in (k.measured_cf("drill"), k.measured_js, k.measured_cf("wrist")):
-        r.session.put(key, b"\x93junk")
-    r.session.put(k.measured_js, JointState(stamp=time.time_ns(), seq=1, name=("a",), position=(0.0,),
-                                            velocity=(), enabled=True).encode())
-    wait_until(lambda: r.status().counters["malformed"] >= 4, what="malformed counted")
-    r.wait_tips(50)
+    no_roll_tilt = JointState(stamp=time.time_ns(), seq=1, name=("a",), position=(0.0,), velocity=(),
+                              enabled=True).encode()
+    inputs = ((k.measured_cf("drill"), b"\x93junk"), (k.measured_js, b"\x93junk"),
+              (k.measured_cf("wrist"), b"\x93junk"), (k.measured_js, no_roll_tilt))
+    for key, payload in inputs:  # one at a time, so each input's count is its own
+        before = r.status().counters["malformed"]
+        # put again if it does not show within a second: the wrist and robot inputs are rings that keep
+        # the newest, so a worker stalled on a loaded machine may drop the oldest, which the test put
+        for _ in range(5):
+            r.session.put(key, payload)
+            deadline = time.monotonic() + 1.0
+            while r.status().counters["malformed"] == before and time.monotonic() < deadline:
+                time.sleep(0.01)
+            if r.status().counters["malformed"] > before:
+                break
+        else:
+            raise AssertionError(f"{payload!r} on {key} never counted as malformed: {r.status().counters}")
+    assert r.status().state == "degraded"  # the last problem shows in the status for a while
+    r.wait_tips(50)  # and the service goes on
 
 
 def test_no_artifact_means_no_calibration_until_one_arrives(rig):
