@@ -509,6 +509,41 @@ def test_malformed_input_is_counted_and_dropped(rig):
     r.wait_tips(50)  # and the service goes on
 
 
+def test_wrist_and_robot_samples_that_never_arrive_are_counted(rig):
+    """The wrist and robot inputs are rings that keep the newest: what a stalled worker lost there, or
+    the transport lost, shows as gaps in the publisher's seq (`wrist_overflow`, `robot_overflow`),
+    as the drill's do in `overflow`; a smaller seq is a restarted publisher, not a loss."""
+    r = rig(artifact=make_art(0.3, 0.12))
+    fd, k = r.feeder, _keys(r.cfg)
+    fd.wrist = None
+    fd.robot_on.clear()
+    time.sleep(0.1)  # the feeder's last wrist and robot samples are in
+    c0 = r.status().counters
+
+    def wrist(seq: int) -> bytes:
+        return WrenchSample(stamp=time.time_ns(), seq=seq, rdt_seq=seq, ft_seq=seq, status=0, force=(0.0,) * 3,
+                            torque=(0.0,) * 3, frame="wrist").encode()
+
+    def robot(seq: int) -> bytes:
+        return JointState(stamp=time.time_ns(), seq=seq, name=NAMES, position=(0.0, 0.0, 0.0, *POSE),
+                          velocity=(0.0,) * 5, enabled=True).encode()
+
+    # restarted at 1 (not a loss), 6..9 of the wrist and 4 of the robot never sent
+    wrist_seqs, robot_seqs = [*range(1, 6), *range(10, 13)], [1, 2, 3, 5, 6]
+    for seq in wrist_seqs:
+        r.session.put(k.measured_cf("wrist"), wrist(seq))
+        time.sleep(0.002)
+    for seq in robot_seqs:
+        r.session.put(k.measured_js, robot(seq))
+        time.sleep(0.002)
+    wait_until(lambda: r.status().counters["wrist"] - c0["wrist"] >= len(wrist_seqs)
+               and r.status().counters["robot"] - c0["robot"] >= len(robot_seqs), what="every sample in")
+    c = r.status().counters
+    assert c["wrist_overflow"] - c0["wrist_overflow"] == 4
+    assert c["robot_overflow"] - c0["robot_overflow"] == 1
+    assert c["overflow"] == c0["overflow"]  # the drill's own count is the drill's
+
+
 def test_no_artifact_means_no_calibration_until_one_arrives(rig):
     r = rig()
     r.feeder.drill = (0.0, 0.0, 0.3, 0.0, 0.0, 0.0)

@@ -51,7 +51,7 @@ class Intake:
         self._max_skew_ns = int(max_stamp_skew_s * 1e9)
         self.wrist_rx: Any = None  # the wrist and robot subscriptions' ring channels (set at start)
         self.robot_rx: Any = None
-        self._last_seq = 0
+        self._last_seq: dict[str, int] = {}  # per input: the last publisher `seq` seen
         self.batched = False  # the last drill payloads held batches (a bridge in RDT buffered mode)
         self._last_error = ""
         self._last_error_ns = 0
@@ -77,7 +77,7 @@ class Intake:
             stamps += st
         if not drills:
             return drills, []
-        self._count_gaps(drills)
+        self.counters.overflow += self._gaps("drill", [w.seq for w in drills])
         return drills, self.drill_clock.many([w.ft_seq for w in drills], stamps)
 
     def clock_counters(self) -> dict[str, int]:
@@ -112,15 +112,18 @@ class Intake:
             except zenoh.ZError:  # closed: stopping
                 return
 
-    def _count_gaps(self, drills: list[WrenchLike]) -> None:
-        """Drill samples that never reached the worker (the ring overflowed while it fell more than
-        `queue_max` behind, or the transport lost them) show as gaps in the bridge's `seq`."""
-        last = self._last_seq
-        for w in drills:
-            if last and w.seq > last + 1:
-                self.counters.overflow += w.seq - last - 1
-            last = w.seq  # a smaller seq is a restarted bridge: start counting from it
-        self._last_seq = last
+    def _gaps(self, stream: str, seqs: list[int]) -> int:
+        """Samples of `stream` that never reached the worker: gaps in its publisher's `seq`. A ring
+        dropped its oldest while the worker was behind (`queue_max` drill samples, AUX_RING wrist
+        and robot ones), or the transport lost them."""
+        last = self._last_seq.get(stream, 0)
+        lost = 0
+        for q in seqs:
+            if last and q > last + 1:
+                lost += q - last - 1
+            last = q  # a smaller seq is a restarted publisher: start counting from it
+        self._last_seq[stream] = last
+        return lost
 
     def dropped(self, exc: Exception) -> None:
         if isinstance(exc, (CodecError, ValueError)):  # malformed input: count it and drop it
@@ -159,6 +162,8 @@ class Intake:
         self.counters.robot += 1
         if self.plausible(js.stamp, time.time_ns(), "robot state"):
             self.poses.add(js.stamp, js.name, js.position, js.velocity)
+            # after add: a state it refused (no roll/tilt) is someone else's, not a step in the bridge's seq
+            self.counters.robot_overflow += self._gaps("robot", [js.seq])
 
     def _on_wrist(self, payload: bytes) -> None:
         now_ns = time.time_ns()
@@ -168,3 +173,4 @@ class Intake:
         if batch:
             self.wrists.add_many(self.wrist_clock.many([w.ft_seq for w in batch], stamps),
                                  [w.force + w.torque for w in batch])
+            self.counters.wrist_overflow += self._gaps("wrist", [w.seq for w in batch])

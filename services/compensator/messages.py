@@ -28,7 +28,7 @@ class CompensatorStatus(Message):
     scheduling: str = doc("how the compensator's threads are scheduled: other, fifo:<priority> "
                           "(compensator.realtime_priority; 'other (fifo:N refused: why)' when the OS refused), "
                           "or rr:<priority> when started so from outside")
-    counters: dict[str, int] = doc("drill, wrist, robot, published, malformed, overflow, reloads, refused, rezeros, "
-                                   "wrist_held, hand_outside_domain, ...")
+    counters: dict[str, int] = doc("drill, wrist, robot, published, malformed, overflow, wrist_overflow, "
+                                   "robot_overflow, reloads, refused, rezeros, wrist_held, hand_outside_domain, ...")
     in_domain: float = doc("share of the last 1000 tip samples whose hand wrench lay inside the hand-force model's "
                            "training domain (1.0 before any, or without a hand-force model)")

@@ -16,6 +16,8 @@ class Counters:
     published: int = 0
     malformed: int = 0
     overflow: int = 0
+    wrist_overflow: int = 0  # wrist samples that never reached the worker: gaps in the wrist bridge's seq
+    robot_overflow: int = 0  # robot states that never reached the worker: gaps in the robot bridge's seq
     errors: int = 0
     reloads: int = 0
     refused: int = 0
