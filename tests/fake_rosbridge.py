@@ -19,7 +19,8 @@ process, which would then refuse roslibpy's Twisted transport). What it does, li
 - time: `header.stamp` is the robot's clock, `clock_offset_s` away from the host's (`header_stamps=False`:
   zero, as publishers that never fill it send); `hold(s)` keeps the messages it makes for `s` seconds and
   then sends them at once (a stalled network or rosbridge); `ramp_mm` moves x by that much per message,
-  so a test can tell which message a state came from; `made_ns[seq]` is the host time each was made.
+  so a test can tell which message a state came from, and `joint_ramp_rad` every joint (measured_js,
+  whose header.stamp is `js_lag_s` behind the pose's); `made_ns[seq]` is the host time each was made.
 
 Usage:  with FakeRosbridge(rate_hz=100) as fake: ... fake.port ...; fake.set_pose(...)
 Standalone:  python -m tests.fake_rosbridge --port 9090
@@ -64,7 +65,8 @@ class FakeRosbridge:
     def __init__(self, host: str = "127.0.0.1", port: int = 0, *, namespace: str = "/REMS/Research",
                  rate_hz: float = 100.0, pose_type: str = POSE_STAMPED, joint_names: tuple[str, ...] | None = None,
                  state_type: str | None = OPERATING_STATE, rosapi: bool = True, frame_id: str = "base",
-                 clock_offset_s: float = 0.0, header_stamps: bool = True, ramp_mm: float = 0.0) -> None:
+                 clock_offset_s: float = 0.0, header_stamps: bool = True, ramp_mm: float = 0.0,
+                 joint_ramp_rad: float = 0.0, js_lag_s: float = 0.0) -> None:
         self.host, self.port = host, port
         self.ns = namespace.rstrip("/")
         self.rate_hz = rate_hz
@@ -73,6 +75,8 @@ class FakeRosbridge:
         self.clock_offset_ns = round(clock_offset_s * 1e9)
         self.header_stamps = header_stamps
         self.ramp_mm = ramp_mm
+        self.joint_ramp_rad = joint_ramp_rad
+        self.js_lag_ns = round(js_lag_s * 1e9)
         self._hold_until = 0.0  # time.monotonic() until which made messages are kept back
         self._held: list[tuple[str, Any]] = []
         self.made_ns: dict[int, int] = {}  # seq -> host time.time_ns() when the message was made
@@ -276,8 +280,8 @@ class FakeRosbridge:
                 if topic.endswith("/measured_cp"):
                     msg = self._pose_msg(typ, header, pos, quat)
                 elif topic.endswith("/measured_js"):
-                    msg = {"header": header, "name": list(self.joint_names), "position": list(joints),
-                           "velocity": [], "effort": []}
+                    msg = {"header": self._lagged(header, self.js_lag_ns), "name": list(self.joint_names),
+                           "position": [q + self.joint_ramp_rad * seq for q in joints], "velocity": [], "effort": []}
                 else:
                     msg = {"header": header, "state": state, "is_homed": True, "is_busy": False}
                 batch.append((topic, msg))
@@ -294,6 +298,15 @@ class FakeRosbridge:
         ns = ns + self.clock_offset_ns if self.header_stamps else 0
         return {"seq": seq, "stamp": {"secs": ns // 1_000_000_000, "nsecs": ns % 1_000_000_000},
                 "frame_id": self.frame_id}
+
+    @staticmethod
+    def _lagged(header: dict[str, Any], lag_ns: int) -> dict[str, Any]:
+        st = header["stamp"]
+        ns = st["secs"] * 1_000_000_000 + st["nsecs"]
+        if not lag_ns or not ns:
+            return header
+        ns -= lag_ns
+        return header | {"stamp": {"secs": ns // 1_000_000_000, "nsecs": ns % 1_000_000_000}}
 
     @staticmethod
     def _pose_msg(typ: str, header: dict[str, Any], pos: tuple[float, ...], quat: tuple[float, ...]) -> dict[str, Any]:

@@ -8,6 +8,7 @@ from __future__ import annotations
 
 import math
 import threading
+import time
 from typing import Any
 
 import numpy as np
@@ -94,23 +95,54 @@ def test_known_values_signs_and_transform_stamped():
 
 def test_joint_state_roll_tilt_wins_and_yaw_is_flagged():
     a, sink = adapter()
-    a.streams["measured_js"].queue.append((1, {"header": {}, "name": ["roll", "tilt"], "position": [0.1, 0.2],
-                                               "velocity": [], "effort": []}))
-    a.streams["measured_cp"].queue.append((2, pose_msg((1, 2, 3), quat(0.7, 0.7))))
+    t0 = time.time_ns()  # arrival times are host time: a joint state's freshness is judged by them
+    a.streams["measured_js"].queue.append((t0, {"header": {}, "name": ["roll", "tilt"], "position": [0.1, 0.2],
+                                                "velocity": [], "effort": []}))
+    a.streams["measured_cp"].queue.append((t0 + 1, pose_msg((1, 2, 3), quat(0.7, 0.7))))
     a._drain()
     assert np.allclose(sink.states[-1][1], (0.001, 0.002, 0.003, 0.1, 0.2))
     # a pose with yaw (rotation about z) is not of the form Rx @ Ry: counted
     yaw = (0.0, 0.0, math.sin(0.2), math.cos(0.2))
-    a.streams["measured_cp"].queue.append((3, pose_msg((0, 0, 0), yaw)))
+    a.streams["measured_cp"].queue.append((t0 + 2, pose_msg((0, 0, 0), yaw)))
     a._drain()
     assert sink.counters.extra["off_convention"] == 1
     # joint state without roll/tilt names: counted, pose used
-    a._js = None
-    a.streams["measured_js"].queue.append((4, {"header": {}, "name": ["j1", "j2"], "position": [1.0, 2.0]}))
-    a.streams["measured_cp"].queue.append((5, pose_msg((0, 0, 0), quat(0.4, -0.2))))
+    a._js.clear()
+    a.streams["measured_js"].queue.append((t0 + 3, {"header": {}, "name": ["j1", "j2"], "position": [1.0, 2.0]}))
+    a.streams["measured_cp"].queue.append((t0 + 4, pose_msg((0, 0, 0), quat(0.4, -0.2))))
     a._drain()
     assert sink.counters.extra["js_without_roll_tilt"] == 1
     assert np.allclose(sink.states[-1][1], (0, 0, 0, 0.4, -0.2))
+
+
+def test_a_stale_joint_state_gives_way_to_the_pose_orientation():
+    a, sink = adapter()
+    old = time.time_ns() - int(2 * a.stale_after_s * 1e9)  # arrived two staleness windows ago
+    a.streams["measured_js"].queue.append((old, {"header": {}, "name": ["roll", "tilt"], "position": [0.1, 0.2]}))
+    a.streams["measured_cp"].queue.append((time.time_ns(), pose_msg((0, 0, 0), quat(0.4, -0.2))))
+    a._drain()
+    assert np.allclose(sink.states[-1][1], (0, 0, 0, 0.4, -0.2))
+
+
+def test_poses_pair_with_the_joint_state_nearest_their_header_stamp():
+    a, sink = adapter()
+    now = time.time_ns()
+    stamp = 1_700_000_000 * 10**9
+
+    def header(ns: int) -> dict[str, Any]:
+        return {"stamp": {"sec": ns // 10**9, "nanosec": ns % 10**9}}
+
+    # three joint states 10 ms apart, all arrived in one burst; poses stamped near each of them
+    for k in range(3):
+        a.streams["measured_js"].queue.append((now, {"header": header(stamp + k * 10**7), "name": ["roll", "tilt"],
+                                                     "position": [0.1 * k, -0.1 * k]}))
+    for k in (2, 0, 1):
+        msg = pose_msg((0, 0, 0), quat(0.7, 0.7))
+        msg["header"] = header(stamp + k * 10**7 + 3 * 10**6)  # 3 ms after joint state k, 7 ms before k + 1
+        a.streams["measured_cp"].queue.append((now, msg))
+    a._drain()
+    got = [tuple(round(v, 9) for v in s[1][3:]) for s in sink.states]
+    assert got == [(0.2, -0.2), (0.0, 0.0), (0.1, -0.1)]
 
 
 def test_malformed_messages_are_counted():

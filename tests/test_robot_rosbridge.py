@@ -277,6 +277,43 @@ def test_a_held_burst_keeps_the_robots_spacing_on_the_host_clock(make_session, r
     assert h.counters["unstamped"] == 0 and h.counters["clock_resets"] == 0
 
 
+def test_each_pose_of_a_held_burst_takes_the_joint_state_of_its_own_time(make_session, router, tmp_path):
+    """measured_cp and measured_js held back together and delivered at once: each pose takes roll and
+    tilt from the joint state nearest its header.stamp (here 1 ms behind the pose's), not from the
+    burst's newest, which would give every pose of the burst the joints of its end."""
+    ramp = 1e-4  # rad per message: a state's roll says which joint state it came from
+    fake = FakeRosbridge(port=free_port(), rate_hz=100, clock_offset_s=-3600.0, ramp_mm=RAMP_M * 1e3,
+                         joint_names=("roll", "tilt"), joint_ramp_rad=ramp, js_lag_s=0.001)
+    fake.set_joints((0.1, -0.2))
+    with watched_bridge(fake, make_session, router, tmp_path) as w:
+        wait_until(lambda: w.count() >= 100, timeout=STARTUP_S, what="100 states")
+        hold_start = time.time_ns()
+        fake.hold(0.2)
+        time.sleep(0.2)
+        n = w.count()
+        wait_until(lambda: w.count() >= n + 50, timeout=10, what="states after the hold")
+        h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= n + 50), timeout=5,
+                       what="health after the hold")
+    with w.lock:
+        states = list(w.js)
+    joints_of = {round(j.position[0] / RAMP_M): (j.position[3], j.position[4]) for j in states}
+    held = [q for q, t in fake.made_ns.items() if hold_start <= t <= hold_start + 150_000_000 and q in joints_of]
+    assert len(held) >= 10, "the test must hold poses back"
+    # poses that came before the first joint state (subscriptions are made one by one) take roll and
+    # tilt from their own quaternion, (0, 0); from the first joint state on, every pose has its own
+    first = min(q for q, (roll, _) in joints_of.items() if roll != 0.0)
+    off = {q: round((joints_of[q][0] - 0.1) / ramp) - q for q in joints_of if q >= first}
+    wrong = {q: d for q, d in off.items() if d}
+    # the held burst must pair exactly; in steady flow a pose waits at most JS_WAIT_S for its joint
+    # state, so a stalled reactor may rarely leave one with the previous one
+    assert not {q: d for q, d in wrong.items() if q in held}, f"held poses paired with another message's " \
+        f"joints (seq: off by): {wrong}"
+    assert len(wrong) <= max(1, len(off) // 100) and all(d == -1 for d in wrong.values()), \
+        f"poses paired with another message's joints (seq: off by): {wrong}"
+    assert all(abs(joints_of[q][1] - (-0.2 + ramp * q)) < ramp / 10 for q in held)
+    assert h.counters["js_samples"] >= h.counters["samples"] - 5
+
+
 def test_poses_without_a_header_stamp_are_stamped_on_receipt_and_counted(make_session, router, tmp_path):
     """Publishers that never fill header.stamp send zero: such a pose takes the time it arrived."""
     fake = FakeRosbridge(port=free_port(), rate_hz=100, header_stamps=False, ramp_mm=RAMP_M * 1e3)

@@ -6,6 +6,10 @@ with joints named `roll` and `tilt`) and `operating_state` (crtk_msgs/OperatingS
 crtk_msgs/operating_state before CRTK 1.1). Every valid `measured_cp` gives one state
 x, y, z (m), roll, tilt (rad) in the convention of fsd_common/kinematics.py: from `measured_js` when it
 carries roll and tilt and is fresh, otherwise from the pose's quaternion (quat -> matrix -> roll_tilt).
+A pose takes the joint state nearest its own header.stamp (both are the robot's clock), so a burst of
+held messages pairs each pose with its own joints, not the burst's last; without stamps, the newest.
+A pose that is more than half a joint-state period newer than the newest joint state waits (at most
+JS_WAIT_S) for the next one, which will be nearer, unless joint states have stopped.
 `enabled` is `operating_state.state == "ENABLED"` (True when `operating_state` is configured as '').
 The stamp is the pose's `header.stamp` moved onto the host clock by the least-delayed message of the
 last 10 s (`timebase.ClockPin`, as the `udp` adapter does): a burst that a stalled network, rosbridge or
@@ -23,8 +27,10 @@ staleness watchdog reports missing data in `last_error`.
 
 from __future__ import annotations
 
+import itertools
 import logging
 import math
+import statistics
 import threading
 import time
 from collections import deque
@@ -58,6 +64,8 @@ CONNECT_WAIT_S = 1.0  # how long run() waits for the first connection before ent
 TYPE_LOOKUP_TIMEOUT_S = 2.0
 RECHECK_S = 5.0  # re-ask topic types this often while a type is unknown or data is missing
 QUEUE_LENGTH = 1000  # messages buffered between the reactor thread and ours (overflow is counted)
+JS_HISTORY = 256  # joint states kept for pairing with poses by header.stamp (> 1 s at the REMS' 100 Hz)
+JS_WAIT_S = 0.05  # how long a pose waits for the joint state sent after it (covers a stalled reactor)
 OFF_CONVENTION_TOL = 1e-3  # |R[0,1]| above this: the orientation is not of the form Rx(roll) @ Ry(tilt)
 
 
@@ -102,7 +110,8 @@ class Adapter:
         self._losses = 0
         self._connected = False
         # latest derived state (our thread only)
-        self._js: tuple[int, float, float] | None = None  # (monotonic ns, roll, tilt)
+        # recent joint states (header.stamp or 0, time.time_ns() of arrival, roll, tilt), oldest first
+        self._js: deque[tuple[int, int, float, float]] = deque(maxlen=JS_HISTORY)
         self._enabled = "operating_state" not in self.streams
         self._last_cp = time.monotonic()
         self._stale = False
@@ -141,7 +150,7 @@ class Adapter:
                 log.warning("robot-bridge: rosbridge %s not reachable yet; retrying", self.url)
             handled_connects = 0
             while not self.stop.is_set():
-                self._wake.wait(0.05)
+                self._wake.wait(0.005 if self.streams["measured_cp"].queue else 0.05)  # a pose may wait
                 self._wake.clear()
                 now = time.monotonic()
                 if self._connects != handled_connects and self._connected:
@@ -219,7 +228,9 @@ class Adapter:
         import roslibpy
 
         self._unsubscribe(s)  # before the new one: unsubscribe drops every listener of the topic name
-        s.topic = roslibpy.Topic(ros, s.name, typ, queue_length=1 if s.role != "measured_cp" else 0)
+        # poses and joint states keep every message (each pose is paired with its own joints);
+        # for operating_state only the newest matters
+        s.topic = roslibpy.Topic(ros, s.name, typ, queue_length=1 if s.role == "operating_state" else 0)
         s.type = typ
         s.topic.subscribe(self._callback(s))
         log.info("robot-bridge: subscribed %s [%s]", s.name, typ)
@@ -259,7 +270,7 @@ class Adapter:
         js = self.streams.get("measured_js")
         if js is not None:
             while js.queue:
-                _, msg = js.queue.popleft()
+                js_received_ns, msg = js.queue.popleft()
                 try:
                     names = list(msg["name"])
                     pos = msg["position"]
@@ -271,10 +282,13 @@ class Adapter:
                     self._malformed(js, exc)
                     continue
                 c.extra["js_samples"] += 1
-                self._js = (time.monotonic_ns(), roll, tilt)
+                self._js.append((header_ns(msg), js_received_ns, roll, tilt))
         cp = self.streams["measured_cp"]
         while cp.queue:
-            received_ns, msg = cp.queue.popleft()
+            received_ns, msg = cp.queue[0]
+            if self._awaits_joints(received_ns, header_ns(msg)):
+                break
+            cp.queue.popleft()
             try:
                 position, orientation = _pose(msg)
                 xyz = tuple(_num(position[k]) * self.scale for k in "xyz")
@@ -289,12 +303,9 @@ class Adapter:
                     log.warning("robot-bridge: %s orientation is not Rx(roll) @ Ry(tilt) (R[0,1] = %.4f): roll/tilt "
                                 "are a projection; check the robot's base and tool frames (docs/robot.md)",
                                 cp.name, R[0, 1])
-            if self._js is not None and time.monotonic_ns() - self._js[0] <= self.stale_after_s * 1e9:
-                roll, tilt = self._js[1], self._js[2]
-            else:
-                roll, tilt = kinematics.roll_tilt(R)
-            self._last_cp = time.monotonic()
             robot_ns = header_ns(msg)
+            roll, tilt = self._joints_for(robot_ns) or kinematics.roll_tilt(R)
+            self._last_cp = time.monotonic()
             if robot_ns:
                 stamp = self._pin(robot_ns, received_ns)
                 c.extra["clock_resets"] = self._pin.resets
@@ -302,6 +313,42 @@ class Adapter:
                 stamp = received_ns
                 c.extra["unstamped"] += 1
             self.sink(JOINT_NAMES, (*xyz, roll, tilt), (), self._enabled, stamp=stamp)
+
+    def _awaits_joints(self, received_ns: int, robot_ns: int) -> bool:
+        """Whether a pose received at `received_ns`, stamped `robot_ns` (0: unstamped), should wait for the
+        next joint state: only when that one will be nearer to it than the newest (which is more than half
+        a joint-state period older than the pose), joint states still come (one within `stale_after_s`),
+        and the pose has waited less than JS_WAIT_S. Clock: header.stamp when both carry one, else arrival."""
+        if len(self._js) < 2:
+            return False  # no period to judge by: take what there is
+        now = time.time_ns()
+        if now - self._js[-1][1] > self.stale_after_s * 1e9 or now - received_ns >= JS_WAIT_S * 1e9:
+            return False
+        col, ref = (0, robot_ns) if robot_ns and self._js[-1][0] else (1, received_ns)
+        recent = [js[col] for js in list(self._js)[-9:]]
+        period = statistics.median(b - a for a, b in itertools.pairwise(recent))
+        return ref - recent[-1] > period / 2
+
+    def _joints_for(self, robot_ns: int) -> tuple[float, float] | None:
+        """(roll, tilt) of the joint state for a pose stamped `robot_ns` (0: unstamped): the one nearest
+        in header.stamp when both are stamped, else the newest by arrival; None when that is more than
+        `stale_after_s` away (the pose's own orientation is used then)."""
+        if not self._js:
+            return None
+        stale_ns = self.stale_after_s * 1e9
+        newest = self._js[-1]
+        if robot_ns and newest[0]:
+            best = None
+            for js_ns, _, roll, tilt in reversed(self._js):  # newest first; stamps grow with arrival
+                d = abs(js_ns - robot_ns)
+                if best is None or d < best[0]:
+                    best = (d, roll, tilt)
+                if js_ns <= robot_ns:  # older ones are farther
+                    break
+            return (best[1], best[2]) if best is not None and best[0] <= stale_ns else None
+        if time.time_ns() - newest[1] <= stale_ns:
+            return newest[2], newest[3]
+        return None
 
     def _malformed(self, s: _Stream, exc: BaseException) -> None:
         c = self.sink.counters
