@@ -47,6 +47,9 @@ def test_shipped_sessions_load(path):
         (MINIMAL + "robot:\n  adapter: can\n", "robot.adapter", "one of"),
         (MINIMAL + "robot:\n  adapter: udp\n", "robot.address", "required"),
         ("session: [\n", "line", "YAML"),
+        (MINIMAL + "simulator:\n  boxes:\n    drill:\n      wrench: [1, 2, 3]\n", "simulator.boxes.drill.wrench", "six"),
+        (MINIMAL + "simulator:\n  boxes:\n    drill:\n      wrench: [1, 2, 3, 4, 5, .nan]\n",
+         "simulator.boxes.drill.wrench", "finite"),
     ],
 )
 def test_bad_configs_name_key_and_reason(text, key, reason):

@@ -40,7 +40,7 @@ from services.simulator.boxes import BoxFaults, SimNetFTBox, SimRobotController
 from services.simulator.messages import SimStatus
 from services.simulator.physics import RigModel, RigParams
 from services.simulator.scenarios import SCENARIOS
-from services.simulator.scene import ConstantScene, RigScene, Run
+from services.simulator.scene import ConstantScene, RigScene, Run, Wrench
 
 log = logging.getLogger(__name__)
 
@@ -68,10 +68,11 @@ def build_model(cfg: SessionConfig) -> RigModel:
 def build_scene(cfg: SessionConfig, *, clock: Any = None, truth_sink: Any = None) -> ConstantScene | RigScene:
     sim = cfg.section("simulator") or {}
     if not rig_mode(cfg):
-        wrenches = {}
+        wrenches: dict[str, Wrench] = {}
         for name, box in (sim.get("boxes") or {}).items():
-            if "wrench" in box:
-                wrenches[name] = tuple(float(x) for x in box["wrench"])
+            if "wrench" in box:  # six numbers (config.py checks)
+                fx, fy, fz, tx, ty, tz = (float(x) for x in box["wrench"])
+                wrenches[name] = (fx, fy, fz, tx, ty, tz)
         return ConstantScene(wrenches)
     scenario = sim.get("scenario", "idle")
     if scenario not in SCENARIOS:
@@ -268,7 +269,7 @@ def run(cfg: SessionConfig, name: str = "simulator", stop: threading.Event | Non
                 log.info("rig scene: scenario %s, seed %d", sim.get("scenario", "idle"), scene.model.seed)
 
             def health() -> HealthSnapshot:
-                counters = {}
+                counters: dict[str, int] = {}
                 for b in boxes:
                     c = b.counters
                     counters |= {f"{b.sensor}_sent": c.sent, f"{b.sensor}_dropped": c.dropped,

@@ -2,10 +2,22 @@
 
 from __future__ import annotations
 
+import math
+from typing import Any
+
 from fsd_common.config import Field, Section, in_range, non_negative, one_of, positive
 
 # services/simulator/scenarios.py SCENARIOS (spelled here so loading a config does not import numpy)
 SCENARIO_NAMES = ("tool-weight-sweep", "hand-force", "egg-point", "egg-path", "phantom", "freehand", "idle")
+
+
+
+def _six_finite(v: Any) -> str | None:
+    if not isinstance(v, list) or len(v) != 6 or not all(
+            isinstance(x, (int, float)) and not isinstance(x, bool) and math.isfinite(x) for x in v):
+        return "must be six finite numbers [fx, fy, fz, tx, ty, tz] (N, N·m)"
+    return None
+
 
 BOX = Section(
     {
@@ -16,7 +28,7 @@ BOX = Section(
         "counts_per_force": Field(float, default=1_000_000.0, check=positive, doc="counts per force unit"),
         "counts_per_torque": Field(float, default=1_000.0, check=positive, doc="counts per torque unit"),
         "noise_counts": Field(float, default=0.0, check=non_negative, doc="count noise std (backbone scene)"),
-        "wrench": Field(list, doc="backbone scene: constant [fx, fy, fz, tx, ty, tz] in N, N·m"),
+        "wrench": Field(list, check=_six_finite, doc="backbone scene: constant [fx, fy, fz, tx, ty, tz] in N, N·m"),
         "loss": Field(float, default=0.0, check=in_range(0, 1), doc="fault: probability a record is lost"),
         "junk_hz": Field(float, default=0.0, check=non_negative, doc="fault: junk datagrams per second"),
         "status_error": Field(float, default=0.0, check=in_range(0, 1), doc="fault: probability of a bad status"),
