@@ -540,11 +540,11 @@ def _finish(demo: Demo) -> int:
                                             if o > 0), file=demo.out)
     sims = [r for r in results if r.rmse_truth is not None]
     if sims:
-        by: dict[str, list[float]] = {}
+        truth_mn: dict[str, list[float]] = {}
         for r in sims:
-            by.setdefault(r.label, []).append(r.rmse_truth * 1e3)  # type: ignore[operator]
+            truth_mn.setdefault(r.label, []).append((r.rmse_truth or 0.0) * 1e3)  # all sims: not None
         print("vs the simulator's true tip force: " + ", ".join(
-            f"{k} {sum(v) / len(v):.1f} mN" for k, v in by.items()), file=demo.out)
+            f"{k} {sum(v) / len(v):.1f} mN" for k, v in truth_mn.items()), file=demo.out)
     robot = [r for r in results if r.label in ("egg-point", "egg-path")]
     free = [r for r in results if r.label == "freehand"]
     if robot and free:

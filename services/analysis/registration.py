@@ -100,7 +100,7 @@ def mount_from_artifact(artifact: object) -> np.ndarray | None:
     of the drill sensor: the rotation nearest A/m (polar decomposition); None when there is none."""
     try:
         spec = artifact.meta["tool_weight"]["drill"]["physics"]  # type: ignore[attr-defined]
-        a = np.asarray(artifact.arrays[spec["A"]], float)  # type: ignore[attr-defined]
+        a = np.asarray(artifact.arrays[spec["A"]], dtype=np.float64)  # type: ignore[attr-defined]
     except (AttributeError, KeyError, TypeError):
         return None
     if a.shape != (3, 3) or not np.all(np.isfinite(a)):

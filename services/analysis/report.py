@@ -92,7 +92,7 @@ def fig_errors(results: Sequence[TrialResult], path: Path) -> Path | None:
     fig, (a1, a2) = plt.subplots(1, 2, figsize=(11, 4))
     x = np.arange(len(scored))
     colors = [COLORS.get(r.label, "tab:gray") for r in scored]
-    a1.bar(x, [r.rmse * 1e3 for r in scored], color=colors)
+    a1.bar(x, [(r.rmse or 0.0) * 1e3 for r in scored], color=colors)  # all scored: not None
     a2.bar(x, [(r.max_error or 0.0) * 1e3 for r in scored], color=colors)
     for label, (mean, _sd, _n) in PAPER_RMSE_MN.items():
         idx = [i for i, r in enumerate(scored) if r.label == label]
@@ -224,7 +224,7 @@ def _f(v: float | None, scale: float = 1.0, digits: int = 1) -> str:
 def markdown(results: Sequence[TrialResult], figures: dict[str, Path], *,
              tool_weight: Sequence[ToolWeightResidual] = (), title: str = "fsd analysis report") -> str:
     summaries = summarize_labels(results)
-    rate = sorted({round(r.top100_rate_hz) for r in results}) or [PAPER_RATE_HZ]
+    rate = sorted({round(r.top100_rate_hz) for r in results}) or [round(PAPER_RATE_HZ)]
     out = [f"# {title}", "",
            "Tip force of the force-sensing drill against the phantom sensor (ground truth), over the "
            "segmented contact events, the phantom zeroed from its no-contact baseline before each event. "

@@ -102,9 +102,9 @@ def _detect(t: np.ndarray, zeroed: np.ndarray, p: SegmentParams) -> list[tuple[i
     # runs of `above`, kept if they reach on_n
     d = np.diff(np.concatenate(([0], above.astype(np.int8), [0])))
     starts, stops = np.flatnonzero(d == 1), np.flatnonzero(d == -1)
-    for a, b in zip(starts, stops, strict=True):
+    for a, b in zip(starts.tolist(), stops.tolist(), strict=True):
         if np.max(mag[a:b]) > p.on_n:
-            runs.append((int(a), int(b)))
+            runs.append((a, b))
     merged: list[tuple[int, int]] = []
     for a, b in runs:
         if merged and t[a] - t[merged[-1][1] - 1] < p.merge_gap_s:

@@ -372,7 +372,7 @@ def _reviewer_metrics(res: TrialResult, tip_mag: np.ndarray, truth_mag: np.ndarr
         res.bias = float(np.mean(tip_mag[contact] - truth_mag[contact]))
     if inside.any():
         res.rmse_whole = float(np.sqrt(np.mean((tip_mag[inside] - truth_mag[inside]) ** 2)))
-    bands = []
+    bands: list[dict[str, object]] = []
     for lo, hi in zip(FORCE_BANDS[:-1], FORCE_BANDS[1:], strict=True):
         m = contact & (truth_mag >= lo) & (truth_mag < hi)
         if m.any():
@@ -446,4 +446,5 @@ def contact_pairs(paths: Sequence[Path | str], *, artifact: Any = None,
     if not used:
         z3, z = np.zeros((0, 3)), np.zeros(0)
         return ContactPairs(z3, z3, z, z, used)
-    return ContactPairs(*(np.concatenate(c) for c in cols), trials=used)
+    phantom, tip, roll, tilt = (np.concatenate(c) for c in cols)
+    return ContactPairs(phantom, tip, roll, tilt, used)

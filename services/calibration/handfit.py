@@ -269,11 +269,13 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
         est = fitted[(variant, kind)]
         errs = []
         for t in heldout:
+            leak = t.truth_leakage
+            assert leak is not None  # all() above
             Xt = _features(t, variant, drill_to_wrist)
             inside = domains[(variant, kind)].contains_many(Xt)
             dep = np.where(inside[:, None], est.predict(Xt), fitted[(variant, "linear")].predict(Xt))
-            errs.append(np.sqrt(np.mean((dep - t.truth_leakage) ** 2, axis=0)) / np.maximum(
-                np.sqrt(np.mean(t.truth_leakage**2, axis=0)), 1e-15))
+            errs.append(np.sqrt(np.mean((dep - leak) ** 2, axis=0)) / np.maximum(
+                np.sqrt(np.mean(leak**2, axis=0)), 1e-15))
         truth = [float(v) for v in np.mean(errs, axis=0)]
     report = {
         "train_trials": [t.trial for t in train], "heldout_trials": [t.trial for t in heldout],

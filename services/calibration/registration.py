@@ -51,7 +51,7 @@ def cmd_registration(args: argparse.Namespace) -> int:
                        "(record egg-point, egg-path or phantom trials with a tip stream)")
     r_mount = mount_from_artifact(artifact)
     pose_aware = r_mount is not None and pairs.has_poses
-    if pose_aware:
+    if r_mount is not None and pose_aware:
         reg, proper = fit_pose_aware(pairs.phantom, pairs.tip, pairs.roll, pairs.tilt, r_mount)
         how = "pose-aware: phantom->world fitted with the drill mount of the artifact's physics model"
     else:

@@ -200,7 +200,7 @@ def fit_sensor(series: Sequence[PoseWrench], *, degrees: Sequence[int] = DEGREES
     if cond["force_design"] > 100 or cond["gravity_spread_deg"] < 20:
         notes.append(f"gravity direction spans only {cond['gravity_spread_deg']:.1f} deg "
                      f"(force design condition {cond['force_design']:.0f}): mass and bias barely separate")
-    report = {
+    report: dict[str, Any] = {
         "samples": int(len(Y)), "trials": sorted({str(t) for t in trials}), "folds": int(n_splits),
         "cv_groups": "trial" if len(set(trials)) >= 2 else "time segments of the single trial",
         "range": {"roll": [float(lo[0]), float(hi[0])], "tilt": [float(lo[1]), float(hi[1])],

@@ -56,7 +56,7 @@ class TipSender:
 
     def _run(self) -> None:
         import roslibpy
-        from roslibpy.comm import select_factory  # type: ignore[import-untyped]  # no stubs
+        from roslibpy.comm import select_factory  # no stubs: Any (pyproject [tool.mypy])
 
         factory_cls = select_factory("twisted")
         factory_cls.set_initial_delay(0.5)

@@ -219,7 +219,8 @@ class SessionWatch:
             age = round(now - rx, 3)
             if key.startswith(f"{p}/health/"):
                 who = key[len(p) + len("/health/"):]
-                counters = d.get("counters") if isinstance(d.get("counters"), dict) else {}
+                raw = d.get("counters")
+                counters: dict[Any, Any] = raw if isinstance(raw, dict) else {}
                 entry = services.setdefault(who, {"alive": False})
                 entry.update({
                     "state": d.get("state", "?"), "rate_hz": _num(d.get("rate_hz")),

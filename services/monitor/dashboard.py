@@ -103,8 +103,11 @@ def mark(ev: dict[str, Any], mark_id: int) -> dict[str, Any]:
     """A trial event as a plot mark: at the sender's stamp unless that clock is far off this host's."""
     rx = ev["rx_ns"]
     stamp = ev.get("stamp")
-    sender = isinstance(stamp, int) and not isinstance(stamp, bool) and abs(stamp - rx) <= EVENT_CLOCK_SKEW_S * 1e9
-    return {"id": mark_id, "t": round((stamp if sender else rx) / 1e9, 3), "clock": "sender" if sender else "receipt",
+    if not (isinstance(stamp, int) and not isinstance(stamp, bool) and abs(stamp - rx) <= EVENT_CLOCK_SKEW_S * 1e9):
+        stamp = None
+    sender = stamp is not None
+    return {"id": mark_id, "t": round((stamp if stamp is not None else rx) / 1e9, 3),
+            "clock": "sender" if sender else "receipt",
             "event": str(ev.get("event") or "event"), "trial": str(ev.get("trial") or ""),
             "label": str(ev.get("label") or ""), "text": str(ev.get("text") or "")[:200]}
 

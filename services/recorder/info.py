@@ -134,11 +134,12 @@ def _when(ns: int | None) -> str | None:
 
 
 def _size(n: int) -> str:
+    x = float(n)
     for unit in ("B", "KB", "MB", "GB"):
-        if n < 1000 or unit == "GB":
-            return f"{n:.0f} {unit}" if unit == "B" else f"{n:.1f} {unit}"
-        n /= 1000
-    return f"{n} B"
+        if x < 1000 or unit == "GB":
+            return f"{x:.0f} {unit}" if unit == "B" else f"{x:.1f} {unit}"
+        x /= 1000
+    return f"{x} B"
 
 
 def _json(text: str) -> Any:

@@ -60,9 +60,9 @@ class Feeder:
                             n = self.counts[s] + 1
                             stamp = time.time_ns()
                             if s == "robot":
-                                pub.put(JointState(stamp=stamp, seq=n, name=("x", "y", "z", "roll", "tilt"),
-                                                   position=(0.1, 0.2, 0.3, 0.01 * (n % 100), 0.02),
-                                                   velocity=(), enabled=True))
+                                pub.put(JointState(stamp=stamp, seq=n, name=["x", "y", "z", "roll", "tilt"],
+                                                   position=[0.1, 0.2, 0.3, 0.01 * (n % 100), 0.02],
+                                                   velocity=[], enabled=True))
                             else:
                                 pub.put(WrenchSample(stamp=stamp, seq=n, rdt_seq=n, ft_seq=n, status=0,
                                                      force=(1.0, 2.0, float(n % 1000)), torque=(0.1, 0.2, 0.3),

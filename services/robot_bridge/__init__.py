@@ -47,8 +47,8 @@ class StateSink:
                  enabled: bool, stamp: int | None = None) -> None:
         self.seq += 1
         now = time.time_ns()
-        self.pub.put(JointState(stamp=stamp or now, seq=self.seq, name=names, position=position,
-                                velocity=velocity, enabled=enabled))
+        self.pub.put(JointState(stamp=stamp or now, seq=self.seq, name=list(names),
+                                position=list(position), velocity=list(velocity), enabled=enabled))
         self.counters.samples += 1
         self.last_ns = now
 

@@ -309,7 +309,7 @@ class SimNetFTBox:
             rdt_seq = self._rdt_seq
             power_on = self._power_on_ns
         ft_seq = max(0, (t_ns - power_on) * netft.FT_RATE_HZ // 1_000_000_000)
-        w = self.scene.wrench(self.sensor, t_ns)
+        w: tuple[float, ...] = self.scene.wrench(self.sensor, t_ns)
         status = 0
         if self.spec is not None:
             w, saturated = _transduce(self.spec, w, self._rng)

@@ -55,6 +55,14 @@ def _mj(s: np.ndarray) -> np.ndarray:
     return s * s * s * (10.0 - 15.0 * s + 6.0 * s * s)
 
 
+def _blend(a: np.ndarray, b: np.ndarray, detour: np.ndarray | None = None) -> PoseFn:
+    """Minimum-jerk from pose a to pose b over s in [0, 1], bulging by `detour` (sin²) mid-way if given."""
+    def fn(s: np.ndarray) -> np.ndarray:
+        out = a + (b - a) * _mj(s)[:, None]
+        return out if detour is None else out + detour * np.sin(np.pi * s)[:, None] ** 2
+    return fn
+
+
 def _window(t: np.ndarray, t0: float, t1: float, ramp: float) -> np.ndarray:
     """0 outside [t0, t1], raised-cosine ramps of `ramp` s, 1 in between."""
     up = np.clip((t - t0) / ramp, 0.0, 1.0)
@@ -80,7 +88,7 @@ class Path:
         a = self.last().copy()
         b = np.asarray(to, float)
         t0 = self.end_time
-        self.segments.append((t0, t0 + duration, lambda s, a=a, b=b: a + (b - a) * _mj(s)[:, None]))
+        self.segments.append((t0, t0 + duration, _blend(a, b)))
         return self
 
     def hold(self, duration: float) -> Path:
@@ -330,8 +338,7 @@ def _sweep(model: RigModel, q0: np.ndarray, rng: np.random.Generator, o: dict[st
                 out = np.zeros(5)
                 out[len(steps) % 3] = shuttle * (1 if len(steps) % 2 else -1)
                 here = path.last().copy()
-                path.add(lambda s, a=here, b=to, d=out: a + (b - a) * _mj(s)[:, None]
-                         + d * np.sin(np.pi * s)[:, None] ** 2, move)
+                path.add(_blend(here, to, detour=out), move)
             first = False
             steps.append((path.end_time, len(steps)))
             poses.append((float(roll), float(tilt)))
