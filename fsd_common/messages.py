@@ -138,8 +138,8 @@ class Message:
                 _check_finite(d, type(self).__name__)
                 return msgpack.packb(d, use_bin_type=True)
             return _ENCODER.encode(self)  # the same bytes as packb(d) (tests/test_messages.py), ~7x faster
-        except (TypeError, OverflowError) as exc:  # a numpy scalar, an object, an int beyond 64 bits
-            raise self._unwritable(exc) from None
+        except (TypeError, OverflowError, UnicodeEncodeError) as exc:  # a numpy scalar, an object, an int
+            raise self._unwritable(exc) from None  # beyond 64 bits, a lone surrogate (JSON can decode one)
 
     def _unwritable(self, exc: Exception) -> CodecError:
         """The CodecError for a message msgspec or msgpack refused: the field whose value fails its
@@ -249,7 +249,7 @@ class Message:
                 check(raw[name])
             except CodecError as exc:
                 raise CodecError(f"{cls.__name__}.{name}: {exc}") from None
-        extra = sorted(set(raw) - {name for name, _ in fields})
+        extra = sorted(set(raw) - {name for name, _ in fields}, key=repr)  # keys may be str and bytes
         raise CodecError(f"{cls.__name__}: unknown field(s) {extra}")
 
     def to_json_dict(self) -> dict[str, Any]:

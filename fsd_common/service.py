@@ -128,7 +128,12 @@ class ControlCall:
                 return False
             self._answered = True
         try:
-            self.query.reply(self.key, reply.encode(), encoding=MSGPACK)
+            try:
+                payload = reply.encode()
+            except CodecError as exc:  # e.g. a numpy value in `result`: the asker still gets an answer
+                log.error("control reply on %s cannot be encoded: %s", self.key, exc)
+                payload = ControlReply(ok=False, error=f"the reply could not be encoded: {exc}", result={}).encode()
+            self.query.reply(self.key, payload, encoding=MSGPACK)
         except zenoh.ZError as exc:  # the asker is gone, or the session is closing
             log.debug("control reply on %s: %s", self.key, exc)
         finally:
@@ -186,21 +191,28 @@ class ControlServer:
             if call.answered:  # its deadline passed while it waited in the queue
                 continue
             try:
-                payload = call.query.payload.to_bytes() if call.query.payload is not None else b""
-                call.request = ControlRequest.decode(payload)
-            except CodecError as exc:
-                self.bad += 1
-                call.answer(ControlReply(ok=False, error=f"bad request: {exc}", result={}))
-                continue
-            self._set_deadline(call, call.request)
-            try:
-                reply = self._handler(call)
-            except Exception as exc:  # a service never dies on a request
-                log.exception("%s: control %s failed", self.what, call.request.command)
-                reply = ControlReply(ok=False, error=f"{type(exc).__name__}: {exc}", result={})
-            if reply is not None and not call.answer(reply):
-                log.warning("%s: %r finished %.1f s after it arrived, past its deadline; its reply was dropped",
-                            self.what, call.request.command, time.monotonic() - call.arrived)
+                self._serve_one(call)
+            except Exception:  # this thread serves every later request: it must outlive any one
+                log.exception("%s: control request on %s", self.what, call.key)
+                call.answer(ControlReply(ok=False, error="internal error (see the service's log)", result={}))
+
+    def _serve_one(self, call: ControlCall) -> None:
+        try:
+            payload = call.query.payload.to_bytes() if call.query.payload is not None else b""
+            call.request = ControlRequest.decode(payload)
+        except CodecError as exc:
+            self.bad += 1
+            call.answer(ControlReply(ok=False, error=f"bad request: {exc}", result={}))
+            return
+        self._set_deadline(call, call.request)
+        try:
+            reply = self._handler(call)
+        except Exception as exc:  # a service never dies on a request
+            log.exception("%s: control %s failed", self.what, call.request.command)
+            reply = ControlReply(ok=False, error=f"{type(exc).__name__}: {exc}", result={})
+        if reply is not None and not call.answer(reply):
+            log.warning("%s: %r finished %.1f s after it arrived, past its deadline; its reply was dropped",
+                        self.what, call.request.command, time.monotonic() - call.arrived)
 
     def _set_deadline(self, call: ControlCall, req: ControlRequest) -> None:
         if isinstance(self._deadline_s, (int, float)):
@@ -343,7 +355,10 @@ class ServiceRuntime:
                     snap = HealthSnapshot(state="error", last_error=f"health: {exc}")
                 now = time.monotonic()
                 if snap.state != last_state or now >= next_due:
-                    self.publish_health(snap)
+                    try:
+                        self.publish_health(snap)
+                    except Exception:  # health must keep coming whatever one snapshot holds
+                        log.exception("%s: health not published", self.name)
                     last_state = snap.state
                     next_due = now + period_s
                 self.stop.wait(0.1)
@@ -352,9 +367,11 @@ class ServiceRuntime:
         self._health_thread.start()
 
     def publish_health(self, snap: HealthSnapshot) -> None:
+        # last_error often quotes what a peer sent (a lone surrogate from JSON cannot be UTF-8 encoded)
+        last_error = str(snap.last_error).encode("utf-8", "backslashreplace").decode("utf-8")
         self._health_pub.put(Health(stamp=time.time_ns(), service=self.service, name=self.name,
                                     state=snap.state, rate_hz=float(snap.rate_hz),
-                                    counters=dict(snap.counters), last_error=snap.last_error))
+                                    counters=dict(snap.counters), last_error=last_error))
 
     def _answer_clock(self, query: zenoh.Query) -> None:
         recv = time.time_ns()

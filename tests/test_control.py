@@ -122,3 +122,73 @@ def test_a_deferred_answer_and_a_bad_request(make_session, router):
         replies = list(client.get(rt.keys.control("other"), payload=b"\xc1not msgpack", timeout=5.0))
         assert replies and ControlReply.decode(replies[0].ok.payload.to_bytes()).error.startswith("bad request")
         assert server.bad == 1
+
+
+# requests no fsd client sends, but a peer may: each is answered, and the server goes on serving
+HOSTILE_REQUESTS = [
+    b"",
+    b"\xc1",  # a byte msgpack never writes
+    b"\x93\x01\x02\x03",  # an array, not a map
+    # a valid request plus unknown keys under msgpack bin and str types (sorting them raised TypeError)
+    b"\x85\xa7command\xa6status\xa4args\x80\xa4data\xc4\x00\xc4\x01x\x01\xa1y\x02",
+    b"\x83\xa7command\xc4\x04echo\xa4args\x80\xa4data\xc4\x00",  # command as bytes
+    b"\x83\xa7command\xa4echo\xa4args\x92\x01\x02\xa4data\xc4\x00",  # args an array
+    b"\x83\xa7command\xa4echo\xa4args\x81\xc4\x01k\x01\xa4data\xc4\x00",  # an args key as bytes
+    b"\x81" * 2000 + b"\xc0",  # maps nested 2000 deep
+]
+
+
+def test_no_request_and_no_reply_ends_the_control_thread(make_session, router):
+    """A control thread serves every later request of its service (the recorder's start/stop): a
+    payload it cannot read gets 'bad request', a reply it cannot encode an error reply, and the next
+    request is served as before."""
+    import numpy as np
+
+    cfg = make_session()
+    router(cfg)
+
+    def handler(req):
+        if req.command == "numpy":
+            return ControlReply(ok=True, error="", result={"v": np.float32(1.0)})  # msgpack cannot write it
+        if req.command == "surrogate":
+            return ControlReply(ok=True, error="", result={"v": "\udc80"})  # JSON can decode it, UTF-8 not
+        return ControlReply(ok=True, error="", result={"echo": req.command})
+
+    with ServiceRuntime(cfg, "svc", "svc") as rt, open_session(cfg) as client:
+        rt.control(handler, deadline_s=2.0)
+        wait_until(lambda: _answers(client, rt, "first"), timeout=10.0, what="the control queryable")
+        for payload in HOSTILE_REQUESTS:
+            replies = list(client.get(rt.keys.control("svc"), payload=payload, timeout=5.0))
+            assert replies and replies[0].ok is not None, payload[:40]
+            reply = ControlReply.decode(replies[0].ok.payload.to_bytes())
+            assert not reply.ok and reply.error, (payload[:40], reply)
+            assert _answers(client, rt, "after"), f"no answer after {payload[:40]!r}"
+        for command in ("numpy", "surrogate"):
+            with pytest.raises(ControlError, match="could not be encoded"):
+                call(client, rt.keys, "svc", command, timeout_s=5.0)
+            assert _answers(client, rt, "after"), f"no answer after {command}"
+
+
+def _answers(client, rt, command: str) -> bool:
+    try:
+        return call(client, rt.keys, "svc", command, timeout_s=3.0) == {"echo": command}
+    except ControlError:
+        return False
+
+
+def test_health_keeps_coming_when_last_error_quotes_what_a_peer_sent(make_session, router):
+    """last_error often quotes a peer's message; a lone surrogate (rosbridge JSON can carry one)
+    cannot be UTF-8 encoded. The health is published with it escaped, and the next ones still come."""
+    from fsd_common.messages import Health
+    from fsd_common.service import HealthSnapshot
+
+    cfg = make_session()
+    router(cfg)
+    got: list[Health] = []
+    with ServiceRuntime(cfg, "svc", "svc") as rt, open_session(cfg) as client:
+        sub = client.declare_subscriber(rt.keys.health("svc", "svc"), lambda s: got.append(Health.decode(s.payload.to_bytes())))
+        rt.start_health(lambda: HealthSnapshot(state="degraded", last_error="topic type '\udc80x' unknown"),
+                        period_s=0.2)
+        wait_until(lambda: len(got) >= 3, timeout=10.0, what="three health messages")
+        sub.undeclare()
+    assert got[0].last_error == "topic type '\\udc80x' unknown" and got[-1].state == "degraded"

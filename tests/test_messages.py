@@ -340,3 +340,55 @@ def test_any_value_no_msgpack_writer_takes_is_a_codec_error_naming_its_field(fie
     with pytest.raises(CodecError, match=rf"TipAlarm\.{field}: .*{says}") as err:
         TipAlarm(**fields).encode()
     assert "numpy" not in str(err.value)  # the numpy hint only where a numpy value is
+
+
+# --- hostile payloads: any bytes a peer can send decode to a message or a CodecError, nothing else ----
+
+_keys = st.one_of(st.text(max_size=4), st.binary(max_size=3))  # msgpack str and bin keys, mixed
+_hostile = st.recursive(_scalars, lambda inner: st.one_of(st.lists(inner, max_size=3),
+                                                         st.dictionaries(_keys, inner, max_size=3)), max_leaves=8)
+
+
+def _hostile_payload(name: str, data) -> bytes:
+    """A valid message of type `name` as a map, with fields dropped, replaced by arbitrary values or
+    added under str or bin keys; or, now and then, arbitrary msgpack or arbitrary bytes."""
+    kind = data.draw(st.sampled_from(["mutated"] * 6 + ["value", "bytes"]))
+    if kind == "bytes":
+        return data.draw(st.binary(max_size=40))
+    if kind == "value":
+        return msgpack.packb(data.draw(_hostile), use_bin_type=True)
+    base: dict = msgpack.unpackb(_instance(all_message_types()[name]).encode())
+    for _ in range(data.draw(st.integers(1, 4))):
+        op = data.draw(st.sampled_from(["drop", "set", "add"]))
+        if op == "drop" and base:
+            base.pop(data.draw(st.sampled_from(sorted(base, key=repr))))
+        elif op == "set" and base:
+            base[data.draw(st.sampled_from(sorted(base, key=repr)))] = data.draw(_hostile)
+        else:
+            base[data.draw(_keys)] = data.draw(_hostile)
+    return msgpack.packb(base, use_bin_type=True)
+
+
+@settings(max_examples=400, deadline=None)
+@given(name=st.sampled_from(sorted(all_message_types())), data=st.data())
+def test_any_payload_decodes_to_its_message_or_a_codec_error(name, data):
+    """Subscribers and control servers catch CodecError (count, drop, answer 'bad request'); any
+    other exception would end the thread that decodes. So every decoder, on anything a peer can put,
+    gives messages of its class or CodecError, and a CodecError says which class refused it."""
+    cls = all_message_types()[name]
+    payload = _hostile_payload(name, data)
+    for how, decode in (("decode", cls.decode), ("decode_many", cls.decode_many), ("decode_views", cls.decode_views)):
+        try:
+            got = decode(payload)
+        except CodecError as exc:
+            assert cls.__name__ in str(exc), f"{how}: {exc}"
+            continue
+        if how != "decode_views":  # views are read-only msgspec Structs with the same fields
+            assert all(isinstance(m, cls) for m in (got if isinstance(got, list) else [got])), how
+
+
+def test_unknown_fields_under_str_and_bin_keys_are_a_codec_error_naming_them():
+    base = msgpack.unpackb(sample().encode())
+    payload = msgpack.packb(base | {b"x": 1, "y": 2}, use_bin_type=True)
+    with pytest.raises(CodecError, match=r"unknown field\(s\) \['y', b'x'\]"):
+        WrenchSample.decode(payload)
