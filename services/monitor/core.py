@@ -60,6 +60,8 @@ def _vec(v: Any) -> list[float] | None:
 
 
 def _jsonable(v: Any) -> Any:
+    """`v` as what json.dumps(allow_nan=False) takes: whatever a peer sent (bin keys, NaN, msgpack
+    extension types such as Timestamp) must not stop a view."""
     if isinstance(v, dict):
         return {str(k): _jsonable(x) for k, x in v.items()}
     if isinstance(v, (list, tuple)):
@@ -68,7 +70,20 @@ def _jsonable(v: Any) -> Any:
         return f"<{len(v)} bytes>"
     if isinstance(v, float) and not math.isfinite(v):
         return None
-    return v
+    if v is None or isinstance(v, (bool, int, float, str)):
+        return v
+    return f"<{type(v).__name__}>"
+
+
+def _text(v: Any, default: str = "") -> str:
+    """A field the views print as text (a state, an error), whatever its type on the wire."""
+    if v is None:
+        return default
+    return v if isinstance(v, str) else str(_jsonable(v))
+
+
+def _texts(v: Any) -> list[str] | None:
+    return [_text(x) for x in v] if isinstance(v, (list, tuple)) else None
 
 
 @dataclass
@@ -179,11 +194,13 @@ class SessionWatch:
             seq_v = d.get("seq")
             seq = seq_v if isinstance(seq_v, int) and not isinstance(seq_v, bool) else None
             st.latest = {k: _jsonable(d[k]) for k in _SHOW if k in d}
+            if "flags" in st.latest:
+                st.latest["flags"] = _texts(st.latest["flags"])
             st.latest["stamp"] = d.get("stamp") if isinstance(d.get("stamp"), int) else None
             mag = _num(d.get("magnitude"))
             if mag is None:
                 f = _vec(d.get("force"))
-                mag = math.sqrt(sum(x * x for x in f)) if f else None
+                mag = _num(math.hypot(*f)) if f else None  # None when a huge force overflows
             if mag is not None:
                 st.history.append(mag)
                 st.latest["magnitude"] = mag
@@ -223,15 +240,16 @@ class SessionWatch:
                 counters: dict[Any, Any] = raw if isinstance(raw, dict) else {}
                 entry = services.setdefault(who, {"alive": False})
                 entry.update({
-                    "state": d.get("state", "?"), "rate_hz": _num(d.get("rate_hz")),
+                    "state": _text(d.get("state"), "?"), "rate_hz": _num(d.get("rate_hz")),
                     "counters": _jsonable(counters),
-                    "losses": {k: v for k, v in counters.items()
-                               if isinstance(v, int) and any(w in str(k).lower() for w in LOSS_WORDS)},
-                    "last_error": d.get("last_error", ""), "health_age_s": age,
+                    "losses": {str(k): v for k, v in counters.items() if isinstance(v, int) and not isinstance(v, bool)
+                               and any(w in str(k).lower() for w in LOSS_WORDS)},
+                    "last_error": _text(d.get("last_error")), "health_age_s": age,
                 })
             elif key == self.keys.tip_alarm:
                 alarm = {k: _jsonable(d.get(k)) for k in ("state", "magnitude", "warn_level", "limit_level", "flags")
                          if k in d}
+                alarm |= {k: f(alarm[k]) for k, f in (("state", _text), ("flags", _texts)) if k in alarm}
                 alarm["age_s"] = age
                 if age > 2.0:
                     alarm["state"] = "silent"

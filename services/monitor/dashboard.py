@@ -297,16 +297,23 @@ def serve_dashboard(target: Any, *, host: str, port: int, push_hz: float, stop: 
                     ready.set()
                 n = 0
                 next_t = time.monotonic()
+                failing = ""
                 while not stop.is_set():
-                    watch.poll()
-                    snap = watch.snapshot()
-                    n += 1
-                    f = frame(snap, n)
-                    f["boot"], f["window_s"], f["point"] = boot, history_s, point(snap, n)
-                    f["levels"] = levels(snap, fallback)
-                    f["marks"] = hist.add(f["point"], f["levels"], watch.take_trial_events())
-                    bc.publish(json.dumps(f, allow_nan=False, separators=(",", ":")).encode(),
-                               json.dumps(snap, allow_nan=False).encode())
+                    try:
+                        watch.poll()
+                        snap = watch.snapshot()  # JSON-ready whatever peers sent (tests/test_monitor_hostile.py)
+                        n += 1
+                        f = frame(snap, n)
+                        f["boot"], f["window_s"], f["point"] = boot, history_s, point(snap, n)
+                        f["levels"] = levels(snap, fallback)
+                        f["marks"] = hist.add(f["point"], f["levels"], watch.take_trial_events())
+                        bc.publish(json.dumps(f, allow_nan=False, separators=(",", ":")).encode(),
+                                   json.dumps(snap, allow_nan=False).encode())
+                        failing = ""
+                    except Exception as exc:  # the page keeps its last push; this server goes on
+                        if str(exc) != failing:
+                            log.exception("dashboard: push %d not made", n)
+                        failing = str(exc)
                     next_t += period
                     now = time.monotonic()
                     if next_t < now:
