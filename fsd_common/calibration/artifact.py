@@ -82,7 +82,7 @@ SUFFIX = ".fsdcal"
 HAND_VARIANTS = ("wrist-change", "wrist-minus-drill")
 _HEAD = struct.Struct("<7sHQ32s")
 _DTYPES = MappingProxyType({"<f8": np.float64, "<f4": np.float32, "<i4": np.int32, "<i8": np.int64})
-_MAX_BYTES = 512 * 1024 * 1024
+MAX_BYTES = 512 * 1024 * 1024  # larger files are refused unread
 
 
 # --- encoding ---------------------------------------------------------------------------------------
@@ -662,7 +662,7 @@ def load_artifact(source: bytes | bytearray | memoryview | str | os.PathLike[str
         path = Path(source)
         try:
             size = path.stat().st_size
-            if size > _MAX_BYTES:
+            if size > MAX_BYTES:
                 raise CalibrationError(f"{path}: {size} bytes is too large for a calibration artifact")
             raw = path.read_bytes()
         except OSError as exc:

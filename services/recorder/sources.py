@@ -3,13 +3,18 @@ own loss counters (losses before the wire) and the calibration the compensator h
 
 from __future__ import annotations
 
+import logging
+import os
+import stat
 from pathlib import Path
 
+from fsd_common.calibration.artifact import MAX_BYTES, SUFFIX
 from fsd_common.errors import CodecError
 from fsd_common.keys import Topics
 from fsd_common.messages import Health, Message
 
 BRIDGE_LOSS = ("lost", "suspect", "implausible", "malformed")  # netft-bridge counters a trial reports
+log = logging.getLogger(__name__)
 
 
 class BridgeLosses:
@@ -62,11 +67,31 @@ class CalibrationInForce:
 
     def artifact(self) -> tuple[str, bytes] | None:
         """(attachment name, bytes) of the artifact in force, None when there is none or its file is
-        not readable here (the compensator runs on another host)."""
+        not readable here (the compensator runs on another host).
+
+        The path comes off the network, so only what the compensator writes is read: a regular file
+        `history/<calibration id>.fsdcal` of at most the loader's MAX_BYTES, opened without following
+        a symlink and without blocking (a FIFO or a device named there would stall or flood the
+        recorder's main loop; any other file would be copied into every trial)."""
         if not self.artifact_path:
             return None
         p = Path(self.artifact_path)
+        if p.name != f"{self.calibration}{SUFFIX}" or not self.calibration or p.parent.name != "history":
+            log.warning("recorder: not attaching %r: not history/<%s>%s", self.artifact_path, self.calibration, SUFFIX)
+            return None
         try:
-            return f"calibration/{p.name}", p.read_bytes()
+            fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW)
         except OSError:
             return None
+        try:
+            st = os.fstat(fd)
+            if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_BYTES:
+                log.warning("recorder: not attaching %s: not a regular file of at most %d bytes", p, MAX_BYTES)
+                return None
+            with os.fdopen(fd, "rb", closefd=False) as f:
+                data = f.read(MAX_BYTES + 1)
+            return None if len(data) > MAX_BYTES else (f"calibration/{p.name}", data)
+        except OSError:
+            return None
+        finally:
+            os.close(fd)
