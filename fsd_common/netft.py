@@ -139,6 +139,10 @@ class Calibration:
             raise ProtocolError(f"rated range must be six finite values > 0, got {self.rated}")
         object.__setattr__(self, "force_si", force_unit_si(self.force_unit) / self.counts_per_force)
         object.__setattr__(self, "torque_si", torque_unit_si(self.torque_unit) / self.counts_per_torque)
+        # a count is an int32: every one must give a finite value (1e-320 counts per N gives inf N)
+        if not (math.isfinite(self.force_si * 2**31) and math.isfinite(self.torque_si * 2**31)):
+            raise ProtocolError(f"counts per force/torque {self.counts_per_force:g}/{self.counts_per_torque:g} "
+                                "are too small: an int32 count would not be a finite wrench")
 
     def to_si(self, counts: tuple[int, ...]) -> tuple[tuple[float, float, float], tuple[float, float, float]]:
         f, t = self.force_si, self.torque_si

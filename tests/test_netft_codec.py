@@ -100,6 +100,10 @@ def test_cfgmr_gives_the_rated_range_in_si():
      "<comrdtrate>1e300</comrdtrate></netft>", "comrdtrate|bad number"),
     ("<netft><cfgcpf>1</cfgcpf><cfgcpt>1</cfgcpt><scfgfu>N</scfgfu><scfgtu>Nm</scfgtu><prodname>x</prodname>"
      "<cfgmr>1;2;3</cfgmr><comrdtrate>100</comrdtrate></netft>", "cfgmr"),
+    ("<netft><cfgcpf>1e-320</cfgcpf><cfgcpt>1</cfgcpt><scfgfu>N</scfgfu><scfgtu>Nm</scfgtu><prodname>x</prodname>"
+     "<comrdtrate>100</comrdtrate></netft>", "too small"),
+    ("<netft><cfgcpf>1</cfgcpf><cfgcpt>1e-305</cfgcpt><scfgfu>N</scfgfu><scfgtu>Nm</scfgtu><prodname>x</prodname>"
+     "<comrdtrate>100</comrdtrate></netft>", "too small"),
 ])
 def test_a_calibration_page_that_cannot_be_physical_is_refused(page, problem):
     with pytest.raises(ProtocolError, match=problem):

@@ -173,3 +173,14 @@ def test_operating_state_disabled_and_no_state_topic():
     assert sink_b.states[-1][3] is True  # no state topic configured: enabled
     c, _ = adapter(measured_cp="/other/ns/pose")
     assert c.streams["measured_cp"].name == "/other/ns/pose"
+
+
+@settings(max_examples=300, deadline=None)
+@given(roll=st.floats(-3.0, 3.0), tilt=st.floats(-1.5, 1.5), exp=st.integers(-300, 300), sign=st.sampled_from([1, -1]))
+def test_a_quaternion_of_any_finite_scale_gives_its_rotation(roll, tilt, exp, sign):
+    """Poses come from another program: a quaternion scaled by 1e160 or 1e-200 (no normalisation on
+    the robot side) is still that rotation, not the identity its overflowed norm gave."""
+    q = quat(roll, tilt)
+    R = kinematics.quat_to_matrix(*(sign * c * 10.0**exp for c in q))
+    assert np.allclose(R, kinematics.rotation(roll, tilt), atol=1e-9)
+    assert np.allclose(R @ R.T, np.eye(3), atol=1e-9)

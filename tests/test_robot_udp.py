@@ -66,13 +66,17 @@ def test_udp_adapter_counts_junk_and_recovers_after_a_controller_restart(make_se
             with _scripted_controller(host, port) as (ctl, client):
                 good = robot_udp.encode_state(robot_udp.RobotState(1, 0, True, (0.0,) * 5, (0.0,) * 5))
                 for junk in (b"", b"FSDJ", b"hello robot", good[:-1], good.replace(b"FSDJ", b"XXXX"),
-                             robot_udp.encode_state(robot_udp.RobotState(2, 0, True, (float("nan"),) * 5, (0.0,) * 5))):
+                             robot_udp.encode_state(robot_udp.RobotState(2, 0, True, (float("nan"),) * 5, (0.0,) * 5)),
+                             # well-formed, but not the five joints x, y, z, roll, tilt
+                             robot_udp.encode_state(robot_udp.RobotState(3, 0, True, (0.1,) * 3, (0.0,) * 3)),
+                             robot_udp.encode_state(robot_udp.RobotState(4, 0, True, (0.1,) * 7, (0.0,) * 7))):
                     ctl.sendto(junk, client)
                 ctl.sendto(good, client)
                 wait_until(lambda: w.count() >= 1, what="the good state after the junk")
-                wait_until(lambda: (h := w.last_health()) is not None and h.counters["malformed"] >= 5,
+                wait_until(lambda: (h := w.last_health()) is not None and h.counters["malformed"] >= 7,
                            what="malformed counted")
                 # (the empty datagram may or may not be delivered as a zero-length read)
+                assert [list(j.position) for j in w.js] == [[0.0] * 5], "only the good state is published"
             # the controller is gone for > 1 s (an outage), then a real one comes up on the same port
             wait_until(lambda: (h := w.last_health()) is not None and h.state == "error"
                        and h.counters["reconnects"] >= 1, timeout=8, what="stale health and an outage counted")

@@ -57,13 +57,16 @@ class Adapter:
                     continue
                 try:
                     st = robot_udp.decode_state(data)
+                    if len(st.position) != len(robot_udp.JOINT_NAMES):  # the compensator needs all five
+                        raise ProtocolError(f"robot state with {len(st.position)} joints: expected "
+                                            f"{len(robot_udp.JOINT_NAMES)} ({', '.join(robot_udp.JOINT_NAMES)})")
                 except ProtocolError as exc:
                     c.malformed += 1
                     c.last_error = str(exc)
                     continue
                 last_rx, outage = time.monotonic(), False
                 c.last_error = ""
-                names = robot_udp.JOINT_NAMES[: len(st.position)]
+                names = robot_udp.JOINT_NAMES
                 # the controller's own sample time on the host clock: after a host stall the burst of
                 # states keeps its spacing (receive times would bunch it, and poses pair wrongly)
                 self.sink(names, st.position, st.velocity, st.enabled, stamp=pin(st.stamp, time.time_ns()))
