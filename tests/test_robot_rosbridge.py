@@ -253,6 +253,19 @@ def watched_bridge(fake: FakeRosbridge, make_session: object, router: object, tm
         fake.stop()
 
 
+def _hold_burst(fake: FakeRosbridge, w, hold_s: float = 0.2, after: int = 50):
+    """Hold the fake's messages back for `hold_s` (then they go out at once); wait for `after` more
+    states and a health that counts them. (host time the hold started, that health)."""
+    hold_start = time.time_ns()
+    fake.hold(hold_s)
+    time.sleep(hold_s)
+    n = w.count()
+    wait_until(lambda: w.count() >= n + after, timeout=10, what="states after the hold")
+    h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= n + after), timeout=5,
+                   what="health after the hold")
+    return hold_start, h
+
+
 def test_a_held_burst_keeps_the_robots_spacing_on_the_host_clock(make_session, router, tmp_path):
     """rosbridge (or the network) holds the robot's poses for 0.2 s and delivers them at once. Their
     stamps are the poses' header.stamp, on a robot clock an hour off the host's, moved onto the host
@@ -262,13 +275,7 @@ def test_a_held_burst_keeps_the_robots_spacing_on_the_host_clock(make_session, r
     with watched_bridge(fake, make_session, router, tmp_path) as w:
         wait_until(lambda: w.count() >= 100, timeout=STARTUP_S, what="100 states")
         settled = max(fake.made_ns)  # the pin has seen a second of states by now
-        hold_start = time.time_ns()
-        fake.hold(0.2)
-        time.sleep(0.2)
-        n = w.count()
-        wait_until(lambda: w.count() >= n + 50, timeout=10, what="states after the hold")
-        h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= n + 50), timeout=5,
-                       what="health after the hold")
+        hold_start, h = _hold_burst(fake, w)
     errors = _stamp_errors_ms(w, fake, settled)
     held = [q for q, t in fake.made_ns.items() if hold_start <= t <= hold_start + 150_000_000]
     assert len(held) >= 10 and all(q in errors for q in held), "the test must hold poses back"
@@ -287,13 +294,7 @@ def test_each_pose_of_a_held_burst_takes_the_joint_state_of_its_own_time(make_se
     fake.set_joints((0.1, -0.2))
     with watched_bridge(fake, make_session, router, tmp_path) as w:
         wait_until(lambda: w.count() >= 100, timeout=STARTUP_S, what="100 states")
-        hold_start = time.time_ns()
-        fake.hold(0.2)
-        time.sleep(0.2)
-        n = w.count()
-        wait_until(lambda: w.count() >= n + 50, timeout=10, what="states after the hold")
-        h = wait_until(lambda: w.health_where(lambda h: h.counters["samples"] >= n + 50), timeout=5,
-                       what="health after the hold")
+        hold_start, h = _hold_burst(fake, w)
     with w.lock:
         states = list(w.js)
     joints_of = {round(j.position[0] / RAMP_M): (j.position[3], j.position[4]) for j in states}
