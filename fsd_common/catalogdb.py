@@ -74,16 +74,24 @@ class CatalogDB:
         self.data_dir = Path(data_dir)
         self.data_dir.mkdir(parents=True, exist_ok=True)
         self.path = self.data_dir / CATALOG_NAME
-        self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None)
-        self._db.row_factory = sqlite3.Row
-        self._db.execute("PRAGMA busy_timeout=10000")
-        cols = ", ".join(f"{k} {v}" for k, v in _COLUMNS.items())
-        self._db.execute(f"CREATE TABLE IF NOT EXISTS trials ({cols})")
-        have = {r["name"] for r in self._db.execute("PRAGMA table_info(trials)")}
-        for k, v in _COLUMNS.items():
-            if k not in have:
-                self._db.execute(f"ALTER TABLE trials ADD COLUMN {k} {v.replace('PRIMARY KEY', '')}")
-        self._db.execute("CREATE INDEX IF NOT EXISTS trials_label ON trials(label, start_ns)")
+        try:
+            self._db = sqlite3.connect(self.path, timeout=10.0, isolation_level=None)
+        except sqlite3.DatabaseError as exc:  # e.g. a directory of that name
+            raise FsdError(f"{self.path}: cannot open the trial catalog: {exc}") from None
+        try:
+            self._db.row_factory = sqlite3.Row
+            self._db.execute("PRAGMA busy_timeout=10000")
+            cols = ", ".join(f"{k} {v}" for k, v in _COLUMNS.items())
+            self._db.execute(f"CREATE TABLE IF NOT EXISTS trials ({cols})")
+            have = {r["name"] for r in self._db.execute("PRAGMA table_info(trials)")}
+            for k, v in _COLUMNS.items():
+                if k not in have:
+                    self._db.execute(f"ALTER TABLE trials ADD COLUMN {k} {v.replace('PRIMARY KEY', '')}")
+            self._db.execute("CREATE INDEX IF NOT EXISTS trials_label ON trials(label, start_ns)")
+        except sqlite3.DatabaseError as exc:  # not a database, or one that cannot be written
+            self._db.close()
+            raise FsdError(f"{self.path}: not a usable trial catalog ({exc}); the trial files are the truth: "
+                           "move it aside and run `fsd trials reindex` to rebuild it") from None
 
     def close(self) -> None:
         self._db.close()

@@ -10,11 +10,13 @@ from __future__ import annotations
 
 import argparse
 import logging
+import math
 import os
 import signal
 import sys
 import threading
 import time
+from collections.abc import Callable
 from dataclasses import dataclass
 from typing import Any
 
@@ -170,6 +172,20 @@ def build_parser(registry: Registry | None = None) -> argparse.ArgumentParser:
     return p
 
 
+def number_in(lo: float, hi: float, kind: type[int] | type[float] = float) -> Callable[[str], Any]:
+    """An argparse `type`: a finite `kind` within [lo, hi]; anything else is a usage error (exit 2)
+    naming the flag, before any work starts."""
+
+    def parse(text: str) -> Any:
+        v = kind(text)  # ValueError: argparse says "invalid <kind> value"
+        if not (math.isfinite(v) and lo <= v <= hi):
+            raise argparse.ArgumentTypeError(f"must be a number from {lo:g} to {hi:g}, got {text}")
+        return v
+
+    parse.__name__ = kind.__name__
+    return parse
+
+
 def main(argv: list[str] | None = None, registry: Registry | None = None) -> int:
     try:
         parser = build_parser(registry)
@@ -185,6 +201,10 @@ def main(argv: list[str] | None = None, registry: Registry | None = None) -> int
         return 2
     except FsdError as exc:
         print(f"fsd: error: {exc}", file=sys.stderr)
+        return 1
+    except OSError as exc:  # a path the user gave: an --out that is a file, a directory that cannot be made
+        where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
+        print(f"fsd: error: {where + ': ' if where else ''}{exc.strerror or exc}", file=sys.stderr)
         return 1
     except KeyboardInterrupt:
         return 130

@@ -145,7 +145,10 @@ def validate(spec: Section, value: Any, file: str, path: str) -> dict[str, Any]:
 def _check_field(f: Field, v: Any, file: str, key: str) -> Any:
     ok = isinstance(v, f.type) and not (f.type in (int, float) and isinstance(v, bool))
     if f.type is float and isinstance(v, int) and not isinstance(v, bool):
-        v, ok = float(v), True
+        try:
+            v, ok = float(v), True
+        except OverflowError:  # an integer beyond any float
+            raise ConfigError(file, key, f"must be a finite number, got an integer of {len(str(v))} digits") from None
     if not ok:
         raise ConfigError(file, key, f"expected {_TYPE_NAMES.get(f.type, f.type.__name__)}, got {_describe(v)}")
     if f.type is float and not math.isfinite(v):
@@ -426,9 +429,11 @@ def load_config(path: str | os.PathLike[str], sections: Mapping[str, Section] | 
         path = default_session_file()
     file = str(path)
     try:
-        text = Path(path).read_text()
+        text = Path(path).read_bytes().decode("utf-8")
     except OSError as exc:
         raise ConfigError(file, "", f"cannot read: {exc.strerror or exc}") from None
+    except UnicodeDecodeError as exc:
+        raise ConfigError(file, "", f"not UTF-8 text (byte {exc.start}): save the file as UTF-8") from None
     return parse_config(text, file, sections)
 
 
@@ -458,6 +463,8 @@ def parse_config(text: str, file: str = "<string>", sections: Mapping[str, Secti
         mark = getattr(exc, "problem_mark", None)
         where = f"line {mark.line + 1}" if mark else ""
         raise ConfigError(file, where, f"not valid YAML: {getattr(exc, 'problem', exc)}") from None
+    except (ValueError, RecursionError) as exc:  # an integer of > 4300 digits; thousands of nested [
+        raise ConfigError(file, "", f"not a session file: {exc}") from None
     if not isinstance(doc, dict):
         raise ConfigError(file, "", "expected a mapping at the top level")
     spec = session_spec(sections)

@@ -47,6 +47,17 @@ def test_shipped_sessions_load(path):
         (MINIMAL + "robot:\n  adapter: can\n", "robot.adapter", "one of"),
         (MINIMAL + "robot:\n  adapter: udp\n", "robot.address", "required"),
         ("session: [\n", "line", "YAML"),
+        (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: 1" + "0" * 400 + "\n", "sensors.drill.rate_hz",
+         "finite"),
+        (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    http_port: 1" + "0" * 5000 + "\n", "", "not a session file"),
+        (MINIMAL + "notes: " + "[" * 5000 + "\n", "", "not a session file"),
+        (MINIMAL + "simulator:\n  scenarios:\n    egg-point: {pointz: 3}\n", "simulator.scenarios.egg-point.pointz",
+         "unknown key"),
+        (MINIMAL + "simulator:\n  scenarios:\n    egg-point: {points: abc}\n", "simulator.scenarios.egg-point.points",
+         "expected"),
+        (MINIMAL + "simulator:\n  scenarios:\n    egg-path: {speed: 0}\n", "simulator.scenarios.egg-path.speed",
+         "between"),
+        (MINIMAL + "simulator:\n  scenarios:\n    egg-pont: {}\n", "simulator.scenarios.egg-pont", "unknown key"),
         (MINIMAL + "simulator:\n  boxes:\n    drill:\n      wrench: [1, 2, 3]\n", "simulator.boxes.drill.wrench", "six"),
         (MINIMAL + "simulator:\n  boxes:\n    drill:\n      wrench: [1, 2, 3, 4, 5, .nan]\n",
          "simulator.boxes.drill.wrench", "finite"),
@@ -67,6 +78,14 @@ def test_cli_exits_2_with_file_key_and_reason(tmp_path):
                         "--name", "drill"], capture_output=True, text=True, timeout=60)
     assert r.returncode == 2
     assert f"{bad}: sensors.drill.rate_hz: expected a number" in r.stderr
+
+
+def test_a_file_that_is_not_utf8_names_the_byte(tmp_path):
+    p = tmp_path / "latin1.yaml"
+    p.write_bytes(MINIMAL.replace("s1", "s\xe9").encode("latin-1"))
+    with pytest.raises(ConfigError) as err:
+        load_config(p)
+    assert err.value.file == str(p) and "not UTF-8 text (byte 10)" in err.value.reason  # "session: s" is 10 bytes
 
 
 def test_missing_file_exits_2(tmp_path):

@@ -4,6 +4,7 @@ leakage map, cable effects vs calibration fits, seeds, and the scenarios' force 
 from __future__ import annotations
 
 import dataclasses
+import math
 from math import comb
 
 import numpy as np
@@ -401,3 +402,25 @@ def test_hand_force_large_twists_turn_about_each_axis_in_turn() -> None:
     large = [p for p in plan.pushes if np.linalg.norm(p.torque) >= 0.5]
     axes = [int(np.argmax(np.abs(p.torque))) for p in large[0::2]]  # one per mirrored pair
     assert len(axes) == 4 and axes == [0, 1, 2, 0], axes
+
+
+def test_every_scenario_takes_the_options_the_session_file_spells_and_refuses_others() -> None:
+    """simulator.scenarios in a session file is checked at load against services/simulator/config.py;
+    build_plan refuses what that spec does not name (a typo in `fsd sim record --set` was ignored)."""
+    from fsd_common.config import Section
+    from services.simulator.config import SCENARIO_OPTIONS
+
+    assert set(SCENARIO_OPTIONS.fields) == set(SCENARIOS)
+    m = RigModel(seed=3)
+    small = {"grid": 2, "dwell": 0.1, "move": 0.1, "jitter": 0.1, "shuttle": 0.001, "trials": 1, "pushes": 1,
+             "poses": 1, "points": 1, "radius": 0.004, "path_s": 1.0, "strokes": 1, "duration": 1.0, "speed": 2.0}
+    for name, sec in SCENARIO_OPTIONS.fields.items():
+        assert isinstance(sec, Section)
+        opts = {k: small[k] for k in sec.fields}
+        assert build_plan(name, m, options=opts).duration > 0
+        assert build_plan(name, m, options=opts).duration < build_plan(name, m).duration, name  # they are read
+        with pytest.raises(ValueError, match="unknown option"):
+            build_plan(name, m, options={**opts, "pointz": 3})
+    for bad in ({"speed": 0}, {"speed": math.nan}, {"speed": "abc"}, {"points": "abc"}, {"points": 0}):
+        with pytest.raises(ValueError, match="egg-point"):
+            build_plan("egg-point", m, options=bad)

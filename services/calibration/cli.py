@@ -24,6 +24,7 @@ from typing import Any
 
 import numpy as np
 
+from fsd_common.cli import number_in
 from fsd_common.errors import CalibrationError, ConfigError
 from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
 
@@ -47,7 +48,7 @@ def register(subparsers: Any) -> None:
     t.add_argument("trials", nargs="+", metavar="TRIAL", help="calib-tool-weight trials (files or catalog ids)")
     t.add_argument("-o", "--output", default=None, metavar="ARTIFACT",
                    help="artifact to write (default: under the session's calibration directory)")
-    t.add_argument("--tip-offset", type=float, default=None, metavar="M",
+    t.add_argument("--tip-offset", type=number_in(0.0, 1.0), default=None, metavar="M",
                    help="drill sensor origin to burr tip along the tool axis, m (default: the trials' rig metadata)")
     t.add_argument("--roll-tilt-convention", choices=CONVENTIONS, default=None,
                    help="how the robot composes roll and tilt, for the physics model (default: the trials' rig "
@@ -55,13 +56,13 @@ def register(subparsers: Any) -> None:
     t.add_argument("--all-samples", action="store_true",
                    help="fit on every sample, also those taken while the robot moves (default: only where it "
                         "dwelt, roll/tilt rates below 0.01 rad/s for 0.15 s)")
-    t.add_argument("--pose-latency", type=float, default=None, metavar="S",
+    t.add_argument("--pose-latency", type=number_in(0.0, 2.0), default=None, metavar="S",
                    help="how late the robot's pose reaches the PC, s (default: estimated from the sweeps while "
                         "the robot turns; stored in the artifact as pose_latency_s)")
     t.add_argument("--model", choices=("bernstein", "physics"), default="bernstein",
                    help="which model the artifact uses (both are fitted and reported)")
     t.add_argument("--degrees", default="1-8", help="Bernstein degrees to try, e.g. 1-8 or 2,4,6")
-    t.add_argument("--max-samples", type=int, default=6000, help="samples per sensor used for fitting")
+    t.add_argument("--max-samples", type=number_in(10, 10**7, int), default=6000, help="samples per sensor used for fitting")
     _common(t)
     t.set_defaults(func=cmd_tool_weight)
 
@@ -89,8 +90,8 @@ def register(subparsers: Any) -> None:
                         "fsd demo uses), quick (one per model)")
     h.add_argument("--no-rotation", action="store_true",
                    help="skip the rotated Table 1 (each trial held out once, tuning redone; default with 3+ trials)")
-    h.add_argument("--jobs", type=int, default=1, help="parallel fits (the lab PC has 2 cores)")
-    h.add_argument("--max-samples", type=int, default=2000, help="samples per trial used for fitting")
+    h.add_argument("--jobs", type=number_in(1, 64, int), default=1, help="parallel fits (the lab PC has 2 cores)")
+    h.add_argument("--max-samples", type=number_in(10, 10**7, int), default=2000, help="samples per trial used for fitting")
     _common(h)
     h.set_defaults(func=cmd_hand_force)
 

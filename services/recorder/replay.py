@@ -11,6 +11,7 @@ The recorder's own topics (/trial/event, /recorder/...) are not replayed unless 
 from __future__ import annotations
 
 import logging
+import math
 import threading
 import time
 from collections.abc import Iterable
@@ -18,10 +19,11 @@ from dataclasses import dataclass
 from typing import Any
 
 from fsd_common.config import SessionConfig
-from fsd_common.errors import FsdError
+from fsd_common.errors import ConfigError, FsdError
 from fsd_common.keys import Keys, Topics
 from fsd_common.service import ServiceRuntime
 from fsd_common.trialfile import Trial
+from fsd_common.zsession import open_session
 
 log = logging.getLogger(__name__)
 
@@ -46,8 +48,12 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
            loop: bool = False, topics: Iterable[str] | None = None, stop: threading.Event | None = None,
            runtime: ServiceRuntime | None = None, linger_s: float = 0.5) -> ReplayStats:
     """Publish `trial` into `session` (default: the config's); blocks until done (or stop is set)."""
-    if rate <= 0:
-        raise FsdError("--rate must be > 0")
+    if not 0 < rate < math.inf:
+        raise ConfigError("<command line>", "--rate", f"must be a finite number > 0, got {rate}")
+    try:
+        keys = Keys(session or cfg.session)
+    except ValueError as exc:
+        raise ConfigError("<command line>", "--session", str(exc)) from None
     stop = stop or threading.Event()
     chosen = list(topics) if topics else default_topics(trial)
     missing = [t for t in chosen if t not in trial.topics]
@@ -62,7 +68,6 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
     msgs.sort(key=lambda x: x[0])
     if not msgs:
         raise FsdError(f"{trial.path}: nothing to replay")
-    keys = Keys(session or cfg.session)
     payloads: list[tuple[int, str, bytes]] = []
     for acq_time, topic, _cls, m in msgs:
         payloads.append((acq_time, topic, trial.decode(m).encode()))
@@ -101,7 +106,8 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
     if runtime is not None:
         return go(runtime)
     rcfg = cfg if session is None else _with_session(cfg, session)
-    with ServiceRuntime(rcfg, "replay", "replay", stop) as rt:
+    # a command, not a service: no router is an error after a few seconds, not an endless wait
+    with open_session(rcfg, timeout_s=5.0) as zs, ServiceRuntime(rcfg, "replay", "replay", stop, session=zs) as rt:
         return go(rt)
 
 

@@ -17,7 +17,7 @@ import yaml
 from fsd_common.cli import add_session_args, resolve_target
 from fsd_common.config import DEFAULT_SESSION_FILE, load_config
 from fsd_common.control import call
-from fsd_common.errors import FsdError
+from fsd_common.errors import ConfigError, FsdError
 from services.registry import REGISTRY
 from services.simulator.scenarios import SCENARIOS
 
@@ -27,7 +27,7 @@ def _options(args: argparse.Namespace) -> dict[str, Any]:
     for item in args.set or []:
         key, sep, value = item.partition("=")
         if not sep or not key:
-            raise FsdError(f"--set wants key=value, got {item!r}")
+            raise ConfigError("<command line>", "--set", f"wants key=value, got {item!r}")
         opts[key] = yaml.safe_load(value)
     if args.speed is not None:
         opts["speed"] = args.speed
@@ -64,6 +64,9 @@ def cmd_record(args: argparse.Namespace) -> int:
                            label=args.label)
     except FileExistsError as exc:
         raise FsdError(str(exc)) from None
+    except ValueError as exc:  # a scenario option: from --set/--speed or simulator.scenarios.<name>
+        raise ConfigError(cfg.path,
+                          f"simulator.scenarios.{args.scenario} / --set", str(exc)) from None
     print(f"{res.path}: {res.scenario}, seed {res.seed}, {res.sim_s:.1f} s simulated in {res.wall_s:.1f} s, "
           + ", ".join(f"{t} {n}" for t, n in sorted(res.counts.items())), file=sys.stderr)
     print(res.path)

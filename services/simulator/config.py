@@ -19,6 +19,34 @@ def _six_finite(v: Any) -> str | None:
     return None
 
 
+# Each scenario's options (services/simulator/scenarios.py reads them; `speed` is every scenario's
+# time scale). Spelled here, without numpy, so a typo or a bad value in a session file is refused at
+# load, naming the key, not when the scenario starts.
+_SPEED = Field(float, check=in_range(0.01, 100), doc="time scale (2 = twice as fast)")
+_COUNT = in_range(1, 1000)
+SCENARIO_OPTIONS = Section(
+    {
+        "tool-weight-sweep": Section({
+            "speed": _SPEED,
+            "grid": Field(int, check=in_range(2, 50), doc="n x n roll/tilt grid"),
+            "dwell": Field(float, check=in_range(0.01, 600), doc="s at each pose"),
+            "move": Field(float, check=in_range(0.01, 600), doc="s between poses"),
+            "jitter": Field(float, check=in_range(0, 1), doc="interior poses moved by up to this part of a step"),
+            "shuttle": Field(float, check=in_range(0, 0.05), doc="m of position detour between poses"),
+        }),
+        "hand-force": Section({"speed": _SPEED, "trials": Field(int, check=_COUNT), "pushes": Field(int, check=_COUNT),
+                               "poses": Field(int, check=_COUNT)}),
+        "egg-point": Section({"speed": _SPEED, "points": Field(int, check=_COUNT)}),
+        "egg-path": Section({"speed": _SPEED, "radius": Field(float, check=in_range(0.0005, 0.05), doc="m"),
+                             "path_s": Field(float, check=in_range(0.1, 3600), doc="s")}),
+        "phantom": Section({"speed": _SPEED, "strokes": Field(int, check=_COUNT)}),
+        "freehand": Section({"speed": _SPEED, "points": Field(int, check=_COUNT)}),
+        "idle": Section({"speed": _SPEED, "duration": Field(float, check=in_range(0.01, 86400), doc="s")}),
+    },
+    doc="per scenario name: options, e.g. {egg-point: {speed: 2, points: 9}}",
+)
+
+
 BOX = Section(
     {
         "rate_hz": Field(float, check=in_range(1, 7000), doc="RDT output rate (default: sensors.<name>.rate_hz)"),
@@ -47,7 +75,7 @@ SECTION = Section(
                          doc="ideal: the clean rig; realistic: inertia, drift, burr radius, motor vibration, "
                              "robot pose latency and jitter (docs/simulator.md); physics overrides either"),
         "physics": Section(open=True, doc="rig physics parameters (RigParams fields, docs/simulator.md)"),
-        "scenarios": Section(open=True, doc="per scenario name: options, e.g. {speed: 2, points: 9}"),
+        "scenarios": SCENARIO_OPTIONS,
         "truth": Field(bool, default=True, doc="publish sim/truth for every drill record"),
     }
 )

@@ -17,12 +17,15 @@ pure: the same (scenario, seed, start pose, options) gives the same inputs at th
 
 from __future__ import annotations
 
+import math
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import Any
 
 import numpy as np
 
+from fsd_common.config import Section
+from services.simulator.config import SCENARIO_OPTIONS
 from services.simulator.physics import RigModel, RigParams, rotation_batch
 
 SCENARIOS = ("tool-weight-sweep", "hand-force", "egg-point", "egg-path", "phantom", "freehand", "idle")
@@ -296,11 +299,20 @@ def build_plan(name: str, model: RigModel, start_pose: np.ndarray | tuple[float,
     if name not in _BUILDERS:
         raise ValueError(f"unknown scenario {name!r} (known: {', '.join(SCENARIOS)})")
     opts = dict(options or {})
-    speed = float(opts.pop("speed", 1.0))
-    if not speed > 0:
-        raise ValueError("speed must be > 0")
+    unknown = sorted(set(opts) - {"speed", *OPTIONS[name]}, key=str)
+    if unknown:
+        raise ValueError(f"scenario {name}: unknown option(s) {unknown} (known: speed, {', '.join(OPTIONS[name])})")
+    try:
+        speed = float(opts.pop("speed", 1.0))
+    except (TypeError, ValueError):
+        raise ValueError(f"scenario {name}: speed must be a number") from None
+    if not 0 < speed < math.inf:
+        raise ValueError(f"scenario {name}: speed must be a finite number > 0")
     rng = model.rng(f"plan:{name}:{run}")
-    plan = _BUILDERS[name](model, np.asarray(start_pose, float), rng, opts, 1.0 / speed)
+    try:
+        plan = _BUILDERS[name](model, np.asarray(start_pose, float), rng, opts, 1.0 / speed)
+    except (TypeError, ValueError, ZeroDivisionError) as exc:  # e.g. points: abc, grid: 0
+        raise ValueError(f"scenario {name}: options {opts}: {exc}") from None
     plan.tremor_phases = rng.uniform(0, 2 * np.pi, (3, 3))
     return plan
 
@@ -593,6 +605,13 @@ def brake_plan(model: RigModel, q0: np.ndarray, v0: np.ndarray, a0: np.ndarray, 
     path = Path(np.asarray(q0, float), [(-lead, T, fn)])
     return Plan("idle", model, T, path, guided=True, tremor=model.params.tremor)
 
+
+# the options each builder reads (besides speed), as the session file's simulator.scenarios spells
+# them; build_plan() refuses others, so a typo in --set is not ignored either
+OPTIONS: dict[str, tuple[str, ...]] = {
+    name: tuple(k for k in sec.fields if k != "speed")
+    for name, sec in SCENARIO_OPTIONS.fields.items() if isinstance(sec, Section)
+}
 
 _BUILDERS: dict[str, Callable[[RigModel, np.ndarray, np.random.Generator, dict[str, Any], float], Plan]] = {
     "tool-weight-sweep": _sweep,
