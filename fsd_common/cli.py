@@ -152,7 +152,8 @@ def build_parser(registry: Registry | None = None) -> argparse.ArgumentParser:
     registry = registry or installed()
     p = argparse.ArgumentParser(prog="fsd", description="Force-sensing drill data acquisition and logging.")
     p.add_argument("--version", action="version", version=f"fsd {__version__}")
-    p.add_argument("--log-level", default=os.environ.get("FSD_LOG_LEVEL", "INFO"),
+    p.add_argument("--log-level", default=os.environ.get("FSD_LOG_LEVEL", "INFO"), type=str.upper,
+                   choices=("DEBUG", "INFO", "WARNING", "ERROR"),
                    help="DEBUG, INFO, WARNING or ERROR (default: $FSD_LOG_LEVEL, else INFO)")
     p.set_defaults(registry=registry)
     sub = p.add_subparsers(dest="command", required=True, metavar="COMMAND")

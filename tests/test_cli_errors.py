@@ -97,3 +97,28 @@ def test_a_calibration_flag_out_of_range_is_a_usage_error_before_any_fit(capsys,
         main(argv)
     err = capsys.readouterr().err
     assert exc.value.code == 2 and f"argument {argv[2]}: must be a number from" in err, err
+
+
+def test_a_refused_artifact_is_named(capsys, tmp_path):
+    from tests.test_recorder_files import make_trial
+
+    src = make_trial(tmp_path / "egg-point-001.mcap", seconds=0.2)
+    bad = tmp_path / "cut.fsdcal"
+    bad.write_bytes(b"FSDCAL\x00" + bytes(40))
+    rc, err = _run(capsys, "analyze", str(src), "--calibration", str(bad), "--out", str(tmp_path / "report"))
+    assert rc == 1 and err.startswith(f"fsd: error: {bad}: "), err
+
+
+@pytest.mark.parametrize(("argv", "says"), [
+    (["trials", "list", "--status", "complet"], "invalid choice: 'complet'"),
+    (["--log-level", "LOUD", "trials", "list"], "invalid choice: 'LOUD'"),
+])
+def test_a_value_not_among_the_choices_is_a_usage_error(capsys, argv, says):
+    with pytest.raises(SystemExit) as exc:
+        main(argv)
+    assert exc.value.code == 2 and says in capsys.readouterr().err
+
+
+def test_since_that_is_not_a_date_exits_2(capsys, tmp_path):
+    rc, err = _run(capsys, "trials", "list", "--data-dir", str(tmp_path), "--since", "yesterday")
+    assert rc == 2 and "--since" in err and "2026-12-13" in err

@@ -106,8 +106,14 @@ def resolve_paths(refs: list[str], data_dir: Path | None) -> list[Path]:
 
 
 def load_artifact_or_none(path: str | None) -> Any:
+    """The artifact at `path` (None: none); CalibrationError naming the file when it is refused."""
     if path is None:
         return None
     from fsd_common.calibration.artifact import load_artifact
+    from fsd_common.errors import CalibrationError
 
-    return load_artifact(path)
+    try:
+        return load_artifact(path)
+    except CalibrationError as exc:  # the loader names the file only when it cannot read it
+        text = str(exc)
+        raise CalibrationError(text if text.startswith(str(path)) else f"{path}: {text}") from None

@@ -293,9 +293,10 @@ def _finish(args: argparse.Namespace, art: Any, out: Path, text: str, report: di
 
 
 def cmd_hand_force(args: argparse.Namespace) -> int:
-    from fsd_common.calibration.artifact import load_artifact, save_artifact
+    from fsd_common.calibration.artifact import save_artifact
     from fsd_common.calibration.build import ArtifactBuilder
     from fsd_common.calibration.handforce import adjoint, rpy_matrix
+    from services.analysis.batch import load_artifact_or_none
     from services.calibration.handfit import (
         GRIDS,
         QUICK_GRIDS,
@@ -312,7 +313,7 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
     progress = _progress(args)
     where, default_dir = _where(args)
     out = _output(args, "hand-force", default_dir)
-    tool = load_artifact(args.tool_weight)
+    tool = load_artifact_or_none(args.tool_weight)  # a refusal names the file
     if not (tool.has_tool_weight("drill") and tool.has_tool_weight("wrist")):
         raise CalibrationError(f"{args.tool_weight}: needs tool-weight models of both the drill and the wrist sensor")
     models = tuple(m.strip() for m in args.models.split(",") if m.strip())

@@ -9,9 +9,10 @@ import time
 from pathlib import Path
 from typing import Any
 
+from fsd_common.catalogdb import STATUSES
 from fsd_common.cli import add_session_args, resolve_target
 from fsd_common.config import DEFAULT_SESSION_FILE, load_config
-from fsd_common.errors import ControlError, FsdError
+from fsd_common.errors import ConfigError, ControlError, FsdError
 from services.registry import REGISTRY
 
 
@@ -46,7 +47,7 @@ def register(sub: Any) -> None:
     p = cs.add_parser("list", help="list trials")
     p.add_argument("--label", default=None, help="only trials with this label")
     p.add_argument("--since", default=None, help="a date (2026-12-13) or ISO time")
-    p.add_argument("--status", default=None, help="complete | gaps | incomplete | stopped-disk | recording")
+    p.add_argument("--status", default=None, choices=STATUSES, help=" | ".join(STATUSES))
     p.add_argument("--no-excluded", action="store_true", help="hide excluded trials")
     p.add_argument("--json", action="store_true", help="print the rows as JSON")
     _add_data_args(p)
@@ -203,7 +204,7 @@ def cmd_trials_list(args: argparse.Namespace) -> int:
     try:
         since = parse_since(args.since) if args.since else None
     except CatalogError as exc:
-        raise FsdError(str(exc)) from None
+        raise ConfigError("<command line>", "--since", str(exc)) from None
     with Catalog(_data_dir(args)) as cat:
         rows = cat.list(label=args.label, since_ns=since, status=args.status,
                         include_excluded=not args.no_excluded)
