@@ -122,3 +122,12 @@ def test_a_value_not_among_the_choices_is_a_usage_error(capsys, argv, says):
 def test_since_that_is_not_a_date_exits_2(capsys, tmp_path):
     rc, err = _run(capsys, "trials", "list", "--data-dir", str(tmp_path), "--since", "yesterday")
     assert rc == 2 and "--since" in err and "2026-12-13" in err
+
+
+def test_run_netft_bridge_without_a_name_says_to_give_one():
+    import subprocess
+    import sys
+
+    r = subprocess.run([sys.executable, "-m", "fsd_common.cli", "run", "netft-bridge", "--config", SIM],
+                       capture_output=True, text=True, timeout=60)
+    assert r.returncode == 2 and "--name drill" in r.stderr and "Traceback" not in r.stderr, r.stderr

@@ -134,8 +134,9 @@ class Bridge:
 def run(cfg: SessionConfig, name: str, stop: threading.Event | None = None) -> None:
     stop = stop or threading.Event()
     if name not in cfg.sensors:
+        hint = " (give the sensor: fsd run netft-bridge --name drill)" if name == "netft-bridge" else ""
         raise ConfigError(cfg.path, f"sensors.{name}",
-                          f"no such sensor (configured: {', '.join(cfg.sensors) or 'none'})")
+                          f"no such sensor (configured: {', '.join(cfg.sensors) or 'none'}){hint}")
     sensor = cfg.sensors[name]
     with ServiceRuntime(cfg, "netft-bridge", name, stop) as rt:
         calibration, box_rate = discover_calibration(sensor, stop)
