@@ -304,7 +304,8 @@ class Recorder:
         return health(self.errors, intake=self.intake, totals=self.totals, free_bytes=self.storage.free,
                       reserve_bytes=self.reserve_bytes, storage_error=self.storage.error,
                       rate_hz=self._rx_rate.rate_hz, trials=self.trials.started, recovered=len(self.recovered),
-                      replay_skipped=self.streams.replay_skipped())
+                      replay_skipped=self.streams.replay_skipped(),
+                      clock_refused=self.clock.refused if self.clock is not None else 0)
 
 
 def run(cfg: SessionConfig, name: str = "recorder", stop: threading.Event | None = None) -> None:

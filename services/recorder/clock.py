@@ -30,6 +30,7 @@ class ClockMeter:
         self.stop = stop
         self.rounds: deque[list[ClockSample]] = deque(maxlen=16)  # measured, not yet taken by the main thread
         self.best: dict[str, dict[str, Any]] = {}  # "<service>/<name>" -> the least-delayed exchange so far
+        self.refused = 0  # replies whose times cannot be (a negative round trip)
         self._thread = threading.Thread(target=self._loop, name="recorder-clock", daemon=True)
 
     def start(self) -> None:
@@ -69,6 +70,9 @@ class ClockMeter:
                     continue
                 off = ((c.recv_ns - t0) + (c.send_ns - t3)) // 2
                 rtt = (t3 - t0) - (c.send_ns - c.recv_ns)
+                if rtt < 0:  # it says it held the query longer than the whole exchange took: not a clock
+                    self.refused += 1  # (as the least-delayed exchange it would set the offset)
+                    continue
                 raw.append(ClockSample(stamp=t0, host=c.host, service=c.service, name=c.name, t0=t0,
                                        t1=c.recv_ns, t2=c.send_ns, t3=t3, offset_ns=off, rtt_ns=rtt, best=False))
         best: dict[tuple[str, str], int] = {}

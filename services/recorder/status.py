@@ -106,7 +106,8 @@ def status_message(t: ActiveTrial | None, last_trial: dict[str, Any], *, intake:
 
 
 def health(errors: ErrorNote, *, intake: Intake, totals: Totals, free_bytes: int, reserve_bytes: int,
-           storage_error: str, rate_hz: float, trials: int, recovered: int, replay_skipped: int) -> HealthSnapshot:
+           storage_error: str, rate_hz: float, trials: int, recovered: int, replay_skipped: int,
+           clock_refused: int = 0) -> HealthSnapshot:
     low_disk = 0 < free_bytes < reserve_bytes
     state = "degraded" if errors.recent() or low_disk or len(intake.queue) > intake.queue_max // 2 else "ok"
     if storage_error:
@@ -116,5 +117,5 @@ def health(errors: ErrorNote, *, intake: Intake, totals: Totals, free_bytes: int
         "malformed": totals.malformed, "zenoh_missed": intake.missed, "trials": trials,
         "implausible_stamp": totals.implausible_stamp,
         "recovered": recovered, "queue": len(intake.queue),
-        "replay_skipped": replay_skipped},
+        "replay_skipped": replay_skipped, "clock_refused": clock_refused},
         last_error=storage_error or errors.text)
