@@ -14,6 +14,7 @@ from fsd_common.cli import Target
 from fsd_common.keys import Keys
 from fsd_common.messages import TipForce, WrenchSample
 from fsd_common.trialfile import file_schema_for
+from fsd_common.zsession import open_session
 from services.monitor.foxglove_bridge import serve_foxglove
 from services.monitor.wsclient import TEXT, WebSocket, WebSocketError
 from tests.helpers import free_port
@@ -86,3 +87,60 @@ def test_foxglove_client_decodes_a_live_tip_message(make_session, router):
         t.join(10)
         rig.stop()
     assert not t.is_alive()
+
+
+def test_one_far_future_stamp_does_not_silence_a_throttled_topic(make_session, router):
+    """With --max-rate the bridge drops messages closer than 1/rate apart. It measured that on the
+    senders' stamps: after one stamped 2**63 - 1 the topic stayed silent for good. On this host's
+    clock it goes on at the rate asked for, and the forged stamp is plotted at receipt."""
+    cfg = make_session()
+    router(cfg)
+    rig = FakeRig(cfg, rate_hz=100).start()
+    port = free_port()
+    stop, ready = threading.Event(), threading.Event()
+    t = threading.Thread(target=serve_foxglove, args=(Target(cfg, Keys(cfg.session), None, None),),
+                         kwargs={"host": "127.0.0.1", "port": port, "max_rate": 20.0, "stop": stop, "ready": ready},
+                         daemon=True)
+    t.start()
+    try:
+        assert ready.wait(10)
+        with WebSocket(f"ws://127.0.0.1:{port}/", subprotocols=("foxglove.sdk.v1",)) as ws, \
+                open_session(cfg) as peer:
+            ws.sock.settimeout(0.2)
+            channels: dict[str, dict] = {}
+            sub_id, times = 0, []
+            forged_at = None
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline:
+                try:
+                    op, data = ws.recv()
+                except TimeoutError:
+                    op, data = None, b""
+                if op == TEXT:
+                    msg = json.loads(data)
+                    for ch in msg.get("channels", []) if msg.get("op") == "advertise" else []:
+                        channels[ch["topic"]] = ch
+                elif op is not None:
+                    got_id, log_time = struct.unpack_from("<IQ", data, 1)
+                    if got_id == sub_id:
+                        times.append((time.monotonic(), log_time))
+                if not times and "/tip/measured_cf" in channels and (op != TEXT or sub_id == 0):
+                    sub_id += 1  # (re)subscribe until data comes (see the test above)
+                    ws.send_json({"op": "subscribe",
+                                  "subscriptions": [{"id": sub_id, "channelId": channels["/tip/measured_cf"]["id"]}]})
+                if times and forged_at is None:
+                    forged_at = time.monotonic()
+                    peer.put(Keys(cfg.session).tip, TipForce(
+                        stamp=2**63 - 1, seq=10**9, force=(0.0, 0.0, 1.0), magnitude=1.0, wrench=(0.0, 0.0, 1.0, 0, 0, 0),
+                        tool_weight=(0.0,) * 6, hand_force=(0.0,) * 6, calibration="x", flags=[], latency_ns=0).encode())
+                if forged_at is not None and time.monotonic() > forged_at + 2.0:
+                    break
+        assert forged_at is not None, f"no tip message; advertised {sorted(channels)}"
+        after = [lt for m, lt in times if m > forged_at + 0.5]
+        assert len(after) >= 15, f"{len(after)} tip messages in the 1.5 s after the forged stamp (20/s asked)"
+        assert len(after) <= 40, f"{len(after)} tip messages in 1.5 s: the 20/s throttle does not hold"
+        assert all(abs(lt - time.time_ns()) < 60e9 for _, lt in times), "a forged stamp was plotted as sent"
+    finally:
+        stop.set()
+        t.join(10)
+        rig.stop()

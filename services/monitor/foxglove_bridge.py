@@ -35,6 +35,7 @@ from fsd_common.messages import Message, all_message_types
 from fsd_common.trialfile import encode_json, file_schema_for
 
 log = logging.getLogger(__name__)
+STAMP_SKEW_NS = 5_000_000_000  # a stamp further than this from this host's clock is plotted at receipt
 
 
 class TypeIndex:
@@ -111,19 +112,23 @@ class FoxgloveBridge:
         ch = self._channel(topic, cls)
         if not ch.has_sinks():
             return
-        stamp = raw.get("stamp")
-        log_time = stamp if isinstance(stamp, int) and stamp > 0 else time.time_ns()
-        if self.min_gap_ns:
-            last = self._last_ns.get(topic, 0)
-            if log_time - last < self.min_gap_ns:
-                self.counts["throttled"] += 1
-                return
-            self._last_ns[topic] = log_time
+        # throttle on this host's clock: on the sender's stamp, one stamp far ahead held the topic back
+        # until the sender's clock caught up (for ever, for 2**63 - 1)
+        rx = time.monotonic_ns()
+        if self.min_gap_ns and rx - self._last_ns.get(topic, -self.min_gap_ns) < self.min_gap_ns:
+            self.counts["throttled"] += 1
+            return
         try:
             msg = cls.from_dict(raw)
         except CodecError:
             self.counts["undecodable"] += 1
             return
+        if self.min_gap_ns:
+            self._last_ns[topic] = rx
+        now = time.time_ns()
+        stamp = raw.get("stamp")
+        # plotted at the sender's stamp, unless that clock is far off this host's (then at receipt)
+        log_time = stamp if isinstance(stamp, int) and abs(stamp - now) <= STAMP_SKEW_NS else now
         ch.log(encode_json(msg), log_time=log_time)
         self.counts["logged"] += 1
 
