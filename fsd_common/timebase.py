@@ -192,10 +192,23 @@ class ClockPin:
         self.max_behind_ns = int(max_behind_s * 1e9)
         self._mins: deque[tuple[int, int]] = deque()  # (receive time, offset), offsets increasing
         self.resets = 0
+        self.unstamped = 0  # messages `stamp` gave their receive time
+        self._last_sender = 0
 
     def __call__(self, sender_ns: int, receive_ns: int) -> int:
         """The host time at which the sender stamped `sender_ns`, given when it arrived."""
         return sender_ns + self.offset(receive_ns, receive_ns - sender_ns)
+
+    def stamp(self, sender_ns: int, receive_ns: int) -> int:
+        """`self(sender_ns, receive_ns)` for a stamp that is one, else the receive time (counted in
+        `unstamped`): 0 (never filled) or the previous message's stamp again (a frozen clock, which
+        pinned would give run after run of states the same time)."""
+        frozen = sender_ns == self._last_sender
+        self._last_sender = sender_ns
+        if sender_ns <= 0 or frozen:
+            self.unstamped += 1
+            return receive_ns
+        return self(sender_ns, receive_ns)
 
     def offset(self, receive_ns: int, off: int) -> int:
         """Add a message whose offset (receive - sender time) is `off`; the pinned offset after it."""

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import contextlib
 import socket
+import time
 from collections.abc import Iterator
 
 from fsd_common import robot_udp
@@ -88,6 +89,35 @@ def test_udp_adapter_counts_junk_and_recovers_after_a_controller_restart(make_se
                 assert list(w.js[-1].position) == [POSE[j] for j in robot_udp.JOINT_NAMES]
         finally:
             bridge.stop()
+
+
+def test_a_controller_whose_stamp_is_zero_or_frozen_is_stamped_on_receipt(make_session, router):
+    """A controller that never fills its stamp (0), or whose clock stops, is no clock: pinned, its
+    states would share one time for up to 0.5 s (then jump), and poses would pair with the wrong
+    drill samples. Such states take their receive time, counted as `unstamped`."""
+    cfg = make_session(robot=True, rates={"robot": 100})
+    router(cfg)
+    host, port = parse_host_port(cfg.robot["address"])
+    with open_session(cfg) as s:
+        w = RobotWatch(s, Keys(cfg.session))
+        bridge = ServiceThread(robot_bridge.run, cfg, "robot-bridge").start()
+        try:
+            with _scripted_controller(host, port) as (ctl, client):
+                for seq in range(1, 61):  # 20 unstamped, 20 frozen at 123 s, then 20 on a running clock
+                    stamp = 0 if seq <= 20 else 123 * 10**9 if seq <= 40 else (123 * 10**9 + seq * 10**7)
+                    ctl.sendto(robot_udp.encode_state(robot_udp.RobotState(seq, stamp, True, (0.0,) * 5, (0.0,) * 5)),
+                               client)
+                    time.sleep(0.01)
+                wait_until(lambda: w.count() >= 60, what="60 states")
+                h = wait_until(lambda: (x := w.last_health()) is not None and x.counters["samples"] >= 60 and x,
+                               what="health after 60 states")
+        finally:
+            bridge.stop()
+    stamps = [j.stamp for j in w.js[:60]]
+    assert all(b > a for a, b in zip(stamps, stamps[1:], strict=False)), "states share a time"
+    gaps_ms = [(b - a) / 1e6 for a, b in zip(stamps, stamps[1:], strict=False)]
+    assert max(gaps_ms[:38]) < 100, gaps_ms[:38]  # receive times, 10 ms apart as sent
+    assert h.counters["unstamped"] == 39  # 0 x 20, then the frozen 123 s after its first time
 
 
 def test_a_burst_after_a_controller_stall_keeps_the_controllers_spacing(make_session, router):

@@ -306,12 +306,8 @@ class Adapter:
             robot_ns = header_ns(msg)
             roll, tilt = self._joints_for(robot_ns) or kinematics.roll_tilt(R)
             self._last_cp = time.monotonic()
-            if robot_ns:
-                stamp = self._pin(robot_ns, received_ns)
-                c.extra["clock_resets"] = self._pin.resets
-            else:
-                stamp = received_ns
-                c.extra["unstamped"] += 1
+            stamp = self._pin.stamp(robot_ns, received_ns)  # receipt when unstamped or frozen
+            c.extra["clock_resets"], c.extra["unstamped"] = self._pin.resets, self._pin.unstamped
             self.sink(JOINT_NAMES, (*xyz, roll, tilt), (), self._enabled, stamp=stamp)
 
     def _awaits_joints(self, received_ns: int, robot_ns: int) -> bool:

@@ -19,6 +19,7 @@ class Adapter:
         self.host, self.port = parse_host_port(robot["address"])
         self.sink = sink
         self.stop = stop
+        sink.counters.extra.update(clock_resets=0, unstamped=0)
 
     def _outage_check(self, now: float, last_rx: float, outage: bool) -> None:
         """Count one outage (more than 1 s without state) in `reconnects`."""
@@ -68,8 +69,11 @@ class Adapter:
                 c.last_error = ""
                 names = robot_udp.JOINT_NAMES
                 # the controller's own sample time on the host clock: after a host stall the burst of
-                # states keeps its spacing (receive times would bunch it, and poses pair wrongly)
-                self.sink(names, st.position, st.velocity, st.enabled, stamp=pin(st.stamp, time.time_ns()))
+                # states keeps its spacing (receive times would bunch it, and poses pair wrongly);
+                # a stamp of 0 or one that does not move is no clock: receipt, counted `unstamped`
+                stamp = pin.stamp(st.stamp, time.time_ns())
+                c.extra["clock_resets"], c.extra["unstamped"] = pin.resets, pin.unstamped
+                self.sink(names, st.position, st.velocity, st.enabled, stamp=stamp)
         finally:
             with contextlib.suppress(OSError):
                 sock.send(robot_udp.encode_request(robot_udp.CMD_STOP))
