@@ -79,6 +79,7 @@ class Feeder:
         self.drill_on = threading.Event()
         self.drill_on.set()
         self.seq = 0
+        self.sensor_clock_behind_ns = 0  # the Net F/T bridges' host clock behind this one's by this much
         self._stop = threading.Event()
         self._t = threading.Thread(target=self._run, daemon=True)
 
@@ -108,7 +109,7 @@ class Feeder:
                 sent_d += 1
                 if not self.drill_on.is_set():
                     continue
-                now = time.time_ns()
+                now = time.time_ns() - self.sensor_clock_behind_ns
                 if self.wrist is not None:
                     w = self.wrist
                     self.wrist_pub.put(WrenchSample(stamp=now, seq=sent_d, rdt_seq=sent_d, ft_seq=sent_d, status=0,

@@ -45,6 +45,7 @@ class TipSender:
         self.latest: tuple[int, tuple[float, float, float]] | None = None
         self.sent = 0
         self.skipped_disconnected = 0
+        self.too_old = 0  # tips older than max_age_s when their turn came (a drill host clock behind ours?)
         self._ros: Any = None
         self._thread = threading.Thread(target=self._run, name="compensator-send-tip", daemon=True)
 
@@ -52,7 +53,7 @@ class TipSender:
         self._thread.start()
 
     def counters(self) -> dict[str, int]:
-        return {"tip_sent": self.sent, "tip_not_connected": self.skipped_disconnected}
+        return {"tip_sent": self.sent, "tip_not_connected": self.skipped_disconnected, "tip_too_old": self.too_old}
 
     def _run(self) -> None:
         import roslibpy
@@ -88,6 +89,13 @@ class TipSender:
                     topic.publish(roslibpy.Message(wrench_stamped(latest[0], seq, latest[1], self.frame_id)))
                     self.sent += 1
                     last_stamp = latest[0]
+                else:  # never sent: a stale force must not steer the robot; counted once per tip
+                    self.too_old += 1
+                    last_stamp = latest[0]
+                    if self.too_old == 1:
+                        log.warning("send_tip: a tip %.0f ms old was not sent (max %.0f ms): is the drill bridge "
+                                    "host's clock behind this one's?", (time.time_ns() - latest[0]) / 1e6,
+                                    self.max_age_ns / 1e6)
             delay = next_t - time.monotonic()
             if delay < 0:
                 next_t = time.monotonic()
