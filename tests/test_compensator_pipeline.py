@@ -644,3 +644,25 @@ def test_a_batch_of_pose_lookups_is_the_lookups_one_by_one(offsets, latency):
         one = p.at(t)
         assert (rolls[i], tilts[i], stale[i], moving[i]) == (one.roll, one.tilt, one.stale, one.moving)
     assert any(a != ZERO3 for a in accs) or not p._acc_t
+
+
+@given(n_dup=st.integers(1, 40), history=st.integers(2, 40))
+def test_the_newest_stamp_again_is_dropped_without_losing_the_history(n_dup, history):
+    """Five states with one stamp (a frozen robot clock, or a file's identical acquisition times)
+    counted as a clock step: the history was dropped, and every earlier drill sample took the pose
+    of the first state after it (roll 1.05 where it was 0.30) in the offline recompute."""
+    period = 5_000_000
+    poses, wrists = PoseTrack(50_000_000, 0.05, 0.005), WristTrack(20_000_000)
+    t = 1_700_000_000_000_000_000
+    for k in range(history):
+        poses.add(t + k * period, ("roll", "tilt"), (0.01 * k, 0.0), ())
+        wrists.add(t + k * period, (float(k),) * 6)
+    last = t + (history - 1) * period
+    for _ in range(n_dup):
+        poses.add(last, ("roll", "tilt"), (1.05, 0.0), ())
+        wrists.add(last, (99.0,) * 6)
+    poses.add(last + period, ("roll", "tilt"), (0.01 * history, 0.0), ())
+    mid = t + (history // 2) * period + period // 2
+    assert poses.at(mid).roll == pytest.approx(0.01 * (history // 2) + 0.005)
+    assert wrists.at(t + period) == (1.0,) * 6
+    assert poses.rebased == 0 and poses.out_of_order == n_dup and wrists.at(last) == (float(history - 1),) * 6

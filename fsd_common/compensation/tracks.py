@@ -49,7 +49,9 @@ NO_POSE = Pose(0.0, 0.0, True, False)
 
 class _Track:
     """Stamps kept in order: a stamp not newer than the newest kept is counted and dropped, and
-    REBASE_AFTER of them in a row drop the history instead (the sender's clock stepped)."""
+    REBASE_AFTER older ones in a row drop the history instead (the sender's clock stepped back). The
+    newest stamp again (a duplicate, a frozen clock) is only dropped: it is no step, and dropping the
+    history for it left every earlier lookup with the first state after it."""
 
     def __init__(self) -> None:
         self._stamps: list[int] = []
@@ -64,6 +66,8 @@ class _Track:
         """True: append `stamp` (the subclass clears its own lists when `_stamps` is empty now)."""
         if self._stamps and stamp <= self._stamps[-1]:
             self.out_of_order += 1
+            if stamp == self._stamps[-1]:
+                return False
             self._behind += 1
             if self._behind < REBASE_AFTER:
                 return False
