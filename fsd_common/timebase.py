@@ -170,7 +170,7 @@ def dejitter(stamp_ns: np.ndarray, ft_seq: np.ndarray, *, window_s: float = 2.0,
 METHODS = {
     "box-counter": "the Net F/T box's 7000 Hz sample counter (ft_seq), pinned to the stamp clock by the "
                    "least-delayed records, on the recorder's clock",
-    "drill-record": "the acquisition time of the drill record the sample was computed from (joined by seq)",
+    "drill-record": "the acquisition time of the drill record the sample was computed from (joined by seq and stamp)",
     "stamp": "the sender's stamp, on the recorder's clock",
     "receive": "the recorder's receive time (log_time)",
 }
@@ -472,7 +472,7 @@ def acquisition_times(trial: Trial, topic: str) -> AcquisitionTime:
 
 def drill_record_times(trial: Trial, seq: np.ndarray, stamp: np.ndarray) -> tuple[np.ndarray, AcquisitionTime | None]:
     """Acquisition times of samples computed from drill records (the tip force: `seq` is the drill
-    record's, `stamp` its stamp): the drill record's acquisition time, joined by seq; the stamp on
+    record's, `stamp` its stamp): the drill record's acquisition time, joined by (seq, stamp); the stamp on
     the recorder's clock where no drill record matches. Also the drill stream's own times (None
     without a drill stream)."""
     fallback = np.asarray(stamp, dtype=np.int64) - offset_for(trial, stamp_clock(trial, TIP_TOPIC))
@@ -480,8 +480,12 @@ def drill_record_times(trial: Trial, seq: np.ndarray, stamp: np.ndarray) -> tupl
     if topic is None:
         return fallback, None
     drill = trial.acquisition_time(topic)
-    by_seq = dict(zip(trial.arrays(topic, times=False)["seq"].tolist(), drill.ns.tolist(), strict=True))
-    out = np.fromiter((by_seq.get(q, s) for q, s in zip(np.asarray(seq).tolist(), fallback.tolist(), strict=True)),
+    # joined on (seq, stamp), not seq alone: a bridge that restarts within a trial counts seq from 1
+    # again, and seq alone joined the first run's tips to the second run's records (30 s late)
+    d = trial.arrays(topic, times=False)
+    by_record = dict(zip(zip(d["seq"].tolist(), d["stamp"].tolist(), strict=True), drill.ns.tolist(), strict=True))
+    out = np.fromiter((by_record.get((q, s), f) for q, s, f in
+                       zip(np.asarray(seq).tolist(), np.asarray(stamp).tolist(), fallback.tolist(), strict=True)),
                       dtype=np.int64, count=fallback.size)
     return out, drill
 

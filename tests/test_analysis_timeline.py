@@ -66,3 +66,37 @@ def test_dejitter_recovers_acquisition_times_from_the_box_counter() -> None:
     assert abs(np.median(err)) < 1.0
     same, info = dejitter(stamps, ft_seq[::-1].copy())
     assert not info.applied and np.array_equal(same, stamps)
+
+
+def test_tip_times_join_their_own_drill_records_across_a_bridge_restart(tmp_path) -> None:
+    """A Net F/T bridge that restarts within a trial counts seq from 1 again while the box's counter
+    runs on. Tip samples join the drill record they came from by (seq, stamp): by seq alone, the
+    first run's tips took the second run's acquisition times, 30 s late."""
+    from fsd_common.messages import TipForce, WrenchSample
+    from fsd_common.trialfile import TrialWriter, read_trial
+
+    t0, period, n, gap = 1_800_000_000_000_000_000, 10_000_000, 300, 30_000_000_000
+    w = TrialWriter(tmp_path / "egg-point-001.mcap", session="lab", flush_interval_s=0)
+    w.add_metadata("trial", {"label": "egg-point", "trial": "lab-1", "session": "lab", "start_ns": str(t0)})
+    rng = np.random.default_rng(3)
+    truth = {}
+    for run, start in ((1, t0), (2, t0 + n * period + gap)):
+        for i in range(n):
+            t = start + i * period
+            ft = 1000 + (t - t0) * 7000 // 1_000_000_000  # the box counter runs through the restart
+            stamp = t + int(rng.exponential(1e6))  # host receive stamps trail the truth
+            seq = i + 1  # the bridge's own counter, from 1 in each run
+            w.write("/drill/measured_cf", WrenchSample(stamp=stamp, seq=seq, rdt_seq=seq, ft_seq=ft, status=0,
+                                                       force=(0.0, 0.0, 1.0), torque=(0.0,) * 3, frame="drill"), stamp)
+            if run == 1:
+                truth[seq] = t
+                w.write("/tip/measured_cf", TipForce(stamp=stamp, seq=seq, force=(0.0, 0.0, 1.0), magnitude=1.0,
+                                                     wrench=(0.0, 0.0, 1.0, 0.0, 0.0, 0.0), tool_weight=(0.0,) * 6,
+                                                     hand_force=(0.0,) * 6, calibration="c", flags=[],
+                                                     latency_ns=0), stamp + 1000)
+    trial = read_trial(w.finish())
+    tip = trial.acquisition_time("/tip/measured_cf")
+    assert tip.method == "drill-record"
+    want = np.array([truth[s] for s in trial.arrays("/tip/measured_cf", times=False)["seq"].tolist()])
+    err_ms = np.abs(tip.ns - want) / 1e6
+    assert err_ms.max() < 5, f"tip times off by up to {err_ms.max():.0f} ms"

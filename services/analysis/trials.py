@@ -383,7 +383,7 @@ def _reviewer_metrics(res: TrialResult, tip_mag: np.ndarray, truth_mag: np.ndarr
 
 
 def _tip_times(trial: Trial, tip: TipStream, res: TrialResult | None = None) -> np.ndarray:
-    """Acquisition times of the tip samples (recorder clock): the drill record's, joined by seq
+    """Acquisition times of the tip samples (recorder clock): the drill record's, joined by seq and stamp
     (`fsd_common.timebase.drill_record_times`)."""
     out, drill = drill_record_times(trial, tip.seq, tip.stamp)
     if drill is not None and drill.dejitter is not None and res is not None:
