@@ -7,6 +7,8 @@ import time
 
 import pytest
 import yaml
+from hypothesis import given, settings
+from hypothesis import strategies as st
 from mcap.reader import make_reader
 
 from fsd_common.catalog import Catalog
@@ -446,3 +448,30 @@ def test_back_to_back_trials_each_get_the_full_pretrigger(make_session, router):
         assert float(t.metadata["trial_end"]["pretrigger_recorded_s"]) == pytest.approx(lead, abs=0.01)
         # no message of the file (clock rounds included) lies before the pre-trigger window
         assert min(m.log_time for m in t.raw()) >= start - 1_000_000_000
+
+
+@given(n=st.integers(3, 300), gaps=st.lists(st.tuples(st.integers(0, 299), st.floats(0.25, 2.0)), max_size=4),
+       at=st.integers(1, 299), leap_s=st.floats(3.0, 59.0))
+@settings(max_examples=200, deadline=None)
+def test_one_stray_stamp_ahead_makes_no_gap_and_hides_none(n, gaps, at, leap_s):
+    """A sender's single stamp up to a minute ahead (within the skew the recorder takes) made a false
+    gap of that length, and the stream's real gaps in the next minute went unseen. The stray is
+    written and counted; the gaps and span are those of the stream without it."""
+    from services.recorder.streams import TrialStream
+
+    at = min(at, n - 1)  # a stray followed by at least one sample (the last one can't be told from a step)
+    extra = dict(gaps)
+    stamps, t = [], 1_800_000_000_000_000_000
+    for i in range(n):
+        t += 10_000_000 + int(extra.get(i, 0.0) * 1e9)
+        stamps.append(t)
+    clean, dirty = TrialStream("k", "s"), TrialStream("k", "s")
+    for i, s in enumerate(stamps):
+        if i == at:
+            dirty.stamped(stamps[at - 1] + int(leap_s * 1e9))
+            dirty.count += 1
+        for ts in (clean, dirty):
+            ts.stamped(s)
+            ts.count += 1
+    assert (dirty.gap_count, dirty.gaps, dirty.last_stamp) == (clean.gap_count, clean.gaps, clean.last_stamp)
+    assert dirty.stray_stamp == 1 and clean.stray_stamp == 0

@@ -140,16 +140,32 @@ class TrialStream:
     gaps: list[tuple[int, int]] = field(default_factory=list)  # (start ns, length ns) without data
     gap_count: int = 0
     implausible_stamp: int = 0  # samples stamped further than max_stamp_skew_s from their arrival
+    stray_stamp: int = 0  # single stamps far ahead of the stream's (written, kept out of span and gaps)
+    _jump: tuple[int, bool] | None = None  # the last stamp leapt a gap ahead: (last before it, gap kept)
 
     def stamped(self, stamp: int) -> None:
-        """Account one written message's acquisition stamp (span and gaps)."""
+        """Account one written message's acquisition stamp (span and gaps). A stamp that leaps more
+        than a gap ahead and is followed by one back where the stream was is a stray (a sender's clock
+        glitch, within the skew the recorder accepts): its gap is taken back, and the span ends where
+        the stream really is. Else one stamp 55 s ahead made a false 55 s gap and hid real ones."""
         if self.count == 0:
             self.first_stamp = self.last_stamp = stamp
             return
+        if self._jump is not None:
+            before, kept = self._jump
+            self._jump = None
+            if stamp < self.last_stamp - GAP_NS:  # back where the stream was: that one was a stray
+                self.stray_stamp += 1
+                self.gap_count -= 1
+                if kept:
+                    self.gaps.pop()
+                self.last_stamp = before
         if stamp - self.last_stamp > GAP_NS:
             self.gap_count += 1
-            if len(self.gaps) < GAPS_KEPT:
+            kept = len(self.gaps) < GAPS_KEPT
+            if kept:
                 self.gaps.append((self.last_stamp, stamp - self.last_stamp))
+            self._jump = (self.last_stamp, kept)
         self.last_stamp = max(self.last_stamp, stamp)
 
     def sequenced(self, seq: int) -> None:
@@ -170,6 +186,7 @@ class TrialStream:
                "last_stamp": self.last_stamp, "rate_hz": round(rate, 3), "lost": lost,
                "malformed": self.malformed, "overflow": overflow_now - self.overflow0,
                "replayed": self.replayed, "gap_count": self.gap_count, "implausible_stamp": self.implausible_stamp,
+               "stray_stamp": self.stray_stamp,
                "gaps": [[start, round(length / 1e9, 3)] for start, length in self.gaps],
                "gap_max_s": round(max((g for _, g in self.gaps), default=0) / 1e9, 3)}
         if source is not None:
