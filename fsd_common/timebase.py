@@ -454,9 +454,17 @@ def acquisition_times(trial: Trial, topic: str) -> AcquisitionTime:
     stamp = a["stamp"].astype(np.int64)
     if "ft_seq" in fields:
         # the records in the order the box made them: as they arrived when their counter says so
-        # (back-dated buffered-mode stamps may step back a little between two datagrams), else by stamp
+        # (back-dated buffered-mode stamps may step back a little between two datagrams); else by the
+        # counter when no value repeats (a datagram the network delivered late: its stamp is its late
+        # receipt, so sorting by stamp left it out of order and the whole trial fell back to stamps);
+        # else (a box restart: the counter starts again) by stamp, which dejitter then refuses
         ft = a["ft_seq"]
-        order = np.arange(stamp.size) if np.all(np.diff(ft) > 0) else np.argsort(stamp, kind="stable")
+        if np.all(np.diff(ft) > 0):
+            order = np.arange(stamp.size)
+        elif np.unique(ft).size == ft.size:
+            order = np.argsort(ft, kind="stable")
+        else:
+            order = np.argsort(stamp, kind="stable")
         fixed, dj = dejitter(stamp[order], ft[order])
         if dj.applied:
             out = np.empty_like(stamp)

@@ -100,3 +100,31 @@ def test_tip_times_join_their_own_drill_records_across_a_bridge_restart(tmp_path
     want = np.array([truth[s] for s in trial.arrays("/tip/measured_cf", times=False)["seq"].tolist()])
     err_ms = np.abs(tip.ns - want) / 1e6
     assert err_ms.max() < 5, f"tip times off by up to {err_ms.max():.0f} ms"
+
+
+def test_a_datagram_delivered_late_does_not_cost_the_trial_its_box_counter_times(tmp_path) -> None:
+    """The network delivers one record after the next one (StreamGuard passes a late record on):
+    its stamp is its late receipt. The box counter still orders every record, so the trial keeps
+    box-counter times, and the late record gets its true one."""
+    from fsd_common.messages import WrenchSample
+    from fsd_common.trialfile import TrialWriter, read_trial
+
+    t0, period, n = 1_800_000_000_000_000_000, 10_000_000, 400
+    rng = np.random.default_rng(4)
+    recs = []
+    for i in range(n):
+        t = t0 + i * period
+        recs.append((i + 1, t, 1000 + i * 70, t + int(rng.exponential(1e6))))  # seq, truth, ft, stamp
+    late = 200  # record 201 arrives after record 202, 15 ms late
+    recs[late] = (*recs[late][:3], recs[late + 1][3] + 5_000_000)
+    recs[late], recs[late + 1] = recs[late + 1], recs[late]
+    w = TrialWriter(tmp_path / "egg-point-001.mcap", session="lab", flush_interval_s=0)
+    w.add_metadata("trial", {"label": "egg-point", "trial": "lab-1", "session": "lab", "start_ns": str(t0)})
+    for seq, _, ft, stamp in recs:
+        w.write("/drill/measured_cf", WrenchSample(stamp=stamp, seq=seq, rdt_seq=seq, ft_seq=ft, status=0,
+                                                   force=(0.0, 0.0, 1.0), torque=(0.0,) * 3, frame="drill"), stamp)
+    trial = read_trial(w.finish())
+    at = trial.acquisition_time("/drill/measured_cf")
+    assert at.method == "box-counter", at
+    truth = np.array([r[1] for r in recs])
+    assert np.abs(at.ns - truth).max() < 3_000_000  # each record, the late one too, within 3 ms
