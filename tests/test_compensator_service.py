@@ -874,3 +874,28 @@ def test_a_batch_moves_the_alarm_as_its_samples_one_by_one_would(make_session, r
                     dropped = before[2][:max(0, len(before[2]) + k - 16)]
                     seen["shortcut pushed an outside sample out of the window"] += any(dropped)
     assert all(seen.values()), seen
+
+
+def test_a_sample_stamped_ahead_holds_the_others_no_longer_than_pose_wait(rig):
+    """pose_wait_s holds samples in order until the robot states around them arrive. One drill
+    sample stamped 4 s ahead (inside max_stamp_skew_s) waited for states 4 s in the future and held
+    every sample behind it as long; it waits pose_wait_s from its arrival at most."""
+    art = make_art(0.3, 0.12)
+    r = rig("  pose_wait_s: 0.1\n", artifact=art)
+    fd = r.feeder
+    fd.drill_on.clear()  # the test's own drill samples; the feeder's robot states go on at 200 Hz
+    time.sleep(0.15)
+    drill = reading(art, (0.0, 0.0, 0.2))
+
+    def put(seq: int, stamp: int) -> None:
+        fd.drill_pub.put(WrenchSample(stamp=stamp, seq=seq, rdt_seq=seq, ft_seq=seq, status=0, force=drill[:3],
+                                      torque=drill[3:], frame="drill"))
+
+    t0 = time.monotonic()
+    put(10**7, time.time_ns() + 4 * 10**9)
+    for k in range(1, 21):
+        time.sleep(0.005)
+        put(10**7 + k, time.time_ns())
+    wait_until(lambda: sum(1 for t in r.tips() if t.seq > 10**7) == 20, timeout=2.0,
+               what="the tips of the 20 samples behind the one stamped ahead")
+    assert time.monotonic() - t0 < 1.5

@@ -97,7 +97,7 @@ class Compensator:
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
         # drill samples waiting for their robot states (pose_wait_s), with their acquisition times
-        self._held: deque[tuple[int, WrenchLike]] = deque()
+        self._held: deque[tuple[int, WrenchLike, int]] = deque()  # (acquisition time, sample, held since)
         # its cache holds payloads: with the drill in buffered mode, a batch of tips per drill datagram
         self.tip_pub = rt.publisher(self.keys.tip, rate_hz=payload_rate(rt, settings.drill_sensor))
         self._tip_wire = wire(TipForce)  # no checked message object per tip (up to 7000 a second)
@@ -220,15 +220,17 @@ class Compensator:
         if not wait:
             return new, acq
         held = self._held
-        held.extend(zip(acq, new, strict=True))
+        now = time.time_ns()
+        held.extend((a, w, now) for a, w in zip(acq, new, strict=True))
         out: list[WrenchLike] = []
         times: list[int] = []
-        now = time.time_ns()
         covers = self.poses.covers
         while held:
-            stamp, w = held[0]
+            stamp, w, since = held[0]
             if not covers(stamp):
-                if now - stamp < wait:
+                # at most pose_wait_s past its stamp and past its arrival: a sample stamped seconds
+                # ahead (a drill host clock ahead, within max_stamp_skew_s) held every later one
+                if now - stamp < wait and now - since < wait:
                     break
                 self.counters.pose_wait_expired += 1  # compensated with extrapolated states after all
             held.popleft()
