@@ -3,10 +3,12 @@ message, with the topic names, json encoding and JSON schemas of the trial files
 
 from __future__ import annotations
 
+import contextlib
 import json
 import struct
 import threading
 import time
+from collections.abc import Iterator
 
 import pytest
 
@@ -21,18 +23,45 @@ from tests.helpers import free_port
 from tests.test_remote_fakerig import FakeRig
 
 
-def test_foxglove_client_decodes_a_live_tip_message(make_session, router):
-    cfg = make_session()
-    router(cfg)
+@contextlib.contextmanager
+def _served(cfg, *, max_rate: float) -> Iterator[int]:
+    """A fake rig streaming into the session and `fsd foxglove` serving it: the server's port."""
     rig = FakeRig(cfg, rate_hz=100).start()
     port = free_port()
     stop, ready = threading.Event(), threading.Event()
     t = threading.Thread(target=serve_foxglove, args=(Target(cfg, Keys(cfg.session), None, None),),
-                         kwargs={"host": "127.0.0.1", "port": port, "max_rate": 0.0, "stop": stop, "ready": ready},
+                         kwargs={"host": "127.0.0.1", "port": port, "max_rate": max_rate, "stop": stop, "ready": ready},
                          daemon=True)
     t.start()
     try:
         assert ready.wait(10)
+        yield port
+    finally:
+        stop.set()
+        t.join(10)
+        rig.stop()
+    assert not t.is_alive()
+
+
+def _next(ws: WebSocket, channels: dict[str, dict]) -> tuple[int | None, bytes, dict | None]:
+    """The next frame (None on a timeout) and, for a text frame, its JSON; the channels it
+    advertises are added to `channels`."""
+    try:
+        op, data = ws.recv()
+    except TimeoutError:
+        return None, b"", None
+    if op != TEXT:
+        return op, data, None
+    msg = json.loads(data)
+    for ch in msg.get("channels", []) if msg.get("op") == "advertise" else []:
+        channels[ch["topic"]] = ch
+    return op, data, msg
+
+
+def test_foxglove_client_decodes_a_live_tip_message(make_session, router):
+    cfg = make_session()
+    router(cfg)
+    with _served(cfg, max_rate=0.0) as port:
         channels: dict[str, dict] = {}
         tip_msg = None
         with WebSocket(f"ws://127.0.0.1:{port}/", subprotocols=("foxglove.sdk.v1",)) as ws:
@@ -41,16 +70,10 @@ def test_foxglove_client_decodes_a_live_tip_message(make_session, router):
             sub_id = 0
             deadline = time.monotonic() + 15
             while time.monotonic() < deadline and tip_msg is None:
-                try:
-                    op, data = ws.recv()
-                except TimeoutError:
-                    op, data = None, b""
-                if op == TEXT:
-                    msg = json.loads(data)
+                op, data, msg = _next(ws, channels)
+                if msg is not None:
                     if msg.get("op") == "serverInfo":
                         assert "clientPublish" not in msg.get("capabilities", []), "read-only: no client publish"
-                    for ch in msg.get("channels", []) if msg.get("op") == "advertise" else []:
-                        channels[ch["topic"]] = ch
                     if msg.get("op") != "status" and sub_id:
                         continue
                 elif op is not None:
@@ -82,11 +105,6 @@ def test_foxglove_client_decodes_a_live_tip_message(make_session, router):
         # only foxglove.sdk.v1 is spoken (docs/remote.md): an old client is told so at the handshake
         with pytest.raises(WebSocketError, match="400"):
             WebSocket(f"ws://127.0.0.1:{port}/", subprotocols=("foxglove.websocket.v1",)).close()
-    finally:
-        stop.set()
-        t.join(10)
-        rig.stop()
-    assert not t.is_alive()
 
 
 def test_one_far_future_stamp_does_not_silence_a_throttled_topic(make_session, router):
@@ -95,15 +113,7 @@ def test_one_far_future_stamp_does_not_silence_a_throttled_topic(make_session, r
     clock it goes on at the rate asked for, and the forged stamp is plotted at receipt."""
     cfg = make_session()
     router(cfg)
-    rig = FakeRig(cfg, rate_hz=100).start()
-    port = free_port()
-    stop, ready = threading.Event(), threading.Event()
-    t = threading.Thread(target=serve_foxglove, args=(Target(cfg, Keys(cfg.session), None, None),),
-                         kwargs={"host": "127.0.0.1", "port": port, "max_rate": 20.0, "stop": stop, "ready": ready},
-                         daemon=True)
-    t.start()
-    try:
-        assert ready.wait(10)
+    with _served(cfg, max_rate=20.0) as port:
         with WebSocket(f"ws://127.0.0.1:{port}/", subprotocols=("foxglove.sdk.v1",)) as ws, \
                 open_session(cfg) as peer:
             ws.sock.settimeout(0.2)
@@ -112,15 +122,8 @@ def test_one_far_future_stamp_does_not_silence_a_throttled_topic(make_session, r
             forged_at = None
             deadline = time.monotonic() + 20
             while time.monotonic() < deadline:
-                try:
-                    op, data = ws.recv()
-                except TimeoutError:
-                    op, data = None, b""
-                if op == TEXT:
-                    msg = json.loads(data)
-                    for ch in msg.get("channels", []) if msg.get("op") == "advertise" else []:
-                        channels[ch["topic"]] = ch
-                elif op is not None:
+                op, data, msg = _next(ws, channels)
+                if msg is None and op is not None:
                     got_id, log_time = struct.unpack_from("<IQ", data, 1)
                     if got_id == sub_id:
                         times.append((time.monotonic(), log_time))
@@ -140,7 +143,3 @@ def test_one_far_future_stamp_does_not_silence_a_throttled_topic(make_session, r
         assert len(after) >= 15, f"{len(after)} tip messages in the 1.5 s after the forged stamp (20/s asked)"
         assert len(after) <= 40, f"{len(after)} tip messages in 1.5 s: the 20/s throttle does not hold"
         assert all(abs(lt - time.time_ns()) < 60e9 for _, lt in times), "a forged stamp was plotted as sent"
-    finally:
-        stop.set()
-        t.join(10)
-        rig.stop()
