@@ -88,8 +88,13 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
     # without contact, far from that 1.6 N. The hand-force model must also cover the drilling
     # wrenches and poses: before the scenario spread its poses every drilling sample was outside
     # its domain, and before the mirrored, axis-cycling pushes 22-76 % of a phantom approach.
+    from fsd_common.calibration.artifact import load_artifact
     from fsd_common.trialfile import read_trial
 
+    # which hand-force model the demo chose: said with any failure below (once, 1 in 5 clean-clone
+    # runs, the phantom scenario was 82 % outside its domain and its approach read 110 mN)
+    hand = load_artifact(data / "demo" / "calibration" / "current.fsdcal").info()["models"].get("hand_force")
+    print(f"hand-force model in force: {hand}")
     for label in ("egg-point", "egg-path", "phantom"):
         t = read_trial(sorted((data / "demo").glob(f"*/{label}-001.mcap"))[0])
         tip, truth, drill = (t.arrays(x, times=False) for x in ("/tip/measured_cf", "/sim/truth", "/drill/measured_cf"))
@@ -108,9 +113,9 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
               f"{first - start} samples, without contact {free.max() * 1e3:.0f} mN over {free.size}; "
               f"hand outside the domain in {outside[inside].mean():.0%} of the scenario")
         assert first - start > 50 and free.size > 50
-        assert mag[start:first].max() <= 0.050, (label, mag[start:first].max())
-        assert free.max() < 0.8, (label, free.max())
-        assert outside[inside].mean() < 0.5, (label, outside[inside].mean())
+        assert mag[start:first].max() <= 0.050, (label, mag[start:first].max(), outside[inside].mean(), hand)
+        assert free.max() < 0.8, (label, free.max(), hand)
+        assert outside[inside].mean() < 0.5, (label, outside[inside].mean(), hand)
     # `fsd info` on a demo trial: the configured rates within 1 % and the trial's true duration
     egg = sorted((data / "demo").glob("*/egg-point-001.mcap"))[0]
     info_run = subprocess.run([sys.executable, "-m", "fsd_common.cli", "info", str(egg), "--json"],
