@@ -49,15 +49,13 @@ def roll_tilt(R: np.ndarray) -> tuple[float, float]:
 
 
 def quat_to_matrix(x: float, y: float, z: float, w: float) -> np.ndarray:
-    """Rotation matrix of a unit quaternion in ROS order (x, y, z, w); normalises first (by the
-    largest component, then the norm, so no square over- or underflows: 1e160 or 1e-200 is fine)."""
-    if not (math.isfinite(x) and math.isfinite(y) and math.isfinite(z) and math.isfinite(w)):
-        raise ValueError(f"non-finite quaternion {(x, y, z, w)}")
-    m = max(abs(x), abs(y), abs(z), abs(w))
-    if m == 0.0:
+    """Rotation matrix of a unit quaternion in ROS order (x, y, z, w); normalises first (math.hypot
+    scales, so no square over- or underflows: components of 1e160 or 1e-200 are fine)."""
+    n = math.hypot(x, y, z, w)
+    if n == 0.0:
         raise ValueError("zero quaternion")
-    x, y, z, w = x / m, y / m, z / m, w / m
-    n = math.sqrt(x * x + y * y + z * z + w * w)
+    if not math.isfinite(n):
+        raise ValueError(f"non-finite quaternion {(x, y, z, w)}")
     x, y, z, w = x / n, y / n, z / n, w / n
     return np.array(
         [

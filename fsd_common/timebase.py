@@ -459,12 +459,11 @@ def acquisition_times(trial: Trial, topic: str) -> AcquisitionTime:
         # receipt, so sorting by stamp left it out of order and the whole trial fell back to stamps);
         # else (a box restart: the counter starts again) by stamp, which dejitter then refuses
         ft = a["ft_seq"]
-        if np.all(np.diff(ft) > 0):
-            order = np.arange(stamp.size)
-        elif np.unique(ft).size == ft.size:
+        order = np.arange(stamp.size)
+        if not np.all(np.diff(ft) > 0):
             order = np.argsort(ft, kind="stable")
-        else:
-            order = np.argsort(stamp, kind="stable")
+            if not np.all(np.diff(ft[order]) > 0):  # a value repeats
+                order = np.argsort(stamp, kind="stable")
         fixed, dj = dejitter(stamp[order], ft[order])
         if dj.applied:
             out = np.empty_like(stamp)

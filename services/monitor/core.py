@@ -33,6 +33,16 @@ from fsd_common.keys import Keys, Topics
 
 # fields of a WrenchSample / TipForce / JointState worth showing; anything else is left out
 _SHOW = ("force", "torque", "magnitude", "flags", "calibration", "position", "name", "status", "frame")
+CLOCK_SKEW_NS = 5_000_000_000  # a sender's stamp further than this from our clock is not taken as its time
+
+
+def sender_time(stamp: Any, rx_ns: int) -> int | None:
+    """`stamp` when it is a time within CLOCK_SKEW_NS of `rx_ns` (this host's clock at receipt),
+    else None: the views then place the message at its receipt."""
+    ok = isinstance(stamp, int) and not isinstance(stamp, bool) and abs(stamp - rx_ns) <= CLOCK_SKEW_NS
+    return stamp if ok else None
+
+
 LOSS_WORDS = ("lost", "drop", "miss", "overflow", "malformed", "gap", "stale", "error", "refused", "denied")
 
 

@@ -33,7 +33,7 @@ from typing import Any
 
 from fsd_common.errors import FsdError
 from fsd_common.keys import Topics
-from services.monitor.core import SessionWatch
+from services.monitor.core import SessionWatch, sender_time
 
 log = logging.getLogger(__name__)
 
@@ -41,7 +41,6 @@ SENSOR_TOPICS = Topics.SENSORS
 TIP_TOPIC = Topics.TIP
 HISTORY_S = 30.0  # what a page load shows at once
 STALE_S = 1.0  # a stream whose newest sample is older than this is plotted as a gap, not a flat line
-EVENT_CLOCK_SKEW_S = 5.0  # an event stamped further than this from its receipt is marked at receipt
 STATIC = {  # URL path -> (file under static/, content type); nothing else is served from disk
     "/": ("index.html", "text/html; charset=utf-8"),
     "/index.html": ("index.html", "text/html; charset=utf-8"),
@@ -102,12 +101,9 @@ def levels(snap: dict[str, Any], fallback: dict[str, float] | None) -> dict[str,
 def mark(ev: dict[str, Any], mark_id: int) -> dict[str, Any]:
     """A trial event as a plot mark: at the sender's stamp unless that clock is far off this host's."""
     rx = ev["rx_ns"]
-    stamp = ev.get("stamp")
-    if not (isinstance(stamp, int) and not isinstance(stamp, bool) and abs(stamp - rx) <= EVENT_CLOCK_SKEW_S * 1e9):
-        stamp = None
-    sender = stamp is not None
-    return {"id": mark_id, "t": round((stamp if stamp is not None else rx) / 1e9, 3),
-            "clock": "sender" if sender else "receipt",
+    stamp = sender_time(ev.get("stamp"), rx)
+    return {"id": mark_id, "t": round((rx if stamp is None else stamp) / 1e9, 3),
+            "clock": "receipt" if stamp is None else "sender",
             "event": str(ev.get("event") or "event"), "trial": str(ev.get("trial") or ""),
             "label": str(ev.get("label") or ""), "text": str(ev.get("text") or "")[:200]}
 

@@ -33,9 +33,9 @@ import zenoh
 from fsd_common.errors import CodecError, FsdError
 from fsd_common.messages import Message, all_message_types
 from fsd_common.trialfile import encode_json, file_schema_for
+from services.monitor.core import sender_time
 
 log = logging.getLogger(__name__)
-STAMP_SKEW_NS = 5_000_000_000  # a stamp further than this from this host's clock is plotted at receipt
 
 
 class TypeIndex:
@@ -126,9 +126,9 @@ class FoxgloveBridge:
         if self.min_gap_ns:
             self._last_ns[topic] = rx
         now = time.time_ns()
-        stamp = raw.get("stamp")
         # plotted at the sender's stamp, unless that clock is far off this host's (then at receipt)
-        log_time = stamp if isinstance(stamp, int) and abs(stamp - now) <= STAMP_SKEW_NS else now
+        stamp = sender_time(raw.get("stamp"), now)
+        log_time = now if stamp is None else stamp
         ch.log(encode_json(msg), log_time=log_time)
         self.counts["logged"] += 1
 

@@ -80,18 +80,12 @@ class CalibrationInForce:
             log.warning("recorder: not attaching %r: not history/<%s>%s", self.artifact_path, self.calibration, SUFFIX)
             return None
         try:
-            fd = os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW)
-        except OSError:
-            return None
-        try:
-            st = os.fstat(fd)
-            if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_BYTES:
-                log.warning("recorder: not attaching %s: not a regular file of at most %d bytes", p, MAX_BYTES)
-                return None
-            with os.fdopen(fd, "rb", closefd=False) as f:
+            with open(os.open(p, os.O_RDONLY | os.O_NONBLOCK | os.O_NOFOLLOW), "rb") as f:
+                st = os.fstat(f.fileno())
+                if not stat.S_ISREG(st.st_mode) or st.st_size > MAX_BYTES:
+                    log.warning("recorder: not attaching %s: not a regular file of at most %d bytes", p, MAX_BYTES)
+                    return None
                 data = f.read(MAX_BYTES + 1)
-            return None if len(data) > MAX_BYTES else (f"calibration/{p.name}", data)
         except OSError:
             return None
-        finally:
-            os.close(fd)
+        return None if len(data) > MAX_BYTES else (f"calibration/{p.name}", data)

@@ -107,7 +107,7 @@ def status_message(t: ActiveTrial | None, last_trial: dict[str, Any], *, intake:
 
 def health(errors: ErrorNote, *, intake: Intake, totals: Totals, free_bytes: int, reserve_bytes: int,
            storage_error: str, rate_hz: float, trials: int, recovered: int, replay_skipped: int,
-           clock_refused: int = 0) -> HealthSnapshot:
+           clock_refused: int) -> HealthSnapshot:
     low_disk = 0 < free_bytes < reserve_bytes
     state = "degraded" if errors.recent() or low_disk or len(intake.queue) > intake.queue_max // 2 else "ok"
     if storage_error:

@@ -286,7 +286,8 @@ class Adapter:
         cp = self.streams["measured_cp"]
         while cp.queue:
             received_ns, msg = cp.queue[0]
-            if self._awaits_joints(received_ns, header_ns(msg)):
+            robot_ns = header_ns(msg)
+            if self._awaits_joints(received_ns, robot_ns):
                 break
             cp.queue.popleft()
             try:
@@ -303,7 +304,6 @@ class Adapter:
                     log.warning("robot-bridge: %s orientation is not Rx(roll) @ Ry(tilt) (R[0,1] = %.4f): roll/tilt "
                                 "are a projection; check the robot's base and tool frames (docs/robot.md)",
                                 cp.name, R[0, 1])
-            robot_ns = header_ns(msg)
             roll, tilt = self._joints_for(robot_ns) or kinematics.roll_tilt(R)
             self._last_cp = time.monotonic()
             stamp = self._pin.stamp(robot_ns, received_ns)  # receipt when unstamped or frozen
@@ -321,7 +321,7 @@ class Adapter:
         if now - self._js[-1][1] > self.stale_after_s * 1e9 or now - received_ns >= JS_WAIT_S * 1e9:
             return False
         col, ref = (0, robot_ns) if robot_ns and self._js[-1][0] else (1, received_ns)
-        recent = [js[col] for js in list(self._js)[-9:]]
+        recent = [js[col] for js in itertools.islice(reversed(self._js), 9)][::-1]  # the newest nine
         period = statistics.median(b - a for a, b in itertools.pairwise(recent))
         return ref - recent[-1] > period / 2
 

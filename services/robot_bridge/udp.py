@@ -67,13 +67,12 @@ class Adapter:
                     continue
                 last_rx, outage = time.monotonic(), False
                 c.last_error = ""
-                names = robot_udp.JOINT_NAMES
                 # the controller's own sample time on the host clock: after a host stall the burst of
                 # states keeps its spacing (receive times would bunch it, and poses pair wrongly);
                 # a stamp of 0 or one that does not move is no clock: receipt, counted `unstamped`
                 stamp = pin.stamp(st.stamp, time.time_ns())
                 c.extra["clock_resets"], c.extra["unstamped"] = pin.resets, pin.unstamped
-                self.sink(names, st.position, st.velocity, st.enabled, stamp=stamp)
+                self.sink(robot_udp.JOINT_NAMES, st.position, st.velocity, st.enabled, stamp=stamp)
         finally:
             with contextlib.suppress(OSError):
                 sock.send(robot_udp.encode_request(robot_udp.CMD_STOP))
