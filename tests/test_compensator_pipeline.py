@@ -10,7 +10,7 @@ import math
 
 import numpy as np
 import pytest
-from hypothesis import given, settings
+from hypothesis import example, given, settings
 from hypothesis import strategies as st
 
 from fsd_common.compensation.pipeline import (
@@ -610,6 +610,7 @@ def test_no_acceleration_is_guessed_across_lost_states():
 @settings(max_examples=200, deadline=None)
 @given(batches=st.lists(st.lists(st.integers(-5, 40), min_size=1, max_size=12), min_size=1, max_size=12),
        keep=st.integers(3, 30))
+@example(batches=[[0]] * 12 + [[0, 1, 2, 3, 4]], keep=3)  # a batch past 2 * keep: trimmed once, it kept 8, not 5
 def test_a_wrist_batch_lands_in_the_track_as_its_samples_one_by_one_would(batches, keep):
     """WristTrack.add_many (the intake's batch append) against add per sample: in order, late,
     repeated and stepped-back stamps (rebases) alike, and the trimming of the kept history."""

@@ -330,9 +330,13 @@ class WristTrack(_Track):
             self.add(stamp, wrench)
 
     def _trim(self) -> None:
-        if len(self._stamps) > 2 * self.keep:
-            del self._stamps[: self.keep]
-            del self._w[: 6 * self.keep]
+        """What `add` does each time the history passes 2 * keep (drop the oldest keep), for any
+        number of samples appended since: a batch trimmed once kept up to a batch more than that."""
+        n, k = len(self._stamps), self.keep
+        if n > 2 * k:
+            drop = n - (k + 1 + (n - 2 * k - 1) % k)
+            del self._stamps[:drop]
+            del self._w[: 6 * drop]
 
     def at(self, stamp: int) -> tuple[float, ...] | None:
         return self.at_many((stamp,))[0]
