@@ -305,7 +305,7 @@ class Compensator:
         self.report.note_tips(now, mags, rows.flags)
         if self.sender is not None:
             r = wrench[-1]
-            self.sender.latest = (ws[-1].stamp, (r[4] / d, -r[3] / d, r[2]))
+            self.sender.offer(ws[-1].stamp, (r[4] / d, -r[3] / d, r[2]), mags[-1], rows.flags[-1])
         if self.rezero.running is not None:
             for r, roll, tilt, fl in zip(wrench, rolls, tilts, rows.flags, strict=True):
                 self.rezero.accumulate(tuple(r), roll, tilt, fl)  # type: ignore[arg-type]
@@ -334,7 +334,7 @@ class Compensator:
             self.counters.no_calibration += 1
         self.report.note_tip(now, res.magnitude, res.flags, OUTSIDE_DOMAIN in res.flags)
         if self.sender is not None:
-            self.sender.latest = (stamp, res.force)
+            self.sender.offer(stamp, res.force, res.magnitude, res.flags)
         if self.rezero.running is not None:
             self.rezero.accumulate(res.wrench, pose.roll, pose.tilt, res.flags)
         return data

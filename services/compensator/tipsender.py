@@ -52,6 +52,11 @@ class TipSender:
     def start(self) -> None:
         self._thread.start()
 
+    def offer(self, stamp_ns: int, force: tuple[float, float, float], magnitude: float,
+              flags: list[str]) -> None:
+        """The worker's newest tip (called on the worker thread for every tip or batch: keep it cheap)."""
+        self.latest = (stamp_ns, force)
+
     def counters(self) -> dict[str, int]:
         return {"tip_sent": self.sent, "tip_not_connected": self.skipped_disconnected, "tip_too_old": self.too_old}
 
