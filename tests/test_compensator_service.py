@@ -246,6 +246,28 @@ def test_tip_force_end_to_end_names_the_artifact(rig):
     assert after["gc_pause_total_us"] >= after["gc_pause_max_us"] >= 0
 
 
+def test_status_reports_the_compensators_own_latency_percentiles(rig):
+    """compensator/status.latency: percentiles of the recent tips' latencies. Its stamp_* figures are
+    those of the tips' own latency_ns as a subscriber receives them; compute_* (taken from the ring ->
+    published) is at most that. With pose_wait_s and a robot gone silent, every sample waits its
+    pose_wait_s out: the compute latency says so."""
+    r = rig(artifact=make_art(0.3, 0.12))
+    r.wait_tips(300)
+    lat = r.status().latency
+    assert set(lat) == {f"{k}_{p}" for k in ("stamp", "compute") for p in ("p50", "p99", "max")}
+    got = sorted(t.latency_ns / 1e6 for t in r.tips()[-1000:])
+    assert lat["stamp_p50"] == pytest.approx(got[len(got) // 2], abs=0.5)
+    assert 0 <= lat["compute_p50"] <= lat["compute_p99"] <= lat["compute_max"]
+    assert lat["compute_p50"] <= lat["stamp_p50"] and lat["stamp_p50"] <= lat["stamp_p99"] <= lat["stamp_max"]
+    assert lat["stamp_p50"] < 50.0
+
+    r2 = rig("  pose_wait_s: 0.05\n  alarm_stale_s: 0.2\n", artifact=make_art(0.3, 0.12))
+    r2.feeder.robot_on.clear()  # no state comes: each drill sample waits pose_wait_s for one in vain
+    wait_until(lambda: r2.status().latency.get("compute_p50", 0.0) >= 45.0, timeout=20.0,
+               what="the waited samples' compute latency")
+    assert r2.status().counters["pose_wait_expired"] > 0
+
+
 def test_stale_and_moving_flags_and_alarm_stale(rig):
     art = make_art(0.3, 0.12)
     r = rig(artifact=art)

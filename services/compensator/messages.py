@@ -30,5 +30,9 @@ class CompensatorStatus(Message):
                           "or rr:<priority> when started so from outside")
     counters: dict[str, int] = doc("drill, wrist, robot, published, malformed, overflow, wrist_overflow, "
                                    "robot_overflow, reloads, refused, rezeros, wrist_held, hand_outside_domain, ...")
+    latency: dict[str, float] = doc("the compensator's own latency over the last 1000 tip samples, ms: stamp_p50, "
+                                    "stamp_p99, stamp_max (drill receive stamp -> tip published, each tip's "
+                                    "latency_ns), compute_p50, compute_p99, compute_max (drill sample taken "
+                                    "from the input ring -> its tip published); empty before the first tip")
     in_domain: float = doc("share of the last 1000 tip samples whose hand wrench lay inside the hand-force model's "
                            "training domain (1.0 before any, or without a hand-force model)")

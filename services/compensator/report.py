@@ -55,12 +55,31 @@ class Reporter:
         self.last_tip_ns = 0
         self._domain: deque[bool] = deque()  # the last DOMAIN_WINDOW tip samples: hand wrench outside the domain?
         self._outside_recent = 0
+        # the last DOMAIN_WINDOW tips' latencies, ns: from the drill stamp, and from the worker's take
+        self._latency: deque[int] = deque(maxlen=DOMAIN_WINDOW)
+        self._compute: deque[int] = deque(maxlen=DOMAIN_WINDOW)
         self.rate = RateMeter()
         self.scheduling = "other"  # set by run() (compensator.realtime_priority)
         self.gc: GcWatch | None = None  # set by run(): the garbage collector's pauses
         self.sender: Any = None  # the robot tip sender (robot.send_tip), for its counters
 
     # --- from the worker, per tip sample -------------------------------------------------------------
+
+    def note_latency(self, now_ns: int, stamps: list[int], taken_ns: int) -> None:
+        """The published tips of one batch: drill `stamps`, taken from the input ring at `taken_ns`."""
+        self._latency.extend([now_ns - s for s in stamps])
+        self._compute.extend([now_ns - taken_ns] * len(stamps))
+
+    def latency(self) -> dict[str, float]:
+        """Percentiles of the recent tips' latencies, ms (CompensatorStatus.latency)."""
+        out: dict[str, float] = {}
+        for name, window in (("stamp", self._latency), ("compute", self._compute)):
+            if window:
+                ms = sorted(window)
+                n = len(ms)
+                out |= {f"{name}_p50": round(ms[n // 2] / 1e6, 3), f"{name}_p99": round(ms[min(n - 1, n * 99 // 100)] / 1e6, 3),
+                        f"{name}_max": round(ms[-1] / 1e6, 3)}
+        return out
 
     def note_tip(self, now_ns: int, magnitude: float, flags: tuple[str, ...], outside: bool) -> None:
         self._domain.append(outside)
@@ -170,7 +189,7 @@ class Reporter:
             last_refusal=self._reload.last_refusal, refused_at=self._reload.refused_at, send_tip=self.s.send_tip,
             scheduling=self.scheduling,
             counters=self.counters.as_dict() | self._intake.clock_counters() | self._gc_counters(),
-            in_domain=self.in_domain_share(),
+            latency=self.latency(), in_domain=self.in_domain_share(),
         )
 
     def _gc_counters(self) -> dict[str, int]:

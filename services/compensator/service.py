@@ -98,6 +98,7 @@ class Compensator:
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
         # drill samples waiting for their robot states (pose_wait_s), with their acquisition times
         self._held: deque[tuple[int, WrenchLike, int]] = deque()  # (acquisition time, sample, held since)
+        self._taken_ns = 0  # when the batch being compensated was taken from the ring (status latency)
         # its cache holds payloads: with the drill in buffered mode, a batch of tips per drill datagram
         self.tip_pub = rt.publisher(self.keys.tip, rate_hz=payload_rate(rt, settings.drill_sensor))
         self._tip_wire = wire(TipForce)  # no checked message object per tip (up to 7000 a second)
@@ -202,6 +203,7 @@ class Compensator:
 
     def _step(self, payloads: list[bytes]) -> None:
         """One batch of drill payloads, in arrival order (called with `_lock` held)."""
+        self._taken_ns = time.time_ns()
         sw = self._pending_swap
         if sw is not None:  # between two samples, never behind a backlog of samples
             self._on_swap(sw)
@@ -236,6 +238,7 @@ class Compensator:
             held.popleft()
             out.append(w)
             times.append(stamp)
+            self._taken_ns = min(self._taken_ns, since)  # a held sample's own latency counts its wait
         return out, times
 
     def _drills(self, ws: list[WrenchLike], stamps: list[int]) -> None:
@@ -278,6 +281,7 @@ class Compensator:
             for tip in tips:
                 self.tip_pub.put(encode_wire(tip))
         self.counters.published += len(tips)
+        self.report.note_latency(time.time_ns(), [w.stamp for w in ws], self._taken_ns)
 
     def _batch_tips(self, ws: list[WrenchLike], rows: Rows, rolls: list[float],
                     tilts: list[float]) -> list[msgspec.Struct]:
@@ -415,6 +419,7 @@ class Compensator:
         with self._lock:
             self.intake.drain_aux()
             if self._held:
+                self._taken_ns = time.time_ns()
                 try:
                     self._drills(*self._release([], []))
                 except Exception as exc:
