@@ -367,3 +367,57 @@ def test_info_and_trials_show_on_a_recorded_trial(tmp_path, capsys):
     # aligned: every topic row has its rate column at the same place
     cols = {ln.index(ln.split()[2]) + len(ln.split()[2]) for ln in lines}
     assert len(cols) == 1, lines
+
+
+def test_export_never_interpolates_across_a_dropout(tmp_path):
+    """A robot bridge silent for 6 s (SIGSTOP): every drill row inside the hole has NaN robot floats,
+    -1 robot integers and robot_measured_js_gap True; rows where the robot streamed do not."""
+    path = tmp_path / "egg-point-001.mcap"
+    w = TrialWriter(path, session="lab", flush_interval_s=0)
+    w.add_metadata("trial", {"label": "egg-point", "trial": "lab-1", "session": "lab", "start_ns": str(T0)})
+    hole = (T0 + 2_000_000_000, T0 + 8_000_000_000)
+    for i in range(1000):  # drill at 100 Hz for 10 s
+        t = T0 + i * 10_000_000
+        w.write("/drill/measured_cf", wrench(i + 1, t), t)
+    for i in range(2000):  # robot at 200 Hz, silent from 2 s to 8 s
+        t = T0 + i * 5_000_000
+        if not hole[0] < t < hole[1]:
+            w.write("/robot/measured_js", JointState(stamp=t, seq=i + 1, name=("x", "roll", "tilt"),
+                                                     position=(0.1 + i * 1e-4, 0.01, 0.2), velocity=(0.5, 0.0, 0.0),
+                                                     enabled=True), t)
+    path = w.finish()
+    res = read_export(next(p for p in export_trial(read_trial(path), "parquet", tmp_path / "out")
+                           if p.name.endswith(".resampled.parquet")))
+    t = res["acq_time"].to_numpy()
+    inside = (t > hole[0] + 5_000_000) & (t < hole[1] - 5_000_000)  # strictly between the last and first state
+    assert inside.sum() >= 590
+    gap = res["robot_measured_js_gap"].to_numpy()
+    assert gap[inside].all()
+    assert not gap[(t < hole[0]) | (t > hole[1])].any()
+    for c in ("position_x", "position_roll", "velocity_x"):
+        col = res[f"robot_measured_js.{c}"].to_numpy()
+        assert np.isnan(col[inside]).all(), c
+        assert np.isfinite(col[(t < hole[0]) | (t > hole[1])]).all(), c
+    assert (res["robot_measured_js.seq"].to_numpy()[inside] == -1).all()
+    assert not res["robot_measured_js.enabled"].to_numpy()[inside].any()
+
+
+def test_export_of_a_file_cut_short_warns_or_refuses(tmp_path, capsys):
+    """A trial file cut short: what could be read is exported with a warning (exit 0); a file cut
+    before any readable message is refused (exit 1, one line naming it), never an empty export."""
+    whole = make_trial(tmp_path / "egg-point-001.mcap", seconds=3.0, flush_every=200)
+    data = whole.read_bytes()
+    cut = tmp_path / "cut" / "egg-point-001.mcap"
+    cut.parent.mkdir()
+    cut.write_bytes(data[: len(data) // 2])
+    assert fsd_main(["export", str(cut), "--format", "csv", "--out", str(tmp_path / "o1")]) == 0
+    out = capsys.readouterr()
+    assert "cut short" in out.err and "messages before the cut" in out.err
+    drill = next(Path(x) for x in out.out.split() if x.endswith(".drill_measured_cf.csv"))
+    n = len(read_export(drill))
+    assert 0 < n < 3000
+    cut.write_bytes(data[:200])
+    assert fsd_main(["export", str(cut), "--format", "csv", "--out", str(tmp_path / "o2")]) == 1
+    out = capsys.readouterr()
+    assert str(cut) in out.err and "nothing to export" in out.err
+    assert not (tmp_path / "o2").exists()

@@ -323,8 +323,13 @@ def cmd_export(args: argparse.Namespace) -> int:
 
     path = _resolve(args)
     out = Path(args.out) if args.out else path.parent / (path.name.removesuffix(".mcap") + "-export")
-    for p in export_trial(read_trial(path), args.format, out):
+    trial = read_trial(path)
+    written = export_trial(trial, args.format, out)
+    for p in written:
         print(p)
+    if not trial.complete:  # what was read is exported; the user must know it is not the whole trial
+        print(f"fsd: warning: {path} is cut short ({trial.error}): exported the {sum(trial.counts.values())} "
+              "messages before the cut", file=sys.stderr)
     return 0
 
 

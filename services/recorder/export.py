@@ -14,6 +14,13 @@ The table `resampled` is on the drill rows' acquisition times. Other data stream
 there only where the quantity is continuous (floats: forces, positions); counters, status words,
 flags and booleans take the value of the nearest earlier row (`<stream>.seq` too, for lookup);
 text columns are left out. NaN (floats) or -1 (integers) outside a stream's span.
+
+Nothing is made up across a dropout: a drill row whose neighbours in another stream are farther
+apart than `max_gap_ns` (GAP_PERIODS periods of the slower of the two streams, the period being the
+median interval of each stream's acquisition times) is in that stream's gap: its floats are NaN,
+its integers -1, its booleans False, and the column `<stream>_gap` (bool, one per resampled stream)
+is True there. A file cut short (a `.part` read up to its damaged tail) exports what could be read,
+with a warning; one with no readable message is refused.
 """
 
 from __future__ import annotations
@@ -37,6 +44,7 @@ _WRENCH_FIELDS = {"wrench", "tool_weight", "hand_force", "leakage"}
 _TORQUE_FIELDS = {"torque"}
 _TIME_COLUMNS = ("t", "acq_time", "stamp", "log_time", "publish_time")
 MATLAB_NAME_MAX = 63  # namelengthmax
+GAP_PERIODS = 2.0  # a hole longer than this many periods of the slower stream is a gap, not interpolated
 
 
 def table_name(topic: str) -> str:
@@ -135,17 +143,40 @@ def resampled_frame(frames: dict[str, pd.DataFrame], base: str) -> pd.DataFrame:
         prev = np.searchsorted(ts, t, side="right") - 1
         before = prev < 0
         prev = np.clip(prev, 0, None)
+        gap = in_gap(t, ts, max_gap_ns(t, ts))
+        out[f"{name}_gap"] = gap
         for c in f.columns:
             if c in ("t", "log_time", "publish_time"):
                 continue
             col = f[c].to_numpy()[order]
             if col.dtype.kind == "f":
-                out[f"{name}.{c}"] = np.interp(rel_t, rel_s, col, left=np.nan, right=np.nan)
+                out[f"{name}.{c}"] = np.where(gap, np.nan, np.interp(rel_t, rel_s, col, left=np.nan, right=np.nan))
             elif col.dtype.kind in "iu":
-                out[f"{name}.{c}"] = np.where(before, -1, col[prev]).astype(np.int64)
+                out[f"{name}.{c}"] = np.where(before | gap, -1, col[prev]).astype(np.int64)
             elif col.dtype.kind == "b":
-                out[f"{name}.{c}"] = np.where(before, False, col[prev])
+                out[f"{name}.{c}"] = np.where(before | gap, False, col[prev])
     return pd.DataFrame(out)
+
+
+def _period_ns(ts: np.ndarray) -> float:
+    """A stream's sample period: the median interval of its (sorted) times; 0 for fewer than two."""
+    return float(np.median(np.diff(ts))) if ts.size > 1 else 0.0
+
+
+def max_gap_ns(base: np.ndarray, other: np.ndarray) -> float:
+    """The longest hole of `other` that the base's rows may be interpolated across (module doc)."""
+    return GAP_PERIODS * max(_period_ns(np.sort(base)), _period_ns(other))
+
+
+def in_gap(t: np.ndarray, ts: np.ndarray, max_gap: float) -> np.ndarray:
+    """For each time of `t`: whether the samples `ts` (sorted) around it are more than `max_gap` apart
+    (a time on a sample is never in a gap; outside the span is not a gap but out of range)."""
+    nxt = np.searchsorted(ts, t, side="left")
+    inside = (nxt > 0) & (nxt < ts.size)
+    nxt_c = np.clip(nxt, 0, max(ts.size - 1, 0))
+    prv_c = np.clip(nxt - 1, 0, max(ts.size - 1, 0))
+    on_sample = (nxt < ts.size) & (ts[nxt_c] == t)
+    return inside & ~on_sample & ((ts[nxt_c] - ts[prv_c]) > max_gap)
 
 
 def _is_data_stream(topic: str) -> bool:
@@ -187,6 +218,8 @@ def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = Top
     """Write the trial's tables into `out_dir`; returns the files written."""
     if fmt not in FORMATS:
         raise FsdError(f"--format must be one of {', '.join(FORMATS)}")
+    if not trial.complete and not any(trial.counts.values()):
+        raise FsdError(f"{trial.path}: cut short ({trial.error}) before any readable message: nothing to export")
     out_dir.mkdir(parents=True, exist_ok=True)
     frames: dict[str, pd.DataFrame] = {}
     topic_of: dict[str, str | None] = {}
