@@ -10,7 +10,16 @@ from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
-from fsd_common.config import Field, Section, SessionConfig, in_range, non_negative, positive
+from fsd_common.config import (
+    Field,
+    Section,
+    SessionConfig,
+    host_port,
+    in_range,
+    non_negative,
+    one_of,
+    positive,
+)
 
 SECTION = Section(
     {
@@ -73,7 +82,17 @@ SECTION = Section(
         "send_tip_topic": Field(str, default="tip/measured_cf",
                                 doc="robot.send_tip: ROS topic (relative to robot.namespace) for the tip wrench"),
         "send_tip_rate_hz": Field(float, default=100.0, check=in_range(1, 1000),
-                                  doc="robot.send_tip: rate at which the newest tip wrench is sent"),
+                                  doc="robot.send_tip over rosbridge: rate at which the newest tip wrench is sent"),
+        "send_tip_transport": Field(str, default="auto", check=one_of("auto", "udp", "rosbridge"),
+                                    doc="robot.send_tip: udp = a feedback datagram per tip to the controller "
+                                        "(docs/robot.md §2), rosbridge = WrenchStamped + alarm topics; auto = the "
+                                        "robot adapter's"),
+        "send_tip_address": Field(str, default="", check=lambda v: None if v == "" else host_port(v),
+                                  doc="robot.send_tip over udp: host:port of the controller's feedback socket; "
+                                      "'' = robot.address"),
+        "send_tip_alarm_topic": Field(str, default="tip/alarm",
+                                      doc="robot.send_tip over rosbridge: ROS topic (relative to robot.namespace) "
+                                          "for the alarm state (std_msgs/String ok/warn/limit/stale); '' = none"),
     },
     rules=(lambda sec: ("limit_n", f"must be >= warn_n ({sec['warn_n']:g} N), got {sec['limit_n']:g}")
            if sec["limit_n"] < sec["warn_n"] else None,),
@@ -117,6 +136,9 @@ class Settings:
     send_tip_topic: str
     send_tip_rate_hz: float
     robot: dict[str, Any]
+    send_tip_transport: str = "rosbridge"  # resolved: udp or rosbridge
+    send_tip_address: str = ""             # udp: the controller's host:port
+    send_tip_alarm_topic: str = "tip/alarm"
 
     @classmethod
     def from_config(cls, cfg: SessionConfig) -> Settings:
@@ -128,6 +150,15 @@ class Settings:
         artifact = Path(sec["artifact"]).expanduser() if sec["artifact"] else (
             cfg.session_dir() / "calibration" / "current.fsdcal")
         robot = cfg.robot or {}
+        transport = sec["send_tip_transport"]
+        if transport == "auto":
+            transport = "udp" if robot.get("adapter", "udp") == "udp" else "rosbridge"
+        address = sec["send_tip_address"] or str(robot.get("address", ""))
+        if robot.get("send_tip", False) and transport == "udp" and not address:
+            from fsd_common.errors import ConfigError
+
+            raise ConfigError(cfg.path, "compensator.send_tip_address",
+                              "robot.send_tip over udp needs the controller's host:port (or robot.address)")
         return cls(
             artifact=artifact,
             watch_period_s=sec["watch_period_s"],
@@ -162,4 +193,7 @@ class Settings:
             send_tip_topic=sec["send_tip_topic"],
             send_tip_rate_hz=sec["send_tip_rate_hz"],
             robot=dict(robot),
+            send_tip_transport=transport,
+            send_tip_address=address,
+            send_tip_alarm_topic=sec["send_tip_alarm_topic"],
         )

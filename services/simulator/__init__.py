@@ -8,6 +8,7 @@ publishes ground truth on `sim/truth` (one SimTruth per drill record, joined by 
 on `sim/status`, and serves `sim/control`:
 
     scenario {name, options?, wait?=true}  start a scenario; with wait the reply comes when it ends
+                                            (options.force_limit: force-limited drilling, docs/simulator.md)
     status                                  the current run
     stop                                    end the current run now (the idle loop takes over)
     list                                    the scenario names
@@ -78,8 +79,13 @@ def build_scene(cfg: SessionConfig, *, clock: Any = None, truth_sink: Any = None
     if scenario not in SCENARIOS:
         raise ConfigError(cfg.path, "simulator.scenario", f"unknown scenario (known: {', '.join(SCENARIOS)})")
     kw = {"clock": clock} if clock is not None else {}
-    return RigScene(build_model(cfg), scenario=scenario, options=sim.get("scenarios") or {},
-                    truth_sink=truth_sink, prefetch=clock is None, **kw)
+    limit = dict(sim.get("force_limit") or {})
+    try:
+        return RigScene(build_model(cfg), scenario=scenario, options=sim.get("scenarios") or {},
+                        truth_sink=truth_sink, prefetch=clock is None, force_limit=limit if limit.get("enabled") else None,
+                        **kw)
+    except ValueError as exc:
+        raise ConfigError(cfg.path, "simulator.force_limit", str(exc)) from None
 
 
 def build_boxes(cfg: SessionConfig, scene: ConstantScene | RigScene) -> list[SimNetFTBox]:
@@ -275,7 +281,9 @@ def run(cfg: SessionConfig, name: str = "simulator", stop: threading.Event | Non
                     counters |= {f"{b.sensor}_sent": c.sent, f"{b.sensor}_dropped": c.dropped,
                                  f"{b.sensor}_junk": c.junk}
                 if robot_ctl is not None:
-                    counters["robot_sent"] = robot_ctl.sent
+                    counters |= {"robot_sent": robot_ctl.sent, "robot_feedback": robot_ctl.feedback,
+                                 "robot_feedback_malformed": robot_ctl.feedback_malformed,
+                                 "robot_holds": robot_ctl.holds}
                 if rig is not None:
                     counters |= {"truth": rig.truth_pub.count, "runs_done": rig.runs_done,
                                  "bad_requests": rig.bad_requests}

@@ -18,6 +18,7 @@ from typing import Any, Protocol
 
 from fsd_common import netft, robot_udp
 from fsd_common.errors import ProtocolError
+from services.simulator.forcelimit import ForceLimit, decide
 from services.simulator.physics import SensorSpec
 
 TICK_NS = -(-1_000_000_000 // netft.FT_RATE_HZ)  # one tick of the box's 7 kHz counter, rounded up
@@ -40,6 +41,19 @@ class Scene(Protocol):
 
     def on_record(self, sensor: str, rdt_seq: int, ft_seq: int, t_ns: int) -> None:
         """Called for every record a box emits (the simulator publishes ground truth from it)."""
+        ...
+
+
+class LimitedScene(Protocol):
+    """What a scene offers the controller for force-limited drilling (optional: RigScene and
+    ConstantScene have it; a scene without it never limits)."""
+
+    def force_limit(self, t_ns: int) -> ForceLimit | None:
+        """The wall in force at t_ns (None: no limiting, the controller ignores feedback)."""
+        ...
+
+    def feedback(self, t_ns: int, scale: float, hold: bool) -> None:
+        """From t_ns on the admittance velocity along the tool axis is scaled by `scale`; `hold`: still."""
         ...
 
 
@@ -370,13 +384,27 @@ def _handler_for(box: SimNetFTBox) -> type[BaseHTTPRequestHandler]:
 
 
 class SimRobotController:
-    """A robot controller speaking the `udp` robot protocol at (host, port)."""
+    """A robot controller speaking the `udp` robot protocol at (host, port).
+
+    It also hears the compensator's feedback datagrams (robot_udp.Feedback) on that socket: counted
+    (`feedback`, `feedback_malformed`, dropped, never fatal) and, while the scene has a force limit in
+    force (`scene.force_limit(t)`), turned into the admittance scale along the tool axis and hold-still
+    (services/simulator/forcelimit.py `decide`), handed to the scene (`scene.feedback`) when they
+    change. The loop looks at them at least every 2 ms, so a `stale` alarm stops the robot within one
+    robot period (5 ms at 200 Hz)."""
 
     def __init__(self, scene: Scene, *, host: str = "127.0.0.1", port: int = 0, rate_hz: float = 200.0) -> None:
         self.scene = scene
         self.host, self.port = host, port
         self.rate_hz = rate_hz
         self.sent = 0
+        self.feedback = 0            # feedback datagrams accepted
+        self.feedback_malformed = 0  # datagrams that were neither a request nor feedback we could read
+        self.holds = 0               # times the controller began to hold still (stale, silence)
+        self.scale = 1.0             # the admittance scale along the tool axis in force
+        self.held = False
+        self.last_feedback: robot_udp.Feedback | None = None
+        self.last_feedback_rx = 0.0  # monotonic s
         self._client: tuple[str, int] | None = None
         self._last_keepalive = 0.0
         self._stop = threading.Event()
@@ -402,6 +430,36 @@ class SimRobotController:
     def __exit__(self, *exc: Any) -> None:
         self.close()
 
+    def _on_feedback(self, data: bytes) -> None:
+        try:
+            fb = robot_udp.decode_feedback(data)
+        except ProtocolError as exc:
+            self.feedback_malformed += 1
+            if self.feedback_malformed == 1:
+                log.warning("robot controller: feedback dropped: %s", exc)
+            return
+        self.last_feedback, self.last_feedback_rx = fb, time.monotonic()
+        self.feedback += 1
+
+    def _limit(self) -> None:
+        """The wall: scale and hold from the newest feedback, told to the scene when they change."""
+        scene: Any = self.scene
+        limit_of = getattr(scene, "force_limit", None)
+        t = scene.now_ns()
+        limit = limit_of(t) if limit_of is not None else None
+        if limit is None:
+            scale, hold = 1.0, False
+        else:
+            fb = self.last_feedback
+            age = time.monotonic() - self.last_feedback_rx
+            scale, hold = decide(limit, fb.state if fb else None, fb.magnitude if fb else 0.0,
+                                 fb.warn_n if fb else 1.0, fb.limit_n if fb else 1.0, age)
+        if (scale, hold) != (self.scale, self.held):
+            if hold and not self.held:
+                self.holds += 1
+            self.scale, self.held = scale, hold
+            scene.feedback(t, scale, hold)
+
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
         next_due = time.monotonic()
@@ -410,12 +468,16 @@ class SimRobotController:
         while not self._stop.is_set():
             while True:
                 try:
-                    data, addr = self._sock.recvfrom(64)
+                    data, addr = self._sock.recvfrom(256)
                 except (BlockingIOError, InterruptedError, OSError):
                     break
+                if robot_udp.is_feedback(data):
+                    self._on_feedback(data)
+                    continue
                 try:
                     cmd = robot_udp.decode_request(data)
                 except ProtocolError:
+                    self.feedback_malformed += 1
                     continue
                 if cmd == robot_udp.CMD_START:
                     if self._client is None:  # a new stream starts now, not when the loop last looked
@@ -423,6 +485,10 @@ class SimRobotController:
                     self._client, self._last_keepalive = addr, time.monotonic()
                 elif addr == self._client:
                     self._client = None
+            try:
+                self._limit()
+            except Exception:  # the wall must not end the controller
+                log.exception("robot controller: force limit")
             now = time.monotonic()
             if self._client is not None and now - self._last_keepalive > robot_udp.KEEPALIVE_TIMEOUT_S:
                 self._client = None

@@ -63,8 +63,25 @@ BOX = Section(
     }
 )
 
+FORCE_LIMIT = Section(
+    {
+        "enabled": Field(bool, default=False, doc="force-limit every drilling run (egg-point, egg-path, phantom)"),
+        "limit_n": Field(float, check=in_range(0.001, 1000), doc="the wall, N; unset = the compensator's limit_n "
+                         "(from each feedback datagram)"),
+        "warn_n": Field(float, check=in_range(0.001, 1000), doc="the ramp starts here, N; unset = 0.6 limit_n, or "
+                        "the compensator's warn_n"),
+        "silence_s": Field(float, default=0.05, check=in_range(0.001, 10),
+                           doc="no feedback for this long: the robot holds still"),
+    },
+    rules=(lambda sec: ("warn_n", f"must be below limit_n ({sec['limit_n']:g} N)")
+           if "warn_n" in sec and "limit_n" in sec and sec["warn_n"] >= sec["limit_n"] else None,),
+    doc="force-limited drilling (docs/simulator.md): the controller scales its admittance velocity along the "
+        "tool axis to 0 as the tip force approaches limit_n; a scenario's `force_limit` option overrides it",
+)
+
 SECTION = Section(
     {
+        "force_limit": FORCE_LIMIT,
         "seed": Field(int, default=1, doc="random seed: a seed reproduces the run"),
         "scenario": Field(str, default="idle", check=one_of(*SCENARIO_NAMES), doc="scenario at start"),
         "boxes": Section(each=BOX, doc="per sensor name: the simulated box"),

@@ -50,6 +50,7 @@ class Inputs:
     mounted: np.ndarray      # (N,) bool: drill on the robot
     step: np.ndarray         # (N,) int
     acc: np.ndarray | None = None  # (N, 5) robot joint accelerations
+    normal: np.ndarray | None = None  # (N,) the planned normal force of the contact, N (force limiting)
 
 
 def _mj(s: np.ndarray) -> np.ndarray:
@@ -263,7 +264,7 @@ class Plan:
             f_tip = f_tip * (1.0 + 0.04 * tremor[:, :1] / max(p.tremor, 1e-9))  # the free hand shakes more
             f_tip[~contact] = 0.0
         return Inputs(t=t, pose=pose, vel=vel, enabled=enabled, hand_w=hand, f_tip_world=f_tip, tip_world=tip,
-                      drill_rt=drill_rt, contact=contact, mounted=mounted, step=step, acc=acc)
+                      drill_rt=drill_rt, contact=contact, mounted=mounted, step=step, acc=acc, normal=normal_mag)
 
     def _normal(self, tip: np.ndarray) -> np.ndarray:
         """Outward unit normal of the specimen (world axes) at (near) the tip."""
