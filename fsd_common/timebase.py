@@ -250,12 +250,15 @@ class CounterClock:
     host, issue 15).
 
     The counter is trusted only once it has shown that it counts host time: the pinned offset may
-    move by at most `max_drift` of the host time between two checkpoints `window_s` apart (a real
-    box's crystal: ppm). Until then, and for a counter that does not (a replay at another rate, an
-    emulator with its own counter), the receive stamp is returned. A counter that stands still or
+    move by at most `max_drift` of the host time between two checkpoints `window_s` apart. A real
+    box's crystal is good to tens of ppm; `max_drift` is 0.1 %, because a counter that runs slow
+    makes the pin (the least offset of the window) its oldest, so every time comes out early by up
+    to max_drift x window_s: 2 ms here, where the 1 % once allowed dated a 0.99x counter's records
+    20 ms early while trusted (issue 30). Until then, and for a counter that does not (a replay at
+    another rate, an emulator with its own counter), the receive stamp is returned. A counter that stands still or
     steps back (the box restarted) starts the proof again; a 32-bit wrap is unwrapped."""
 
-    def __init__(self, window_s: float = 2.0, tick_hz: int = FT_RATE_HZ, max_drift: float = 0.01,
+    def __init__(self, window_s: float = 2.0, tick_hz: int = FT_RATE_HZ, max_drift: float = 0.001,
                  max_behind_s: float = 0.5) -> None:
         self.window_ns = int(window_s * 1e9)
         self.max_behind_ns = int(max_behind_s * 1e9)

@@ -103,3 +103,27 @@ def test_times_never_step_back_when_the_counter_takes_over_from_receive_stamps(d
         times += clock.many([ft for _, ft, _ in recs[i:i + 7]], [recv for _, _, recv in recs[i:i + 7]])
     assert clock.trusted
     assert all(b > a for a, b in zip(times, times[1:], strict=False))
+
+
+@settings(max_examples=60, deadline=None)
+@given(delays=st.lists(st.integers(50_000, 3_000_000), min_size=20, max_size=200),
+       rate_ratio=st.floats(0.9, 1.1), ft0=st.integers(0, 0xFFFFFFFF), rate=st.sampled_from([100, 200, 1000]))
+def test_a_counter_that_runs_slow_or_fast_never_dates_records_by_more_than_its_allowance(delays, rate_ratio, ft0,
+                                                                                           rate):
+    """A box counter running at 0.9-1.1x host time (an emulator, a bad crystal): every record's time
+    is within the drift allowance (0.1 % of the 2 s window) plus the receive delay of its truth,
+    trusted or not; one off by more than 0.2 % is not trusted (its receive stamps stand), one
+    within 100 ppm is. With the 1 % allowance a 0.99x counter came out 17-39 ms early, trusted."""
+    clock = CounterClock()
+    ppm = (rate_ratio - 1.0) * 1e6
+    recs = _stream(8 * rate, rate, delays, ft0=ft0, ppm=ppm)
+    times = clock.many([ft for _, ft, _ in recs[:1]], [recs[0][2]])
+    for _, ft, recv in recs[1:]:
+        times.append(clock(ft, recv))
+    for (true, _, recv), t in zip(recs, times, strict=True):
+        if recv - T0 > 5 * SEC:
+            assert abs(t - true) <= 2_000_000 + max(delays) + 1_000, (t - true, rate_ratio, clock.trusted)
+    if abs(ppm) > 2000:
+        assert not clock.trusted
+    elif abs(ppm) <= 100:
+        assert clock.trusted
