@@ -9,6 +9,7 @@ or failed operation, 2 a bad config or bad arguments, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import importlib
 import logging
 import math
 import os
@@ -128,15 +129,39 @@ def watch_parent(stop: threading.Event) -> None:
     threading.Thread(target=wait_for_eof, name="parent-watch", daemon=True).start()
 
 
+RUN_ARGUMENTS_HOOK = "add_run_arguments"
+
+
+def service_options(args: argparse.Namespace) -> tuple[argparse.Namespace, bool]:
+    """Parse what follows `fsd run SERVICE` with the service's own parser: --config and --name, plus
+    the flags its module adds with `add_run_arguments(parser)` (e.g. `fsd run audio-feedback --wav
+    FILE`). Returns the options and whether the module takes them (then `run(..., options)`); a flag
+    the service does not know is a usage error (exit 2) naming it, as before."""
+    registry: Registry = args.registry
+    module = importlib.import_module(registry.service(args.service).module)
+    add = getattr(module, RUN_ARGUMENTS_HOOK, None)
+    doc = (module.__doc__ or "").strip().split("\n\n")[0]
+    p = argparse.ArgumentParser(prog=f"fsd run {args.service}", description=doc or None)
+    p.add_argument("--config", "-c", default=args.config, help=CONFIG_HELP)
+    p.add_argument("--name", default=args.name, help="instance name (netft-bridge: the sensor, e.g. drill)")
+    if add is not None:
+        add(p)
+    return p.parse_args(args.options), add is not None
+
+
 def cmd_run(args: argparse.Namespace) -> int:
     registry: Registry = args.registry
-    cfg = load_config(args.config or DEFAULT_SESSION_FILE, registry.sections)
+    options, takes_options = service_options(args)
+    cfg = load_config(options.config or DEFAULT_SESSION_FILE, registry.sections)
     run = registry.run_function(args.service)
     stop = threading.Event()
     install_stop_handlers(stop)
     watch_parent(stop)
-    name = args.name or args.service
-    run(cfg, name, stop)
+    name = options.name or args.service
+    if takes_options:
+        run(cfg, name, stop, options)
+    else:
+        run(cfg, name, stop)
     return 0
 
 
@@ -162,6 +187,11 @@ def build_parser(registry: Registry | None = None) -> argparse.ArgumentParser:
     r.add_argument("service", choices=sorted(registry.service_names()), help="the service to run")
     r.add_argument("--config", "-c", default=None, help=CONFIG_HELP)
     r.add_argument("--name", default=None, help="instance name (netft-bridge: the sensor, e.g. drill)")
+    # everything after SERVICE goes to the service's own parser (service_options): its flags, and
+    # --config / --name as usual
+    r.add_argument("options", nargs=argparse.REMAINDER, metavar="...",
+                   help="options after SERVICE: --config, --name and the service's own flags "
+                        "(fsd run SERVICE -h lists them, e.g. audio-feedback --wav FILE)")
     r.set_defaults(func=cmd_run)
 
     s = sub.add_parser("schemas", help="write the JSON Schemas of every wire message")
