@@ -11,6 +11,7 @@ from __future__ import annotations
 
 from fsd_common.config import SessionConfig
 from fsd_common.registry import Registry, ServiceEntry, one_instance
+from services.audio_feedback.config import SECTION as AUDIO_FEEDBACK_SECTION
 from services.compensator.config import SECTION as COMPENSATOR_SECTION
 from services.compensator.messages import CompensatorStatus
 from services.monitor.config import DASHBOARD, MONITOR
@@ -32,6 +33,10 @@ def _robot_bridge(cfg: SessionConfig) -> list[str]:
     return ["robot-bridge"] if cfg.robot is not None else []
 
 
+def _audio_feedback(cfg: SessionConfig) -> list[str]:
+    return ["audio-feedback"] if cfg.section("audio_feedback") is not None else []
+
+
 REGISTRY = Registry(
     # start order of `fsd up`: the router first, the simulated boxes before the bridges reading them
     services=(
@@ -40,12 +45,15 @@ REGISTRY = Registry(
         ServiceEntry("netft-bridge", "services.netft_bridge", _bridges),
         ServiceEntry("robot-bridge", "services.robot_bridge", _robot_bridge),
         ServiceEntry("compensator", "services.compensator", one_instance("compensator")),
+        # the tip force as sound (docs/audio.md): after the compensator it listens to
+        ServiceEntry("audio-feedback", "services.audio_feedback", _audio_feedback),
         ServiceEntry("recorder", "services.recorder", one_instance("recorder")),
     ),
     sections={
         "simulator": SIMULATOR_SECTION,
         "recorder": RECORDER_SECTION,
         "compensator": COMPENSATOR_SECTION,
+        "audio_feedback": AUDIO_FEEDBACK_SECTION,
         "monitor": MONITOR,
         "dashboard": DASHBOARD,
     },
