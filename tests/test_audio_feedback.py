@@ -347,7 +347,9 @@ audio_feedback:
             wait_until(lambda: health.counter("stale_ms") > ended + 500, timeout=5, what="the stale sound after")
             h = health.last
             assert h is not None and h.counters["tips_seen"] >= 190 and h.counters["underruns"] >= 0
-            assert 0 < h.counters["tip_to_block_p50_us"] <= h.counters["tip_to_block_p99_us"] < 20_000
+            c = h.counters
+            assert 0 < c["tip_to_block_p50_us"] <= c["tip_to_block_p99_us"] <= c["tip_to_block_max_us"]
+            assert c["tip_to_block_p99_us"] < 20_000 and c["tip_to_block_p50_us"] <= c["tip_age_p50_us"] < 20_000
         finally:
             svc.stop()
     check_recording(wav, s, times)
@@ -357,7 +359,8 @@ def test_the_device_plays_what_the_wav_holds(make_session, router, tmp_path, mon
     """With a device (a fake sounddevice here), its callback takes each block, and the WAV holds
     exactly the blocks it played."""
     monkeypatch.setitem(sys.modules, "sounddevice",
-                        types.SimpleNamespace(OutputStream=FakeStream, query_devices=lambda d: {"name": "fake"}))
+                        types.SimpleNamespace(OutputStream=FakeStream,
+                                              query_devices=lambda *a, **kw: {"name": "fake"}))
     wav = tmp_path / "dev.wav"
     cfg = make_session(f"audio_feedback: {{sample_rate: {RATE}, wav: {wav}}}\n")
     router(cfg)
@@ -461,3 +464,17 @@ def test_fsd_up_starts_it_only_with_its_section():
     assert order.index("audio-feedback") == order.index("compensator") + 1
     s = settings(with_it)
     assert (s.warn_n, s.limit_n, s.stale_s, s.block_s) == (1.0, 2.0, 0.1, 0.005)
+
+
+def test_no_device_says_what_to_install(tmp_path, monkeypatch):
+    from services.audio_feedback.output import DeviceOutput, DeviceUnavailable
+
+    monkeypatch.setitem(sys.modules, "sounddevice", None)
+    with pytest.raises(DeviceUnavailable, match=r"sounddevice is not installed \(pip install -e '\.\[audio\]'"):
+        DeviceOutput(lambda n: np.zeros(n), "default", 80, RATE)
+    # the module without its PortAudio library raises OSError on import (sounddevice does)
+    (tmp_path / "sounddevice.py").write_text("raise OSError('PortAudio library not found')\n")
+    monkeypatch.delitem(sys.modules, "sounddevice")
+    monkeypatch.syspath_prepend(str(tmp_path))
+    with pytest.raises(DeviceUnavailable, match="PortAudio library not found.*apt install libportaudio2"):
+        DeviceOutput(lambda n: np.zeros(n), "default", 80, RATE)

@@ -4,9 +4,9 @@
   (`Latest`: one tuple swap, no decoding), so a 7 kHz tip stream costs them nothing.
 - Each block (`AudioFeedback.produce`, called by the device's callback or by the paced clock when
   there is no device) decodes the newest tip and alarm if they changed, picks the cue
-  (`synth.cue_for`), renders it (`synth.Synth`), hands it to the WAV file and measures how old the
-  tip it used was: publish time (the tip's stamp + latency_ns) to the block.
-- Health once a second: state, blocks/s, counters, the tip-to-block latency p50/p99/max.
+  (`synth.cue_for`), renders it (`synth.Synth`), hands it to the WAV file and measures, for each
+  tip at the first block that uses it, arrival -> block and publish (stamp + latency_ns) -> block.
+- Health once a second: state, blocks/s, counters, those latencies' p50/p99/max.
 """
 
 from __future__ import annotations
@@ -63,9 +63,13 @@ class AudioFeedback:
         self.malformed = 0
         self.frames_by_kind = dict.fromkeys(STATES, 0)
         self._lat_lock = threading.Lock()
-        self._latency_us: deque[int] = deque(maxlen=LATENCY_WINDOW)
+        # per tip, at its first block: arrival -> block (monotonic), and publish -> block (wall clock:
+        # the compensator's stamp + latency_ns, so it includes the Zenoh hop; right on one host only)
+        self._wait_us: deque[int] = deque(maxlen=LATENCY_WINDOW)
+        self._age_us: deque[int] = deque(maxlen=LATENCY_WINDOW)
         self._fresh_tip = False  # the newest tip has not been in a block yet
         self._tip_publish_ns = 0
+        self._tip_arrival_ns = 0
         self.device: DeviceOutput | None = None
         self.clock: PacedClock | None = None
         self.device_problem = ""
@@ -89,6 +93,7 @@ class AudioFeedback:
                 newest = TipForce.decode_views(tip[1])[-1]  # a batch (RDT buffered mode): its last
                 self.magnitude = float(newest.magnitude)
                 self._tip_publish_ns = int(newest.stamp) + int(newest.latency_ns)
+                self._tip_arrival_ns = tip[0]
                 self._fresh_tip = True
             except CodecError as exc:
                 self._malformed("tip", exc)
@@ -124,10 +129,11 @@ class AudioFeedback:
         block = self.synth.render(cue, frames)
         if self.wav is not None:
             self.wav.write(block)
-        if self._fresh_tip:  # the newest tip's first block: publish -> audio buffer
+        if self._fresh_tip:  # the newest tip's first block: tip -> audio buffer
             self._fresh_tip = False
             with self._lat_lock:
-                self._latency_us.append(max(0, (time.time_ns() - self._tip_publish_ns) // 1000))
+                self._wait_us.append(max(0, (time.monotonic_ns() - self._tip_arrival_ns) // 1000))
+                self._age_us.append((time.time_ns() - self._tip_publish_ns) // 1000)
         self.frames_by_kind[cue.kind] += frames
         self.blocks += 1
         self.last_block_mono = time.monotonic()
@@ -183,16 +189,20 @@ class AudioFeedback:
 
     # --- health ----------------------------------------------------------------------------------
 
-    def latency_us(self) -> tuple[int, int, int]:
-        """(p50, p99, max) of publish -> block over the last LATENCY_WINDOW tips that reached a block."""
+    def latency_us(self) -> dict[str, int]:
+        """p50, p99 and max over the last LATENCY_WINDOW tips that reached a block: `tip_to_block`
+        from the tip's arrival here, `tip_age` from its publication (stamp + latency_ns)."""
         with self._lat_lock:
-            vals = sorted(self._latency_us)
-        if not vals:
-            return 0, 0, 0
-        return vals[len(vals) // 2], vals[min(len(vals) - 1, int(0.99 * len(vals)))], vals[-1]
+            series = {"tip_to_block": sorted(self._wait_us), "tip_age": sorted(self._age_us)}
+        out = {}
+        for name, vals in series.items():
+            n = len(vals)
+            out[f"{name}_p50_us"] = vals[n // 2] if n else 0
+            out[f"{name}_p99_us"] = vals[min(n - 1, int(0.99 * n))] if n else 0
+            out[f"{name}_max_us"] = vals[-1] if n else 0
+        return out
 
     def health(self) -> HealthSnapshot:
-        p50, p99, worst = self.latency_us()
         ms = {k: v * 1000 // self.s.sample_rate for k, v in self.frames_by_kind.items()}
         underruns = (self.device.underruns if self.device is not None else 0) + \
                     (self.clock.underruns if self.clock is not None else 0)
@@ -201,7 +211,7 @@ class AudioFeedback:
             "alarms_seen": self.alarm.count, "malformed": self.malformed,
             "ok_ms": ms["ok"], "warn_ms": ms["warn"], "limit_ms": ms["limit"], "stale_ms": ms["stale"],
             "stale_now": int(self.cue.kind == "stale"),
-            "tip_to_block_p50_us": p50, "tip_to_block_p99_us": p99, "tip_to_block_max_us": worst,
+            **self.latency_us(),
             "block_us": self.s.block_frames * 1_000_000 // self.s.sample_rate,
             "output_latency_us": int(self.device.latency_s * 1e6) if self.device is not None else 0,
             "wav_frames": self.wav.frames if self.wav is not None else 0,

@@ -22,7 +22,7 @@ import numpy as np
 log = logging.getLogger(__name__)
 
 WAV_FLUSH_S = 0.1  # the WAV header and data reach the file this often: what a kill -9 loses at most
-AUDIO_EXTRA = "pip install -e '.[audio]' (or pip install sounddevice)"
+AUDIO_EXTRA = "pip install -e '.[audio]', or pip install sounddevice"
 
 
 class DeviceUnavailable(Exception):
@@ -158,6 +158,13 @@ class DeviceOutput:
         self.errors = 0
         self._failed = ""
         which: int | str | None = None if device == "default" else (int(device) if device.isdigit() else device)
+        if which is None:
+            try:
+                sd.query_devices(kind="output")
+            except Exception as exc:  # PortAudio's "Error querying device -1": a host with no sound card
+                raise DeviceUnavailable(f"PortAudio finds no default output device ({exc}; "
+                                        "python -m sounddevice lists the devices, audio_feedback.device "
+                                        "picks one)") from None
         try:
             self._stream: Any = sd.OutputStream(samplerate=sample_rate, blocksize=frames, channels=1,
                                                 dtype="float32", latency="low", device=which,
