@@ -116,6 +116,21 @@ def test_demo_quick_prints_the_table_of_the_files_it_recorded(tmp_path: Path) ->
         assert mag[start:first].max() <= 0.050, (label, mag[start:first].max(), outside[inside].mean(), hand)
         assert free.max() < 0.8, (label, free.max(), hand)
         assert outside[inside].mean() < 0.5, (label, outside[inside].mean(), hand)
+    # force-limited drilling (issue 27): egg-point with the limit off and on side by side; with the
+    # limit on, the top-100 force (phantom sensor) stays below limit_n and the true tip force is held
+    from services.analysis.demo import FORCE_LIMIT, LIMITED
+
+    assert "force-limited drilling, egg-point" in out, out
+    table = {m.group(1): tuple(float(x) for x in m.group(2, 3, 4, 5)) for m in re.finditer(
+        r"^  (limit off|limit on \([\d.]+ N\))\s+(\d+)\s+([\d.]+)\s+([\d.]+)\s+([\d.]+)$", out, re.M)}
+    on_row = f"limit on ({FORCE_LIMIT['limit_n']:.2f} N)"
+    assert set(table) == {"limit off", on_row}, out
+    _, top_on, max_on, true_on = table[on_row]
+    _, top_off, max_off, true_off = table["limit off"]
+    assert top_on < FORCE_LIMIT["limit_n"], table
+    assert top_off > FORCE_LIMIT["limit_n"], table  # the wall bites on this seed's egg points
+    assert true_on < true_off and max_on < max_off, table
+    assert sorted((data / "demo").glob(f"*/{LIMITED}-001.mcap"))
     # `fsd info` on a demo trial: the configured rates within 1 % and the trial's true duration
     egg = sorted((data / "demo").glob("*/egg-point-001.mcap"))[0]
     info_run = subprocess.run([sys.executable, "-m", "fsd_common.cli", "info", str(egg), "--json"],

@@ -18,7 +18,7 @@ from fsd_common.errors import ProtocolError
 from fsd_common.keys import Keys
 from fsd_common.messages import Health
 from services.simulator.boxes import SimRobotController
-from services.simulator.forcelimit import ForceLimit, ramp
+from services.simulator.forcelimit import ForceLimit, ForcePredictor, ramp
 from services.simulator.physics import RigModel, RigParams
 from services.simulator.scene import ConstantScene, RigScene
 from tests.helpers import wait_until
@@ -29,10 +29,11 @@ PERIOD_S = 1 / 200
 T0 = 1_700_000_000_000_000_000
 
 
-def _fb(seq: int, magnitude: float, state: str = "ok", *, warn: float = 0.15, limit: float = 0.25) -> bytes:
+def _fb(seq: int, magnitude: float, state: str = "ok", *, warn: float = 0.15, limit: float = 0.25,
+        stamp: int | None = None) -> bytes:
     now = time.time_ns()
-    return robot_udp.encode_feedback(robot_udp.Feedback(seq, now, now, state, (0.0, 0.0, magnitude), magnitude,
-                                                        warn, limit))
+    return robot_udp.encode_feedback(robot_udp.Feedback(seq, now if stamp is None else stamp, now, state,
+                                                        (0.0, 0.0, magnitude), magnitude, warn, limit))
 
 
 # --- the codec ----------------------------------------------------------------------------------------
@@ -56,10 +57,27 @@ def test_feedback_datagram_round_trip_and_malformed():
             robot_udp.decode_feedback(d)
 
 
+def test_force_predictor_extrapolates_a_rising_force_over_its_age():
+    p = ForcePredictor(window_s=0.05, horizon_s=0.15)
+    assert p.predict(T0) == 0.0
+    for k in range(8):  # 2 N/s, a tip every 10 ms
+        p.add(T0 + k * 10**7, 0.1 + 0.02 * k)
+    newest = 0.1 + 0.02 * 7
+    assert p.predict(T0 + 7 * 10**7 + 30 * 10**6) == pytest.approx(newest + 2.0 * 0.03)  # 30 ms old: +60 mN
+    assert p.predict(T0 + 7 * 10**7 + 10**9) == pytest.approx(newest + 2.0 * 0.15)  # at most horizon_s
+    assert p.predict(T0) == pytest.approx(newest)  # a stamp ahead of the clock: no age
+    p.add(T0 + 7 * 10**7, 5.0)  # a repeat of the newest stamp (a keepalive): ignored
+    q = ForcePredictor()
+    for k in range(8):  # falling: never below the newest tip
+        q.add(T0 + k * 10**7, 0.3 - 0.02 * k)
+    assert q.predict(T0 + 8 * 10**7) == pytest.approx(0.3 - 0.02 * 7)
+
+
 def test_force_limit_options():
     assert ForceLimit.from_options(None) is None and ForceLimit.from_options(False) is None
     assert ForceLimit.from_options(True) == ForceLimit()
     assert ForceLimit.from_options({"limit_n": 0.25}) == ForceLimit(0.25, 0.15)
+    assert ForceLimit.from_options({"limit_n": 0.25, "predict": False}).predict is False
     assert ForceLimit.from_options({"enabled": False, "limit_n": 0.25}) is None
     for bad in ({"limit_n": 0.1, "warn_n": 0.2}, {"warn_n": 0.1}, {"limit_n": "x"}, {"limit": 1}, 3):
         with pytest.raises(ValueError):
@@ -102,9 +120,11 @@ def test_controller_scales_the_axial_velocity_on_the_ramp_and_holds_on_stale_or_
         # no feedback yet: silence, the robot holds still
         st = _states_after(client, time.time_ns())
         assert all(s.velocity[2] == 0.0 for s in st) and ctl.held
-        for mag in (0.05, 0.12, 0.17, 0.2, 0.23, 0.25, 0.3):
-            seq += 1
-            fb.sendto(_fb(seq, mag), ("127.0.0.1", ctl.port))
+        for level, mag in enumerate((0.05, 0.12, 0.17, 0.2, 0.23, 0.25, 0.3)):
+            # a steady force: four tips 10 ms apart by their drill stamps (the predictor's slope is 0)
+            for k in range(4):
+                seq += 1
+                fb.sendto(_fb(seq, mag, stamp=T0 + level * 10**9 + k * 10**7), ("127.0.0.1", ctl.port))
             want = V_AXIAL * ramp(mag, 0.15, 0.25)
             wait_until(lambda n=seq: ctl.last_feedback is not None and ctl.last_feedback.seq == n,
                        what="feedback heard")

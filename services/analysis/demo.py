@@ -5,8 +5,10 @@
 2. bring it up (`services.launcher.Launcher`: every service its own process);
 3. record tool-weight sweeps, fit (`fsd calibrate tool-weight`); record hand-force trials, fit
    (`fsd calibrate hand-force`); push the artifact to the running compensator (hot reload);
-4. record egg-point, egg-path, phantom and freehand trials;
-5. analyse the files just recorded and print the accuracy table next to the paper's numbers.
+4. record egg-point, egg-path, phantom and freehand trials, and egg-point once more with the
+   simulated robot's force limit on (the compensator's tip fed back over the udp robot protocol);
+5. analyse the files just recorded and print the accuracy table next to the paper's numbers, and
+   the egg-point forces with the limit off and on side by side.
 
 Every step goes through the same commands a user types (`fsd trial start`, `fsd sim scenario`,
 `fsd trial stop`, `fsd calibrate ...`), run in-process. A command that this installation does not
@@ -34,6 +36,17 @@ from fsd_common.keys import Topics
 from fsd_common.ports import free_port
 
 SESSION = "demo"
+LIMITED = "egg-point-limited"  # the label of the force-limited egg-point trial
+# The wall of the force-limited run. The egg's contact levels are drawn from 0.05-0.35 N per point
+# (services/simulator/scenarios.py), so with the wall at 0.20 N about half the points push into it
+# (at 0.25 N a short run's few points were often all below it); the ramp starts at 0.10 N, so the
+# robot slows over 0.1 N of force before it stops: room for the feedback's latency (with
+# pose_wait_s the tip is p50 31, p99 97 ms old when the controller hears it; the controller
+# extrapolates over that age). The limited run goes at speed 1: at speed 2 the egg's force rises at
+# up to 3 N/s, 0.1-0.3 N within that latency, and the top-100 force overshot the wall (0.255 N
+# against 0.20 in a quick demo); at speed 1, 0.17-0.18 N in a simulation with those latencies.
+# silence_s: a stall of the compensator's host longer than this holds the robot (docs/simulator.md).
+FORCE_LIMIT = {"limit_n": 0.20, "warn_n": 0.10, "silence_s": 0.1}
 
 
 @dataclass(frozen=True)
@@ -53,6 +66,7 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
             "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 4, "speed": 1.5})],
             "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 8, "speed": 2})],
             "drilling": [Step("egg-point", "egg-point", 1, {"points": 9, "speed": 2}),
+                         Step(LIMITED, "egg-point", 1, {"points": 5, "speed": 1, "force_limit": FORCE_LIMIT}),
                          Step("egg-path", "egg-path", 1, {"path_s": 6, "speed": 1.5}),
                          Step("phantom", "phantom", 1, {"strokes": 4, "speed": 1.5}),
                          Step("freehand", "freehand", 1, {"points": 4, "speed": 2})],
@@ -61,6 +75,7 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
         "tool-weight": [Step("calib-tool-weight", "tool-weight-sweep", 2, {"grid": 6, "speed": 2})],
         "hand-force": [Step("calib-hand-force", "hand-force", 3, {"trials": 1, "pushes": 8, "speed": 2})],
         "drilling": [Step("egg-point", "egg-point", 3, {"speed": 1.5}),
+                     Step(LIMITED, "egg-point", 1, {"points": 6, "speed": 1, "force_limit": FORCE_LIMIT}),
                      Step("egg-path", "egg-path", 3, {"path_s": 8}),
                      Step("phantom", "phantom", 2, {"strokes": 6, "speed": 1.5}),
                      Step("freehand", "freehand", 2, {"points": 6, "speed": 1.5})],
@@ -101,6 +116,7 @@ robot:
   adapter: udp
   address: 127.0.0.1:{free_port(udp)}
   rate_hz: 200
+  send_tip: true                 # each tip and its alarm to the controller (feedback datagram, docs/robot.md)
 
 simulator:
   seed: {seed}
@@ -557,6 +573,7 @@ def _finish(demo: Demo) -> int:
         print(f"robot-assisted vs freehand egg drilling (phantom sensor in contact): mean force "
               f"{pm(robot, 'mean_force')} vs {pm(free, 'mean_force')} N, top-100 mean "
               f"{pm(robot, 'top100_mean')} vs {pm(free, 'top100_mean')} N", file=demo.out)
+    _force_limit_table(demo)
     for tw in residuals:
         fr, tr = tw.rms()
         print(f"tool-weight residual {tw.trial}: {fr * 1e3:.1f} mN, {tr * 1e3:.2f} N·mm RMS", file=demo.out)
@@ -564,6 +581,50 @@ def _finish(demo: Demo) -> int:
     demo.say(f"report: {files['report']}")
     _missing(demo)
     return 0 if not demo.missing else 1
+
+
+def _limit_row(path: Path) -> tuple[float, float, float] | None:
+    """(top-100 mean, max) of the phantom sensor's contact force and the true tip force's max, N."""
+    import numpy as np
+
+    from fsd_common.trialfile import read_trial
+    from services.analysis.trials import AnalysisOptions, analyze_trial
+
+    trial = read_trial(path)
+    r = analyze_trial(path, options=AnalysisOptions(correct_lag=False), trial=trial)
+    if r.top100_mean is None or r.series is None or not r.series.contact_forces.size:
+        return None
+    truth = trial.arrays("/sim/truth", times=False) if trial.counts.get("/sim/truth") else {}
+    tip = np.asarray(truth.get("tip_force", np.zeros((0, 3))), float)
+    true_max = float(np.linalg.norm(tip, axis=1).max()) if tip.size else float("nan")
+    return r.top100_mean, float(r.series.contact_forces.max()), true_max
+
+
+def _force_limit_table(demo: Demo) -> None:
+    """Egg-point with the robot's force limit off and on, side by side (issue 27)."""
+    off, on = demo.trials.get("egg-point", []), demo.trials.get(LIMITED, [])
+    if not on:
+        return
+    rows: list[tuple[str, int, tuple[float, float, float]]] = []
+    for name, paths in (("limit off", off), (f"limit on ({FORCE_LIMIT['limit_n']:.2f} N)", on)):
+        got = []
+        for p in paths:
+            try:
+                row = _limit_row(p)
+            except Exception as exc:  # the comparison is extra: never fail the demo on it
+                demo.say(f"no force-limit figures for {p.name}: {exc}")
+                continue
+            if row is not None:
+                got.append(row)
+        if got:
+            rows.append((name, len(got), (max(r[0] for r in got), max(r[1] for r in got), max(r[2] for r in got))))
+    print(f"force-limited drilling, egg-point (the simulated controller scales its admittance velocity along the "
+          f"tool axis to 0 from {FORCE_LIMIT['warn_n']:.2f} to {FORCE_LIMIT['limit_n']:.2f} N on the compensator's "
+          "tip, fed back over udp; N, the largest over the trials):", file=demo.out)
+    print(f"  {'egg-point':<20} {'trials':>6} {'top-100 (phantom)':>18} {'max (phantom)':>14} {'max (true tip)':>15}",
+          file=demo.out)
+    for name, n, (top, mx, true_max) in rows:
+        print(f"  {name:<20} {n:>6} {top:>18.3f} {mx:>14.3f} {true_max:>15.3f}", file=demo.out)
 
 
 def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float]]:

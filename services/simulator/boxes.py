@@ -18,7 +18,7 @@ from typing import Any, Protocol
 
 from fsd_common import netft, robot_udp
 from fsd_common.errors import ProtocolError
-from services.simulator.forcelimit import ForceLimit, decide
+from services.simulator.forcelimit import ForceLimit, ForcePredictor, decide
 from services.simulator.physics import SensorSpec
 
 TICK_NS = -(-1_000_000_000 // netft.FT_RATE_HZ)  # one tick of the box's 7 kHz counter, rounded up
@@ -405,6 +405,8 @@ class SimRobotController:
         self.held = False
         self.last_feedback: robot_udp.Feedback | None = None
         self.last_feedback_rx = 0.0  # monotonic s
+        self.force = 0.0             # the force the wall acts on, N (the newest tip, extrapolated over its age)
+        self._predictor = ForcePredictor()
         self._client: tuple[str, int] | None = None
         self._last_keepalive = 0.0
         self._stop = threading.Event()
@@ -440,6 +442,8 @@ class SimRobotController:
             return
         self.last_feedback, self.last_feedback_rx = fb, time.monotonic()
         self.feedback += 1
+        if not fb.keepalive and fb.stamp > 0:
+            self._predictor.add(fb.stamp, fb.magnitude)
 
     def _limit(self) -> None:
         """The wall: scale and hold from the newest feedback, told to the scene when they change."""
@@ -452,8 +456,15 @@ class SimRobotController:
         else:
             fb = self.last_feedback
             age = time.monotonic() - self.last_feedback_rx
-            scale, hold = decide(limit, fb.state if fb else None, fb.magnitude if fb else 0.0,
-                                 fb.warn_n if fb else 1.0, fb.limit_n if fb else 1.0, age)
+            if fb is None:
+                force = 0.0
+            elif limit.predict:  # the datagram's stamp is the drill sample's time, on this host's clock
+                force = max(fb.magnitude, self._predictor.predict(time.time_ns()))
+            else:
+                force = fb.magnitude
+            self.force = force
+            scale, hold = decide(limit, fb.state if fb else None, force, fb.warn_n if fb else 1.0,
+                                 fb.limit_n if fb else 1.0, age)
         if (scale, hold) != (self.scale, self.held):
             if hold and not self.held:
                 self.holds += 1
