@@ -230,8 +230,14 @@ class FakeStream:
     def start(self) -> None:
         self._t.start()
 
+    stall_after = 0  # blocks after which the device stops asking (0: never), as an unplugged one does
+
     def _loop(self) -> None:
-        while not self._stop.wait(self.frames / self.rate):
+        t0, k = time.monotonic(), 0
+        while not self._stop.wait(max(0.0, t0 + k * self.frames / self.rate - time.monotonic())):
+            if k == self.stall_after > 0:
+                return
+            k += 1
             out = np.zeros((self.frames, 1), np.float32)
             self.cb(out, self.frames, None, types.SimpleNamespace(output_underflow=False))
             self.played.append(out[:, 0].copy())
@@ -375,8 +381,10 @@ def test_the_device_plays_what_the_wav_holds(make_session, router, tmp_path, mon
             wait_until(lambda: health.counter("blocks") > 20, timeout=10, what="blocks")
             assert health.last is not None and health.last.state == "ok", health.last
             assert health.last.counters["output_latency_us"] == 4000
-            pub.phases([(0.5, "ok", 0.3)])
-            wait_until(lambda: health.counter("ok_ms") >= 250, timeout=5, what="the force tone")
+            pub.phases([(0.5, "ok", 0.4)])
+            wait_until(lambda: health.counter("ok_ms") >= 200, timeout=5, what="the force tone")
+            ended = health.counter("stale_ms")
+            wait_until(lambda: health.counter("stale_ms") > ended + 200, timeout=5, what="the stale sound after")
         finally:
             svc.stop()
     played = np.concatenate(FakeStream.played)
@@ -386,6 +394,31 @@ def test_the_device_plays_what_the_wav_holds(make_session, router, tmp_path, mon
     segs = segments(x, rate, settings(cfg))
     assert [g.kind for g in segs] == ["stale", "tone", "stale"], segs
     assert segs[1].hz == pytest.approx(pitch_for(0.5, 2.0, settings(cfg)), rel=0.02)
+
+
+def test_a_device_that_stops_is_given_up_and_the_clock_goes_on(make_session, router, tmp_path, monkeypatch):
+    class Stalling(FakeStream):
+        stall_after = 40
+
+    monkeypatch.setitem(sys.modules, "sounddevice",
+                        types.SimpleNamespace(OutputStream=Stalling, query_devices=lambda *a, **kw: {"name": "fake"}))
+    wav = tmp_path / "stall.wav"
+    cfg = make_session(f"audio_feedback: {{sample_rate: {RATE}, wav: {wav}}}\n")
+    router(cfg)
+    with open_session(cfg) as session:
+        from fsd_common.keys import Keys
+
+        health = HealthWatch(session, Keys(cfg.session))
+        svc = ServiceThread(run, cfg, "audio-feedback").start()
+        try:
+            h = wait_until(lambda: health.last if health.last is not None and health.last.state == "degraded"
+                           else None, timeout=10, what="the stalled device given up")
+            assert "no sound device: no block asked for in 0.5 s" in h.last_error
+            blocks = health.counter("blocks")
+            wait_until(lambda: health.counter("blocks") > blocks + 50, timeout=5, what="blocks from the clock")
+        finally:
+            svc.stop()
+    assert len(read_wav(wav)[1]) > 40 * 80 + 50 * 80  # the file goes on past the device's last block
 
 
 def test_fsd_run_audio_feedback_wav(make_session, router, tmp_path):

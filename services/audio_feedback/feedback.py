@@ -151,6 +151,7 @@ class AudioFeedback:
                 log.warning("audio-feedback: %s; %s", self.device_problem,
                             f"writing {s.wav} only" if s.wav else "nothing is played or written")
             else:
+                self.last_block_mono = time.monotonic()  # a device that never asks for a block fails too
                 log.info("audio-feedback: playing on %s (%d Hz, %d-frame blocks, output latency %.1f ms)",
                          self.device.name, s.sample_rate, s.block_frames, self.device.latency_s * 1e3)
                 return
@@ -166,7 +167,7 @@ class AudioFeedback:
             dev = self.device
             if dev is None:
                 continue
-            silent = self.last_block_mono and time.monotonic() - self.last_block_mono > DEVICE_SILENT_S
+            silent = time.monotonic() - self.last_block_mono > DEVICE_SILENT_S
             if dev.failed or silent:
                 why = dev.failed or f"no block asked for in {DEVICE_SILENT_S:g} s"
                 self.device_problem = f"no sound device: {why} (restart the service to play again)"
