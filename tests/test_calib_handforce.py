@@ -10,6 +10,7 @@ from fsd_common.calibration.build import ArtifactBuilder
 from fsd_common.calibration.handforce import AXES, MODELS, StiffeningLeakageRegressor, signed_squares
 from services.calibration.handfit import (
     QUICK_GRIDS,
+    VARIANT_BAND,
     fit_hand_force,
     hand_trial,
     split_by_coverage,
@@ -62,7 +63,7 @@ def test_table1_for_both_variants_and_every_model(fitted) -> None:
     # chosen by the inner CV on the training trials, not by the held-out scores Table 1 reports:
     # nothing beats the choice in CV by more than the stated tie margins
     cv = {(v, k): r["cv_criterion_pct"] for v, rows in rep["table1"].items() for k, r in rows.items()}
-    assert max(cv.values()) - cv[(fit.variant, fit.kind)] <= 1.0 + 0.1
+    assert max(cv.values()) - cv[(fit.variant, fit.kind)] <= VARIANT_BAND + 0.1
     assert max(c for (v, _), c in cv.items() if v == fit.variant) - cv[(fit.variant, fit.kind)] <= 0.1 + 1e-9
     assert "cross-validation on the training trials" in rep["criterion"]["rule"]
     md = table1_markdown(rep)

@@ -38,7 +38,9 @@ Model entries (values that are strings are array names)::
                  model {kind linear|mlp|forest, ...; mlp: weights, biases, activation, x_mean,
                  x_scale, y_mean, y_scale, optional linear_W, linear_b (a linear part added to
                  the output, in standardised units)}, fallback {kind linear, W, b},
-                 domain {lo, hi, mean, precision, threshold}}
+                 domain {lo, hi, mean, precision, threshold, optional halfspace_A (K, F),
+                 halfspace_c (K,): inside also needs A x <= c (artifacts without them: the box
+                 and the distance alone)}}
 """
 
 from __future__ import annotations
@@ -471,8 +473,12 @@ class Artifact:
             # outside the domain only a linear map extrapolates benignly
             raise CalibrationError("malformed manifest: hand_force.fallback must be linear (without squares)")
         dspec = _get(spec, "domain", dict, where)
+        halfspaces = None  # an artifact written before the hull's half-spaces: box and distance alone
+        if "halfspace_A" in dspec or "halfspace_c" in dspec:
+            halfspaces = (_arr(self._arrays, dspec, "halfspace_A", where + ".domain"),
+                          _arr(self._arrays, dspec, "halfspace_c", where + ".domain"))
         domain = Domain(*(_arr(self._arrays, dspec, k, where + ".domain") for k in ("lo", "hi", "mean", "precision")),  # type: ignore[misc, arg-type]  # four arrays
-                        threshold=_num(dspec, "threshold", where + ".domain"))
+                        threshold=_num(dspec, "threshold", where + ".domain"), halfspaces=halfspaces)
         if domain.n_features != n:
             raise CalibrationError("malformed manifest: hand_force.domain has the wrong number of features")
         return HandForceEval(variant, orientation, features, adjoint, model, fallback, domain, self._tool["wrist"])

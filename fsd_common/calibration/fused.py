@@ -11,8 +11,8 @@ the calls shared:
   rare batch that is not goes the general way, with its physics continuation);
 - the drill's tool weight and the wrist's baseline from one polynomial pass when their Bernstein
   models share degree and range (they do when fitted from one sweep);
-- an MLP's first layer and the domain's whitening in one matrix product (as the per-sample path's
-  `MLPEval.gated`); samples outside the domain take the linear fallback, as in `HandForceEval`.
+- an MLP's first layer, the domain's whitening and its hull half-spaces in one matrix product (as
+  the per-sample path's `MLPEval.gated`); samples outside the domain take the linear fallback, as in `HandForceEval`.
 
 It returns None for what it does not cover (a pose outside a range, a physics-only or forest model)
 and `compensate_many` then takes the general path. `batch_consistent` checks, per loaded artifact,
@@ -84,14 +84,20 @@ class FusedBatch:
             self.orientation = hand.orientation
             dom = hand.domain
             self.lo, self.hi, self.t2 = dom.lo, dom.hi, dom._t2
+            self.hs_t, self.hs_c = dom._hs_t, dom._hs_c  # the hull's half-spaces (None: none)
             self.model = hand.model
             self.fallback = hand.fallback
             if isinstance(hand.model, MLPEval) and hand.model._hidden:
                 m = hand.model
                 (w0, b0), self.rest = m._hidden[0], m._hidden[1:]
                 self.n_hidden = w0.shape[1]
-                self.w_first = np.ascontiguousarray(np.hstack([w0, dom._whiten]))
-                self.b_first = np.concatenate([b0, -(dom.mean @ dom._whiten)])
+                self.dist_end = self.n_hidden + dom._whiten.shape[1]
+                parts, offs = [w0, dom._whiten], [b0, -(dom.mean @ dom._whiten)]
+                if self.hs_t is not None and self.hs_c is not None:  # as MLPEval.gated: one product
+                    parts.append(self.hs_t)
+                    offs.append(-self.hs_c)
+                self.w_first = np.ascontiguousarray(np.hstack(parts))
+                self.b_first = np.concatenate(offs)
                 self.act, self.wout, self.bout, self.lin = m._act, m._wout, m._bout, m._lin
             else:
                 self.n_hidden = 0
@@ -152,8 +158,10 @@ class FusedBatch:
         box = ((x >= self.lo) & (x <= self.hi)).all(axis=1)
         if self.n_hidden:
             z = x @ self.w_first + self.b_first
-            m = z[:, self.n_hidden:]
+            m = z[:, self.n_hidden:self.dist_end]
             inside = box & (np.einsum("ij,ij->i", m, m) <= self.t2)
+            if self.hs_t is not None:
+                inside &= z[:, self.dist_end:].max(axis=1) <= 0.0
             h = self.act(z[:, :self.n_hidden])
             for w, b in self.rest:
                 h = self.act(h @ w + b)
@@ -162,6 +170,8 @@ class FusedBatch:
         if self.whiten is not None:
             m = (x - self.mean) @ self.whiten
             box = box & (np.einsum("ij,ij->i", m, m) <= self.t2)
+        if self.hs_t is not None and self.hs_c is not None:
+            box = box & np.all(x @ self.hs_t - self.hs_c <= 0.0, axis=1)
         model: LinearEval = self.model
         if model.squares is None:
             return x @ model.W.T + model.b, box

@@ -90,6 +90,10 @@ class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
         """Hook: the standardised prediction from the inner model's."""
         return Z
 
+    def _sample_weight(self, X: np.ndarray) -> np.ndarray | None:
+        """Hook: per-sample weights of the inner fit (None: equal)."""
+        return None
+
     def _used(self, X: np.ndarray) -> np.ndarray:
         k = int(self.exclude_trailing)
         return X[:, : X.shape[1] - k] if k else X
@@ -111,9 +115,13 @@ class _StandardisedRegressor(MultiOutputMixin, RegressorMixin, BaseEstimator):
         est = self._inner()
         Xs = (X - self.x_mean_) / self.x_scale_
         Z = self._before_inner(Xs, Z)
+        sw = self._sample_weight(X)
         with warnings.catch_warnings():
             warnings.simplefilter("ignore", ConvergenceWarning)
-            est.fit(Xs, Z if Z.shape[1] > 1 else Z.ravel())
+            if sw is None:
+                est.fit(Xs, Z if Z.shape[1] > 1 else Z.ravel())
+            else:
+                est.fit(Xs, Z if Z.shape[1] > 1 else Z.ravel(), sample_weight=sw)
         self.estimator_ = est
         if hasattr(est, "n_iter_"):
             self.n_iter_ = est.n_iter_
@@ -138,6 +146,10 @@ class LinearLeakageRegressor(_StandardisedRegressor):
         Ridge penalty on the standardised target.
     exclude_trailing : int, default=0
         Ignore the last k feature columns (2 drops the orientation features).
+    outer_weight : float, default=0.0
+        Weight each sample by 1 + outer_weight · (r / median r)², r its standardised distance from
+        the features' mean: the fit leans toward the largest wrenches (the fallback's candidates,
+        which answer outside the training domain, services/calibration/handfit.fit_fallback).
 
     Attributes
     ----------
@@ -146,9 +158,21 @@ class LinearLeakageRegressor(_StandardisedRegressor):
     intercept_ : ndarray of shape (n_outputs,)
     """
 
-    def __init__(self, *, alpha: float = 1e-6, exclude_trailing: int = 0) -> None:
+    def __init__(self, *, alpha: float = 1e-6, exclude_trailing: int = 0, outer_weight: float = 0.0) -> None:
         self.alpha = alpha
         self.exclude_trailing = exclude_trailing
+        self.outer_weight = outer_weight
+
+    def _sample_weight(self, X: np.ndarray) -> np.ndarray | None:
+        w = float(self.outer_weight)
+        if not w:
+            return None
+        if not (np.isfinite(w) and w > 0):
+            raise ValueError(f"outer_weight must be a non-negative number, got {self.outer_weight!r}")
+        sd = X.std(axis=0)
+        r = np.linalg.norm((X - X.mean(axis=0)) / np.where(sd > 1e-12, sd, 1.0), axis=1)
+        med = float(np.median(r))
+        return 1.0 + w * (r / med) ** 2 if med > 0 else None
 
     def _inner(self) -> Ridge:
         return Ridge(alpha=self.alpha)
@@ -198,8 +222,8 @@ class StiffeningLeakageRegressor(LinearLeakageRegressor):
     """
 
     def __init__(self, *, alpha: float = 1e-6, exclude_trailing: int = 0,
-                 drill_from_wrist: np.ndarray | None = None) -> None:
-        super().__init__(alpha=alpha, exclude_trailing=exclude_trailing)
+                 drill_from_wrist: np.ndarray | None = None, outer_weight: float = 0.0) -> None:
+        super().__init__(alpha=alpha, exclude_trailing=exclude_trailing, outer_weight=outer_weight)
         self.drill_from_wrist = drill_from_wrist
 
     def _frame(self) -> np.ndarray:
@@ -423,22 +447,80 @@ ESTIMATORS: Mapping[str, type[_StandardisedRegressor]] = MappingProxyType({
 MODELS = tuple(ESTIMATORS)  # the candidates `fsd calibrate hand-force` tries by default
 
 
-def fit_domain(X: np.ndarray, *, quantile: float = 0.999, margin: float = 1.05) -> Domain:
-    """Training domain of features X: min/max per feature and a Mahalanobis threshold at the given
-    quantile of the training distances times `margin`."""
+DOMAIN_MARGIN = 0.1  # each bound of a fitted domain lies this fraction of the data's width beyond its extreme
+
+
+def hull_directions(n_features: int, *, n_random: int = 200, seed: int = 0) -> np.ndarray:
+    """Unit directions (K, F) in standardised feature space whose supporting half-spaces bound a
+    data set's convex hull: every axis, every pair of axes (both signs: the combinations of two
+    features, a twist with a push), and `n_random` more pairs of opposite random directions (the
+    combinations of three or more). K = 2F + 2F(F-1) + 2·n_random."""
+    f = int(n_features)
+    eye = np.eye(f)
+    dirs = [eye, -eye]
+    for i in range(f):
+        for j in range(i + 1, f):
+            for si, sj in ((1, 1), (1, -1), (-1, 1), (-1, -1)):
+                v = np.zeros(f)
+                v[i], v[j] = si, sj
+                dirs.append(v[None, :] / np.sqrt(2.0))
+    if n_random and f > 2:
+        r = np.random.default_rng(seed).normal(size=(n_random, f))
+        r /= np.linalg.norm(r, axis=1, keepdims=True)
+        dirs += [r, -r]
+    return np.vstack(dirs)
+
+
+def fit_domain(X: np.ndarray, *, margin: float = DOMAIN_MARGIN, hull: bool = True, n_random: int = 200,
+               seed: int = 0) -> Domain:
+    """The training domain of features X, made to contain the region the training data covered:
+
+    - per feature: [min - margin·width, max + margin·width];
+    - jointly, on features standardised by the training mean and sd: the Mahalanobis distance at
+      most (1 + margin) × the largest training distance (an ellipsoid through the outermost training
+      sample, so it contains the training data's convex hull: an ellipsoid is convex);
+    - with `hull`: for each direction u of `hull_directions`, u·z at most its training maximum plus
+      margin × the training data's width along u. Each such half-space contains every training
+      sample, hence their convex hull, and together they approximate the hull from outside: a
+      combination of features the training had (a twist with little push between a twist and a
+      rest) is inside, one it never came near (a full twist with a full push where the trials had
+      one or the other) is outside.
+
+    Before (up to 2026-12), the distance's threshold was 1.05 × its 99.9th percentile and the box had
+    no margin: the outermost 0.1 % of the training samples, and the held-out samples like them
+    (the largest twists of a guiding hand, off the axis the pushes made long), were outside."""
     X = np.asarray(X, dtype=np.float64)
+    n, f = X.shape
     mean = X.mean(axis=0)
-    cov = np.cov(X, rowvar=False) if len(X) > 1 else np.eye(X.shape[1])
-    cov = np.atleast_2d(cov)
-    cov = cov + np.eye(len(cov)) * max(float(np.trace(cov)) / len(cov), 1e-12) * 1e-9
-    precision = np.linalg.pinv(cov)
-    d = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", X - mean, precision, X - mean), 0.0))
-    thr = float(np.quantile(d, quantile)) * margin if len(d) else 1.0
-    return Domain(X.min(axis=0), X.max(axis=0), mean, precision, max(thr, 1e-9))
+    sd = X.std(axis=0)
+    sd = np.where(sd > 1e-12, sd, 1.0)
+    lo, hi = X.min(axis=0), X.max(axis=0)
+    width = hi - lo
+    Z = (X - mean) / sd
+    cov = np.atleast_2d(np.cov(Z, rowvar=False)) if n > 1 else np.eye(f)
+    cov = cov + np.eye(f) * max(float(np.trace(cov)) / f, 1e-12) * 1e-9
+    pz = np.linalg.pinv(cov)
+    pz = (pz + pz.T) / 2
+    d = np.sqrt(np.maximum(np.einsum("ij,jk,ik->i", Z, pz, Z), 0.0))
+    thr = float(d.max()) * (1.0 + margin) if n else 1.0
+    precision = pz / np.outer(sd, sd)
+    halfspaces = None
+    if hull:
+        U = hull_directions(f, n_random=n_random, seed=seed)
+        P = Z @ U.T
+        top, bottom = P.max(axis=0), P.min(axis=0)
+        cz = top + margin * (top - bottom) + 1e-12
+        A = U / sd
+        halfspaces = (A, cz + A @ mean)
+    return Domain(lo - margin * width, hi + margin * width, mean, precision, max(thr, 1e-9), halfspaces)
 
 
 def domain_spec(domain: Domain, prefix: str) -> tuple[dict[str, Any], dict[str, np.ndarray]]:
     arrays = {prefix + "lo": domain.lo, prefix + "hi": domain.hi, prefix + "mean": domain.mean,
               prefix + "precision": domain.precision}
-    return {"lo": prefix + "lo", "hi": prefix + "hi", "mean": prefix + "mean", "precision": prefix + "precision",
-            "threshold": domain.threshold}, arrays
+    spec: dict[str, Any] = {"lo": prefix + "lo", "hi": prefix + "hi", "mean": prefix + "mean",
+                            "precision": prefix + "precision", "threshold": domain.threshold}
+    if domain.halfspaces is not None:
+        arrays |= {prefix + "halfspace_A": domain.halfspaces[0], prefix + "halfspace_c": domain.halfspaces[1]}
+        spec |= {"halfspace_A": prefix + "halfspace_A", "halfspace_c": prefix + "halfspace_c"}
+    return spec, arrays

@@ -14,7 +14,8 @@ Evaluators
 - `MLPEval`         standardised input, dense layers with an activation, identity output, de-standardised.
 - `ForestEval`      mean of regression trees given as node arrays; thresholds compared against the
                     input cast to float32, exactly as scikit-learn does.
-- `Domain`          per-feature bounds plus a Mahalanobis distance threshold.
+- `Domain`          per-feature bounds, a Mahalanobis distance threshold and half-spaces around
+                    the training data's convex hull.
 """
 
 from __future__ import annotations
@@ -410,15 +411,22 @@ class MLPEval:
             return None
         (w0, b0), rest = self._hidden[0], self._hidden[1:]
         n_hidden = w0.shape[1]
-        W = np.ascontiguousarray(np.hstack([w0, domain._whiten]))
-        b = np.concatenate([b0, -(domain.mean @ domain._whiten)])
+        n_dist = domain._whiten.shape[1]
+        parts, offs = [w0, domain._whiten], [b0, -(domain.mean @ domain._whiten)]
+        if domain._hs_t is not None and domain._hs_c is not None:  # the half-spaces in the same product
+            parts.append(domain._hs_t)
+            offs.append(-domain._hs_c)
+        hull = domain._hs_t is not None
+        W = np.ascontiguousarray(np.hstack(parts))
+        b = np.concatenate(offs)
         inside_box, t2 = domain.inside_box, domain._t2
         act, wout, bout, lin = self._act, self._wout, self._bout, self._lin
+        end = n_hidden + n_dist
 
         def evaluate(x: np.ndarray) -> np.ndarray | None:
             z = x @ W + b
-            m = z[n_hidden:]
-            if float(m @ m) > t2 or not inside_box(x):
+            m = z[n_hidden:end]
+            if float(m @ m) > t2 or not inside_box(x) or (hull and float(z[end:].max()) > 0.0):
                 return None
             h = act(z[:n_hidden])
             for w, bb in rest:
@@ -536,14 +544,19 @@ def _max_depth(left: np.ndarray, right: np.ndarray, internal: np.ndarray, roots:
 
 
 class Domain:
-    """Training input domain: per-feature bounds and a Mahalanobis distance threshold.
+    """Training input domain: per-feature bounds, a Mahalanobis distance threshold and, optionally,
+    half-spaces that bound the training data's convex hull.
 
-    A point is inside when every feature lies within [lo, hi] and the distance
-    sqrt((x - mean)ᵀ P (x - mean)) is at most `threshold` (P the inverse covariance).
+    A point is inside when every feature lies within [lo, hi], the distance
+    sqrt((x - mean)ᵀ P (x - mean)) is at most `threshold` (P the inverse covariance) and, with
+    `halfspaces` (A (K, F), c (K,)), A x <= c. A fitted domain (`handforce.fit_domain`) takes each
+    of the three from the training data's extremes widened by a margin, so each contains the
+    training data's convex hull: a sample inside the region the trials covered is inside. An
+    artifact written before the half-spaces existed has none (box and distance alone, as then).
     """
 
     def __init__(self, lo: np.ndarray, hi: np.ndarray, mean: np.ndarray, precision: np.ndarray,
-                 threshold: float) -> None:
+                 threshold: float, halfspaces: tuple[np.ndarray, np.ndarray] | None = None) -> None:
         lo = _finite("lo", np.asarray(lo, dtype=np.float64))
         f = lo.shape[0] if lo.ndim == 1 else -1
         if f <= 0:
@@ -558,6 +571,18 @@ class Domain:
             raise ValueError("domain: hi below lo")
         self.threshold = float(threshold)
         self.n_features = f
+        self.halfspaces: tuple[np.ndarray, np.ndarray] | None = None
+        if halfspaces is not None:
+            A = _finite("halfspace_A", np.asarray(halfspaces[0], dtype=np.float64))
+            if A.ndim != 2 or A.shape[1] != f or A.shape[0] == 0:
+                raise ValueError(f"halfspace_A: shape {A.shape}, expected (K, {f}) with K >= 1")
+            c = _shape("halfspace_c", halfspaces[1], (A.shape[0],))
+            if np.any(A @ self.mean > c):
+                raise ValueError("domain: the training mean is outside its own half-spaces")
+            self.halfspaces = (A, c)
+        # the half-spaces as a product of a row vector: x @ _hs_t - _hs_c <= 0 (None: none)
+        self._hs_t = None if self.halfspaces is None else np.ascontiguousarray(self.halfspaces[0].T)
+        self._hs_c = None if self.halfspaces is None else self.halfspaces[1]
         # dᵀ P d = |d W|² with W a symmetric square root of P (P is symmetric positive semi-definite)
         ev, vec = np.linalg.eigh((self.precision + self.precision.T) / 2)
         if ev.min() < -1e-9 * max(abs(ev).max(), 1e-300):
@@ -570,11 +595,20 @@ class Domain:
         W = (np.atleast_2d(np.asarray(X, dtype=np.float64)) - self.mean) @ self._whiten
         return np.sqrt((W * W).sum(axis=1))
 
+    def inside_hull(self, X: np.ndarray) -> np.ndarray:
+        """(N,) A x <= c for every half-space (all True without half-spaces)."""
+        X = np.atleast_2d(np.asarray(X, dtype=np.float64))
+        if self._hs_t is None:
+            return np.ones(len(X), dtype=bool)
+        return np.all(X @ self._hs_t - self._hs_c <= 0.0, axis=1)
+
     def contains(self, x: np.ndarray) -> bool:
         if not self.inside_box(x):
             return False
         w = (x - self.mean) @ self._whiten
-        return float(w @ w) <= self._t2
+        if float(w @ w) > self._t2:
+            return False
+        return self._hs_t is None or float((x @ self._hs_t - self._hs_c).max()) <= 0.0
 
     def inside_box(self, x: np.ndarray) -> bool:
         """lo <= x <= hi per feature, on plain floats (cheaper than numpy for under ten features)."""
@@ -583,4 +617,4 @@ class Domain:
     def contains_many(self, X: np.ndarray) -> np.ndarray:
         X = np.atleast_2d(np.asarray(X, dtype=np.float64))
         box = np.all((self.lo <= X) & (self.hi >= X), axis=1)
-        return box & (self.distance(X) <= self.threshold)
+        return box & (self.distance(X) <= self.threshold) & self.inside_hull(X)

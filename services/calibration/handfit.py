@@ -7,8 +7,9 @@ Each model kind is tuned by `GridSearchCV` with `GroupKFold` over the TRAINING t
 both a fold's train and test part), refitted on all training trials and scored on the disjoint
 held-out trials. Held-out trials are chosen as those least covered by the others (largest fraction
 of samples outside the domain of the remaining trials), so they include poses and force levels the
-training never saw. A model is used inside its training domain only; outside it the linear model
-(whose extrapolation is benign) takes over, and Table 1 reports both the raw models and that
+training never saw. A model is used inside its training domain only (`fit_domain`: the region the
+training trials covered, their convex hull with a margin); outside it a linear fallback fitted for
+those samples (`fit_fallback`) takes over, and Table 1 reports both the raw models and that
 deployed behaviour.
 """
 
@@ -24,6 +25,7 @@ from sklearn.model_selection import GridSearchCV, GroupKFold
 
 from fsd_common.calibration.handforce import (
     AXES,
+    DOMAIN_MARGIN,
     ESTIMATORS,
     MODELS,
     LinearLeakageRegressor,
@@ -35,6 +37,11 @@ from services.calibration.tooldata import CalibrationInputError
 
 Progress = Callable[[str], None]
 CRITERION_AXES = ("fz", "tx", "ty")
+# within this many points of CV criterion the wrist-minus-drill variant is preferred: no-contact trials
+# cannot show what the wrist-change variant costs in contact (it takes part of the tip force for
+# leakage), so a small CV edge of it is no reason to take it (a 1.4-point edge, from a different
+# choice of held-out trials, cost the oracle comparison's egg-point twice its error)
+VARIANT_BAND = 2.0
 
 # modest grids: a minute on 2 cores (docs/calibration.md); `exclude_trailing` 2 drops (roll, tilt).
 # Read-only (module constants, not state): pass your own mapping to fit_hand_force to change them.
@@ -182,10 +189,15 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
     results: dict[str, dict[str, Any]] = {}
     fitted: dict[tuple[str, str], Any] = {}
     domains: dict[tuple[str, str], Domain] = {}
+    fallbacks: dict[str, LinearLeakageRegressor] = {}
+    fallback_reports: dict[str, dict[str, Any]] = {}
     total = len(variants) * len(models)
     step = 0
     for variant in variants:
         X = np.concatenate([_features(t, variant, drill_to_wrist) for t in train])
+        fallbacks[variant], fallback_reports[variant] = fit_fallback(X, Y, groups, n_splits, criterion)
+        progress(f"[hand-force] {variant} / fallback: linear {fallback_reports[variant]['params']}, scored on "
+                 f"{fallback_reports[variant]['scored_on']}")
         for kind in models:
             step += 1
             grid = {k: list(v) for k, v in grids.get(kind, {}).items()}
@@ -213,10 +225,14 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
     # --- scoring on held-out trials --------------------------------------------------------------
     table: dict[str, dict[str, Any]] = {}
     for variant in variants:
-        lin = fitted[(variant, "linear")]
+        train_box = fit_domain(np.concatenate([_features(t, variant, drill_to_wrist) for t in train]), margin=0.0,
+                               hull=False)
+        train_box = Domain(train_box.lo, train_box.hi, train_box.mean, np.zeros_like(train_box.precision), 1.0)
+        lin = fallbacks[variant]
         for kind in models:
             est = fitted[(variant, kind)]
             per_trial, per_trial_dep, inside_err, outside_err, frac_in = [], [], [], [], []
+            in_range_out: list[float] = []
             truth_err: list[np.ndarray] = []
             for t in heldout:
                 Xt = _features(t, variant, drill_to_wrist)
@@ -226,6 +242,8 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
                 per_trial.append(improvement(t.y, pred))
                 per_trial_dep.append(improvement(t.y, dep))
                 frac_in.append(float(inside.mean()))
+                in_range = train_box.contains_many(Xt)
+                in_range_out.append(float((in_range & ~inside).mean()))
                 r = t.y - pred
                 if inside.any():
                     inside_err.append(np.sqrt(np.mean(r[inside] ** 2, axis=0)))
@@ -242,6 +260,10 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
                 "criterion_pct": float(np.mean(imp[crit_idx])),
                 "deployed_criterion_pct": float(np.mean(imp_dep[crit_idx])),
                 "heldout_inside_fraction": float(np.mean(frac_in)),
+                "heldout_inside_by_trial": {t.trial: f for t, f in zip(heldout, frac_in, strict=True)},
+                # inside every feature's training range (no margin) yet outside the domain: a
+                # combination of features the training did not cover
+                "heldout_in_range_outside_fraction": float(np.mean(in_range_out)),
                 "rmse_inside_domain": None if not inside_err else [float(v) for v in np.mean(inside_err, axis=0)],
                 "rmse_outside_domain": None if not outside_err else [float(v) for v in np.mean(outside_err, axis=0)],
                 "deployed_truth_relative_error": (None if len(truth_err) != len(heldout)
@@ -255,10 +277,10 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
     # selected by the inner (grouped) CV on the training trials only: the held-out trials Table 1
     # reports never choose the model they score
     best_score = max(table[v][k]["cv_criterion_pct"] for v, k in cands)
-    # the variants score alike on no-contact trials; within 1 point prefer wrist-minus-drill (it keeps
+    # the variants score alike on no-contact trials; within VARIANT_BAND points prefer wrist-minus-drill (it keeps
     # tip force out of the features), then the best model of that variant (ties of 0.1 point: simpler)
     simple = {"linear": 0, "stiffening": 1, "mlp": 2, "forest": 3}
-    near = [(v, k) for v, k in cands if table[v][k]["cv_criterion_pct"] >= best_score - 1.0]
+    near = [(v, k) for v, k in cands if table[v][k]["cv_criterion_pct"] >= best_score - VARIANT_BAND]
     variant = "wrist-minus-drill" if any(v == "wrist-minus-drill" for v, _ in near) else near[0][0]
     top = max(table[variant][k]["cv_criterion_pct"] for v, k in cands if v == variant)
     kind = min((k for v, k in cands if v == variant and table[v][k]["cv_criterion_pct"] >= top - 0.1),
@@ -273,7 +295,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
             assert leak is not None  # all() above
             Xt = _features(t, variant, drill_to_wrist)
             inside = domains[(variant, kind)].contains_many(Xt)
-            dep = np.where(inside[:, None], est.predict(Xt), fitted[(variant, "linear")].predict(Xt))
+            dep = np.where(inside[:, None], est.predict(Xt), fallbacks[variant].predict(Xt))
             errs.append(np.sqrt(np.mean((dep - leak) ** 2, axis=0)) / np.maximum(
                 np.sqrt(np.mean(leak**2, axis=0)), 1e-15))
         truth = [float(v) for v in np.mean(errs, axis=0)]
@@ -283,9 +305,20 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
         "novelty": {t.trial: (nv if np.isfinite(nv) else None) for t, nv in zip(trials, novelty, strict=True)},
         "criterion": {"axes": list(criterion), "rule": "highest mean percent RMSE improvement over these axes in "
                       "the grouped cross-validation on the training trials (cv_criterion_pct; the held-out trials "
-                      "of Table 1 play no part); within 1 point prefer the wrist-minus-drill variant; within 0.1 "
+                      f"of Table 1 play no part); within {VARIANT_BAND:g} points prefer the wrist-minus-drill variant; "
+                      "within 0.1 "
                       "point the simpler model (linear < stiffening < mlp < forest)"},
         "selected": {"variant": variant, "model": kind},
+        "fallback": fallback_reports[variant] | {"rule": "a ridge map fitted for the samples outside the domain: "
+                                                  "grouped CV scored on the test folds' samples outside their "
+                                                  "training folds' domain (handfit.fit_fallback)"},
+        "domain": {"rule": "per-feature training range, Mahalanobis distance up to the largest training distance "
+                           "and the convex hull's supporting half-spaces, each widened by the margin "
+                           "(handforce.fit_domain)" + ("; the box alone for a model linear in its parameters"
+                                                      if kind in BOX_ONLY else ""),
+                   "margin": DOMAIN_MARGIN,
+                   "halfspaces": _n_halfspaces(domains[(variant, kind)]),
+                   "heldout_inside_by_trial": table[variant][kind]["heldout_inside_by_trial"]},
         "heldout_rmse_before": before,
         "table1": table, "axes": list(AXES),
         "truth_relative_error": truth,
@@ -293,7 +326,7 @@ def _fit_hand_force(trials: Sequence[HandTrial], *, drill_to_wrist: np.ndarray, 
                       "against the simulator's true leakage, over the RMS of that leakage, per axis",
         "samples": {"train": int(len(Y)), "heldout": int(sum(len(t.y) for t in heldout))},
     }
-    return HandFit(variant, kind, fitted[(variant, kind)], fitted[(variant, "linear")], domains[(variant, kind)],
+    return HandFit(variant, kind, fitted[(variant, kind)], fallbacks[variant], domains[(variant, kind)],
                    report), report
 
 
@@ -344,25 +377,107 @@ def rotated_table1_markdown(rot: dict[str, Any]) -> str:
 # models linear in their parameters: within the per-feature ranges of their training data their error
 # is bounded by their coefficients' error times the features (squared, for the stiffening terms), with
 # no combination of features where they can do something else; a forest or an MLP has such regions
-# off the training distribution, which the Mahalanobis distance is there to catch
-BOX_ONLY = frozenset({"stiffening"})
+# off the training data, which the distance and the hull's half-spaces are there to catch
+BOX_ONLY = frozenset({"linear", "stiffening"})
 
 
 def model_domain(X: np.ndarray, exclude_trailing: int = 0, *, box_only: bool = False) -> Domain:
-    """The training domain over the features a model uses; ignored trailing features (roll, tilt)
-    get wide bounds and no weight in the distance, so they never flag a sample. `box_only`: the
-    per-feature ranges alone (no weight in the distance for any feature; see BOX_ONLY)."""
+    """The training domain over the features a model uses (`fit_domain`: per-feature ranges, the
+    distance and the hull's half-spaces, each with a margin); ignored trailing features (roll,
+    tilt) get wide bounds and no weight in the distance or the half-spaces, so they never flag a
+    sample. `box_only`: the per-feature ranges alone (see BOX_ONLY)."""
     k = int(exclude_trailing)
     f = X.shape[1]
-    d = fit_domain(X[:, : f - k]) if k else fit_domain(X)
+    d = fit_domain(X[:, : f - k], hull=not box_only) if k else fit_domain(X, hull=not box_only)
     P = np.zeros((f, f))
     if not box_only:
         P[: f - k, : f - k] = d.precision
+    hs = None
+    if d.halfspaces is not None:
+        A, c = d.halfspaces
+        hs = (np.hstack([A, np.zeros((len(A), k))]), c)
     if k == 0:
-        return Domain(d.lo, d.hi, d.mean, P, d.threshold)
+        return Domain(d.lo, d.hi, d.mean, P, d.threshold, hs)
     wide = np.full(k, 1e6)
     return Domain(np.concatenate([d.lo, -wide]), np.concatenate([d.hi, wide]),
-                  np.concatenate([d.mean, X[:, f - k:].mean(axis=0)]), P, d.threshold)
+                  np.concatenate([d.mean, X[:, f - k:].mean(axis=0)]), P, d.threshold, hs)
+
+
+# the fallback's candidates: ridge maps, with and without (roll, tilt) (`exclude_trailing` 2), fitted
+# on equal samples or leaning toward the largest wrenches (`outer_weight`); scored on what a fallback
+# is for (see fit_fallback)
+FALLBACK_GRID: Mapping[str, tuple[Any, ...]] = MappingProxyType({"alpha": (1e-6, 1e-2),
+                                                                 "exclude_trailing": (0, 2),
+                                                                 "outer_weight": (0.0, 1.0, 4.0)})
+FALLBACK_MIN_OUTSIDE = 50  # fewer held-out-fold samples outside their training folds' domain: score on all
+
+
+def fit_fallback(X: np.ndarray, Y: np.ndarray, groups: np.ndarray, n_splits: int, criterion: Sequence[str],
+                 grid: Mapping[str, Sequence[Any]] = FALLBACK_GRID) -> tuple[LinearLeakageRegressor, dict[str, Any]]:
+    """The linear map used outside the selected model's domain, fitted for that job.
+
+    Each candidate of `grid` is scored by grouped cross-validation on the samples of each test fold
+    that lie OUTSIDE the domain of its training folds (`fit_domain`): the samples a fallback answers
+    in service are those unlike the training data, and a map tuned on all samples (the model
+    candidates' linear row) is tuned for the middle of the data instead. With fewer than
+    FALLBACK_MIN_OUTSIDE such samples over the folds, all test samples score it. Ties within 1 %
+    go to the candidate without (roll, tilt) (a pose outside the trials' poses then changes
+    nothing), then to equal weights, then to the more regularised. Checked to extrapolate sanely: its prediction at the
+    training extremes pushed twice as far from the mean, against the largest training target
+    (`extrapolation_ratio`; a linear map gives about 2 there, a ratio above 10 is reported)."""
+    idx = [AXES.index(a) for a in criterion]
+    folds = list(GroupKFold(n_splits=n_splits).split(X, Y, groups))
+    outside = []
+    for tr, te in folds:
+        outside.append(~fit_domain(X[tr]).contains_many(X[te]))
+    n_out = int(sum(int(o.sum()) for o in outside))
+    on_outside = n_out >= FALLBACK_MIN_OUTSIDE
+    keys = list(grid)
+    cands = [dict(zip(keys, vals, strict=True)) for vals in _product([list(grid[k]) for k in keys])]
+    scores: list[float] = []
+    for params in cands:
+        res, ref = [], []
+        for (tr, te), out in zip(folds, outside, strict=True):
+            sel = te[out] if on_outside else te
+            if not len(sel):
+                continue
+            est = LinearLeakageRegressor(**params).fit(X[tr], Y[tr])
+            res.append(Y[sel] - est.predict(X[sel]))
+            ref.append(Y[sel])
+        r, y = np.concatenate(res), np.concatenate(ref)
+        rms = np.sqrt(np.mean(r[:, idx] ** 2, axis=0)) / np.maximum(np.sqrt(np.mean(y[:, idx] ** 2, axis=0)), 1e-15)
+        scores.append(float(np.mean(rms)))
+    best = min(scores)
+    near = [i for i, sc in enumerate(scores) if sc <= best * 1.01 + 1e-12]
+    pick = max(near, key=lambda i: (int(cands[i].get("exclude_trailing", 0)), -float(cands[i].get("outer_weight", 0.0)),
+                                    float(cands[i].get("alpha", 0.0))))
+    est = LinearLeakageRegressor(**cands[pick]).fit(X, Y)
+    # sanity of its extrapolation: the 1 % most extreme training samples pushed twice as far out
+    sd = np.where(X.std(axis=0) > 1e-12, X.std(axis=0), 1.0)
+    far = np.linalg.norm((X - X.mean(axis=0)) / sd, axis=1)
+    ext = X[far >= np.quantile(far, 0.99)]
+    probe = X.mean(axis=0) + 2.0 * (ext - X.mean(axis=0))
+    ratio = float(np.max(np.abs(est.predict(probe)[:, idx]) / np.maximum(np.abs(Y[:, idx]).max(axis=0), 1e-15)))
+    return est, {
+        "params": _jsonable(cands[pick]), "scored_on": ("held-out fold samples outside their training folds' domain"
+                                                        if on_outside else "all held-out fold samples (too few "
+                                                        f"outside the training folds' domain: {n_out})"),
+        "outside_samples": n_out, "cv_criterion_relative_rmse": scores[pick],
+        "candidates": [{"params": _jsonable(c), "cv_criterion_relative_rmse": sc} for c, sc in zip(cands, scores, strict=True)],
+        "extrapolation_ratio": ratio, "extrapolates_sanely": bool(ratio <= 10.0),
+    }
+
+
+def _n_halfspaces(domain: Domain) -> int:
+    hs = domain.halfspaces
+    return 0 if hs is None else len(hs[0])
+
+
+def _product(lists: list[list[Any]]) -> list[tuple[Any, ...]]:
+    out: list[tuple[Any, ...]] = [()]
+    for values in lists:
+        out = [o + (v,) for o in out for v in values]
+    return out
 
 
 def _jsonable(d: dict[str, Any]) -> dict[str, Any]:
@@ -385,6 +500,14 @@ def table1_markdown(report: dict[str, Any]) -> str:
             cells = " | ".join(f"{v:.1f}%" for v in r["improvement_pct"])
             lines.append(f"| {kind}{mark} | {cells} | {r['criterion_pct']:.1f}% | {r['deployed_criterion_pct']:.1f}% "
                          f"| {100 * r['heldout_inside_fraction']:.0f}% |")
+        if variant == sel["variant"] and sel["model"] in rows:
+            by = rows[sel["model"]].get("heldout_inside_by_trial") or {}
+            if by:
+                lines.append("")
+                lines.append(f"Inside the {sel['model']} model's domain, per held-out trial: "
+                             + ", ".join(f"{t} {100 * f:.1f}%" for t, f in by.items())
+                             + f" (inside every feature's training range but outside the domain: "
+                             f"{100 * rows[sel['model']].get('heldout_in_range_outside_fraction', 0.0):.1f}%)")
         truths = {k: r.get("deployed_truth_relative_error") for k, r in rows.items()}
         if all(v is not None for v in truths.values()):
             lines.append("")
