@@ -6,7 +6,11 @@ router), against the simulator's truth.
 For each drilling trial of a demo (or any trial with /sim/truth) and each variant:
 - `offline`: every robot state known (what `fsd analyze` recomputes, and what `pose_wait_s` buys
   live at the price of its latency: the floor of this pipeline);
-- `causal`: only the states that had arrived (the live default, `pose_wait_s: 0`).
+- `causal`: only the states that had arrived, and their own acceleration estimate (`pose_wait_s:
+  0` without `predict_motion`);
+- `predicted`: the same with the wrist's prediction of the acceleration where its identified
+  model passes (`fsd_common.compensation.predict`, the live default; refitted every 0.5 s of
+  states, as live).
 It prints the largest tip force where the truth has no contact (approach, retraction, between
 points), its 99th percentile, and the tip-force RMSE over contact and over the whole trial. It
 reproduces in seconds what a live quick demo shows (docs/compensator.md, "Causal or waited").
@@ -34,6 +38,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from fsd_common.calibration.artifact import load_artifact  # noqa: E402
 from fsd_common.compensation.pipeline import Limits, compensate  # noqa: E402
+from fsd_common.compensation.predict import MotionPredictor  # noqa: E402
 from fsd_common.compensation.tracks import PoseTrack, WristTrack, pose_latency_ns  # noqa: E402
 from fsd_common.config import validate  # noqa: E402
 from fsd_common.trialfile import Trial, read_trial  # noqa: E402
@@ -41,7 +46,7 @@ from services.analysis.trials import _wrenches  # noqa: E402
 from services.compensator.config import SECTION  # noqa: E402
 
 DRILL, WRIST, ROBOT, TRUTH = "/drill/measured_cf", "/wrist/measured_cf", "/robot/measured_js", "/sim/truth"
-VARIANTS = ("offline", "causal")
+VARIANTS = ("offline", "causal", "predicted")
 LEADS_MS = (-20.0, -10.0, -5.0, 0.0, 5.0, 10.0, 20.0)
 
 
@@ -53,6 +58,7 @@ def replay(trial: Trial, artifact: Any, variant: str, settings: dict[str, Any] |
     poses = PoseTrack(int(s["stale_after_s"] * 1e9), s["moving_rad_s"], s["moving_m_s"], latency_ns=lat,
                       keep=int(r["stamp"].size) + 1)
     wrists = WristTrack(int(s["wrist_skew_s"] * 1e9), keep=int(w["stamp"].size) + 1)
+    predictor = MotionPredictor(poses) if variant == "predicted" else None
     dw, ww = _wrenches(d), _wrenches(w)
     limits = Limits(s["overload_force_n"], s["overload_torque_nm"], s["overload_fraction"])
     # one event list in arrival order: (arrival, kind, index); offline: every state before any drill
@@ -65,18 +71,28 @@ def replay(trial: Trial, artifact: Any, variant: str, settings: dict[str, Any] |
         events.append((int(d["log_time"][i]), 2, i))
     events.sort()
     out: dict[int, np.ndarray] = {}
+    models: list[Any] = []
     for _, kind, i in events:
         if kind == 0:
             poses.add(int(r["acq_time"][i]), list(r["name"][i]), list(r["position"][i]), list(r["velocity"][i]))
+            if predictor is not None and predictor.due(int(r["acq_time"][i])):
+                models.append(predictor.refit())
         elif kind == 1:
             wrists.add(int(w["acq_time"][i]), tuple(float(x) for x in ww[i]))
+            if predictor is not None:
+                predictor.add_wrist([int(w["acq_time"][i])], [tuple(float(x) for x in ww[i])])
         else:
             stamp = int(d["acq_time"][i])
             pose = poses.at(stamp)
+            acc = pose.acc if predictor is None else predictor.acc_many([stamp], [pose.roll], [pose.tilt], [pose.acc])[0]
             wrist = wrists.at(stamp) or wrists.held(stamp, int(s["wrist_hold_s"] * 1e9))
             res = compensate(dw[i], pose.roll, pose.tilt, wrist, artifact, stale=pose.stale, moving=pose.moving,
-                             limits=limits, acc=pose.acc)
+                             limits=limits, acc=acc)
             out[int(d["seq"][i])] = np.asarray(res.force)
+    if predictor is not None:
+        used = [m for m in models if m is not None and m.used]
+        print(f"  {variant}: {len(models)} fits, {len(used)} used, {predictor.predicted} of {d['stamp'].size} "
+              f"samples predicted", file=sys.stderr)
     return out
 
 

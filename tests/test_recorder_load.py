@@ -37,7 +37,7 @@ def test_overflow_counted_and_calibration_attached(make_session, router, tmp_pat
     comp = CompensatorStatus(stamp=time.time_ns(), name="compensator", state="ok", calibration="cal-abc123", source="push",
                              loaded_at=1, artifact_path=str(artifact), watch_path="", info={"kind": "test"},
                              offset=(0.0,) * 6, rezero_stamp=0, rezero_pose=(0.0, 0.0), last_refusal="",
-                             refused_at=0, send_tip=False, scheduling="other", counters={}, latency={}, in_domain=1.0)
+                             refused_at=0, send_tip=False, scheduling="other", counters={}, latency={}, motion_model={}, in_domain=1.0)
     health: list[Health] = []
     try:
         with open_session(cfg) as s:

@@ -20,7 +20,7 @@ def _status(calibration: str, path: str) -> bytes:
     return CompensatorStatus(stamp=time.time_ns(), name="compensator", state="ok", calibration=calibration,
                              source="push", loaded_at=1, artifact_path=path, watch_path="", info={},
                              offset=(0.0,) * 6, rezero_stamp=0, rezero_pose=(0.0, 0.0), last_refusal="",
-                             refused_at=0, send_tip=False, scheduling="other", counters={}, latency={}, in_domain=1.0).encode()
+                             refused_at=0, send_tip=False, scheduling="other", counters={}, latency={}, motion_model={}, in_domain=1.0).encode()
 
 
 def _attached(calibration: str, path: Path | str) -> tuple[str, bytes] | None:

@@ -10,6 +10,7 @@ from typing import Any, Protocol
 
 import zenoh
 
+from fsd_common.compensation.predict import MotionPredictor
 from fsd_common.compensation.tracks import PoseTrack, WristTrack
 from fsd_common.errors import CodecError
 from fsd_common.messages import JointState, WrenchSample
@@ -44,10 +45,12 @@ class Intake:
     (`CounterClock`: the box's 7000 Hz counter pinned by the least-delayed records), not on their
     receive stamp, which a stalled bridge makes tens of ms late for a whole burst."""
 
-    def __init__(self, counters: Counters, poses: PoseTrack, wrists: WristTrack, max_stamp_skew_s: float) -> None:
+    def __init__(self, counters: Counters, poses: PoseTrack, wrists: WristTrack, max_stamp_skew_s: float,
+                 predictor: MotionPredictor | None = None) -> None:
         self.counters = counters
         self.poses = poses
         self.wrists = wrists
+        self.predictor = predictor  # fed the wrist samples too (predict_motion)
         self._max_skew_ns = int(max_stamp_skew_s * 1e9)
         self.wrist_rx: Any = None  # the wrist and robot subscriptions' ring channels (set at start)
         self.robot_rx: Any = None
@@ -171,6 +174,8 @@ class Intake:
         self.counters.wrist += len(batch)
         batch, stamps = self._plausible(batch, now_ns, "wrist sample")
         if batch:
-            self.wrists.add_many(self.wrist_clock.many([w.ft_seq for w in batch], stamps),
-                                 [w.force + w.torque for w in batch])
+            acq, wrenches = self.wrist_clock.many([w.ft_seq for w in batch], stamps), [w.force + w.torque for w in batch]
+            self.wrists.add_many(acq, wrenches)
+            if self.predictor is not None:
+                self.predictor.add_wrist(acq, wrenches)
             self.counters.wrist_overflow += self._gaps("wrist", [w.seq for w in batch])

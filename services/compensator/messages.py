@@ -34,5 +34,8 @@ class CompensatorStatus(Message):
                                     "stamp_p99, stamp_max (drill receive stamp -> tip published, each tip's "
                                     "latency_ns), compute_p50, compute_p99, compute_max (drill sample taken "
                                     "from the input ring -> its tip published); empty before the first tip")
+    motion_model: dict[str, float] = doc("the wrist's motion predictor (predict_motion): its latest fit's cross-validated "
+                                         "r2_acceleration, r2_lagged (the states' own late estimate), used (1/0), fits "
+                                         "and predicted (drill samples); empty when off")
     in_domain: float = doc("share of the last 1000 tip samples whose hand wrench lay inside the hand-force model's "
                            "training domain (1.0 before any, or without a hand-force model)")

@@ -62,6 +62,7 @@ class Reporter:
         self.scheduling = "other"  # set by run() (compensator.realtime_priority)
         self.gc: GcWatch | None = None  # set by run(): the garbage collector's pauses
         self.sender: Any = None  # the robot tip sender (robot.send_tip), for its counters
+        self.predictor: Any = None  # the motion predictor (predict_motion), for its state
 
     # --- from the worker, per tip sample -------------------------------------------------------------
 
@@ -69,6 +70,14 @@ class Reporter:
         """The published tips of one batch: drill `stamps`, taken from the input ring at `taken_ns`."""
         self._latency.extend([now_ns - s for s in stamps])
         self._compute.extend([now_ns - taken_ns] * len(stamps))
+
+    def motion_model(self) -> dict[str, float]:
+        """The motion predictor's state (CompensatorStatus.motion_model); empty when it is off."""
+        p = self.predictor
+        if p is None:
+            return {}
+        out = {"fits": float(p.fits), "predicted": float(p.predicted)}
+        return out | (p.model.summary() if p.model is not None else {"used": 0.0})
 
     def latency(self) -> dict[str, float]:
         """Percentiles of the recent tips' latencies, ms (CompensatorStatus.latency)."""
@@ -189,7 +198,7 @@ class Reporter:
             last_refusal=self._reload.last_refusal, refused_at=self._reload.refused_at, send_tip=self.s.send_tip,
             scheduling=self.scheduling,
             counters=self.counters.as_dict() | self._intake.clock_counters() | self._gc_counters(),
-            latency=self.latency(), in_domain=self.in_domain_share(),
+            latency=self.latency(), motion_model=self.motion_model(), in_domain=self.in_domain_share(),
         )
 
     def _gc_counters(self) -> dict[str, int]:

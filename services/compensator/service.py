@@ -52,6 +52,7 @@ from fsd_common.compensation.pipeline import (
     compensate,
     compensate_rows,
 )
+from fsd_common.compensation.predict import REFIT_S, MotionPredictor
 from fsd_common.compensation.tracks import Pose, PoseTrack, WristTrack, pose_latency_ns
 from fsd_common.errors import CalibrationError
 from fsd_common.messages import (
@@ -93,7 +94,10 @@ class Compensator:
         self.poses = PoseTrack(settings.stale_after_ns, settings.moving_rad_s, settings.moving_m_s,
                                settings.roll_joint, settings.tilt_joint, acceleration=settings.inertia)
         self.wrists = WristTrack(settings.wrist_skew_ns)
-        self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s)
+        # the robot's acceleration predicted from the wrist (fsd_common.compensation.predict): only
+        # the inertial load uses it, and only while its identified model beats the states' estimate
+        self.predictor = MotionPredictor(self.poses) if settings.inertia and getattr(settings, "predict_motion", True) else None
+        self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s, self.predictor)
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
         # drill samples waiting for their robot states (pose_wait_s), with their acquisition times
@@ -108,6 +112,7 @@ class Compensator:
                                refused_status=lambda: self.report.publish_status())
         self.report = Reporter(rt, SERVICE, settings, self.counters, lambda: self.active, self.intake, self.reload,
                                self.poses, self.wrists)
+        self.report.predictor = self.predictor
         self.rezero = Rezeroer(settings, self.counters, self._lock, self._in_force, self._set_offset,
                                self.report.event, self.report.publish_status)
         self.sender: Any = None
@@ -143,11 +148,30 @@ class Compensator:
             self.sender.start()
         watch = lambda: self.reload.watch(self.s.watch_period_s)  # noqa: E731
         tick = lambda: self.report.tick(self._idle_drain)  # noqa: E731
-        for target, name in ((self._work, "worker"), (watch, "watcher"), (tick, "ticker")):
+        loops = [(self._work, "worker"), (watch, "watcher"), (tick, "ticker")]
+        if self.predictor is not None:
+            loops.append((self._identify, "predictor"))
+        for target, name in loops:
             t = threading.Thread(target=target, name=f"compensator-{name}", daemon=True)
             t.start()
             self._threads.append(t)
         self.rt.start_health(self.report.health)
+
+    def _identify(self) -> None:
+        """Refit the motion predictor every REFIT_S: the snapshot and the swap under the worker's
+        lock, the fit (~10 ms of numpy) outside it."""
+        p = self.predictor
+        assert p is not None
+        while not self.rt.stop.wait(REFIT_S):
+            with self._lock:
+                snap = p.snapshot()
+            try:
+                model = p.fit(snap) if snap is not None else None
+            except Exception as exc:  # a degenerate window (singular, NaN): no model until the next fit
+                log.debug("motion predictor fit: %s", exc)
+                model = None
+            with self._lock:
+                p.install(model)
 
     def _initial_load(self) -> None:
         loaded = self.reload.initial()
@@ -251,6 +275,8 @@ class Compensator:
         art = act.artifact
         s = self.s
         rolls, tilts, stale, moving, accs = self.poses.at_many(stamps)
+        if self.predictor is not None:
+            accs = self.predictor.acc_many(stamps, rolls, tilts, accs)
         wrists = self.wrists.at_many(stamps)
         for i, x in enumerate(wrists):
             if x is None:  # late or lost wrist samples: hold the newest (flagged stale), not remove nothing

@@ -1,0 +1,334 @@
+"""The robot's acceleration now, predicted from the wrist sensor instead of waited for.
+
+A cooperatively controlled robot moves by its admittance law: the controller turns the wrench the
+wrist sensor measures into a velocity, through a filter, and the servos follow. So the wrist says
+what the robot is about to do 1-2 ms after it is sampled, while the robot's own states arrive
+8-12 ms late and the acceleration estimated from them (`tracks.PoseTrack`: the slope of five
+states) describes the robot another two states back. On a touch-down, where the tool decelerates
+within 30 ms, that lag leaves the inertial load unremoved: the false tip force of issue 27.
+
+`MotionPredictor` identifies that relation from the streams themselves, online, as a causal
+linear filter (a Wiener/FIR predictor), and keeps it only while it explains the robot's motion:
+
+    a_tool(t) = H_0 · u(t) + Σ_j H_j · ū_j(t) + c,    ū_j = u low-passed with time constant TAUS_S[j]
+
+with u the wrist wrench in its sensor frame and a_tool the robot's x/y/z acceleration in the tool
+frame, as the states measure it (the slope of five velocities, centred, at the states' acquisition
+time: stamp - pose latency). Only wrist samples at or before t enter, so the prediction exists as
+soon as the wrist sample does. The bank of first-order filters is a basis for the causal linear
+filters with memories of 5-160 ms: any linear admittance — a gain, a filter, a servo lag — is
+close to such a combination from the wrist wrench to the acceleration, so nothing about the robot
+is assumed beyond linearity over FIT_S. Every REFIT_S the last FIT_S of states and wrist samples are fitted
+by ridge regression on standardised features, and tested by cross-validation over interleaved
+blocks of BLOCK_S (fitted on the others, scored on each).
+
+A model is *used* only when, on the held-out blocks, it explains the measured acceleration
+(R² ≥ A_R2_MIN) and leaves at most half the error variance (VARIANCE_SHARE_MAX) of the estimate
+the compensator has without it (`r2_lagged`: the
+measured acceleration against itself lag_ns earlier, the age of the states' newest estimate at a
+drill sample). Where the wrist does not lead the states (a robot whose motion is not its
+admittance response to the wrist, a sensor off the control path, a robot at rest) no model passes
+and the states' own estimate stands. A model is a few hundred floats, refitted from live data;
+nothing is stored or loaded.
+"""
+
+from __future__ import annotations
+
+import math
+from bisect import bisect_right
+from collections import deque
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import numpy as np
+
+from fsd_common.compensation.tracks import ACC_MAX_M_S2, ACC_STATES, PoseTrack
+
+TAUS_S = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)  # the filter bank's time constants
+FIT_S = 4.0  # seconds of streams each fit uses
+BLOCK_S = 0.25  # cross-validation blocks
+FOLDS = 4
+REFIT_S = 0.5  # a new fit this often
+MIN_STATES = 200  # fewer states in the window: no fit
+MIN_SPEED_M_S = 0.002  # a window whose velocity stays below this RMS has nothing to identify
+A_R2_MIN = 0.7
+VARIANCE_SHARE_MAX = 0.5  # a used model leaves at most half the error variance the late estimate leaves
+RIDGE = 1e-5  # on standardised features: keeps the solve well-posed; more smooths away the touch-downs
+HOLD_NS = 20_000_000  # a prediction older than this at a drill sample is not used
+KEEP_S = FIT_S + 1.0
+N_FEATURES = 6 * (len(TAUS_S) + 1) + 1
+
+
+@dataclass(frozen=True)
+class Admittance:
+    """One identified predictor: a_tool = gain @ [u, ū_1 .. ū_J, 1], the filters stepping with
+    alpha_j = 1 - exp(-period / tau_j) per wrist sample."""
+
+    period_ns: int  # the wrist's period the filters step with
+    gain: tuple[tuple[float, ...], ...]  # (3, N_FEATURES)
+    r2_acceleration: float  # cross-validated
+    r2_lagged: float  # the states' own late estimate on the same samples
+    used: bool
+
+    @property
+    def alphas(self) -> tuple[float, ...]:
+        return tuple(1.0 - math.exp(-self.period_ns * 1e-9 / tau) for tau in TAUS_S)
+
+    def summary(self) -> dict[str, float]:
+        return {"r2_acceleration": round(self.r2_acceleration, 4), "r2_lagged": round(self.r2_lagged, 4),
+                "used": float(self.used)}
+
+
+def _rotations(roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
+    """R(roll, tilt) = Rx(roll) @ Ry(tilt) for each row: (N, 3, 3) (fsd_common.kinematics.rotation)."""
+    cr, sr, ct, st = np.cos(roll), np.sin(roll), np.cos(tilt), np.sin(tilt)
+    z = np.zeros_like(roll)
+    return np.stack([np.stack([ct, z, st], -1),
+                     np.stack([sr * st, cr, -sr * ct], -1),
+                     np.stack([-cr * st, sr, cr * ct], -1)], -2)
+
+
+def _slope(v: np.ndarray, period_s: float) -> np.ndarray:
+    """The least-squares slope over ACC_STATES consecutive rows, as PoseTrack estimates it: (N-4, 3)."""
+    n = ACC_STATES
+    mid = (n - 1) / 2
+    w = [(i - mid) / sum((k - mid) ** 2 for k in range(n)) for i in range(n)]
+    out = np.zeros((v.shape[0] - n + 1, v.shape[1]))
+    for i in range(n):
+        out += w[i] * v[i:v.shape[0] - n + 1 + i]
+    return out / period_s
+
+
+def _r2(pred: np.ndarray, true: np.ndarray) -> float:
+    tot = float(((true - true.mean(0)) ** 2).sum())
+    return 1.0 - float(((pred - true) ** 2).sum()) / tot if tot > 0 else 0.0
+
+
+def bank(wrist: np.ndarray, alphas: Sequence[float]) -> np.ndarray:
+    """[u, ū_1, ..., ū_J, 1] at every wrist sample (M, N_FEATURES): the filters started at the
+    first sample, stepping once per sample, as `MotionPredictor` steps them live."""
+    from scipy.signal import lfilter
+
+    cols = [wrist]
+    for a in alphas:
+        zi = (1.0 - a) * wrist[:1]  # the filter at rest on the first sample
+        cols.append(lfilter([a], [1.0, a - 1.0], wrist, axis=0, zi=zi)[0])
+    return np.column_stack(cols + [np.ones((wrist.shape[0], 1))])
+
+
+class _Ridge:
+    """Ridge regressions of y on x over subsets of the rows, on features standardised once (the
+    constant column left alone), through one Gram matrix: a fold is the whole less its rows."""
+
+    def __init__(self, x: np.ndarray, y: np.ndarray) -> None:
+        self.mu = x.mean(0)
+        self.sd = x.std(0)
+        self.mu[-1], self.sd[-1] = 0.0, 1.0
+        self.sd[self.sd == 0] = 1.0
+        self.z = (x - self.mu) / self.sd
+        self.y = y
+        self.gram = self.z.T @ self.z
+        self.zy = self.z.T @ y
+        self.reg = np.eye(x.shape[1]) * (RIDGE * x.shape[0])
+        self.reg[-1, -1] = 0.0
+
+    def coef(self, leave_out: np.ndarray | None = None) -> np.ndarray:
+        """Coefficients (k, 3) for the raw features, fitted without the rows `leave_out` (bool)."""
+        gram, zy = self.gram, self.zy
+        if leave_out is not None:
+            zo = self.z[leave_out]
+            gram, zy = gram - zo.T @ zo, zy - zo.T @ self.y[leave_out]
+        beta = np.linalg.solve(gram + self.reg, zy)
+        coef = beta / self.sd[:, None]
+        coef[-1] -= (self.mu[:-1, None] * coef[:-1]).sum(0)
+        return coef
+
+
+def identify(state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.ndarray, wrist_t: np.ndarray,
+             wrist: np.ndarray, latency_ns: int, lag_ns: int) -> Admittance | None:
+    """The predictor over these streams (module doc), or None when there is nothing to fit.
+
+    state_t: (N,) state stamps (host clock, as PoseTrack keeps them); vel (N, 3) world x/y/z
+    velocities; roll, tilt (N,); wrist_t (M,) acquisition times; wrist (M, 6); latency_ns: how
+    late the states are; lag_ns: how old the states' own acceleration estimate is at a drill
+    sample (the baseline a used model must beat)."""
+    if state_t.size < MIN_STATES or wrist_t.size < 50:
+        return None
+    if float(np.sqrt((vel ** 2).sum(1).mean())) < MIN_SPEED_M_S:
+        return None
+    period_s = float(np.median(np.diff(state_t))) * 1e-9
+    w_period = int(np.median(np.diff(wrist_t)))
+    if period_s <= 0 or w_period <= 0:
+        return None
+    alphas = [1.0 - math.exp(-w_period * 1e-9 / tau) for tau in TAUS_S]
+    feats = bank(wrist, alphas)
+    mid = (ACC_STATES - 1) // 2
+    a_meas = _slope(vel, period_s)  # the slope over states i..i+4 belongs to state i+mid
+    n = a_meas.shape[0]
+    t_c = (state_t - latency_ns)[mid:mid + n]
+    R = _rotations(roll[mid:mid + n], tilt[mid:mid + n])
+    a_tool = np.einsum("nji,nj->ni", R, a_meas)
+    # the filters need a few of their longest time constants to forget their start
+    inside = (t_c >= wrist_t[0] + int(3 * TAUS_S[-1] * 1e9)) & (t_c <= wrist_t[-1])
+    if inside.sum() < MIN_STATES:
+        return None
+    x = np.column_stack([np.interp(t_c[inside], wrist_t, feats[:, k]) for k in range(feats.shape[1])])
+    y = a_tool[inside]
+    fold = ((t_c[inside] - t_c[inside][0]) // int(BLOCK_S * 1e9)) % FOLDS
+    ridge = _Ridge(x, y)
+    pred = np.zeros_like(y)
+    for f in range(FOLDS):
+        test = fold == f
+        if test.all() or not test.any():
+            return None
+        pred[test] = x[test] @ ridge.coef(test)
+    Ri = R[inside]
+    r2a = _r2(np.einsum("nij,nj->ni", Ri, pred), a_meas[inside])
+    # the estimate without a model: the measured one, as old as it is at a drill sample
+    lag_states = max(1, round(lag_ns * 1e-9 / period_s))
+    idx = np.flatnonzero(inside)
+    ok = idx >= lag_states
+    r2_lagged = _r2(a_meas[idx[ok] - lag_states], a_meas[idx[ok]]) if ok.sum() > 10 else 0.0
+    used = r2a >= A_R2_MIN and (1.0 - r2a) <= VARIANCE_SHARE_MAX * (1.0 - r2_lagged)
+    coef = ridge.coef()  # the model in use learns from the whole window
+    return Admittance(period_ns=w_period, gain=tuple(tuple(float(v) for v in row) for row in coef.T),
+                      r2_acceleration=r2a, r2_lagged=r2_lagged, used=used)
+
+
+class MotionPredictor:
+    """Wrist samples in (`add_wrist`, on the thread that feeds the tracks), a fit now and then
+    (`snapshot` under that thread's lock, `identify` anywhere, `install`), predicted accelerations
+    out (`acc_many`)."""
+
+    def __init__(self, poses: PoseTrack, lag_ns: int | None = None) -> None:
+        self.poses = poses
+        self.lag_ns = lag_ns  # None: the pose latency + two states (the states' estimate's own age)
+        self.model: Admittance | None = None
+        self.fits = 0
+        self.predicted = 0  # drill samples whose acceleration the wrist predicted
+        self._t: deque[int] = deque()
+        self._u: deque[tuple[float, ...]] = deque()
+        self._keep_ns = int(KEEP_S * 1e9)
+        self._last_fit_ns = 0
+        self._coef: np.ndarray | None = None  # the model in use, (N_FEATURES, 3)
+        self._alphas: tuple[float, ...] = ()
+        self._ubar: list[list[float]] = []  # the filters' states
+        self._acc_t: list[int] = []  # wrist times with a prediction, and the prediction (tool axes)
+        self._acc: list[tuple[float, float, float]] = []
+
+    def add_wrist(self, stamps: Sequence[int], wrenches: Sequence[Sequence[float]]) -> None:
+        """Wrist samples in stamp order (those out of order are skipped, as WristTrack drops them)."""
+        t, u = self._t, self._u
+        coef = self._coef
+        for stamp, w in zip(stamps, wrenches, strict=True):
+            if t and stamp <= t[-1]:
+                continue
+            t.append(stamp)
+            u.append(tuple(w))
+            if coef is not None:
+                self._predict_newest(coef)
+        while t and t[0] < t[-1] - self._keep_ns:
+            t.popleft()
+            u.popleft()
+
+    def _predict_newest(self, coef: np.ndarray) -> None:
+        """Step the filters on the newest wrist sample and predict the acceleration at its time."""
+        u = self._u[-1]
+        ub = self._ubar
+        row = list(u)
+        for j, a in enumerate(self._alphas):
+            f = ub[j]
+            for k in range(6):
+                f[k] += a * (u[k] - f[k])
+            row.extend(f)
+        row.append(1.0)
+        acc = np.asarray(row) @ coef
+        self._acc_t.append(self._t[-1])
+        self._acc.append((float(acc[0]), float(acc[1]), float(acc[2])))
+        if len(self._acc_t) > 4000:
+            del self._acc_t[:2000]
+            del self._acc[:2000]
+
+    def due(self, now_stamp: int) -> bool:
+        return now_stamp - self._last_fit_ns >= int(REFIT_S * 1e9)
+
+    def snapshot(self) -> tuple[np.ndarray, ...] | None:
+        """The streams a fit needs, copied (cheap; call it under the lock the tracks are fed under)."""
+        p = self.poses
+        s = p._stamps
+        if not s:
+            return None
+        self._last_fit_ns = s[-1]
+        if len(s) < MIN_STATES or len(self._t) < 50:
+            return None
+        lo = bisect_right(s, s[-1] - int(FIT_S * 1e9))
+        vel = np.array(p._lin_v[lo:], dtype=np.float64)
+        if vel.ndim != 2 or vel.shape[1] != 3:
+            return None
+        return (np.array(s[lo:], dtype=np.int64), vel, np.array(p._roll[lo:]), np.array(p._tilt[lo:]),
+                np.array(self._t, dtype=np.int64), np.array(self._u, dtype=np.float64))
+
+    def fit(self, snap: tuple[np.ndarray, ...]) -> Admittance | None:
+        """`identify` on a snapshot (no state of this object is touched: any thread). On one BLAS
+        thread: in a busy real-time process a team of them costs more than it saves (2x here)."""
+        from threadpoolctl import threadpool_limits
+
+        state_t = snap[0]
+        lat = self.poses.latency_ns
+        period = int(np.median(np.diff(state_t)))
+        lag = self.lag_ns if self.lag_ns is not None else lat + 2 * period
+        with threadpool_limits(1):
+            state_t, vel, roll, tilt, wrist_t, wrist = snap
+            return identify(state_t, vel, roll, tilt, wrist_t, wrist, latency_ns=lat, lag_ns=lag)
+
+    def install(self, m: Admittance | None) -> None:
+        """Put `m` in force (under the feeding thread's lock): predictions start with the next wrist sample."""
+        self.fits += 1
+        self.model = m
+        self._acc_t, self._acc = [], []
+        self._coef = None
+        if m is None or not m.used or not self._u:
+            return
+        # the filters are run over the kept history once, so they are where the fit's were
+        self._alphas = m.alphas
+        u = np.array(self._u, dtype=np.float64)
+        f = bank(u, self._alphas)[-1]
+        self._ubar = [list(f[6 * (j + 1):6 * (j + 2)]) for j in range(len(TAUS_S))]
+        self._coef = np.array(m.gain).T
+
+    def refit(self) -> Admittance | None:
+        """snapshot, fit and install in one go (single-threaded callers: the replay, tests)."""
+        snap = self.snapshot()
+        m = None if snap is None else self.fit(snap)
+        self.install(m)
+        return m
+
+    def acc_many(self, stamps: Sequence[int], rolls: Sequence[float], tilts: Sequence[float],
+                 accs: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
+        """World-axis accelerations at drill `stamps` (acquisition times): the wrist's prediction of
+        the newest wrist sample at or before each stamp (at most HOLD_NS old; interpolated when a
+        later one exists), else `accs` as they are."""
+        at = self._acc_t
+        if self._coef is None or not at:
+            return accs
+        out = list(accs)
+        lim = ACC_MAX_M_S2
+        for i, stamp in enumerate(stamps):
+            j = bisect_right(at, stamp)
+            if j == 0 or stamp - at[j - 1] > HOLD_NS:
+                continue
+            if j < len(at):
+                t0, t1 = at[j - 1], at[j]
+                f = (stamp - t0) / (t1 - t0)
+                a0, a1 = self._acc[j - 1], self._acc[j]
+                a = (a0[0] + f * (a1[0] - a0[0]), a0[1] + f * (a1[1] - a0[1]), a0[2] + f * (a1[2] - a0[2]))
+            else:
+                a = self._acc[j - 1]
+            cr, sr, ct, st = math.cos(rolls[i]), math.sin(rolls[i]), math.cos(tilts[i]), math.sin(tilts[i])
+            # R(roll, tilt) @ a_tool, written out (fsd_common.kinematics.rotation)
+            w0 = ct * a[0] + st * a[2]
+            w1 = sr * st * a[0] + cr * a[1] - sr * ct * a[2]
+            w2 = -cr * st * a[0] + sr * a[1] + cr * ct * a[2]
+            out[i] = (max(-lim, min(lim, w0)), max(-lim, min(lim, w1)), max(-lim, min(lim, w2)))
+            self.predicted += 1
+        return out
