@@ -112,6 +112,60 @@ def test_roll_tilt_from_measured_cp_quaternion_and_mm_to_m(make_session, router,
         fake.stop()
 
 
+def _hamilton(a: tuple[float, ...], b: tuple[float, ...]) -> tuple[float, float, float, float]:
+    """a ⊗ b for (x, y, z, w) quaternions."""
+    ax, ay, az, aw = a
+    bx, by, bz, bw = b
+    return (aw * bx + ax * bw + ay * bz - az * by, aw * by - ax * bz + ay * bw + az * bx,
+            aw * bz + ax * by - ay * bx + az * bw, aw * bw - ax * bx - ay * by - az * bz)
+
+
+def quat_of(roll: float, tilt: float, convention: str) -> tuple[float, float, float, float]:
+    """(x, y, z, w) of Rx(roll) @ Ry(tilt) (roll-tilt) or Ry(tilt) @ Rx(roll) (tilt-roll), composed
+    here from the two axis rotations (independent of kinematics.py)."""
+    qx = (math.sin(roll / 2), 0.0, 0.0, math.cos(roll / 2))
+    qy = (0.0, math.sin(tilt / 2), 0.0, math.cos(tilt / 2))
+    return _hamilton(qx, qy) if convention == "roll-tilt" else _hamilton(qy, qx)
+
+
+@pytest.mark.parametrize("convention", ["roll-tilt", "tilt-roll"])
+def test_roll_tilt_and_the_convention_warning_follow_the_sessions_convention(make_session, router, tmp_path,
+                                                                              convention):
+    """With `rig.roll_tilt_convention` set, poses composed that way give their roll and tilt back with
+    no `off_convention` and no warning; a pose composed the other way is counted and warned about once,
+    the warning naming the session's form."""
+    other = "tilt-roll" if convention == "roll-tilt" else "roll-tilt"
+    form = {"roll-tilt": "Rx(roll) @ Ry(tilt)", "tilt-roll": "Ry(tilt) @ Rx(roll)"}
+    fake = FakeRosbridge(port=free_port(), rate_hz=100).start()
+    try:
+        cfg = rosbridge_session(make_session, fake.port,
+                                extra=f"rig:\n  tip_offset_m: 0.12\n  roll_tilt_convention: {convention}\n")
+        router(cfg)
+        with open_session(cfg) as s, robot_bridge(cfg, tmp_path):
+            w = RobotWatch(s, Keys(cfg.session))
+            for roll, tilt in [(0.3, -0.2), (-1.1, 0.7), (0.6, 0.9)]:
+                fake.set_pose((0.0, 0.0, 100.0), quat_of(roll, tilt, convention))
+                wait_until(lambda e=[0.0, 0.0, 0.1, roll, tilt]: near(w.last_js(), e, 1e-9), timeout=STARTUP_S,
+                           what=f"{convention} pose roll={roll} tilt={tilt}")
+            n = w.count()
+            wait_until(lambda: w.count() > n + 20, what="more poses of the session's form")
+            h = wait_until(lambda: w.health_where(lambda h: h.counters.get("samples", 0) > n + 20),
+                           what="health after them")
+            assert h.counters["off_convention"] == 0
+            assert "orientation is not" not in (tmp_path / "robot-bridge.log").read_text()
+            # the same angles composed the other way: not of the session's form
+            fake.set_pose((0.0, 0.0, 100.0), quat_of(0.6, 0.9, other))
+            wait_until(lambda: w.health_where(lambda h: h.counters.get("off_convention", 0) > 5),
+                       what="off_convention counted")
+            log_text = wait_until(lambda: (t := (tmp_path / "robot-bridge.log").read_text()) and
+                                  "orientation is not" in t and t, what="the convention warning")
+            assert f"orientation is not {form[convention]}" in log_text
+            assert f"rig.roll_tilt_convention is {convention}" in log_text
+            assert log_text.count("orientation is not") == 1
+    finally:
+        fake.stop()
+
+
 def test_transform_stamped_old_crtk_state_and_joint_state_roll_tilt(make_session, router, tmp_path):
     fake = FakeRosbridge(port=free_port(), rate_hz=100, pose_type=TRANSFORM_STAMPED, state_type=OPERATING_STATE_OLD,
                          joint_names=("yaw", "roll", "tilt")).start()

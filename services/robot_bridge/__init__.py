@@ -2,8 +2,9 @@
 
 Adapters (config `robot.adapter`): `udp` (services/robot_bridge/udp.py, the small documented datagram
 protocol the simulator speaks) and `rosbridge` (services/robot_bridge/rosbridge.py, the REMS robot's
-CRTK topics through rosbridge). Either way the message carries `roll` and `tilt` in the convention of
-fsd_common/kinematics.py, and the stamp is the host receive time (the clock the F/T bridges use).
+CRTK topics through rosbridge). Either way the message carries `roll` and `tilt` in the session's
+`rig.roll_tilt_convention` (fsd_common/kinematics.py; the adapter gets it in its robot mapping as
+`roll_tilt_convention`), and the stamp is the host receive time (the clock the F/T bridges use).
 """
 
 from __future__ import annotations
@@ -17,6 +18,7 @@ from dataclasses import dataclass, field
 from fsd_common.config import SessionConfig
 from fsd_common.errors import ConfigError
 from fsd_common.messages import JointState
+from fsd_common.rig import DEFAULT_CONVENTION
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
 
 log = logging.getLogger(__name__)
@@ -61,7 +63,9 @@ def run(cfg: SessionConfig, name: str = "robot-bridge", stop: threading.Event | 
     adapter_mod = importlib.import_module(ADAPTERS[robot["adapter"]])
     with ServiceRuntime(cfg, "robot-bridge", name, stop) as rt:
         sink = StateSink(rt, robot["rate_hz"])
-        adapter = adapter_mod.Adapter(robot, sink, stop)
+        # the adapter reads roll/tilt in the session's convention (the rig section's, default roll-tilt)
+        convention = (cfg.rig or {}).get("roll_tilt_convention") or DEFAULT_CONVENTION
+        adapter = adapter_mod.Adapter({**robot, "roll_tilt_convention": convention}, sink, stop)
         meter = RateMeter()
 
         def health() -> HealthSnapshot:

@@ -4,8 +4,12 @@ Reads `<namespace>/measured_cp` (geometry_msgs/PoseStamped, or TransformStamped 
 in pose units, scaled by `position_scale` to m), and when published `measured_js` (sensor_msgs/JointState
 with joints named `roll` and `tilt`) and `operating_state` (crtk_msgs/OperatingState, or
 crtk_msgs/operating_state before CRTK 1.1). Every valid `measured_cp` gives one state
-x, y, z (m), roll, tilt (rad) in the convention of fsd_common/kinematics.py: from `measured_js` when it
-carries roll and tilt and is fresh, otherwise from the pose's quaternion (quat -> matrix -> roll_tilt).
+x, y, z (m), roll, tilt (rad) in the session's `rig.roll_tilt_convention` (fsd_common/kinematics.py;
+roll-tilt R = Rx(roll) Ry(tilt) without a rig section): from `measured_js` when it carries roll and
+tilt and is fresh, otherwise from the pose's quaternion (quat -> matrix -> roll_tilt in that
+convention). A pose whose orientation is not of the convention's form (R[0,1] for roll-tilt, R[1,0]
+for tilt-roll beyond OFF_CONVENTION_TOL: a yaw, or a robot composing its joints the other way) is
+counted `off_convention` and logged once; roll/tilt are then a projection.
 A pose takes the joint state nearest its own header.stamp (both are the robot's clock), so a burst of
 held messages pairs each pose with its own joints, not the burst's last; without stamps, the newest.
 A pose that is more than half a joint-state period newer than the newest joint state waits (at most
@@ -66,7 +70,10 @@ RECHECK_S = 5.0  # re-ask topic types this often while a type is unknown or data
 QUEUE_LENGTH = 1000  # messages buffered between the reactor thread and ours (overflow is counted)
 JS_HISTORY = 256  # joint states kept for pairing with poses by header.stamp (> 1 s at the REMS' 100 Hz)
 JS_WAIT_S = 0.05  # how long a pose waits for the joint state sent after it (covers a stalled reactor)
-OFF_CONVENTION_TOL = 1e-3  # |R[0,1]| above this: the orientation is not of the form Rx(roll) @ Ry(tilt)
+# |R[0,1]| (roll-tilt) or |R[1,0]| (tilt-roll) above this: the orientation is not of the session's form
+OFF_CONVENTION_TOL = 1e-3
+_FORMS = {"roll-tilt": "Rx(roll) @ Ry(tilt)", "tilt-roll": "Ry(tilt) @ Rx(roll)"}
+_ZERO_ELEMENT = {"roll-tilt": "R[0,1]", "tilt-roll": "R[1,0]"}
 
 
 @dataclass
@@ -93,6 +100,12 @@ class Adapter:
         self.sink = sink
         self.stop = stop
         self.scale = float(robot["position_scale"])
+        # the session's rig.roll_tilt_convention (run() passes it in the robot mapping): the form the
+        # pose's orientation is checked against and roll/tilt are read in when measured_js lacks them
+        self.convention = str(robot.get("roll_tilt_convention") or kinematics.ROLL_TILT)
+        if self.convention not in _FORMS:
+            raise ConfigError("session config", "rig.roll_tilt_convention",
+                              f"must be one of {', '.join(_FORMS)}, got {self.convention!r}")
         self.stale_after_s = float(robot["stale_after_s"])
         ns = "/" + str(robot["namespace"]).strip("/")
         self.streams: dict[str, _Stream] = {}
@@ -297,14 +310,16 @@ class Adapter:
             except (KeyError, TypeError, ValueError, AttributeError) as exc:
                 self._malformed(cp, exc)
                 continue
-            if abs(R[0, 1]) > OFF_CONVENTION_TOL:
+            off = kinematics.off_convention(R, self.convention)
+            if abs(off) > OFF_CONVENTION_TOL:
                 c.extra["off_convention"] += 1
                 if not self._warned_convention:
                     self._warned_convention = True
-                    log.warning("robot-bridge: %s orientation is not Rx(roll) @ Ry(tilt) (R[0,1] = %.4f): roll/tilt "
-                                "are a projection; check the robot's base and tool frames (docs/robot.md)",
-                                cp.name, R[0, 1])
-            roll, tilt = self._joints_for(robot_ns) or kinematics.roll_tilt(R)
+                    log.warning("robot-bridge: %s orientation is not %s (%s = %.4f; rig.roll_tilt_convention "
+                                "is %s): roll/tilt are a projection; check the robot's base and tool frames and "
+                                "the session's convention (docs/robot.md)", cp.name, _FORMS[self.convention],
+                                _ZERO_ELEMENT[self.convention], off, self.convention)
+            roll, tilt = self._joints_for(robot_ns) or kinematics.roll_tilt(R, self.convention)
             self._last_cp = time.monotonic()
             stamp = self._pin.stamp(robot_ns, received_ns)  # receipt when unstamped or frozen
             c.extra["clock_resets"], c.extra["unstamped"] = self._pin.resets, self._pin.unstamped
