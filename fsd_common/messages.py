@@ -687,6 +687,31 @@ class TipForce(Message):
     latency_ns: int = doc("publish time minus drill stamp")
 
 
+def tip_disagreement(magnitude: Any, force: Any, wrench: Any = None) -> str:
+    """Why a TipForce's redundant fields disagree ("" when they agree or cannot be compared):
+    `magnitude` must be |force|, and force_z the compensated wrench's f_z (the tip force's axial
+    part is the sensor's: docs/compensator.md). A schema-valid tip of 1e6 N with a zero force is
+    some peer's mistake, not a force: receivers count it malformed and drop it (issue 30)."""
+    try:
+        f = [float(x) for x in force]
+        m = float(magnitude)
+    except (TypeError, ValueError):
+        return ""
+    if len(f) != 3 or not all(map(math.isfinite, f + [m])):
+        return ""
+    norm = math.hypot(*f)
+    if abs(m - norm) > 1e-6 * max(1.0, norm):
+        return f"magnitude {m:g} N is not |force| {norm:g} N"
+    if wrench is not None:
+        try:
+            fz = float(wrench[2])
+        except (TypeError, ValueError, IndexError):
+            return ""
+        if math.isfinite(fz) and abs(fz - f[2]) > 1e-6 * max(1.0, abs(fz)):
+            return f"force_z {f[2]:g} N is not the wrench's f_z {fz:g} N"
+    return ""
+
+
 @message("fsd.TipAlarm")
 class TipAlarm(Message):
     """Periodic force-limit state on tip/alarm (>= 50 Hz; silence means failure)."""

@@ -77,3 +77,37 @@ def _seen(watch: SessionWatch, health_key: str) -> bool:
     who = health_key.rsplit("/health/", 1)[1]
     return who in watch.snapshot()["services"]
 
+
+
+def test_a_tip_whose_magnitude_is_not_its_force_is_counted_and_never_drawn(make_session, router):
+    """A schema-valid TipForce of 1e6 N with force (0, 0, 0) (any peer with the service role can
+    put one) is counted malformed by the views and the recorder's check alike, and the view keeps
+    drawing the last tip that agreed with itself."""
+    from fsd_common.messages import TipForce, tip_disagreement
+
+    def tip(seq: int, force: tuple[float, float, float], magnitude: float) -> TipForce:
+        return TipForce(stamp=time.time_ns(), seq=seq, force=force, magnitude=magnitude,
+                        wrench=(0.0, 0.0, force[2], 0.0, 0.0, 0.0), tool_weight=(0.0,) * 6, hand_force=(0.0,) * 6,
+                        calibration="", flags=(), latency_ns=0)
+
+    cfg = make_session()
+    router(cfg)
+    with open_session(cfg) as watch_session, open_session(cfg) as peer:
+        watch = SessionWatch(watch_session, Keys(cfg.session))
+        try:
+            good = tip(1, (0.0, 0.3, 0.4), 0.5)
+            assert tip_disagreement(good.magnitude, good.force, good.wrench) == ""
+            peer.put(watch.keys.tip, good.encode())
+            wait_until(lambda: (watch.poll(), watch.snapshot()["tip"]["magnitude"])[1] == 0.5, what="the good tip")
+            liar = tip(2, (0.0, 0.0, 0.0), 1e6)
+            assert "not |force|" in tip_disagreement(liar.magnitude, liar.force, liar.wrench)
+            peer.put(watch.keys.tip, liar.encode())
+            wait_until(lambda: (watch.poll(), watch.snapshot()["streams"]["/tip/measured_cf"]["malformed"])[1] == 1,
+                       what="the lying tip counted")
+            snap = watch.snapshot()
+            assert snap["tip"]["magnitude"] == 0.5 and 1e6 not in snap["tip"]["sparkline"]
+            wrong_z = tip(3, (0.0, 0.0, 0.4), 0.4)
+            object.__setattr__(wrong_z, "wrench", (0.0, 0.0, -2.0, 0.0, 0.0, 0.0))
+            assert "f_z" in tip_disagreement(wrong_z.magnitude, wrong_z.force, wrong_z.wrench)
+        finally:
+            watch.close()

@@ -314,6 +314,34 @@ def test_hostile_values_never_enter_the_file_or_the_catalog(make_session, router
     assert row["status"] == "complete"
 
 
+def test_a_tip_whose_fields_contradict_each_other_never_enters_the_file(make_session, router):
+    """A schema-valid TipForce with magnitude 1e6 N and force (0, 0, 0): counted malformed and
+    dropped, while a tip that agrees with itself is written."""
+    from fsd_common.messages import TipForce
+
+    def tip(seq: int, force: tuple[float, float, float], magnitude: float) -> TipForce:
+        return TipForce(stamp=time.time_ns(), seq=seq, force=force, magnitude=magnitude,
+                        wrench=(0.0, 0.0, force[2], 0.0, 0.0, 0.0), tool_weight=(0.0,) * 6, hand_force=(0.0,) * 6,
+                        calibration="", flags=(), latency_ns=0)
+
+    cfg, rec, keys = _bare_recorder(make_session, router)
+    good = tip(1, (0.0, 0.3, 0.4), 0.5)
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            r = call(s, keys, "recorder", "start", {"label": "liar", "force": True})
+            s.put(keys.tip, good.encode())
+            s.put(keys.tip, tip(2, (0.0, 0.0, 0.0), 1e6).encode())
+            wait_until(lambda: _status(s, keys)["malformed"] >= 1, timeout=5, what="the lying tip refused")
+            call(s, keys, "recorder", "stop", {})
+            wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle" and x, timeout=5, what="idle")
+    finally:
+        rec.stop()
+    t = read_trial(r["path"])
+    assert t.messages("/tip/measured_cf") == [good]
+    assert json.loads(t.metadata["trial_end"]["streams"])["/tip/measured_cf"]["malformed"] == 1
+
+
 def test_a_gap_and_the_bridges_losses_reach_trial_end_and_the_catalog(make_session, router):
     """Seen on c0a5c7e: a trial recorded across an 8 s jam of the drill stream was `complete` with
     lost 0. Now each stream's gaps and its bridge's own losses are in trial_end and the catalog, and

@@ -21,7 +21,7 @@ import numpy as np
 import zenoh
 
 from fsd_common.errors import CodecError
-from fsd_common.messages import TipAlarm, TipForce
+from fsd_common.messages import TipAlarm, TipForce, tip_disagreement
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
 from services.audio_feedback.config import Settings
 from services.audio_feedback.output import DeviceOutput, DeviceUnavailable, PacedClock, WavRecorder
@@ -91,6 +91,9 @@ class AudioFeedback:
             self._tip_seen = tip
             try:
                 newest = TipForce.decode_views(tip[1])[-1]  # a batch (RDT buffered mode): its last
+                why = tip_disagreement(newest.magnitude, newest.force, newest.wrench)
+                if why:  # schema-valid but self-contradictory: no sound for a force nobody measured
+                    raise CodecError(f"TipForce: {why}")
                 self.magnitude = float(newest.magnitude)
                 self._tip_publish_ns = int(newest.stamp) + int(newest.latency_ns)
                 self._tip_arrival_ns = tip[0]

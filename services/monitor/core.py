@@ -30,6 +30,7 @@ import msgpack
 import zenoh
 
 from fsd_common.keys import Keys, Topics
+from fsd_common.messages import tip_disagreement
 
 # fields of a WrenchSample / TipForce / JointState worth showing; anything else is left out
 _SHOW = ("force", "torque", "magnitude", "flags", "calibration", "position", "name", "status", "frame")
@@ -104,6 +105,7 @@ class Stream:
     latest: dict[str, Any] = field(default_factory=dict)
     last_rx: float = 0.0  # monotonic time of the newest sample
     received: int = 0  # samples this view decoded or drained
+    malformed: int = 0  # samples whose fields contradict each other (a tip's magnitude not |force|)
     rate_hz: float = 0.0
     _win_t: float = 0.0
     _win_seq: int | None = None
@@ -200,6 +202,9 @@ class SessionWatch:
         st.last_rx = now
         d = _decode_map(sample.payload.to_bytes())
         seq = None
+        if d is not None and tip_disagreement(d.get("magnitude"), d.get("force", ()), d.get("wrench")):
+            st.malformed += 1  # a tip whose magnitude is not |force|: some peer's mistake, not drawn
+            d = None
         if d is not None:
             seq_v = d.get("seq")
             seq = seq_v if isinstance(seq_v, int) and not isinstance(seq_v, bool) else None
@@ -271,7 +276,7 @@ class SessionWatch:
         streams = {}
         for topic, st in sorted(self.streams.items()):
             streams[topic] = {"rate_hz": round(st.rate_hz, 1), "age_s": round(now - st.last_rx, 3),
-                              "received": st.received, "latest": st.latest}
+                              "received": st.received, "malformed": st.malformed, "latest": st.latest}
         tip_stream = self.streams.get(Topics.TIP)
         tip: dict[str, Any] = {"magnitude": None, "sparkline": [], "alarm": alarm}
         if tip_stream is not None:

@@ -18,7 +18,7 @@ from fsd_common import __version__
 from fsd_common.config import SessionConfig, redacted_text
 from fsd_common.errors import CodecError
 from fsd_common.keys import Topics
-from fsd_common.messages import Message, TrialEvent, decode_fields
+from fsd_common.messages import Message, TipForce, TrialEvent, decode_fields, tip_disagreement
 from fsd_common.rig import rig_metadata
 from fsd_common.trialfile import TrialWriter, encode_json
 from services.recorder.conventions import (
@@ -156,6 +156,9 @@ class ActiveTrial:
             self.count_malformed(st)
             return
         for msg in msgs:  # each its own MCAP message: files never hold batches
+            if cls is TipForce and tip_disagreement(msg.magnitude, msg.force, msg.wrench):  # type: ignore[attr-defined]
+                self.count_malformed(st)  # schema-valid but self-contradictory: no file holds it
+                continue
             self._write_one(st, cls, msg, recv_ns, pub_ns, att)
 
     def _write_one(self, st: Stream, cls: type[Message], msg: Message, recv_ns: int, pub_ns: int,
