@@ -11,6 +11,13 @@ orientation R, end-effector frame in world):
 - `roll-tilt`: R = Rx(roll) · Ry(tilt) (the REMS as fsd reads it, docs/robot.md)
 - `tilt-roll`: R = Ry(tilt) · Rx(roll)
 
+The burr (`burr_radius_m`, default 0): a spherical burr's contact force is normal to its surface,
+so its line of action passes through the burr's centre, `tip_offset_m - burr_radius_m` from the
+drill sensor origin along the tool axis (`lever_arm_m`). The tip force divides the torque by that
+lever arm (τ = c × F for any contact point on the sphere, c the centre); `tip_offset_m` stays the
+distance to the tip, for reporting. Measure it as half the burr's diameter (the burr's catalogue,
+or calipers across the head); 0 gives the lever arm to the tip, as before the key existed.
+
 A physics tool-weight model needs the right one; the Bernstein model does not care (it is fitted
 on roll and tilt directly), which is why a wrong convention shows up as a physics fit far worse
 than the Bernstein fit (services/calibration/toolweight.py says so in its report).
@@ -36,14 +43,45 @@ def rig_metadata(section: dict[str, Any] | None) -> dict[str, str]:
         return {}
     out: dict[str, str] = {"roll_tilt_convention": json.dumps(section.get("roll_tilt_convention",
                                                                           DEFAULT_CONVENTION))}
-    for src, dst in (("tip_offset_m", "tip_offset_m"), ("drill_in_wrist_xyz_m", "drill_in_wrist_xyz"),
-                     ("drill_in_wrist_rpy_deg", "drill_in_wrist_rpy_deg")):
+    for src, dst in (("tip_offset_m", "tip_offset_m"), ("burr_radius_m", "burr_radius_m"),
+                     ("drill_in_wrist_xyz_m", "drill_in_wrist_xyz"), ("drill_in_wrist_rpy_deg", "drill_in_wrist_rpy_deg")):
         if section.get(src) is not None:
             out[dst] = json.dumps(section[src])
     if section.get("serials"):
         out["serials"] = json.dumps({k: str(v) for k, v in section["serials"].items()}, sort_keys=True)
     out["source"] = json.dumps(section.get("source") or "session rig: section")
     return out
+
+
+BURR_RADIUS_MAX_M = 0.01  # a surgical burr head is 0.5-6 mm across; a larger radius is a unit error
+
+
+def check_burr_radius(v: Any) -> str | None:
+    """Why a `rig.burr_radius_m` value is bad (None: fine): a finite number of metres in [0, 10 mm]."""
+    if isinstance(v, bool) or not isinstance(v, (int, float)) or not math.isfinite(v):
+        return f"must be a finite number of metres, got {v!r}"
+    if not 0.0 <= v <= BURR_RADIUS_MAX_M:
+        return (f"must be in [0, {BURR_RADIUS_MAX_M:g}] m (half the burr head's diameter: a 2.5 mm burr is "
+                f"0.00125), got {v!r}")
+    return None
+
+
+def burr_radius_rule(section: dict[str, Any]) -> tuple[str, str] | None:
+    """The `rig:` section's cross-field rule: the burr's centre lies between the sensor and the tip,
+    0 <= burr_radius_m < tip_offset_m. Returns (key, reason) when broken."""
+    r, d = section.get("burr_radius_m"), section.get("tip_offset_m")
+    if r is None or d is None:
+        return None
+    if not r < d:
+        return ("burr_radius_m", f"must be below tip_offset_m ({d:g} m): the burr's centre lies between the "
+                                 f"drill sensor and the tip, got {r:g} m")
+    return None
+
+
+def lever_arm_m(tip_offset_m: float, burr_radius_m: float = 0.0) -> float:
+    """The drill sensor origin to the burr's centre along the tool axis, m: the lever arm of a
+    contact force normal to a spherical burr (fsd_common/compensation/pipeline.py)."""
+    return float(tip_offset_m) - float(burr_radius_m)
 
 
 def gravity_in_ee(roll: np.ndarray | float, tilt: np.ndarray | float, convention: str = DEFAULT_CONVENTION) -> np.ndarray:

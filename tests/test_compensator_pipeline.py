@@ -667,3 +667,81 @@ def test_the_newest_stamp_again_is_dropped_without_losing_the_history(n_dup, his
     assert poses.at(mid).roll == pytest.approx(0.01 * (history // 2) + 0.005)
     assert wrists.at(t + period) == (1.0,) * 6
     assert poses.rebased == 0 and poses.out_of_order == n_dup and wrists.at(last) == (float(history - 1),) * 6
+
+
+BURR = 0.00125  # a 2.5 mm burr
+
+
+def _on_the_burr(rng: np.random.Generator, n: int, d: float = D, radius: float = BURR) -> tuple[np.ndarray, np.ndarray]:
+    """n contact points anywhere on a spherical burr centred at (0, 0, d - radius) and the forces
+    there, each along the surface normal (pushed in or, for a test of the algebra, pulled out),
+    0.05-3 N."""
+    n_hat = rng.normal(size=(n, 3))
+    n_hat /= np.linalg.norm(n_hat, axis=1, keepdims=True)
+    points = np.array([0.0, 0.0, d - radius]) + radius * n_hat
+    forces = -n_hat * rng.uniform(0.05, 3.0, (n, 1)) * rng.choice([-1.0, 1.0], (n, 1))
+    return points, forces
+
+
+def test_off_axis_contact_of_a_spherical_burr_gives_back_its_force_exactly(tool_only):
+    """A force normal to the burr's surface passes through its centre: with rig.burr_radius_m the
+    lever arm is to the centre and the tip force is exact for any contact point, per sample, in
+    batches and from the Rows the live compensator builds its tip messages from (service.py
+    `_batch_tips`: r[4] / rows.tip_offset_m, ...). With the lever arm to the tip (radius 0, as
+    before) the same contacts are off by up to radius / lever arm of the lateral force."""
+    from fsd_common.compensation.pipeline import compensate_rows, lever_arm
+
+    burr = tool_only.replace(burr_radius_m=BURR)
+    assert burr.tip_offset_m == D and burr.lever_arm_m == pytest.approx(D - BURR, abs=1e-15)
+    assert lever_arm(burr) == burr.lever_arm_m and lever_arm(tool_only) == D  # without it: the tip, as before
+    rng = np.random.default_rng(28)
+    points, forces = _on_the_burr(rng, 60)
+    poses = rng.uniform(-0.4, 0.4, (60, 2))
+    drill = np.array([expected_tool(MASS, COM, BIAS, r, t) for r, t in poses])
+    drill += np.column_stack([forces, np.cross(points, forces)])
+    wrists = [None] * 60
+    for i in range(60):
+        res = compensate(tuple(drill[i]), float(poses[i, 0]), float(poses[i, 1]), None, burr)
+        np.testing.assert_allclose(res.force, forces[i], atol=1e-9)
+        old = compensate(tuple(drill[i]), float(poses[i, 0]), float(poses[i, 1]), None, tool_only)
+        lateral = math.hypot(forces[i, 0], forces[i, 1])
+        assert abs(math.dist(old.force, forces[i]) - lateral * BURR / D) < 1e-9 + 0.02 * lateral * BURR / D
+    many = compensate_many(drill, poses[:, 0], poses[:, 1], wrists, burr)
+    np.testing.assert_allclose([m.force for m in many], forces, atol=1e-9)
+    rows = compensate_rows(drill, poses[:, 0], poses[:, 1], wrists, burr)
+    d = rows.tip_offset_m
+    assert d == burr.lever_arm_m
+    np.testing.assert_allclose([(r[4] / d, -r[3] / d, r[2]) for r in rows.wrench], forces, atol=1e-9)
+
+
+def test_the_burr_radius_is_checked_and_zero_leaves_the_artifact_as_it_was(tool_only):
+    from fsd_common.calibration.artifact import load_artifact
+
+    assert "burr_radius_m" not in tool_only.meta and tool_only.lever_arm_m == tool_only.tip_offset_m
+    assert tool_only.info()["lever_arm_m"] == D and tool_only.info()["burr_radius_m"] == 0.0
+    burr = tool_only.replace(burr_radius_m=BURR)
+    assert load_artifact(burr.raw).lever_arm_m == burr.lever_arm_m  # it survives the file
+    check_artifact(burr)
+    for bad, why in ((-0.001, "burr_radius_m"), (0.5, "burr_radius_m"), (float(D), "burr_radius_m"),
+                     (True, "wrong type")):
+        with pytest.raises(CalibrationError, match=why):
+            tool_only.replace(burr_radius_m=bad)
+
+
+def test_the_rig_sections_burr_radius_rule_names_the_file_key_and_problem(tmp_path):
+    """The checks the `rig:` section's spec takes (fsd_common/rig.py): finite, 0 <= r <= 10 mm, below
+    the tip offset; a bad value is a ConfigError naming file, key and problem (exit 2)."""
+    from fsd_common.config import RIG, Field, Section, validate
+    from fsd_common.errors import ConfigError
+    from fsd_common.rig import burr_radius_rule, check_burr_radius, rig_metadata
+
+    spec = Section({**RIG.fields, "burr_radius_m": Field(float, default=0.0, check=check_burr_radius)},
+                   rules=(burr_radius_rule,))
+    good = validate(spec, {"tip_offset_m": 0.1211, "burr_radius_m": 0.00125}, "lab.yaml", "rig")
+    assert rig_metadata(good)["burr_radius_m"] == "0.00125"
+    for value, reason in ((-0.001, "must be in"), (2.5, "must be in"), (0.009, "below tip_offset_m")):
+        tip = 0.005 if value == 0.009 else 0.12
+        with pytest.raises(ConfigError) as exc:
+            validate(spec, {"tip_offset_m": tip, "burr_radius_m": value}, "lab.yaml", "rig")
+        assert exc.value.file == "lab.yaml" and exc.value.key == "rig.burr_radius_m" and reason in str(exc.value)
+    assert check_burr_radius(float("nan")) and check_burr_radius(True) and check_burr_radius(0.0) is None

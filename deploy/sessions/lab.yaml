@@ -52,6 +52,8 @@ robot:
 # worse than the Bernstein fit, and the report then says so (docs/calibration.md).
 # rig:
 #   tip_offset_m: 0.125                        # drill sensor origin to the burr tip along the tool axis, m
+#   burr_radius_m: 0.00125                     # half the burr head's diameter (catalogue or calipers), m:
+#                                              # the tip force's lever arm is to the burr's centre, 0.12375
 #   drill_in_wrist_xyz_m: [0.0, 0.035, -0.06]  # drill sensor origin in the wrist sensor frame, m
 #   drill_in_wrist_rpy_deg: [145, 0, 20]       # drill sensor axes in the wrist frame, deg, Rz·Ry·Rx
 #   roll_tilt_convention: roll-tilt            # R = Rx(roll)·Ry(tilt); tilt-roll = Ry(tilt)·Rx(roll)

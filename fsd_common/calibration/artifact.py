@@ -20,7 +20,8 @@ recompute it; it is not a signature.)
 Manifest keys::
 
     format "fsdcal", version, created (ISO 8601 UTC), created_ns, sensors {name: {serial, product}},
-    source_trials [ids], tip_offset_m, tool_weight {sensor: model}, hand_force (null | {...}),
+    source_trials [ids], tip_offset_m, burr_radius_m (optional, default 0: the tip force's lever arm
+    is tip_offset_m - burr_radius_m, the burr's centre), tool_weight {sensor: model}, hand_force (null | {...}),
     registration (null | array name of a 3x3 phantom->drill rotation), reports {...}, derived_from,
     pose_latency_s (optional, default 0: how late the robot's pose reaches the PC, estimated on the
     tool-weight sweeps; the compensator pairs poses on stamp minus it)
@@ -72,7 +73,14 @@ from fsd_common.calibration.runtime import (
 )
 from fsd_common.errors import CalibrationError
 from fsd_common.files import write_atomic
-from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION, rotation_in_world, world_to_ee
+from fsd_common.rig import (
+    CONVENTIONS,
+    DEFAULT_CONVENTION,
+    check_burr_radius,
+    lever_arm_m,
+    rotation_in_world,
+    world_to_ee,
+)
 from fsd_common.steps import drive
 
 MAGIC = b"FSDCAL\n"
@@ -417,6 +425,15 @@ class Artifact:
         self.tip_offset_m: float = _num(meta, "tip_offset_m", where)
         if not 0.0 < self.tip_offset_m < 2.0:
             raise CalibrationError(f"malformed manifest: tip_offset_m {self.tip_offset_m} not in (0, 2) m")
+        # the burr's radius (optional, default 0: written before it existed, the lever arm to the tip)
+        self.burr_radius_m: float = _num(meta, "burr_radius_m", where) if "burr_radius_m" in meta else 0.0
+        bad = check_burr_radius(self.burr_radius_m)
+        if bad is None and not self.burr_radius_m < self.tip_offset_m:
+            bad = f"must be below tip_offset_m {self.tip_offset_m}"
+        if bad is not None:
+            raise CalibrationError(f"malformed manifest: burr_radius_m {bad}")
+        # the tip force's lever arm: the burr's centre (a contact force normal to the sphere passes through it)
+        self.lever_arm_m: float = lever_arm_m(self.tip_offset_m, self.burr_radius_m)
         self.reports: dict[str, Any] = _get(meta, "reports", dict, where)
         self.pose_latency_s: float = _num(meta, "pose_latency_s", where) if "pose_latency_s" in meta else 0.0
         if not -POSE_LATENCY_MAX_S <= self.pose_latency_s <= POSE_LATENCY_MAX_S:
@@ -595,6 +612,7 @@ class Artifact:
         return {
             "id": self.id, "format_version": FORMAT_VERSION, "created": self.created,
             "sensors": self.sensors, "source_trials": self.source_trials, "tip_offset_m": self.tip_offset_m,
+            "burr_radius_m": self.burr_radius_m, "lever_arm_m": self.lever_arm_m,
             "pose_latency_s": self.pose_latency_s,
             "models": {"tool_weight": tw, "hand_force": hf},
             "registration": None if self.registration is None else self.registration.tolist(),

@@ -1,6 +1,6 @@
 """Assemble an artifact from fitted models: the builder the CLI and analysis use.
 
-    b = ArtifactBuilder(tip_offset_m=0.12, sensors={"drill": {...}}, source_trials=[...])
+    b = ArtifactBuilder(tip_offset_m=0.12, sensors={"drill": {...}}, source_trials=[...], burr_radius_m=0.00125)
     b.add_tool_weight("drill", physics=phys, bernstein=(coef, degree, axis_degrees), lo=..., hi=...)
     b.set_hand_force(variant=..., orientation=..., drill_to_wrist=Ad, model=est, fallback=lin, domain=dom)
     b.set_registration(R)            # 3x3 phantom->drill rotation (fsd calibrate registration)
@@ -26,8 +26,9 @@ from fsd_common.errors import CalibrationError
 
 class ArtifactBuilder:
     def __init__(self, *, tip_offset_m: float, sensors: dict[str, Any] | None = None,
-                 source_trials: list[str] | None = None) -> None:
+                 source_trials: list[str] | None = None, burr_radius_m: float = 0.0) -> None:
         self.tip_offset_m = float(tip_offset_m)
+        self.burr_radius_m = float(burr_radius_m)  # 0: not written (the manifest as before the key existed)
         self.sensors = dict(sensors or {})
         self.source_trials = list(source_trials or [])
         self.reports: dict[str, Any] = {}
@@ -41,7 +42,8 @@ class ArtifactBuilder:
     @classmethod
     def from_artifact(cls, art: Artifact) -> ArtifactBuilder:
         meta = art.meta
-        b = cls(tip_offset_m=art.tip_offset_m, sensors=meta["sensors"], source_trials=meta["source_trials"])
+        b = cls(tip_offset_m=art.tip_offset_m, sensors=meta["sensors"], source_trials=meta["source_trials"],
+                burr_radius_m=art.burr_radius_m)
         b.reports = meta["reports"]
         b._tool = meta["tool_weight"]
         b._hand = meta["hand_force"]
@@ -102,6 +104,8 @@ class ArtifactBuilder:
             "tool_weight": self._tool, "hand_force": self._hand, "reports": self.reports,
             "registration": None, "derived_from": self._derived_from, "pose_latency_s": float(self.pose_latency_s),
         }
+        if self.burr_radius_m:
+            meta["burr_radius_m"] = self.burr_radius_m
         if self._registration is not None:
             arrays["registration"] = self._registration
             meta["registration"] = "registration"

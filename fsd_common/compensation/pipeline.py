@@ -14,9 +14,12 @@ Steps (issue 6; docs/compensator.md):
 3. the hand-force leakage the artifact predicts from the wrist sample at the same instant is
    removed (outside the model's training domain: `extrapolated` and `hand-outside-domain`, the
    artifact's linear fallback);
-4. the re-zero offset is removed, then the tip force follows from the compensated wrench and the tip
-   offset d along the drill sensor's z axis: τ = r × F with r = (0, 0, d) gives
-   F_x = τ_y / d, F_y = -τ_x / d, F_z = f_z.
+4. the re-zero offset is removed, then the tip force follows from the compensated wrench and the
+   lever arm d along the drill sensor's z axis: τ = r × F with r = (0, 0, d) gives
+   F_x = τ_y / d, F_y = -τ_x / d, F_z = f_z. d is the artifact's `lever_arm_m`, the distance to the
+   burr's centre (`tip_offset_m - burr_radius_m`): a spherical burr's contact force is normal to its
+   surface, so it passes through the centre, and τ = c × F holds for any contact point on the
+   sphere (an artifact without it, e.g. the oracle: `tip_offset_m`).
    The paper writes f_tip = [τ_x/d, τ_y/d, f_z]: that swaps the lateral axes (and one sign) but has
    the same magnitude, so its RMSE figures stand; fsd uses the cross product.
 5. `overload` when any raw drill axis is near the sensor's range (the reading is then clipped and
@@ -61,7 +64,7 @@ class ArtifactLike(Protocol):
     def id(self) -> str: ...
 
     @property
-    def tip_offset_m(self) -> float: ...
+    def tip_offset_m(self) -> float: ...  # the tip's distance; the lever arm is `lever_arm(artifact)`
 
     @property
     def has_hand_force(self) -> bool: ...
@@ -106,6 +109,13 @@ class TipResult(NamedTuple):
     hand_force: Vec6  # removed hand-force leakage [N, N·m]
     calibration: str  # artifact id, "" when none
     flags: tuple[str, ...]  # subset of FLAGS, in FLAGS order
+
+
+def lever_arm(artifact: ArtifactLike) -> float:
+    """The tip force's lever arm (m): the artifact's `lever_arm_m` (to the burr's centre) when it has
+    one, else its `tip_offset_m`."""
+    d = getattr(artifact, "lever_arm_m", None)
+    return artifact.tip_offset_m if d is None else d
 
 
 def _floats(v: Any) -> list[float]:
@@ -162,7 +172,7 @@ def compensate(
         w = (d0 - o0, d1 - o1, d2 - o2, d3 - o3, d4 - o4, d5 - o5)
     else:
         calibration = artifact.id
-        d = artifact.tip_offset_m
+        d = lever_arm(artifact)
         tw_raw, ex = artifact.tool_weight(drill_sensor, roll, tilt)
         t0, t1, t2, t3, t4, t5 = _floats(tw_raw)
         tw = (t0, t1, t2, t3, t4, t5)
@@ -257,6 +267,9 @@ def check_artifact_steps(artifact: ArtifactLike, drill_sensor: str = "drill",
     d = getattr(artifact, "tip_offset_m", None)
     if not isinstance(d, (int, float)) or not math.isfinite(d) or not 0.0 < d < 1.0:
         raise CalibrationError(f"tip offset {d!r} m is not a plausible distance (0 < d < 1 m)")
+    arm = lever_arm(artifact)
+    if not isinstance(arm, (int, float)) or not math.isfinite(arm) or not 0.0 < arm <= d:
+        raise CalibrationError(f"lever arm {arm!r} m (to the burr's centre) is not in (0, tip offset {d} m]")
     if not artifact.has_tool_weight(drill_sensor):
         raise CalibrationError(f"artifact has no tool-weight model for the {drill_sensor!r} sensor")
     bound = (IMPOSSIBLE * limits.force_n,) * 3 + (IMPOSSIBLE * limits.torque_nm,) * 3
@@ -384,7 +397,7 @@ class Rows(NamedTuple):
     Rows are lists of floats: the compensator builds its tip messages from them without a
     TipResult per sample."""
 
-    tip_offset_m: float
+    tip_offset_m: float  # the lever arm the tip force divides by: to the burr's centre (`lever_arm`)
     calibration: str
     wrench: list[list[float]]
     tool_weight: list[list[float]]
@@ -508,7 +521,7 @@ def _rows(D: Any, Wc: Any, TW: Any, HF: Any | None, ext: list[bool] | None, outs
         no = [False] * n
         flags = [_flags(s, m, e, False, o, u)
                  for e, o, s, m, u in zip(ext or no, over or no, st, mv, outside or no, strict=True)]
-    return Rows(artifact.tip_offset_m, artifact.id, Wc.tolist(), TW.tolist(), hfs, flags)
+    return Rows(lever_arm(artifact), artifact.id, Wc.tolist(), TW.tolist(), hfs, flags)
 
 
 def has_batch(artifact: ArtifactLike) -> bool:

@@ -26,7 +26,7 @@ import numpy as np
 
 from fsd_common.cli import number_in
 from fsd_common.errors import CalibrationError, ConfigError
-from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION
+from fsd_common.rig import BURR_RADIUS_MAX_M, CONVENTIONS, DEFAULT_CONVENTION, check_burr_radius
 
 # fsd_common.calibration.handforce.MODELS, without importing scikit-learn to parse a command line
 # (tests/test_calib_handforce.py keeps them equal)
@@ -50,6 +50,9 @@ def register(subparsers: Any) -> None:
                    help="artifact to write (default: under the session's calibration directory)")
     t.add_argument("--tip-offset", type=number_in(0.0, 1.0), default=None, metavar="M",
                    help="drill sensor origin to burr tip along the tool axis, m (default: the trials' rig metadata)")
+    t.add_argument("--burr-radius", type=number_in(0.0, BURR_RADIUS_MAX_M), default=None, metavar="M",
+                   help="the burr head's radius, m (half its diameter): the tip force's lever arm is the tip offset "
+                        "minus it, to the burr's centre (default: the trials' rig metadata, else 0)")
     t.add_argument("--roll-tilt-convention", choices=CONVENTIONS, default=None,
                    help="how the robot composes roll and tilt, for the physics model (default: the trials' rig "
                         "metadata, else roll-tilt = Rx(roll)·Ry(tilt))")
@@ -236,7 +239,13 @@ def _tool_weight(args: argparse.Namespace) -> int:
     if convention not in CONVENTIONS:
         raise ConfigError("<trial metadata>", "rig.roll_tilt_convention", f"{convention!r} is not one of "
                           f"{', '.join(CONVENTIONS)}")
-    b = ArtifactBuilder(tip_offset_m=float(tip), sensors=_sensor_info(trials), source_trials=[t.trial for t in trials])
+    burr = args.burr_radius if args.burr_radius is not None else (_rig(trials, "burr_radius_m") or 0.0)
+    bad = check_burr_radius(burr) or (None if burr < float(tip) else f"must be below the tip offset {float(tip):g} m")
+    if bad:
+        raise ConfigError("<trial metadata>" if args.burr_radius is None else "<command line>",
+                          "rig.burr_radius_m" if args.burr_radius is None else "--burr-radius", bad)
+    b = ArtifactBuilder(tip_offset_m=float(tip), sensors=_sensor_info(trials), source_trials=[t.trial for t in trials],
+                        burr_radius_m=float(burr))
     fits = []
     reports: dict[str, Any] = {}
     for sensor in ("drill", "wrist"):
@@ -427,7 +436,9 @@ def cmd_show(args: argparse.Namespace) -> int:
     print(f"artifact {info['id']} (format v{info['format_version']}, {info['bytes']} bytes), created {info['created']}")
     if info["derived_from"]:
         print(f"derived from {info['derived_from']}")
-    print(f"tip offset {art.tip_offset_m * 1e3:.1f} mm; source trials: {', '.join(map(str, info['source_trials'])) or '-'}")
+    burr = (f" (burr radius {art.burr_radius_m * 1e3:.2f} mm: lever arm {art.lever_arm_m * 1e3:.1f} mm to its centre)"
+            if art.burr_radius_m else "")
+    print(f"tip offset {art.tip_offset_m * 1e3:.1f} mm{burr}; source trials: {', '.join(map(str, info['source_trials'])) or '-'}")
     for s, d in info["sensors"].items():
         print(f"sensor {s}: " + ", ".join(f"{k} {v}" for k, v in d.items()))
     for s, m in info["models"]["tool_weight"].items():
