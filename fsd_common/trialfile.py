@@ -637,9 +637,14 @@ class Trial:
 
     def decode(self, m: RawMessage) -> Message:
         cls = self.message_class(m.topic)
+        return cls.from_dict(self.wire_fields(m))
+
+    def wire_fields(self, m: RawMessage) -> dict[str, Any]:
+        """A message's fields as its sender put them on the wire (the JSON without the file-only
+        header, bytes fields from base64), in their order, not checked against today's class."""
         d = json.loads(m.data)
         d.pop(TIME_FIELD, None)
-        return cls.from_dict(_from_json(cls, d))
+        return _from_json(self.message_class(m.topic), d)
 
     def messages(self, topic: str) -> list[Message]:
         """The messages of `topic` as their dataclasses, in log_time order."""
@@ -791,8 +796,10 @@ def _field_kinds(cls: type[Message]) -> dict[str, str]:
     return kinds
 
 
-def _bytes_fields(cls: type[Message]) -> list[str]:
-    return [n for n, k in _field_kinds(cls).items() if k == "bytes"]
+@functools.lru_cache(maxsize=None)
+def _bytes_fields(cls: type[Message]) -> tuple[str, ...]:
+    """A class's bytes fields (from its type hints: ~1 ms, so once per class, not per message)."""
+    return tuple(n for n, k in _field_kinds(cls).items() if k == "bytes")
 
 
 def _from_json(cls: type[Message], d: dict[str, Any]) -> dict[str, Any]:

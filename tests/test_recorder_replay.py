@@ -111,3 +111,58 @@ def test_replay_loop_topics_and_session_via_cli(make_session, router, tmp_path, 
                          "--topics", "/drill/measured_cf"]) == 0
         assert f"replayed {n} messages" in capsys.readouterr().out
         wait_until(lambda: len(got) >= n, timeout=5, what="the CLI replay received")
+
+
+def test_replay_stops_within_a_second_of_a_signal_at_any_moment(make_session, router, tmp_path):
+    """SIGTERM or SIGINT while `fsd replay` starts, reads the trial, or publishes: it ends within
+    1 s (a stop during loading was ignored for the ~8 s the conversion took, once for minutes)."""
+    import signal
+    import subprocess
+    import sys
+    import time
+
+    src = make_trial(tmp_path / "src" / "egg-point-001.mcap", seconds=4.0)
+    cfg = make_session()
+    router(cfg)
+    for sig, after in ((signal.SIGTERM, 0.6), (signal.SIGINT, 1.0), (signal.SIGTERM, 1.4), (signal.SIGTERM, 3.0)):
+        proc = subprocess.Popen([sys.executable, "-m", "services.main", "replay", str(src), "--config", str(cfg.path),
+                                 "--loop"], stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+        time.sleep(after)
+        sent = time.monotonic()
+        proc.send_signal(sig)
+        try:
+            out, err = proc.communicate(timeout=5)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            raise AssertionError(f"{sig.name} {after} s after the start: still running 5 s later") from None
+        took = time.monotonic() - sent
+        assert took < 1.0, (sig.name, after, took, err[-400:])
+        assert b"Traceback" not in err, err[-800:]
+
+
+def test_a_trial_recorded_by_an_older_fsd_replays_as_it_was_recorded(make_session, router, tmp_path):
+    """A status recorded before a field was added (a CompensatorStatus without `latency`) goes out
+    as recorded, not refused by today's class: the payload is the recorded fields, in order."""
+    import json
+
+    import msgpack
+
+    from fsd_common.messages import WrenchSample
+    from fsd_common.trialfile import TrialWriter
+    from services.compensator.messages import CompensatorStatus
+    from services.recorder.replay import wire_payload
+
+    path = tmp_path / "old-001.mcap"
+    w = TrialWriter(path, session="lab", flush_interval_s=0)
+    t0 = 1_800_000_000_000_000_000
+    sample = WrenchSample(stamp=t0, seq=1, rdt_seq=1, ft_seq=1, status=0, force=(1.0, 2.0, 3.0),
+                          torque=(0.1, 0.2, 0.3), frame="drill")
+    w.write("/drill/measured_cf", sample, t0)
+    old_status = {"stamp": t0, "name": "compensator", "state": "ok", "calibration": "c1"}  # an older, smaller status
+    w.write_json("/compensator/status", CompensatorStatus, json.dumps(old_status).encode(), t0 + 1, t0 + 1, 1)
+    path = w.finish()
+    t = read_trial(path)
+    (m,) = t.raw("/drill/measured_cf")
+    assert wire_payload(t, m) == sample.encode()  # today's messages: the very bytes a live sender puts
+    (st,) = t.raw("/compensator/status")
+    assert msgpack.unpackb(wire_payload(t, st)) == old_status

@@ -343,9 +343,11 @@ def cmd_replay(args: argparse.Namespace) -> int:
     cfg = load_config(args.config or DEFAULT_SESSION_FILE, REGISTRY.sections)
     path = _resolve(args)
     stop = threading.Event()
-    install_stop_handlers(stop)
-    st = replay(read_trial(path), cfg, session=args.session, rate=args.rate, loop=args.loop,
-                topics=args.topics, stop=stop)
+    install_stop_handlers(stop)  # before the file is read: a stop while it loads ends it
+    trial = read_trial(path)
+    if stop.is_set():
+        return 0
+    st = replay(trial, cfg, session=args.session, rate=args.rate, loop=args.loop, topics=args.topics, stop=stop)
     print(f"replayed {st.published} messages in {st.duration_s:.2f} s ({st.loops} pass(es)); "
           f"latest {st.late_max_s * 1e3:.1f} ms behind schedule")
     return 0

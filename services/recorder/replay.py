@@ -18,6 +18,8 @@ from collections.abc import Iterable
 from dataclasses import dataclass
 from typing import Any
 
+import msgpack
+
 from fsd_common.config import SessionConfig
 from fsd_common.errors import ConfigError, FsdError
 from fsd_common.keys import Keys, Topics
@@ -59,19 +61,22 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
     missing = [t for t in chosen if t not in trial.topics]
     if missing:
         raise FsdError(f"not in the trial: {', '.join(missing)} (it has {', '.join(trial.topics)})")
-    msgs = []
+    # only the times are read before the first message goes out; each message is turned back into
+    # its wire payload just before it is sent (a 23 s trial took 8 s to convert up front, deaf to a stop)
+    t_load = time.monotonic()
+    index: list[tuple[int, int, str, Any]] = []
     for topic in chosen:
-        cls = trial.message_class(topic)
+        if stop.is_set():
+            return ReplayStats(0, 0, 0.0, 0.0)
         acq = trial.acquisition_time(topic).ns
         for m, at in zip(trial.raw(topic), acq.tolist(), strict=True):
-            msgs.append((at, topic, cls, m))
-    msgs.sort(key=lambda x: x[0])
-    if not msgs:
+            index.append((at, len(index), topic, m))
+    index.sort(key=lambda x: (x[0], x[1]))
+    if not index:
         raise FsdError(f"{trial.path}: nothing to replay")
-    payloads: list[tuple[int, str, bytes]] = []
-    for acq_time, topic, _cls, m in msgs:
-        payloads.append((acq_time, topic, trial.decode(m).encode()))
-    first, last = payloads[0][0], payloads[-1][0]
+    log.info("replaying %d messages of %d topics (loaded in %.2f s)", len(index), len(chosen),
+             time.monotonic() - t_load)
+    first, last = index[0][0], index[-1][0]
     span = max(1, last - first)
     rates: dict[str, float] = {}
     for topic in chosen:
@@ -84,9 +89,10 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
         loops = 0
         late_max = 0.0
         t_start = time.monotonic()
+        payloads: list[bytes | None] = [None] * len(index)  # converted once, kept for --loop
         while not stop.is_set():
             t0 = time.monotonic()
-            for acq_time, topic, payload in payloads:
+            for i, (acq_time, _, topic, m) in enumerate(index):
                 due = t0 + (acq_time - first) / 1e9 / rate
                 delay = due - time.monotonic()
                 if delay > 0.0005:
@@ -94,6 +100,13 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
                         break
                 else:
                     late_max = max(late_max, -delay)
+                if stop.is_set():  # a stop while late (every message due at once) ends it too
+                    break
+                payload = payloads[i]
+                if payload is None:
+                    payload = wire_payload(trial, m)
+                    if loop:
+                        payloads[i] = payload
                 pubs[topic].put(payload, attachment=REPLAY_MARK)
                 published += 1
             loops += 1
@@ -109,6 +122,14 @@ def replay(trial: Trial, cfg: SessionConfig, *, session: str | None = None, rate
     # a command, not a service: no router is an error after a few seconds, not an endless wait
     with open_session(rcfg, timeout_s=5.0) as zs, ServiceRuntime(rcfg, "replay", "replay", stop, session=zs) as rt:
         return go(rt)
+
+
+def wire_payload(trial: Trial, m: Any) -> bytes:
+    """A recorded message as the msgpack payload its sender put: its JSON fields in their order
+    (what `Message.encode` packs), without the file-only header, bytes fields from base64. Not
+    through today's message class: a file recorded by an older fsd (a status with fewer fields)
+    replays as it was recorded."""
+    return msgpack.packb(trial.wire_fields(m), use_bin_type=True)
 
 
 def _with_session(cfg: SessionConfig, session: str) -> SessionConfig:
