@@ -796,7 +796,7 @@ def _field_kinds(cls: type[Message]) -> dict[str, str]:
     return kinds
 
 
-@functools.lru_cache(maxsize=None)
+@functools.cache
 def _bytes_fields(cls: type[Message]) -> tuple[str, ...]:
     """A class's bytes fields (from its type hints: ~1 ms, so once per class, not per message)."""
     return tuple(n for n, k in _field_kinds(cls).items() if k == "bytes")
