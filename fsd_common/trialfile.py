@@ -23,6 +23,7 @@ Reading (calibration, analysis, export, replay):
 
 from __future__ import annotations
 
+import base64
 import fcntl
 import functools
 import json
@@ -508,6 +509,7 @@ class Trial:
         self._loaded_once = False
         self._parsed: dict[str, dict[str, np.ndarray]] = {}
         self._acq: dict[str, AcquisitionTime] = {}
+        self._bytes_of: dict[str, tuple[str, ...]] = {}  # per topic: its class's bytes fields (wire_fields)
         self._load()
 
     def _load(self) -> None:
@@ -642,9 +644,15 @@ class Trial:
     def wire_fields(self, m: RawMessage) -> dict[str, Any]:
         """A message's fields as its sender put them on the wire (the JSON without the file-only
         header, bytes fields from base64), in their order, not checked against today's class."""
+        conv = self._bytes_of.get(m.topic)
+        if conv is None:
+            conv = self._bytes_of[m.topic] = _bytes_fields(self.message_class(m.topic))
         d = json.loads(m.data)
         d.pop(TIME_FIELD, None)
-        return _from_json(self.message_class(m.topic), d)
+        for name in conv:
+            if isinstance(d.get(name), str):
+                d[name] = base64.b64decode(d[name])
+        return d
 
     def messages(self, topic: str) -> list[Message]:
         """The messages of `topic` as their dataclasses, in log_time order."""
@@ -796,9 +804,8 @@ def _field_kinds(cls: type[Message]) -> dict[str, str]:
     return kinds
 
 
-@functools.cache
 def _bytes_fields(cls: type[Message]) -> tuple[str, ...]:
-    """A class's bytes fields (from its type hints: ~1 ms, so once per class, not per message)."""
+    """A class's bytes fields (from its type hints: ~1 ms, so callers look it up once per topic)."""
     return tuple(n for n, k in _field_kinds(cls).items() if k == "bytes")
 
 
