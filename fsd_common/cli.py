@@ -9,6 +9,7 @@ or failed operation, 2 a bad config or bad arguments, 130 interrupted.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import importlib
 import logging
 import math
@@ -233,6 +234,11 @@ def main(argv: list[str] | None = None, registry: Registry | None = None) -> int
     except FsdError as exc:
         print(f"fsd: error: {exc}", file=sys.stderr)
         return 1
+    except BrokenPipeError:  # `fsd trial status | head -1`: the reader has all it wanted
+        # stdout to /dev/null, or the interpreter's own flush at exit fails on the closed pipe again
+        with contextlib.suppress(OSError):
+            os.dup2(os.open(os.devnull, os.O_WRONLY), sys.stdout.fileno())
+        return 0
     except OSError as exc:  # a path the user gave: an --out that is a file, a directory that cannot be made
         where = " -> ".join(str(f) for f in (exc.filename, exc.filename2) if f is not None)
         print(f"fsd: error: {where + ': ' if where else ''}{exc.strerror or exc}", file=sys.stderr)

@@ -103,6 +103,9 @@ def validate(spec: Section, value: Any, file: str, path: str) -> dict[str, Any]:
         each = {}
         for name, sub in value.items():
             key = f"{path}.{name}" if path else str(name)
+            if not isinstance(name, str):  # YAML `1:` is the integer 1: a topic /1/... nobody meant
+                raise ConfigError(file, key, f"a name must be text, got the {_describe(name)}; "
+                                             "quote it or give a word (e.g. drill)")
             try:
                 check_name("section", str(name))
             except ValueError as exc:

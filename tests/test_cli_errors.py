@@ -26,7 +26,7 @@ def test_an_output_path_that_is_a_file_or_cannot_be_made_is_one_line(capsys, tmp
     rc, err = _run(capsys, "schemas", "--out", str(existing))
     assert rc == 1 and err == f"fsd: error: {existing}: File exists"
     rc, err = _run(capsys, "trials", "list", "--data-dir", str(existing / "data"))
-    assert rc == 1 and err.startswith(f"fsd: error: {existing / 'data'}") and "Not a directory" in err
+    assert rc == 1 and err == f"fsd: error: --data-dir {existing / 'data'}: no such directory"
 
 
 def test_a_corrupt_trial_catalog_is_named_with_what_to_do(capsys, tmp_path):
@@ -131,3 +131,26 @@ def test_run_netft_bridge_without_a_name_says_to_give_one():
     r = subprocess.run([sys.executable, "-m", "fsd_common.cli", "run", "netft-bridge", "--config", SIM],
                        capture_output=True, text=True, timeout=60)
     assert r.returncode == 2 and "--name drill" in r.stderr and "Traceback" not in r.stderr, r.stderr
+
+
+def test_a_closed_pipe_ends_a_command_quietly(tmp_path):
+    """`fsd trial status | head -1`: the reader closes early; fsd says nothing and exits 0 (it
+    printed `fsd: error: Broken pipe`)."""
+    import subprocess
+    import sys
+
+    proc = subprocess.Popen([sys.executable, "-m", "services.main", "schemas", "--out", str(tmp_path)],
+                            stdout=subprocess.PIPE, stderr=subprocess.PIPE)
+    assert proc.stdout is not None
+    proc.stdout.close()  # the reader is gone before the first line
+    _, err = proc.communicate(timeout=60)
+    assert proc.returncode == 0, err
+    assert b"Broken pipe" not in err and b"Traceback" not in err, err
+
+
+def test_a_data_dir_that_does_not_exist_is_named_not_made(capsys, tmp_path):
+    """A mistyped --data-dir was created and answered "no trials"."""
+    typo = tmp_path / "fsd-dtaa"
+    assert main(["trials", "list", "--data-dir", str(typo)]) == 1
+    assert f"--data-dir {typo}: no such directory" in capsys.readouterr().err
+    assert not typo.exists()

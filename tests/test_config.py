@@ -45,6 +45,7 @@ def test_shipped_sessions_load(path):
         (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: -3\n", "sensors.drill.rate_hz", "between 1 and 7000"),
         (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    counts_per_force: 5\n", "sensors.drill", "both"),
         (MINIMAL + "robot:\n  adapter: can\n", "robot.adapter", "one of"),
+        (MINIMAL + "sensors:\n  1:\n    address: h:1\n", "sensors.1", "must be text"),
         (MINIMAL + "robot:\n  adapter: udp\n", "robot.address", "required"),
         ("session: [\n", "line", "YAML"),
         (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: 1" + "0" * 400 + "\n", "sensors.drill.rate_hz",

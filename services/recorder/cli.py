@@ -99,7 +99,10 @@ def _add_data_args(p: argparse.ArgumentParser) -> None:
 
 def _data_dir(args: argparse.Namespace) -> Path:
     if args.data_dir:
-        return Path(args.data_dir).expanduser()
+        given = Path(args.data_dir).expanduser()
+        if not given.is_dir():  # a typo would otherwise become a new, empty catalog: "no trials"
+            raise FsdError(f"--data-dir {given}: no such directory")
+        return given
     return load_config(args.config or DEFAULT_SESSION_FILE, REGISTRY.sections).data_dir
 
 
