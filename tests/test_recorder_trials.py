@@ -314,6 +314,29 @@ def test_hostile_values_never_enter_the_file_or_the_catalog(make_session, router
     assert row["status"] == "complete"
 
 
+def test_a_start_during_the_post_roll_waits_for_it_and_starts(make_session, router):
+    """`fsd trial stop` then at once `fsd trial start`: the start used to be refused ("is stopping;
+    stop it first") for a trial already stopping by itself. Now the post-roll runs out, the first
+    file is complete, and the second trial starts."""
+    cfg, rec, keys = _bare_recorder(make_session, router)
+    try:
+        with open_session(cfg) as s:
+            wait_until(lambda: _status(s, keys), timeout=10, what="recorder control")
+            first = call(s, keys, "recorder", "start", {"label": "one", "force": True})
+            s.put(keys.measured_cf("drill"), _good().encode())
+            call(s, keys, "recorder", "stop", {})
+            t0 = time.monotonic()
+            second = call(s, keys, "recorder", "start", {"label": "two", "force": True})
+            waited = time.monotonic() - t0
+            call(s, keys, "recorder", "stop", {})
+            wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle" and x, timeout=5, what="idle")
+    finally:
+        rec.stop()
+    assert waited < 2.0
+    assert read_trial(first["path"]).metadata["trial_end"]["status"] == "complete"
+    assert read_trial(second["path"]).metadata["trial"]["label"] == "two"
+
+
 def test_a_tip_whose_fields_contradict_each_other_never_enters_the_file(make_session, router):
     """A schema-valid TipForce with magnitude 1e6 N and force (0, 0, 0): counted malformed and
     dropped, while a tip that agrees with itself is written."""

@@ -262,12 +262,26 @@ class Recorder:
 
     def _command(self, command: str, args: dict[str, Any]) -> tuple[dict[str, Any], Callable[[], None] | None]:
         if command == "start":
+            self._finish_postroll()
             return self.trials.start(args), self.trials.write_pretrigger
         if command == "stop":
             return self.trials.stop(args), None
         if command == "mark":
             return self.trials.mark(args), None
         return self.status_dict(), None
+
+    def _finish_postroll(self) -> None:
+        """A start while the last trial runs its post-roll: the post-roll ends by itself within
+        postroll_s, so it is run out here (drained and finished, as the loop would) and the start
+        follows, rather than refused with 'stop it first' for a trial already stopped."""
+        t = self.trials.trial
+        q = self.intake.queue
+        while t is not None and t.state == "stopping" and not self.stop.is_set():
+            self._drain(2000)
+            if time.time_ns() >= t.stop_deadline_ns and (not q or q[0][0] > t.stop_deadline_ns):
+                self.trials.finish("complete")
+                return
+            self.stop.wait(0.005)
 
     def _unheard(self, command: str) -> None:
         if command == "start":
