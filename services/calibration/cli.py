@@ -405,8 +405,13 @@ def cmd_hand_force(args: argparse.Namespace) -> int:
             f"Selected: **{sel['model']}** on **{sel['variant']}** features ({report['criterion']['rule']}; "
             f"axes {', '.join(report['criterion']['axes'])}).\n\n"
             "Table 1: percent improvement in RMSE before/after hand-force calibration, per axis, mean over "
-            "held-out trials (the raw model everywhere; 'deployed' uses the linear fallback outside the domain).\n\n"
+            "held-out trials (the raw model everywhere; 'deployed' uses the fitted linear fallback outside the "
+            "domain).\n\n"
             + table1_markdown(report) + "\n"
+            + (f"Fallback: linear {report['fallback']['params']}, scored on {report['fallback']['scored_on']}; "
+               f"extrapolation ratio {report['fallback']['extrapolation_ratio']:.2f}"
+               f"{'' if report['fallback']['extrapolates_sanely'] else ' (NOT SANE: above 10)'}.\n\n"
+               if "fallback" in report else "")
             + (rotated_table1_markdown(report["table1_rotated"]) + "\n" if "table1_rotated" in report else "")
             + tool_weight_markdown(tool.reports.get("tool_weight", {})))
     return _finish(args, art, out, text, report, lambda: hand_force_figure(report, out.with_suffix(".hand-force.png")))
