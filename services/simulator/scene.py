@@ -537,8 +537,13 @@ class RigScene:
     # --- force-limited drilling (docs/simulator.md) ---------------------------------------------------
 
     def force_limit(self, t_ns: int) -> ForceLimit | None:
-        """The wall of the run at t_ns (the controller asks; None: no limiting)."""
-        return self.current(t_ns).limit
+        """The wall of the run at t_ns (None: no limiting). The controller asks every loop, so this
+        takes no lock (a block being computed holds it for ms): a look at the kept runs, and a time
+        past them is the idle loop's, which has none."""
+        for r in reversed(list(self._runs)):
+            if r.start_ns <= t_ns < r.end_ns:
+                return r.limit
+        return None
 
     def feedback(self, t_ns: int, scale: float, hold: bool) -> None:
         """The controller's admittance scale along the tool axis and hold-still, from t_ns (or the
