@@ -187,6 +187,16 @@ def test_refuses_malformed_manifests(toy: tuple[Artifact, dict]) -> None:
     assert a is not None and b is not None and np.linalg.norm(b) > 0
     np.testing.assert_allclose(a, 0.8 * np.asarray(b), rtol=1e-12)
     np.testing.assert_array_equal(scaled.tool_weight("drill", 0.1, -0.2)[0], toy[0].tool_weight("drill", 0.1, -0.2)[0])
+    # the rigid tool's own centre of mass (tool and cable apart): the inertial torque is about it
+    refused(lambda d: d["tool_weight"]["drill"].update(inertia_com=[0.0, 0.0]), "inertia_com")
+    refused(lambda d: d["tool_weight"]["drill"].update(inertia_com=[0.0, 0.0, 3.0]), "inertia_com")
+    refused(lambda d: d["tool_weight"]["drill"].update(inertia_com=[0.0, True, 0.0]), "inertia_com")
+    mm["tool_weight"]["drill"]["inertia_com"] = [0.01, -0.02, 0.05]
+    moved = load_artifact(_with_manifest(raw, mm))
+    w = np.asarray(moved.inertial_load("drill", 0.1, -0.2, acc))
+    np.testing.assert_allclose(w[:3], 0.8 * np.asarray(b)[:3], rtol=1e-12)  # the same inertial force ...
+    np.testing.assert_allclose(w[3:], np.cross([0.01, -0.02, 0.05], w[:3]), atol=1e-15)  # ... at that centre
+    np.testing.assert_array_equal(moved.tool_weight("drill", 0.1, -0.2)[0], toy[0].tool_weight("drill", 0.1, -0.2)[0])
     # not JSON at all / not an object
     text = b"[1, 2]"
     with pytest.raises(CalibrationError, match="not a JSON object"):

@@ -152,6 +152,20 @@ def test_the_inertial_mass_is_identified_on_shuttling_sweeps(tmp_path):
     flat = out[0.0].reports["tool_weight"]["pose_latency"]
     assert flat["inertia_used"] is False and "did not shuttle" in flat["inertia_reason"]
     assert "inertia_scale" not in out[0.0].meta["tool_weight"]["drill"]
+    # tool and cable apart: the centre of mass of what the robot accelerates is the drill's own, not
+    # the static fit's (which the cable's pull at its exit moves), and the inertial torque follows it
+    com, static_com = np.asarray(lat["inertia_com_m"]), np.asarray(rep["drill"]["physics"]["com_m"])
+    true_com = np.asarray(params.drill_com)
+    assert np.linalg.norm(com - true_com) < 0.5 * np.linalg.norm(static_com - true_com), (com, static_com)
+    assert art.meta["tool_weight"]["drill"]["inertia_com"] == lat["inertia_com_m"]
+    for a in ([1.0, 0.0, 0.0], [0.0, 1.0, 0.0], [0.0, 0.0, 1.0]):
+        err = []
+        for which in (art, out[0.0]):  # the rigid tool's centre of mass, the static fit's
+            w = which.inertial_load_many("drill", np.array([0.2]), np.array([-0.1]), np.array([a]))[0]
+            err.append(float(np.linalg.norm(w[3:] - np.cross(true_com, w[:3]))))  # torque of its force at the true centre
+        assert err[0] < 0.5 * err[1], (a, err)
+    md = (tmp_path / "tw-0.004.md").read_text()
+    assert "Tool and cable apart" in md and "the tool's own centre of mass [" in md
 
 
 def _art(fit) -> object:

@@ -28,7 +28,9 @@ Manifest keys::
 
     A tool-weight model may carry inertia_scale (optional, default 1, in (0, 3]): the tool's inertial
     mass over the static fit's, identified on the sweeps' moving samples; the d'Alembert load is the
-    rigid-body model's times it.
+    rigid-body model's times it. And inertia_com (optional, [x, y, z] m, default the static fit's c):
+    the rigid tool's own centre of mass, apart from the cable that hangs from it (the static fit's
+    c is the centre of everything the sensor carries, the cable's pull included).
 
 Model entries (values that are strings are array names)::
 
@@ -88,6 +90,7 @@ FORMAT_VERSION = 1
 # a pose later than this is not latency but a broken link (the compensator marks it stale at 50 ms)
 POSE_LATENCY_MAX_S = 0.2
 INERTIA_SCALE_MAX = 3.0  # inertial over static mass: above this the file is not a tool we know
+INERTIA_COM_MAX_M = 0.5  # the rigid tool's centre of mass further than this from the sensor: not a drill
 SUFFIX = ".fsdcal"
 HAND_VARIANTS = ("wrist-change", "wrist-minus-drill")
 _HEAD = struct.Struct("<7sHQ32s")
@@ -278,6 +281,32 @@ def _tool_weight(arrays: Mapping[str, np.ndarray], spec: Any, where: str) -> Too
     raise CalibrationError(f"malformed manifest: {where}.kind {kind!r} unknown")
 
 
+def _inertia_com(spec: Any, where: str, static: np.ndarray) -> np.ndarray:
+    """The rigid tool's own centre of mass (tool_weight.<sensor>.inertia_com, optional): what the
+    robot accelerates, apart from what hangs from the tool; without it the static fit's (cable's
+    pull included), as before it was identified."""
+    if "inertia_com" not in spec:
+        return static
+    v = spec["inertia_com"]
+    if not (isinstance(v, list) and len(v) == 3 and all(isinstance(x, (int, float)) and not isinstance(x, bool)
+                                                        and math.isfinite(x) for x in v)):
+        raise CalibrationError(f"malformed manifest: {where}.inertia_com must be three finite numbers (m)")
+    c = np.asarray(v, dtype=np.float64)
+    if float(np.linalg.norm(c)) > INERTIA_COM_MAX_M:
+        raise CalibrationError(f"malformed manifest: {where}.inertia_com {v} is more than {INERTIA_COM_MAX_M} m "
+                               "from the sensor")
+    return c
+
+
+def _inertial_matrix(m: PhysicsEval, spec: Any, where: str) -> list[list[float]]:
+    """[sA; [c]x sA] (6, 3): the rigid tool's d'Alembert load per unit of -Rᵀa, with its inertial mass
+    (static mass times inertia_scale) and its own centre of mass (inertia_com, else the static fit's)."""
+    A = m.A * _inertia_scale(spec, where)
+    cx, cy, cz = _inertia_com(spec, where, m.c).tolist()
+    skew = np.array([[0.0, -cz, cy], [cz, 0.0, -cx], [-cy, cx, 0.0]])
+    return np.vstack([A, skew @ A]).tolist()
+
+
 def _inertia_scale(spec: Any, where: str) -> float:
     if "inertia_scale" not in spec:
         return 1.0  # written before the scale was identified: the static mass
@@ -457,7 +486,7 @@ class Artifact:
             self._tool_fn = {s: m.fn for s, m in self._tool.items()}
             # the rigid-body part of each tool-weight model, for the inertial load: [A; [c]x A] (6, 3)
             # times the inertial/static mass identified on the sweeps (tool_weight.<sensor>.inertia_scale)
-            self._inertia = {s: ((m.physics_eval._M * _inertia_scale(tw[s], f"tool_weight.{s}")).tolist(),
+            self._inertia = {s: (_inertial_matrix(m.physics_eval, tw[s], f"tool_weight.{s}"),
                                  m.physics_eval.convention)
                              for s, m in self._tool.items() if m.physics_eval is not None}
             # the compensator's usual batch in a few numpy calls (None where the models are not covered)

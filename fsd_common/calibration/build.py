@@ -71,14 +71,22 @@ class ArtifactBuilder:
                      "axis_degrees": [int(d) for d in axis_degrees]}
         self._tool[sensor] = spec
 
-    def set_inertia_scale(self, sensor: str, scale: float) -> None:
+    def set_inertia_scale(self, sensor: str, scale: float, com: Any = None) -> None:
         """The tool's inertial mass over its static one (identified on the sweeps' moving samples):
-        the compensator's d'Alembert load is the rigid-body model's times this."""
+        the compensator's d'Alembert load is the rigid-body model's times this; `com` (3,) m: the
+        rigid tool's own centre of mass (None: the static fit's)."""
         if sensor not in self._tool:
             raise CalibrationError(f"no tool-weight model for sensor {sensor!r} to scale the inertia of")
         if not (math.isfinite(scale) and 0.0 < scale <= INERTIA_SCALE_MAX):
             raise CalibrationError(f"inertia scale {scale!r} of sensor {sensor!r} is not in (0, {INERTIA_SCALE_MAX}]")
-        self._tool[sensor] = dict(self._tool[sensor]) | {"inertia_scale": float(scale)}
+        spec = dict(self._tool[sensor]) | {"inertia_scale": float(scale)}
+        spec.pop("inertia_com", None)
+        if com is not None:
+            c = [float(x) for x in np.asarray(com, dtype=np.float64).reshape(3)]
+            if not all(math.isfinite(x) for x in c):
+                raise CalibrationError(f"inertial centre of mass {com!r} of sensor {sensor!r} is not finite")
+            spec["inertia_com"] = c
+        self._tool[sensor] = spec
 
     def set_hand_force(self, *, variant: str, orientation: bool, drill_to_wrist: np.ndarray, model: Any,
                        fallback: Any, domain: Domain) -> None:

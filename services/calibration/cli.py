@@ -270,7 +270,7 @@ def _tool_weight(args: argparse.Namespace) -> int:
                                         inertial=lambda r, t, a: _inertial(art, r, t, a))
     b.pose_latency_s = latency["latency_s"]
     if latency.get("inertia_used"):
-        b.set_inertia_scale("drill", latency["inertia_scale"])
+        b.set_inertia_scale("drill", latency["inertia_scale"], latency.get("inertia_com_m"))
     reports["pose_latency"] = latency
     reports["fit_seconds"] = round(time.perf_counter() - t0, 2)
     b.reports["tool_weight"] = reports

@@ -28,6 +28,15 @@ def tool_weight_markdown(reports: dict[str, Any]) -> str:
         if lat.get("inertia_used"):
             lines += [f"Inertial mass {lat['inertia_scale']:.3f} × the drill's static fit ({lat['inertia_reason']}): "
                       "the compensator's d'Alembert load uses it; the static fit also weighs the cable's pull.", ""]
+            mass = (reports.get("drill") or {}).get("physics", {}).get("mass_kg")
+            com = lat.get("inertia_com_m")
+            if isinstance(mass, (int, float)):
+                lines += [f"Tool and cable apart (drill sensor): the rigid tool {1e3 * lat['inertia_scale'] * mass:.1f} g "
+                          f"(moves with the robot), what hangs from it {1e3 * (1 - lat['inertia_scale']) * mass:+.1f} g "
+                          f"(static only) of the static fit's {1e3 * mass:.1f} g; the tool's own centre of mass "
+                          + (f"{[round(1e3 * x, 1) for x in com]} mm ({lat.get('inertia_com_reason', '')})" if com
+                             else f"not told ({lat.get('inertia_com_reason', 'not asked')}): the static fit's")
+                          + ".", ""]
         elif "inertia_reason" in lat:
             lines += [f"Inertial mass: the static fit's ({lat['inertia_reason']}).", ""]
     for sensor, r in reports.items():

@@ -311,6 +311,50 @@ INERTIA_MIN_ACC = 0.5        # m/s²: ... for the inertial mass to be told from 
 INERTIA_SCALE_RANGE = (0.3, 2.0)  # inertial / static mass outside this: something else is wrong
 
 
+INERTIA_COM_MIN_SPREAD = 0.1  # smallest over largest singular value of the torque design: below, one direction
+
+
+def rigid_com(parts: Sequence[tuple[np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray, np.ndarray | None]],
+              lag: float, predict: Callable[[np.ndarray, np.ndarray], np.ndarray], inertial: InertialFn,
+              scale: float) -> dict[str, Any]:
+    """The rigid tool's own centre of mass, apart from what hangs from it: on the moving samples
+    (at the pose latency `lag`) the residual of the static model is the d'Alembert load of what the
+    robot accelerates, [F; c × F] with F = scale × the static body's inertial force, so the torque
+    residual is linear in c (c × F = -[F]ₓ c) and least squares gives it. The static fit's centre
+    of mass is that of everything the sensor carries, the cable's pull (at the cable exit) included.
+    Needs accelerations in at least two directions (the shuttles along x, y and z); returns
+    {inertia_com_m (3 floats) or None, inertia_com_reason}."""
+    rows, rhs = [], []
+    for t, roll, tilt, tq, w, acc in parts:
+        if acc is None:
+            continue
+        r_q, t_q = np.interp(tq + lag, t, roll), np.interp(tq + lag, t, tilt)
+        a_q = np.column_stack([np.interp(tq + lag, t, acc[:, j]) for j in range(3)])
+        keep = np.linalg.norm(a_q, axis=1) > INERTIA_MIN_ACC
+        if not keep.any():
+            continue
+        F = scale * inertial(r_q[keep], t_q[keep], a_q[keep])[:, :3]
+        res = (w[keep] - predict(r_q[keep], t_q[keep]))[:, 3:]
+        z = np.zeros(len(F))
+        skew = np.stack([np.stack([z, -F[:, 2], F[:, 1]], -1), np.stack([F[:, 2], z, -F[:, 0]], -1),
+                         np.stack([-F[:, 1], F[:, 0], z], -1)], -2)
+        rows.append((-skew).reshape(-1, 3))
+        rhs.append(res.reshape(-1))
+    if not rows:
+        return {"inertia_com_m": None, "inertia_com_reason": "no accelerated samples"}
+    M, r = np.vstack(rows), np.concatenate(rhs)
+    sv = np.linalg.svd(M, compute_uv=False)
+    if sv[-1] < INERTIA_COM_MIN_SPREAD * sv[0]:
+        return {"inertia_com_m": None, "inertia_com_reason": "the tool was accelerated along too few directions to "
+                "tell its centre of mass (shuttle it along x, y and z): the static fit's is kept"}
+    c = np.linalg.lstsq(M, r, rcond=None)[0]
+    if float(np.linalg.norm(c)) > 0.5:
+        return {"inertia_com_m": None, "inertia_com_reason": f"fitted centre of mass {np.round(c, 3).tolist()} m is "
+                "implausibly far from the sensor: the static fit's is kept"}
+    return {"inertia_com_m": [round(float(x), 5) for x in c],
+            "inertia_com_reason": f"from the torques of {len(r) // 3} accelerated samples"}
+
+
 def estimate_pose_latency(series: Sequence[PoseWrench], predict: Callable[[np.ndarray, np.ndarray], np.ndarray],
                           tip_offset_m: float, inertial: InertialFn | None = None) -> dict[str, Any]:
     """How late the robot's pose reaches the PC, from the tool-weight sweeps: while the robot turns,
@@ -378,6 +422,8 @@ def estimate_pose_latency(series: Sequence[PoseWrench], predict: Callable[[np.nd
         if lo <= s_best <= hi:
             out |= {"inertia_scale": round(s_best, 4), "inertia_used": True,
                     "inertia_reason": f"from {n_acc} moving samples with a linear acceleration"}
+            assert inertial is not None  # with_inertia
+            out |= rigid_com(parts, float(LATENCY_GRID_S[best]), predict, inertial, s_best)
         else:
             out["inertia_reason"] = (f"fitted inertial/static mass {s_best:.2f} is outside {lo}..{hi}: the static "
                                      f"mass is kept (check the sweep, the pose latency and the sensor frame)")
