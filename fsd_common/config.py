@@ -332,8 +332,12 @@ RIG = Section(
                                       doc="how the robot composes roll and tilt: roll-tilt = Rx(roll)·Ry(tilt), "
                                           "tilt-roll = Ry(tilt)·Rx(roll)"),
         "serials": Field(dict, default={}, check=_serials, doc="sensor serial numbers, e.g. {drill: FT12345}"),
+        "burr_radius_m": Field(float, default=0.0, check=rig.check_burr_radius,
+                               doc="the burr head's radius (half its diameter), m: the tip force's lever arm is "
+                                   "tip_offset_m - burr_radius_m, to the burr's centre"),
         "source": Field(str, default="", doc="where the values come from (e.g. CAD rev C, measured 2026-11-02)"),
-    }
+    },
+    rules=(rig.burr_radius_rule,),
 )
 
 BACKBONE: dict[str, Field | Section] = {

@@ -51,6 +51,7 @@ from fsd_common.compensation.pipeline import (
     Vec6,
     compensate,
     compensate_rows,
+    lever_arm,
 )
 from fsd_common.compensation.predict import REFIT_S, MotionPredictor
 from fsd_common.compensation.tracks import Pose, PoseTrack, WristTrack, pose_latency_ns
@@ -399,7 +400,7 @@ class Compensator:
 
     def _in_force(self) -> tuple[str, float, Vec6]:
         act = self.active
-        d = act.artifact.tip_offset_m if act.artifact is not None else self.s.fallback_tip_offset_m
+        d = lever_arm(act.artifact) if act.artifact is not None else self.s.fallback_tip_offset_m
         return act.id, d, act.offset
 
     def _set_offset(self, offset: Vec6, stamp: int, pose: tuple[float, float]) -> None:
