@@ -141,9 +141,13 @@ class TipSender:
     def _run_udp(self) -> None:
         """Keepalive: the newest state at the alarm rate while no tip comes (stale once none came for
         alarm_stale_s, or none ever), so the controller can tell silence from "no force"."""
-        while not self.stop.wait(self.alarm_period / 2):
-            if time.monotonic() - self._last_tx < self.alarm_period:
+        wait = self.alarm_period
+        while not self.stop.wait(wait):
+            idle = time.monotonic() - self._last_tx
+            if idle < self.alarm_period:  # a datagram went meanwhile: wake when its period is up
+                wait = max(self.alarm_period - idle, 0.001)
                 continue
+            wait = self.alarm_period
             now = time.time_ns()
             latest = self.latest
             if latest is None or now - self._last_tip_ns > self.alarm_stale_ns:
