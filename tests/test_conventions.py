@@ -167,11 +167,31 @@ def test_the_robot_bridge_hands_the_session_convention_to_its_adapter() -> None:
     assert '"roll_tilt_convention": convention' in src and "cfg.rig" in src
 
 
+@pytest.mark.parametrize("convention", CONVENTIONS)
+def test_the_motion_predictor_turns_its_tool_frame_prediction_into_the_world_in_the_convention(convention: str) -> None:
+    """MotionPredictor(convention=...): the fit's tool-frame targets and the live prediction's world
+    axes use R(roll, tilt) of that convention (fsd_common.rig.rotation_in_world)."""
+    import inspect as _inspect
+
+    from fsd_common.compensation.predict import MotionPredictor, identify
+    from fsd_common.compensation.tracks import PoseTrack
+
+    assert "convention" in _inspect.signature(identify).parameters
+    pred = MotionPredictor(PoseTrack(10**8, 0.05, 0.005), convention=convention)
+    a_tool = (0.3, -0.2, 0.5)
+    pred._coef = np.zeros((1, 3))  # a model in force; its prediction put by hand
+    pred._acc_t, pred._acc = [1000], [a_tool]
+    for r, t in POSES:
+        (got,) = pred.acc_many([1000], [r], [t], [(0.0, 0.0, 0.0)])
+        want = np.clip(ref_rotation(r, t, convention) @ np.array(a_tool), -5.0, 5.0)
+        np.testing.assert_allclose(got, want, atol=1e-12)
+    with pytest.raises(ValueError, match="convention"):
+        MotionPredictor(PoseTrack(10**8, 0.05, 0.005), convention="yaw-pitch")
+
+
 # --- places that compose roll and tilt without the convention (owned elsewhere; issue 28 item 4) ---
 
 IGNORES = [
-    ("fsd_common.compensation.predict", "_rotations", "the wrist-predicted acceleration's R(roll, tilt) is Rx·Ry"),
-    ("fsd_common.compensation.predict", "MotionPredictor.acc_many", "R(roll, tilt) @ a_tool written out as Rx·Ry"),
     ("services.analysis.registration", "ee_rotations", "the registration's end-effector orientations are Rx·Ry"),
 ]
 

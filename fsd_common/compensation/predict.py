@@ -43,6 +43,7 @@ from dataclasses import dataclass
 import numpy as np
 
 from fsd_common.compensation.tracks import ACC_MAX_M_S2, ACC_STATES, PoseTrack
+from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION, rotation_in_world
 
 TAUS_S = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)  # the filter bank's time constants
 FIT_S = 4.0  # seconds of streams each fit uses
@@ -77,15 +78,6 @@ class Admittance:
     def summary(self) -> dict[str, float]:
         return {"r2_acceleration": round(self.r2_acceleration, 4), "r2_lagged": round(self.r2_lagged, 4),
                 "used": float(self.used)}
-
-
-def _rotations(roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
-    """R(roll, tilt) = Rx(roll) @ Ry(tilt) for each row: (N, 3, 3) (fsd_common.kinematics.rotation)."""
-    cr, sr, ct, st = np.cos(roll), np.sin(roll), np.cos(tilt), np.sin(tilt)
-    z = np.zeros_like(roll)
-    return np.stack([np.stack([ct, z, st], -1),
-                     np.stack([sr * st, cr, -sr * ct], -1),
-                     np.stack([-cr * st, sr, cr * ct], -1)], -2)
 
 
 def _slope(v: np.ndarray, period_s: float) -> np.ndarray:
@@ -145,13 +137,14 @@ class _Ridge:
 
 
 def identify(state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.ndarray, wrist_t: np.ndarray,
-             wrist: np.ndarray, latency_ns: int, lag_ns: int) -> Admittance | None:
+             wrist: np.ndarray, latency_ns: int, lag_ns: int, convention: str = DEFAULT_CONVENTION) -> Admittance | None:
     """The predictor over these streams (module doc), or None when there is nothing to fit.
 
     state_t: (N,) state stamps (host clock, as PoseTrack keeps them); vel (N, 3) world x/y/z
     velocities; roll, tilt (N,); wrist_t (M,) acquisition times; wrist (M, 6); latency_ns: how
     late the states are; lag_ns: how old the states' own acceleration estimate is at a drill
-    sample (the baseline a used model must beat)."""
+    sample (the baseline a used model must beat); convention: how the robot composes roll and
+    tilt (the session's rig.roll_tilt_convention)."""
     if state_t.size < MIN_STATES or wrist_t.size < 50:
         return None
     if float(np.sqrt((vel ** 2).sum(1).mean())) < MIN_SPEED_M_S:
@@ -166,7 +159,7 @@ def identify(state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.nd
     a_meas = _slope(vel, period_s)  # the slope over states i..i+4 belongs to state i+mid
     n = a_meas.shape[0]
     t_c = (state_t - latency_ns)[mid:mid + n]
-    R = _rotations(roll[mid:mid + n], tilt[mid:mid + n])
+    R = rotation_in_world(roll[mid:mid + n], tilt[mid:mid + n], convention)
     a_tool = np.einsum("nji,nj->ni", R, a_meas)
     # the filters need a few of their longest time constants to forget their start
     inside = (t_c >= wrist_t[0] + int(3 * TAUS_S[-1] * 1e9)) & (t_c <= wrist_t[-1])
@@ -200,8 +193,11 @@ class MotionPredictor:
     (`snapshot` under that thread's lock, `identify` anywhere, `install`), predicted accelerations
     out (`acc_many`)."""
 
-    def __init__(self, poses: PoseTrack, lag_ns: int | None = None) -> None:
+    def __init__(self, poses: PoseTrack, lag_ns: int | None = None, convention: str = DEFAULT_CONVENTION) -> None:
+        if convention not in CONVENTIONS:
+            raise ValueError(f"roll/tilt convention {convention!r} is not one of {', '.join(CONVENTIONS)}")
         self.poses = poses
+        self.convention = convention
         self.lag_ns = lag_ns  # None: the pose latency + two states (the states' estimate's own age)
         self.model: Admittance | None = None
         self.fits = 0
@@ -279,7 +275,8 @@ class MotionPredictor:
         lag = self.lag_ns if self.lag_ns is not None else lat + 2 * period
         with threadpool_limits(1):
             state_t, vel, roll, tilt, wrist_t, wrist = snap
-            return identify(state_t, vel, roll, tilt, wrist_t, wrist, latency_ns=lat, lag_ns=lag)
+            return identify(state_t, vel, roll, tilt, wrist_t, wrist, latency_ns=lat, lag_ns=lag,
+                            convention=self.convention)
 
     def install(self, m: Admittance | None) -> None:
         """Put `m` in force (under the feeding thread's lock): predictions start with the next wrist sample."""
@@ -307,12 +304,14 @@ class MotionPredictor:
                  accs: list[tuple[float, float, float]]) -> list[tuple[float, float, float]]:
         """World-axis accelerations at drill `stamps` (acquisition times): the wrist's prediction of
         the newest wrist sample at or before each stamp (at most HOLD_NS old; interpolated when a
-        later one exists), else `accs` as they are."""
+        later one exists), turned into world axes by R(roll, tilt) in the predictor's convention,
+        else `accs` as they are."""
         at = self._acc_t
         if self._coef is None or not at:
             return accs
         out = list(accs)
         lim = ACC_MAX_M_S2
+        tilt_first = self.convention == "tilt-roll"
         for i, stamp in enumerate(stamps):
             j = bisect_right(at, stamp)
             if j == 0 or stamp - at[j - 1] > HOLD_NS:
@@ -325,10 +324,15 @@ class MotionPredictor:
             else:
                 a = self._acc[j - 1]
             cr, sr, ct, st = math.cos(rolls[i]), math.sin(rolls[i]), math.cos(tilts[i]), math.sin(tilts[i])
-            # R(roll, tilt) @ a_tool, written out (fsd_common.kinematics.rotation)
-            w0 = ct * a[0] + st * a[2]
-            w1 = sr * st * a[0] + cr * a[1] - sr * ct * a[2]
-            w2 = -cr * st * a[0] + sr * a[1] + cr * ct * a[2]
+            # R @ a_tool written out (fsd_common.rig.rotation_in_world): a 3x3 in numpy costs more
+            if tilt_first:  # Ry(tilt) @ Rx(roll)
+                w0 = ct * a[0] + st * sr * a[1] + st * cr * a[2]
+                w1 = cr * a[1] - sr * a[2]
+                w2 = -st * a[0] + ct * sr * a[1] + ct * cr * a[2]
+            else:  # Rx(roll) @ Ry(tilt)
+                w0 = ct * a[0] + st * a[2]
+                w1 = sr * st * a[0] + cr * a[1] - sr * ct * a[2]
+                w2 = -cr * st * a[0] + sr * a[1] + cr * ct * a[2]
             out[i] = (max(-lim, min(lim, w0)), max(-lim, min(lim, w1)), max(-lim, min(lim, w2)))
             self.predicted += 1
         return out

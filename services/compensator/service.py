@@ -64,6 +64,7 @@ from fsd_common.messages import (
     finite,
     wire,
 )
+from fsd_common.rig import DEFAULT_CONVENTION
 from fsd_common.service import ServiceRuntime, recovering_subscriber
 from services.compensator.config import Settings
 from services.compensator.intake import Intake, WrenchLike
@@ -97,7 +98,9 @@ class Compensator:
         self.wrists = WristTrack(settings.wrist_skew_ns)
         # the robot's acceleration predicted from the wrist (fsd_common.compensation.predict): only
         # the inertial load uses it, and only while its identified model beats the states' estimate
-        self.predictor = MotionPredictor(self.poses) if settings.inertia and getattr(settings, "predict_motion", True) else None
+        convention = (rt.cfg.rig or {}).get("roll_tilt_convention") or DEFAULT_CONVENTION
+        self.predictor = (MotionPredictor(self.poses, convention=convention)
+                          if settings.inertia and getattr(settings, "predict_motion", True) else None)
         self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s, self.predictor)
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
