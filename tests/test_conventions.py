@@ -189,19 +189,19 @@ def test_the_motion_predictor_turns_its_tool_frame_prediction_into_the_world_in_
         MotionPredictor(PoseTrack(10**8, 0.05, 0.005), convention="yaw-pitch")
 
 
-# --- places that compose roll and tilt without the convention (owned elsewhere; issue 28 item 4) ---
+@pytest.mark.parametrize("convention", CONVENTIONS)
+def test_the_registrations_end_effector_orientations(convention: str) -> None:
+    """services/analysis/registration.py: the pose-aware phantom registration composes roll and
+    tilt in the convention its artifact's physics model was fitted in."""
+    from services.analysis.registration import convention_of, ee_rotations
 
-IGNORES = [
-    ("services.analysis.registration", "ee_rotations", "the registration's end-effector orientations are Rx·Ry"),
-]
+    roll, tilt = np.array([p[0] for p in POSES]), np.array([p[1] for p in POSES])
+    Rs = ee_rotations(roll, tilt, convention)
+    for i, (r, t) in enumerate(POSES):
+        np.testing.assert_allclose(Rs[i], ref_rotation(r, t, convention), atol=1e-12)
 
+    class _Art:
+        meta = {"tool_weight": {"drill": {"physics": {"convention": convention}}}}
 
-@pytest.mark.parametrize(("module", "name", "why"), IGNORES)
-@pytest.mark.xfail(strict=True, reason="composes roll and tilt as roll-tilt whatever the session's convention")
-def test_these_take_the_convention_too(module: str, name: str, why: str) -> None:
-    import importlib
-
-    obj: Any = importlib.import_module(module)
-    for part in name.split("."):
-        obj = getattr(obj, part)
-    assert "convention" in inspect.signature(obj).parameters, f"{module}.{name}: {why}"
+    assert convention_of(_Art()) == convention
+    assert convention_of(object()) == "roll-tilt"  # no physics model: the default

@@ -20,6 +20,8 @@ from dataclasses import dataclass
 
 import numpy as np
 
+from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION, rotation_in_world
+
 
 @dataclass(frozen=True)
 class Registration:
@@ -112,36 +114,45 @@ def mount_from_artifact(artifact: object) -> np.ndarray | None:
     return r_t.T
 
 
-def ee_rotations(roll: np.ndarray, tilt: np.ndarray) -> np.ndarray:
-    """(n, 3, 3) end-effector orientations R = Rx(roll) Ry(tilt) (fsd_common.kinematics), vectorised."""
-    cr, sr, ct, st = np.cos(roll), np.sin(roll), np.cos(tilt), np.sin(tilt)
-    z, o = np.zeros_like(cr), np.ones_like(cr)
-    rx = np.stack([np.stack([o, z, z], -1), np.stack([z, cr, -sr], -1), np.stack([z, sr, cr], -1)], -2)
-    ry = np.stack([np.stack([ct, z, st], -1), np.stack([z, o, z], -1), np.stack([-st, z, ct], -1)], -2)
-    return rx @ ry
+def ee_rotations(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
+    """(n, 3, 3) end-effector orientations R(roll, tilt) in the robot's convention
+    (fsd_common.rig.rotation_in_world; roll-tilt = Rx(roll) Ry(tilt))."""
+    return rotation_in_world(np.asarray(roll, float), np.asarray(tilt, float), convention)
 
 
-def drill_to_world(q: np.ndarray, roll: np.ndarray, tilt: np.ndarray, r_mount: np.ndarray) -> np.ndarray:
+def convention_of(artifact: object) -> str:
+    """The roll/tilt convention the artifact's drill physics model was fitted in (roll-tilt when it
+    has none: artifacts from before it was stored)."""
+    try:
+        conv = artifact.meta["tool_weight"]["drill"]["physics"].get("convention")  # type: ignore[attr-defined]
+    except (AttributeError, KeyError, TypeError):
+        return DEFAULT_CONVENTION
+    return conv if conv in CONVENTIONS else DEFAULT_CONVENTION
+
+
+def drill_to_world(q: np.ndarray, roll: np.ndarray, tilt: np.ndarray, r_mount: np.ndarray,
+                   convention: str = DEFAULT_CONVENTION) -> np.ndarray:
     """Drill-frame vectors (n, 3) into the world frame at each sample's pose."""
-    return np.einsum("nij,nj->ni", ee_rotations(roll, tilt), np.asarray(q, float) @ r_mount.T)
+    return np.einsum("nij,nj->ni", ee_rotations(roll, tilt, convention), np.asarray(q, float) @ r_mount.T)
 
 
-def world_to_drill(v: np.ndarray, roll: np.ndarray, tilt: np.ndarray, r_mount: np.ndarray) -> np.ndarray:
+def world_to_drill(v: np.ndarray, roll: np.ndarray, tilt: np.ndarray, r_mount: np.ndarray,
+                   convention: str = DEFAULT_CONVENTION) -> np.ndarray:
     """World-frame vectors (n, 3) into the drill frame at each sample's pose."""
-    return np.einsum("nji,nj->ni", ee_rotations(roll, tilt), np.asarray(v, float)) @ r_mount
+    return np.einsum("nji,nj->ni", ee_rotations(roll, tilt, convention), np.asarray(v, float)) @ r_mount
 
 
 def fit_pose_aware(phantom: np.ndarray, tip: np.ndarray, roll: np.ndarray, tilt: np.ndarray,
-                   r_mount: np.ndarray) -> tuple[Registration, np.ndarray]:
+                   r_mount: np.ndarray, convention: str = DEFAULT_CONVENTION) -> tuple[Registration, np.ndarray]:
     """Fit B (phantom->world) from contact pairs at their poses; returns (fit in the world frame,
     R_home = R_mountᵀ B, the proper phantom->drill rotation at the home pose to store)."""
-    reg = fit_registration(phantom, drill_to_world(tip, roll, tilt, r_mount))
+    reg = fit_registration(phantom, drill_to_world(tip, roll, tilt, r_mount, convention))
     b = reg.sign * reg.matrix
     return reg, r_mount.T @ b
 
 
 def apply_pose_aware(r_home: np.ndarray, sign: int, phantom: np.ndarray, roll: np.ndarray, tilt: np.ndarray,
-                     r_mount: np.ndarray) -> np.ndarray:
+                     r_mount: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
     """Phantom forces (n, 3) into the drill frame at each sample's pose (see the section comment)."""
     world = sign * (np.asarray(phantom, float) @ (r_mount @ r_home).T)
-    return world_to_drill(world, roll, tilt, r_mount)
+    return world_to_drill(world, roll, tilt, r_mount, convention)

@@ -322,9 +322,9 @@ def _score(res: TrialResult, trial: Trial, tip: TipStream, seg: Segmentation, t_
         res.comparison = "components"
         r_mount = pose_aware_mount(artifact)
         if r_mount is not None and pose is not None:
-            from services.analysis.registration import apply_pose_aware
+            from services.analysis.registration import apply_pose_aware, convention_of
 
-            truth_cmp = apply_pose_aware(sign * m, sign, truth_xyz, pose[0], pose[1], r_mount)
+            truth_cmp = apply_pose_aware(sign * m, sign, truth_xyz, pose[0], pose[1], r_mount, convention_of(artifact))
             res.comparison = "components (pose-aware)"
         else:
             truth_cmp = apply_registration(m, truth_xyz)

@@ -38,7 +38,12 @@ def cmd_registration(args: argparse.Namespace) -> int:
     import numpy as np
 
     from fsd_common.calibration.artifact import save_artifact
-    from services.analysis.registration import fit_pose_aware, fit_registration, mount_from_artifact
+    from services.analysis.registration import (
+        convention_of,
+        fit_pose_aware,
+        fit_registration,
+        mount_from_artifact,
+    )
     from services.analysis.trials import contact_pairs
 
     data_dir = data_dir_of(args)
@@ -52,7 +57,7 @@ def cmd_registration(args: argparse.Namespace) -> int:
     r_mount = mount_from_artifact(artifact)
     pose_aware = r_mount is not None and pairs.has_poses
     if r_mount is not None and pose_aware:
-        reg, proper = fit_pose_aware(pairs.phantom, pairs.tip, pairs.roll, pairs.tilt, r_mount)
+        reg, proper = fit_pose_aware(pairs.phantom, pairs.tip, pairs.roll, pairs.tilt, r_mount, convention_of(artifact))
         how = "pose-aware: phantom->world fitted with the drill mount of the artifact's physics model"
     else:
         reg = fit_registration(pairs.phantom, pairs.tip)
