@@ -358,6 +358,36 @@ def test_alarm_hysteresis():
     assert a.update(2.5, ("moving",)) == LIMIT   # inside the domain a force above the limit is a limit
 
 
+@settings(max_examples=200, deadline=None)
+@given(warn=st.floats(0.01, 10.0), extra=st.floats(0.0, 10.0), share=st.floats(0.0, 0.999),
+       forces=st.lists(st.floats(0.0, 30.0), min_size=1, max_size=30))
+@example(warn=1.0, extra=1.0, share=0.999, forces=[0.1, 1.5, 2.5, 0.5])
+def test_for_any_valid_levels_the_alarm_clears_at_zero_force_and_meets_its_levels(warn, extra, share, forces):
+    """Any warn <= limit with 0 <= hysteresis < warn: whatever came before, 0 N reads ok; at or
+    above the limit it reads limit, from warn up at least warn, below warn - hysteresis ok, and
+    limit never below limit - hysteresis. ForceAlarm(1, 2, 5) read
+    `limit` at 0 N for ever after one excursion (issue 30): such levels are refused."""
+    limit, hyst = warn + extra, share * warn
+    a = ForceAlarm(warn, limit, hyst)
+    for f in forces:
+        st_ = a.update(f)
+        if f >= limit:
+            assert st_ == LIMIT
+        elif f < warn - hyst:
+            assert st_ == OK, (f, warn, limit, hyst)
+        elif f >= warn:
+            assert st_ in (WARN, LIMIT)
+        if st_ == LIMIT:
+            assert f >= limit - hyst
+    assert a.update(0.0) == OK
+
+
+@pytest.mark.parametrize(("warn", "limit", "hyst"), [(1.0, 2.0, 5.0), (1.0, 2.0, 1.0), (1.0, 2.0, -0.1)])
+def test_levels_whose_alarm_could_not_clear_are_refused(warn, limit, hyst):
+    with pytest.raises(ValueError, match="hysteresis"):
+        ForceAlarm(warn, limit, hyst)
+
+
 # --- the batch form used when a backlog builds up ---------------------------------------------------
 
 

@@ -152,6 +152,18 @@ def test_a_key_given_twice_is_refused_with_both_lines():
     assert "given twice" in err.value.reason and "line" in err.value.reason
 
 
+def test_hysteresis_at_or_above_warn_is_refused_at_load_so_fsd_up_starts_nothing(tmp_path):
+    """compensator.hysteresis_n >= warn_n passed the check, and the alarm never cleared (issue 30)."""
+    bad = tmp_path / "bad.yaml"
+    bad.write_text(MINIMAL + "compensator:\n  warn_n: 1.0\n  limit_n: 2.0\n  hysteresis_n: 1.0\n")
+    with pytest.raises(ConfigError) as err:
+        parse_config(bad.read_text(), str(bad))
+    assert err.value.key == "compensator.hysteresis_n" and "warn_n" in err.value.reason
+    r = subprocess.run([sys.executable, "-m", "fsd_common.cli", "up", str(bad)], capture_output=True, text=True,
+                       timeout=60)
+    assert r.returncode == 2 and "compensator.hysteresis_n" in r.stderr
+
+
 def test_warn_above_limit_is_refused_at_load_so_fsd_up_starts_nothing(tmp_path):
     bad = tmp_path / "bad.yaml"
     bad.write_text(MINIMAL + "compensator:\n  warn_n: 3\n  limit_n: 2\n")

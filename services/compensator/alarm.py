@@ -27,6 +27,9 @@ class ForceAlarm:
     def __init__(self, warn_n: float, limit_n: float, hysteresis_n: float) -> None:
         if limit_n < warn_n:
             raise ValueError("limit level below warning level")
+        if not 0.0 <= hysteresis_n < warn_n:  # at >= warn_n a raised state could never clear
+            raise ValueError(f"hysteresis {hysteresis_n:g} N must be at least 0 and below the warning level "
+                             f"{warn_n:g} N")
         self.warn_n = warn_n
         self.limit_n = limit_n
         self.hysteresis_n = hysteresis_n

@@ -47,6 +47,10 @@ SECTION = Section(
         "pose_latency_s": Field(float, default=None, check=in_range(-0.2, 0.2),
                                 doc="how late robot states arrive, s; unset = the artifact's pose_latency_s "
                                     "(estimated on the tool-weight sweeps)"),
+        "predict_motion": Field(bool, default=True,
+                                doc="predict the robot's acceleration from the wrist (an admittance identified "
+                                    "online, used only while it beats the late robot states) for the inertial "
+                                    "load; with inertia only (docs/compensator.md)"),
         "pose_wait_s": Field(float, default=0.0, check=in_range(0.0, 0.5),
                              doc="hold each drill sample up to this long for the robot states around it "
                                  "(pose interpolated, acceleration centred, not extrapolated); the tip comes "
@@ -95,7 +99,12 @@ SECTION = Section(
                                           "for the alarm state (std_msgs/String ok/warn/limit/stale); '' = none"),
     },
     rules=(lambda sec: ("limit_n", f"must be >= warn_n ({sec['warn_n']:g} N), got {sec['limit_n']:g}")
-           if sec["limit_n"] < sec["warn_n"] else None,),
+           if sec["limit_n"] < sec["warn_n"] else None,
+           # a state is left only below its level less the hysteresis: at >= warn_n the alarm would
+           # never fall back to ok, even at 0 N, until a restart (issue 30)
+           lambda sec: ("hysteresis_n", f"must be below warn_n ({sec['warn_n']:g} N), got {sec['hysteresis_n']:g}: "
+                                        "an alarm it raised could never clear")
+           if sec["hysteresis_n"] >= sec["warn_n"] else None),
 )
 
 
@@ -115,6 +124,7 @@ class Settings:
     moving_rad_s: float
     moving_m_s: float
     inertia: bool
+    predict_motion: bool
     pose_latency_s: float | None
     pose_wait_ns: int
     warn_n: float
@@ -172,6 +182,7 @@ class Settings:
             moving_rad_s=sec["moving_rad_s"],
             moving_m_s=sec["moving_m_s"],
             inertia=bool(sec["inertia"]),
+            predict_motion=bool(sec["predict_motion"]),
             pose_latency_s=sec.get("pose_latency_s"),
             pose_wait_ns=int(sec["pose_wait_s"] * 1e9),
             warn_n=sec["warn_n"],

@@ -100,7 +100,7 @@ class Compensator:
         # the inertial load uses it, and only while its identified model beats the states' estimate
         convention = (rt.cfg.rig or {}).get("roll_tilt_convention") or DEFAULT_CONVENTION
         self.predictor = (MotionPredictor(self.poses, convention=convention)
-                          if settings.inertia and getattr(settings, "predict_motion", True) else None)
+                          if settings.inertia and settings.predict_motion else None)
         self.intake = Intake(self.counters, self.poses, self.wrists, settings.max_stamp_skew_s, self.predictor)
         self._lock = threading.Lock()  # held by the worker while it computes; see the module docstring
         self._pending_swap: _Swap | None = None  # handed over by the reloader (one at a time), taken by the worker
