@@ -51,6 +51,8 @@ BLOCK_S = 0.25  # cross-validation blocks
 FOLDS = 4
 REFIT_S = 0.5  # a new fit this often
 MIN_STATES = 200  # fewer states in the window: no fit
+CHECK_S = 1.0  # a model fitted earlier is checked on this much of the newest streams
+MIN_CHECK_STATES = 100  # fewer states to check on: no check
 MIN_SPEED_M_S = 0.002  # a window whose velocity stays below this RMS has nothing to identify
 A_R2_MIN = 0.7
 VARIANCE_SHARE_MAX = 0.5  # a used model leaves at most half the error variance the late estimate leaves
@@ -70,6 +72,7 @@ class Admittance:
     r2_acceleration: float  # cross-validated
     r2_lagged: float  # the states' own late estimate on the same samples
     used: bool
+    kept: bool = False  # an earlier fit, checked again on new data (recheck) rather than refitted
 
     @property
     def alphas(self) -> tuple[float, ...]:
@@ -77,7 +80,7 @@ class Admittance:
 
     def summary(self) -> dict[str, float]:
         return {"r2_acceleration": round(self.r2_acceleration, 4), "r2_lagged": round(self.r2_lagged, 4),
-                "used": float(self.used)}
+                "used": float(self.used), "kept": float(self.kept)}
 
 
 def _slope(v: np.ndarray, period_s: float) -> np.ndarray:
@@ -136,6 +139,61 @@ class _Ridge:
         return coef
 
 
+@dataclass
+class _Data:
+    """The rows a fit or a check uses: features x at the states' acquisition times, the measured
+    acceleration (world, and in tool axes as the target), the rotations, and the late estimate's R²."""
+
+    x: np.ndarray
+    a_world: np.ndarray
+    a_tool: np.ndarray
+    R: np.ndarray
+    t: np.ndarray
+    r2_lagged: float
+    period_ns: int
+
+
+def _data(state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.ndarray, wrist_t: np.ndarray,
+          wrist: np.ndarray, latency_ns: int, lag_ns: int, convention: str, period_ns: int | None = None,
+          since_ns: int | None = None) -> _Data | None:
+    """`_Data` over these streams (identify's arguments), the filters stepping with the wrist's
+    period (its median interval, or `period_ns`: a kept model's), from `since_ns` on if given."""
+    if state_t.size < MIN_STATES or wrist_t.size < 50:
+        return None
+    if float(np.sqrt((vel ** 2).sum(1).mean())) < MIN_SPEED_M_S:
+        return None
+    period_s = float(np.median(np.diff(state_t))) * 1e-9
+    w_period = period_ns or int(np.median(np.diff(wrist_t)))
+    if period_s <= 0 or w_period <= 0:
+        return None
+    feats = bank(wrist, [1.0 - math.exp(-w_period * 1e-9 / tau) for tau in TAUS_S])
+    mid = (ACC_STATES - 1) // 2
+    a_meas = _slope(vel, period_s)  # the slope over states i..i+4 belongs to state i+mid
+    n = a_meas.shape[0]
+    t_c = (state_t - latency_ns)[mid:mid + n]
+    R = rotation_in_world(roll[mid:mid + n], tilt[mid:mid + n], convention)
+    # the filters need a few of their longest time constants to forget their start
+    inside = (t_c >= wrist_t[0] + int(3 * TAUS_S[-1] * 1e9)) & (t_c <= wrist_t[-1])
+    if since_ns is not None:
+        inside &= t_c >= since_ns
+    if inside.sum() < MIN_CHECK_STATES:
+        return None
+    x = np.column_stack([np.interp(t_c[inside], wrist_t, feats[:, k]) for k in range(feats.shape[1])])
+    # the estimate without a model: the measured one, as old as it is at a drill sample
+    lag_states = max(1, round(lag_ns * 1e-9 / period_s))
+    idx = np.flatnonzero(inside)
+    ok = idx >= lag_states
+    r2_lagged = _r2(a_meas[idx[ok] - lag_states], a_meas[idx[ok]]) if ok.sum() > 10 else 0.0
+    Ri = R[inside]
+    return _Data(x=x, a_world=a_meas[inside], a_tool=np.einsum("nji,nj->ni", Ri, a_meas[inside]), R=Ri,
+                 t=t_c[inside], r2_lagged=r2_lagged, period_ns=w_period)
+
+
+def _earns(r2a: float, r2_lagged: float) -> bool:
+    """Whether a model with this R² may stand in for the late estimate with that one (module doc)."""
+    return r2a >= A_R2_MIN and (1.0 - r2a) <= VARIANCE_SHARE_MAX * (1.0 - r2_lagged)
+
+
 def identify(state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.ndarray, wrist_t: np.ndarray,
              wrist: np.ndarray, latency_ns: int, lag_ns: int, convention: str = DEFAULT_CONVENTION) -> Admittance | None:
     """The predictor over these streams (module doc), or None when there is nothing to fit.
@@ -145,47 +203,37 @@ def identify(state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.nd
     late the states are; lag_ns: how old the states' own acceleration estimate is at a drill
     sample (the baseline a used model must beat); convention: how the robot composes roll and
     tilt (the session's rig.roll_tilt_convention)."""
-    if state_t.size < MIN_STATES or wrist_t.size < 50:
+    d = _data(state_t, vel, roll, tilt, wrist_t, wrist, latency_ns, lag_ns, convention)
+    if d is None or d.x.shape[0] < MIN_STATES:
         return None
-    if float(np.sqrt((vel ** 2).sum(1).mean())) < MIN_SPEED_M_S:
-        return None
-    period_s = float(np.median(np.diff(state_t))) * 1e-9
-    w_period = int(np.median(np.diff(wrist_t)))
-    if period_s <= 0 or w_period <= 0:
-        return None
-    alphas = [1.0 - math.exp(-w_period * 1e-9 / tau) for tau in TAUS_S]
-    feats = bank(wrist, alphas)
-    mid = (ACC_STATES - 1) // 2
-    a_meas = _slope(vel, period_s)  # the slope over states i..i+4 belongs to state i+mid
-    n = a_meas.shape[0]
-    t_c = (state_t - latency_ns)[mid:mid + n]
-    R = rotation_in_world(roll[mid:mid + n], tilt[mid:mid + n], convention)
-    a_tool = np.einsum("nji,nj->ni", R, a_meas)
-    # the filters need a few of their longest time constants to forget their start
-    inside = (t_c >= wrist_t[0] + int(3 * TAUS_S[-1] * 1e9)) & (t_c <= wrist_t[-1])
-    if inside.sum() < MIN_STATES:
-        return None
-    x = np.column_stack([np.interp(t_c[inside], wrist_t, feats[:, k]) for k in range(feats.shape[1])])
-    y = a_tool[inside]
-    fold = ((t_c[inside] - t_c[inside][0]) // int(BLOCK_S * 1e9)) % FOLDS
-    ridge = _Ridge(x, y)
-    pred = np.zeros_like(y)
+    fold = ((d.t - d.t[0]) // int(BLOCK_S * 1e9)) % FOLDS
+    ridge = _Ridge(d.x, d.a_tool)
+    pred = np.zeros_like(d.a_tool)
     for f in range(FOLDS):
         test = fold == f
         if test.all() or not test.any():
             return None
-        pred[test] = x[test] @ ridge.coef(test)
-    Ri = R[inside]
-    r2a = _r2(np.einsum("nij,nj->ni", Ri, pred), a_meas[inside])
-    # the estimate without a model: the measured one, as old as it is at a drill sample
-    lag_states = max(1, round(lag_ns * 1e-9 / period_s))
-    idx = np.flatnonzero(inside)
-    ok = idx >= lag_states
-    r2_lagged = _r2(a_meas[idx[ok] - lag_states], a_meas[idx[ok]]) if ok.sum() > 10 else 0.0
-    used = r2a >= A_R2_MIN and (1.0 - r2a) <= VARIANCE_SHARE_MAX * (1.0 - r2_lagged)
+        pred[test] = d.x[test] @ ridge.coef(test)
+    r2a = _r2(np.einsum("nij,nj->ni", d.R, pred), d.a_world)
     coef = ridge.coef()  # the model in use learns from the whole window
-    return Admittance(period_ns=w_period, gain=tuple(tuple(float(v) for v in row) for row in coef.T),
-                      r2_acceleration=r2a, r2_lagged=r2_lagged, used=used)
+    return Admittance(period_ns=d.period_ns, gain=tuple(tuple(float(v) for v in row) for row in coef.T),
+                      r2_acceleration=r2a, r2_lagged=d.r2_lagged, used=_earns(r2a, d.r2_lagged))
+
+
+def recheck(model: Admittance, state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.ndarray,
+            wrist_t: np.ndarray, wrist: np.ndarray, latency_ns: int, lag_ns: int,
+            convention: str = DEFAULT_CONVENTION) -> Admittance | None:
+    """`model` (fitted earlier) scored on the last CHECK_S of these streams, which it never saw:
+    the same robot after a pause in its guided motion (a sweep, a hand-force trial) needs no new
+    fit, only the proof that it still holds. None when the streams have too little to check on."""
+    since = int(state_t[-1]) - latency_ns - int(CHECK_S * 1e9) if state_t.size else None
+    d = _data(state_t, vel, roll, tilt, wrist_t, wrist, latency_ns, lag_ns, convention, model.period_ns, since)
+    if d is None:
+        return None
+    coef = np.array(model.gain).T
+    r2a = _r2(np.einsum("nij,nj->ni", d.R, d.x @ coef), d.a_world)
+    return Admittance(period_ns=model.period_ns, gain=model.gain, r2_acceleration=r2a, r2_lagged=d.r2_lagged,
+                      used=_earns(r2a, d.r2_lagged), kept=True)
 
 
 class MotionPredictor:
@@ -200,6 +248,7 @@ class MotionPredictor:
         self.convention = convention
         self.lag_ns = lag_ns  # None: the pose latency + two states (the states' estimate's own age)
         self.model: Admittance | None = None
+        self.last_used: Admittance | None = None  # the newest model that earned its use (recheck)
         self.fits = 0
         self.predicted = 0  # drill samples whose acceleration the wrist predicted
         self._t: deque[int] = deque()
@@ -275,8 +324,17 @@ class MotionPredictor:
         lag = self.lag_ns if self.lag_ns is not None else lat + 2 * period
         with threadpool_limits(1):
             state_t, vel, roll, tilt, wrist_t, wrist = snap
-            return identify(state_t, vel, roll, tilt, wrist_t, wrist, latency_ns=lat, lag_ns=lag,
-                            convention=self.convention)
+            m = identify(state_t, vel, roll, tilt, wrist_t, wrist, latency_ns=lat, lag_ns=lag,
+                         convention=self.convention)
+            last = self.last_used
+            if (m is None or not m.used) and last is not None:
+                # a window that mixes other motion (a sweep before this trial) fits badly, but the
+                # robot's admittance has not changed: the last model that held, checked on what is new
+                again = recheck(last, state_t, vel, roll, tilt, wrist_t, wrist, latency_ns=lat, lag_ns=lag,
+                                convention=self.convention)
+                if again is not None and (again.used or m is None):
+                    return again
+            return m
 
     def install(self, m: Admittance | None) -> None:
         """Put `m` in force (under the feeding thread's lock): predictions start with the next wrist sample."""
@@ -286,12 +344,19 @@ class MotionPredictor:
         self._coef = None
         if m is None or not m.used or not self._u:
             return
-        # the filters are run over the kept history once, so they are where the fit's were
+        self.last_used = m
+        # the filters are run over the kept history once, so they are where the fit's were, and the
+        # newest samples get their predictions at once: no gap until the next wrist sample
         self._alphas = m.alphas
         u = np.array(self._u, dtype=np.float64)
-        f = bank(u, self._alphas)[-1]
+        feats = bank(u, self._alphas)
+        f = feats[-1]
         self._ubar = [list(f[6 * (j + 1):6 * (j + 2)]) for j in range(len(TAUS_S))]
         self._coef = np.array(m.gain).T
+        k = min(len(self._t), 8)
+        recent = feats[-k:] @ self._coef
+        self._acc_t = list(self._t)[-k:]
+        self._acc = [(float(a[0]), float(a[1]), float(a[2])) for a in recent]
 
     def refit(self) -> Admittance | None:
         """snapshot, fit and install in one go (single-threaded callers: the replay, tests)."""

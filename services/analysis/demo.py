@@ -126,9 +126,8 @@ simulator:
 
 compensator:
   artifact: {art}
-  pose_wait_s: 0.1               # each tip waits (~30 ms) for the robot states around it: no extrapolated approach
-                                 # spike, also when a loaded host stalls the robot states 50-80 ms (docs/compensator.md)
-  alarm_stale_s: 0.2             # above pose_wait_s: a tip held for its states is late, not missing
+  pose_wait_s: 0                 # causal: each tip at once; the robot's acceleration predicted from the wrist
+                                 # (predict_motion) where the late robot states cannot give it (docs/compensator.md)
 
 recorder:
   pretrigger_s: 1.0

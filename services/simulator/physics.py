@@ -228,6 +228,14 @@ class RigParams:
     # admittance of the cooperative controller (what the hand must push to move the robot)
     admittance: float = 0.02                           # (m/s) per N
     admittance_rot: float = 0.5                        # (rad/s) per N·m
+    # how the controller turns the wrist's wrench into motion: v(t) = A · LPF(W)(t - delay), a
+    # first-order filter of this time constant and a servo delay. 0, 0: the robot's velocity is the
+    # hand's admittance response at once (the wrist then feels the tool's inertia as a lag, and
+    # says nothing the robot's own states will not). With a filter, the robot follows what its
+    # wrist measures, hand tremor and the force that accelerates the tool included, as an
+    # admittance robot does: the wrist then leads the motion (issue 27).
+    admittance_filter_s: float = 0.0
+    admittance_delay_s: float = 0.0
     tremor: float = 0.06                               # hand tremor amplitude, N
     # joint ranges (rad / m) covered by sweeps and random poses
     roll_range: tuple[float, float] = (-0.6, 0.6)
@@ -303,6 +311,8 @@ PROFILES: dict[str, dict[str, Any]] = {
         "pose_jitter_s": 0.004,     # ... give or take 4 ms
         "hysteresis": True,         # cable and printed parts: 15 mN loop on the drill, 10 mN on the wrist
         "cable_position": True,     # cable pull grows with the distance from its anchor (~20 mN over the workspace)
+        "admittance_filter_s": 0.03,  # assumed (not in the paper): a ~5 Hz smoothing of the wrist wrench ...
+        "admittance_delay_s": 0.003,  # ... and 3 ms of servo delay before the robot moves
     },
 }
 
@@ -652,6 +662,22 @@ class RigModel:
 
     # --- everything at once -----------------------------------------------------------------------
 
+    def inertial_loads(self, roll: np.ndarray, tilt: np.ndarray, acc_world: np.ndarray, mounted: np.ndarray,
+                       R: np.ndarray | None = None, Rd: np.ndarray | None = None) -> tuple[np.ndarray, np.ndarray]:
+        """The d'Alembert loads -m·a under end-effector acceleration acc_world (N,3): on the drill
+        sensor (the drill's, drill frame) and on the wrist (the drill's and the sleeve's, W axes)."""
+        p = self.params
+        roll = np.atleast_1d(np.asarray(roll, float))
+        tilt = np.atleast_1d(np.asarray(tilt, float))
+        R = rotation_batch(roll, tilt, p.roll_tilt_convention) if R is None else R
+        Rd = self.drill_to_world(roll, tilt, R) if Rd is None else Rd
+        m = np.broadcast_to(np.asarray(mounted, bool), roll.shape).astype(float)[:, None]
+        a = np.atleast_2d(acc_world)
+        on_drill = _wrench(-p.drill_mass * _rotate_t(Rd, a), np.asarray(p.drill_com)) * m
+        a_w = _rotate_t(self.R_wrist, _rotate_t(R, a))
+        at_wrist = on_drill @ self.Ad_wd.T + _wrench(-p.sleeve_mass * a_w, self.R_wrist.T @ np.asarray(p.sleeve_com))
+        return on_drill, at_wrist
+
     def loads(self, roll: np.ndarray, tilt: np.ndarray, hand_w: np.ndarray, f_tip_world: np.ndarray,
               tip_world: np.ndarray, mounted: np.ndarray, acc_world: np.ndarray | None = None,
               pos: np.ndarray | None = None, hysteresis: np.ndarray | None = None) -> Loads:
@@ -675,13 +701,9 @@ class RigModel:
         wrist = hand_w + self.true_tool_weight("wrist", roll, tilt, mounted, R, pos, hysteresis) + tip_w @ self.Ad_wd.T
         inertia = None
         if self.params.inertia and acc_world is not None:
-            p = self.params
-            a = np.atleast_2d(acc_world)
-            inertia = _wrench(-p.drill_mass * _rotate_t(Rd, a), np.asarray(p.drill_com)) * m
-            a_w = _rotate_t(self.R_wrist, _rotate_t(R, a))
+            inertia, at_wrist = self.inertial_loads(roll, tilt, acc_world, mounted, R, Rd)
             drill = drill + inertia
-            wrist = wrist + inertia @ self.Ad_wd.T + _wrench(-p.sleeve_mass * a_w,
-                                                             self.R_wrist.T @ np.asarray(p.sleeve_com))
+            wrist = wrist + at_wrist
         phantom = self.true_tool_weight("phantom", roll, tilt) + self.phantom_reaction(f_tip_world, tip_world)
         return Loads(drill=drill, wrist=wrist, phantom=phantom, tool_weight=tw, leakage=leak,
                      tip_wrench=tip_w, hand=np.atleast_2d(hand_w), inertia=inertia)

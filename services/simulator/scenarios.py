@@ -187,6 +187,15 @@ class Plan:
             enabled &= ~((t >= a) & (t < b))
         vel[~enabled] = 0.0
         acc[~enabled] = 0.0
+        follows_wrist = self.guided and p.admittance_filter_s > 0
+        if follows_wrist:
+            # the controller turns the wrist's wrench into v = A · LPF(W)(t - delay): the robot
+            # follows the plan plus its filtered response to the hand's tremor (which the wrist feels)
+            d_pos, d_vel, d_acc = (x * enabled[:, None] for x in self._tremor_motion(t_abs))
+            plan_vel, plan_acc = vel.copy(), acc.copy()
+            pose[:, :3] += d_pos
+            vel[:, :3] += d_vel
+            acc[:, :3] += d_acc
         mounted = np.full(n, self.freehand is None)
         if self.freehand is None:
             if self.space == "tip":
@@ -239,9 +248,12 @@ class Plan:
         tremor = self._tremor(t_abs)
         if self.guided:
             R = rotation_batch(pose[:, 3], pose[:, 4], p.roll_tilt_convention)
-            f_adm = vel[:, :3] / p.admittance
+            v_adm = vel
+            if follows_wrist:  # the wrench whose filtered, delayed response is the plan's motion
+                v_adm = self._admittance_velocity(t, plan_vel, plan_acc)
+            f_adm = v_adm[:, :3] / p.admittance
             cr, sr = np.cos(pose[:, 3]), np.sin(pose[:, 3])
-            omega = np.stack([vel[:, 3], vel[:, 4] * cr, vel[:, 4] * sr], -1) / p.admittance_rot
+            omega = np.stack([v_adm[:, 3], v_adm[:, 4] * cr, v_adm[:, 4] * sr], -1) / p.admittance_rot
             # the admittance law moves the robot with the external wrench at the wrist: hand + tip load
             adm_w = np.concatenate([np.einsum("nji,nj->ni", R, f_adm), np.einsum("nji,nj->ni", R, omega)], -1)
             adm_w[:, :3] = adm_w[:, :3] @ m.R_wrist
@@ -249,6 +261,8 @@ class Plan:
             Rd = m.drill_to_world(pose[:, 3], pose[:, 4])
             tip_load_w = m.tip_wrench(np.einsum("nji,nj->ni", Rd, f_tip)) @ m.Ad_wd.T
             hand = adm_w - tip_load_w * mounted[:, None] + m.hand_at_grip(pose[:, 3], pose[:, 4], tremor, np.zeros((n, 3)))
+            if follows_wrist and p.inertia:  # the hand also pushes what accelerates the tool: the wrist
+                hand = hand - m.inertial_loads(pose[:, 3], pose[:, 4], acc[:, :3], mounted)[1]  # reads W
         elif self.pushes or self.hold_force.any():
             fw = np.broadcast_to(self.hold_force, (n, 3)).copy() + tremor
             tw = np.zeros((n, 3))
@@ -276,6 +290,43 @@ class Plan:
         g = local / np.asarray(p.egg_axes) ** 2
         g /= np.maximum(np.linalg.norm(g, axis=-1, keepdims=True), 1e-12)
         return g @ m.R_phantom.T
+
+    def _admittance_velocity(self, t: np.ndarray, vel: np.ndarray, acc: np.ndarray) -> np.ndarray:
+        """(v + τ·a)(t + delay): the velocity whose filtered (τ), delayed response is the plan's
+        velocity at t, i.e. A times the wrist wrench that moves the robot along the plan (N, 5)."""
+        p = self.model.params
+        tau, delay = p.admittance_filter_s, p.admittance_delay_s
+        if delay > 0:
+            h = 1e-3
+            n = t.size
+            q3 = self.robot_pose(np.concatenate([t + delay, t + delay + h, t + delay - h]))
+            vel = (q3[n:2 * n] - q3[2 * n:]) / (2 * h)
+            acc = (q3[n:2 * n] - 2.0 * q3[:n] + q3[2 * n:]) / (h * h)
+        return vel + tau * acc
+
+    def _tremor_motion(self, t: np.ndarray) -> tuple[np.ndarray, np.ndarray, np.ndarray]:
+        """The robot's response to the hand's tremor force (world axes, `_tremor`) through the
+        admittance: each sinusoid filtered (gain 1/√(1+(ωτ)²), phase -atan(ωτ)) and delayed; its
+        position, velocity and acceleration (N, 3) each. A few µm: it is the tool's inertial load
+        that the wrist's tremor predicts, not the contact (the tip's sliding uses the plan's speed)."""
+        n = t.size
+        z = np.zeros((n, 3))
+        p = self.model.params
+        if self.tremor <= 0:
+            return z, z.copy(), z.copy()
+        f = np.array([8.3, 9.7, 11.1])
+        w = 2 * np.pi * f
+        gain = 1.0 / np.sqrt(1.0 + (w * p.admittance_filter_s) ** 2)
+        lag = np.arctan(w * p.admittance_filter_s)
+        amp = p.admittance * self.tremor / np.sqrt(3) / np.sqrt(1.5) * gain
+        pos, vel, acc = z.copy(), z.copy(), z.copy()
+        td = t - p.admittance_delay_s
+        for k in range(3):
+            ph = w[None, :] * td[:, None] + self.tremor_phases[k][None, :] - lag[None, :]
+            vel[:, k] = np.sum(amp * np.sin(ph), -1)
+            pos[:, k] = np.sum(-amp / w * np.cos(ph), -1)
+            acc[:, k] = np.sum(amp * w * np.cos(ph), -1)
+        return pos, vel, acc
 
     def _tremor(self, t: np.ndarray) -> np.ndarray:
         if self.tremor <= 0:
