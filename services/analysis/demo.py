@@ -583,7 +583,9 @@ def _finish(demo: Demo) -> int:
 
 
 def _limit_row(path: Path) -> tuple[float, float, float] | None:
-    """(top-100 mean, max) of the phantom sensor's contact force and the true tip force's max, N."""
+    """(top-100 mean, max) of the phantom sensor's contact force and the true tip force's max, N,
+    over the trial itself: its pre-trigger holds the end of the trial before (the limit-off run's
+    contacts, which once showed as the limited run's maximum)."""
     import numpy as np
 
     from fsd_common.trialfile import read_trial
@@ -591,12 +593,22 @@ def _limit_row(path: Path) -> tuple[float, float, float] | None:
 
     trial = read_trial(path)
     r = analyze_trial(path, options=AnalysisOptions(correct_lag=False), trial=trial)
-    if r.top100_mean is None or r.series is None or not r.series.contact_forces.size:
+    if r.series is None:
         return None
-    truth = trial.arrays("/sim/truth", times=False) if trial.counts.get("/sim/truth") else {}
+    t = np.asarray(r.series.t, float)
+    inside = np.zeros(t.size, bool)
+    for a, b in r.series.intervals:
+        inside |= (t >= max(a, 0.0)) & (t <= b)
+    forces = np.asarray(r.series.truth, float)[inside]
+    if not forces.size:
+        return None
+    rate = 1.0 / float(np.median(np.diff(t))) if t.size > 1 else 100.0
+    top = np.sort(forces)[-max(1, round(rate)):]  # the top 1 s: 100 samples at 100 Hz
+    truth = trial.arrays("/sim/truth") if trial.counts.get("/sim/truth") else {}
     tip = np.asarray(truth.get("tip_force", np.zeros((0, 3))), float)
-    true_max = float(np.linalg.norm(tip, axis=1).max()) if tip.size else float("nan")
-    return r.top100_mean, float(r.series.contact_forces.max()), true_max
+    own = np.asarray(truth.get("t", np.zeros(0)), float) >= 0.0
+    true_max = float(np.linalg.norm(tip[own], axis=1).max()) if own.any() else float("nan")
+    return float(top.mean()), float(forces.max()), true_max
 
 
 def _force_limit_table(demo: Demo) -> None:
