@@ -59,7 +59,8 @@ VARIANCE_SHARE_MAX = 0.5  # a used model leaves at most half the error variance 
 RIDGE = 1e-5  # on standardised features: keeps the solve well-posed; more smooths away the touch-downs
 HOLD_NS = 20_000_000  # a prediction older than this at a drill sample is not used
 KEEP_S = FIT_S + 1.0
-N_FEATURES = 6 * (len(TAUS_S) + 1) + 1
+CHANNELS = 9  # the wrist wrench (6) and gravity's direction in the tool (3): the wrist's own tool weight
+N_FEATURES = CHANNELS * (len(TAUS_S) + 1) + 1
 
 
 @dataclass(frozen=True)
@@ -97,6 +98,14 @@ def _slope(v: np.ndarray, period_s: float) -> np.ndarray:
 def _r2(pred: np.ndarray, true: np.ndarray) -> float:
     tot = float(((true - true.mean(0)) ** 2).sum())
     return 1.0 - float(((pred - true) ** 2).sum()) / tot if tot > 0 else 0.0
+
+
+def gravity_in_tool(roll: float, tilt: float, convention: str = DEFAULT_CONVENTION) -> tuple[float, float, float]:
+    """World z in tool axes (the last row of R(roll, tilt)), written out for one pose."""
+    cr, sr, ct, st = math.cos(roll), math.sin(roll), math.cos(tilt), math.sin(tilt)
+    if convention == "tilt-roll":  # Ry(tilt) @ Rx(roll)
+        return (-st, ct * sr, ct * cr)
+    return (-cr * st, sr, cr * ct)  # Rx(roll) @ Ry(tilt)
 
 
 def bank(wrist: np.ndarray, alphas: Sequence[float]) -> np.ndarray:
@@ -199,7 +208,8 @@ def identify(state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.nd
     """The predictor over these streams (module doc), or None when there is nothing to fit.
 
     state_t: (N,) state stamps (host clock, as PoseTrack keeps them); vel (N, 3) world x/y/z
-    velocities; roll, tilt (N,); wrist_t (M,) acquisition times; wrist (M, 6); latency_ns: how
+    velocities; roll, tilt (N,); wrist_t (M,) acquisition times; wrist (M, k): the wrench and, as
+    MotionPredictor keeps them, gravity's direction in the tool (`gravity_in_tool`); latency_ns: how
     late the states are; lag_ns: how old the states' own acceleration estimate is at a drill
     sample (the baseline a used model must beat); convention: how the robot composes roll and
     tilt (the session's rig.roll_tilt_convention)."""
@@ -265,11 +275,15 @@ class MotionPredictor:
         """Wrist samples in stamp order (those out of order are skipped, as WristTrack drops them)."""
         t, u = self._t, self._u
         coef = self._coef
+        at = self.poses.at
         for stamp, w in zip(stamps, wrenches, strict=True):
             if t and stamp <= t[-1]:
                 continue
+            pose = at(stamp)
             t.append(stamp)
-            u.append(tuple(w))
+            # the wrench and gravity's direction in the tool: the wrist carries the tool's weight,
+            # which turns with the tool, and a turn is no acceleration
+            u.append((*w, *gravity_in_tool(pose.roll, pose.tilt, self.convention)))
             if coef is not None:
                 self._predict_newest(coef)
         while t and t[0] < t[-1] - self._keep_ns:
@@ -283,7 +297,7 @@ class MotionPredictor:
         row = list(u)
         for j, a in enumerate(self._alphas):
             f = ub[j]
-            for k in range(6):
+            for k in range(CHANNELS):
                 f[k] += a * (u[k] - f[k])
             row.extend(f)
         row.append(1.0)
@@ -351,7 +365,8 @@ class MotionPredictor:
         u = np.array(self._u, dtype=np.float64)
         feats = bank(u, self._alphas)
         f = feats[-1]
-        self._ubar = [list(f[6 * (j + 1):6 * (j + 2)]) for j in range(len(TAUS_S))]
+        c = CHANNELS
+        self._ubar = [list(f[c * (j + 1):c * (j + 2)]) for j in range(len(TAUS_S))]
         self._coef = np.array(m.gain).T
         k = min(len(self._t), 8)
         recent = feats[-k:] @ self._coef
