@@ -98,3 +98,29 @@ def test_a_hole_in_the_wrist_stream_stops_the_prediction_until_it_is_old():
     mine = (0.1, 0.2, 0.3)
     assert pred.acc_many([last + 50_000_000], [0.0], [0.0], [mine]) == [mine]
     assert pred.acc_many([last + 1_000_000], [0.0], [0.0], [mine]) != [mine]
+
+
+def test_pose_wait_holds_a_sample_only_while_no_prediction_stands_in():
+    """compensator.pose_wait_s with predict_motion: a drill sample waits for its robot states only
+    while the predictor has no model in force; with one, it and everything held go out at once, in
+    order (issue 27: no sample waits for data a causal estimate can stand in for)."""
+    import time
+    from collections import deque
+    from types import SimpleNamespace
+
+    from services.compensator.service import Compensator
+    from services.compensator.state import Counters
+
+    poses = PoseTrack(int(0.1e9), 0.05, 0.005, latency_ns=10_000_000)
+    pred = MotionPredictor(poses)
+    comp = SimpleNamespace(s=SimpleNamespace(pose_wait_ns=100_000_000), _held=deque(), predictor=pred,
+                           poses=poses, counters=Counters(), _taken_ns=time.time_ns())
+    now = time.time_ns()
+    assert Compensator._release(comp, ["a", "b"], [now - 2_000_000, now - 1_000_000]) == ([], [])  # no states yet
+    assert len(comp._held) == 2
+    pred._coef = np.zeros((1, 3))  # a model in force
+    assert pred.in_use
+    out, stamps = Compensator._release(comp, ["c"], [now])
+    assert out == ["a", "b", "c"] and stamps == [now - 2_000_000, now - 1_000_000, now]
+    assert not comp._held and comp.counters.pose_wait_expired == 0
+    assert Compensator._release(comp, ["d"], [now + 1]) == (["d"], [now + 1])

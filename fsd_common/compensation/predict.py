@@ -308,6 +308,11 @@ class MotionPredictor:
             del self._acc_t[:2000]
             del self._acc[:2000]
 
+    @property
+    def in_use(self) -> bool:
+        """A model is in force: the acceleration at a drill sample needs no robot state after it."""
+        return self._coef is not None
+
     def due(self, now_stamp: int) -> bool:
         return now_stamp - self._last_fit_ns >= int(REFIT_S * 1e9)
 

@@ -126,8 +126,10 @@ simulator:
 
 compensator:
   artifact: {art}
-  pose_wait_s: 0                 # causal: each tip at once; the robot's acceleration predicted from the wrist
-                                 # (predict_motion) where the late robot states cannot give it (docs/compensator.md)
+  pose_wait_s: 0.1               # causal wherever the wrist predicts the robot's acceleration (predict_motion);
+                                 # until its model holds (the first seconds of guided motion) each tip waits
+                                 # up to this long for the robot states around it (docs/compensator.md)
+  alarm_stale_s: 0.2             # above pose_wait_s: a tip held for its states is late, not missing
 
 recorder:
   pretrigger_s: 1.0

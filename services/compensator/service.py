@@ -244,12 +244,19 @@ class Compensator:
 
     def _release(self, new: list[WrenchLike], acq: list[int]) -> tuple[list[WrenchLike], list[int]]:
         """The drill samples to compensate now, oldest first, with their acquisition times: all of
-        them (pose_wait_s 0), else those whose robot states have arrived (PoseTrack.covers) or that
-        waited pose_wait_s; the rest are held for the next batch or the ticker."""
+        them (pose_wait_s 0, or the motion predictor in use: the wrist stands in for the late
+        states), else those whose robot states have arrived (PoseTrack.covers) or that waited
+        pose_wait_s; the rest are held for the next batch or the ticker."""
         wait = self.s.pose_wait_ns
+        held = self._held
         if not wait:
             return new, acq
-        held = self._held
+        if self.predictor is not None and self.predictor.in_use:
+            # the wrist stands in for the states not yet there: nothing waits for them (what was
+            # held before the model came goes out first, in order)
+            if not held:
+                return new, acq
+            wait = -1
         now = time.time_ns()
         held.extend((a, w, now) for a, w in zip(acq, new, strict=True))
         out: list[WrenchLike] = []
@@ -257,7 +264,7 @@ class Compensator:
         covers = self.poses.covers
         while held:
             stamp, w, since = held[0]
-            if not covers(stamp):
+            if wait > 0 and not covers(stamp):
                 # at most pose_wait_s past its stamp and past its arrival: a sample stamped seconds
                 # ahead (a drill host clock ahead, within max_stamp_skew_s) held every later one
                 if now - stamp < wait and now - since < wait:
