@@ -73,11 +73,15 @@ def register(sub: Any) -> None:
     _add_data_args(i)
     i.set_defaults(func=cmd_info)
 
-    e = sub.add_parser("export", help="a trial as tables: one per stream plus one on the drill timeline")
+    e = sub.add_parser("export", help="a trial as tables (one per stream plus one on the drill timeline) "
+                                      "or as a ROS 2 bag")
     e.add_argument("trial", help="trial id or path")
-    e.add_argument("--format", choices=("csv", "parquet", "mat"), default="csv",
-                   help="csv (plus a columns.csv of units), parquet (units in the schema) or mat (MATLAB)")
-    e.add_argument("--out", default=None, help="output directory (default: next to the trial file)")
+    e.add_argument("--format", choices=("csv", "parquet", "mat", "rosbag2"), default="csv",
+                   help="csv (plus a columns.csv of units), parquet (units in the schema), mat (MATLAB) or "
+                        "rosbag2 (--out becomes a ROS 2 bag directory: MCAP, CDR, standard types and fsd_msgs)")
+    e.add_argument("--out", default=None, help="output directory (default: next to the trial file, "
+                                               "<trial>-export, or <trial>-rosbag2 for rosbag2, which must not "
+                                               "exist yet)")
     _add_data_args(e)
     e.set_defaults(func=cmd_export)
 
@@ -325,7 +329,8 @@ def cmd_export(args: argparse.Namespace) -> int:
     from services.recorder.export import export_trial
 
     path = _resolve(args)
-    out = Path(args.out) if args.out else path.parent / (path.name.removesuffix(".mcap") + "-export")
+    suffix = "-rosbag2" if args.format == "rosbag2" else "-export"
+    out = Path(args.out) if args.out else path.parent / (path.name.removesuffix(".part").removesuffix(".mcap") + suffix)
     trial = read_trial(path)
     written = export_trial(trial, args.format, out)
     for p in written:

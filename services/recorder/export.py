@@ -21,6 +21,9 @@ median interval of each stream's acquisition times) is in that stream's gap: its
 its integers -1, its booleans False, and the column `<stream>_gap` (bool, one per resampled stream)
 is True there. A file cut short (a `.part` read up to its damaged tail) exports what could be read,
 with a warning; one with no readable message is refused.
+
+`--format rosbag2` is not tables but a ROS 2 bag directory (services/recorder/rosbag.py), under the same
+rules for a cut file.
 """
 
 from __future__ import annotations
@@ -37,7 +40,7 @@ from fsd_common.errors import FsdError
 from fsd_common.keys import Topics
 from fsd_common.trialfile import Trial
 
-FORMATS = ("csv", "parquet", "mat")
+FORMATS = ("csv", "parquet", "mat", "rosbag2")
 _XYZ = ("x", "y", "z")
 _WRENCH = ("fx", "fy", "fz", "tx", "ty", "tz")
 _WRENCH_FIELDS = {"wrench", "tool_weight", "hand_force", "leakage"}
@@ -215,11 +218,16 @@ def column_docs(trial: Trial, topic: str | None, frame: pd.DataFrame) -> dict[st
 
 
 def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = Topics.measured_cf("drill")) -> list[Path]:
-    """Write the trial's tables into `out_dir`; returns the files written."""
+    """Write the trial's tables into `out_dir` (for `rosbag2`: make `out_dir` a ROS 2 bag, which must
+    be a new or empty directory); returns the files written."""
     if fmt not in FORMATS:
         raise FsdError(f"--format must be one of {', '.join(FORMATS)}")
     if not trial.complete and not any(trial.counts.values()):
         raise FsdError(f"{trial.path}: cut short ({trial.error}) before any readable message: nothing to export")
+    if fmt == "rosbag2":  # out_dir becomes the bag: services/recorder/rosbag.py
+        from services.recorder.rosbag import export_rosbag2
+
+        return export_rosbag2(trial, out_dir)
     out_dir.mkdir(parents=True, exist_ok=True)
     frames: dict[str, pd.DataFrame] = {}
     topic_of: dict[str, str | None] = {}
