@@ -134,7 +134,8 @@ def check_standard(topic: str, m: Any, ros: Any, acq: int) -> None:
     elif topic.startswith("/health/"):
         assert stamp_ns(ros.header.stamp) == acq
         (s,) = ros.status
-        assert (s.level, s.name, s.message) == (0, f"{m.service}/{m.name}", m.state)
+        level = {"ok": 0, "degraded": 1, "error": 2}.get(m.state, 3)
+        assert (s.level, s.name, s.message) == (level, f"{m.service}/{m.name}", m.last_error or m.state)
         values = {kv.key: kv.value for kv in s.values}
         assert values == {"state": m.state, "rate_hz": repr(m.rate_hz), **{k: str(v) for k, v in m.counters.items()}}
     elif topic == "/trial/event":
@@ -258,3 +259,26 @@ def test_unknown_topics_do_not_stop_an_export(tmp_path, fmt):
     src = bag_trial(tmp_path / "egg-point-004.mcap")
     written = export_trial(read_trial(src), fmt, tmp_path / "out")
     assert written and not any("trial_log" in p.name for p in written)
+
+
+def test_records_of_an_older_fsd_export_with_the_missing_fields_empty(tmp_path):
+    """A status recorded before a field was added (the demo's compensator status had no `latency`)
+    exports with that field empty and the bag naming it; what was recorded is exported as it was."""
+    w = make_trial(tmp_path / "egg-point-005.mcap", finish=False)
+    assert isinstance(w, TrialWriter)
+    status = CompensatorStatus(
+        stamp=T0, name="compensator", state="ok", calibration="", source="", loaded_at=0, artifact_path="",
+        watch_path="", info={}, offset=(0.0,) * 6, rezero_stamp=0, rezero_pose=(0.0, 0.0), last_refusal="",
+        refused_at=0, send_tip=True, scheduling="other", counters={"drill": 3}, latency={"stamp_p50": 1.0},
+        motion_model={}, in_domain=0.5)
+    old = status.to_json_dict()
+    del old["latency"]
+    w.write_json("/compensator/status", CompensatorStatus, json.dumps({**old, "retired": 1}).encode(), T0)
+    src = w.finish()
+    trial = read_trial(src)
+    bag = tmp_path / "bag"
+    export_trial(trial, "rosbag2", bag)
+    _, msgs, meta = read_bag(bag)
+    ((ts, ros),) = msgs["/compensator/status"]
+    assert ts == T0 and record_back(CompensatorStatus, ros) == dataclasses.replace(status, latency={})
+    assert meta["custom_data"]["fsd.defaulted"].startswith("/compensator/status: latency")

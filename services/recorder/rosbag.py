@@ -22,7 +22,9 @@ Times: every message's log time and `header.stamp` (or `stamp` of a Log) is its 
 `stamp` field of the fsd_msgs record keeps what the sender wrote. Messages go into the bag in
 acquisition-time order. Topics with a schema fsd does not define (the `foxglove.Log` copy of the
 events, `/trial/log`) are left out and named in the bag's custom data (`fsd.skipped`); the trial's
-metadata records go there too, as JSON (`fsd.metadata.<name>`).
+metadata records go there too, as JSON (`fsd.metadata.<name>`). A file recorded by an older fsd,
+whose records lack a field today's type has, exports with that field empty, named in
+`fsd.defaulted` (`stored_messages`).
 """
 
 from __future__ import annotations
@@ -38,7 +40,7 @@ from typing import TYPE_CHECKING, Any
 
 import numpy as np
 
-from fsd_common.errors import FsdError
+from fsd_common.errors import CodecError, FsdError
 from fsd_common.messages import Health, JointState, Message, TipForce, TrialEvent, WrenchSample
 from fsd_common.schemagen import RosField, has_header, ros_fields, ros_msg_text, ros_type_name
 from fsd_common.trialfile import Trial
@@ -213,9 +215,12 @@ def export_rosbag2(trial: Trial, out: Path) -> list[Path]:
     store = typestore()
     builders = _Builders(store)
     topics: list[tuple[list[View], list[Message], np.ndarray]] = []
+    defaulted: dict[str, list[str]] = {}
     for topic in trial.fsd_topics:
         try:
-            msgs = trial.messages(topic)
+            msgs, missing = stored_messages(trial, topic)
+            if missing:
+                defaulted[topic] = missing
             acq = trial.acquisition_time(topic).ns.astype(np.int64)
             views = builders.views(trial.message_class(topic), topic)
         except Exception as exc:
@@ -243,7 +248,7 @@ def export_rosbag2(trial: Trial, out: Path) -> list[Path]:
         writer.open()
         conns = [[writer.add_connection(v.topic, v.msgtype, typestore=store, offered_qos_profiles=qos)
                   for v in views] for views, _, _ in topics]
-        for key, value in _custom_data(trial).items():
+        for key, value in _custom_data(trial, defaulted).items():
             writer.set_custom_data(key, value)
         times = np.concatenate([acq for _, _, acq in topics]) if topics else np.zeros(0, np.int64)
         which = np.concatenate([np.full(len(acq), i) for i, (_, _, acq) in enumerate(topics)]) if topics \
@@ -266,9 +271,44 @@ def export_rosbag2(trial: Trial, out: Path) -> list[Path]:
     return [out / "metadata.yaml", *sorted(out.glob("*.mcap"))]
 
 
-def _custom_data(trial: Trial) -> dict[str, str]:
+def stored_messages(trial: Trial, topic: str) -> tuple[list[Message], list[str]]:
+    """The messages of `topic` as today's classes, and the fields a record lacked: a file recorded by
+    an older fsd (a status with fewer fields) gets those fields' empty values (0, "", empty arrays
+    and maps), fields today's class no longer has are left out, and the bag says so
+    (`fsd.defaulted`). A value of the wrong type is still refused (CodecError)."""
+    try:
+        return trial.messages(topic), []
+    except CodecError:
+        pass
+    cls = trial.message_class(topic)
+    hints = typing.get_type_hints(cls)
+    empty = {name: _empty(tp) for name, tp in hints.items() if name in {n for n, _ in cls._fields}}
+    missing: dict[str, None] = {}
+    out = []
+    for raw in trial.raw(topic):
+        d = trial.wire_fields(raw)
+        for name in empty:
+            if name not in d:
+                missing[name] = None
+        out.append(cls.from_dict({name: d.get(name, value) for name, value in empty.items()}))
+    return out, list(missing)
+
+
+def _empty(tp: Any) -> Any:
+    """The empty value of a message field type (what a field missing from an old record becomes)."""
+    origin, args = typing.get_origin(tp), typing.get_args(tp)
+    if origin is tuple:
+        return tuple(_empty(a) for a in args)
+    if origin is list:
+        return ()
+    if origin is dict:
+        return {}
+    return {int: 0, float: 0.0, str: "", bool: False, bytes: b""}[tp]
+
+
+def _custom_data(trial: Trial, defaulted: dict[str, list[str]]) -> dict[str, str]:
     """What the bag's metadata.yaml says about its trial: where it came from, which time is which,
-    what was left out, and the trial's metadata records (JSON)."""
+    what was left out or filled in, and the trial's metadata records (JSON)."""
     skipped = [t for t in trial.topics if t not in trial.fsd_topics]
     data = {
         "fsd.trial": trial.trial_id,
@@ -279,6 +319,8 @@ def _custom_data(trial: Trial) -> dict[str, str]:
         "fsd.time": "log time and header.stamp: acquisition time, ns since the Unix epoch (recorder clock); "
                     "the fsd_msgs field stamp: the sender's stamp",
         "fsd.skipped": ", ".join(skipped),
+        "fsd.defaulted": "; ".join(f"{t}: {', '.join(f)} (not in the recorded messages: empty)"
+                                   for t, f in defaulted.items()),
     }
     for name, record in sorted(trial.metadata.items()):
         data[f"fsd.metadata.{name}"] = json.dumps(record, sort_keys=True, ensure_ascii=False)
