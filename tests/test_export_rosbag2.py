@@ -282,3 +282,20 @@ def test_records_of_an_older_fsd_export_with_the_missing_fields_empty(tmp_path):
     ((ts, ros),) = msgs["/compensator/status"]
     assert ts == T0 and record_back(CompensatorStatus, ros) == dataclasses.replace(status, latency={})
     assert meta["custom_data"]["fsd.defaulted"].startswith("/compensator/status: latency")
+
+
+def test_a_message_that_cannot_be_written_leaves_no_bag(tmp_path, capsys):
+    """A mark text with a lone surrogate (JSON holds one, UTF-8 and so CDR cannot): refused, naming
+    the topic and message, and the half-written bag is gone (an empty --out stays as it was)."""
+    w = make_trial(tmp_path / "egg-point-006.mcap", finish=False)
+    assert isinstance(w, TrialWriter)
+    mark = (b'{"stamp":%d,"session":"lab","trial":"t","label":"egg-point","event":"mark","text":"bad \\ud800"}'
+            % (T0 + 500_000_000))
+    w.write_json("/trial/event", TrialEvent, mark, T0 + 500_000_000)
+    src = w.finish()
+    out = tmp_path / "empty"
+    out.mkdir()
+    assert fsd_main(["export", str(src), "--format", "rosbag2", "--out", str(out)]) == 1
+    err = capsys.readouterr().err
+    assert "/trial/event: message 2 cannot be written" in err and err.count("\n") == 1
+    assert out.is_dir() and not any(out.iterdir())

@@ -214,7 +214,8 @@ def export_rosbag2(trial: Trial, out: Path) -> list[Path]:
     check_out_dir(out)
     store = typestore()
     builders = _Builders(store)
-    topics: list[tuple[list[View], list[Message], np.ndarray]] = []
+    topics: list[tuple[list[View], list[Message], np.ndarray]] = []  # per trial topic
+    names: list[str] = []
     defaulted: dict[str, list[str]] = {}
     for topic in trial.fsd_topics:
         try:
@@ -230,13 +231,15 @@ def export_rosbag2(trial: Trial, out: Path) -> list[Path]:
         if len(acq) and acq.min() < 0:
             raise FsdError(f"{trial.path}: {topic}: an acquisition time before 1970: not a bag timestamp")
         topics.append((views, msgs, acq))
-    names = [v.topic for views, _, _ in topics for v in views]
-    clash = sorted({n for n in names if names.count(n) > 1})
+        names.append(topic)
+    bag_topics = [v.topic for views, _, _ in topics for v in views]
+    clash = sorted({n for n in bag_topics if bag_topics.count(n) > 1})
     if clash:
         raise FsdError(f"{trial.path}: topics {', '.join(clash)} would be the same ROS 2 topic (ROS names take "
                        "only letters, digits and _)")
 
-    if out.exists():
+    given_empty = out.exists()
+    if given_empty:
         out.rmdir()  # empty (check_out_dir): the writer makes it
     writer = Writer(out, version=BAG_VERSION, storage_plugin=StoragePlugin.MCAP)
     writer.set_compression(CompressionMode.STORAGE, CompressionFormat.ZSTD)  # zstd MCAP chunks, as ROS 2 writes
@@ -244,27 +247,38 @@ def export_rosbag2(trial: Trial, out: Path) -> list[Path]:
     never = QosTime(0, 0)
     qos = [Qos(QosHistory.KEEP_LAST, 10, QosReliability.RELIABLE, QosDurability.VOLATILE, never, never,
                QosLiveliness.AUTOMATIC, never, False)]
+    opened = False
     try:
         writer.open()
+        opened = True  # the directory is the writer's own from here: removed again if anything fails
         conns = [[writer.add_connection(v.topic, v.msgtype, typestore=store, offered_qos_profiles=qos)
                   for v in views] for views, _, _ in topics]
         for key, value in _custom_data(trial, defaulted).items():
             writer.set_custom_data(key, value)
-        times = np.concatenate([acq for _, _, acq in topics]) if topics else np.zeros(0, np.int64)
-        which = np.concatenate([np.full(len(acq), i) for i, (_, _, acq) in enumerate(topics)]) if topics \
-            else np.zeros(0, np.int64)
-        index = np.concatenate([np.arange(len(acq)) for _, _, acq in topics]) if topics else np.zeros(0, np.int64)
+        none = np.zeros(0, np.int64)
+        sizes = [len(acq) for _, _, acq in topics]
+        times = np.concatenate([acq for _, _, acq in topics] or [none])
+        which = np.repeat(np.arange(len(topics)), sizes)
+        index = np.concatenate([np.arange(n) for n in sizes] or [none])
         serialize = store.serialize_cdr
         for k in np.lexsort((index, which, times)):  # acquisition-time order, ties in topic and file order
             i, j, t = int(which[k]), int(index[k]), int(times[k])
             views, msgs, _ = topics[i]
             m = msgs[j]
             for v, conn in zip(views, conns[i], strict=True):
-                writer.write(conn, t, serialize(v.make(m, t), v.msgtype))
+                try:
+                    data = serialize(v.make(m, t), v.msgtype)
+                except Exception as exc:
+                    raise FsdError(f"{trial.path}: {names[i]}: message {j + 1} cannot be written as {v.msgtype}: "
+                                   f"{type(exc).__name__}: {exc}") from None
+                writer.write(conn, t, data)
         writer.close()
     except BaseException as exc:
         writer.abort()
-        shutil.rmtree(out, ignore_errors=True)
+        if opened:
+            shutil.rmtree(out, ignore_errors=True)
+        if given_empty and not out.exists():
+            out.mkdir()  # as it was given
         if isinstance(exc, Exception) and not isinstance(exc, (FsdError, OSError)):
             raise FsdError(f"{trial.path}: cannot write the ROS 2 bag {out}: {type(exc).__name__}: {exc}") from exc
         raise
