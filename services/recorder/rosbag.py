@@ -7,15 +7,16 @@ definitions are `fsd_common.schemagen.ros_msg_text` (shipped as schemas/fsd_msgs
 Each fsd topic becomes (topics keep their names; a character ROS 2 refuses in a name, such as the
 `-` of `/health/netft-bridge/drill`, becomes `_`):
 
-| trial topic (fsd type) | bag topic | ROS 2 type |
-|---|---|---|
-| `/<sensor>/measured_cf` (fsd.WrenchSample) | same | `geometry_msgs/msg/WrenchStamped` (frame_id: the sample's `frame`) |
-| `/tip/measured_cf` (fsd.TipForce) | same | `geometry_msgs/msg/WrenchStamped`: the tip force as a point force at the tip (torque 0), drill sensor axes, frame_id `drill` |
-| `/robot/measured_js` (fsd.JointState) | same | `sensor_msgs/msg/JointState` (names, positions, velocities; no effort) |
-| `/health/<service>/<name>` (fsd.Health) | same | `diagnostic_msgs/msg/DiagnosticArray`, one status: level from `state`, values `state`, `rate_hz` and the counters |
-| `/trial/event` (fsd.TrialEvent) | same | `rcl_interfaces/msg/Log` (ROS 2's /rosout type; its text is the file's `/trial/log`) |
-| every one of the above | `<topic>/fsd` | `fsd_msgs/msg/<Name>`: the whole record |
-| any other fsd topic (`/sim/truth`, `/tip/alarm`, `/recorder/clock`, `/<service>/status`) | same | `fsd_msgs/msg/<Name>` only |
+- `/<sensor>/measured_cf` (fsd.WrenchSample): `geometry_msgs/msg/WrenchStamped`, frame_id the sample's `frame`;
+- `/tip/measured_cf` (fsd.TipForce): `geometry_msgs/msg/WrenchStamped`, the tip force as a point force at the
+  tip (torque 0), drill sensor axes, frame_id `drill`;
+- `/robot/measured_js` (fsd.JointState): `sensor_msgs/msg/JointState` (names, positions, velocities);
+- `/health/<service>/<name>` (fsd.Health): `diagnostic_msgs/msg/DiagnosticArray`, one status (level from
+  `state`; values `state`, `rate_hz` and the counters);
+- `/trial/event` (fsd.TrialEvent): `rcl_interfaces/msg/Log` (ROS 2's log type; the text of `/trial/log`);
+- each of these also on `<topic>/fsd` as `fsd_msgs/msg/<Name>`: the whole record;
+- any other fsd topic (`/sim/truth`, `/tip/alarm`, `/recorder/clock`, `/<service>/status`): only
+  `fsd_msgs/msg/<Name>`, on the topic itself.
 
 Times: every message's log time and `header.stamp` (or `stamp` of a Log) is its acquisition time
 (`Trial.acquisition_time`: ns, recorder clock), so `ros2 bag play` replays in sensor time; the
