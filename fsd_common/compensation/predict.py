@@ -10,7 +10,7 @@ within 30 ms, that lag leaves the inertial load unremoved: the false tip force o
 `MotionPredictor` identifies that relation from the streams themselves, online, as a causal
 linear filter (a Wiener/FIR predictor), and keeps it only while it explains the robot's motion:
 
-    a_tool(t) = H_0 · u(t) + Σ_j H_j · ū_j(t) + c,    ū_j = u low-passed with time constant TAUS_S[j]
+    a_tool(t) = Σ_j H_j · (u(t) - ū_j(t)),    ū_j = u low-passed with time constant TAUS_S[j]
 
 with u the wrist wrench in its sensor frame and a_tool the robot's x/y/z acceleration in the tool
 frame, as the states measure it (the slope of five velocities, centred, at the states' acquisition
@@ -60,12 +60,12 @@ RIDGE = 1e-5  # on standardised features: keeps the solve well-posed; more smoot
 HOLD_NS = 20_000_000  # a prediction older than this at a drill sample is not used
 KEEP_S = FIT_S + 1.0
 CHANNELS = 9  # the wrist wrench (6) and gravity's direction in the tool (3): the wrist's own tool weight
-N_FEATURES = CHANNELS * (len(TAUS_S) + 1) + 1
+N_FEATURES = CHANNELS * len(TAUS_S)
 
 
 @dataclass(frozen=True)
 class Admittance:
-    """One identified predictor: a_tool = gain @ [u, ū_1 .. ū_J, 1], the filters stepping with
+    """One identified predictor: a_tool = gain @ [u - ū_1, ..., u - ū_J], the filters stepping with
     alpha_j = 1 - exp(-period / tau_j) per wrist sample."""
 
     period_ns: int  # the wrist's period the filters step with
@@ -108,33 +108,35 @@ def gravity_in_tool(roll: float, tilt: float, convention: str = DEFAULT_CONVENTI
     return (-cr * st, sr, cr * ct)  # Rx(roll) @ Ry(tilt)
 
 
-def bank(wrist: np.ndarray, alphas: Sequence[float]) -> np.ndarray:
-    """[u, ū_1, ..., ū_J, 1] at every wrist sample (M, N_FEATURES): the filters started at the
-    first sample, stepping once per sample, as `MotionPredictor` steps them live."""
+def filters(wrist: np.ndarray, alphas: Sequence[float]) -> list[np.ndarray]:
+    """ū_j for each alpha: the first-order filters over the samples (M, C), started at rest on the
+    first sample and stepping once per sample, as `MotionPredictor` steps them live."""
     from scipy.signal import lfilter
 
-    cols = [wrist]
-    for a in alphas:
-        zi = (1.0 - a) * wrist[:1]  # the filter at rest on the first sample
-        cols.append(lfilter([a], [1.0, a - 1.0], wrist, axis=0, zi=zi)[0])
-    return np.column_stack(cols + [np.ones((wrist.shape[0], 1))])
+    return [lfilter([a], [1.0, a - 1.0], wrist, axis=0, zi=(1.0 - a) * wrist[:1])[0] for a in alphas]
+
+
+def bank(wrist: np.ndarray, alphas: Sequence[float]) -> np.ndarray:
+    """[u - ū_1, ..., u - ū_J] at every wrist sample (M, N_FEATURES). Each is zero for a wrench
+    that does not change, so the filter has no DC gain: a wrench held still (a hand pushing a robot
+    the force limit holds, a tool at rest under its weight) predicts no acceleration, as an
+    admittance, whose velocity follows the wrench, never accelerates on a constant one."""
+    return np.column_stack([wrist - f for f in filters(wrist, alphas)])
 
 
 class _Ridge:
-    """Ridge regressions of y on x over subsets of the rows, on features standardised once (the
-    constant column left alone), through one Gram matrix: a fold is the whole less its rows."""
+    """Ridge regressions of y on x over subsets of the rows, with no intercept (the features and
+    the acceleration are zero-mean by construction), on features scaled once to unit RMS, through
+    one Gram matrix: a fold is the whole less its rows."""
 
     def __init__(self, x: np.ndarray, y: np.ndarray) -> None:
-        self.mu = x.mean(0)
-        self.sd = x.std(0)
-        self.mu[-1], self.sd[-1] = 0.0, 1.0
+        self.sd = np.sqrt((x ** 2).mean(0))
         self.sd[self.sd == 0] = 1.0
-        self.z = (x - self.mu) / self.sd
+        self.z = x / self.sd
         self.y = y
         self.gram = self.z.T @ self.z
         self.zy = self.z.T @ y
         self.reg = np.eye(x.shape[1]) * (RIDGE * x.shape[0])
-        self.reg[-1, -1] = 0.0
 
     def coef(self, leave_out: np.ndarray | None = None) -> np.ndarray:
         """Coefficients (k, 3) for the raw features, fitted without the rows `leave_out` (bool)."""
@@ -143,9 +145,7 @@ class _Ridge:
             zo = self.z[leave_out]
             gram, zy = gram - zo.T @ zo, zy - zo.T @ self.y[leave_out]
         beta = np.linalg.solve(gram + self.reg, zy)
-        coef = beta / self.sd[:, None]
-        coef[-1] -= (self.mu[:-1, None] * coef[:-1]).sum(0)
-        return coef
+        return beta / self.sd[:, None]
 
 
 @dataclass
@@ -294,13 +294,12 @@ class MotionPredictor:
         """Step the filters on the newest wrist sample and predict the acceleration at its time."""
         u = self._u[-1]
         ub = self._ubar
-        row = list(u)
+        row: list[float] = []
         for j, a in enumerate(self._alphas):
             f = ub[j]
             for k in range(CHANNELS):
                 f[k] += a * (u[k] - f[k])
-            row.extend(f)
-        row.append(1.0)
+                row.append(u[k] - f[k])
         acc = np.asarray(row) @ coef
         self._acc_t.append(self._t[-1])
         self._acc.append((float(acc[0]), float(acc[1]), float(acc[2])))
@@ -368,13 +367,11 @@ class MotionPredictor:
         # newest samples get their predictions at once: no gap until the next wrist sample
         self._alphas = m.alphas
         u = np.array(self._u, dtype=np.float64)
-        feats = bank(u, self._alphas)
-        f = feats[-1]
-        c = CHANNELS
-        self._ubar = [list(f[c * (j + 1):c * (j + 2)]) for j in range(len(TAUS_S))]
+        states = filters(u, self._alphas)
+        self._ubar = [list(f[-1]) for f in states]
         self._coef = np.array(m.gain).T
         k = min(len(self._t), 8)
-        recent = feats[-k:] @ self._coef
+        recent = np.column_stack([u[-k:] - f[-k:] for f in states]) @ self._coef
         self._acc_t = list(self._t)[-k:]
         self._acc = [(float(a[0]), float(a[1]), float(a[2])) for a in recent]
 
