@@ -126,9 +126,9 @@ simulator:
 
 compensator:
   artifact: {art}
-  pose_wait_s: 0.1               # causal wherever the wrist predicts the robot's acceleration (predict_motion);
-                                 # until its model holds (the first seconds of guided motion) each tip waits
-                                 # up to this long for the robot states around it (docs/compensator.md)
+  pose_wait_s: 0.1               # each tip waits (~30 ms) for the robot states around it: no extrapolated approach
+                                 # spike, also when a loaded host stalls the robot states 50-80 ms (docs/compensator.md);
+                                 # predict_motion (experimental, off) would make it causal once its model holds
   alarm_stale_s: 0.2             # above pose_wait_s: a tip held for its states is late, not missing
 
 recorder:

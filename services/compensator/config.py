@@ -47,10 +47,11 @@ SECTION = Section(
         "pose_latency_s": Field(float, default=None, check=in_range(-0.2, 0.2),
                                 doc="how late robot states arrive, s; unset = the artifact's pose_latency_s "
                                     "(estimated on the tool-weight sweeps)"),
-        "predict_motion": Field(bool, default=True,
-                                doc="predict the robot's acceleration from the wrist (an admittance identified "
-                                    "online, used only while it beats the late robot states) for the inertial "
-                                    "load; with inertia only (docs/compensator.md)"),
+        "predict_motion": Field(bool, default=False,
+                                doc="experimental: predict the robot's acceleration from the wrist (an admittance "
+                                    "identified online, used only while it beats the late robot states) for the "
+                                    "inertial load; with inertia only (docs/compensator.md: off by default until "
+                                    "it is safe at a hand's sudden release)"),
         "pose_wait_s": Field(float, default=0.0, check=in_range(0.0, 0.5),
                              doc="hold each drill sample up to this long for the robot states around it "
                                  "(pose interpolated, acceleration centred, not extrapolated); the tip comes "
