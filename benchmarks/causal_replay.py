@@ -75,8 +75,10 @@ def replay(trial: Trial, artifact: Any, variant: str, settings: dict[str, Any] |
     for _, kind, i in events:
         if kind == 0:
             poses.add(int(r["acq_time"][i]), list(r["name"][i]), list(r["position"][i]), list(r["velocity"][i]))
-            if predictor is not None and predictor.due(int(r["acq_time"][i])):
-                models.append(predictor.refit())
+            if predictor is not None:
+                predictor.on_state()
+                if predictor.due(int(r["acq_time"][i])):
+                    models.append(predictor.refit())
         elif kind == 1:
             wrists.add(int(w["acq_time"][i]), tuple(float(x) for x in ww[i]))
             if predictor is not None:
@@ -92,7 +94,7 @@ def replay(trial: Trial, artifact: Any, variant: str, settings: dict[str, Any] |
     if predictor is not None:
         used = [m for m in models if m is not None and m.used]
         print(f"  {variant}: {len(models)} fits, {len(used)} used, {predictor.predicted} of {d['stamp'].size} "
-              f"samples predicted", file=sys.stderr)
+              f"samples predicted, {predictor.withdrawn} withdrawn by the watchdog", file=sys.stderr)
     return out
 
 

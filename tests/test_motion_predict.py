@@ -124,3 +124,31 @@ def test_pose_wait_holds_a_sample_only_while_no_prediction_stands_in():
     assert out == ["a", "b", "c"] and stamps == [now - 2_000_000, now - 1_000_000, now]
     assert not comp._held and comp.counters.pose_wait_expired == 0
     assert Compensator._release(comp, ["d"], [now + 1]) == (["d"], [now + 1])
+
+
+def test_the_watchdog_withdraws_a_model_the_robot_does_not_follow():
+    """A model in force that predicts an acceleration the robot's states then do not show (a hand
+    let go at once, the robot held by its force limit) is withdrawn after WATCH_STRIKES of the
+    states' estimates: its false load lasts one state latency, not the filter's memory."""
+    from fsd_common.compensation.predict import WATCH_STRIKES
+
+    poses = PoseTrack(int(0.1e9), 0.05, 0.005, latency_ns=0)
+    pred = MotionPredictor(poses)
+    pred._coef = np.zeros((1, 3))  # a model in force, its predictions put by hand: 3 m/s² along x
+    t0 = 1_750_000_000_000_000_000
+    pred._acc_t = [t0 + k * 1_000_000 for k in range(400)]
+    pred._acc = [(3.0, 0.0, 0.0)] * 400
+    checked = 0
+    for k in range(40):  # a robot at rest, 200 Hz
+        poses.add(t0 + k * 5_000_000, NAMES, [0.0] * 5, [0.0] * 5)
+        before = pred.in_use
+        pred.on_state()
+        checked += before
+        if not pred.in_use:
+            break
+    assert not pred.in_use and pred.withdrawn == 1
+    assert checked <= 4 + ACC_WARMUP + WATCH_STRIKES
+    assert pred.acc_many([t0 + 150_000_000], [0.0], [0.0], [(0.0, 0.0, 0.0)]) == [(0.0, 0.0, 0.0)]
+
+
+ACC_WARMUP = 5  # states before PoseTrack's first acceleration estimate (ACC_STATES)

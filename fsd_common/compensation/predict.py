@@ -58,6 +58,10 @@ A_R2_MIN = 0.7
 VARIANCE_SHARE_MAX = 0.5  # a used model leaves at most half the error variance the late estimate leaves
 RIDGE = 1e-5  # on standardised features: keeps the solve well-posed; more smooths away the touch-downs
 HOLD_NS = 20_000_000  # a prediction older than this at a drill sample is not used
+# the watchdog: a prediction that misses the states' own (late) estimate by more than this, at the
+# time both describe, WATCH_STRIKES estimates in a row, is withdrawn until the next fit that earns it
+WATCH_M_S2 = 0.6
+WATCH_STRIKES = 2
 KEEP_S = FIT_S + 1.0
 CHANNELS = 9  # the wrist wrench (6) and gravity's direction in the tool (3): the wrist's own tool weight
 N_FEATURES = CHANNELS * len(TAUS_S)
@@ -261,6 +265,9 @@ class MotionPredictor:
         self.last_used: Admittance | None = None  # the newest model that earned its use (recheck)
         self.fits = 0
         self.predicted = 0  # drill samples whose acceleration the wrist predicted
+        self.withdrawn = 0  # models the watchdog took out of force (on_state)
+        self._strikes = 0
+        self._checked_ns = 0
         self._t: deque[int] = deque()
         self._u: deque[tuple[float, ...]] = deque()
         self._keep_ns = int(KEEP_S * 1e9)
@@ -306,6 +313,35 @@ class MotionPredictor:
         if len(self._acc_t) > 4000:
             del self._acc_t[:2000]
             del self._acc[:2000]
+
+    def on_state(self) -> None:
+        """After each robot state (on the feeding thread): check the model in force against what the
+        states now say the robot did. Its prediction for the time of the states' newest acceleration
+        estimate must be within WATCH_M_S2 of it; WATCH_STRIKES misses in a row withdraw the model
+        (`withdrawn`), so whatever the filter makes of a wrench the robot does not answer (a hand let
+        go at once, the force limit holding the robot) lasts one state latency, not the filter's
+        memory. The next fit that earns its use puts a model back."""
+        if self._coef is None:
+            self._strikes = 0
+            return
+        p = self.poses
+        if not p._acc_t or p._acc_t[-1] <= self._checked_ns:
+            return
+        self._checked_ns = t_state = p._acc_t[-1]
+        t_robot = t_state - p.latency_ns
+        at = self._acc_t
+        j = bisect_right(at, t_robot)
+        if j == 0 or t_robot - at[j - 1] > HOLD_NS:
+            return
+        a = self._acc[j - 1]
+        pose = p.at(t_robot)  # roll/tilt then, to bring the prediction into world axes
+        w = rotation_in_world(np.array([pose.roll]), np.array([pose.tilt]), self.convention)[0] @ np.asarray(a)
+        miss = float(np.linalg.norm(w - np.asarray(p._acc[-1])))
+        self._strikes = self._strikes + 1 if miss > WATCH_M_S2 else 0
+        if self._strikes >= WATCH_STRIKES:
+            self._coef = None
+            self._strikes = 0
+            self.withdrawn += 1
 
     @property
     def in_use(self) -> bool:

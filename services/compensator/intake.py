@@ -165,6 +165,8 @@ class Intake:
         self.counters.robot += 1
         if self.plausible(js.stamp, time.time_ns(), "robot state"):
             self.poses.add(js.stamp, js.name, js.position, js.velocity)
+            if self.predictor is not None:  # the states now say what the robot did: the watchdog
+                self.predictor.on_state()
             # after add: a state it refused (no roll/tilt) is someone else's, not a step in the bridge's seq
             self.counters.robot_overflow += self._gaps("robot", [js.seq])
 

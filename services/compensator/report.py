@@ -76,7 +76,7 @@ class Reporter:
         p = self.predictor
         if p is None:
             return {}
-        out = {"fits": float(p.fits), "predicted": float(p.predicted)}
+        out = {"fits": float(p.fits), "predicted": float(p.predicted), "withdrawn": float(p.withdrawn)}
         return out | (p.model.summary() if p.model is not None else {"used": 0.0})
 
     def latency(self) -> dict[str, float]:
