@@ -492,6 +492,11 @@ def parse_config(text: str, file: str = "<string>", sections: Mapping[str, Secti
         )
     if "robot" in doc and raw["robot"]["adapter"] == "udp" and "address" not in raw["robot"]:
         raise ConfigError(file, "robot.address", "required for adapter udp")
+    if "rig" in doc and sensors:  # a serial for a sensor the session does not have: a typo, or a stale copy
+        for name in raw["rig"].get("serials", {}):
+            if name not in sensors:
+                raise ConfigError(file, f"rig.serials.{name}", f"no sensor {name!r} in sensors "
+                                                                f"(they are: {', '.join(sensors)})")
     return SessionConfig(
         path=file, text=text, session=raw["session"], router=raw["zenoh"]["router"],
         data_dir=_data_dir(raw["data_dir"], file), sensors=sensors, raw=raw,

@@ -46,6 +46,9 @@ def test_shipped_sessions_load(path):
         (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    counts_per_force: 5\n", "sensors.drill", "both"),
         (MINIMAL + "robot:\n  adapter: can\n", "robot.adapter", "one of"),
         (MINIMAL + "sensors:\n  1:\n    address: h:1\n", "sensors.1", "must be text"),
+        (MINIMAL + "sensors:\n  drill:\n    address: h:1\nrig:\n  tip_offset_m: 0.12\n"
+         "  drill_in_wrist_xyz_m: [0, 0, 0.05]\n  drill_in_wrist_rpy_deg: [0, 0, 0]\n  serials: {dril: FT1}\n",
+         "rig.serials.dril", "no sensor 'dril'"),
         (MINIMAL + "robot:\n  adapter: udp\n", "robot.address", "required"),
         ("session: [\n", "line", "YAML"),
         (MINIMAL + "sensors:\n  drill:\n    address: h:1\n    rate_hz: 1" + "0" * 400 + "\n", "sensors.drill.rate_hz",
