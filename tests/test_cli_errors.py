@@ -154,3 +154,11 @@ def test_a_data_dir_that_does_not_exist_is_named_not_made(capsys, tmp_path):
     assert main(["trials", "list", "--data-dir", str(typo)]) == 1
     assert f"--data-dir {typo}: no such directory" in capsys.readouterr().err
     assert not typo.exists()
+
+
+def test_an_empty_catalog_is_named(capsys, tmp_path):
+    """`fsd trials list` outside the repository said "no trials" without saying whose."""
+    data = tmp_path / "data"
+    data.mkdir()
+    assert main(["trials", "list", "--data-dir", str(data)]) == 0
+    assert capsys.readouterr().out.strip() == f"no trials in the catalog at {data}"

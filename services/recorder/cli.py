@@ -212,14 +212,15 @@ def cmd_trials_list(args: argparse.Namespace) -> int:
         since = parse_since(args.since) if args.since else None
     except CatalogError as exc:
         raise ConfigError("<command line>", "--since", str(exc)) from None
-    with Catalog(_data_dir(args)) as cat:
+    data_dir = _data_dir(args)
+    with Catalog(data_dir) as cat:
         rows = cat.list(label=args.label, since_ns=since, status=args.status,
                         include_excluded=not args.no_excluded)
     if args.json:
         print(json.dumps(rows, indent=2, sort_keys=True))
         return 0
-    if not rows:
-        print("no trials")
+    if not rows:  # say which catalog: outside the repository the default session's is ~/fsd-data
+        print(f"no trials in the catalog at {data_dir}")
         return 0
     from fsd_common.table import format_table
 
