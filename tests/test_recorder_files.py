@@ -421,3 +421,63 @@ def test_export_of_a_file_cut_short_warns_or_refuses(tmp_path, capsys):
     out = capsys.readouterr()
     assert str(cut) in out.err and "nothing to export" in out.err
     assert not (tmp_path / "o2").exists()
+
+
+def test_every_export_column_is_named_and_has_a_unit(tmp_path):
+    """Every recorded message type, exported: no column is an unnamed component (`offset_0`), and
+    every numeric column has a unit in columns.csv (`1` for a count, a flag or an id), text none
+    (issue 29: recorder_clock t0..t3, compensator_status offset_0..5, rezero_pose_0/1, loaded_at...)."""
+    import csv
+    import dataclasses
+    import typing
+
+    from fsd_common.keys import _TOPIC_SCHEMAS, Topics
+    from fsd_common.messages import all_message_types
+
+    def value(tp):
+        simple = {int: 3, float: 0.25, str: "x", bool: True, bytes: b"\x00"}
+        if tp in simple:
+            return simple[tp]
+        origin, args = typing.get_origin(tp), typing.get_args(tp)
+        if origin is tuple:
+            return tuple(value(a) for a in args)
+        if origin is list:
+            return (value(args[0]), value(args[0]))
+        if origin is dict:
+            return {"k": 1 if args[1] is typing.Any else value(args[1])}
+        raise AssertionError(tp)
+
+    types = all_message_types()
+    topics = {t: s for t, s in _TOPIC_SCHEMAS.items() if s in types and t != Topics.TRIAL_LOG}
+    topics |= {"/drill/measured_cf": "fsd.WrenchSample", "/robot/measured_js": "fsd.JointState",
+               "/health/netft-bridge/drill": "fsd.Health"}
+    w = TrialWriter(tmp_path / "all-001.mcap", session="lab", flush_interval_s=0)
+    w.add_metadata("trial", {"label": "all", "trial": "lab-1", "session": "lab", "start_ns": str(T0)})
+    for topic, schema in topics.items():
+        cls = types[schema]
+        hints = typing.get_type_hints(cls)
+        fields = {f.name: value(hints[f.name]) for f in dataclasses.fields(cls)}
+        if "stamp" in fields:
+            fields["stamp"] = T0
+        if schema == "fsd.JointState":
+            fields |= {"name": ("x", "roll"), "position": (0.1, 0.2), "velocity": (0.0, 0.0)}
+        if schema == "fsd.TipForce":
+            fields |= {"force": (0.0, 0.3, 0.4), "magnitude": 0.5, "wrench": (0.0, 0.0, 0.4, 0.0, 0.0, 0.0)}
+        for i in range(3):
+            w.write(topic, cls(**(fields | ({"seq": i + 1} if "seq" in fields else {}))), T0 + i * 1_000_000)
+    path = w.finish()
+    files = export_trial(read_trial(path), "csv", tmp_path / "out")
+    with next(f for f in files if f.name.endswith(".columns.csv")).open() as fh:
+        rows = list(csv.DictReader(fh))
+    tables = {f.name.split(".")[-2]: read_export(f) for f in files if not f.name.endswith(".columns.csv")}
+    seen = set()
+    for r in rows:
+        table, column, unit = r["table"], r["column"], r["unit"]
+        leaf = column.rpartition(".")[2]
+        assert not re.search(r"_\\d+$", leaf), f"{table}.{column}: an unnamed component"
+        frame = tables[table]
+        numeric = column in frame and frame[column].dtype.kind in "iufb"
+        if numeric:
+            assert unit, f"{table}.{column}: no unit (numbers need one; '1' for a count or a flag)"
+        seen.add(table)
+    assert {"recorder_clock", "compensator_status", "sim_truth", "tip_measured_cf", "drill_measured_cf"} <= seen

@@ -43,10 +43,12 @@ from fsd_common.trialfile import Trial
 FORMATS = ("csv", "parquet", "mat", "rosbag2")
 _XYZ = ("x", "y", "z")
 _WRENCH = ("fx", "fy", "fz", "tx", "ty", "tz")
-_WRENCH_FIELDS = {"wrench", "tool_weight", "hand_force", "leakage"}
+_WRENCH_FIELDS = {"wrench", "tool_weight", "hand_force", "leakage", "offset"}
+_PAIRS = {"rezero_pose": ("roll", "tilt")}  # two-element fields and their components' names
 _TORQUE_FIELDS = {"torque"}
 _TIME_COLUMNS = ("t", "acq_time", "stamp", "log_time", "publish_time")
 MATLAB_NAME_MAX = 63  # namelengthmax
+DIMENSIONLESS = {"in_domain"}  # float columns that are shares, not quantities with a unit
 GAP_PERIODS = 2.0  # a hole longer than this many periods of the slower stream is a gap, not interpolated
 
 
@@ -67,12 +69,14 @@ def column_unit(column: str) -> str:
     """The SI unit of an exported column ("" for counts, flags, text)."""
     name = column.rpartition(".")[2]  # resampled columns are `<stream>.<column>`
     base, _, comp = name.partition("_")
-    if name in _TIME_COLUMNS[1:] or name.endswith("_ns"):
-        return "ns"
+    if name in _TIME_COLUMNS[1:] or name.endswith(("_ns", "_at", "_stamp")) or re.fullmatch(r"t\d", name):
+        return "ns"  # times are integer ns since the Unix epoch (loaded_at, rezero_stamp, a clock exchange's t0..t3)
     if name == "t" or name.endswith("_s"):
         return "s"
     if name.endswith("_hz"):
         return "Hz"
+    if name.endswith("_mb"):
+        return "MB"
     for f in sorted(_WRENCH_FIELDS, key=len, reverse=True):
         if name.startswith(f + "_"):
             return "N" if name[len(f) + 1:].startswith("f") else "N·m"
@@ -83,6 +87,8 @@ def column_unit(column: str) -> str:
     if base in ("position", "velocity"):
         linear = comp in _XYZ
         return ("m" if linear else "rad") + ("" if base == "position" else "/s")
+    if name.startswith("rezero_pose_"):
+        return "rad"
     return ""
 
 
@@ -107,6 +113,8 @@ def stream_frame(trial: Trial, topic: str) -> pd.DataFrame:
                 labels = list(_XYZ)
             elif n == 6 and k in _WRENCH_FIELDS:
                 labels = list(_WRENCH)
+            elif k in _PAIRS and n == len(_PAIRS[k]):
+                labels = list(_PAIRS[k])
             else:
                 labels = [str(i) for i in range(n)]
             for i, lab in enumerate(labels):
@@ -207,7 +215,11 @@ def column_docs(trial: Trial, topic: str | None, frame: pd.DataFrame) -> dict[st
         clocks = {"t": "s since the trial's start, of the base stream's acquisition times",
                   "acq_time": "acquisition time of the base stream's rows, ns since the Unix epoch (recorder clock)"}
     for c in frame.columns:
-        d = {"unit": column_unit(c)}
+        unit = column_unit(c)
+        if not unit and frame[c].dtype.kind in "iub" or (not unit and frame[c].dtype.kind == "f"
+                                                        and c.rpartition(".")[2] in DIMENSIONLESS):
+            unit = "1"  # a count, a sequence number, a status word, a flag, a share: dimensionless
+        d = {"unit": unit}
         leaf = c.rpartition(".")[2]
         if c in clocks:
             d["description"] = clocks[c]
