@@ -16,7 +16,7 @@ with u the wrist wrench in its sensor frame and a_tool the robot's x/y/z acceler
 frame, as the states measure it (the slope of five velocities, centred, at the states' acquisition
 time: stamp - pose latency). Only wrist samples at or before t enter, so the prediction exists as
 soon as the wrist sample does. The bank of first-order filters is a basis for the causal linear
-filters with memories of 5-160 ms: any linear admittance — a gain, a filter, a servo lag — is
+filters with memories of 10-100 ms: any linear admittance — a gain, a filter, a servo lag — is
 close to such a combination from the wrist wrench to the acceleration, so nothing about the robot
 is assumed beyond linearity over FIT_S. Every REFIT_S the last FIT_S of states and wrist samples are fitted
 by ridge regression on standardised features, and tested by cross-validation over interleaved
@@ -45,7 +45,7 @@ import numpy as np
 from fsd_common.compensation.tracks import ACC_MAX_M_S2, ACC_STATES, PoseTrack
 from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION, rotation_in_world
 
-TAUS_S = (0.005, 0.01, 0.02, 0.04, 0.08, 0.16)  # the filter bank's time constants
+TAUS_S = (0.01, 0.02, 0.04)  # the filter bank's time constants: ~100 ms of memory, as long as an error can last
 FIT_S = 4.0  # seconds of streams each fit uses
 BLOCK_S = 0.25  # cross-validation blocks
 FOLDS = 4
@@ -56,6 +56,7 @@ MIN_CHECK_STATES = 100  # fewer states to check on: no check
 MIN_SPEED_M_S = 0.002  # a window whose velocity stays below this RMS has nothing to identify
 A_R2_MIN = 0.7
 VARIANCE_SHARE_MAX = 0.5  # a used model leaves at most half the error variance the late estimate leaves
+FEATURE_FLOOR = 1e-3  # features with an RMS below this share of the largest one's are left out
 RIDGE = 1e-5  # on standardised features: keeps the solve well-posed; more smooths away the touch-downs
 HOLD_NS = 20_000_000  # a prediction older than this at a drill sample is not used
 # the watchdog: a prediction that misses the states' own (late) estimate by more than this, at the
@@ -135,8 +136,12 @@ class _Ridge:
 
     def __init__(self, x: np.ndarray, y: np.ndarray) -> None:
         self.sd = np.sqrt((x ** 2).mean(0))
-        self.sd[self.sd == 0] = 1.0
-        self.z = x / self.sd
+        # a feature that barely moved in the window (gravity's direction while the tool only
+        # translated) would be scaled up by the inverse of its tiny RMS, and so would its gain: the
+        # next wiggle of it live predicted 10^6 m/s². Such features take no part (gain 0).
+        self.keep = self.sd > FEATURE_FLOOR * max(float(self.sd.max()), 1e-300)
+        self.sd[~self.keep] = 1.0
+        self.z = np.where(self.keep, x / self.sd, 0.0)
         self.y = y
         self.gram = self.z.T @ self.z
         self.zy = self.z.T @ y
@@ -149,6 +154,7 @@ class _Ridge:
             zo = self.z[leave_out]
             gram, zy = gram - zo.T @ zo, zy - zo.T @ self.y[leave_out]
         beta = np.linalg.solve(gram + self.reg, zy)
+        beta[~self.keep] = 0.0
         return beta / self.sd[:, None]
 
 
