@@ -41,6 +41,7 @@ from fsd_common.compensation.pipeline import Limits, compensate  # noqa: E402
 from fsd_common.compensation.predict import MotionPredictor  # noqa: E402
 from fsd_common.compensation.tracks import PoseTrack, WristTrack, pose_latency_ns  # noqa: E402
 from fsd_common.config import validate  # noqa: E402
+from fsd_common.rig import rotation_in_world  # noqa: E402
 from fsd_common.trialfile import Trial, read_trial  # noqa: E402
 from services.analysis.trials import _wrenches  # noqa: E402
 from services.compensator.config import SECTION  # noqa: E402
@@ -124,7 +125,7 @@ def wrist_lead(trial: Trial, latency_ns: int) -> list[tuple[float, tuple[float, 
     t_robot = r["acq_time"] - latency_ns
     v = r["velocity"][:, :3]
     roll, tilt = r["position"][:, 3], r["position"][:, 4]
-    gravity = np.stack([np.sin(tilt), np.cos(tilt) * np.sin(roll), np.cos(tilt) * np.cos(roll)], 1)
+    gravity = rotation_in_world(roll, tilt)[:, 2, :]  # world z in tool axes
     ww, tw = _wrenches(w), w["acq_time"]
     out = []
     for lead in LEADS_MS:

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import os
 import socket
+import subprocess
 import time
 from collections.abc import Callable
 from pathlib import Path
@@ -70,3 +71,14 @@ def machine_busy() -> tuple[float, float]:
     idle = ticks[3] + ticks[4]  # idle + iowait
     hz = os.sysconf("SC_CLK_TCK")
     return (sum(ticks[:8]) - idle) / hz, sum(ticks[:8]) / hz
+
+
+def stop_processes(procs: list[subprocess.Popen[bytes]] | list[subprocess.Popen[str]], timeout_s: float = 5.0) -> None:
+    """Terminate the processes, newest first, and wait for each; one that does not go is killed."""
+    for p in reversed(procs):
+        p.terminate()
+    for p in procs:
+        try:
+            p.wait(timeout=timeout_s)
+        except subprocess.TimeoutExpired:
+            p.kill()

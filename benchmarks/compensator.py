@@ -57,7 +57,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import cpu_seconds, free_port, machine_busy, thread_cpu_seconds  # noqa: E402
+from benchmarks.common import cpu_seconds, free_port, machine_busy, stop_processes, thread_cpu_seconds  # noqa: E402
 from fsd_common.calibration.artifact import Artifact, save_artifact  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.control import call  # noqa: E402
@@ -405,13 +405,7 @@ def run_rate(rate: float, seconds: float, reload_every: float, kind: str, tmp: P
                     relay_lat.append(recv - w.stamp)
             n_tip, n_relay = len(tip_lat), len(relay_lat)
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
         for box in boxes:
             box.close()
     tl, rl, ts = np.array(tip_lat), np.array(relay_lat), np.array(tip_stamp)

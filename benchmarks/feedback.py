@@ -43,7 +43,7 @@ import numpy as np
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import child_env, free_port, machine_busy  # noqa: E402
+from benchmarks.common import child_env, free_port, machine_busy, stop_processes  # noqa: E402
 from fsd_common import robot_udp  # noqa: E402
 from fsd_common.calibration.artifact import save_artifact  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
@@ -181,13 +181,7 @@ def run_rate(rate: float, seconds: float, tmp: Path) -> dict[str, Any]:
         elapsed, busy1 = time.monotonic() - t0, machine_busy()
         rows_loop, rows_relay = list(loop.rows), list(relay_rx.rows)
     finally:
-        for p in reversed(procs):
-            p.terminate()
-        for p in procs:
-            try:
-                p.wait(timeout=5)
-            except subprocess.TimeoutExpired:
-                p.kill()
+        stop_processes(procs)
         box.close()
         loop.close()
         relay_rx.close()

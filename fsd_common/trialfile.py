@@ -657,15 +657,7 @@ class Trial:
     def messages(self, topic: str) -> list[Message]:
         """The messages of `topic` as their dataclasses, in log_time order."""
         cls = self.message_class(topic)
-        conv = _bytes_fields(cls)
-        out = []
-        for m in self.raw(topic):
-            d = json.loads(m.data)
-            d.pop(TIME_FIELD, None)  # the file-only Foxglove header (file_schema_for)
-            if conv:
-                d = _from_json(cls, d)
-            out.append(cls.from_dict(d))
-        return out
+        return [cls.from_dict(self.wire_fields(m)) for m in self.raw(topic)]
 
     def log_times(self, topic: str) -> np.ndarray:
         return np.fromiter((m.log_time for m in self.raw(topic)), dtype=np.int64)
@@ -807,15 +799,6 @@ def _field_kinds(cls: type[Message]) -> dict[str, str]:
 def _bytes_fields(cls: type[Message]) -> tuple[str, ...]:
     """A class's bytes fields (from its type hints: ~1 ms, so callers look it up once per topic)."""
     return tuple(n for n, k in _field_kinds(cls).items() if k == "bytes")
-
-
-def _from_json(cls: type[Message], d: dict[str, Any]) -> dict[str, Any]:
-    import base64
-
-    for name in _bytes_fields(cls):
-        if isinstance(d.get(name), str):
-            d[name] = base64.b64decode(d[name])
-    return d
 
 
 _DTYPES = {"integer": np.int64, "number": np.float64, "boolean": np.bool_}

@@ -433,19 +433,7 @@ def test_every_export_column_is_named_and_has_a_unit(tmp_path):
 
     from fsd_common.keys import _TOPIC_SCHEMAS, Topics
     from fsd_common.messages import all_message_types
-
-    def value(tp):
-        simple = {int: 3, float: 0.25, str: "x", bool: True, bytes: b"\x00"}
-        if tp in simple:
-            return simple[tp]
-        origin, args = typing.get_origin(tp), typing.get_args(tp)
-        if origin is tuple:
-            return tuple(value(a) for a in args)
-        if origin is list:
-            return (value(args[0]), value(args[0]))
-        if origin is dict:
-            return {"k": 1 if args[1] is typing.Any else value(args[1])}
-        raise AssertionError(tp)
+    from tests.test_messages import _value as sample_value  # a value of every field type
 
     types = all_message_types()
     topics = {t: s for t, s in _TOPIC_SCHEMAS.items() if s in types and t != Topics.TRIAL_LOG}
@@ -456,7 +444,7 @@ def test_every_export_column_is_named_and_has_a_unit(tmp_path):
     for topic, schema in topics.items():
         cls = types[schema]
         hints = typing.get_type_hints(cls)
-        fields = {f.name: value(hints[f.name]) for f in dataclasses.fields(cls)}
+        fields = {f.name: sample_value(hints[f.name]) for f in dataclasses.fields(cls)}
         if "stamp" in fields:
             fields["stamp"] = T0
         if schema == "fsd.JointState":

@@ -42,7 +42,7 @@ from dataclasses import dataclass
 
 import numpy as np
 
-from fsd_common.compensation.tracks import ACC_MAX_M_S2, ACC_STATES, PoseTrack
+from fsd_common.compensation.tracks import ACC_MAX_M_S2, ACC_STATES, ACC_WEIGHTS, PoseTrack
 from fsd_common.rig import CONVENTIONS, DEFAULT_CONVENTION, rotation_in_world
 
 TAUS_S = (0.01, 0.02, 0.04)  # the filter bank's time constants: ~100 ms of memory, as long as an error can last
@@ -90,13 +90,12 @@ class Admittance:
 
 
 def _slope(v: np.ndarray, period_s: float) -> np.ndarray:
-    """The least-squares slope over ACC_STATES consecutive rows, as PoseTrack estimates it: (N-4, 3)."""
+    """The least-squares slope over ACC_STATES consecutive rows, as PoseTrack estimates it (its
+    weights): (N-4, 3)."""
     n = ACC_STATES
-    mid = (n - 1) / 2
-    w = [(i - mid) / sum((k - mid) ** 2 for k in range(n)) for i in range(n)]
     out = np.zeros((v.shape[0] - n + 1, v.shape[1]))
-    for i in range(n):
-        out += w[i] * v[i:v.shape[0] - n + 1 + i]
+    for i, w in enumerate(ACC_WEIGHTS):
+        out += w * v[i:v.shape[0] - n + 1 + i]
     return out / period_s
 
 

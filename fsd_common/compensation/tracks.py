@@ -32,7 +32,7 @@ ZERO3 = (0.0, 0.0, 0.0)
 ACC_STATES = 5
 # least-squares slope weights over ACC_STATES equally spaced states: slope = Σ w_i v_i / period
 _ACC_MID = (ACC_STATES - 1) / 2
-_ACC_WEIGHTS = tuple((i - _ACC_MID) / sum((k - _ACC_MID) ** 2 for k in range(ACC_STATES)) for i in range(ACC_STATES))
+ACC_WEIGHTS = tuple((i - _ACC_MID) / sum((k - _ACC_MID) ** 2 for k in range(ACC_STATES)) for i in range(ACC_STATES))
 ACC_MAX_M_S2 = 5.0  # beyond what a cooperatively guided tool does: an estimate this large is an error
 
 
@@ -183,7 +183,7 @@ class PoseTrack(_Track):
         # estimate (zero: the inertial load goes unremoved rather than guessed)
         if s[-1] - s[-n] <= 2 * (n - 1) * period * 1e9:
             for k in range(3):
-                a = sum(w * row[k] for w, row in zip(_ACC_WEIGHTS, v, strict=True)) / period
+                a = sum(w * row[k] for w, row in zip(ACC_WEIGHTS, v, strict=True)) / period
                 acc[k] = max(-ACC_MAX_M_S2, min(ACC_MAX_M_S2, a))
         t_mid = s[-1] - int(_ACC_MID * period * 1e9)
         if self._acc_t and t_mid <= self._acc_t[-1]:

@@ -249,14 +249,11 @@ class Compensator:
         pose_wait_s; the rest are held for the next batch or the ticker."""
         wait = self.s.pose_wait_ns
         held = self._held
-        if not wait:
+        # with a motion model in force the wrist stands in for the states not yet there: nothing
+        # waits for them (what was held before the model came goes out first, in order)
+        predicted = self.predictor is not None and self.predictor.in_use
+        if not wait or (predicted and not held):
             return new, acq
-        if self.predictor is not None and self.predictor.in_use:
-            # the wrist stands in for the states not yet there: nothing waits for them (what was
-            # held before the model came goes out first, in order)
-            if not held:
-                return new, acq
-            wait = -1
         now = time.time_ns()
         held.extend((a, w, now) for a, w in zip(acq, new, strict=True))
         out: list[WrenchLike] = []
@@ -264,7 +261,7 @@ class Compensator:
         covers = self.poses.covers
         while held:
             stamp, w, since = held[0]
-            if wait > 0 and not covers(stamp):
+            if not predicted and not covers(stamp):
                 # at most pose_wait_s past its stamp and past its arrival: a sample stamped seconds
                 # ahead (a drill host clock ahead, within max_stamp_skew_s) held every later one
                 if now - stamp < wait and now - since < wait:

@@ -55,6 +55,7 @@ from services.recorder.streams import GAP_NS, StreamTable, class_for_topic
 from services.recorder.trial import (
     OWN_MARK,
     REPLAY_MARK,
+    ActiveTrial,
     Entry,
     Totals,
     WriteRules,
@@ -171,7 +172,6 @@ class Recorder:
         next_tick = 0.0
         next_status = 0.0
         period = self.s["status_period_s"]
-        q = self.intake.queue
         assert self.clock is not None
         rounds = self.clock.rounds
         while not self.stop.is_set():
@@ -186,8 +186,7 @@ class Recorder:
                 except OSError as exc:
                     self.trials.disk_failure(exc)
                     t = None
-                if t is not None and t.state == "stopping" and time.time_ns() >= t.stop_deadline_ns and (
-                        not q or q[0][0] > t.stop_deadline_ns):
+                if t is not None and self._postroll_over(t):
                     self.trials.finish("complete")  # everything received inside the post-roll is written
             while rounds:
                 self.trials.write_clock(rounds.popleft())
@@ -275,13 +274,18 @@ class Recorder:
         postroll_s, so it is run out here (drained and finished, as the loop would) and the start
         follows, rather than refused with 'stop it first' for a trial already stopped."""
         t = self.trials.trial
-        q = self.intake.queue
         while t is not None and t.state == "stopping" and not self.stop.is_set():
             self._drain(2000)
-            if time.time_ns() >= t.stop_deadline_ns and (not q or q[0][0] > t.stop_deadline_ns):
+            if self._postroll_over(t):
                 self.trials.finish("complete")
                 return
             self.stop.wait(0.005)
+
+    def _postroll_over(self, t: ActiveTrial) -> bool:
+        """A stopping trial's post-roll has run out and nothing received inside it is still queued."""
+        q = self.intake.queue
+        return t.state == "stopping" and time.time_ns() >= t.stop_deadline_ns and (
+            not q or q[0][0] > t.stop_deadline_ns)
 
     def _unheard(self, command: str) -> None:
         if command == "start":

@@ -216,8 +216,8 @@ def column_docs(trial: Trial, topic: str | None, frame: pd.DataFrame) -> dict[st
                   "acq_time": "acquisition time of the base stream's rows, ns since the Unix epoch (recorder clock)"}
     for c in frame.columns:
         unit = column_unit(c)
-        if not unit and frame[c].dtype.kind in "iub" or (not unit and frame[c].dtype.kind == "f"
-                                                        and c.rpartition(".")[2] in DIMENSIONLESS):
+        kind = frame[c].dtype.kind
+        if not unit and (kind in "iub" or (kind == "f" and c.rpartition(".")[2] in DIMENSIONLESS)):
             unit = "1"  # a count, a sequence number, a status word, a flag, a share: dimensionless
         d = {"unit": unit}
         leaf = c.rpartition(".")[2]
