@@ -99,15 +99,20 @@ def replay(trial: Trial, artifact: Any, variant: str, settings: dict[str, Any] |
     return out
 
 
-def score(trial: Trial, tips: dict[int, np.ndarray], label: str) -> tuple[float, float, float, float]:
-    """(max, p99 of |tip| without contact, contact RMSE, whole-scenario RMSE), N."""
+def score(trial: Trial, tips: dict[int, np.ndarray], label: str,
+          whole_file: bool = False) -> tuple[float, float, float, float]:
+    """(max, p99 of |tip| without contact, contact RMSE, whole-scenario RMSE), N; the no-contact
+    figures over the scenario's samples, or with `whole_file` over every sample of the file
+    (pre-trigger and post-roll too, where a scenario ends and the next begins)."""
     d, tr = trial.arrays(DRILL, times=False), trial.arrays(TRUTH, times=False)
     at = {int(q): i for i, q in enumerate(tr["rdt_seq"].tolist())}
     est, true, contact = [], [], []
     for seq, rdt in zip(d["seq"].tolist(), d["rdt_seq"].tolist(), strict=True):
         i = at.get(int(rdt))
-        if i is None or int(seq) not in tips or str(tr["scenario"][i]) != label:
+        if i is None or int(seq) not in tips or (str(tr["scenario"][i]) != label and not whole_file):
             continue
+        if str(tr["scenario"][i]) != label and bool(tr["contact"][i]):
+            continue  # another scenario's contact: not this trial's to score
         est.append(tips[int(seq)])
         true.append(np.asarray(tr["tip_force"][i], float))
         contact.append(bool(tr["contact"][i]))
@@ -145,6 +150,8 @@ def main() -> int:
     ap.add_argument("data", type=Path, help="a demo's data directory (fsd demo --data-dir)")
     ap.add_argument("--labels", nargs="+", default=["egg-point", "egg-path"])
     ap.add_argument("--wrist-lead", action="store_true", help="also fit the robot's velocity to the wrist (above)")
+    ap.add_argument("--whole-file", action="store_true",
+                    help="no-contact figures over the whole file, pre-trigger and post-roll included")
     args = ap.parse_args()
     art = load_artifact(args.data / "demo" / "calibration" / "demo-hand-force.fsdcal")
     print(f"{'trial':18s} {'variant':10s} {'free max mN':>11s} {'free p99 mN':>11s} {'contact RMSE':>12s} "
@@ -153,7 +160,7 @@ def main() -> int:
         for path in sorted((args.data / "demo").glob(f"*/{label}-*.mcap")):
             t = read_trial(path)
             for v in VARIANTS:
-                mx, p99, rc, rw = score(t, replay(t, art, v), label)
+                mx, p99, rc, rw = score(t, replay(t, art, v), label, args.whole_file)
                 print(f"{path.stem:18s} {v:10s} {mx * 1e3:11.1f} {p99 * 1e3:11.1f} {rc * 1e3:12.1f} {rw * 1e3:10.1f}")
             if args.wrist_lead:
                 lat = pose_latency_ns(None, art)

@@ -202,9 +202,9 @@ def demo_approach(data: Path) -> int:
     print(f"demo under {data}: compensator.pose_wait_s {wait:g} s ({'causal' if not wait else 'waited'}); live "
           "tip force (/tip/measured_cf), mN")
     print(f"  {'trial':24s} {'approach samples':>16s} {'approach max':>12s} {'no-contact samples':>18s} "
-          f"{'no-contact max':>14s} {'no-contact p99':>14s}")
+          f"{'no-contact max':>14s} {'no-contact p99':>14s} {'latency p50/p99 ms':>19s}")
     for label in ("egg-point", "egg-path"):
-        for path in sorted((data / "demo").glob(f"*/{label}-*.mcap")):
+        for path in sorted((data / "demo").glob(f"*/{label}-[0-9]*.mcap")):  # not egg-point-limited
             t = read_trial(path)
             tip, truth, drill = (t.arrays(x, times=False) for x in ("/tip/measured_cf", "/sim/truth",
                                                                      "/drill/measured_cf"))
@@ -218,8 +218,9 @@ def demo_approach(data: Path) -> int:
             inside = np.array([str(truth["scenario"][i]) == label for _, i in rows])
             start, first = int(np.argmax(inside)), int(np.argmax(inside & contact))
             free = mag[~contact]
+            lat = np.percentile(np.asarray(tip["latency_ns"], float) / 1e6, [50, 99])
             print(f"  {path.name:24s} {first - start:16d} {mag[start:first].max() * 1e3:12.0f} {free.size:18d} "
-                  f"{free.max() * 1e3:14.0f} {np.percentile(free, 99) * 1e3:14.0f}")
+                  f"{free.max() * 1e3:14.0f} {np.percentile(free, 99) * 1e3:14.0f} {lat[0]:9.1f}/{lat[1]:.1f}")
     return 0
 
 

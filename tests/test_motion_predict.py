@@ -52,6 +52,7 @@ def test_on_an_admittance_robot_the_wrist_predicts_what_the_late_states_cannot(s
     msg = (f"max {e_pred.max() * TOOL_KG * 1e3:.0f} vs {e_own.max() * TOOL_KG * 1e3:.0f} mN, "
            f"rms {np.sqrt((e_pred ** 2).mean()) * TOOL_KG * 1e3:.1f} vs {np.sqrt((e_own ** 2).mean()) * TOOL_KG * 1e3:.1f}"
            f" mN; model {pred.model and pred.model.summary()}")
+    print(f"seed {seed}: {msg}")  # the figures docs/compensator.md quotes (pytest -s)
     assert pred.model is not None and pred.model.used, msg
     assert e_pred.max() <= 0.6 * e_own.max(), msg
     assert np.sqrt((e_pred ** 2).mean()) < np.sqrt((e_own ** 2).mean()), msg
