@@ -59,6 +59,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
 from benchmarks.common import cpu_seconds, free_port, machine_busy, stop_processes, thread_cpu_seconds  # noqa: E402
 from fsd_common.calibration.artifact import Artifact, save_artifact  # noqa: E402
+from fsd_common.cli import set_from_signal  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.control import call  # noqa: E402
 from fsd_common.errors import ControlError  # noqa: E402
@@ -187,7 +188,7 @@ def role_relay(cfg_path: str) -> None:
 
     cfg = load_config(cfg_path)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: set_from_signal(stop))
     prio = (cfg.section("compensator") or {}).get("realtime_priority", 0)
     if prio:  # scheduled as the compensator is, or the comparison would not be fair
         print(f"relay scheduling: {set_fifo(prio)}", flush=True)
@@ -250,7 +251,7 @@ def role_aux(cfg_path: str, wrist: bool = True) -> None:
 
     cfg = load_config(cfg_path)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: set_from_signal(stop))
     with ServiceRuntime(cfg, "bench-aux", "aux", stop) as rt:
         wp = rt.publisher(rt.keys.measured_cf("wrist"))
         rp = rt.publisher(rt.keys.measured_js)

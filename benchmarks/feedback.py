@@ -46,6 +46,7 @@ sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 from benchmarks.common import child_env, free_port, machine_busy, stop_processes  # noqa: E402
 from fsd_common import robot_udp  # noqa: E402
 from fsd_common.calibration.artifact import save_artifact  # noqa: E402
+from fsd_common.cli import set_from_signal  # noqa: E402
 from fsd_common.config import load_config  # noqa: E402
 from fsd_common.errors import ProtocolError  # noqa: E402
 from fsd_common.messages import WrenchSample  # noqa: E402
@@ -63,7 +64,7 @@ def role_relay(cfg_path: str, port: int) -> None:
 
     cfg = load_config(cfg_path)
     stop = threading.Event()
-    signal.signal(signal.SIGTERM, lambda *a: stop.set())
+    signal.signal(signal.SIGTERM, lambda *a: set_from_signal(stop))
     sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
     sock.setblocking(False)
     dest = ("127.0.0.1", port)

@@ -88,11 +88,21 @@ def resolve_target(args: argparse.Namespace) -> Target:
 # --- fsd run --------------------------------------------------------------------------------------
 
 
+def set_from_signal(event: threading.Event) -> None:
+    """Set `event` from a signal handler without the deadlock of calling `event.set()` there.
+
+    A handler runs in the main thread between two bytecodes, possibly while that thread is inside
+    `event.wait()` holding the Event's internal lock; `set()` would then wait for a lock its own
+    thread holds, for ever (`fsd replay` hung so, 1 in ~10 SIGTERMs). A short thread takes the
+    lock once the main thread lets go of it."""
+    threading.Thread(target=event.set, name="signal-stop", daemon=True).start()
+
+
 def install_stop_handlers(stop: threading.Event) -> None:
     """SIGINT/SIGTERM set `stop`; services leave their loops and close their sessions."""
 
     def handler(signum: int, frame: Any) -> None:
-        stop.set()
+        set_from_signal(stop)
 
     signal.signal(signal.SIGINT, handler)
     signal.signal(signal.SIGTERM, handler)

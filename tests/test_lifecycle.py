@@ -194,3 +194,33 @@ def test_a_pushed_artifact_is_the_one_in_use_after_fsd_up_restarts(make_session,
         assert "agree" in out, out
     finally:
         stop_up(up)
+
+
+STOP_LOOP = """
+import sys, threading
+from fsd_common.cli import install_stop_handlers
+stop = threading.Event()
+install_stop_handlers(stop)
+print("ready", flush=True)
+while not stop.is_set():
+    stop.wait(0)  # holds the Event's lock most of the time, as a busy replay loop does
+print("stopped", flush=True)
+"""
+
+
+def test_a_stop_signal_never_deadlocks_a_loop_waiting_on_the_stop_event():
+    """`stop.set()` in a signal handler waits for the Event's lock, which the interrupted main thread
+    may hold inside `stop.wait()`: it hung for ever (13 of 20 runs of this loop; `fsd replay` 1 in
+    ~10 SIGTERMs). Every stop must end the loop."""
+    for _ in range(8):
+        proc = subprocess.Popen([sys.executable, "-c", STOP_LOOP], stdout=subprocess.PIPE, text=True)
+        try:
+            assert proc.stdout is not None and proc.stdout.readline().strip() == "ready"
+            time.sleep(0.05)
+            proc.send_signal(signal.SIGTERM)
+            out, _ = proc.communicate(timeout=3)
+        except subprocess.TimeoutExpired:
+            proc.kill()
+            proc.communicate()
+            raise AssertionError("SIGTERM did not end a loop waiting on the stop event") from None
+        assert out.strip() == "stopped" and proc.returncode == 0

@@ -43,7 +43,7 @@ from fsd_common.messages import WrenchSample
 from fsd_common.zsession import open_session
 cfg = load_config(sys.argv[1])
 stop = threading.Event()
-signal.signal(signal.SIGTERM, lambda *a: stop.set())
+signal.signal(signal.SIGTERM, lambda *a: threading.Thread(target=stop.set).start())  # not stop.set(): see fsd_common.cli.set_from_signal
 seqs = []
 with open_session(cfg, wait=stop) as s:
     s.declare_subscriber("fsd/t/drill/measured_cf", lambda x: seqs.append(WrenchSample.decode(x.payload.to_bytes()).seq))

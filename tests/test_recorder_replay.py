@@ -134,6 +134,7 @@ def test_replay_stops_within_a_second_of_a_signal_at_any_moment(make_session, ro
             out, err = proc.communicate(timeout=5)
         except subprocess.TimeoutExpired:
             proc.kill()
+            proc.communicate()  # reaped here, not warned about in a later test
             raise AssertionError(f"{sig.name} {after} s after the start: still running 5 s later") from None
         took = time.monotonic() - sent
         assert took < 1.0, (sig.name, after, took, err[-400:])

@@ -32,6 +32,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from fsd_common.cli import set_from_signal
 from fsd_common.keys import Topics
 from fsd_common.ports import free_port
 
@@ -374,7 +375,7 @@ def _signals_as_interrupt(interrupted: threading.Event) -> dict[int, Any]:
         return {}
 
     def handler(signum: int, frame: Any) -> None:
-        interrupted.set()
+        set_from_signal(interrupted)
         raise KeyboardInterrupt
 
     return {sig: signal.signal(sig, handler) for sig in (signal.SIGINT, signal.SIGTERM)}

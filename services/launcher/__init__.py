@@ -28,6 +28,7 @@ from dataclasses import dataclass, field
 from pathlib import Path
 from typing import IO, Any
 
+from fsd_common.cli import set_from_signal
 from fsd_common.config import SessionConfig, load_config
 from fsd_common.errors import FsdError
 from fsd_common.keys import Keys
@@ -416,7 +417,7 @@ def up(config_path: str, *, duration_s: float | None = None, status_every_s: flo
     launcher = Launcher(config_path, router=router, status_every_s=status_every_s)
 
     def on_signal(signum: int, frame: Any) -> None:
-        launcher.ended.set()
+        set_from_signal(launcher.ended)
 
     for sig in (signal.SIGINT, signal.SIGTERM, signal.SIGHUP):
         signal.signal(sig, on_signal)
