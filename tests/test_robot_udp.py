@@ -208,3 +208,45 @@ def test_the_simulated_controller_samples_on_its_period_on_a_loaded_host():
     assert all(abs(g - 5_000_000) <= 1000 for g in gaps), sorted(gaps)[:3] + sorted(gaps)[-3:]
     assert all(abs(st.position[3] - (st.stamp % 10**12) * 1e-9) < 1e-9 for st in states)
     assert 0 <= received_last - stamps[-1] < 300_000_000  # on the scene's clock, not drifting off it
+
+
+class _StallingScene(_RampScene):
+    """The ramp, through a link that stalls 80 ms every 400 ms (RigParams.stall_end's rule)."""
+
+    def __init__(self) -> None:
+        from services.simulator.physics import RigParams
+
+        self.params = RigParams(pose_stall_every_s=0.4, pose_stall_s=0.08)
+
+    def stall_end(self, t_ns: int) -> int | None:
+        return self.params.stall_end(t_ns, 7)
+
+
+def test_a_stalled_robot_link_holds_states_then_delivers_them_all_in_order():
+    """issue 28's rig: a robot link that stalls 60-120 ms every few seconds. The simulated controller
+    holds what it samples during a stall and sends it when the stall ends: no state is lost, the
+    stamps keep the period, and the arrival gaps show the stalls."""
+    import time
+
+    scene = _StallingScene()
+    with SimRobotController(scene, host="127.0.0.1", port=0, rate_hz=200) as ctl, \
+            socket.socket(socket.AF_INET, socket.SOCK_DGRAM) as sock:
+        sock.settimeout(2.0)
+        sock.connect(("127.0.0.1", ctl.port))
+        sock.send(robot_udp.encode_request(robot_udp.CMD_START))
+        got: list[tuple[int, robot_udp.RobotState]] = []
+        t_end = time.monotonic() + 2.0
+        while time.monotonic() < t_end:
+            data = sock.recv(2048)
+            got.append((time.monotonic_ns(), robot_udp.decode_state(data)))
+        sock.send(robot_udp.encode_request(robot_udp.CMD_STOP))
+        stalled = ctl.stalled
+    seqs = [st.seq for _, st in got]
+    assert seqs == list(range(seqs[0], seqs[0] + len(seqs)))  # nothing lost or reordered
+    stamps = [st.stamp for _, st in got]
+    assert all(b - a == 5_000_000 for a, b in zip(stamps, stamps[1:], strict=False))
+    held = [st for _, st in got if scene.stall_end(st.stamp) is not None]
+    assert stalled >= len(held) > 0
+    arrivals = [t for t, _ in got]
+    gaps = sorted(b - a for a, b in zip(arrivals, arrivals[1:], strict=False))
+    assert gaps[-1] > 35_000_000  # at least one stall of >= 40 ms seen as silence (50-100 % of 80 ms)

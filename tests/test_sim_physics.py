@@ -424,3 +424,45 @@ def test_every_scenario_takes_the_options_the_session_file_spells_and_refuses_ot
     for bad in ({"speed": 0}, {"speed": math.nan}, {"speed": "abc"}, {"points": "abc"}, {"points": 0}):
         with pytest.raises(ValueError, match="egg-point"):
             build_plan("egg-point", m, options=bad)
+
+
+def test_a_spherical_burr_pushes_through_its_centre_and_the_pipeline_recovers_it_exactly() -> None:
+    """issue 28: a spherical burr's contact force is normal to its surface, so its line passes
+    through the burr's centre wherever it touches. The sphere contact's moment is (r_tip - radius
+    axis) x f; the pipeline's lever arm to the centre (`tip_offset - burr_radius`) then gives the
+    lateral force exactly, and the tip's lever arm is off by radius / offset."""
+    from fsd_common.compensation.pipeline import tip_force as tip_force_of
+
+    rng = np.random.default_rng(3)
+    radius, offset = 0.0025, 0.12
+    m = RigModel(RigParams(tip_offset=offset, burr_radius=radius, burr_contact="sphere"))
+    f = rng.normal(0.0, 1.0, (50, 3))
+    w = m.tip_wrench(f)
+    axis = np.array([0.0, 0.0, 1.0])
+    assert np.allclose(w[:, 3:], np.cross((offset - radius) * axis, f), atol=1e-12)
+    centre = np.array([tip_force_of(row, offset - radius) for row in w])
+    tip = np.array([tip_force_of(row, offset) for row in w])
+    assert np.allclose(centre, f, atol=1e-9)
+    assert np.allclose(tip[:, :2], f[:, :2] * (offset - radius) / offset, atol=1e-9)
+    rim = RigModel(RigParams(tip_offset=offset, burr_radius=radius)).tip_wrench(f)  # the default: rim contact
+    assert not np.allclose(rim[:, 3:], w[:, 3:], atol=1e-6)
+    with pytest.raises(ValueError, match="burr_contact"):
+        RigParams.from_config({"burr_contact": "cone"})
+
+
+def test_robot_link_stalls_cover_their_share_of_time_and_are_reproducible() -> None:
+    """RigParams.stall_end: one stall per interval, 50-100 % of pose_stall_s long, in the same
+    places for the same seed; none without stalls; a stall longer than half its interval refused."""
+    p = RigParams(pose_stall_every_s=2.0, pose_stall_s=0.1)
+    t = np.arange(0, 60_000_000_000, 1_000_000)  # 60 s at 1 kHz
+    ends = [p.stall_end(int(x), 5) for x in t]
+    inside = np.array([e is not None for e in ends])
+    assert 0.5 * 0.1 / 2.0 <= inside.mean() <= 0.1 / 2.0
+    starts = np.flatnonzero(np.diff(inside.astype(int)) == 1)
+    assert len(starts) in (29, 30, 31)  # one per 2 s interval
+    assert all(e is None or e > x for e, x in zip(ends, t.tolist(), strict=True))
+    assert [p.stall_end(int(x), 5) for x in t[:5000]] == ends[:5000]
+    assert [p.stall_end(int(x), 6) for x in t] != ends
+    assert all(RigParams().stall_end(int(x), 5) is None for x in t[::100])
+    with pytest.raises(ValueError, match="pose_stall"):
+        RigParams.from_config({"pose_stall_every_s": 0.1, "pose_stall_s": 0.08})

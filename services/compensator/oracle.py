@@ -161,10 +161,12 @@ class SimOracle:
         if abs(r[0]) > 1e-12 or abs(r[1]) > 1e-12:
             raise ValueError("the oracle assumes the tip on the drill sensor's z axis (as the pipeline does)")
         self.tip_offset_m = float(r[2])
+        p = model.params
+        # a spherical burr's force passes through its centre: the oracle divides by that distance
+        self.lever_arm_m = self.tip_offset_m - (p.burr_radius if p.burr_contact == "sphere" else 0.0)
         self.id = f"oracle-seed{model.seed}"
         self._bias = {s: np.asarray(model.bias(s, np.zeros(1)), dtype=float).reshape(-1, 6)[0] for s in ("drill", "wrist")}
         self.raw = b""
-        p = model.params
         # the robot's true mean report delay (a fixed latency plus, on average, half its jitter)
         self.pose_latency_s = float(p.pose_latency_s + p.pose_jitter_s / 2)
 

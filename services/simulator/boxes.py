@@ -255,6 +255,15 @@ class SimNetFTBox:
         self.counters.unsent += len(self._pending)
         self._pending = []
 
+    def _send(self, msgs: list[bytes]) -> None:
+        for msg in msgs:
+            try:
+                self._sock.sendto(msg, self._client)  # type: ignore[arg-type]
+                self.sent += 1
+            except OSError:
+                pass
+        self._held = []
+
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
         self._next_due = time.monotonic()
@@ -411,6 +420,9 @@ class SimRobotController:
         self._last_keepalive = 0.0
         self._stop = threading.Event()
         self._seq = 0
+        self._held: list[bytes] = []  # states a stalled link holds (RigParams.pose_stall_s) ...
+        self._held_until = 0          # ... until this scene time
+        self.stalled = 0              # states that waited for a stall to end
 
     def start(self) -> SimRobotController:
         self._sock = socket.socket(socket.AF_INET, socket.SOCK_DGRAM)
@@ -471,6 +483,15 @@ class SimRobotController:
             self.scale, self.held = scale, hold
             scene.feedback(t, scale, hold)
 
+    def _send(self, msgs: list[bytes]) -> None:
+        for msg in msgs:
+            try:
+                self._sock.sendto(msg, self._client)  # type: ignore[arg-type]
+                self.sent += 1
+            except OSError:
+                pass
+        self._held = []
+
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
         next_due = time.monotonic()
@@ -496,6 +517,8 @@ class SimRobotController:
                     self._client, self._last_keepalive = addr, time.monotonic()
                 elif addr == self._client:
                     self._client = None
+            if self._held and self._client is not None and self.scene.now_ns() >= self._held_until:
+                self._send(self._held)  # the stall is over: what it held arrives at once
             try:
                 self._limit()
             except Exception:  # the wall must not end the controller
@@ -522,11 +545,14 @@ class SimRobotController:
                 enabled, pos, vel = self.scene.robot_state(t)
                 self._seq += 1
                 msg = robot_udp.encode_state(robot_udp.RobotState(self._seq, t, enabled, tuple(pos), tuple(vel)))
-                try:
-                    self._sock.sendto(msg, self._client)
-                    self.sent += 1
-                except OSError:
-                    pass
+                stall_end = getattr(self.scene, "stall_end", None)
+                end = stall_end(t) if stall_end is not None else None
+                if end is not None:
+                    self._held.append(msg)
+                    self._held_until = max(self._held_until, end)
+                    self.stalled += 1
+                else:
+                    self._send([*self._held, msg])
                 next_due += period
                 if now - next_due > 0.2:  # fell far behind (a long stall): on from the present
                     anchor = None

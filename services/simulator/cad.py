@@ -47,6 +47,8 @@ def nominal_rig(params: RigParams, *, error_mm: float = CAD_ERROR_MM, error_deg:
         "drill_in_wrist_xyz_m": [round(float(v), 6) for v in xyz],
         "drill_in_wrist_rpy_deg": [round(float(v), 4) for v in matrix_rpy_deg(R)],
         "roll_tilt_convention": convention or g["roll_tilt_convention"],
+        # a lab measures its burr with calipers; the rig section describes a spherical burr
+        **({"burr_radius_m": params.burr_radius} if params.burr_contact == "sphere" and params.burr_radius > 0 else {}),
         "serials": {"drill": "SIM-drill", "wrist": "SIM-wrist", "phantom": "SIM-phantom"},
         "source": f"nominal CAD of the simulated rig (its truth off by {error_mm:g} mm and {error_deg:g} deg)",
     }

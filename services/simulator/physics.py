@@ -248,9 +248,17 @@ class RigParams:
     roll_tilt_convention: str = "roll-tilt"
     # the realistic profile's effects (PROFILES; docs/simulator.md tabulates them with sources)
     burr_radius: float = 0.0          # m: the burr touches the specimen on its side, off the tool axis
+    # how the burr's contact force acts: "rim" at the point of its side opposite the lateral force (a
+    # cutting edge), or "sphere", normal to a spherical burr's surface, so its line passes through
+    # the burr's centre wherever it touches (what `rig.burr_radius_m` describes; issue 28)
+    burr_contact: str = "rim"
     motor_vibration: float = 0.0      # N: the spinning motor shakes the drill sensor while drilling, contact or not
     pose_latency_s: float = 0.0       # s: the robot reports the pose it had this long ago ...
     pose_jitter_s: float = 0.0        # s: ... plus up to this much more, varying sample to sample
+    # the robot link stalls: every `pose_stall_every_s` (on average) no state arrives for 50-100 % of
+    # `pose_stall_s`, then the held states come at once (a rosbridge server or a busy controller PC)
+    pose_stall_every_s: float = 0.0
+    pose_stall_s: float = 0.0
     # hysteresis of the cables and the printed parts: a Prandtl-Ishlinskii operator on roll and tilt
     # (RigModel.hysteresis); the same pose reached from opposite directions reads differently by the
     # loop width (+width/2 coming one way, -width/2 the other, once the turn exceeds the span)
@@ -292,7 +300,25 @@ class RigParams:
         out = cls(**kw)
         if out.roll_tilt_convention not in CONVENTIONS:
             raise ValueError(f"physics.roll_tilt_convention must be one of {', '.join(CONVENTIONS)}")
+        if out.burr_contact not in ("rim", "sphere"):
+            raise ValueError(f"physics.burr_contact must be rim or sphere, got {out.burr_contact!r}")
+        if out.pose_stall_s < 0 or out.pose_stall_every_s < 0 or (
+                out.pose_stall_s > 0 and out.pose_stall_every_s <= 2 * out.pose_stall_s):
+            raise ValueError("physics.pose_stall_every_s must exceed twice pose_stall_s (both >= 0)")
         return out
+
+    def stall_end(self, t_ns: int, seed: int) -> int | None:
+        """When a robot state sent at t_ns arrives if the link stalls then (`pose_stall_s`): the end
+        of the stall it falls in, else None. Stall k starts at a reproducible point of the k-th
+        interval of `pose_stall_every_s` and lasts 50-100 % of `pose_stall_s`."""
+        if self.pose_stall_s <= 0:
+            return None
+        every = int(self.pose_stall_every_s * 1e9)
+        k = t_ns // every
+        u = _hash01(k, seed, 1)
+        start = k * every + int(u * (every - int(self.pose_stall_s * 1e9)))
+        end = start + int(self.pose_stall_s * 1e9 * (0.5 + 0.5 * _hash01(k, seed, 2)))
+        return end if start <= t_ns < end else None
 
     def spec(self, sensor: str) -> SensorSpec:
         return {"drill": self.drill, "wrist": self.wrist, "phantom": self.phantom}[sensor]
@@ -315,6 +341,15 @@ PROFILES: dict[str, dict[str, Any]] = {
         "admittance_delay_s": 0.003,  # ... and 3 ms of servo delay before the robot moves
     },
 }
+
+
+def _hash01(k: int, seed: int, salt: int) -> float:
+    """A reproducible number in [0, 1) for (k, seed, salt)."""
+    x = (k * 0x9E3779B97F4A7C15 + seed * 0xBF58476D1CE4E5B9 + salt * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    x ^= x >> 31
+    x = (x * 0x94D049BB133111EB) & 0xFFFFFFFFFFFFFFFF
+    x ^= x >> 29
+    return (x >> 11) / float(1 << 53)
 
 
 def _coerce(cur: Any, v: Any) -> Any:
@@ -612,6 +647,8 @@ class RigModel:
         if radius <= 0.0:
             return _wrench(f, self.r_tip)
         axis = self.r_tip / max(float(np.linalg.norm(self.r_tip)), 1e-12)
+        if self.params.burr_contact == "sphere":  # normal to the sphere: through its centre
+            return _wrench(f, self.r_tip - radius * axis)
         lateral = f - (f @ axis)[:, None] * axis
         norm = np.linalg.norm(lateral, axis=1, keepdims=True)
         side = -np.divide(lateral, norm, out=np.zeros_like(lateral), where=norm > 1e-9)

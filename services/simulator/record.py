@@ -128,7 +128,11 @@ def simulate(cfg: SessionConfig, scenario: str, *, seed: int | None = None,
         enabled, pos, vel = scene.robot_state(t_ns)
         robot_seq += 1
         recv = t_ns + 150_000 + int(jit.expovariate(1 / 50_000))
-        out.append((recv + 350_000, js_topic, JointState(stamp=recv, seq=robot_seq, name=list(JOINT_NAMES)[:len(pos)],
+        # a stalled link delays its arrival (the log time), not its date: the bridge dates states
+        # by the controller's own clock (robot_udp's ClockPin)
+        stalled = model.params.stall_end(t_ns, model.seed)
+        arrival = recv + 350_000 if stalled is None else stalled + 500_000 + int(jit.expovariate(1 / 50_000))
+        out.append((arrival, js_topic, JointState(stamp=recv, seq=robot_seq, name=list(JOINT_NAMES)[:len(pos)],
                                                          position=list(pos), velocity=list(vel), enabled=enabled)))
         st = scene.status(t_ns)
         if (st["run"], st["step"]) != last or t_ns >= next_status:

@@ -629,6 +629,10 @@ class RigScene:
             row = [w - a * x for w, x in zip(row, s.rows("tip_" + sensor)[i], strict=True)]
         return tuple(row)  # type: ignore[return-value]
 
+    def stall_end(self, t_ns: int) -> int | None:
+        """When the link lets a state sent at t_ns through, if it stalls then (RigParams.stall_end)."""
+        return self.model.params.stall_end(t_ns, self.model.seed)
+
     def robot_state(self, t_ns: int) -> tuple[bool, tuple[float, ...], tuple[float, ...]]:
         """What the robot controller reports at t_ns: with `pose_latency_s`/`pose_jitter_s` the state
         it had a little earlier (a REMS-like controller and link), so a stamp-paired pose lags.
