@@ -14,6 +14,7 @@ from fsd_common.registry import Registry, ServiceEntry, one_instance
 from services.audio_feedback.config import SECTION as AUDIO_FEEDBACK_SECTION
 from services.compensator.config import SECTION as COMPENSATOR_SECTION
 from services.compensator.messages import CompensatorStatus
+from services.lsl_outlet.config import SECTION as LSL_SECTION
 from services.monitor.config import DASHBOARD, MONITOR
 from services.recorder.config import SECTION as RECORDER_SECTION
 from services.recorder.messages import ClockSample, RecorderStatus
@@ -37,6 +38,10 @@ def _audio_feedback(cfg: SessionConfig) -> list[str]:
     return ["audio-feedback"] if cfg.section("audio_feedback") is not None else []
 
 
+def _lsl_outlet(cfg: SessionConfig) -> list[str]:
+    return ["lsl-outlet"] if cfg.section("lsl") is not None else []
+
+
 REGISTRY = Registry(
     # start order of `fsd up`: the router first, the simulated boxes before the bridges reading them
     services=(
@@ -47,6 +52,8 @@ REGISTRY = Registry(
         ServiceEntry("compensator", "services.compensator", one_instance("compensator")),
         # the tip force as sound (docs/audio.md): after the compensator it listens to
         ServiceEntry("audio-feedback", "services.audio_feedback", _audio_feedback),
+        # the sensors and the tip as LSL streams for LabRecorder (docs/lsl.md): after the compensator too
+        ServiceEntry("lsl-outlet", "services.lsl_outlet", _lsl_outlet),
         ServiceEntry("recorder", "services.recorder", one_instance("recorder")),
     ),
     sections={
@@ -54,6 +61,7 @@ REGISTRY = Registry(
         "recorder": RECORDER_SECTION,
         "compensator": COMPENSATOR_SECTION,
         "audio_feedback": AUDIO_FEEDBACK_SECTION,
+        "lsl": LSL_SECTION,
         "monitor": MONITOR,
         "dashboard": DASHBOARD,
     },
