@@ -32,7 +32,7 @@ class Topics:
     TRIAL_EVENT = "/trial/event"
     SIM_TRUTH = "/sim/truth"
     RECORDER_CLOCK = "/recorder/clock"  # file only: the recorder's clock-offset exchanges
-    TRIAL_LOG = "/trial/log"  # file only: foxglove.Log copy of TRIAL_EVENT
+    TRIAL_LOG = "/trial/log"  # no Zenoh key: foxglove.Log copy of TRIAL_EVENT, in files and on `fsd foxglove`
     SENSORS = tuple(f"/{s}/measured_cf" for s in SENSOR_NAMES)
     # families, as topic prefixes
     HEALTH = "/health/"

@@ -19,18 +19,29 @@ Reading (calibration, analysis, export, replay):
     t.messages("/drill/measured_cf")      # -> list[WrenchSample]
     a = t.arrays("/drill/measured_cf")    # {"stamp": int64 (N,), "force": (N, 3), ...,
                                           #  "log_time": int64 (N,), "publish_time": int64 (N,)}
+
+Times where other tools look (file-only fields, docs/recorder.md): while a trial is written each
+stamped message carries `header.stamp` = its stamp; `finish()` (and `recover_part`) then rewrites
+the file once with every fsd message's acquisition time (`fsd_common.timebase`, computed from the
+whole file, exactly what `Trial.arrays(...)["acq_time"]` gives) as `header.stamp` {sec, nsec}
+(Foxglove's "header stamp") and as `acq_time_s`, float seconds since the Unix epoch (PlotJuggler's
+"use field as timestamp"), and joint states with `joints.<name>.position/velocity`. Readers drop
+these fields (`Trial.wire_fields`), so replay and export see the wire message.
 """
 
 from __future__ import annotations
 
 import base64
+import contextlib
 import fcntl
 import functools
 import json
+import logging
 import os
+import re
 import struct
 import time
-from collections.abc import Callable, Iterator
+from collections.abc import Callable, Iterable, Iterator
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -47,7 +58,7 @@ from fsd_common import __version__
 from fsd_common.catalogdb import CatalogDB
 from fsd_common.errors import FsdError
 from fsd_common.files import fsync_dir
-from fsd_common.messages import Message, all_message_types, schema_for
+from fsd_common.messages import JointState, Message, all_message_types, schema_for
 from fsd_common.timebase import (
     AcquisitionTime,
     ClockOffset,
@@ -62,6 +73,8 @@ PROFILE = "fsd"
 LIBRARY = f"fsd {__version__}"
 MESSAGE_ENCODING = "json"
 SCHEMA_ENCODING = "jsonschema"
+
+log = logging.getLogger(__name__)
 
 
 class TrialFileError(FsdError):
@@ -80,9 +93,17 @@ def final_path(path: Path | str) -> Path:
     return p.with_name(p.name[: -len(PART_SUFFIX)]) if p.name.endswith(PART_SUFFIX) else p
 
 
-# file-only: the stamp as `header.stamp` {sec, nsec}, where Foxglove's plots look for a message's own
-# time ("header stamp" timestamp method), as in ROS messages
+# file-only: `header.stamp` {sec, nsec}, where Foxglove's plots look for a message's own time ("header
+# stamp" timestamp method), as in ROS messages: the stamp while a file is written (and live, `fsd
+# foxglove`), the acquisition time in a finished file (`write_acquisition_times`)
 TIME_FIELD = "header"
+# file-only, finished files: the acquisition time as float seconds since the Unix epoch, a top-level
+# number for PlotJuggler's "use field as timestamp" (float64: ~0.24 us steps at today's epoch)
+SECONDS_FIELD = "acq_time_s"
+# file-only, finished files, fsd.JointState: {name: {"position": p, "velocity": v}}, the joints by name
+# (PlotJuggler flattens it to joints/roll/position; Foxglove: .joints.roll.position)
+JOINTS_FIELD = "joints"
+FILE_ONLY_FIELDS = (TIME_FIELD, SECONDS_FIELD, JOINTS_FIELD)
 _NS = 1_000_000_000
 
 
@@ -98,25 +119,57 @@ def _has_time(cls: type[Message]) -> bool:
     return kinds.get("stamp") == "integer" and TIME_FIELD not in kinds
 
 
-def file_schema_for(cls: type[Message]) -> dict[str, Any]:
+def file_schema_for(cls: type[Message], *, acq: bool = False, joint_names: Iterable[str] = ()) -> dict[str, Any]:
     """The JSON Schema of `cls` as stored in trial files: the wire schema plus, for stamped classes,
-    `header.stamp` = the stamp as {sec, nsec} (Foxglove's time type), which Foxglove's plots use
-    with their "header stamp" timestamp method."""
-    schema = schema_for(cls)
-    if not has_time(cls):
-        return schema
-    schema = {**schema, "properties": dict(schema["properties"]), "required": [*schema.get("required", []), TIME_FIELD]}
-    stamp = {
-        "type": "object", "title": "time",
-        "description": "the stamp as {sec, nsec} since the Unix epoch (Foxglove time)",
-        "properties": {"sec": {"type": "integer", "minimum": 0}, "nsec": {"type": "integer", "minimum": 0,
-                                                                          "maximum": _NS - 1}},
-        "required": ["sec", "nsec"], "additionalProperties": False,
-    }
-    schema["properties"][TIME_FIELD] = {
-        "type": "object", "description": "files only: the stamp where Foxglove looks for a message's time",
-        "properties": {"stamp": stamp}, "required": ["stamp"], "additionalProperties": False,
-    }
+    `header.stamp` as {sec, nsec} (Foxglove's time type), which Foxglove's plots use with their
+    "header stamp" timestamp method: the stamp while the file is written (and live), or, with
+    `acq` (a finished file), the acquisition time, which `acq_time_s` then also gives in seconds;
+    a joint state's `joints` has the `joint_names` (the names in the file)."""
+    return _file_schema(schema_for(cls), has_time(cls), acq=acq,
+                        joint_names=joint_names if cls is JointState else None)
+
+
+def _file_schema(wire: dict[str, Any], timed: bool, *, acq: bool,
+                 joint_names: Iterable[str] | None = None) -> dict[str, Any]:
+    """`wire` (a class's JSON schema, today's or the one a file holds) with the file-only fields."""
+    if not timed and not acq:
+        return wire
+    schema = {**wire, "properties": dict(wire.get("properties", {})), "required": list(wire.get("required", []))}
+    props, required = schema["properties"], schema["required"]
+    if timed:
+        what = "the acquisition time" if acq else "the stamp"
+        props[TIME_FIELD] = {
+            "type": "object", "description": f"files only: {what}, where Foxglove looks for a message's time",
+            "properties": {"stamp": {
+                "type": "object", "title": "time",
+                "description": f"{what} as {{sec, nsec}} since the Unix epoch (Foxglove time)",
+                "properties": {"sec": {"type": "integer", "minimum": 0},
+                               "nsec": {"type": "integer", "minimum": 0, "maximum": _NS - 1}},
+                "required": ["sec", "nsec"], "additionalProperties": False,
+            }},
+            "required": ["stamp"], "additionalProperties": False,
+        }
+        required.append(TIME_FIELD)
+    if acq:
+        props[SECONDS_FIELD] = {
+            "type": "number",
+            "description": "files only: the acquisition time (recorder clock), s since the Unix epoch as a "
+                           "float64 (steps of ~0.24 us; the exact ns: header.stamp), for PlotJuggler's "
+                           "'use field as timestamp'",
+        }
+        required.append(SECONDS_FIELD)
+    if acq and joint_names is not None:
+        joint = {"type": "object", "properties": {"position": {"type": "number", "description": "m or rad"},
+                                                  "velocity": {"type": "number", "description": "m/s or rad/s"}},
+                 "additionalProperties": False}
+        props[JOINTS_FIELD] = {
+            "type": "object", "description": "files only: position and velocity by joint name (from name, "
+                                             "position, velocity)",
+            "properties": {n: joint for n in sorted(set(joint_names))},
+            "additionalProperties": False,
+        }
+        required.append(JOINTS_FIELD)
+    schema["required"] = list(dict.fromkeys(required))  # a file's own schema may have some already
     return schema
 
 
@@ -164,12 +217,15 @@ class TrialWriter:
 
     def __init__(self, path: Path | str, *, session: str, chunk_size: int = 4 * 1024 * 1024,
                  compression: str = "zstd", flush_interval_s: float = 1.0, fsync: bool = False,
-                 exist_ok: bool = False) -> None:
+                 exist_ok: bool = False, acq_times: bool = True) -> None:
         self.path = final_path(path)
         self.part = part_path(self.path)
         self.session = session
         self.flush_interval_s = flush_interval_s
         self.fsync = fsync
+        self.acq_times = acq_times  # finish() writes the acquisition times in (write_acquisition_times)
+        self.chunk_size = chunk_size
+        self.compression = compression
         if not exist_ok and (self.path.exists() or self.part.exists()):
             raise FileExistsError(f"{self.path} (or its .part) exists: trial files are never overwritten")
         self.path.parent.mkdir(parents=True, exist_ok=True)
@@ -293,15 +349,27 @@ class TrialWriter:
         return self._f.tell()
 
     def finish(self) -> Path:
-        """Write the summary, close and rename `.part` to the final name; returns the final path."""
+        """Write the summary, close and rename `.part` to the final name; returns the final path.
+
+        With `acq_times` (the default) the final file is the `.part` rewritten once with every
+        message's acquisition time (`write_acquisition_times`); should that fail, the `.part` is
+        renamed as it is (header.stamp = the stamp) and a warning logged. The `.part` stays locked
+        until the final file is in place, so no crash recovery takes it meanwhile."""
         if self.closed:
             return self.path
         self._w.finish()
         self._f.flush()
         os.fsync(self._f.fileno())
-        self._f.close()
-        self.closed = True
-        os.replace(self.part, self.path)
+        timed = self.acq_times and _times_into(self.part, self.path, chunk_size=self.chunk_size,
+                                               compression=self.compression)
+        try:
+            if timed:
+                self.part.unlink()
+            else:
+                os.replace(self.part, self.path)
+        finally:
+            self._f.close()
+            self.closed = True
         fsync_dir(self.path.parent)
         return self.path
 
@@ -374,6 +442,259 @@ def _fast_adder(w: Writer, chunk_size: int) -> Callable[[int, int, bytes, int, i
     return add
 
 
+_decode = msgspec.json.Decoder()
+
+
+def _loads(data: bytes) -> Any:
+    """A JSON payload parsed (msgspec, ~10x json.loads; json.loads for what msgspec refuses, e.g. the
+    NaN an older writer let through)."""
+    try:
+        return _decode.decode(data)
+    except msgspec.DecodeError:
+        return json.loads(data)
+
+
+# --- acquisition times into the file -----------------------------------------------------------
+
+@functools.cache
+def _file_only_of(cls: type[Message]) -> tuple[str, ...]:
+    fields = {n for n, _ in cls._fields}
+    return tuple(n for n in FILE_ONLY_FIELDS if n not in fields)
+
+
+def _file_only(cls: type[Message]) -> tuple[str, ...]:
+    """The file-only field names a reader drops from `cls`'s JSON (none a class has of its own)."""
+    return _file_only_of(cls)  # type: ignore[arg-type]  # classes are hashable (see has_time)
+
+
+# the file-only header encode_json appends (the stamp), at the very end of a payload
+_HEADER_TAIL = re.compile(rb',"header":\{"stamp":\{"sec":-?\d+,"nsec":\d+\}\}\}\Z')
+
+
+def _seconds(ns: int) -> bytes:
+    return repr(ns / _NS).encode()  # int / int: correctly rounded; repr: the shortest that reads back
+
+
+def _joints(d: dict[str, Any]) -> dict[str, dict[str, float]]:
+    """A joint state's positions and velocities by name (a name repeated: its last values)."""
+    names, pos, vel = d.get("name") or [], d.get("position") or [], d.get("velocity") or []
+    out: dict[str, dict[str, float]] = {}
+    for i, n in enumerate(names):
+        j: dict[str, float] = {}
+        if i < len(pos) and isinstance(pos[i], (int, float)):
+            j["position"] = float(pos[i])
+        if i < len(vel) and isinstance(vel[i], (int, float)):
+            j["velocity"] = float(vel[i])
+        out[str(n)] = j
+    return out
+
+
+def _timed_payload(data: bytes, cls: type[Message], acq_ns: int, joints: bytes | None) -> bytes:
+    """`data` (a message's file JSON) with `header.stamp` = `acq_ns` (stamped classes), `acq_time_s`
+    and, given, `joints`: spliced in when the payload ends as encode_json writes it, else re-encoded."""
+    timed = has_time(cls)
+    tail = b""
+    if timed:
+        tail = b',"%s":{"stamp":{"sec":%d,"nsec":%d}}' % (TIME_FIELD.encode(), acq_ns // _NS, acq_ns % _NS)
+    tail += b',"%s":%s' % (SECONDS_FIELD.encode(), _seconds(acq_ns))
+    if joints is not None:
+        tail += b',"%s":%s' % (JOINTS_FIELD.encode(), joints)
+    if timed:
+        m = _HEADER_TAIL.search(data, max(0, len(data) - 64))
+        if m is not None:
+            return data[: m.start()] + tail + b"}"
+    elif data[:1] == b"{" and data[-1:] == b"}" and data != b"{}" and b'"%s":' % SECONDS_FIELD.encode() not in data:
+        return data[:-1] + tail + b"}"  # an object of fields: the time goes in as its last member
+    d = json.loads(data)
+    if not isinstance(d, dict):
+        raise ValueError("a payload that is not a JSON object")
+    for name in _file_only(cls):
+        d.pop(name, None)
+    body = msgspec.json.encode(d)
+    return (body[:-1] + tail[1:] + b"}") if body == b"{}" else (body[:-1] + tail + b"}")
+
+
+_REC_HEAD = struct.Struct("<BQ")  # opcode, record length
+_MSG_FIELDS = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
+
+
+def _chunk_bytes(chunk: Any) -> bytes:
+    if chunk.compression == "zstd":
+        import zstandard
+
+        return zstandard.decompress(chunk.data, chunk.uncompressed_size)
+    if chunk.compression == "lz4":
+        import lz4.frame  # type: ignore[import-untyped]
+
+        return lz4.frame.decompress(chunk.data)
+    if chunk.compression == "":
+        return bytes(chunk.data)
+    raise TrialFileError(f"chunk compression {chunk.compression!r} is not supported")
+
+
+_CHUNK_END = object()  # _file_records: the end of a chunk
+
+
+def _file_records(path: Path) -> Iterator[Any]:
+    """Every record of a finished MCAP file in file order, its chunks' messages parsed here with one
+    struct call each (mcap's StreamReader takes ~10 times as long per message), `_CHUNK_END` after
+    each chunk's."""
+    from io import BytesIO
+
+    from mcap.data_stream import ReadDataStream
+    from mcap.records import Chunk
+
+    with open(path, "rb") as f:
+        for rec in StreamReader(f, skip_magic=False, emit_chunks=True, record_size_limit=1 << 31).records:
+            if not isinstance(rec, Chunk):
+                yield rec
+                continue
+            data = _chunk_bytes(rec)
+            pos, end = 0, len(data)
+            while pos < end:
+                op, length = _REC_HEAD.unpack_from(data, pos)
+                pos += 9
+                if op == _OP_MESSAGE:
+                    cid, seq, lt, pt = _MSG_FIELDS.unpack_from(data, pos)
+                    yield McapMessage(channel_id=cid, sequence=seq, log_time=lt, publish_time=pt,
+                                      data=data[pos + 22:pos + length])
+                elif op == _OP_SCHEMA:
+                    yield Schema.read(ReadDataStream(BytesIO(data[pos:pos + length])))
+                elif op == _OP_CHANNEL:
+                    yield Channel.read(ReadDataStream(BytesIO(data[pos:pos + length])))
+                pos += length
+            yield _CHUNK_END
+
+
+def write_acquisition_times(src: Path | str, dst: Path | str, *, chunk_size: int = 4 * 1024 * 1024,
+                            compression: str = "zstd") -> int:
+    """Copy the finished trial file `src` to `dst` with every fsd message's acquisition time in it:
+    `header.stamp` (stamped classes) and `acq_time_s`, the values `read_trial(dst).arrays(topic)
+    ["acq_time"]` gives (computed here from the same file: `fsd_common.timebase` reads only fields,
+    log times, channel metadata and clock samples, which the copy keeps); a joint state also gets
+    `joints`. Schemas get the fields; everything else (records, order, times, sequence numbers,
+    metadata, attachments) is copied as it is. A topic whose acquisition time cannot be computed
+    (payloads today's class cannot read) gets its stamp, or its log time. Returns the messages."""
+    src, dst = Path(src), Path(dst)
+    records = list(_file_records(src))
+    known = all_message_types()
+    schemas: dict[int, Schema] = {}
+    topic_of: dict[int, str] = {}
+    cls_of: dict[int, type[Message] | None] = {}
+    file_order: dict[str, list[RawMessage]] = {}
+    for rec in records:
+        if isinstance(rec, Schema):
+            schemas.setdefault(rec.id, rec)
+        elif isinstance(rec, Channel) and rec.id not in topic_of:
+            topic_of[rec.id] = rec.topic
+            sch = schemas.get(rec.schema_id)
+            cls_of[rec.id] = known.get(sch.name) if sch is not None and sch.encoding == SCHEMA_ENCODING else None
+            file_order.setdefault(rec.topic, [])
+        elif isinstance(rec, McapMessage) and rec.channel_id in topic_of:
+            topic = topic_of[rec.channel_id]
+            file_order[topic].append(RawMessage(topic, rec.log_time, rec.publish_time, rec.data))
+    trial = Trial(src)  # summary, channels, metadata; its messages are the ones read here
+    trial._raw = {t: sorted(ms, key=lambda m: m.log_time) for t, ms in file_order.items()}  # Trial._scan's order
+    trial._counts = {t: len(ms) for t, ms in file_order.items()}
+    trial._loaded = True
+    acq: dict[str, list[int]] = {}
+    joints: dict[str, list[bytes]] = {}
+    names: set[str] = set()
+    timed_topics = {topic_of[c] for c, k in cls_of.items() if k is not None}
+    for topic in timed_topics:
+        msgs = file_order[topic]
+        cls = trial.message_class(topic)
+        order = sorted(range(len(msgs)), key=lambda j: msgs[j].log_time)
+        try:
+            ns = trial.acquisition_time(topic).ns.tolist()
+        except Exception as exc:
+            log.warning("%s: %s: no acquisition time (%s: %s); its stamps are used", src, topic, type(exc).__name__, exc)
+            ns = [_stamp_or(m) for m in trial._raw[topic]] if has_time(cls) else [m.log_time for m in trial._raw[topic]]
+        out = [0] * len(msgs)
+        for k, j in enumerate(order):
+            out[j] = int(ns[k])
+        acq[topic] = out
+        if cls is JointState:
+            js = [_joints(_loads(m.data)) for m in msgs]
+            names.update(n for j in js for n in j)
+            joints[topic] = [msgspec.json.encode(j) for j in js]
+    with open(dst, "wb") as f:
+        w = Writer(f, chunk_size=chunk_size, compression=_compression(compression))
+        w.start(profile=PROFILE, library=LIBRARY)
+        add = _fast_adder(w, chunk_size) or w.add_message
+        schema_map: dict[int, int] = {}
+        chan_map: dict[int, int] = {}
+        index: dict[str, int] = {}  # per topic: messages copied so far
+        n = 0
+        for rec in records:
+            if isinstance(rec, Schema):
+                if rec.id not in schema_map:
+                    data = rec.data
+                    scls = known.get(rec.name) if rec.encoding == SCHEMA_ENCODING else None
+                    if scls is not None:
+                        wire = json.loads(rec.data)
+                        if has_time(scls):
+                            wire.get("properties", {}).pop(TIME_FIELD, None)
+                        data = json.dumps(_file_schema(wire, has_time(scls), acq=True,
+                                                       joint_names=names if scls is JointState else None),
+                                          separators=(",", ":")).encode()
+                    schema_map[rec.id] = w.register_schema(rec.name, rec.encoding, data)
+            elif isinstance(rec, Channel):
+                if rec.id not in chan_map:
+                    chan_map[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
+                                                          schema_map.get(rec.schema_id, 0), dict(rec.metadata))
+            elif isinstance(rec, McapMessage):
+                cid = chan_map.get(rec.channel_id)
+                if cid is None:
+                    continue
+                data = rec.data
+                mcls = cls_of.get(rec.channel_id)
+                if mcls is not None:
+                    topic = topic_of[rec.channel_id]
+                    i = index.get(topic, 0)
+                    index[topic] = i + 1
+                    jt = joints.get(topic)
+                    data = _timed_payload(data, mcls, acq[topic][i], jt[i] if jt is not None else None)
+                add(cid, rec.log_time, data, rec.publish_time, rec.sequence)
+                n += 1
+            elif isinstance(rec, Metadata):
+                w.add_metadata(rec.name, dict(rec.metadata))
+            elif isinstance(rec, McapAttachment):
+                w.add_attachment(rec.create_time, rec.log_time, rec.name, rec.media_type, rec.data)
+            elif rec is _CHUNK_END:
+                w.flush()  # the source's chunks (about a second each: TrialWriter.flush_interval_s)
+        w.finish()
+        f.flush()
+        os.fsync(f.fileno())
+    return n
+
+
+def _times_into(src: Path, dest: Path, **kw: Any) -> bool:
+    """`write_acquisition_times(src, dest)` through a temporary file; False (logged, `dest` untouched)
+    when it fails: the file without the times is still whole, and the caller keeps that one."""
+    tmp = dest.with_name(dest.name + ".times")
+    try:
+        write_acquisition_times(src, tmp, **kw)
+        os.replace(tmp, dest)
+        return True
+    except Exception as exc:
+        log.warning("%s: acquisition times not written into the file (%s: %s); header.stamp stays the stamp",
+                    dest, type(exc).__name__, exc)
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        return False
+
+
+def _stamp_or(m: RawMessage) -> int:
+    """A message's integer `stamp`, else its log time."""
+    try:
+        stamp = json.loads(m.data).get("stamp")
+    except (ValueError, AttributeError):
+        return m.log_time
+    return stamp if type(stamp) is int else m.log_time
+
+
 # --- recovery -------------------------------------------------------------------------------------
 
 
@@ -413,12 +734,13 @@ def _iter_with_error(path: Path | str, errors: list[str]) -> Iterator[Any]:
 
 def recover_part(part: Path | str, out: Path | str | None = None, *,
                  extra_metadata: dict[str, dict[str, str]] | Callable[[Recovery], dict[str, dict[str, str]]]
-                 | None = None) -> Recovery:
+                 | None = None, acq_times: bool = True) -> Recovery:
     """Copy every complete record of a crashed `.part` file into a valid MCAP file.
 
     The output (default: the final name) gets the schemas, channels, messages, metadata and
     attachments that were complete on disk, then the `extra_metadata` records (e.g. `recovery`;
-    a callable gets the `Recovery` so far and returns them).
+    a callable gets the `Recovery` so far and returns them), with the acquisition times written in
+    as by `TrialWriter.finish` (`acq_times`).
     The `.part` file is removed once the new file is safely written.
     """
     part = Path(part)
@@ -470,7 +792,10 @@ def recover_part(part: Path | str, out: Path | str | None = None, *,
         w.finish()
         f.flush()
         os.fsync(f.fileno())
-    os.replace(tmp, dest)
+    if acq_times and _times_into(tmp, dest):
+        tmp.unlink()
+    else:
+        os.replace(tmp, dest)
     fsync_dir(dest.parent)
     part.unlink()
     return Recovery(dest, n, not errors, errors[0] if errors else "", meta, counts, first, last)
@@ -643,12 +968,14 @@ class Trial:
 
     def wire_fields(self, m: RawMessage) -> dict[str, Any]:
         """A message's fields as its sender put them on the wire (the JSON without the file-only
-        header, bytes fields from base64), in their order, not checked against today's class."""
+        `header`, `acq_time_s` and `joints`, bytes fields from base64), in their order, not checked
+        against today's class."""
         conv = self._bytes_of.get(m.topic)
         if conv is None:
             conv = self._bytes_of[m.topic] = _bytes_fields(self.message_class(m.topic))
         d = json.loads(m.data)
-        d.pop(TIME_FIELD, None)
+        for name in _file_only(self.message_class(m.topic)):
+            d.pop(name, None)
         for name in conv:
             if isinstance(d.get(name), str):
                 d[name] = base64.b64decode(d[name])
@@ -669,7 +996,7 @@ class Trial:
         if cols is None:
             cls = self.message_class(topic)
             msgs = self.raw(topic)
-            rows = [json.loads(m.data) for m in msgs]
+            rows = [_loads(m.data) for m in msgs]
             cols = {name: _column([r.get(name) for r in rows], kind) for name, kind in _field_kinds(cls).items()}
             del rows
             cols["log_time"] = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))

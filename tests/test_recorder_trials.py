@@ -114,9 +114,10 @@ def test_trial_over_zenoh_file_contents(make_session, router):
             assert chans[topic].message_encoding == "json"
         sch = summary.schemas[chans["/drill/measured_cf"].schema_id]
         assert sch.name == "fsd.WrenchSample" and sch.encoding == "jsonschema"
-        # the wire schema plus the file-only header.stamp, where Foxglove's plots look for a time
+        # the wire schema plus the file-only header.stamp, where Foxglove's plots look for a time, and
+        # acq_time_s, PlotJuggler's (tests/test_file_times.py)
         file_schema = json.loads(sch.data)
-        assert {k: v for k, v in file_schema["properties"].items() if k != "header"} == \
+        assert {k: v for k, v in file_schema["properties"].items() if k not in ("header", "acq_time_s")} == \
             schema_for(WrenchSample)["properties"]
         assert set(file_schema["properties"]["header"]["properties"]["stamp"]["properties"]) == {"sec", "nsec"}
         assert chans["/drill/measured_cf"].metadata["stamp_clock"] == "netft-bridge/drill"
@@ -127,11 +128,13 @@ def test_trial_over_zenoh_file_contents(make_session, router):
         assert [x["message"].split()[0] for x in logs] == ["start", "mark", "stop"]
         assert all(set(x["timestamp"]) == {"sec", "nsec"} and x["level"] == 2 for x in logs)
         drill_msgs = [m for _, _, m in reader.iter_messages(topics=["/drill/measured_cf"])]
-        for m in drill_msgs:  # MCAP sequence = the publisher's seq; header.stamp = the stamp
+        acq = read_trial(path).arrays("/drill/measured_cf")["acq_time"].tolist()
+        assert len(acq) == len(drill_msgs)
+        for m, a in zip(drill_msgs, acq, strict=True):  # MCAP sequence = the publisher's seq; header.stamp = acq_time
             body = json.loads(m.data)
             assert m.sequence == body["seq"]
             stamp = body["header"]["stamp"]
-            assert stamp["sec"] * 1_000_000_000 + stamp["nsec"] == body["stamp"] and 0 <= stamp["nsec"] < 1e9
+            assert stamp["sec"] * 1_000_000_000 + stamp["nsec"] == a and 0 <= stamp["nsec"] < 1e9
         counts = {chans_t: summary.statistics.channel_message_counts[c.id] for chans_t, c in chans.items()}
         meta = {m.name: dict(m.metadata) for m in reader.iter_metadata()}
         atts = {a.name: a for a in reader.iter_attachments()}

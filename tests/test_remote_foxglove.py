@@ -143,3 +143,68 @@ def test_one_far_future_stamp_does_not_silence_a_throttled_topic(make_session, r
         assert len(after) >= 15, f"{len(after)} tip messages in the 1.5 s after the forged stamp (20/s asked)"
         assert len(after) <= 40, f"{len(after)} tip messages in 1.5 s: the 20/s throttle does not hold"
         assert all(abs(lt - time.time_ns()) < 60e9 for _, lt in times), "a forged stamp was plotted as sent"
+
+
+def test_trial_log_is_advertised_live_and_carries_a_mark(make_session, router, capsys):
+    """`/trial/log` (foxglove.Log, the trial files' copy of the events) is advertised from the
+    start, so the layout's Log panel works live, and `fsd trial mark` shows up on it."""
+    from fsd_common.cli import main as fsd_main
+    from services import recorder
+    from services.recorder.conventions import LOG_SCHEMA
+    from tests.helpers import ServiceThread, wait_until
+
+    cfg = make_session("recorder:\n  pretrigger_s: 0.2\n  postroll_s: 0.1\n  reserve_mb: 1\n")
+    router(cfg)
+    rec = ServiceThread(recorder.run, cfg, "recorder").start()
+    port = free_port()
+    stop, ready = threading.Event(), threading.Event()
+    t = threading.Thread(target=serve_foxglove, args=(Target(cfg, Keys(cfg.session), None, None),),
+                         kwargs={"host": "127.0.0.1", "port": port, "max_rate": 0.0, "stop": stop, "ready": ready},
+                         daemon=True)
+    t.start()
+    cli = ["--config", cfg.path]
+    logs: list[dict] = []
+    try:
+        assert ready.wait(10)
+        wait_until(lambda: fsd_main(["trial", "status", *cli]) == 0, timeout=15, what="recorder control")
+        with WebSocket(f"ws://127.0.0.1:{port}/", subprotocols=("foxglove.sdk.v1",)) as ws:
+            ws.sock.settimeout(0.2)
+            channels: dict[str, dict] = {}
+            deadline = time.monotonic() + 10
+            while "/trial/log" not in channels and time.monotonic() < deadline:
+                _next(ws, channels)  # advertised before any event: no trial runs yet
+            ch = channels.get("/trial/log")
+            assert ch is not None, f"/trial/log not advertised; advertised {sorted(channels)}"
+            assert ch["schemaName"] == "foxglove.Log" and ch["encoding"] == "json"
+            assert json.loads(ch["schema"]) == LOG_SCHEMA  # what trial files carry
+            sub_id, marked, started = 0, 0.0, False
+            deadline = time.monotonic() + 20
+            while time.monotonic() < deadline and not any(x["message"].startswith("mark") for x in logs):
+                op, data, msg = _next(ws, channels)
+                if msg is None and op is not None and data[0] == 0x01:
+                    got_id, _log_time = struct.unpack_from("<IQ", data, 1)
+                    if got_id == sub_id:
+                        logs.append(json.loads(data[13:]))
+                    continue
+                if sub_id == 0 or (msg is not None and msg.get("op") == "status"):  # (re)subscribe (see above)
+                    sub_id += 1
+                    ws.send_json({"op": "subscribe", "subscriptions": [{"id": sub_id, "channelId": ch["id"]}]})
+                    continue
+                if not started:
+                    assert fsd_main(["trial", "start", "egg-point", "--force", *cli]) == 0
+                    started = True
+                if time.monotonic() - marked > 1.0:  # again, should the subscription have come too late
+                    assert fsd_main(["trial", "mark", "burr touches", *cli]) == 0
+                    marked = time.monotonic()
+        if started:
+            assert fsd_main(["trial", "stop", *cli]) == 0
+    finally:
+        stop.set()
+        t.join(10)
+        rec.stop()
+    capsys.readouterr()
+    mark = next((x for x in logs if x["message"].startswith("mark")), None)
+    assert mark is not None, f"no mark on /trial/log; got {logs}"
+    assert mark["message"] == "mark egg-point: burr touches" and mark["level"] == 2
+    assert mark["name"].endswith("egg-point-001") and set(mark["timestamp"]) == {"sec", "nsec"}
+    assert abs(mark["timestamp"]["sec"] - time.time()) < 60

@@ -4,7 +4,10 @@ Topics are the Zenoh keys without `fsd/<session>` (`/drill/measured_cf`, `/tip/m
 messages are json exactly as in trial files (`encode_json`: the fields plus the file-only
 `header.stamp`), schemas `file_schema_for(cls)` named `cls.SCHEMA_NAME`: the encoding, schemas and
 names the recorder writes, so a Foxglove layout made for trial files (deploy/foxglove/) works live
-and back, "header stamp" plots included.
+and back, "header stamp" plots included. Live, `header.stamp` is the sender's stamp (the acquisition
+time of a finished file needs the whole trial: docs/recorder.md). `/trial/log` is advertised from the
+start and carries every live trial event (start, mark, stop, ...) as `foxglove.Log`, made by the
+recorder's own `foxglove_log`, as in trial files, so the layout's Log panel works live too.
 
 It speaks what foxglove-sdk speaks: the WebSocket subprotocol `foxglove.sdk.v1` only (foxglove-sdk
 0.30); a client that offers only the older `foxglove.websocket.v1` (older Foxglove Studio and
@@ -31,9 +34,10 @@ import msgpack
 import zenoh
 
 from fsd_common.errors import CodecError, FsdError
-from fsd_common.messages import Message, all_message_types
+from fsd_common.messages import Message, TrialEvent, all_message_types
 from fsd_common.trialfile import encode_json, file_schema_for
 from services.monitor.core import sender_time
+from services.recorder.conventions import LOG_SCHEMA, LOG_SCHEMA_NAME, LOG_TOPIC, foxglove_log
 
 log = logging.getLogger(__name__)
 
@@ -71,6 +75,10 @@ class FoxgloveBridge:
         self.min_gap_ns = int(1e9 / max_rate) if max_rate > 0 else 0
         self._last_ns: dict[str, int] = {}
         self.counts = {"received": 0, "logged": 0, "undecodable": 0, "unknown_type": 0, "throttled": 0}
+        self._event_topic = keys.topic(keys.trial_event)
+        # the trial events as foxglove.Log, advertised before any event, as trial files have it
+        self.log_channel = foxglove.Channel(LOG_TOPIC, message_encoding="json", context=self.ctx, schema=foxglove.Schema(
+            name=LOG_SCHEMA_NAME, encoding="jsonschema", data=json.dumps(LOG_SCHEMA).encode()))
         self._sub = session.declare_subscriber(keys.all, zenoh.handlers.RingChannel(ring))
 
     def _channel(self, topic: str, cls: type[Message]) -> Any:
@@ -110,6 +118,8 @@ class FoxgloveBridge:
             self._key_type[key] = cls
         topic = self.keys.topic(key)
         ch = self._channel(topic, cls)
+        if cls is TrialEvent and topic == self._event_topic:
+            self._log_event(raw)
         if not ch.has_sinks():
             return
         # throttle on this host's clock: on the sender's stamp, one stamp far ahead held the topic back
@@ -130,6 +140,21 @@ class FoxgloveBridge:
         stamp = sender_time(raw.get("stamp"), now)
         log_time = now if stamp is None else stamp
         ch.log(encode_json(msg), log_time=log_time)
+        self.counts["logged"] += 1
+
+    def _log_event(self, raw: dict[str, Any]) -> None:
+        """A trial event on `/trial/log` (never thinned: events are few and each one counts)."""
+        if not self.log_channel.has_sinks():
+            return
+        try:
+            ev = TrialEvent.from_dict(raw)
+            payload = json.dumps(foxglove_log(ev), allow_nan=False).encode()
+        except (CodecError, ValueError, TypeError):
+            self.counts["undecodable"] += 1
+            return
+        now = time.time_ns()
+        stamp = sender_time(ev.stamp, now)
+        self.log_channel.log(payload, log_time=now if stamp is None else stamp)
         self.counts["logged"] += 1
 
     def run(self, stop: threading.Event) -> None:
