@@ -7,9 +7,12 @@ import socket
 import time
 from collections.abc import Iterator
 
+import numpy as np
+
 from fsd_common import robot_udp
 from fsd_common.config import parse_host_port
 from fsd_common.keys import Keys
+from fsd_common.messages import JointState
 from fsd_common.zsession import open_session
 from services import robot_bridge
 from services.simulator.boxes import SimRobotController
@@ -250,3 +253,25 @@ def test_a_stalled_robot_link_holds_states_then_delivers_them_all_in_order():
     arrivals = [t for t, _ in got]
     gaps = sorted(b - a for a, b in zip(arrivals, arrivals[1:], strict=False))
     assert gaps[-1] > 35_000_000  # at least one stall of >= 40 ms seen as silence (50-100 % of 80 ms)
+
+
+def test_a_recorded_trial_with_link_stalls_keeps_the_states_in_order_and_dated_by_the_controller(make_session):
+    """`fsd sim record` with stalls: the held states arrive late, together and in order (one link),
+    dated as the controller dated them; without stalls, arrival follows within a millisecond."""
+    from services.simulator.record import simulate
+
+    def robot(physics: str) -> list[tuple[int, JointState]]:
+        cfg = make_session(f"simulator:\n  seed: 3\n  profile: realistic\n  physics: {physics}\n",
+                           sensors=("drill",), robot=True)
+        msgs, _ = simulate(cfg, "egg-point", options={"points": 1}, start_ns=1_800_000_000_000_000_000)
+        return [(t, m) for t, topic, m in msgs if topic == "/robot/measured_js"]
+
+    plain = robot("{}")
+    stalled = robot("{pose_stall_every_s: 1.0, pose_stall_s: 0.1}")
+    for got in (plain, stalled):
+        assert [m.seq for _, m in got] == list(range(1, len(got) + 1))  # the file's order is the link's
+        assert all(b.stamp > a.stamp for (_, a), (_, b) in zip(got, got[1:], strict=False))
+    assert [m.stamp for _, m in plain] == [m.stamp for _, m in stalled]  # the same dates
+    late = np.array([t - m.stamp for t, m in stalled])
+    assert np.percentile(late, 50) < 1_000_000 and late.max() > 45_000_000
+    assert max(t - m.stamp for t, m in plain) < 2_000_000

@@ -255,15 +255,6 @@ class SimNetFTBox:
         self.counters.unsent += len(self._pending)
         self._pending = []
 
-    def _send(self, msgs: list[bytes]) -> None:
-        for msg in msgs:
-            try:
-                self._sock.sendto(msg, self._client)  # type: ignore[arg-type]
-                self.sent += 1
-            except OSError:
-                pass
-        self._held = []
-
     def _loop(self) -> None:
         period = 1.0 / self.rate_hz
         self._next_due = time.monotonic()

@@ -103,6 +103,7 @@ def simulate(cfg: SessionConfig, scenario: str, *, seed: int | None = None,
     frames = [cfg.sensors[b.sensor].frame for b in boxes]
     seqs = [0] * len(boxes)
     robot_seq = 0
+    last_robot_arrival = 0
     last: tuple[int, int] | None = None
     next_status = epoch
     js_topic = keys.topic(keys.measured_js)
@@ -131,7 +132,8 @@ def simulate(cfg: SessionConfig, scenario: str, *, seed: int | None = None,
         # a stalled link delays its arrival (the log time), not its date: the bridge dates states
         # by the controller's own clock (robot_udp's ClockPin)
         stalled = model.params.stall_end(t_ns, model.seed)
-        arrival = recv + 350_000 if stalled is None else stalled + 500_000 + int(jit.expovariate(1 / 50_000))
+        arrival = recv + 350_000 if stalled is None else stalled + 500_000
+        arrival = last_robot_arrival = max(arrival, last_robot_arrival + 20_000)  # one link: in order
         out.append((arrival, js_topic, JointState(stamp=recv, seq=robot_seq, name=list(JOINT_NAMES)[:len(pos)],
                                                          position=list(pos), velocity=list(vel), enabled=enabled)))
         st = scene.status(t_ns)
