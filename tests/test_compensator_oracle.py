@@ -161,3 +161,51 @@ def test_the_oracles_inertial_load_is_the_simulators():
                            np.array([True]), acc_world=acc[None, :])
         assert np.asarray(oracle.inertial_load("drill", roll, tilt, tuple(acc))) == pytest.approx(loads.inertia[0], abs=1e-12)
     assert SimOracle(RigModel(RigParams.from_config({}, "ideal"))).inertial_load("drill", 0.1, 0.2, (1.0, 0, 0)) is None
+
+
+def test_on_a_spherical_burr_the_oracle_recovers_the_tip_force_through_the_centre():
+    """A spherical burr's force passes through its centre (RigParams.burr_contact "sphere"): the
+    oracle divides the torque by the distance to it and recovers the tip force exactly, for contact
+    anywhere on the sphere; with the burr tip's lever arm it would be off by radius / offset."""
+    from services.simulator.physics import RigModel, RigParams
+
+    m = RigModel(RigParams(burr_radius=0.003, burr_contact="sphere"), seed=1)
+    o = SimOracle(m)
+    assert o.lever_arm_m == pytest.approx(o.tip_offset_m - 0.003)
+    rng = np.random.default_rng(5)
+    n = 20
+    roll, tilt = rng.uniform(-0.5, 0.5, n), rng.uniform(-0.4, 0.4, n)
+    f_world = rng.normal(0, 0.5, (n, 3))
+    loads = m.loads(roll, tilt, np.zeros((n, 6)), f_world, np.zeros((n, 3)), np.ones(n, bool))
+    for i in range(n):
+        res = compensate(tuple(loads.drill[i] + o._bias["drill"]), roll[i], tilt[i],
+                         tuple(loads.wrist[i] + o._bias["wrist"]), o)
+        assert res.force == pytest.approx(tuple(loads.tip_wrench[i, :3]), abs=1e-6)
+
+
+def test_error_terms_hybrid_is_the_fitted_artifact_or_the_oracle_term_by_term():
+    """benchmarks/error_terms.py's Hybrid: no oracle term gives the fitted artifact's tip force,
+    every term the oracle's, and one term changes only what that term computes."""
+    import sys
+    from pathlib import Path
+
+    sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
+    from benchmarks.error_terms import TERMS, Hybrid
+    from services.compensator.oracle import LinearHand, RigidTool, physics_artifact
+
+    m = _rig()
+    o = SimOracle(m)
+    fitted = physics_artifact(RigidTool.of(0.31, (0.003, -0.002, 0.03)), wrist=RigidTool.of(0.5),
+                              hand=LinearHand(np.eye(6) * 0.03), tip_offset_m=0.12)
+    rng = np.random.default_rng(6)
+    for _ in range(5):
+        drill, wrist = tuple(rng.normal(0, 1, 6) * 0.5), tuple(rng.normal(0, 1, 6) * 2)
+        roll, tilt = rng.uniform(-0.5, 0.5, 2)
+        f, orc = compensate(drill, roll, tilt, wrist, fitted), compensate(drill, roll, tilt, wrist, o)
+        none, every = Hybrid(fitted, o, set()), Hybrid(fitted, o, set(TERMS))
+        assert compensate(drill, roll, tilt, wrist, none).force == pytest.approx(f.force, abs=1e-12)
+        assert compensate(drill, roll, tilt, wrist, every).force == pytest.approx(orc.force, abs=1e-9)
+        tw = compensate(drill, roll, tilt, wrist, Hybrid(fitted, o, {"tool weight"}))
+        assert tw.tool_weight == pytest.approx(orc.tool_weight, abs=1e-12)
+    with pytest.raises(ValueError, match="unknown terms"):
+        Hybrid(fitted, o, {"tool-weight"})
