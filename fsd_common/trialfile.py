@@ -454,6 +454,27 @@ def _loads(data: bytes) -> Any:
         return json.loads(data)
 
 
+@functools.cache
+def _row_decoder(names: tuple[str, ...]) -> msgspec.json.Decoder[Any]:
+    """Decodes a message's JSON object to a struct of just `names` (absent: None; other keys, such
+    as the file-only ones, skipped), all in C."""
+    return msgspec.json.Decoder(msgspec.defstruct("Row", [(n, Any, None) for n in names]))
+
+
+def _rows(payloads: list[bytes], names: tuple[str, ...]) -> list[tuple[Any, ...]]:
+    """Per payload, the values of `names` (None where a field is missing), as json.loads would
+    give them; payloads msgspec refuses (the NaN an older writer let through) go through json."""
+    dec, astuple = _row_decoder(names), msgspec.structs.astuple
+    out: list[tuple[Any, ...]] = []
+    for data in payloads:
+        try:
+            out.append(astuple(dec.decode(data)))
+        except (msgspec.DecodeError, msgspec.ValidationError):
+            d = json.loads(data)
+            out.append(tuple(d.get(n) for n in names))
+    return out
+
+
 # --- acquisition times into the file -----------------------------------------------------------
 
 @functools.cache
@@ -516,55 +537,79 @@ def _timed_payload(data: bytes, cls: type[Message], acq_ns: int, joints: bytes |
 
 _REC_HEAD = struct.Struct("<BQ")  # opcode, record length
 _MSG_FIELDS = struct.Struct("<HIQQ")  # channel id, sequence, log time, publish time
-_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE = 0x03, 0x04, 0x05
-
-
-def _chunk_bytes(chunk: Any) -> bytes:
-    if chunk.compression == "zstd":
-        import zstandard
-
-        return zstandard.decompress(chunk.data, chunk.uncompressed_size)
-    if chunk.compression == "lz4":
-        import lz4.frame  # type: ignore[import-untyped]
-
-        return lz4.frame.decompress(chunk.data)
-    if chunk.compression == "":
-        return bytes(chunk.data)
-    raise TrialFileError(f"chunk compression {chunk.compression!r} is not supported")
-
-
+_CHUNK_HEAD = struct.Struct("<QQQII")  # start, end, uncompressed size, crc, compression name length
+_OP_SCHEMA, _OP_CHANNEL, _OP_MESSAGE, _OP_CHUNK = 0x03, 0x04, 0x05, 0x06
+_OP_ATTACHMENT, _OP_METADATA, _OP_DATA_END = 0x09, 0x0C, 0x0F
 _CHUNK_END = object()  # _file_records: the end of a chunk
 
 
+def _chunk_bytes(compression: str, data: bytes, size: int) -> bytes:
+    if compression == "zstd":
+        import zstandard
+
+        return zstandard.decompress(data, size)
+    if compression == "lz4":
+        import lz4.frame  # type: ignore[import-untyped]
+
+        return lz4.frame.decompress(data)
+    if compression == "":
+        return data
+    raise TrialFileError(f"chunk compression {compression!r} is not supported")
+
+
 def _file_records(path: Path) -> Iterator[Any]:
-    """Every record of a finished MCAP file in file order, its chunks' messages parsed here with one
-    struct call each (mcap's StreamReader takes ~10 times as long per message), `_CHUNK_END` after
-    each chunk's."""
+    """The data section of a finished MCAP file, in file order: Schema, Channel, Metadata and
+    Attachment records (mcap's classes), each message as a tuple (channel id, sequence, log time,
+    publish time, data), and `_CHUNK_END` after each chunk's. Parsed here with one struct call per
+    record, skipping message indexes and the summary: mcap's StreamReader takes several times as
+    long per message and makes an object of each."""
     from io import BytesIO
 
     from mcap.data_stream import ReadDataStream
-    from mcap.records import Chunk
 
-    with open(path, "rb") as f:
-        for rec in StreamReader(f, skip_magic=False, emit_chunks=True, record_size_limit=1 << 31).records:
-            if not isinstance(rec, Chunk):
-                yield rec
-                continue
-            data = _chunk_bytes(rec)
-            pos, end = 0, len(data)
-            while pos < end:
-                op, length = _REC_HEAD.unpack_from(data, pos)
-                pos += 9
-                if op == _OP_MESSAGE:
-                    cid, seq, lt, pt = _MSG_FIELDS.unpack_from(data, pos)
-                    yield McapMessage(channel_id=cid, sequence=seq, log_time=lt, publish_time=pt,
-                                      data=data[pos + 22:pos + length])
-                elif op == _OP_SCHEMA:
-                    yield Schema.read(ReadDataStream(BytesIO(data[pos:pos + length])))
-                elif op == _OP_CHANNEL:
-                    yield Channel.read(ReadDataStream(BytesIO(data[pos:pos + length])))
-                pos += length
+    def record(cls: Any, content: bytes) -> Any:
+        return cls.read(ReadDataStream(BytesIO(content)))
+
+    buf = Path(path).read_bytes()
+    if buf[:len(MCAP_MAGIC)] != MCAP_MAGIC:
+        raise TrialFileError(f"{path}: not an MCAP file")
+    pos, end = len(MCAP_MAGIC), len(buf)
+    unpack_head, unpack_msg = _REC_HEAD.unpack_from, _MSG_FIELDS.unpack_from
+    while pos + 9 <= end:
+        op, length = unpack_head(buf, pos)
+        body, pos = pos + 9, pos + 9 + length
+        if pos > end:
+            raise TrialFileError(f"{path}: record cut at byte {body}")
+        if op == _OP_CHUNK:
+            _, _, size, _, nlen = _CHUNK_HEAD.unpack_from(buf, body)
+            at = body + _CHUNK_HEAD.size
+            compression = buf[at:at + nlen].decode()
+            (rlen,) = struct.unpack_from("<Q", buf, at + nlen)
+            data = _chunk_bytes(compression, buf[at + nlen + 8:at + nlen + 8 + rlen], size)
+            cpos, cend = 0, len(data)
+            while cpos < cend:
+                cop, clen = unpack_head(data, cpos)
+                cbody, cpos = cpos + 9, cpos + 9 + clen
+                if cop == _OP_MESSAGE:
+                    yield (*unpack_msg(data, cbody), data[cbody + 22:cpos])
+                elif cop == _OP_SCHEMA:
+                    yield record(Schema, data[cbody:cpos])
+                elif cop == _OP_CHANNEL:
+                    yield record(Channel, data[cbody:cpos])
             yield _CHUNK_END
+        elif op == _OP_MESSAGE:  # an unchunked file
+            yield (*unpack_msg(buf, body), buf[body + 22:pos])
+        elif op == _OP_SCHEMA:
+            yield record(Schema, buf[body:pos])
+        elif op == _OP_CHANNEL:
+            yield record(Channel, buf[body:pos])
+        elif op == _OP_METADATA:
+            yield record(Metadata, buf[body:pos])
+        elif op == _OP_ATTACHMENT:
+            yield record(McapAttachment, buf[body:pos])
+        elif op == _OP_DATA_END:
+            return  # the summary repeats what came before
+    raise TrialFileError(f"{path}: no data end record (not a finished file)")
 
 
 def write_acquisition_times(src: Path | str, dst: Path | str, *, chunk_size: int = 4 * 1024 * 1024,
@@ -591,9 +636,9 @@ def write_acquisition_times(src: Path | str, dst: Path | str, *, chunk_size: int
             sch = schemas.get(rec.schema_id)
             cls_of[rec.id] = known.get(sch.name) if sch is not None and sch.encoding == SCHEMA_ENCODING else None
             file_order.setdefault(rec.topic, [])
-        elif isinstance(rec, McapMessage) and rec.channel_id in topic_of:
-            topic = topic_of[rec.channel_id]
-            file_order[topic].append(RawMessage(topic, rec.log_time, rec.publish_time, rec.data))
+        elif type(rec) is tuple and rec[0] in topic_of:
+            topic = topic_of[rec[0]]
+            file_order[topic].append(RawMessage(topic, rec[2], rec[3], rec[4]))
     trial = Trial(src)  # summary, channels, metadata; its messages are the ones read here
     trial._raw = {t: sorted(ms, key=lambda m: m.log_time) for t, ms in file_order.items()}  # Trial._scan's order
     trial._counts = {t: len(ms) for t, ms in file_order.items()}
@@ -619,6 +664,7 @@ def write_acquisition_times(src: Path | str, dst: Path | str, *, chunk_size: int
             js = [_joints(_loads(m.data)) for m in msgs]
             names.update(n for j in js for n in j)
             joints[topic] = [msgspec.json.encode(j) for j in js]
+    del trial, file_order  # the parsed columns: only the times are needed from here on
     with open(dst, "wb") as f:
         w = Writer(f, chunk_size=chunk_size, compression=_compression(compression))
         w.start(profile=PROFILE, library=LIBRARY)
@@ -644,19 +690,19 @@ def write_acquisition_times(src: Path | str, dst: Path | str, *, chunk_size: int
                 if rec.id not in chan_map:
                     chan_map[rec.id] = w.register_channel(rec.topic, rec.message_encoding,
                                                           schema_map.get(rec.schema_id, 0), dict(rec.metadata))
-            elif isinstance(rec, McapMessage):
-                cid = chan_map.get(rec.channel_id)
+            elif type(rec) is tuple:
+                src_cid, sequence, log_time, publish_time, data = rec
+                cid = chan_map.get(src_cid)
                 if cid is None:
                     continue
-                data = rec.data
-                mcls = cls_of.get(rec.channel_id)
+                mcls = cls_of.get(src_cid)
                 if mcls is not None:
-                    topic = topic_of[rec.channel_id]
+                    topic = topic_of[src_cid]
                     i = index.get(topic, 0)
                     index[topic] = i + 1
                     jt = joints.get(topic)
                     data = _timed_payload(data, mcls, acq[topic][i], jt[i] if jt is not None else None)
-                add(cid, rec.log_time, data, rec.publish_time, rec.sequence)
+                add(cid, log_time, data, publish_time, sequence)
                 n += 1
             elif isinstance(rec, Metadata):
                 w.add_metadata(rec.name, dict(rec.metadata))
@@ -996,9 +1042,11 @@ class Trial:
         if cols is None:
             cls = self.message_class(topic)
             msgs = self.raw(topic)
-            rows = [_loads(m.data) for m in msgs]
-            cols = {name: _column([r.get(name) for r in rows], kind) for name, kind in _field_kinds(cls).items()}
-            del rows
+            kinds = _field_kinds(cls)
+            names = tuple(kinds)
+            values = list(zip(*_rows([m.data for m in msgs], names), strict=True)) if msgs else [()] * len(names)
+            cols = {name: _column(list(v), kinds[name]) for name, v in zip(names, values, strict=True)}
+            del values
             cols["log_time"] = np.fromiter((m.log_time for m in msgs), dtype=np.int64, count=len(msgs))
             cols["publish_time"] = np.fromiter((m.publish_time for m in msgs), dtype=np.int64, count=len(msgs))
             self._parsed[topic] = cols
