@@ -3,7 +3,7 @@
 `fsd_common.catalog.Catalog` adds `reindex()` (rebuilding rows from the files, which needs the file
 reader); this part is what the file reader itself needs to resolve a catalog id
 (`trialfile.resolve_trial`), so trialfile and catalog do not import each other. Rows hold the trial id, label, path (relative to
-data_dir), times, status (complete | gaps | incomplete | stopped-disk | recording), outcome, excluded flag
+data_dir), times, status (complete | gaps | overloaded | incomplete | stopped-disk | recording), outcome, excluded flag
 and reason, operator, specimen, calibration id, per-stream counts and analysis metrics (JSON).
 """
 
@@ -21,7 +21,7 @@ from fsd_common.errors import FsdError
 
 CATALOG_NAME = "catalog.sqlite"
 
-STATUSES = ("recording", "complete", "gaps", "incomplete", "stopped-disk")
+STATUSES = ("recording", "complete", "gaps", "overloaded", "incomplete", "stopped-disk")
 
 _COLUMNS = {
     "id": "TEXT PRIMARY KEY",

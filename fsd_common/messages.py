@@ -604,7 +604,10 @@ class Health(Message):
     name: str = doc("instance name, e.g. drill")
     state: str = doc("ok | degraded | error")
     rate_hz: float = doc("measured output rate over the last second")
-    counters: dict[str, int] = doc("monotonic counters, e.g. samples, lost, malformed")
+    counters: dict[str, int] = doc("monotonic counters, e.g. samples, lost, malformed; and the load figures of "
+                                   "the last health period, unit in the name: cpu_permille, lag_n, lag_p50_us, "
+                                   "lag_p99_us, lag_max_us, lag_late, stall_max_ms, and stalls since the start "
+                                   "(fsd_common/load.py)")
     last_error: str = doc("the most recent problem, or empty")
 
 

@@ -36,6 +36,7 @@ import zenoh.ext
 from fsd_common.config import SessionConfig
 from fsd_common.errors import CodecError
 from fsd_common.keys import Keys
+from fsd_common.load import LagWindow, LoadMeter
 from fsd_common.messages import ClockReply, ControlReply, ControlRequest, Health, Message
 from fsd_common.zsession import MSGPACK, open_session
 
@@ -48,12 +49,15 @@ CONTROL_DEADLINE_S = 5.0  # what a control request may take by default, from its
 
 @dataclass
 class HealthSnapshot:
-    """What a service reports once a second: state, measured rate, counters, last problem."""
+    """What a service reports once a second: state, measured rate, counters, last problem. The
+    runtime adds its load figures to the counters (`fsd_common.load`: CPU share, input lag, stalls);
+    `lag`: the service's own lag window for them, instead of the runtime's `rt.load.lag`."""
 
     state: str = "ok"
     rate_hz: float = 0.0
     counters: dict[str, int] = field(default_factory=dict)
     last_error: str = ""
+    lag: LagWindow | None = None
 
 
 def recovering_subscriber(session: zenoh.Session, key: str, handler: Any, *,
@@ -283,6 +287,8 @@ class ServiceRuntime:
         self._session = session
         self._closers: list[Callable[[], None]] = []
         self._health_thread: threading.Thread | None = None
+        # CPU share, stalls and (fed by the service: `rt.load.lag.add(ns)`) input lag, in every health
+        self.load = LoadMeter(self.stop)
 
     # --- lifecycle --------------------------------------------------------------------------------
 
@@ -296,6 +302,7 @@ class ServiceRuntime:
         self._closers.append(q.undeclare)
         self._health_pub = Publisher(s, self.keys.health(self.service, self.name))
         self._closers.append(self._health_pub.undeclare)
+        self.load.start()
         log.info("%s/%s up in session %r via %s", self.service, self.name, self.cfg.session, self.cfg.router)
         return self
 
@@ -303,6 +310,7 @@ class ServiceRuntime:
         self.stop.set()
         if self._health_thread is not None:
             self._health_thread.join(timeout=1.5)
+        self.load.join(timeout=0.5)
         for close in reversed(self._closers):
             try:
                 close()
@@ -369,9 +377,10 @@ class ServiceRuntime:
     def publish_health(self, snap: HealthSnapshot) -> None:
         # last_error often quotes what a peer sent (a lone surrogate from JSON cannot be UTF-8 encoded)
         last_error = str(snap.last_error).encode("utf-8", "backslashreplace").decode("utf-8")
+        counters = dict(snap.counters) | self.load.figures(snap.lag)  # the period since the last health
         self._health_pub.put(Health(stamp=time.time_ns(), service=self.service, name=self.name,
                                     state=snap.state, rate_hz=float(snap.rate_hz),
-                                    counters=dict(snap.counters), last_error=last_error))
+                                    counters=counters, last_error=last_error))
 
     def _answer_clock(self, query: zenoh.Query) -> None:
         recv = time.time_ns()

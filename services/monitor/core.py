@@ -30,6 +30,7 @@ import msgpack
 import zenoh
 
 from fsd_common.keys import Keys, Topics
+from fsd_common.load import live_overload
 from fsd_common.messages import tip_disagreement
 
 # fields of a WrenchSample / TipForce / JointState worth showing; anything else is left out
@@ -95,6 +96,26 @@ def _text(v: Any, default: str = "") -> str:
 
 def _texts(v: Any) -> list[str] | None:
     return [_text(x) for x in v] if isinstance(v, (list, tuple)) else None
+
+
+def _int(v: Any) -> int | None:
+    return v if isinstance(v, int) and not isinstance(v, bool) else None
+
+
+def load_view(counters: dict[Any, Any]) -> tuple[dict[str, Any] | None, str]:
+    """A service's load (fsd_common.load) from its health counters, for the views: CPU share (% of
+    one core), lag p50/p99 (ms, None when it measured none), stalls (since its start) and the longest
+    stall of the last period (ms); and why it is overloaded ("" when it is not). (None, "") for a
+    service whose health has no load figures."""
+    c = {k: v for k, v in counters.items() if isinstance(k, str) and _int(v) is not None}
+    if "cpu_permille" not in c:
+        return None, ""
+    lag = c.get("lag_n", 0) > 0
+    view = {"cpu_pct": round(c["cpu_permille"] / 10, 1),
+            "lag_p50_ms": round(c.get("lag_p50_us", 0) / 1e3, 1) if lag else None,
+            "lag_p99_ms": round(c.get("lag_p99_us", 0) / 1e3, 1) if lag else None,
+            "stalls": c.get("stalls", 0), "stall_max_ms": c.get("stall_max_ms", 0)}
+    return view, live_overload(c)
 
 
 @dataclass
@@ -254,7 +275,9 @@ class SessionWatch:
                 raw = d.get("counters")
                 counters: dict[Any, Any] = raw if isinstance(raw, dict) else {}
                 entry = services.setdefault(who, {"alive": False})
+                load, overloaded = load_view(counters)
                 entry.update({
+                    "load": load, "overloaded": overloaded,
                     "state": _text(d.get("state"), "?"), "rate_hz": _num(d.get("rate_hz")),
                     "counters": _jsonable(counters),
                     "losses": {str(k): v for k, v in counters.items() if isinstance(v, int) and not isinstance(v, bool)
@@ -289,7 +312,14 @@ class SessionWatch:
                        "state": comp.get("state")}
         trial = {"state": rec.get("state"), "trial": rec.get("trial"), "label": rec.get("label"),
                  "elapsed_s": _num(rec.get("elapsed_s")), "messages": rec.get("messages"),
-                 "last_event": last_event}
+                 "last_status": _text(rec.get("last_status")), "last_event": last_event}
+        # what the views warn about: services overloaded now, and a last trial marked so by the recorder
+        overload = [f"{who}: {s['overloaded']}" for who, s in sorted(services.items())
+                    if s.get("alive") and s.get("overloaded")]
+        if trial["last_status"] == "overloaded":
+            tid = _text(rec.get("trial"))
+            overload.insert(0, f"last trial {tid} overloaded: `fsd trials show {tid}` has the figures"
+                            if rec.get("state") == "idle" else "the last trial was overloaded (fsd trials list)")
         return {
             "session": self.keys.session,
             "connected": self.connected(),
@@ -301,6 +331,7 @@ class SessionWatch:
             "calibration": calibration,
             "trial": trial,
             "statuses": statuses,
+            "overload": overload,
         }
 
     def take_trial_events(self) -> list[dict[str, Any]]:

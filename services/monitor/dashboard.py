@@ -158,10 +158,12 @@ def frame(snap: dict[str, Any], seq: int) -> dict[str, Any]:
                 "alarm": tip.get("alarm")},
         "services": {k: {"alive": v.get("alive"), "state": v.get("state"), "rate_hz": v.get("rate_hz"),
                          "losses": {n: c for n, c in (v.get("losses") or {}).items() if c},
-                         "last_error": v.get("last_error", "")}
+                         "last_error": v.get("last_error", ""),
+                         "load": v.get("load"), "overloaded": v.get("overloaded", "")}
                      for k, v in snap["services"].items()},
         "calibration": snap["calibration"],
         "trial": {k: v for k, v in snap["trial"].items() if k != "last_event"},
+        "overload": snap.get("overload") or [],
     }
 
 

@@ -7,7 +7,8 @@ from typing import Any
 BARS = "▁▂▃▄▅▆▇█"
 
 _STATE_COLOR = {"ok": "32", "warn": "33", "degraded": "33", "limit": "31", "error": "31", "stale": "35",
-                "silent": "35", "recording": "36", "down": "31"}
+                "silent": "35", "recording": "36", "down": "31", "overload": "31",
+                "overloaded": "31"}
 
 
 def sparkline(values: list[float], width: int = 60) -> str:
@@ -43,18 +44,26 @@ def render(snap: dict[str, Any], *, endpoint: str = "", color: bool = True, widt
     out.append(f"fsd monitor  session {snap.get('session')}  {endpoint}  "
                + _c(conn, "ok" if snap.get("connected") else "down", color))
     out.append("")
-    out.append(f"{'SERVICE':28} {'ALIVE':5} {'STATE':9} {'RATE Hz':>9}  LOSSES / LAST ERROR")
+    out.append(f"{'SERVICE':28} {'ALIVE':5} {'STATE':9} {'RATE Hz':>9} {'CPU%':>5} {'LAG99ms':>7} {'STALLS':>6}"
+               "  LOSSES / LAST ERROR")
     for who, s in snap.get("services", {}).items():
         alive = "yes" if s.get("alive") else "no"
         losses = ", ".join(f"{k}={v}" for k, v in (s.get("losses") or {}).items() if v) or "-"
         err = s.get("last_error") or ""
         state = s.get("state", "?") if s.get("alive") else "down"
-        line = f"{who[:28]:28} {alive:5} {_c(f'{state:9}', state, color)} {_f(s.get('rate_hz'), '{:9.1f}'):>9}  {losses}"
+        load = s.get("load") if isinstance(s.get("load"), dict) else {}
+        hot = "overload" if s.get("overloaded") else None
+        figures = (f"{_f(load.get('cpu_pct'), '{:5.0f}'):>5} {_f(load.get('lag_p99_ms'), '{:7.0f}'):>7} "
+                   f"{_f(load.get('stalls'), '{:6d}'):>6}")
+        line = (f"{who[:28]:28} {alive:5} {_c(f'{state:9}', state, color)} {_f(s.get('rate_hz'), '{:9.1f}'):>9} "
+                f"{_c(figures, hot, color)}  {losses}")
         if err:
             line += f"  ! {err[:40]}"
         out.append(line)
     if not snap.get("services"):
         out.append("(no service seen yet)")
+    for warning in snap.get("overload") or []:
+        out.append(_c(f"OVERLOAD {warning}"[: width - 1], "overload", color))
     out.append("")
     out.append(f"{'STREAM':26} {'RATE Hz':>9} {'AGE s':>7}  LATEST")
     for topic, st in snap.get("streams", {}).items():
@@ -83,8 +92,9 @@ def render(snap: dict[str, Any], *, endpoint: str = "", color: bool = True, widt
     trial = snap.get("trial") or {}
     tstate = trial.get("state") or "-"
     elapsed = trial.get("elapsed_s")
+    last = trial.get("last_status") or ""
     out.append(f"TRIAL {_c(str(tstate), tstate, color)}  {trial.get('trial') or ''} {trial.get('label') or ''}"
-               f"  elapsed {_f(elapsed, '{:.1f}')} s")
+               f"  elapsed {_f(elapsed, '{:.1f}')} s" + (f"   last {_c(last, last, color)}" if last else ""))
     out.append("")
     out.append("q or Ctrl-C quits")
     return out

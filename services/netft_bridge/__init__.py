@@ -12,6 +12,7 @@ from __future__ import annotations
 
 import dataclasses
 import logging
+import math
 import threading
 import time
 
@@ -21,6 +22,7 @@ from fsd_common.errors import ConfigError, FsdError, ProtocolError
 from fsd_common.gcwatch import GcWatch
 from fsd_common.messages import WrenchSample, encode_wire, wire
 from fsd_common.service import HealthSnapshot, RateMeter, ServiceRuntime
+from fsd_common.timebase import CounterClock
 
 log = logging.getLogger(__name__)
 
@@ -59,6 +61,7 @@ _TROUBLE = (("lost", "lost"), ("suspect", "with an implausible sequence (dropped
             ("implausible", "beyond the sensor's range (dropped)"), ("malformed", "malformed datagrams"),
             ("duplicates", "duplicated"), ("out_of_order", "out of order"))
 RECENT_S = 5.0
+LAG_BATCHES_HZ = 1000.0  # input lag measured on at most this many reads a second (a pin costs ~5 us)
 
 
 class Bridge:
@@ -79,6 +82,12 @@ class Bridge:
         self._history: list[tuple[float, dict[str, int]]] = []  # (monotonic, counters) over RECENT_S
         self._wire = wire(WrenchSample)
         self.gc: GcWatch | None = None  # set by run(): the garbage collector's pauses delay receive stamps
+        # input lag for health (fsd_common.load): when a record is published minus its acquisition
+        # time (the box's counter pinned to the host clock, as every reader dates it; the kernel's
+        # receive stamp until the counter is trusted), so a late box, network or bridge all show
+        self._acq = CounterClock()
+        self._lag_every = max(1, math.ceil(sensor.payload_rate_hz / LAG_BATCHES_HZ))
+        self._lag_skip = 0
 
     def _on_records(self, batch: netft.Batch) -> None:
         # up to 7000 records a second: no message objects, one encode per record. In buffered mode
@@ -99,6 +108,12 @@ class Bridge:
         else:
             for item in items:
                 self.pub.put(encode_wire(item))
+        self._lag_skip += 1
+        if self._lag_skip >= self._lag_every:
+            self._lag_skip = 0
+            acq = self._acq.many([rec.ft_sequence for rec, _ in batch], [stamp for _, stamp in batch])
+            now = time.time_ns()
+            self.rt.load.lag.add_many([now - a for a in acq])
 
     def health(self) -> HealthSnapshot:
         """State and the reason as of now: silence is `error`; recent loss, dropped records, a

@@ -112,10 +112,16 @@ def health(errors: ErrorNote, *, intake: Intake, totals: Totals, free_bytes: int
     state = "degraded" if errors.recent() or low_disk or len(intake.queue) > intake.queue_max // 2 else "ok"
     if storage_error:
         state = "error"
-    return HealthSnapshot(state=state, rate_hz=rate_hz, counters={
+    # the recorder's input lag (written minus stamp) is measured while it records: outside a trial it
+    # decodes nothing; the age of the oldest queued sample says how far behind it is at any time
+    try:
+        queue_age_ms = max(0, (time.time_ns() - intake.queue[0][0]) // 1_000_000) if intake.queue else 0
+    except IndexError:  # emptied by the main loop meanwhile
+        queue_age_ms = 0
+    return HealthSnapshot(state=state, rate_hz=rate_hz, lag=totals.lag, counters={
         "received": totals.received, "written": totals.written, "overflow": intake.overflow,
         "malformed": totals.malformed, "zenoh_missed": intake.missed, "trials": trials,
         "implausible_stamp": totals.implausible_stamp,
         "recovered": recovered, "queue": len(intake.queue),
-        "replay_skipped": replay_skipped, "clock_refused": clock_refused},
+        "replay_skipped": replay_skipped, "clock_refused": clock_refused, "queue_age_ms": queue_age_ms},
         last_error=storage_error or errors.text)

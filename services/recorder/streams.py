@@ -9,10 +9,22 @@ from typing import Any
 
 from fsd_common.errors import CodecError
 from fsd_common.keys import Keys, topic_schema
+from fsd_common.load import OVERLOAD_LAG_P99_S, OVERLOAD_RATE, LagHistogram
 from fsd_common.messages import Message, all_message_types
 
 GAP_NS = 200_000_000        # consecutive stamps further apart than this are a gap in trial_end
 GAPS_KEPT = 50              # gaps listed per stream (all are counted)
+
+# The overload rule (docs/overload.md; its numbers in fsd_common.load): a required stream whose
+# rate while it streamed (its gaps left out: those make a trial `gaps`) is below OVERLOAD_RATE x its
+# nominal rate, or whose lag at the recorder (receive time minus the sample's stamp) has a p99 above
+# OVERLOAD_LAG_P99_S, makes a trial that would be `complete` `overloaded`. Fewer than
+# OVERLOAD_MIN_SAMPLES samples say nothing.
+OVERLOAD_MIN_SAMPLES = 20
+OVERLOAD_GAP_NS = 500_000_000  # gaps longer than this (preflight.REQUIRED_GAP_S: the `gaps` rule's) are left out of the rate
+LATE_SHARE = 0.01  # a source with more than this share of its samples later than OVERLOAD_LAG_P99_S: p99 above it
+__all__ = ["GAP_NS", "OVERLOAD_LAG_P99_S", "OVERLOAD_MIN_SAMPLES", "OVERLOAD_RATE", "Stream", "StreamTable",
+           "TrialStream", "class_for_topic", "overload_problems"]
 
 
 @dataclass
@@ -141,7 +153,10 @@ class TrialStream:
     gap_count: int = 0
     implausible_stamp: int = 0  # samples stamped further than max_stamp_skew_s from their arrival
     stray_stamp: int = 0  # single stamps far ahead of the stream's (written, kept out of span and gaps)
-    _jump: tuple[int, bool] | None = None  # the last stamp leapt a gap ahead: (last before it, gap kept)
+    long_gaps_ns: int = 0  # the length of the gaps longer than OVERLOAD_GAP_NS (left out of the streaming rate)
+    long_gaps: int = 0
+    lag: LagHistogram = field(default_factory=LagHistogram)  # receive time - stamp, every stamped sample
+    _jump: tuple[int, bool, int] | None = None  # the last stamp leapt a gap ahead: (last before it, gap kept, gap)
 
     def stamped(self, stamp: int) -> None:
         """Account one written message's acquisition stamp (span and gaps). A stamp that leaps more
@@ -152,20 +167,26 @@ class TrialStream:
             self.first_stamp = self.last_stamp = stamp
             return
         if self._jump is not None:
-            before, kept = self._jump
+            before, kept, length = self._jump
             self._jump = None
             if stamp < self.last_stamp - GAP_NS:  # back where the stream was: that one was a stray
                 self.stray_stamp += 1
                 self.gap_count -= 1
+                if length > OVERLOAD_GAP_NS:
+                    self.long_gaps -= 1
+                    self.long_gaps_ns -= length
                 if kept:
                     self.gaps.pop()
                 self.last_stamp = before
         if stamp - self.last_stamp > GAP_NS:
             self.gap_count += 1
+            if stamp - self.last_stamp > OVERLOAD_GAP_NS:
+                self.long_gaps += 1
+                self.long_gaps_ns += stamp - self.last_stamp
             kept = len(self.gaps) < GAPS_KEPT
             if kept:
                 self.gaps.append((self.last_stamp, stamp - self.last_stamp))
-            self._jump = (self.last_stamp, kept)
+            self._jump = (self.last_stamp, kept, stamp - self.last_stamp)
         self.last_stamp = max(self.last_stamp, stamp)
 
     def sequenced(self, seq: int) -> None:
@@ -189,6 +210,47 @@ class TrialStream:
                "stray_stamp": self.stray_stamp,
                "gaps": [[start, round(length / 1e9, 3)] for start, length in self.gaps],
                "gap_max_s": round(max((g for _, g in self.gaps), default=0) / 1e9, 3)}
+        # load (docs/overload.md): the rate while it streamed (the gaps the `gaps` rule reports left
+        # out; shorter ones count: a stream in bursts is slow) and the lag at the recorder
+        streaming = span - self.long_gaps_ns / 1e9
+        intervals = self.count - 1 - self.long_gaps
+        out["streaming_rate_hz"] = round(intervals / streaming, 3) if intervals > 0 and streaming > 0 else 0.0
+        lag = self.lag.figures()
+        out.update(lag_n=lag.n, lag_p50_ms=round(lag.p50_us / 1e3, 3), lag_p99_ms=round(lag.p99_us / 1e3, 3),
+                   lag_max_ms=round(lag.max_us / 1e3, 3))
         if source is not None:
             out.update(source)
         return out
+
+
+def overload_problems(required: list[tuple[str, float | None, str]], summaries: dict[str, dict[str, Any]],
+                      load: dict[str, Any] | None = None) -> list[str]:
+    """The overload rule over a trial's stream summaries and its services' load (`trial_end`'s
+    `load`): for each required (topic, nominal rate or None, source service/name) that breaks it,
+    one line with its figures. The lag is the larger of the recorder's (receive time minus stamp,
+    p99 over the trial) and the source's own (handled minus acquisition time: more than LATE_SHARE
+    of its samples later than OVERLOAD_LAG_P99_S). Streams without data are the gaps rule's."""
+    services = (load or {}).get("services", {})
+    limit_ms = OVERLOAD_LAG_P99_S * 1e3
+    problems = []
+    for topic, nominal, source in required:
+        st = summaries.get(topic)
+        if st is None or st.get("count", 0) < OVERLOAD_MIN_SAMPLES:
+            continue
+        rate = float(st.get("streaming_rate_hz", 0.0))
+        p99 = float(st.get("lag_p99_ms", 0.0))
+        src = services.get(source) or {}
+        late_pct = float(src.get("lag_late_pct", 0.0)) if src.get("lag_n", 0) >= OVERLOAD_MIN_SAMPLES else 0.0
+        slow = nominal is not None and nominal > 0 and rate < OVERLOAD_RATE * nominal
+        late_here = st.get("lag_n", 0) >= OVERLOAD_MIN_SAMPLES and p99 > limit_ms
+        late_there = late_pct > LATE_SHARE * 100
+        if not (slow or late_here or late_there):
+            continue
+        why = ([f"rate below {OVERLOAD_RATE:g}x"] if slow else []) + \
+            ([f"lag p99 above {limit_ms:g} ms"] if late_here or late_there else [])
+        text = f"{topic} {rate:.1f} Hz of {nominal:g} ({rate / nominal:.2f}x)" if nominal else topic
+        text += f", lag p99 {p99:.0f} ms at the recorder"
+        if src:
+            text += f", {late_pct:.2f} % of {source}'s samples over {limit_ms:g} ms late"
+        problems.append(f"{text} [{', '.join(why)}]")
+    return problems

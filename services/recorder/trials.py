@@ -24,12 +24,13 @@ from fsd_common.keys import Keys
 from fsd_common.messages import TrialEvent
 from services.recorder.clock import ClockMeter
 from services.recorder.commands import Refused, check_label
+from services.recorder.conventions import channel_metadata
 from services.recorder.messages import ClockSample
 from services.recorder.preflight import Requirements
 from services.recorder.sources import BridgeLosses, CalibrationInForce
 from services.recorder.status import Intake, status_dict
 from services.recorder.storage import FLOOR_BYTES, Storage, discard, next_seq
-from services.recorder.streams import StreamTable
+from services.recorder.streams import StreamTable, class_for_topic, overload_problems
 from services.recorder.trial import ActiveTrial, Entry, Totals, WriteRules, create_writer
 
 log = logging.getLogger("services.recorder")
@@ -225,7 +226,7 @@ class TrialKeeper:
         done = t.finish(status, reason, overflow_by_key=self.intake.overflow_by_key, overflow=self.intake.overflow,
                         missed=self.intake.missed, source=self.bridges.since(t.bridge0),
                         clock_offsets=self._best_offsets(),
-                        gaps=self.required.gaps)
+                        gaps=self.required.gaps, overload=self.overload)
         if done.error:
             self._note_error(done.error)
         self.last = {"trial": t.trial_id, "label": t.label, "path": str(done.path), "status": done.status,
@@ -242,6 +243,17 @@ class TrialKeeper:
         log.info("trial %s %s: %s (%d messages)%s", t.trial_id, done.status, done.path, t.messages,
                  f" — {done.reason}" if done.reason else "")
         self._on_finished()
+
+    def overload(self, label: str, summaries: dict[str, dict[str, Any]], load: dict[str, Any]) -> list[str]:
+        """The required streams of `label` past the overload rule, with their figures (docs/overload.md);
+        each stream's source is the service whose clock stamps it (`stamp_clock`)."""
+        required = []
+        for name in self.required.streams(label):
+            topic, rate = self.required.topic(name)
+            cls = class_for_topic(topic)
+            source = channel_metadata(self.cfg, topic, cls)["stamp_clock"] if cls is not None else ""
+            required.append((topic, rate, source))
+        return overload_problems(required, summaries, load)
 
     def disk_failure(self, exc: OSError) -> None:
         t = self.trial

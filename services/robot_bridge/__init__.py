@@ -41,6 +41,7 @@ class StateSink:
 
     def __init__(self, rt: ServiceRuntime, rate_hz: float) -> None:
         self.pub = rt.publisher(rt.keys.measured_js, rate_hz=rate_hz)
+        self.lag = rt.load.lag  # health's input lag: publish time minus the state's acquisition stamp
         self.counters = RobotCounters()
         self.last_ns = 0
         self.seq = 0
@@ -53,6 +54,8 @@ class StateSink:
                                 position=list(position), velocity=list(velocity), enabled=enabled))
         self.counters.samples += 1
         self.last_ns = now
+        if stamp:  # an adapter's acquisition time (the controller's clock pinned to ours); else none known
+            self.lag.add(time.time_ns() - stamp)
 
 
 def run(cfg: SessionConfig, name: str = "robot-bridge", stop: threading.Event | None = None) -> None:

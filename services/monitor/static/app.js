@@ -276,12 +276,19 @@
     text("elapsed", typeof tr.elapsed_s === "number" ? tr.elapsed_s.toFixed(1) : "-");
     const cal = f.calibration || {};
     text("calib", (cal.id || "none") + (cal.state ? " (" + cal.state + ")" : ""));
+    const warnings = Array.isArray(f.overload) ? f.overload.map(String) : [];
+    const ov = document.getElementById("overload");
+    ov.textContent = warnings.length ? "overload: " + warnings.join("; ") : "";
+    ov.className = warnings.length ? "on" : "";
     const body = document.getElementById("services");
     body.textContent = "";
+    const fixed = (v, d) => (typeof v === "number" && isFinite(v) ? v.toFixed(d) : "-");
     for (const [who, s] of Object.entries(f.services || {})) {
       const row = document.createElement("tr");
       const st = s.alive ? (s.state || "?") : "down";
+      const load = s.load && typeof s.load === "object" ? s.load : {};
       const cells = [who, st, typeof s.rate_hz === "number" ? s.rate_hz.toFixed(0) : "-",
+        fixed(load.cpu_pct, 0), fixed(load.lag_p99_ms, 0), fixed(load.stalls, 0),
         Object.entries(s.losses || {}).map(([k, v]) => k + "=" + v).join(", ") || (s.last_error || "-")];
       cells.forEach((c, i) => {
         const td = document.createElement("td");
@@ -289,7 +296,8 @@
           const b = document.createElement("span"); b.className = "badge " + st; b.textContent = st; td.appendChild(b);
         } else {
           td.textContent = c;
-          if (i === 2) td.className = "num";
+          if (i >= 2 && i <= 5) td.className = "num" + (i >= 3 && s.overloaded ? " hot" : "");
+          if (i >= 3 && i <= 5 && s.overloaded) td.title = String(s.overloaded);
         }
         row.appendChild(td);
       });
