@@ -159,8 +159,9 @@ def cmd_trial_stop(args: argparse.Namespace) -> int:
     status = last.get("status", "?")
     reason = f": {last['reason']}" if last.get("reason") else ""
     print(f"stopped {r['trial']} ({status}{reason}) -> {last.get('path', r['path'])}")
-    # `gaps`: a whole file that says where data is missing (usable, flagged); anything else failed
-    return 0 if status in ("complete", "gaps", "?") else 1
+    # `gaps`, `overloaded`: a whole file that says where data is missing or late (usable, flagged);
+    # anything else failed
+    return 0 if status in ("complete", "gaps", "overloaded", "?") else 1
 
 
 def cmd_trial_mark(args: argparse.Namespace) -> int:
