@@ -113,8 +113,9 @@ PARENT_FD_ENV = "FSD_PARENT_FD"
 PARENT_GONE_EXIT_S = 1.5
 
 
-def watch_parent(stop: threading.Event) -> None:
-    """Under `fsd up`: stop when the launcher is gone, however it went (even SIGKILL).
+def watch_parent(stop: threading.Event) -> bool:
+    """Under `fsd up`: stop when the launcher is gone, however it went (even SIGKILL). Returns
+    whether this process runs under a launcher (and so watches it).
 
     The launcher passes the read end of a pipe whose write end only it holds; the kernel closes
     that end when the launcher dies, so the read returns EOF. (PR_SET_PDEATHSIG would fire when the
@@ -122,7 +123,7 @@ def watch_parent(stop: threading.Event) -> None:
     """
     fd_text = os.environ.pop(PARENT_FD_ENV, "")
     if not fd_text.isdigit():
-        return
+        return False
     fd = int(fd_text)
 
     def wait_for_eof() -> None:
@@ -138,6 +139,24 @@ def watch_parent(stop: threading.Event) -> None:
         os._exit(1)
 
     threading.Thread(target=wait_for_eof, name="parent-watch", daemon=True).start()
+    return True
+
+
+def exit_now(code: int = 0) -> None:
+    """End a service process that has stopped cleanly (its files finished, its session closed)
+    without the interpreter's teardown: unloading numpy, scipy, sklearn and zenoh module by module
+    took 0.1-0.3 s after a service's "stopped" on an idle 2-core machine, several times that on a
+    loaded one, where `fsd up` then killed services that had already stopped. Logs and stdio are
+    flushed and the atexit handlers run first, so nothing said or registered is lost."""
+    import atexit
+
+    with contextlib.suppress(Exception):
+        atexit._run_exitfuncs()
+    logging.shutdown()
+    for stream in (sys.stdout, sys.stderr):
+        with contextlib.suppress(Exception):
+            stream.flush()
+    os._exit(code)
 
 
 RUN_ARGUMENTS_HOOK = "add_run_arguments"
@@ -167,12 +186,14 @@ def cmd_run(args: argparse.Namespace) -> int:
     run = registry.run_function(args.service)
     stop = threading.Event()
     install_stop_handlers(stop)
-    watch_parent(stop)
+    launched = watch_parent(stop)
     name = options.name or args.service
     if takes_options:
         run(cfg, name, stop, options)
     else:
         run(cfg, name, stop)
+    if launched:  # under `fsd up`: gone within its grace period, however loaded the machine (exit_now)
+        exit_now(0)
     return 0
 
 

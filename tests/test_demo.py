@@ -206,3 +206,74 @@ def test_an_interrupt_lost_in_a_finalizer_still_stops_the_demo(tmp_path: Path, m
     finally:
         for sig, handler in previous.items():
             signal.signal(sig, handler)
+
+
+def test_a_second_demo_of_a_session_already_up_is_refused_before_anything_starts(tmp_path: Path) -> None:
+    """Issue 29: the refusal comes first, exit 1, before "starting the session" and before the
+    running demo's session file could be touched; `--session` gives the second demo its own."""
+    from services.launcher import release_session_lock, session_lock_path, take_session_lock
+
+    env = dict(os.environ, PYTHONUNBUFFERED="1", XDG_RUNTIME_DIR=str(tmp_path / "run"))
+    old = os.environ.get("XDG_RUNTIME_DIR")
+    os.environ["XDG_RUNTIME_DIR"] = env["XDG_RUNTIME_DIR"]
+    try:
+        lock = take_session_lock("twin", "the first demo")  # what a running `fsd demo --session twin` holds
+        assert session_lock_path("twin").parent == tmp_path / "run" / "fsd"
+    finally:
+        if old is None:
+            os.environ.pop("XDG_RUNTIME_DIR")
+        else:
+            os.environ["XDG_RUNTIME_DIR"] = old
+    data = tmp_path / "second"
+    try:
+        p = subprocess.run([sys.executable, "-m", "fsd_common.cli", "demo", "--quick", "--session", "twin",
+                            "--data-dir", str(data)], capture_output=True, text=True, env=env, timeout=60)
+    finally:
+        release_session_lock(lock)
+    assert p.returncode == 1, p.stdout + p.stderr
+    assert "refused" in p.stderr and "'twin' is already up" in p.stderr and "the first demo" in p.stderr, p.stderr
+    assert "starting" not in p.stdout + p.stderr
+    assert not (data / "twin-session.yaml").exists()
+    bad = subprocess.run([sys.executable, "-m", "fsd_common.cli", "demo", "--session", "no/slash"],
+                         capture_output=True, text=True, env=env, timeout=60)
+    assert bad.returncode == 2 and "--session" in bad.stderr, bad.stderr
+
+
+def test_demo_session_flag_names_the_session_everything_uses(tmp_path: Path, monkeypatch) -> None:
+    """`fsd demo --session NAME`: the session file, the lock and the data directory are NAME's; the
+    lock is held from before the session file is written until the launcher stops."""
+    import io
+
+    import yaml
+
+    import services.launcher as launcher
+    from fsd_common.errors import FsdError
+    from services.analysis.demo import run_demo
+
+    monkeypatch.setenv("XDG_RUNTIME_DIR", str(tmp_path / "run"))
+    seen: dict[str, object] = {}
+
+    class FakeLauncher:  # stands in for the session's processes: the test is about names
+        def __init__(self, config: str, *, quiet: bool = False, lock: object = None) -> None:
+            seen["session"] = yaml.safe_load(Path(config).read_text())["session"]
+            seen["config"] = Path(config)
+            seen["lock"] = lock
+            with pytest.raises(FsdError, match="'lab-b' is already up"):
+                launcher.take_session_lock("lab-b")
+
+        def start(self) -> None:
+            raise FsdError("fake launcher: not starting")
+
+        def stop(self) -> None:
+            launcher.release_session_lock(seen["lock"])  # type: ignore[arg-type]
+
+    monkeypatch.setattr(launcher, "Launcher", FakeLauncher)
+    out = io.StringIO()
+    with pytest.raises(FsdError, match="fake launcher"):
+        run_demo(tmp_path / "d", quick=True, session="lab-b", out=out)
+    assert seen["session"] == "lab-b" and seen["lock"] is not None
+    assert seen["config"] == (tmp_path / "d" / "lab-b-session.yaml").resolve()
+    cfg = yaml.safe_load(Path(seen["config"]).read_text())  # type: ignore[arg-type]
+    assert Path(cfg["compensator"]["artifact"]).parent.parent == (tmp_path / "d" / "lab-b").resolve()
+    assert "session 'lab-b'" in out.getvalue()
+    launcher.release_session_lock(launcher.take_session_lock("lab-b"))  # free again

@@ -70,3 +70,50 @@ def test_up_streams_restarts_a_crash_and_stops_everything(make_session, tmp_path
         took = time.monotonic() - t0
     assert took < 2.5, f"stop took {took:.2f} s"
     assert not [p for p in pids if alive(p)], "no process left behind"
+
+
+def test_a_service_that_stopped_but_exits_slowly_is_not_killed_a_hung_one_is(make_session):
+    """Issue 29: "did not stop in time; killing it" only for a service that really hangs. One that
+    has said "<service>/<name> stopped" (its runtime's last line) and is slow to leave the process
+    (a loaded machine) gets EXITING_GRACE_S more; one that never stops is killed at the budget."""
+    import io
+    import sys
+
+    from services.launcher import EXITING_GRACE_S, STOP_BUDGET_S, ProcSpec
+
+    exiting = ("import signal, sys, time\n"
+               "def term(*a):\n"
+               "    print('... fsd_common.service: netft-bridge/drill stopped', flush=True)\n"
+               "    time.sleep(%r); sys.exit(0)\n"
+               "signal.signal(signal.SIGTERM, term)\n"
+               "print('ready', flush=True)\n"
+               "while True: time.sleep(1)\n") % (STOP_BUDGET_S + 0.5)
+    hung = "import signal, time\nsignal.signal(signal.SIGTERM, signal.SIG_IGN)\nprint('ready', flush=True)\ntime.sleep(60)\n"
+
+    class Fakes(Launcher):
+        def command(self, spec: ProcSpec) -> list[str]:
+            if spec.service == "netft-bridge":
+                return [sys.executable, "-c", exiting]
+            if spec.service == "simulator":
+                return [sys.executable, "-c", hung]
+            return super().command(spec)
+
+    cfg = make_session(sensors=("drill",), extra=EXTRA)
+    out = io.StringIO()
+    up = Fakes(cfg.path, out=out)
+    up.start()
+    try:
+        wait_until(lambda: all(any("ready" in x for x in c.last_lines) for c in up.children
+                               if c.spec.service != "router"), timeout=20, what="fakes ready")
+    finally:
+        t0 = time.monotonic()
+        up.stop()
+    took = time.monotonic() - t0
+    text = out.getvalue()
+    assert "simulator did not stop in time; killing it" in text, text
+    assert "netft-bridge/drill did not stop" not in text and "netft-bridge/drill stopped but" not in text, text
+    exits = {c.spec.label: c.proc.returncode for c in up.children if c.proc is not None}
+    assert exits["netft-bridge/drill"] == 0, exits  # it left by itself
+    assert exits["simulator"] == -9, exits
+    assert took < STOP_BUDGET_S + EXITING_GRACE_S + 1.0, took
+    assert not [c for c in up.children if c.proc is not None and c.proc.poll() is None]

@@ -224,3 +224,29 @@ def test_a_stop_signal_never_deadlocks_a_loop_waiting_on_the_stop_event():
             proc.communicate()
             raise AssertionError("SIGTERM did not end a loop waiting on the stop event") from None
         assert out.strip() == "stopped" and proc.returncode == 0
+
+
+def test_ctrl_c_of_a_full_session_stops_every_service_in_its_grace_period(make_session):
+    """Issue 29: on every stop each service logged "did not stop in time; killing it" (the stop
+    handlers could deadlock on the stop event, fixed in fsd_common.cli.set_from_signal). Every
+    service of a sim.yaml-like session, busy for a while, then SIGINT (Ctrl-C) to `fsd up`: each
+    says it stopped, none is killed, and `fsd up` is done within the 2 s budget."""
+    extra = ("simulator:\n  scenario: idle\ncompensator: {}\n"
+             "recorder:\n  pretrigger_s: 0.5\n  postroll_s: 0.2\n  reserve_mb: 1\n")
+    cfg = make_session(sensors=("drill", "wrist", "phantom"), robot=True, extra=extra)
+    proc, out = start_up(cfg.path)
+    children = services_of(cfg.path)
+    assert len(children) == 8, children  # router, simulator, 3 bridges, robot bridge, compensator, recorder
+    time.sleep(2.0)  # streaming, the recorder's pre-trigger ring filling
+    t0 = time.monotonic()
+    proc.send_signal(signal.SIGINT)
+    rest, _ = proc.communicate(timeout=15)
+    took = time.monotonic() - t0
+    log = "".join(out) + rest
+    assert proc.returncode == 0, log
+    assert "did not stop in time" not in log and "survived SIGKILL" not in log, log
+    for label in ("router", "simulator", "netft-bridge/drill", "netft-bridge/wrist", "netft-bridge/phantom",
+                  "robot-bridge", "compensator", "recorder"):
+        assert any(line.startswith(f"[{label}]") and " stopped" in line for line in rest.splitlines()), (label, rest)
+    assert took < 3.0, (took, rest)
+    wait_until(lambda: not [p for p in children if alive(p)], timeout=2, what="children gone")

@@ -48,7 +48,19 @@ def register(subparsers: Any) -> None:
     d.add_argument("--data-dir", default="fsd-demo", help="where everything is written (default: ./fsd-demo)")
     d.add_argument("--quick", action="store_true", help="fewer and shorter trials (CI)")
     d.add_argument("--seed", type=int, default=1, help="simulator seed")
+    d.add_argument("--session", default="demo", type=_session_name,
+                   help="session name (default: demo): a second demo beside a running one needs its own "
+                        "(and its own --data-dir); a name already up is refused before anything starts")
     d.set_defaults(func=cmd_demo)
+
+
+def _session_name(text: str) -> str:
+    from fsd_common.keys import check_name
+
+    try:
+        return check_name("session", text)
+    except ValueError as exc:
+        raise argparse.ArgumentTypeError(str(exc)) from None
 
 
 # --- helpers --------------------------------------------------------------------------------------
@@ -59,6 +71,7 @@ def register(subparsers: Any) -> None:
 
 def cmd_analyze(args: argparse.Namespace) -> int:
     from services.analysis.batch import (
+        AnalysisInterrupted,
         analyze_paths,
         data_dir_of,
         load_artifact_or_none,
@@ -73,9 +86,13 @@ def cmd_analyze(args: argparse.Namespace) -> int:
     artifact = load_artifact_or_none(args.calibration)
     out_dir = Path(args.out or DEFAULT_OUT)
     err = sys.stderr
-    results, residuals, files, skipped = analyze_paths(paths, artifact=artifact, out_dir=out_dir,
-                                                       correct_lag=bool(args.lag_correction) and not args.no_lag_correction,
-                                                       registration=load_artifact_or_none(args.registration))
+    try:
+        results, residuals, files, skipped = analyze_paths(
+            paths, artifact=artifact, out_dir=out_dir, correct_lag=bool(args.lag_correction) and not args.no_lag_correction,
+            registration=load_artifact_or_none(args.registration))
+    except AnalysisInterrupted as exc:  # Ctrl-C: say what is left (the catalog is not touched)
+        print(f"fsd analyze: {exc.describe()}; the catalog was not updated", file=err, flush=True)
+        return 130
     for s in skipped:
         print(f"fsd analyze: skipped {s}", file=err)
     if not args.no_catalog:
@@ -102,4 +119,4 @@ def cmd_analyze(args: argparse.Namespace) -> int:
 def cmd_demo(args: argparse.Namespace) -> int:
     from services.analysis.demo import run_demo
 
-    return run_demo(Path(args.data_dir), quick=args.quick, seed=args.seed)
+    return run_demo(Path(args.data_dir), quick=args.quick, seed=args.seed, session=args.session)

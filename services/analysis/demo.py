@@ -22,6 +22,7 @@ from __future__ import annotations
 
 import contextlib
 import io
+import os
 import signal
 import socket
 import sys
@@ -36,7 +37,7 @@ from fsd_common.cli import set_from_signal
 from fsd_common.keys import Topics
 from fsd_common.ports import free_port
 
-SESSION = "demo"
+SESSION = "demo"  # the default session name (`fsd demo --session NAME`)
 LIMITED = "egg-point-limited"  # the label of the force-limited egg-point trial
 # The wall of the force-limited run. The egg's contact levels are drawn from 0.05-0.35 N per point
 # (services/simulator/scenarios.py), so with the wall at 0.20 N about half the points push into it
@@ -86,13 +87,13 @@ def plan_steps(quick: bool) -> dict[str, list[Step]]:
 # --- the session ------------------------------------------------------------------------------------
 
 
-def session_yaml(data_dir: Path, seed: int) -> str:
+def session_yaml(data_dir: Path, seed: int, session: str = SESSION) -> str:
     """The demo session: the simulated rig on loopback, every port free, recorder and compensator on."""
     udp = socket.SOCK_DGRAM
-    art = data_dir / SESSION / "calibration" / "current.fsdcal"
+    art = data_dir / session / "calibration" / "current.fsdcal"
     return f"""\
 # written by `fsd demo`: the simulated rig on free loopback ports (never the defaults of sim.yaml)
-session: {SESSION}
+session: {session}
 data_dir: {data_dir}
 
 zenoh:
@@ -172,14 +173,35 @@ def available_commands() -> set[str]:
     return out
 
 
+class _Relay(io.StringIO):
+    """A command's stderr, kept (for the error of a failed step) and passed on line by line to
+    `to`, indented under the demo's own line: the progress of a minutes-long fit is seen as it runs."""
+
+    def __init__(self, to: IO[str]) -> None:
+        super().__init__()
+        self.to = to
+        self._line = ""
+
+    def write(self, text: str) -> int:
+        n = super().write(text)
+        self._line += text
+        *done, self._line = self._line.split("\n")
+        for ln in done:
+            with contextlib.suppress(OSError, ValueError):
+                print("  " + ln.lstrip("\r"), file=self.to, flush=True)
+        return n
+
+
 class Demo:
-    def __init__(self, data_dir: Path, *, quick: bool, seed: int, out: IO[str]) -> None:
+    def __init__(self, data_dir: Path, *, quick: bool, seed: int, out: IO[str], session: str = SESSION) -> None:
         self.data_dir = data_dir.resolve()
+        self.session = session
+        self.lock: IO[str] | None = None  # the session's lock until the launcher takes it over
         self.quick = quick
         self.seed = seed
         self.out = out
         self.t0 = time.monotonic()
-        self.config = self.data_dir / "demo-session.yaml"
+        self.config = self.data_dir / f"{session}-session.yaml"  # demo-session.yaml by default
         self.have = available_commands()
         self.recording: str | None = None
         self.missing: list[str] = []
@@ -197,11 +219,13 @@ class Demo:
     def say(self, text: str) -> None:
         print(f"[{time.monotonic() - self.t0:6.1f} s] {text}", file=self.out, flush=True)
 
-    def fsd(self, *argv: str, what: str = "") -> str:
-        """Run one `fsd` command in-process; returns its stdout; raises StepFailed on failure."""
+    def fsd(self, *argv: str, what: str = "", live: bool = False) -> str:
+        """Run one `fsd` command in-process; returns its stdout; raises StepFailed on failure.
+        `live`: its stderr (a fit's progress lines) is shown as it comes, not only kept for the error."""
         from fsd_common.cli import main
 
-        buf, err = io.StringIO(), io.StringIO()
+        buf = io.StringIO()
+        err: io.StringIO = _Relay(sys.stderr) if live else io.StringIO()
         with contextlib.redirect_stdout(buf), contextlib.redirect_stderr(err):
             try:
                 rc = main(["--log-level", "WARNING", *argv])
@@ -271,6 +295,7 @@ class Demo:
         from fsd_common.control import call
         from fsd_common.errors import ControlError
         from fsd_common.keys import Keys
+        from fsd_common.progress import Progress
         from fsd_common.zsession import open_session
 
         cfg = load_config(self.config)
@@ -280,9 +305,12 @@ class Demo:
                 r = call(s, keys, "sim", "scenario",
                          {"name": step.scenario, "options": dict(step.options), "wait": False}, timeout_s=10.0)
                 run, end_ns = int(r["run"]), int(r["ended_ns"])
-                while time.time_ns() < end_ns:
-                    self.check_interrupt()
-                    time.sleep(min(0.2, max(0.0, (end_ns - time.time_ns()) / 1e9)))
+                length_s = (end_ns - int(r["started_ns"])) / 1e9
+                with Progress(f"  scenario {step.scenario}", delay_s=2.0, prefix="") as line:
+                    while time.time_ns() < end_ns:
+                        self.check_interrupt()
+                        line.update(detail=f"{length_s - (end_ns - time.time_ns()) / 1e9:.0f} of {length_s:.0f} s")
+                        time.sleep(min(0.2, max(0.0, (end_ns - time.time_ns()) / 1e9)))
                 deadline = time.monotonic() + 10.0
                 while True:
                     self.check_interrupt()
@@ -318,7 +346,7 @@ class Demo:
         raise StepFailed(f"streams not flowing after {timeout_s:g} s: have {sorted(last)}")
 
     def _files(self, label: str) -> list[Path]:
-        return sorted((self.data_dir / SESSION).glob(f"*/{label}-*.mcap"))
+        return sorted((self.data_dir / self.session).glob(f"*/{label}-*.mcap"))
 
     def stop_recording(self) -> None:
         if self.recording is None:
@@ -340,16 +368,36 @@ class Demo:
 # --- the demo ---------------------------------------------------------------------------------------
 
 
-def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str] | None = None) -> int:
+def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str] | None = None,
+             session: str = SESSION) -> int:
+    """The demo (module doc). A session of that name already up (another demo, an `fsd up`) is
+    refused first, exit 1, before anything is written or said to have started: its session file
+    and data under `data_dir` stay as they were."""
     from fsd_common.cli import setup_logging
+    from fsd_common.errors import FsdError
+    from services.launcher import release_session_lock, take_session_lock
 
     setup_logging("WARNING")
     out = out or sys.stdout
-    demo = Demo(data_dir, quick=quick, seed=seed, out=out)
-    demo.data_dir.mkdir(parents=True, exist_ok=True)
-    demo.config.write_text(session_yaml(demo.data_dir, seed))
+    try:
+        lock = take_session_lock(session, f"fsd demo pid {os.getpid()}, data under {data_dir.resolve()}")
+    except FsdError as exc:
+        print(f"fsd demo: refused: {exc}", file=sys.stderr, flush=True)
+        return 1
+    try:
+        demo = Demo(data_dir, quick=quick, seed=seed, out=out, session=session)
+    except BaseException:
+        release_session_lock(lock)
+        raise
+    demo.lock = lock
+    try:
+        demo.data_dir.mkdir(parents=True, exist_ok=True)
+        demo.config.write_text(session_yaml(demo.data_dir, seed, session))
+    except BaseException:
+        release_session_lock(lock)
+        raise
     demo.say(f"fsd demo{' --quick' if quick else ''}: simulated rig, data under {demo.data_dir}")
-    demo.say(f"session {demo.config} (free ports; router {_router_of(demo.config)})")
+    demo.say(f"session {session!r}: {demo.config} (free ports; router {_router_of(demo.config)})")
     previous = _signals_as_interrupt(demo.interrupted)
     try:
         return _run(demo)
@@ -360,6 +408,9 @@ def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str]
         demo.say("interrupted: stopping the trial and every service")
         return 130
     finally:
+        if demo.lock is not None:  # not handed to a launcher (which releases it when it stops)
+            release_session_lock(demo.lock)
+            demo.lock = None
         removed = demo.cleanup_partial()
         if removed:
             demo.say("removed half-written file(s): " + ", ".join(str(p.relative_to(demo.data_dir)) for p in removed))
@@ -395,7 +446,8 @@ def _run(demo: Demo) -> int:
     if not demo.need("trial start", "no recorder CLI"):
         return _finish(demo)
     demo.say("starting the session: router, simulator, 3 Net F/T bridges, robot bridge, compensator, recorder")
-    up = Launcher(str(demo.config), quiet=True)
+    up = Launcher(str(demo.config), quiet=True, lock=demo.lock)
+    demo.lock = None  # the launcher's now: released by its stop
     try:
         up.start()
         try:
@@ -439,7 +491,7 @@ def _stop(up: Any) -> None:
 
 
 def _calibrate(demo: Demo, steps: dict[str, list[Step]]) -> None:
-    cal_dir = demo.data_dir / SESSION / "calibration"
+    cal_dir = demo.data_dir / demo.session / "calibration"
     cal_dir.mkdir(parents=True, exist_ok=True)
     demo.say("tool-weight calibration: the robot sweeps roll and tilt, no contact, no hand")
     for step in steps["tool-weight"]:
@@ -496,9 +548,10 @@ def _tip_offset_m(config: Path) -> float:
 
 
 def _fit(demo: Demo, *argv: str) -> bool:
-    """A calibration fit; a failure is reported and the demo goes on with what it has."""
+    """A calibration fit; a failure is reported and the demo goes on with what it has. Its progress
+    lines (stage, elapsed time) show on stderr while it runs."""
     try:
-        out = demo.fsd(*argv)
+        out = demo.fsd(*argv, live=True)
     except StepFailed as exc:
         demo.say(f"FAILED: {exc}")
         demo.missing.append(str(exc))
@@ -647,6 +700,7 @@ def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float
     compares calibrations, not the live compensator with an offline one). The oracle is the only
     reader of the simulator's truth (services.compensator.oracle.SimOracle)."""
     from fsd_common.config import load_config
+    from fsd_common.progress import Progress
     from fsd_common.trialfile import read_trial
     from services.analysis.trials import AnalysisError, AnalysisOptions, analyze_trial, attached_artifact
     from services.compensator.oracle import SimOracle
@@ -657,11 +711,14 @@ def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float
     except Exception as exc:  # the comparison is extra: never fail the demo on it
         demo.say(f"no oracle comparison: {exc}")
         return {}
+
     opt = AnalysisOptions(correct_lag=False)
     by: dict[str, tuple[list[float], list[float]]] = {}
-    for r in results:
-        if r.label not in ("egg-point", "egg-path", "phantom") or r.rmse is None or not r.calibration:
-            continue
+    todo = [r for r in results
+            if r.label in ("egg-point", "egg-path", "phantom") and r.rmse is not None and r.calibration]
+    line = Progress("recomputing the tip force with the fitted calibration and with the oracle", total=len(todo))
+    for i, r in enumerate(todo):
+        line.update(i, r.trial)
         try:
             trial = read_trial(r.path)
             fitted = attached_artifact(trial, r.calibration)
@@ -676,6 +733,8 @@ def _oracle_rmse(demo: Demo, results: list[Any]) -> dict[str, tuple[float, float
             f_list, o_list = by.setdefault(r.label, ([], []))
             f_list.append(f.rmse * 1e3)
             o_list.append(o.rmse * 1e3)
+    line.update(len(todo), "")
+    line.close()
     return {k: (sum(f) / len(f), sum(o) / len(o)) for k, (f, o) in by.items()}
 
 
@@ -693,8 +752,9 @@ def main(argv: Sequence[str] | None = None) -> int:  # python -m services.analys
     p.add_argument("--data-dir", default="fsd-demo")
     p.add_argument("--quick", action="store_true")
     p.add_argument("--seed", type=int, default=1)
+    p.add_argument("--session", default=SESSION)
     a = p.parse_args(argv)
-    return run_demo(Path(a.data_dir), quick=a.quick, seed=a.seed)
+    return run_demo(Path(a.data_dir), quick=a.quick, seed=a.seed, session=a.session)
 
 
 if __name__ == "__main__":

@@ -12,7 +12,7 @@ from __future__ import annotations
 import json
 import math
 import os
-from collections.abc import Sequence
+from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from types import MappingProxyType
@@ -260,25 +260,45 @@ def markdown(results: Sequence[TrialResult], figures: dict[str, Path], *,
     return "\n".join(out) + "\n"
 
 
+
+
 def write_report(results: Sequence[TrialResult], out_dir: Path, *,
-                 tool_weight: Sequence[ToolWeightResidual] = ()) -> dict[str, Path]:
-    """Write report.md, results.json and the figures into out_dir; returns what was written."""
+                 tool_weight: Sequence[ToolWeightResidual] = (), figures: bool = True, note: str = "",
+                 progress: Callable[[str], None] | None = None) -> dict[str, Path]:
+    """Write report.md, results.json and the figures into out_dir; returns what was written.
+
+    report.md and results.json come first (quick), then each figure (seconds each), then both again
+    naming the figures: an interrupt among the figures leaves a whole report of every trial, without
+    the figures not drawn yet. `note` (e.g. "interrupted after 2 of 5 trials") heads the report and
+    goes into results.json."""
     out_dir.mkdir(parents=True, exist_ok=True)
-    figures: dict[str, Path] = {}
-    for name, fn, arg in (
-        ("force trajectories", fig_trajectories, results),
-        ("RMSE and max error per trial", fig_errors, results),
-        ("robot-assisted vs freehand", fig_robot_vs_freehand, results),
-        ("tool-weight error vs orientation", fig_tool_weight, tool_weight),
-    ):
-        fname = {"force trajectories": "trajectories.png", "RMSE and max error per trial": "errors.png",
-                 "robot-assisted vs freehand": "robot_vs_freehand.png",
-                 "tool-weight error vs orientation": "tool_weight.png"}[name]
-        p = fn(arg, out_dir / fname)  # type: ignore[arg-type]
-        if p is not None:
-            figures[name] = p
+    md, js = _write_texts(results, out_dir, {}, tool_weight, note)
+    drawn: dict[str, Path] = {}
+    if figures:
+        figures_of: list[tuple[str, str, Callable[[Path], Path | None]]] = [
+            ("force trajectories", "trajectories.png", lambda p: fig_trajectories(results, p)),
+            ("RMSE and max error per trial", "errors.png", lambda p: fig_errors(results, p)),
+            ("robot-assisted vs freehand", "robot_vs_freehand.png", lambda p: fig_robot_vs_freehand(results, p)),
+            ("tool-weight error vs orientation", "tool_weight.png", lambda p: fig_tool_weight(tool_weight, p)),
+        ]
+        for name, fname, draw in figures_of:
+            if progress is not None:
+                progress(f"figure {fname}")
+            p = draw(out_dir / fname)
+            if p is not None:
+                drawn[name] = p
+        _write_texts(results, out_dir, drawn, tool_weight, note)
+    return {"report": md, "json": js, **{f"figure:{k}": v for k, v in drawn.items()}}
+
+
+def _write_texts(results: Sequence[TrialResult], out_dir: Path, figures: dict[str, Path],
+                 tool_weight: Sequence[ToolWeightResidual], note: str) -> tuple[Path, Path]:
     md = out_dir / "report.md"
-    _atomic_text(md, markdown(results, figures, tool_weight=tool_weight))
+    text = markdown(results, figures, tool_weight=tool_weight)
+    if note:
+        head, _, rest = text.partition("\n")
+        text = f"{head}\n\n**{note}**\n{rest}"
+    _atomic_text(md, text)
     js = out_dir / "results.json"
     payload = {
         "trials": [r.to_json() for r in results],
@@ -288,9 +308,10 @@ def write_report(results: Sequence[TrialResult], out_dir: Path, *,
         "tool_weight": [{"trial": t.trial, "samples": int(t.roll.size), "force_rms": t.rms()[0],
                          "torque_rms": t.rms()[1]} for t in tool_weight],
         "figures": {k: v.name for k, v in figures.items()},
+        **({"note": note} if note else {}),
     }
     _atomic_text(js, json.dumps(json_safe(payload), indent=2, allow_nan=False))
-    return {"report": md, "json": js, **{f"figure:{k}": v for k, v in figures.items()}}
+    return md, js
 
 
 def json_safe(v: object) -> object:

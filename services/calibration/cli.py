@@ -13,11 +13,12 @@ Exit status: 0 ok, 1 a refused input or a bad artifact (with the reason), 2 bad 
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import math
 import sys
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from datetime import UTC, datetime
 from pathlib import Path
 from typing import Any
@@ -146,7 +147,30 @@ def _output(args: argparse.Namespace, kind: str, default_dir: Path | None) -> Pa
 def _progress(args: argparse.Namespace) -> Any:
     from services.calibration.toolweight import quiet, stderr_progress
 
-    return quiet if args.quiet else stderr_progress
+    line = getattr(args, "progress_line", None)  # _fitting's: each message also updates its line
+    return quiet if args.quiet else line.note if line is not None else stderr_progress
+
+
+@contextlib.contextmanager
+def _fitting(args: argparse.Namespace, what: str) -> Iterator[None]:
+    """A progress line on stderr while a fit runs (its elapsed time, redrawn or every few seconds
+    even while one long fit says nothing); Ctrl-C says that no artifact was written."""
+    from fsd_common.progress import Progress
+
+    if args.quiet:
+        yield
+        return
+    with Progress(what, heartbeat=True) as line:
+        args.progress_line = line
+        try:
+            yield
+        except KeyboardInterrupt:
+            left = getattr(args, "written", None)
+            print(f"fsd calibrate: interrupted while {what}: "
+                  + (f"wrote {', '.join(left)}" if left else "no artifact written"), file=sys.stderr, flush=True)
+            raise
+        finally:
+            args.progress_line = None
 
 
 def _degrees(text: str) -> tuple[int, ...]:
@@ -215,7 +239,8 @@ def _write_report(out: Path, text: str) -> Path:
 def cmd_tool_weight(args: argparse.Namespace) -> int:
     from threadpoolctl import threadpool_limits
 
-    with threadpool_limits(limits=1):  # small dense fits: contending BLAS threads only slow them
+    # small dense fits: contending BLAS threads only slow them
+    with threadpool_limits(limits=1), _fitting(args, "fitting the tool-weight models"):
         return _tool_weight(args)
 
 
@@ -291,6 +316,7 @@ def _finish(args: argparse.Namespace, art: Any, out: Path, text: str, report: di
             figure: Callable[[], Path]) -> int:
     """Write the Markdown report (and the figure unless --no-figures), then print text or JSON."""
     files = [str(out), str(_write_report(out, text))]
+    args.written = files  # what an interrupt leaves (_fitting)
     if not args.no_figures:
         files.append(str(figure()))
     if args.json:
@@ -302,6 +328,11 @@ def _finish(args: argparse.Namespace, art: Any, out: Path, text: str, report: di
 
 
 def cmd_hand_force(args: argparse.Namespace) -> int:
+    with _fitting(args, "fitting the hand-force models"):
+        return _hand_force(args)
+
+
+def _hand_force(args: argparse.Namespace) -> int:
     from fsd_common.calibration.artifact import save_artifact
     from fsd_common.calibration.build import ArtifactBuilder
     from fsd_common.calibration.handforce import adjoint, rpy_matrix

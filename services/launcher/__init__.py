@@ -39,6 +39,11 @@ from services.registry import REGISTRY
 log = logging.getLogger(__name__)
 
 STOP_BUDGET_S = 2.0
+# a service that has said "<service>/<name> stopped" (fsd_common.service, after closing its session)
+# is ending its process, not hanging: on a loaded machine that may take longer than the budget, so
+# it gets this much more before it is killed (a hung one is killed at the budget, as before)
+EXITING_GRACE_S = 3.0
+STOPPED_SUFFIX = " stopped"
 BACKOFF_START_S = 0.5
 BACKOFF_MAX_S = 15.0
 STABLE_AFTER_S = 30.0  # a service that ran this long gets its backoff reset
@@ -68,6 +73,7 @@ class Child:
     exit_codes: list[int] = field(default_factory=list)
     last_lines: collections.deque[str] = field(default_factory=lambda: collections.deque(maxlen=20))
     quick_restarts: int = 0
+    said_stopped: bool = False  # its runtime logged "<service>/<name> stopped": it is exiting
 
 
 def plan(cfg: SessionConfig, *, router: bool = True, registry: Registry = REGISTRY) -> list[ProcSpec]:
@@ -78,7 +84,11 @@ def plan(cfg: SessionConfig, *, router: bool = True, registry: Registry = REGIST
 
 class Launcher:
     def __init__(self, config_path: str | os.PathLike[str], *, router: bool = True, quiet: bool = False,
-                 out: IO[str] | None = None, restart: bool = True, status_every_s: float = 0.0) -> None:
+                 out: IO[str] | None = None, restart: bool = True, status_every_s: float = 0.0,
+                 lock: IO[str] | None = None) -> None:
+        """`lock`: the session's lock, already taken (`take_session_lock`, by a caller that must know
+        before anything else that the session is free, as `fsd demo` does); the launcher then holds
+        it and releases it on stop."""
         self.cfg = load_config(config_path, REGISTRY.sections)
         self.config_path = self.cfg.path  # the file it came from (the default: where it was found)
         self.specs = plan(self.cfg, router=router)
@@ -98,7 +108,7 @@ class Launcher:
         self.gave_up = threading.Event()
         self.output_closed = threading.Event()
         self.ended = threading.Event()  # any reason to end the session: a signal, gave_up, output_closed
-        self._lock_file: IO[str] | None = None
+        self._lock_file: IO[str] | None = lock
         # children watch the read end; only we hold the write end, so our death (even SIGKILL) is EOF
         self._life_r, self._life_w = os.pipe()
 
@@ -167,18 +177,8 @@ class Launcher:
         return session_lock_path(self.cfg.session)
 
     def _take_session_lock(self) -> None:
-        path = self.lock_path()
-        path.parent.mkdir(parents=True, exist_ok=True)
-        f = open(path, "a+")  # noqa: SIM115 - held for the launcher's life
-        try:
-            fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
-        except BlockingIOError:
-            f.seek(0)
-            holder = f.read().strip() or "unknown"
-            f.close()
-            raise FsdError(f"session {self.cfg.session!r} is already up ({holder}; lock {path}): "
-                           "stop it first (Ctrl-C in its terminal, or kill that launcher pid)") from None
-        self._lock_file = f
+        if self._lock_file is None:
+            self._lock_file = take_session_lock(self.cfg.session)
         self._write_lock()
 
     def _write_lock(self) -> None:
@@ -222,7 +222,14 @@ class Launcher:
             try:
                 c.proc.wait(timeout=max(0.0, until - time.monotonic()))
             except subprocess.TimeoutExpired:
-                self._notice(f"[launcher] {c.spec.label} did not stop in time; killing it")
+                if not c.said_stopped:
+                    self._notice(f"[launcher] {c.spec.label} did not stop in time; killing it")
+                    continue
+                try:  # it stopped and is exiting: a loaded machine, not a hang (EXITING_GRACE_S)
+                    c.proc.wait(timeout=EXITING_GRACE_S)
+                except subprocess.TimeoutExpired:
+                    self._notice(f"[launcher] {c.spec.label} stopped but did not exit within "
+                                 f"{EXITING_GRACE_S:g} s more; killing it")
 
     @staticmethod
     def _signal(c: Child, sig: int) -> None:
@@ -244,6 +251,7 @@ class Launcher:
             pass_fds=(self._life_r,),
         )
         child.started = time.monotonic()
+        child.said_stopped = False
         self._write_lock()
         child.reader = threading.Thread(target=self._pump, args=(child, child.proc.stdout), daemon=True)
         child.reader.start()
@@ -252,9 +260,12 @@ class Launcher:
         if stream is None:
             return
         prefix = f"[{child.spec.label}] "
+        stopped = f"{child.spec.service}/{child.spec.name}{STOPPED_SUFFIX}"
         for raw in iter(stream.readline, b""):
             line = raw.decode("utf-8", "replace").rstrip()
             child.last_lines.append(line)
+            if line.endswith(stopped):
+                child.said_stopped = True
             if not self.quiet:
                 self._emit(prefix + line)
         stream.close()
@@ -406,6 +417,35 @@ def session_lock_path(session: str) -> Path:
     """Where `fsd up` locks a session: per user, outside data_dir (which may be read-only)."""
     base = os.environ.get("XDG_RUNTIME_DIR") or f"/tmp/fsd-{os.getuid()}"
     return Path(base) / "fsd" / f"{session}.lock"
+
+
+def take_session_lock(session: str, holder: str = "") -> IO[str]:
+    """The session's lock (an flock held as long as the returned file is open), or FsdError naming
+    who holds it. `holder` is written into it until a launcher writes its pids there."""
+    path = session_lock_path(session)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    f = open(path, "a+")  # noqa: SIM115 - held for the launcher's life
+    try:
+        fcntl.flock(f, fcntl.LOCK_EX | fcntl.LOCK_NB)
+    except BlockingIOError:
+        f.seek(0)
+        who = f.read().strip() or "unknown"
+        f.close()
+        raise FsdError(f"session {session!r} is already up ({who}; lock {path}): "
+                       "stop it first (Ctrl-C in its terminal, or kill that launcher pid)") from None
+    if holder:
+        f.seek(0)
+        f.truncate()
+        f.write(holder)
+        f.flush()
+    return f
+
+
+def release_session_lock(lock: IO[str]) -> None:
+    """Give back a lock of `take_session_lock` that no launcher took over."""
+    with contextlib.suppress(OSError):
+        lock.truncate(0)
+    lock.close()
 
 
 def up(config_path: str, *, duration_s: float | None = None, status_every_s: float = 5.0,
