@@ -328,13 +328,21 @@ def cmd_info(args: argparse.Namespace) -> int:
 
 def cmd_export(args: argparse.Namespace) -> int:
     from fsd_common.trialfile import read_trial
-    from services.recorder.export import export_trial
+    from services.recorder.export import ExportInterrupted, export_trial
 
     path = _resolve(args)
     suffix = "-rosbag2" if args.format == "rosbag2" else "-export"
     out = Path(args.out) if args.out else path.parent / (path.name.removesuffix(".part").removesuffix(".mcap") + suffix)
     trial = read_trial(path)
-    written = export_trial(trial, args.format, out)
+    try:
+        written = export_trial(trial, args.format, out)
+    except ExportInterrupted as exc:  # Ctrl-C: what is there is whole; say what it is
+        for p in exc.written:
+            print(p)
+        print(f"fsd export: interrupted: wrote {len(exc.written)} of {exc.total} file(s) into {out}"
+              + (" (listed above, each whole)" if exc.written else "") + "; the rest were not written",
+              file=sys.stderr, flush=True)
+        return 130
     for p in written:
         print(p)
     if not trial.complete:  # what was read is exported; the user must know it is not the whole trial

@@ -28,17 +28,28 @@ rules for a cut file.
 
 from __future__ import annotations
 
+import contextlib
+import functools
 import json
+import os
 import re
+from collections.abc import Callable
 from pathlib import Path
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
 import numpy as np
-import pandas as pd
 
 from fsd_common.errors import FsdError
 from fsd_common.keys import Topics
 from fsd_common.trialfile import Trial
+
+if TYPE_CHECKING:
+    import pandas as pd
+
+# A table: column name -> 1-D array of one length, in column order (numbers int64/float64/bool, text
+# an object array of str). Only csv goes through pandas: parquet is written by pyarrow and .mat by
+# scipy straight from these, so neither pays for importing pandas (docs/recorder.md, issue 29).
+Table = dict[str, np.ndarray]
 
 FORMATS = ("csv", "parquet", "mat", "rosbag2")
 _XYZ = ("x", "y", "z")
@@ -92,10 +103,10 @@ def column_unit(column: str) -> str:
     return ""
 
 
-def stream_frame(trial: Trial, topic: str) -> pd.DataFrame:
-    """One stream as a flat DataFrame: times first, then the fields (numbers float64/int64, text str)."""
+def stream_frame(trial: Trial, topic: str) -> Table:
+    """One stream as a flat table: times first, then the fields (numbers float64/int64, text str)."""
     arrays = trial.arrays(topic)
-    cols: dict[str, Any] = {c: arrays[c] for c in ("t", "acq_time")}
+    cols: Table = {c: arrays[c] for c in ("t", "acq_time")}
     names = arrays.get("name")
     joint_names: list[str] | None = None
     if names is not None and names.ndim == 2 and len(names) and (names == names[0]).all():
@@ -120,10 +131,20 @@ def stream_frame(trial: Trial, topic: str) -> pd.DataFrame:
             for i, lab in enumerate(labels):
                 cols[f"{k}_{lab}"] = v[:, i]
         elif v.dtype == object:
-            cols[k] = [_text(x) for x in v]
+            cols[k] = _object_array([_text(x) for x in v])
         else:
             cols[k] = v
-    return pd.DataFrame(cols)
+    return cols
+
+
+def _object_array(items: list[Any]) -> np.ndarray:
+    out = np.empty(len(items), dtype=object)
+    out[:] = items
+    return out
+
+
+def _rows(table: Table) -> int:
+    return len(next(iter(table.values()))) if table else 0
 
 
 def _text(x: Any) -> Any:
@@ -135,20 +156,23 @@ def _text(x: Any) -> Any:
     return x
 
 
-def resampled_frame(frames: dict[str, pd.DataFrame], base: str) -> pd.DataFrame:
+def resampled_frame(frames: dict[str, Table], base: str) -> Table:
     """Every stream on the acquisition times of stream `base`: floats interpolated, integers and
     booleans from the nearest earlier row, text left out (see the module doc)."""
     b = frames[base]
-    t = b["acq_time"].to_numpy(dtype=np.int64)
-    out: dict[str, Any] = {"t": b["t"].to_numpy(), "acq_time": t}
-    for c in b.columns:
-        if c not in ("t", "acq_time") and b[c].dtype != object:
-            out[f"{base}.{c}"] = b[c].to_numpy()
+    t = np.asarray(b["acq_time"], dtype=np.int64)
+    out: Table = {"t": b["t"], "acq_time": t}
+    for c, v in b.items():
+        # the base's own columns all come along (text too: what the pandas-based export wrote under
+        # pandas 3, whose text dtype is not `object`; kept so exports stay as they were)
+        if c not in ("t", "acq_time"):
+            out[f"{base}.{c}"] = v
     for name, f in frames.items():
-        if name == base or "acq_time" not in f or len(f) == 0:
+        if name == base or "acq_time" not in f or _rows(f) == 0:
             continue
-        order = np.argsort(f["acq_time"].to_numpy(dtype=np.int64), kind="stable")
-        ts = f["acq_time"].to_numpy(dtype=np.int64)[order]
+        acq = np.asarray(f["acq_time"], dtype=np.int64)
+        order = np.argsort(acq, kind="stable")
+        ts = acq[order]
         rel_t = (t - t[0]).astype(np.float64) if len(t) else t.astype(np.float64)
         rel_s = (ts - t[0]).astype(np.float64) if len(t) else ts.astype(np.float64)
         prev = np.searchsorted(ts, t, side="right") - 1
@@ -156,17 +180,17 @@ def resampled_frame(frames: dict[str, pd.DataFrame], base: str) -> pd.DataFrame:
         prev = np.clip(prev, 0, None)
         gap = in_gap(t, ts, max_gap_ns(t, ts))
         out[f"{name}_gap"] = gap
-        for c in f.columns:
+        for c, v in f.items():
             if c in ("t", "log_time", "publish_time"):
                 continue
-            col = f[c].to_numpy()[order]
+            col = v[order]
             if col.dtype.kind == "f":
                 out[f"{name}.{c}"] = np.where(gap, np.nan, np.interp(rel_t, rel_s, col, left=np.nan, right=np.nan))
             elif col.dtype.kind in "iu":
                 out[f"{name}.{c}"] = np.where(before | gap, -1, col[prev]).astype(np.int64)
             elif col.dtype.kind == "b":
                 out[f"{name}.{c}"] = np.where(before | gap, False, col[prev])
-    return pd.DataFrame(out)
+    return out
 
 
 def _period_ns(ts: np.ndarray) -> float:
@@ -195,7 +219,7 @@ def _is_data_stream(topic: str) -> bool:
                 or topic.endswith(("/status", "/alarm")))
 
 
-def column_docs(trial: Trial, topic: str | None, frame: pd.DataFrame) -> dict[str, dict[str, str]]:
+def column_docs(trial: Trial, topic: str | None, frame: Table) -> dict[str, dict[str, str]]:
     """Per column: its unit and, for the time columns, which clock it is."""
     docs: dict[str, dict[str, str]] = {}
     clocks: dict[str, str] = {}
@@ -214,9 +238,9 @@ def column_docs(trial: Trial, topic: str | None, frame: pd.DataFrame) -> dict[st
     else:
         clocks = {"t": "s since the trial's start, of the base stream's acquisition times",
                   "acq_time": "acquisition time of the base stream's rows, ns since the Unix epoch (recorder clock)"}
-    for c in frame.columns:
+    for c, v in frame.items():
         unit = column_unit(c)
-        kind = frame[c].dtype.kind
+        kind = v.dtype.kind
         if not unit and (kind in "iub" or (kind == "f" and c.rpartition(".")[2] in DIMENSIONLESS)):
             unit = "1"  # a count, a sequence number, a status word, a flag, a share: dimensionless
         d = {"unit": unit}
@@ -229,9 +253,23 @@ def column_docs(trial: Trial, topic: str | None, frame: pd.DataFrame) -> dict[st
     return docs
 
 
-def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = Topics.measured_cf("drill")) -> list[Path]:
+class ExportInterrupted(KeyboardInterrupt):
+    """Ctrl-C during an export: the files written whole so far (never a half-written one). A
+    KeyboardInterrupt, so the CLI's exit 130 still follows; `fsd export` says what was left."""
+
+    def __init__(self, written: list[Path], total: int) -> None:
+        super().__init__(f"interrupted after {len(written)} of {total} file(s)")
+        self.written, self.total = written, total
+
+
+def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = Topics.measured_cf("drill"),
+                 progress: bool = True) -> list[Path]:
     """Write the trial's tables into `out_dir` (for `rosbag2`: make `out_dir` a ROS 2 bag, which must
-    be a new or empty directory); returns the files written."""
+    be a new or empty directory); returns the files written.
+
+    Each file is written under a temporary name and renamed when whole. A progress line on stderr
+    names the table being written when the export takes more than a second (`progress=False`:
+    none). Ctrl-C raises ExportInterrupted with the files already written."""
     if fmt not in FORMATS:
         raise FsdError(f"--format must be one of {', '.join(FORMATS)}")
     if not trial.complete and not any(trial.counts.values()):
@@ -240,79 +278,201 @@ def export_trial(trial: Trial, fmt: str, out_dir: Path, *, base_topic: str = Top
         from services.recorder.rosbag import export_rosbag2
 
         return export_rosbag2(trial, out_dir)
+    from fsd_common.progress import Progress
+
     out_dir.mkdir(parents=True, exist_ok=True)
-    frames: dict[str, pd.DataFrame] = {}
-    topic_of: dict[str, str | None] = {}
-    for topic in trial.fsd_topics:  # foreign copies (the foxglove.Log of the events) are not tables
-        try:
-            frames[table_name(topic)] = stream_frame(trial, topic)
-        except Exception as exc:
-            raise FsdError(f"{trial.path}: {topic}: cannot export: {exc}") from None
-        topic_of[table_name(topic)] = topic
-    base = table_name(base_topic)
-    if base not in frames:
-        candidates = [n for n, f in frames.items() if n.endswith("measured_cf") and len(f)]
-        base = candidates[0] if candidates else ""
-    if base:
-        # the data streams only: health, status, events and clock samples make no sense resampled
-        data = {table_name(t): frames[table_name(t)] for t in trial.fsd_topics if _is_data_stream(t)}
-        data[base] = frames[base]
-        frames["resampled"] = resampled_frame(data, base)
-        topic_of["resampled"] = None
-    docs = {name: column_docs(trial, topic_of[name], f) for name, f in frames.items()}
-    stem = trial.path.name.removesuffix(".part").removesuffix(".mcap")
+    topics = list(trial.fsd_topics)  # foreign copies (the foxglove.Log of the events) are not tables
+    n_files = {"csv": len(topics) + 2, "parquet": len(topics) + 1, "mat": 1}[fmt]
     written: list[Path] = []
-    if fmt == "csv":
-        for name, f in frames.items():
-            p = out_dir / f"{stem}.{name}.csv"
-            f.to_csv(p, index=False)
-            written.append(p)
-        rows = [{"table": n, "column": c, **{"unit": "", "description": ""}, **d}
-                for n, cols in docs.items() for c, d in cols.items()]
-        p = out_dir / f"{stem}.columns.csv"
-        pd.DataFrame(rows, columns=["table", "column", "unit", "description"]).to_csv(p, index=False)
-        written.append(p)
-    elif fmt == "parquet":
-        for name, f in frames.items():
-            p = out_dir / f"{stem}.{name}.parquet"
-            _write_parquet(f, p, docs[name], {"trial": trial.trial_id, "table": name,
-                                             "topic": topic_of[name] or "", "start_ns": str(trial.start_ns)})
-            written.append(p)
-    else:
-        p = out_dir / f"{stem}.mat"
-        _write_mat(trial, frames, docs, p)
-        written.append(p)
+    line = Progress(f"exporting {trial.path.name} as {fmt}", total=len(topics) + n_files, delay_s=1.0,
+                    show=progress)
+    try:
+        frames: dict[str, Table] = {}
+        topic_of: dict[str, str | None] = {}
+        for topic in topics:
+            line.step(f"reading {topic}")
+            try:
+                frames[table_name(topic)] = stream_frame(trial, topic)
+            except Exception as exc:
+                raise FsdError(f"{trial.path}: {topic}: cannot export: {exc}") from None
+            topic_of[table_name(topic)] = topic
+        base = table_name(base_topic)
+        if base not in frames:
+            candidates = [n for n, f in frames.items() if n.endswith("measured_cf") and _rows(f)]
+            base = candidates[0] if candidates else ""
+        if base:
+            # the data streams only: health, status, events and clock samples make no sense resampled
+            data = {table_name(t): frames[table_name(t)] for t in topics if _is_data_stream(t)}
+            data[base] = frames[base]
+            line.update(detail="resampling onto the drill's times")
+            frames["resampled"] = resampled_frame(data, base)
+            topic_of["resampled"] = None
+        docs = {name: column_docs(trial, topic_of[name], f) for name, f in frames.items()}
+        stem = trial.path.name.removesuffix(".part").removesuffix(".mcap")
+
+        def write(path: Path, how: Callable[[Path], None]) -> None:
+            line.step(f"writing {path.name}")
+            _atomic(path, how)
+            written.append(path)
+
+        if fmt == "csv":
+            for name, f in frames.items():
+                write(out_dir / f"{stem}.{name}.csv", functools.partial(_write_csv, f))
+            rows = [{"table": n, "column": c, **{"unit": "", "description": ""}, **d}
+                    for n, cols in docs.items() for c, d in cols.items()]
+            write(out_dir / f"{stem}.columns.csv", functools.partial(_csv_rows, rows))
+        elif fmt == "parquet":
+            for name, f in frames.items():
+                about = {"trial": trial.trial_id, "table": name, "topic": topic_of[name] or "",
+                         "start_ns": str(trial.start_ns)}
+                write(out_dir / f"{stem}.{name}.parquet",
+                      functools.partial(_parquet_to, f, docs[name], about))
+        else:
+            write(out_dir / f"{stem}.mat", functools.partial(_write_mat, trial, frames, docs))
+    except KeyboardInterrupt:
+        line.close("interrupted")
+        raise ExportInterrupted(written, n_files) from None
+    line.close()
     return written
 
 
-def _write_parquet(frame: pd.DataFrame, path: Path, docs: dict[str, dict[str, str]], about: dict[str, str]) -> None:
+def _atomic(path: Path, how: Callable[[Path], None]) -> None:
+    """`how(tmp)`, then rename tmp to `path`: an interrupt or a failure leaves no half-written file."""
+    tmp = path.with_name(f".{path.name}.tmp")
+    try:
+        how(tmp)
+        os.replace(tmp, path)
+    except BaseException:
+        with contextlib.suppress(OSError):
+            tmp.unlink()
+        raise
+
+
+def _write_csv(table: Table, path: Path) -> None:
+    import pandas as pd
+
+    pd.DataFrame(table).to_csv(path, index=False)
+
+
+def _parquet_to(frame: Table, docs: dict[str, dict[str, str]], about: dict[str, str], path: Path) -> None:
+    _write_parquet(frame, path, docs, about)
+
+
+def _csv_rows(rows: list[dict[str, str]], path: Path) -> None:
+    import pandas as pd
+
+    pd.DataFrame(rows, columns=["table", "column", "unit", "description"]).to_csv(path, index=False)
+
+
+def _arrow_column(v: np.ndarray) -> Any:
+    """A column as pyarrow stores it from pandas: text as large_string, a missing value (NaN, None)
+    as null."""
+    import pyarrow as pa
+
+    if v.dtype == object:
+        return pa.array([x if isinstance(x, str) else None for x in v], type=pa.large_string())
+    return pa.array(v, from_pandas=True)
+
+
+def _write_parquet(frame: Table, path: Path, docs: dict[str, dict[str, str]], about: dict[str, str]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    table = pa.Table.from_pandas(frame, preserve_index=False)
-    fields = [f.with_metadata({k.encode(): v.encode() for k, v in docs.get(f.name, {}).items()})
-              for f in table.schema]
-    meta = dict(table.schema.metadata or {})
-    meta[b"fsd"] = json.dumps({**about, "columns": docs}, ensure_ascii=False).encode()
-    pq.write_table(table.cast(pa.schema(fields, metadata=meta)), path)
+    fields = [pa.field(c, _arrow_column(v).type, metadata={k.encode(): x.encode() for k, x in docs.get(c, {}).items()})
+              for c, v in frame.items()]
+    meta = {b"fsd": json.dumps({**about, "columns": docs}, ensure_ascii=False).encode()}
+    table = pa.Table.from_arrays([_arrow_column(v) for v in frame.values()], schema=pa.schema(fields, metadata=meta))
+    pq.write_table(table, path)
 
 
-def _write_mat(trial: Trial, frames: dict[str, pd.DataFrame], docs: dict[str, dict[str, dict[str, str]]],
+def _write_mat(trial: Trial, frames: dict[str, Table], docs: dict[str, dict[str, dict[str, str]]],
                path: Path) -> None:
-    from scipy.io import savemat
-
     doc: dict[str, Any] = {}
     units: dict[str, Any] = {}
     described: dict[str, Any] = {}
     for name, f in frames.items():
-        names = _unique_names(list(f.columns))
-        doc[name] = {names[c]: _mat_col(f[c]) for c in f.columns}
-        units[name] = {names[c]: docs[name][c]["unit"] for c in f.columns}
-        described[name] = {names[c]: docs[name][c].get("description", "") for c in f.columns}
+        names = _unique_names(list(f))
+        doc[name] = {names[c]: _mat_col(v) for c, v in f.items()}
+        units[name] = {names[c]: docs[name][c]["unit"] for c in f}
+        described[name] = {names[c]: docs[name][c].get("description", "") for c in f}
     doc["units"] = units
     doc["columns"] = described
     doc["metadata"] = _mat_value(trial.metadata)
-    savemat(path, doc, long_field_names=True, do_compression=True)
+    with open(path, "wb") as fh:
+        _savemat(fh, doc)
+
+
+def _savemat(stream: Any, doc: dict[str, Any]) -> None:
+    """`scipy.io.savemat(stream, doc, long_field_names=True, do_compression=True)`, with the same
+    bytes, but each distinct string of a cell array encoded once: a 10 s trial's text columns
+    (frame, flags, state, ...) are ~12 000 cells of a handful of values, and scipy encodes every
+    cell anew (3 of the 4 s of a .mat export). Uses scipy's MAT 5 writer classes; if they are not
+    as expected (another scipy), plain savemat. tests/test_recorder_files.py compares the bytes."""
+    from scipy.io import savemat
+
+    writer = _cached_cell_writer()
+    if writer is None:
+        savemat(stream, doc, long_field_names=True, do_compression=True)
+        return
+    writer(stream, doc)
+
+
+def _cached_cell_writer() -> Callable[[Any, dict[str, Any]], None] | None:
+    try:
+        import zlib
+        from io import BytesIO
+
+        from scipy.io.matlab._mio5 import (
+            NDT_TAG_FULL,
+            MatFile5Writer,
+            VarWriter5,
+            matdims,
+            miCOMPRESSED,
+            mxCELL_CLASS,
+        )
+    except ImportError:
+        return None
+    if not all(hasattr(VarWriter5, a) for a in ("write", "write_header", "write_cells", "write_top")):
+        return None
+
+    class CachedCells(VarWriter5):
+        def __init__(self, file_writer: Any) -> None:
+            super().__init__(file_writer)
+            self.encoded: dict[str, bytes] = {}
+
+        def write_cells(self, arr: Any) -> None:  # VarWriter5.write_cells, strings from the cache
+            self.write_header(matdims(arr, self.oned_as), mxCELL_CLASS)
+            for el in np.atleast_2d(arr).flatten("F"):
+                if type(el) is not str:
+                    self.write(el)
+                    continue
+                done = self.encoded.get(el)
+                if done is None:  # a cell element carries no name and is 8-byte padded: its bytes
+                    start = self.file_stream.tell()  # do not depend on where it is written
+                    self.write(el)
+                    end = self.file_stream.tell()
+                    self.file_stream.seek(start)
+                    self.encoded[el] = self.file_stream.read(end - start)
+                    self.file_stream.seek(end)
+                else:
+                    self.file_stream.write(done)
+
+    def write(stream: Any, doc: dict[str, Any]) -> None:  # MatFile5Writer.put_variables, compressed
+        mfw = MatFile5Writer(stream, do_compression=True, unicode_strings=True, long_field_names=True, oned_as="row")
+        mfw.write_file_header()
+        vw = CachedCells(mfw)
+        for name, var in doc.items():
+            buf = BytesIO()
+            vw.file_stream = buf
+            vw.write_top(var, name.encode("latin1"), False)
+            out = zlib.compress(buf.getvalue())
+            tag = np.empty((), NDT_TAG_FULL)
+            tag["mdtype"] = miCOMPRESSED
+            tag["byte_count"] = len(out)
+            stream.write(tag.tobytes())
+            stream.write(out)
+
+    return write
 
 
 def _unique_names(columns: list[str]) -> dict[str, str]:
@@ -356,14 +516,16 @@ def _mat_value(v: Any) -> Any:
     return v
 
 
-def _mat_col(s: pd.Series) -> Any:
-    if s.dtype == object:
-        return np.array([str(x) for x in s], dtype=object)
-    return s.to_numpy()
+def _mat_col(v: np.ndarray) -> Any:
+    if v.dtype == object:  # text as the pandas-based export gave it: str, a missing one NaN
+        return _object_array([x if isinstance(x, str) else np.nan for x in v])
+    return v
 
 
 def read_export(path: Path) -> pd.DataFrame:
     """Read one exported csv/parquet table back (for tests and notebooks)."""
+    import pandas as pd
+
     if path.suffix == ".parquet":
         return pd.read_parquet(path)
     return pd.read_csv(path)
