@@ -217,13 +217,17 @@ class TrialWriter:
 
     def __init__(self, path: Path | str, *, session: str, chunk_size: int = 4 * 1024 * 1024,
                  compression: str = "zstd", flush_interval_s: float = 1.0, fsync: bool = False,
-                 exist_ok: bool = False, acq_times: bool = True) -> None:
+                 exist_ok: bool = False, acq_times: bool | str = True) -> None:
         self.path = final_path(path)
         self.part = part_path(self.path)
         self.session = session
         self.flush_interval_s = flush_interval_s
         self.fsync = fsync
-        self.acq_times = acq_times  # finish() writes the acquisition times in (write_acquisition_times)
+        # finish() writes the acquisition times in (write_acquisition_times): True at once,
+        # "background" by a child process after the file is in place (TIMES_IN_BACKGROUND), False never
+        if acq_times not in (True, False, "background"):
+            raise ValueError(f"acq_times must be True, False or 'background', got {acq_times!r}")
+        self.acq_times = acq_times
         self.chunk_size = chunk_size
         self.compression = compression
         if not exist_ok and (self.path.exists() or self.part.exists()):
@@ -360,8 +364,8 @@ class TrialWriter:
         self._w.finish()
         self._f.flush()
         os.fsync(self._f.fileno())
-        timed = self.acq_times and _times_into(self.part, self.path, chunk_size=self.chunk_size,
-                                               compression=self.compression)
+        timed = self.acq_times is True and _times_into(self.part, self.path, chunk_size=self.chunk_size,
+                                                       compression=self.compression)
         try:
             if timed:
                 self.part.unlink()
@@ -371,6 +375,8 @@ class TrialWriter:
             self._f.close()
             self.closed = True
         fsync_dir(self.path.parent)
+        if self.acq_times == "background":
+            times_in_background(self.path, chunk_size=self.chunk_size, compression=self.compression)
         return self.path
 
     def abort(self) -> Path:
@@ -730,6 +736,60 @@ def _times_into(src: Path, dest: Path, **kw: Any) -> bool:
         with contextlib.suppress(OSError):
             tmp.unlink()
         return False
+
+
+# The recorder's finished files get their acquisition times from a child process: the rewrite
+# takes ~40 us and ~1.5 kB of memory per message (a 10-minute trial: ~20 s and ~600 MB), which in
+# the recorder would hold up its next start and stay in its resident set. The file is whole and
+# readable meanwhile (header.stamp = the stamp until the child replaces it, atomically); a child
+# killed midway leaves that file and a `<name>.times` to delete.
+_BACKGROUND: list[Any] = []  # subprocess.Popen of the running rewrites
+
+
+def times_in_background(path: Path | str, *, chunk_size: int = 4 * 1024 * 1024, compression: str = "zstd") -> None:
+    """Start `python -m fsd_common.trialfile acq-times PATH` (at a lower priority) and return."""
+    import subprocess
+    import sys
+
+    _reap()
+    cmd = [sys.executable, "-m", "fsd_common.trialfile", "acq-times", str(path), "--chunk-size", str(chunk_size),
+           "--compression", compression]
+    try:
+        _BACKGROUND.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL))
+    except OSError as exc:  # the file stays as recorded: whole, header.stamp = the stamp
+        log.warning("%s: acquisition times not written (could not start the rewrite: %s)", path, exc)
+
+
+def wait_for_times(timeout_s: float = 120.0) -> bool:
+    """Wait for the background rewrites this process started; False when one is still running."""
+    deadline = time.monotonic() + timeout_s
+    for proc in list(_BACKGROUND):
+        try:
+            proc.wait(timeout=max(0.0, deadline - time.monotonic()))
+        except Exception:
+            return False
+    _reap()
+    return True
+
+
+def _reap() -> None:
+    _BACKGROUND[:] = [p for p in _BACKGROUND if p.poll() is None]
+
+
+def _times_main(argv: list[str]) -> int:
+    import argparse
+
+    ap = argparse.ArgumentParser(prog="python -m fsd_common.trialfile")
+    sub = ap.add_subparsers(dest="cmd", required=True)
+    a = sub.add_parser("acq-times", help="write the acquisition times into a finished trial file, in place")
+    a.add_argument("path", type=Path)
+    a.add_argument("--chunk-size", type=int, default=4 * 1024 * 1024)
+    a.add_argument("--compression", default="zstd")
+    args = ap.parse_args(argv)
+    with contextlib.suppress(OSError):
+        os.nice(5)  # below the services that record
+    logging.basicConfig(level=logging.WARNING, format="%(levelname)s %(name)s: %(message)s")
+    return 0 if _times_into(args.path, args.path, chunk_size=args.chunk_size, compression=args.compression) else 1
 
 
 def _stamp_or(m: RawMessage) -> int:
@@ -1219,3 +1279,9 @@ def trial_summary(path: Path | str) -> tuple[dict[str, dict[str, str]], dict[str
     for topic in topics.values():
         counts.setdefault(topic, 0)
     return meta, dict(sorted(counts.items()))
+
+
+if __name__ == "__main__":
+    import sys
+
+    raise SystemExit(_times_main(sys.argv[1:]))

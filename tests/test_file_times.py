@@ -11,6 +11,7 @@ from pathlib import Path
 from typing import Any
 
 import numpy as np
+import pytest
 from mcap.reader import make_reader
 
 from fsd_common.keys import Keys
@@ -24,6 +25,7 @@ from fsd_common.trialfile import (
     part_path,
     read_trial,
     recover_part,
+    wait_for_times,
     write_acquisition_times,
 )
 from fsd_common.zsession import open_session
@@ -128,7 +130,7 @@ def check_times(path: Path) -> dict[str, list[tuple[Any, dict[str, Any]]]]:
 # --- files made here --------------------------------------------------------------------------------
 
 
-def jittered_trial(path: Path, *, acq_times: bool = True, finish: bool = True) -> TrialWriter | Path:
+def jittered_trial(path: Path, *, acq_times: bool | str = True, finish: bool = True) -> TrialWriter | Path:
     """1 s of a Net F/T drill stream whose receive stamps lag its box counter by a random 0-8 ms
     (so the acquisition time differs from the stamp), the tip force of each record, a robot state,
     a clock round and the trial events."""
@@ -196,6 +198,25 @@ def test_header_stamp_is_the_acquisition_time_and_every_message_has_seconds(tmp_
     # the rest of the file is as written: sequence numbers, log and publish times, metadata
     assert sorted(m.sequence for m, _ in bodies["/drill/measured_cf"]) == list(range(1, 1001))
     assert t.metadata["trial"]["start_ns"] == str(T0)
+
+
+def test_in_the_background_the_file_is_whole_at_once_and_timed_when_the_child_is_done(tmp_path):
+    """`acq_times="background"` (the recorder's): finish() puts the file in place as recorded (it
+    reads, header.stamp = the stamp) and returns; a child process then replaces it with the timed
+    copy, the same one the synchronous rewrite makes."""
+    path = jittered_trial(tmp_path / "egg-point-001.mcap", acq_times="background")
+    assert isinstance(path, Path)
+    first = read_trial(path)  # whole at once, whichever version it is
+    assert first.counts["/drill/measured_cf"] == 1000
+    assert wait_for_times(60)
+    assert sorted(p.name for p in tmp_path.iterdir()) == ["egg-point-001.mcap"]  # no .times left
+    bodies = check_times(path)
+    drill = read_trial(path).arrays("/drill/measured_cf")
+    assert [header_ns(b) for _, b in bodies["/drill/measured_cf"]] == drill["acq_time"].tolist()
+    sync = jittered_trial(tmp_path / "sync" / "egg-point-001.mcap")
+    assert isinstance(sync, Path) and path.read_bytes() == sync.read_bytes()
+    with pytest.raises(ValueError, match="acq_times"):
+        TrialWriter(tmp_path / "x.mcap", session="lab", acq_times="later")
 
 
 def test_readers_see_the_wire_message(tmp_path):
@@ -288,6 +309,7 @@ def test_a_recorded_trial_has_the_times(make_session, router):
         feeder.close()
         rec.stop()
     path = Path(r["path"])
+    assert wait_for_times()  # the recorder's rewrite runs in a child process (TrialWriter "background")
     bodies = check_times(path)
     for topic in ("/drill/measured_cf", "/robot/measured_js", "/trial/event", "/recorder/clock"):
         assert bodies.get(topic), topic
