@@ -365,23 +365,46 @@ def _csv_rows(rows: list[dict[str, str]], path: Path) -> None:
 
 
 def _arrow_column(v: np.ndarray) -> Any:
-    """A column as pyarrow stores it from pandas: text as large_string, a missing value (NaN, None)
-    as null."""
+    """A column as pyarrow stored it from pandas (text as large_string, NaN and None as null), built
+    from its buffers: `pa.array` of a numpy array imports pandas to ask whether it is a pandas
+    object (0.5 s, more than writing a 10 s trial's tables)."""
     import pyarrow as pa
 
+    n = len(v)
     if v.dtype == object:
-        return pa.array([x if isinstance(x, str) else None for x in v], type=pa.large_string())
-    return pa.array(v, from_pandas=True)
+        enc = [x.encode() if isinstance(x, str) else None for x in v]
+        valid = np.fromiter((e is not None for e in enc), dtype=bool, count=n)
+        offsets = np.zeros(n + 1, dtype=np.int64)
+        np.cumsum(np.fromiter((len(e) if e is not None else 0 for e in enc), dtype=np.int64, count=n), out=offsets[1:])
+        data = b"".join(e for e in enc if e is not None)
+        return pa.Array.from_buffers(pa.large_string(), n, [_validity(valid), pa.py_buffer(offsets), pa.py_buffer(data)],
+                                     null_count=int(n - valid.sum()))
+    if v.dtype.kind == "b":
+        return pa.Array.from_buffers(pa.bool_(), n, [None, pa.py_buffer(np.packbits(v, bitorder="little"))])
+    if v.dtype.kind not in "iuf":
+        raise TypeError(f"cannot write a {v.dtype} column to parquet")
+    values = np.ascontiguousarray(v)
+    valid = ~np.isnan(values) if v.dtype.kind == "f" else np.ones(n, dtype=bool)
+    return pa.Array.from_buffers(pa.from_numpy_dtype(values.dtype), n, [_validity(valid), pa.py_buffer(values)],
+                                 null_count=int(n - valid.sum()))
+
+
+def _validity(valid: np.ndarray) -> Any:
+    """Arrow's validity bitmap (least significant bit first), or None when nothing is null."""
+    import pyarrow as pa
+
+    return None if valid.all() else pa.py_buffer(np.packbits(valid, bitorder="little"))
 
 
 def _write_parquet(frame: Table, path: Path, docs: dict[str, dict[str, str]], about: dict[str, str]) -> None:
     import pyarrow as pa
     import pyarrow.parquet as pq
 
-    fields = [pa.field(c, _arrow_column(v).type, metadata={k.encode(): x.encode() for k, x in docs.get(c, {}).items()})
-              for c, v in frame.items()]
+    columns = [_arrow_column(v) for v in frame.values()]
+    fields = [pa.field(c, col.type, metadata={k.encode(): x.encode() for k, x in docs.get(c, {}).items()})
+              for c, col in zip(frame, columns, strict=True)]
     meta = {b"fsd": json.dumps({**about, "columns": docs}, ensure_ascii=False).encode()}
-    table = pa.Table.from_arrays([_arrow_column(v) for v in frame.values()], schema=pa.schema(fields, metadata=meta))
+    table = pa.Table.from_arrays(columns, schema=pa.schema(fields, metadata=meta))
     pq.write_table(table, path)
 
 
