@@ -74,6 +74,7 @@ def test_the_load_meter_counts_cpu_and_stalls():
     meter.start()
     try:
         meter.figures()
+        cpu0, wall0 = time.process_time(), time.monotonic()
         old = sys.getswitchinterval()
         sys.setswitchinterval(STALL_S * 4)  # no thread switch for 200 ms: the watcher cannot wake
         try:
@@ -83,12 +84,14 @@ def test_the_load_meter_counts_cpu_and_stalls():
         finally:
             sys.setswitchinterval(old)
         wait_until(lambda: meter.stall.stalls >= 1, timeout=5, what="a stall counted")
+        expected = 1000 * (time.process_time() - cpu0) / (time.monotonic() - wall0)
         c = meter.figures()
     finally:
         stop.set()
         meter.join(1.0)
     assert set(LOAD_COUNTERS) <= set(c)
-    assert c["cpu_permille"] >= 300  # busy for 0.6 s of the period (on any host this is a real share)
+    # the process's own CPU time over the period, whatever share of a core this host gave it
+    assert c["cpu_permille"] > 0 and abs(c["cpu_permille"] - expected) <= 50 + 0.2 * expected
     assert c["stalls"] >= 1 and c["stall_max_ms"] > STALL_S * 1000
     assert live_overload(c).startswith("stalled")
     assert live_overload({"stall_max_ms": 0, "lag_p99_us": 10_000}) == ""
@@ -211,7 +214,10 @@ def test_a_trial_with_a_stream_at_60_percent_is_overloaded_with_figures(make_ses
             # long enough for a few hundred samples: the 0.6 stays 0.6 whatever this host's speed
             wait_until(lambda: (x := _status(s, keys)) and x.get("elapsed_s", 0) >= 3.0, timeout=20,
                        what="3 s of trial")
-            call(s, keys, "recorder", "stop", {})
+            capsys.readouterr()
+            # `fsd trial stop` waits for the file and says how it went; a whole file: exit 0, as for gaps
+            assert fsd_main(["trial", "stop", "--config", str(cfg.path)]) == 0
+            assert "(overloaded: required stream(s) overloaded: /wrist/measured_cf" in capsys.readouterr().out
             last = wait_until(lambda: (x := _status(s, keys)) and x["state"] == "idle" and x["last"], timeout=10,
                               what="the trial finished")
         finally:
@@ -240,7 +246,7 @@ def test_a_trial_with_a_stream_at_60_percent_is_overloaded_with_figures(make_ses
     assert r["trial"] in capsys.readouterr().out
     assert fsd_main(["info", r["path"]]) == 0
     out = capsys.readouterr().out
-    assert "overloaded (overloaded: /wrist/measured_cf" in out
+    assert "overloaded (required stream(s) overloaded: /wrist/measured_cf" in out
 
 
 def test_a_gaps_trial_says_it_was_overloaded_too():

@@ -308,11 +308,11 @@ class ActiveTrial:
                 status, reason = "gaps", "required stream(s) with gaps: " + "; ".join(problems)
             slow = overload(self.label, streams, load) if overload is not None else []
             if slow:
-                figures = "overloaded: " + "; ".join(slow) + "; " + load_text(load)
+                figures = "; ".join(slow) + "; " + load_text(load)
                 if status == "complete":
-                    status, reason = "overloaded", figures
+                    status, reason = "overloaded", "required stream(s) overloaded: " + figures
                 else:
-                    reason += "; also " + figures
+                    reason += "; also overloaded: " + figures
         try:
             self.writer.add_metadata("streams", {topic: json.dumps(s, sort_keys=True) for topic, s in streams.items()})
             self.writer.add_metadata("trial_end", {
