@@ -83,6 +83,25 @@ def test_a_robot_at_rest_or_too_few_states_gives_no_model():
                     rs.wrist, latency_ns=rs.latency_ns, lag_ns=16_000_000) is None
 
 
+def test_a_first_model_needs_three_seconds_of_streams():
+    """Fits on the first 1.5-2 s of a trial passed their gate and then predicted 60 mN of false
+    force on a zoo rig: a window shorter than MIN_FIT_SPAN_S gives no model, a full one does."""
+    from fsd_common.compensation.predict import MIN_FIT_SPAN_S
+
+    rs = run(0, seconds=5.0)
+
+    def fit(seconds: float):  # the streams' first `seconds`
+        s = rs.state_t < rs.state_t[0] + int(seconds * 1e9)
+        w = rs.wrist_t < rs.wrist_t[0] + int(seconds * 1e9)
+        return identify(rs.state_t[s], rs.velocity[s, :3], rs.position[s, 3], rs.position[s, 4], rs.wrist_t[w],
+                        rs.wrist[w], latency_ns=rs.latency_ns, lag_ns=16_000_000)
+
+    assert MIN_FIT_SPAN_S == 3.0
+    assert fit(2.5) is None
+    model = fit(4.5)
+    assert model is not None and model.used
+
+
 def test_a_hole_in_the_wrist_stream_stops_the_prediction_until_it_is_old():
     """Predictions are held at most 20 ms: a drill sample 50 ms past the last wrist sample gets the
     states' estimate, not a stale prediction."""

@@ -51,6 +51,10 @@ BLOCK_S = 0.25  # cross-validation blocks
 FOLDS = 4
 REFIT_S = 0.5  # a new fit this often
 MIN_STATES = 200  # fewer states in the window: no fit
+# a first fit needs this much of the window: on a zoo rig the fits of the first 2 s of a trial passed
+# their gate and then predicted 60 mN of false force (1.5 s of streams holds too few motions to
+# cross-validate on); with 3 s the same trial's worst was 50 mN and its p99 28 mN (benchmarks/accuracy.py rigs)
+MIN_FIT_SPAN_S = 3.0
 CHECK_S = 1.0  # a model fitted earlier is checked on this much of the newest streams
 MIN_CHECK_STATES = 100  # fewer states to check on: no check
 MIN_SPEED_M_S = 0.002  # a window whose velocity stays below this RMS has nothing to identify
@@ -222,6 +226,8 @@ def identify(state_t: np.ndarray, vel: np.ndarray, roll: np.ndarray, tilt: np.nd
     late the states are; lag_ns: how old the states' own acceleration estimate is at a drill
     sample (the baseline a used model must beat); convention: how the robot composes roll and
     tilt (the session's rig.roll_tilt_convention)."""
+    if state_t.size < 2 or state_t[-1] - state_t[0] < MIN_FIT_SPAN_S * 1e9:
+        return None
     d = _data(state_t, vel, roll, tilt, wrist_t, wrist, latency_ns, lag_ns, convention)
     if d is None or d.x.shape[0] < MIN_STATES:
         return None
