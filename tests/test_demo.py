@@ -39,7 +39,9 @@ def _leftovers(data: Path) -> list[Path]:
 
 
 def _demo(data: Path, *extra: str) -> subprocess.Popen[str]:
-    env = dict(os.environ, PYTHONUNBUFFERED="1")
+    # its own lock directory: a demo session up elsewhere on the machine (a soak run, a user's demo)
+    # would refuse this one, rightly, before it starts
+    env = dict(os.environ, PYTHONUNBUFFERED="1", XDG_RUNTIME_DIR=str(data.parent / "run"))
     return subprocess.Popen([sys.executable, "-m", "fsd_common.cli", "demo", "--quick", "--data-dir", str(data),
                              *extra], stdout=subprocess.PIPE, stderr=subprocess.STDOUT, text=True, env=env)
 
