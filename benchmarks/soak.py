@@ -49,7 +49,7 @@ from typing import Any
 
 sys.path.insert(0, str(Path(__file__).resolve().parent.parent))
 
-from benchmarks.common import child_env, free_port, stop_processes  # noqa: E402
+from benchmarks.common import child_env, free_port, machine_busy, stop_processes  # noqa: E402
 
 ROOT = Path(__file__).resolve().parent.parent
 LABEL = "egg-point"  # requires every sensor and the robot (the pre-flight and the gaps/overload rules)
@@ -237,6 +237,7 @@ def main(argv: list[str] | None = None) -> int:
                       + (f" ({last.get('reason')})" if last.get("reason") else ""), flush=True)
                 n_trials += 1
                 stopping.wait(gap_wall)
+            busy0 = machine_busy()
             for h in range(1, 0 if args.trials else int(round(args.hours)) + 1):
                 hour_start_ns = time.time_ns()
                 hour_end = t0 + h * hour_wall
@@ -261,20 +262,25 @@ def main(argv: list[str] | None = None) -> int:
                     break
                 finished()  # the hour's last trial finished and in the catalog
                 lat = tips.take()
+                busy1 = machine_busy()  # how busy the whole host was this hour (the session and all else)
+                host_busy = (busy1[0] - busy0[0]) / max(1e-9, busy1[1] - busy0[1])
+                busy0 = busy1
                 procs = {c.spec.label: c.proc.pid for c in up.children if c.proc is not None}
                 if dash is not None:
                     procs["dashboard"] = dash.pid
                 per = {name: proc_figures(pid) for name, pid in procs.items()}
                 cat = catalog_figures(data_dir, hour_start_ns)
                 row = {"hour": h, "wall_s": round(time.monotonic() - t0, 1), "trials_total": n_trials,
-                       "refused": refused, "forced": forced, "tip_n": len(lat), "tip_latency_p99_ms": round(p99(lat), 2),
+                       "refused": refused, "forced": forced, "tip_n": len(lat),
+                       "host_busy_pct": round(100 * host_busy, 1), "host_load1": round(os.getloadavg()[0], 2), "tip_latency_p99_ms": round(p99(lat), 2),
                        "rss_kb": {k: v[0] for k, v in per.items()}, "fds": {k: v[1] for k, v in per.items()},
                        "restarts": up.restarts(), **cat}
                 hours.append(row)
                 print(f"\n== simulated hour {h} (wall {row['wall_s']:.0f} s): {cat['hour_trials']} trials "
                       f"{cat['hour_status']}, lost {cat['hour_lost']}, catalog {cat['rows']} rows "
                       f"{cat['bytes'] / 1e3:.0f} kB, tip latency p99 {row['tip_latency_p99_ms']:.1f} ms "
-                      f"({len(lat)} tips), forced starts {forced}, refused {refused}", flush=True)
+                      f"({len(lat)} tips), forced starts {forced}, refused {refused}; host {row['host_busy_pct']:.0f} % busy, "
+                      f"load {row['host_load1']:.1f}", flush=True)
                 for name in sorted(per):
                     print(f"   {name:24} RSS {per[name][0] / 1024:7.1f} MB   fds {per[name][1]:4d}", flush=True)
                 for reason in cat["hour_overloaded_reasons"]:
