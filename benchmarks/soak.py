@@ -105,13 +105,14 @@ class TipLatency:
 
 
 def write_session(data_dir: Path, seed: int) -> Path:
-    from fsd_common.calibration.artifact import save_artifact
+    from fsd_common.calibration.artifact import Artifact, save_artifact
     from services.analysis.demo import SESSION, session_yaml
     from services.calibration.synthetic import toy_artifact
 
     config = data_dir / "soak-session.yaml"
     config.write_text(session_yaml(data_dir, seed))
     art, _ = toy_artifact(hand="mlp", seed=seed)  # a full pipeline in force (tool weight + hand model)
+    assert isinstance(art, Artifact)
     target = data_dir / SESSION / "calibration" / "current.fsdcal"
     target.parent.mkdir(parents=True, exist_ok=True)
     save_artifact(art, target)
