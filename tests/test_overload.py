@@ -345,3 +345,17 @@ def test_load_view_takes_only_what_it_understands():
     view, why = load_view({"cpu_permille": 5, "lag_n": 0, "lag_p99_us": "x", "stalls": 1, "stall_max_ms": 0})
     assert view == {"cpu_pct": 0.5, "lag_p50_ms": None, "lag_p99_ms": None, "stalls": 1, "stall_max_ms": 0}
     assert why == ""
+
+
+def test_a_netft_bridge_reports_its_input_lag_against_the_box_counter(make_session, router):
+    """The bridge's health carries the lag of its records (publish time minus the acquisition time
+    the box's counter gives) besides its CPU share and stalls: what a starved box or bridge shows."""
+    from tests.test_bridge import rig
+
+    with rig(make_session, router, rate=200) as (_box, cap, _bridge):
+        wait_until(lambda: cap.health is not None and cap.health.counters.get("lag_n", 0) > 50, timeout=15,
+                   what="a health with measured lag")
+        c = cap.health.counters  # type: ignore[union-attr]
+    assert set(LOAD_COUNTERS) <= set(c)
+    assert 0 <= c["lag_p50_us"] <= c["lag_p99_us"] <= c["lag_max_us"]
+    assert c["lag_max_us"] < 60_000_000  # a lag, not a clock a minute off
