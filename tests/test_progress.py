@@ -69,13 +69,20 @@ def test_an_interrupted_step_says_so_and_fsd_progress_0_silences_it(monkeypatch)
     assert quiet.getvalue() == ""
 
 
-def test_a_calibration_fit_shows_its_progress_on_stderr(tmp_path):
+@pytest.fixture(scope="module")
+def sweeps(tmp_path_factory: pytest.TempPathFactory) -> list[str]:
+    d = tmp_path_factory.mktemp("sweeps")
     tw = []
     for seed in (1, 2):
-        p = tmp_path / f"tw{seed}.mcap"
+        p = d / f"tw{seed}.mcap"
         subprocess.run([*FSD, "sim", "record", "tool-weight-sweep", "-o", str(p), "--seed", str(seed), "-c",
                         str(SESSION), "--set", "grid=4"], check=True, capture_output=True, timeout=120)
         tw.append(str(p))
+    return tw
+
+
+def test_a_calibration_fit_shows_its_progress_on_stderr(sweeps, tmp_path):
+    tw = sweeps
     r = subprocess.run([*FSD, "calibrate", "tool-weight", *tw, "-o", str(tmp_path / "tw.fsdcal"), "--degrees",
                         "2-3", "--no-figures"], capture_output=True, text=True, timeout=300)
     assert r.returncode == 0, r.stderr
@@ -84,6 +91,21 @@ def test_a_calibration_fit_shows_its_progress_on_stderr(tmp_path):
     assert any(line.startswith("read tw1.mcap") or "read " in line for line in err), err
     assert err[-1].startswith("fsd: fitting the tool-weight models: ") and err[-1].endswith(" done"), err
     assert "fsd: fitting" not in r.stdout  # results stay clean on stdout
+
+
+def test_ctrl_c_of_a_fit_stops_at_once_and_says_no_artifact_was_written(sweeps, tmp_path):
+    out = tmp_path / "tw.fsdcal"
+    p = subprocess.Popen([*FSD, "calibrate", "tool-weight", *sweeps, "-o", str(out)], stdout=subprocess.PIPE,
+                         stderr=subprocess.PIPE, text=True, env=dict(os.environ, PYTHONUNBUFFERED="1"))
+    assert p.stderr.readline().startswith("fsd: fitting the tool-weight models: (")  # type: ignore[union-attr]
+    time.sleep(0.5)  # inside the fits (degrees 1..8 of both sensors: seconds)
+    t0 = time.monotonic()
+    p.send_signal(signal.SIGINT)
+    _, err = p.communicate(timeout=20)
+    assert p.returncode == 130, err
+    assert time.monotonic() - t0 < 2.0
+    assert err.splitlines()[-1] == "fsd calibrate: interrupted while fitting the tool-weight models: no artifact written"
+    assert not out.exists()
 
 
 def test_ctrl_c_of_fsd_analyze_stops_at_once_and_leaves_the_report_it_names(tmp_path):

@@ -160,17 +160,18 @@ def _fitting(args: argparse.Namespace, what: str) -> Iterator[None]:
     if args.quiet:
         yield
         return
-    with Progress(what, heartbeat=True) as line:
-        args.progress_line = line
-        try:
-            yield
-        except KeyboardInterrupt:
-            left = getattr(args, "written", None)
-            print(f"fsd calibrate: interrupted while {what}: "
-                  + (f"wrote {', '.join(left)}" if left else "no artifact written"), file=sys.stderr, flush=True)
-            raise
-        finally:
-            args.progress_line = None
+    try:
+        with Progress(what, heartbeat=True) as line:
+            args.progress_line = line
+            try:
+                yield
+            finally:
+                args.progress_line = None
+    except KeyboardInterrupt:  # said after the line's own "interrupted"
+        left = getattr(args, "written", None)
+        print(f"fsd calibrate: interrupted while {what}: "
+              + (f"wrote {', '.join(left)}" if left else "no artifact written"), file=sys.stderr, flush=True)
+        raise
 
 
 def _degrees(text: str) -> tuple[int, ...]:
