@@ -311,15 +311,28 @@ class Demo:
                         self.check_interrupt()
                         line.update(detail=f"{length_s - (end_ns - time.time_ns()) / 1e9:.0f} of {length_s:.0f} s")
                         time.sleep(min(0.2, max(0.0, (end_ns - time.time_ns()) / 1e9)))
-                deadline = time.monotonic() + 10.0
+                # a force-limited run's plan stands still while the robot holds (a stale or silent
+                # tip stream, e.g. on a loaded host): its end moves with the holds (`ends_ns`), up to
+                # HOLD_BUDGET_S in all; past that, or 10 s after the end, the step fails
+                planned_end = end_ns
                 while True:
                     self.check_interrupt()
                     st = call(s, keys, "sim", "status", timeout_s=5.0)
                     if int(st.get("run", -1)) != run or st.get("elapsed_s", 0.0) >= st.get("duration_s", 0.0):
                         break
-                    if time.monotonic() > deadline:
+                    ends = int(st.get("ends_ns", end_ns))
+                    # holding now: its end is not known yet (the simulator says 2^62), so it moves along
+                    end_ns = max(end_ns, time.time_ns() if ends >= HOLDING_NS else ends)
+                    held_s = (end_ns - planned_end) / 1e9
+                    if held_s > HOLD_BUDGET_S:
+                        raise StepFailed(f"scenario {step.scenario}: the robot held still for {held_s:.0f} s "
+                                         "(the tip stream stale or silent: a host too loaded?)")
+                    if time.time_ns() > end_ns + 10_000_000_000:
                         raise StepFailed(f"scenario {step.scenario} did not end on time")
                     time.sleep(0.1)
+                if end_ns > planned_end:
+                    self.say(f"  scenario {step.scenario}: the robot held still for {(end_ns - planned_end) / 1e9:.1f} s "
+                             "(stale or silent tips)")
         except ControlError as exc:
             raise StepFailed(f"scenario {step.scenario}: {exc}") from None
         self.say(f"  scenario {step.scenario} ran {(int(r['ended_ns']) - int(r['started_ns'])) / 1e9:.1f} s")
@@ -416,6 +429,10 @@ def run_demo(data_dir: Path, *, quick: bool = False, seed: int = 1, out: IO[str]
             demo.say("removed half-written file(s): " + ", ".join(str(p.relative_to(demo.data_dir)) for p in removed))
         for sig, handler in previous.items():
             signal.signal(sig, handler if handler is not None else signal.SIG_DFL)
+
+
+HOLD_BUDGET_S = 60.0  # how long a force-limited scenario may be held up in all before the demo gives up
+HOLDING_NS = 1 << 62  # a run's end while its robot holds (services.simulator.scene.HOLD_OPEN)
 
 
 def _signals_as_interrupt(interrupted: threading.Event) -> dict[int, Any]:
