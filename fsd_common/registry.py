@@ -16,7 +16,6 @@ from __future__ import annotations
 
 import functools
 import importlib
-import importlib.metadata
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass, field
 from typing import TYPE_CHECKING, Any
@@ -93,6 +92,8 @@ class Registry:
 @functools.cache  # installed metadata does not change while a process runs; readers ask per file
 def installed() -> Registry:
     """The registry the installed fsd declares (entry-point group `fsd.registry`)."""
+    import importlib.metadata  # here: ~10 ms that only readers without a registry pay
+
     eps = list(importlib.metadata.entry_points(group=ENTRY_POINT_GROUP))
     if not eps:
         raise FsdError(f"no {ENTRY_POINT_GROUP!r} entry point is installed: install fsd "

@@ -27,9 +27,10 @@ from __future__ import annotations
 
 import json
 import math
-from typing import Any
+from typing import TYPE_CHECKING, Any
 
-import numpy as np
+if TYPE_CHECKING:
+    import numpy as np
 
 G = 9.80665
 CONVENTIONS = ("roll-tilt", "tilt-roll")
@@ -89,6 +90,8 @@ def gravity_in_ee(roll: np.ndarray | float, tilt: np.ndarray | float, convention
 
     roll-tilt: G·(sin t·cos r, -sin r, -cos t·cos r); tilt-roll: G·(sin t, -sin r·cos t, -cos r·cos t).
     """
+    import numpy as np  # here, not at the top: every command loads this module through the config
+
     r = np.asarray(roll, dtype=np.float64)
     t = np.asarray(tilt, dtype=np.float64)
     if convention == "roll-tilt":
@@ -101,6 +104,8 @@ def gravity_in_ee(roll: np.ndarray | float, tilt: np.ndarray | float, convention
 def rotation_in_world(roll: np.ndarray, tilt: np.ndarray, convention: str = DEFAULT_CONVENTION) -> np.ndarray:
     """R (end effector in world) for arrays of angles: shape (N, 3, 3) (the batch form of
     `fsd_common.kinematics.rotation` for roll-tilt)."""
+    import numpy as np
+
     r = np.atleast_1d(np.asarray(roll, dtype=np.float64))
     t = np.atleast_1d(np.asarray(tilt, dtype=np.float64))
     cr, sr, ct, st = np.cos(r), np.sin(r), np.cos(t), np.sin(t)
