@@ -755,7 +755,10 @@ def times_in_background(path: Path | str, *, chunk_size: int = 4 * 1024 * 1024, 
     cmd = [sys.executable, "-m", "fsd_common.trialfile", "acq-times", str(path), "--chunk-size", str(chunk_size),
            "--compression", compression]
     try:
-        _BACKGROUND.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL))
+        # its own session: a session stop signals the recorder's process group, and the rewrite
+        # should finish its few seconds rather than leave the file without its times
+        _BACKGROUND.append(subprocess.Popen(cmd, stdin=subprocess.DEVNULL, stdout=subprocess.DEVNULL,
+                                            start_new_session=True))
     except OSError as exc:  # the file stays as recorded: whole, header.stamp = the stamp
         log.warning("%s: acquisition times not written (could not start the rewrite: %s)", path, exc)
 

@@ -102,7 +102,10 @@ def test_trial_over_zenoh_file_contents(make_session, router):
     path = r["path"]
     assert not list(cfg.session_dir().rglob("*.part"))
 
-    # --- read back with the plain mcap reader ---
+    # --- read back with the plain mcap reader, once the times are written in (a child process) ---
+    from fsd_common.trialfile import wait_for_times
+
+    assert wait_for_times()
     with open(path, "rb") as f:
         reader = make_reader(f)
         summary = reader.get_summary()

@@ -69,8 +69,10 @@ def create_writer(cfg: SessionConfig, settings: dict[str, Any], path: Path, *, t
                   include_replay: bool) -> TrialWriter:
     """A new trial file with its `trial` (and `rig`) metadata and attachments: the session file
     (credentials redacted) and the calibration artifact in force."""
+    # the acquisition times are written in by a child process once the file is in place: in the
+    # recorder the rewrite would hold up the next start (fsd_common.trialfile.times_in_background)
     writer = TrialWriter(path, session=cfg.session, chunk_size=int(settings["chunk_mb"] * 1e6),
-                         flush_interval_s=settings["flush_s"], fsync=settings["fsync"])
+                         flush_interval_s=settings["flush_s"], fsync=settings["fsync"], acq_times="background")
     writer.add_metadata("trial", {
         "label": label, "trial": trial_id, "seq": str(seq), "session": cfg.session,
         "operator": meta["operator"], "specimen": meta["specimen"], "notes": meta["notes"],
