@@ -25,6 +25,7 @@ from fsd_common.compensation.tracks import PoseTrack, WristTrack
 from fsd_common.control import call
 from fsd_common.errors import CalibrationError, ControlError
 from fsd_common.messages import (
+    Health,
     JointState,
     TipAlarm,
     TipForce,
@@ -260,6 +261,14 @@ def test_status_reports_the_compensators_own_latency_percentiles(rig):
     assert 0 <= lat["compute_p50"] <= lat["compute_p99"] <= lat["compute_max"]
     assert lat["compute_p50"] <= lat["stamp_p50"] and lat["stamp_p50"] <= lat["stamp_p99"] <= lat["stamp_max"]
     assert lat["stamp_p50"] < 50.0
+    # and its health (fsd_common.load, docs/overload.md): the same drill stamp -> tip lags
+    health: list[Health] = []
+    sub = r.session.declare_subscriber(_keys(r.cfg).health("compensator", "compensator"),
+                                       lambda smp: health.append(Health.decode(smp.payload.to_bytes())))
+    wait_until(lambda: any(h.counters.get("lag_n", 0) > 100 for h in health), timeout=5.0, what="health with lags")
+    sub.undeclare()
+    c = next(h.counters for h in health if h.counters.get("lag_n", 0) > 100)
+    assert 0 < c["lag_p50_us"] <= c["lag_p99_us"] <= c["lag_max_us"] < 1_000_000
 
     r2 = rig("  pose_wait_s: 0.05\n  alarm_stale_s: 0.2\n", artifact=make_art(0.3, 0.12))
     r2.feeder.robot_on.clear()  # no state comes: each drill sample waits pose_wait_s for one in vain

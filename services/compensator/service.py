@@ -315,7 +315,9 @@ class Compensator:
             for tip in tips:
                 self.tip_pub.put(encode_wire(tip))
         self.counters.published += len(tips)
-        self.report.note_latency(time.time_ns(), [w.stamp for w in ws], self._taken_ns)
+        now, stamps = time.time_ns(), [w.stamp for w in ws]
+        self.report.note_latency(now, stamps, self._taken_ns)
+        self.rt.load.lag.add_many([now - st for st in stamps])  # health's lag: drill stamp -> tip out
 
     def _batch_tips(self, ws: list[WrenchLike], rows: Rows, rolls: list[float],
                     tilts: list[float]) -> list[msgspec.Struct]:
