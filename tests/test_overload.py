@@ -120,6 +120,13 @@ def test_the_overload_rule():
     # late at the recorder
     (p,) = overload_problems(req, {**at_rate, "/robot/measured_js": _summary(200.0, lag_p99_ms=400.0)})
     assert p.startswith("/robot/measured_js") and "lag p99 above 250 ms" in p
+    # ... but only on a host that shows it: late at rate with nothing stalled and the load below the
+    # cores is a router restart's or a link cut's recovered samples, not an overload
+    late = {**at_rate, "/robot/measured_js": _summary(200.0, lag_p99_ms=2000.0)}
+    quiet = {"services": {"recorder/recorder": {"stalls": 0}}, "host_load1": 1.6, "host_cores": 2}
+    assert overload_problems(req, late, quiet) == []
+    assert overload_problems(req, late, quiet | {"host_load1": 2.5})
+    assert overload_problems(req, late, quiet | {"services": {"recorder/recorder": {"stalls": 3}}})
     # late at the source: more than 1 % of the bridge's samples over 250 ms (its health, summed)
     load = {"services": {"netft-bridge/drill": {"lag_n": 2000, "lag_late_pct": 3.0}}}
     (p,) = overload_problems(req, at_rate, load)

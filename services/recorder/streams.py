@@ -223,6 +223,18 @@ class TrialStream:
         return out
 
 
+def host_busy(load: dict[str, Any] | None) -> bool:
+    """The trial's load record shows a busy host: a service stalled during it (its stall thread
+    woke more than STALL_S late), or the host's load average reached its core count. No record
+    (an older caller): assumed busy, as before."""
+    if not load:
+        return True
+    if any(int(v.get("stalls", 0)) > 0 for v in load.get("services", {}).values()):
+        return True
+    cores = int(load.get("host_cores", 0) or 0)
+    return cores > 0 and float(load.get("host_load1", 0.0)) >= cores
+
+
 def overload_problems(required: list[tuple[str, float | None, str]], summaries: dict[str, dict[str, Any]],
                       load: dict[str, Any] | None = None) -> list[str]:
     """The overload rule over a trial's stream summaries and its services' load (`trial_end`'s
@@ -242,7 +254,10 @@ def overload_problems(required: list[tuple[str, float | None, str]], summaries: 
         src = services.get(source) or {}
         late_pct = float(src.get("lag_late_pct", 0.0)) if src.get("lag_n", 0) >= OVERLOAD_MIN_SAMPLES else 0.0
         slow = nominal is not None and nominal > 0 and rate < OVERLOAD_RATE * nominal
-        late_here = st.get("lag_n", 0) >= OVERLOAD_MIN_SAMPLES and p99 > limit_ms
+        # late at the recorder alone is a busy host only when the host shows it: after a router
+        # restart or a link cut the publishers' caches deliver the outage's samples seconds late,
+        # at rate, with nothing busy (tests/test_recorder_router.py, test_netns_remote.py)
+        late_here = st.get("lag_n", 0) >= OVERLOAD_MIN_SAMPLES and p99 > limit_ms and host_busy(load)
         late_there = late_pct > LATE_SHARE * 100
         if not (slow or late_here or late_there):
             continue
