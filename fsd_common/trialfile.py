@@ -31,6 +31,7 @@ these fields (`Trial.wire_fields`), so replay and export see the wire message.
 
 from __future__ import annotations
 
+import atexit
 import base64
 import contextlib
 import fcntl
@@ -777,6 +778,15 @@ def wait_for_times(timeout_s: float = 120.0) -> bool:
 
 def _reap() -> None:
     _BACKGROUND[:] = [p for p in _BACKGROUND if p.poll() is None]
+
+
+@atexit.register
+def _detach() -> None:
+    """At exit, leave the running rewrites to finish on their own (their own session): marked so
+    that Popen's destructor does not warn about a child it was never meant to wait for."""
+    for proc in _BACKGROUND:
+        if proc.poll() is None:
+            proc.returncode = 0
 
 
 def _times_main(argv: list[str]) -> int:
