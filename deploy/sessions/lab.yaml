@@ -59,3 +59,10 @@ robot:
 #   roll_tilt_convention: roll-tilt            # R = Rx(roll)·Ry(tilt); tilt-roll = Ry(tilt)·Rx(roll)
 #   serials: {drill: FT00000, wrist: FT00001, phantom: FT00002}
 #   source: "CAD rev A, measured YYYY-MM-DD"
+
+# Optional services: uncomment a section and `fsd up` starts its service.
+# audio_feedback:                  # the tip force as sound for the surgeon (docs/audio.md)
+#   device: default                # a sounddevice output (pip install 'fsd[audio]'); wav: FILE writes it too
+#   volume: 0.5
+# lsl:                             # drill, wrist, phantom and tip as LSL streams for LabRecorder (docs/lsl.md)
+#   sources: [drill, wrist, phantom, tip]
