@@ -377,7 +377,7 @@ class ServiceRuntime:
     def publish_health(self, snap: HealthSnapshot) -> None:
         # last_error often quotes what a peer sent (a lone surrogate from JSON cannot be UTF-8 encoded)
         last_error = str(snap.last_error).encode("utf-8", "backslashreplace").decode("utf-8")
-        counters = dict(snap.counters) | self.load.figures(snap.lag)  # the period since the last health
+        counters = snap.counters | self.load.figures(snap.lag)  # the period since the last health
         self._health_pub.put(Health(stamp=time.time_ns(), service=self.service, name=self.name,
                                     state=snap.state, rate_hz=float(snap.rate_hz),
                                     counters=counters, last_error=last_error))

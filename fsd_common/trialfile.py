@@ -953,7 +953,8 @@ class Trial:
         self._loaded_once = False
         self._parsed: dict[str, dict[str, np.ndarray]] = {}
         self._acq: dict[str, AcquisitionTime] = {}
-        self._bytes_of: dict[str, tuple[str, ...]] = {}  # per topic: its class's bytes fields (wire_fields)
+        # per topic: its class's bytes fields and file-only fields (wire_fields)
+        self._bytes_of: dict[str, tuple[tuple[str, ...], tuple[str, ...]]] = {}
         self._load()
 
     def _load(self) -> None:
@@ -1089,11 +1090,13 @@ class Trial:
         """A message's fields as its sender put them on the wire (the JSON without the file-only
         `header`, `acq_time_s` and `joints`, bytes fields from base64), in their order, not checked
         against today's class."""
-        conv = self._bytes_of.get(m.topic)
-        if conv is None:
-            conv = self._bytes_of[m.topic] = _bytes_fields(self.message_class(m.topic))
+        fields = self._bytes_of.get(m.topic)
+        if fields is None:  # once per topic: the class lookup costs ~11 us, a message ~2
+            cls = self.message_class(m.topic)
+            fields = self._bytes_of[m.topic] = (_bytes_fields(cls), tuple(_file_only(cls)))
+        conv, file_only = fields
         d = json.loads(m.data)
-        for name in _file_only(self.message_class(m.topic)):
+        for name in file_only:
             d.pop(name, None)
         for name in conv:
             if isinstance(d.get(name), str):

@@ -66,10 +66,11 @@ class Reporter:
 
     # --- from the worker, per tip sample -------------------------------------------------------------
 
-    def note_latency(self, now_ns: int, stamps: list[int], taken_ns: int) -> None:
-        """The published tips of one batch: drill `stamps`, taken from the input ring at `taken_ns`."""
-        self._latency.extend([now_ns - s for s in stamps])
-        self._compute.extend([now_ns - taken_ns] * len(stamps))
+    def note_latency(self, lags_ns: list[int], compute_ns: int) -> None:
+        """The published tips of one batch: each one's drill stamp -> publish, and the batch's
+        ring -> publish."""
+        self._latency.extend(lags_ns)
+        self._compute.extend([compute_ns] * len(lags_ns))
 
     def motion_model(self) -> dict[str, float]:
         """The motion predictor's state (CompensatorStatus.motion_model); empty when it is off."""

@@ -315,9 +315,10 @@ class Compensator:
             for tip in tips:
                 self.tip_pub.put(encode_wire(tip))
         self.counters.published += len(tips)
-        now, stamps = time.time_ns(), [w.stamp for w in ws]
-        self.report.note_latency(now, stamps, self._taken_ns)
-        self.rt.load.lag.add_many([now - st for st in stamps])  # health's lag: drill stamp -> tip out
+        now = time.time_ns()
+        lags = [now - w.stamp for w in ws]
+        self.report.note_latency(lags, now - self._taken_ns)
+        self.rt.load.lag.add_many(lags)  # health's lag: the same drill stamp -> tip out
 
     def _batch_tips(self, ws: list[WrenchLike], rows: Rows, rolls: list[float],
                     tilts: list[float]) -> list[msgspec.Struct]:

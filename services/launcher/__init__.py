@@ -193,9 +193,7 @@ class Launcher:
 
     def _release_session_lock(self) -> None:
         if self._lock_file is not None:
-            with contextlib.suppress(OSError):
-                self._lock_file.truncate(0)
-            self._lock_file.close()  # closing drops the flock
+            release_session_lock(self._lock_file)
             self._lock_file = None
 
     def _router_listening(self) -> bool:
@@ -445,7 +443,7 @@ def release_session_lock(lock: IO[str]) -> None:
     """Give back a lock of `take_session_lock` that no launcher took over."""
     with contextlib.suppress(OSError):
         lock.truncate(0)
-    lock.close()
+    lock.close()  # closing drops the flock
 
 
 def up(config_path: str, *, duration_s: float | None = None, status_every_s: float = 5.0,

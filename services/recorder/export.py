@@ -440,6 +440,7 @@ def _savemat(stream: Any, doc: dict[str, Any]) -> None:
     writer(stream, doc)
 
 
+@functools.cache  # the class and the scipy imports once per process; each export gets its own cell cache
 def _cached_cell_writer() -> Callable[[Any, dict[str, Any]], None] | None:
     try:
         import zlib

@@ -55,7 +55,7 @@ class StateSink:
         self.counters.samples += 1
         self.last_ns = now
         if stamp:  # an adapter's acquisition time (the controller's clock pinned to ours); else none known
-            self.lag.add(time.time_ns() - stamp)
+            self.lag.add(now - stamp)
 
 
 def run(cfg: SessionConfig, name: str = "robot-bridge", stop: threading.Event | None = None) -> None:
