@@ -23,6 +23,7 @@ lead is positive (the wrist says what the robot is about to do) and a predictor 
 the best lead is at or below 0, the wrist knows nothing the states will not say as soon.
 
     fsd demo --quick --data-dir /tmp/d && python benchmarks/causal_replay.py /tmp/d [--wrist-lead]
+    python benchmarks/accuracy.py --zoo narrow --rigs 1 --quick --keep /tmp/z && python benchmarks/causal_replay.py /tmp/z/rig00
 """
 
 from __future__ import annotations
@@ -147,17 +148,19 @@ def wrist_lead(trial: Trial, latency_ns: int) -> list[tuple[float, tuple[float, 
 
 def main() -> int:
     ap = argparse.ArgumentParser(description=__doc__.split("\n\n")[0])
-    ap.add_argument("data", type=Path, help="a demo's data directory (fsd demo --data-dir)")
+    ap.add_argument("data", type=Path, help="a demo's data directory (fsd demo --data-dir), or a rig directory "
+                                            "of benchmarks/accuracy.py --keep (its hf.fsdcal and trials)")
     ap.add_argument("--labels", nargs="+", default=["egg-point", "egg-path"])
     ap.add_argument("--wrist-lead", action="store_true", help="also fit the robot's velocity to the wrist (above)")
     ap.add_argument("--whole-file", action="store_true",
                     help="no-contact figures over the whole file, pre-trigger and post-roll included")
     args = ap.parse_args()
-    art = load_artifact(args.data / "demo" / "calibration" / "demo-hand-force.fsdcal")
+    rig = (args.data / "hf.fsdcal").exists()  # a zoo rig's directory, else a demo's
+    art = load_artifact(args.data / "hf.fsdcal" if rig else args.data / "demo" / "calibration" / "demo-hand-force.fsdcal")
     print(f"{'trial':18s} {'variant':10s} {'free max mN':>11s} {'free p99 mN':>11s} {'contact RMSE':>12s} "
           f"{'trial RMSE':>10s}")
     for label in args.labels:
-        for path in sorted((args.data / "demo").glob(f"*/{label}-*.mcap")):
+        for path in sorted(args.data.glob(f"{label}-*.mcap") if rig else (args.data / "demo").glob(f"*/{label}-*.mcap")):
             t = read_trial(path)
             for v in VARIANTS:
                 mx, p99, rc, rw = score(t, replay(t, art, v), label, args.whole_file)
